@@ -1,0 +1,108 @@
+"""The ``recon`` command line: parses argv, calls the library, prints.
+
+Exit codes (documented in the README):
+
+    0  success (for ``check``: every mesh watertight)
+    1  the command ran but its verdict is negative (``check``: a mesh is not
+       watertight; ``batch``: a scan failed)
+    2  usage error (bad flags; argparse's own code)
+    3  invalid input (a file's content or an argument value is refused)
+    4  I/O error (missing, unreadable or unwritable file, unknown format)
+    5  no surface found
+    6  a resource limit would be exceeded (refused before starting)
+    70 internal error (a bug in recon: please report it)
+    130 interrupted (Ctrl-C)
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import sys
+
+from recon.errors import (
+    InvalidInputError,
+    NoSurfaceError,
+    ReconIOError,
+    ResourceLimitError,
+)
+
+EXIT_OK = 0
+EXIT_NEGATIVE = 1
+EXIT_USAGE = 2
+EXIT_INVALID_INPUT = 3
+EXIT_IO = 4
+EXIT_NO_SURFACE = 5
+EXIT_RESOURCE = 6
+EXIT_INTERNAL = 70
+EXIT_INTERRUPTED = 130
+
+# subcommand -> module in cli/ that provides add_parser(subparsers) and run(args) -> int
+COMMANDS = {
+    "reconstruct": "cli.reconstruct",
+    "check": "cli.check",
+    "sweep": "cli.sweep",
+    "batch": "cli.batch",
+}
+
+
+def _available_commands():
+    for name, module in COMMANDS.items():
+        try:
+            yield name, importlib.import_module(module)
+        except ModuleNotFoundError as exc:
+            if exc.name != module:
+                raise
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="recon",
+        description="Surface reconstruction from scanned point clouds, with honest topology reports.",
+    )
+    from recon import __version__
+
+    parser.add_argument("--version", action="version", version=f"recon {__version__}")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+    sub.required = True
+    for _, module in _available_commands():
+        module.add_parser(sub)
+    return parser
+
+
+def error_line(exc: BaseException) -> str:
+    """One line for stderr: the message of ``exc`` with newlines folded."""
+    text = str(exc) or type(exc).__name__
+    return "recon: error: " + " ".join(text.split())
+
+
+def exit_code_for(exc: BaseException) -> int:
+    if isinstance(exc, NoSurfaceError):
+        return EXIT_NO_SURFACE
+    if isinstance(exc, ResourceLimitError):
+        return EXIT_RESOURCE
+    if isinstance(exc, InvalidInputError):
+        return EXIT_INVALID_INPUT
+    if isinstance(exc, (ReconIOError, OSError)):
+        return EXIT_IO
+    return EXIT_INTERNAL
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    try:
+        return int(args.run(args) or 0)
+    except KeyboardInterrupt:
+        print("recon: interrupted", file=sys.stderr)
+        return EXIT_INTERRUPTED
+    except (InvalidInputError, ReconIOError, NoSurfaceError, ResourceLimitError, OSError) as exc:
+        print(error_line(exc), file=sys.stderr)
+        return exit_code_for(exc)
+    except Exception as exc:  # a bug: still one line, and a distinct code
+        print(f"recon: internal error: {type(exc).__name__}: {' '.join(str(exc).split())}", file=sys.stderr)
+        return EXIT_INTERNAL
+
+
+if __name__ == "__main__":
+    sys.exit(main())

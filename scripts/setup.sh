@@ -1,0 +1,65 @@
+#!/usr/bin/env bash
+# One-step setup for a fresh Debian/Ubuntu machine with Python 3.11:
+#   1. the system libraries open3d and offscreen rendering need, where missing (apt-get, as root or via sudo);
+#   2. a virtual environment at .venv in the project root with recon and its dependencies;
+#   3. then, by the first argument:
+#        demo  - reconstruct a bundled sample (the main job) and say where the mesh and report went
+#        test  - run the test suite
+#        (none) - set up only
+set -euo pipefail
+cd "$(dirname "$0")/.."
+ROOT=$(pwd)
+PY=${PYTHON:-python3.11}
+command -v "$PY" >/dev/null 2>&1 || PY=python3
+
+apt_install() {
+    local missing=()
+    for pkg in "$@"; do
+        dpkg -s "$pkg" >/dev/null 2>&1 || missing+=("$pkg")
+    done
+    [ ${#missing[@]} -eq 0 ] && return 0
+    command -v apt-get >/dev/null 2>&1 || { echo "setup: please install system packages: ${missing[*]}" >&2; return 0; }
+    local sudo=""
+    [ "$(id -u)" -ne 0 ] && sudo="sudo"
+    echo "setup: installing system packages: ${missing[*]}" >&2
+    $sudo apt-get update -qq >/dev/null
+    # Ubuntu and Debian name a few of these differently; try the whole set, then one by one.
+    DEBIAN_FRONTEND=noninteractive $sudo apt-get install -y -qq --no-install-recommends "${missing[@]}" >/dev/null 2>&1 || {
+        for pkg in "${missing[@]}"; do
+            DEBIAN_FRONTEND=noninteractive $sudo apt-get install -y -qq --no-install-recommends "$pkg" >/dev/null 2>&1 \
+                || echo "setup: could not install $pkg (continuing)" >&2
+        done
+    }
+}
+
+if command -v dpkg >/dev/null 2>&1; then
+    # open3d: libGL, libEGL, libusb, OpenMP; pyvista/VTK offscreen: OSMesa and X libs.
+    apt_install libgl1 libegl1 libusb-1.0-0 libgomp1 libglib2.0-0 libxrender1 libxext6 libx11-6 libosmesa6
+    "$PY" -c "import venv, ensurepip" >/dev/null 2>&1 || apt_install python3-venv
+fi
+
+if [ ! -x .venv/bin/python ]; then
+    "$PY" -m venv .venv
+fi
+if ! .venv/bin/python -c "import recon, open3d, numba, skimage, pyvista, hypothesis" >/dev/null 2>&1 \
+   || [ pyproject.toml -nt .venv/.recon-installed ]; then
+    .venv/bin/python -m pip install -q --upgrade pip
+    .venv/bin/python -m pip install -q -e ".[test]"
+    touch .venv/.recon-installed
+fi
+
+export PYVISTA_OFF_SCREEN=true
+case "${1:-}" in
+    demo)
+        .venv/bin/python samples/make_samples.py --quiet
+        mkdir -p out
+        .venv/bin/recon reconstruct samples/torus_scan.ply -o out/torus_scan.ply
+        echo "mesh: $ROOT/out/torus_scan.ply   report: $ROOT/out/torus_scan.report.json"
+        ;;
+    test)
+        shift
+        .venv/bin/python -m pytest -q "$@"
+        ;;
+    "") echo "setup: done (.venv ready)";;
+    *) echo "usage: scripts/setup.sh [demo|test [pytest args]]" >&2; exit 2;;
+esac

@@ -1,0 +1,40 @@
+"""Shared test fixtures: where the real scans live, and skipping when they are absent."""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def shared_data_dir() -> Path:
+    """``$RECON_DATA`` if set, else ``../shared/data`` beside the project root."""
+    return Path(os.environ.get("RECON_DATA", ROOT.parent / "shared" / "data"))
+
+
+@pytest.fixture(scope="session")
+def data_dir() -> Path:
+    d = shared_data_dir()
+    if not d.is_dir():
+        if os.environ.get("RECON_REQUIRE_DATA"):
+            pytest.fail(f"real scan data required (RECON_REQUIRE_DATA is set) but not found at {d}")
+        pytest.skip(f"real scan data not found at {d} (set RECON_DATA to its folder)")
+    return d
+
+
+@pytest.fixture
+def data_file(data_dir):
+    """data_file('pcl/milk.pcd') -> Path, skipping with a reason when that file is absent."""
+
+    def get(rel: str) -> Path:
+        p = data_dir / rel
+        if not p.is_file():
+            if os.environ.get("RECON_REQUIRE_DATA"):
+                pytest.fail(f"real scan file {p} required but not found")
+            pytest.skip(f"real scan file {p} not found")
+        return p
+
+    return get
