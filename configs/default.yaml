@@ -1,0 +1,32 @@
+# recon default preset: a good mesh of a typical scan in seconds.
+# Every key is optional (missing keys keep the built-in defaults); an unknown key is an error.
+
+clean:
+  merge_duplicates: true      # merge points with exactly equal coordinates
+  voxel_size: null            # voxel downsampling cell size in world units (null = off)
+  outlier_k: null             # neighbours for statistical outlier removal (null = off)
+  outlier_std_ratio: 2.0      # outlier if mean neighbour distance > mean + ratio * std
+
+normals:
+  k: 16                       # neighbours for PCA normals and for the orientation graph
+  reestimate: false           # re-estimate even when the file has normals (zero/NaN ones always are)
+  orientation: auto           # auto | viewpoint | mst | keep
+
+grid:
+  kind: regular               # regular: dense grid, distance evaluated only near the data
+  resolution: 256             # cells along the longest side of the padded bounding box
+  voxel_size: null            # world units; overrides resolution when set
+  max_memory_gb: null         # refuse runs predicted to need more (null = half of available memory)
+
+sdf:
+  method: imls                # hoppe (nearest tangent plane) | average | imls (weighted over k neighbours)
+  k: 8                        # neighbours for average / imls
+  band: null                  # data-proximity band in world units (null = from the sampling density)
+  close_holes: false          # seal data holes wider than the band (watertight, less faithful there)
+
+validation:
+  compare_skimage: true       # extract the same grid with scikit-image; report Hausdorff and area difference
+  topology: true              # manifold / watertightness checks
+
+output:
+  write_report: true          # write <mesh stem>.report.json beside the mesh
