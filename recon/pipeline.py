@@ -1,0 +1,324 @@
+"""The main job: points in, a checked mesh and its report out.
+
+:func:`reconstruct` chains the stages, each of which is also a public function::
+
+    read_points -> clean_points -> estimate_normals -> orient_normals
+      -> sample_sdf -> marching_cubes -> analyze_mesh (+ scikit-image cross-check) -> write_mesh
+
+and assembles the run report (a JSON-ready dict whose keys are documented in
+the README, section "The run report").
+"""
+
+from __future__ import annotations
+
+import resource
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from recon import __version__
+from recon.config import PipelineConfig
+from recon.errors import InvalidInputError
+from recon.mesh.mesh import Mesh
+
+MESH_SUFFIXES = (".ply", ".obj", ".stl", ".off")
+
+
+@dataclass
+class ReconResult:
+    """What :func:`reconstruct` returns: the mesh, the sampled grid and the report."""
+
+    mesh: Mesh
+    grid: Any
+    report: dict[str, Any]
+    normals: np.ndarray | None = field(default=None, repr=False)
+
+
+class _Timer:
+    def __init__(self) -> None:
+        self.timings: dict[str, float] = {}
+        self._t0 = time.perf_counter()
+
+    def stage(self, name: str):
+        timer = self
+
+        class _Stage:
+            def __enter__(self_inner):
+                self_inner.t = time.perf_counter()
+
+            def __exit__(self_inner, *exc):
+                timer.timings[name] = round(timer.timings.get(name, 0.0) + time.perf_counter() - self_inner.t, 6)
+                return False
+
+        return _Stage()
+
+    def total(self) -> float:
+        return round(time.perf_counter() - self._t0, 6)
+
+
+def peak_memory_mb() -> float:
+    """Peak resident memory of this process so far, in MiB (Linux reports ru_maxrss in KiB)."""
+    return round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0, 1)
+
+
+def check_output_path(output: str | Path) -> Path:
+    """Refuse an output whose extension names no mesh format we write, before any work is done."""
+    output = Path(output)
+    if output.suffix.lower() not in MESH_SUFFIXES:
+        raise InvalidInputError(
+            f"{output}: unknown mesh format {output.suffix or '(no extension)'!r}; "
+            f"expected one of {', '.join(MESH_SUFFIXES)}"
+        )
+    if output.is_dir():
+        raise InvalidInputError(f"{output}: is a directory, expected a mesh file path")
+    return output
+
+
+def report_path_for(mesh_path: str | Path) -> Path:
+    """``out/scan.ply`` -> ``out/scan.report.json``."""
+    mesh_path = Path(mesh_path)
+    return mesh_path.with_name(mesh_path.stem + ".report.json")
+
+
+def prepare_normals(cloud, cfg: PipelineConfig) -> tuple[np.ndarray, dict[str, Any]]:
+    """Estimate (or keep) and orient the normals of a cleaned cloud, per ``cfg.normals``."""
+    from recon.normals.estimate import complete_normals, estimate_normals
+    from recon.normals.orient import orient_normals
+
+    ncfg = cfg.normals
+    points = cloud.points
+    info: dict[str, Any] = {"k": ncfg.k}
+    given = cloud.normals is not None and not ncfg.reestimate
+    if given:
+        normals, n_fixed = complete_normals(points, cloud.normals, k=ncfg.k)
+        info.update(source="file", reestimated=int(n_fixed))
+    else:
+        normals = estimate_normals(points, k=ncfg.k)
+        info.update(source="estimated", reestimated=int(len(points)))
+
+    mode = ncfg.orientation
+    has_view = cloud.view_directions is not None or cloud.viewpoints is not None
+    if mode == "auto":
+        # File normals are trusted as oriented (they come from the scanner or a previous tool);
+        # estimated ones take the viewpoint when the scan carries one, else propagation.
+        mode = "keep" if given and info["reestimated"] == 0 else ("viewpoint" if has_view else "mst")
+    if mode == "viewpoint" and not has_view:
+        raise InvalidInputError(
+            f"{cloud.source}: normals.orientation is 'viewpoint' but the input carries no scan viewpoint"
+        )
+    if mode == "keep":
+        info.update(method="keep", components=None, flips=0, conflicting_edges=None)
+        return normals, info
+    if mode == "viewpoint":
+        normals, oinfo = orient_normals(
+            points, normals, k=ncfg.k, viewpoints=cloud.viewpoints, view_directions=cloud.view_directions
+        )
+    else:
+        normals, oinfo = orient_normals(points, normals, k=ncfg.k)
+    info.update(oinfo)
+    return normals, info
+
+
+def compare_with_skimage(grid, mesh: Mesh) -> dict[str, Any]:
+    """Extract the same grid with scikit-image (Lewiner) and compare: Hausdorff distance and area.
+
+    Cells with an undefined (NaN) corner are excluded from both extractions.
+    """
+    from scipy.spatial import cKDTree
+    from skimage.measure import marching_cubes as sk_marching_cubes
+
+    from recon.mesh.stats import surface_area
+
+    values = grid.values
+    finite = np.isfinite(values)
+    # scikit-image tests its mask at the cell's first corner only: give it the per-cell mask.
+    cell_ok = np.zeros_like(finite)
+    f = finite
+    cell_ok[:-1, :-1, :-1] = (
+        f[:-1, :-1, :-1] & f[1:, :-1, :-1] & f[:-1, 1:, :-1] & f[:-1, :-1, 1:]
+        & f[1:, 1:, :-1] & f[1:, :-1, 1:] & f[:-1, 1:, 1:] & f[1:, 1:, 1:]
+    )
+    filled = np.where(finite, values, np.float32(0)).astype(np.float32, copy=False)
+    h = float(grid.voxel_size)
+    sk_verts, sk_faces, _, _ = sk_marching_cubes(
+        filled, 0.0, spacing=(h, h, h), mask=cell_ok, method="lewiner", allow_degenerate=True
+    )
+    sk_verts = sk_verts + np.asarray(grid.origin)[None, :]
+    ours = np.asarray(mesh.vertices, dtype=np.float64)
+    d_ab = cKDTree(sk_verts).query(ours, workers=-1)[0]
+    d_ba = cKDTree(ours).query(sk_verts, workers=-1)[0]
+    hausdorff = float(max(d_ab.max(initial=0.0), d_ba.max(initial=0.0)))
+    area_ours = float(surface_area(mesh))
+    area_sk = float(surface_area(Mesh(sk_verts, sk_faces)))
+    return {
+        "reference": "skimage.measure.marching_cubes(method='lewiner')",
+        "skimage_vertices": int(len(sk_verts)),
+        "skimage_faces": int(len(sk_faces)),
+        "hausdorff": hausdorff,
+        "hausdorff_voxels": hausdorff / h,
+        "area": area_ours,
+        "area_skimage": area_sk,
+        "area_rel_diff": abs(area_ours - area_sk) / area_sk if area_sk > 0 else None,
+    }
+
+
+def reconstruct(
+    source,
+    output: str | Path | None = None,
+    *,
+    config: PipelineConfig | None = None,
+) -> ReconResult:
+    """Reconstruct a closed (where the data allows) mesh from a point cloud, check it, and write it.
+
+    Parameters
+    ----------
+    source : str, Path or PointCloud
+        A point-cloud file (any format :func:`recon.read_points` reads) or a loaded cloud.
+    output : str or Path, optional
+        Mesh path (``.ply``, ``.obj``, ``.stl`` or ``.off``); written atomically, with the report
+        beside it as ``<stem>.report.json`` when ``config.output.write_report``.  ``None`` writes nothing.
+    config : PipelineConfig, default: the built-in defaults
+
+    Returns
+    -------
+    ReconResult
+        ``.mesh``, ``.grid`` (the sampled :class:`~recon.sdf.grid.SDFGrid`) and ``.report``.
+    """
+    from recon.extract.marching_cubes import marching_cubes
+    from recon.io.points import PointCloud, clean_points, read_points
+    from recon.sdf.grid import sample_sdf
+
+    cfg = config or PipelineConfig()
+    if output is not None:
+        output = check_output_path(output)
+    timer = _Timer()
+
+    with timer.stage("read"):
+        cloud = source if isinstance(source, PointCloud) else read_points(source)
+    n_read = int(cloud.info.get("points_read", cloud.n_points))
+    with timer.stage("clean"):
+        cc = cfg.clean
+        cloud, clean_info = clean_points(
+            cloud,
+            voxel_size=cc.voxel_size,
+            outlier_k=cc.outlier_k,
+            outlier_std_ratio=cc.outlier_std_ratio,
+            merge_duplicates=cc.merge_duplicates,
+        )
+    if cloud.n_points < 4:
+        raise InvalidInputError(f"{cloud.source}: only {cloud.n_points} usable points after cleaning; need at least 4")
+
+    with timer.stage("normals"):
+        normals, normals_info = prepare_normals(cloud, cfg)
+
+    with timer.stage("sdf"):
+        g = cfg.grid
+        s = cfg.sdf
+        grid = sample_sdf(
+            cloud.points,
+            normals,
+            resolution=g.resolution,
+            voxel_size=g.voxel_size,
+            method=s.method,
+            k=s.k,
+            band=s.band,
+            close_holes=s.close_holes,
+            max_memory=None if g.max_memory_gb is None else g.max_memory_gb * 2**30,
+        )
+
+    with timer.stage("extract"):
+        h = float(grid.voxel_size)
+        mesh = marching_cubes(grid.values, 0.0, spacing=(h, h, h), origin=grid.origin)
+
+    topology: dict[str, Any] | None = None
+    validation: dict[str, Any] = {}
+    with timer.stage("validate"):
+        if cfg.validation.topology:
+            from recon.mesh.topology import analyze_mesh
+
+            topology = analyze_mesh(mesh)
+        if cfg.validation.compare_skimage:
+            validation = compare_with_skimage(grid, mesh)
+
+    notes: list[str] = []
+    if topology is not None and topology.get("boundary_edges", 0) > 0:
+        notes.append(
+            f"the mesh is open: {topology['boundary_loops']} boundary loop(s) where the data has holes wider "
+            "than the data-proximity band; set sdf.close_holes: true (or --close-holes) to seal them"
+        )
+
+    report: dict[str, Any] = {
+        "recon_version": __version__,
+        "input": {
+            "path": str(cloud.source),
+            "format": cloud.info.get("format"),
+            "points_read": n_read,
+            "points_used": int(cloud.n_points),
+            "dropped": _dropped(clean_info),
+            "clean": clean_info,
+        },
+        "normals": normals_info,
+        "grid": {
+            "kind": cfg.grid.kind,
+            "resolution": int(grid.resolution),
+            "shape": [int(n) for n in grid.values.shape],
+            "voxel_size": float(grid.voxel_size),
+            "origin": [float(x) for x in grid.origin],
+            "points_evaluated": int(grid.info.get("points_evaluated", -1)),
+            **{k: v for k, v in grid.info.items() if k != "points_evaluated"},
+        },
+        "mesh": {"vertices": mesh.n_vertices, "faces": mesh.n_faces, "path": None},
+        "topology": topology,
+        "validation": validation,
+        "notes": notes,
+        "config": cfg.to_dict(),
+    }
+
+    if output is not None:
+        from recon.io._atomic import atomic_write_text
+        from recon.io.mesh import write_mesh
+
+        with timer.stage("write"):
+            write_mesh(output, mesh)
+        report["mesh"]["path"] = str(output)
+        if cfg.output.write_report:
+            report["report_path"] = str(report_path_for(output))
+    report["timings"] = {**timer.timings, "total": timer.total()}
+    report["peak_memory_mb"] = peak_memory_mb()
+    if output is not None and cfg.output.write_report:
+        atomic_write_text(report["report_path"], to_json(report))
+    return ReconResult(mesh=mesh, grid=grid, report=report, normals=normals)
+
+
+def _dropped(clean_info: dict[str, Any]) -> int:
+    return int(sum(v for k, v in clean_info.items() if k.startswith("dropped") and isinstance(v, (int, np.integer))))
+
+
+def _jsonable(obj):
+    if isinstance(obj, dict):
+        return {str(k): _jsonable(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [_jsonable(v) for v in obj]
+    if isinstance(obj, np.ndarray):
+        return _jsonable(obj.tolist())
+    if isinstance(obj, np.bool_):
+        return bool(obj)
+    if isinstance(obj, np.integer):
+        return int(obj)
+    if isinstance(obj, np.floating):
+        obj = float(obj)
+    if isinstance(obj, float) and not np.isfinite(obj):
+        return None
+    if isinstance(obj, Path):
+        return str(obj)
+    return obj
+
+
+def to_json(report: dict[str, Any]) -> str:
+    """The report as JSON text (numpy scalars converted, non-finite floats as null)."""
+    import json
+
+    return json.dumps(_jsonable(report), indent=2, sort_keys=False) + "\n"
