@@ -165,7 +165,7 @@ _POSITIVE = {
 
 def _build(cls, data: Any, prefix: str, source: str):
     if not isinstance(data, Mapping):
-        where = prefix or "top level"
+        where = prefix.rstrip(".") or "top level"
         raise InvalidInputError(f"{source}: {where}: expected a mapping of keys, got {type(data).__name__}")
     hints = typing.get_type_hints(cls)
     fields = {f.name: f for f in dataclasses.fields(cls)}
