@@ -1,0 +1,96 @@
+"""``recon reconstruct`` as a user meets it: exit codes, one-line errors, atomic outputs, --json."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from cli.main import main
+from tests.test_pipeline import sphere_cloud
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+@pytest.fixture(scope="module")
+def sphere_xyz(tmp_path_factory):
+    cloud = sphere_cloud(n=4000)
+    p = tmp_path_factory.mktemp("in") / "sphere.xyz"
+    np.savetxt(p, np.hstack([cloud.points, cloud.normals]), fmt="%.9f")
+    return p
+
+
+def run_cli(capsys, *argv):
+    code = main(list(argv))
+    out, err = capsys.readouterr()
+    return code, out, err
+
+
+def test_reconstruct_json(sphere_xyz, tmp_path, capsys):
+    out = tmp_path / "m.obj"
+    code, stdout, err = run_cli(capsys, "reconstruct", str(sphere_xyz), "-o", str(out), "--resolution", "32", "--json")
+    assert code == 0, err
+    rep = json.loads(stdout)
+    assert rep["mesh"]["path"] == str(out) and out.is_file()
+    assert rep["grid"]["resolution"] == 32 and rep["topology"]["watertight"]
+    assert (tmp_path / "m.report.json").is_file()
+
+
+def test_reconstruct_human_summary(sphere_xyz, tmp_path, capsys):
+    out = tmp_path / "m.stl"
+    code, stdout, _ = run_cli(capsys, "reconstruct", str(sphere_xyz), "-o", str(out), "--resolution", "24")
+    assert code == 0
+    assert "watertight" in stdout and str(out) in stdout
+
+
+@pytest.mark.parametrize(
+    "make_input, extra, code, pattern",
+    [
+        (lambda d: d / "missing.ply", [], 4, r"missing\.ply"),
+        (lambda d: _write(d / "garbage.ply", b"this is not a ply\n"), [], None, r"garbage\.ply"),
+        (lambda d: _write(d / "empty.xyz", b""), [], 3, r"empty\.xyz"),
+        (lambda d: _write(d / "cols.xyz", b"1 2\n3 4\n"), [], 3, r"cols\.xyz"),
+        (lambda d: _write(d / "scan.weird", b"1 2 3\n"), [], 4, r"scan\.weird"),
+    ],
+)
+def test_bad_input_is_one_line_and_leaves_no_output(tmp_path, capsys, make_input, extra, code, pattern):
+    import re
+
+    src = make_input(tmp_path)
+    out = tmp_path / "out" / "mesh.ply"
+    got, stdout, err = run_cli(capsys, "reconstruct", str(src), "-o", str(out), *extra)
+    assert got in ((3, 4) if code is None else (code,)), err
+    lines = err.strip().splitlines()
+    assert len(lines) == 1 and re.search(pattern, lines[0]) and "Traceback" not in err
+    assert not out.exists() and not (tmp_path / "out" / "mesh.report.json").exists()
+
+
+def test_bad_output_extension_is_refused_before_work(sphere_xyz, tmp_path, capsys):
+    code, _, err = run_cli(capsys, "reconstruct", str(sphere_xyz), "-o", str(tmp_path / "mesh.xyz"))
+    assert code == 3 and "mesh.xyz" in err and "expected one of" in err
+
+
+def test_bad_config_key_is_named(sphere_xyz, tmp_path, capsys):
+    cfg = tmp_path / "c.yaml"
+    cfg.write_text("grid:\n  resolutoin: 32\n")
+    code, _, err = run_cli(capsys, "reconstruct", str(sphere_xyz), "-o", str(tmp_path / "m.ply"), "--config", str(cfg))
+    assert code == 3 and "grid.resolutoin" in err
+
+
+def _write(p: Path, data: bytes) -> Path:
+    p.write_bytes(data)
+    return p
+
+
+def test_console_script_help_and_exit_code(tmp_path):
+    exe = Path(sys.executable).parent / "recon"
+    for cmd in (["--help"], ["reconstruct", "--help"]):
+        r = subprocess.run([str(exe), *cmd], capture_output=True, text=True)
+        assert r.returncode == 0 and "usage" in r.stdout
+    r = subprocess.run([str(exe), "reconstruct", str(tmp_path / "nope.ply"), "-o", str(tmp_path / "m.ply")],
+                       capture_output=True, text=True)
+    assert r.returncode == 4 and r.stderr.count("\n") == 1 and "nope.ply" in r.stderr

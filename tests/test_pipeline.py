@@ -1,0 +1,119 @@
+"""The main job end to end: points in, a checked mesh and its report out."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+from scipy.spatial import cKDTree
+
+from recon.config import PipelineConfig
+from recon.io.points import PointCloud
+from recon.pipeline import reconstruct, report_path_for
+
+FAST = {"grid": {"resolution": 40}}
+
+
+def sphere_cloud(n=6000, radius=1.0, center=(0.2, -0.1, 0.3), cap=None, seed=0):
+    """Fibonacci-sphere samples with exact outward normals; ``cap`` removes points with z > cap (a hole)."""
+    i = np.arange(n) + 0.5
+    phi = np.arccos(1 - 2 * i / n)
+    theta = np.pi * (1 + 5**0.5) * i
+    normals = np.stack([np.cos(theta) * np.sin(phi), np.sin(theta) * np.sin(phi), np.cos(phi)], axis=1)
+    rng = np.random.default_rng(seed)
+    normals = normals[rng.permutation(n)]
+    if cap is not None:
+        normals = normals[normals[:, 2] <= cap]
+    points = np.asarray(center) + radius * normals
+    return PointCloud(points=points, normals=normals, source="<sphere>")
+
+
+def config(**sections):
+    return PipelineConfig().replace(**{**FAST, **sections})
+
+
+def test_sphere_closes_with_the_right_topology(tmp_path):
+    out = tmp_path / "sphere.ply"
+    res = reconstruct(sphere_cloud(), out, config=config())
+    t = res.report["topology"]
+    assert t["watertight"] and t["boundary_edges"] == 0 and t["nonmanifold_edges"] == 0
+    assert t["components"] == 1 and t["euler"] == 2 and t["genus"] == 0
+    # vertices lie on the sphere to a small fraction of a voxel
+    h = res.report["grid"]["voxel_size"]
+    r = np.linalg.norm(res.mesh.vertices - np.array([0.2, -0.1, 0.3]), axis=1)
+    assert np.abs(r - 1.0).max() < 0.25 * h
+    # the scikit-image cross-check ran and agrees
+    v = res.report["validation"]
+    assert v["hausdorff_voxels"] < 0.01 and v["area_rel_diff"] < 1e-3
+    # the mesh and the report are on disk, the report says where
+    from recon.io.mesh import read_mesh
+
+    back = read_mesh(out)
+    np.testing.assert_allclose(back.vertices, res.mesh.vertices, rtol=0, atol=1e-6)
+    np.testing.assert_array_equal(back.faces, res.mesh.faces)
+    on_disk = json.loads(report_path_for(out).read_text())
+    assert on_disk["mesh"]["path"] == str(out) and on_disk["mesh"]["faces"] == res.mesh.n_faces
+
+
+REPORT_KEYS = {"input", "normals", "grid", "timings", "mesh", "topology", "validation", "peak_memory_mb"}
+
+
+def test_report_has_the_documented_keys():
+    rep = reconstruct(sphere_cloud(), config=config()).report
+    assert REPORT_KEYS <= set(rep)
+    assert {"path", "points_read", "dropped"} <= set(rep["input"])
+    assert {"method", "components", "flips"} <= set(rep["normals"])
+    assert {"kind", "resolution", "voxel_size", "points_evaluated"} <= set(rep["grid"])
+    assert {"vertices", "faces", "path"} <= set(rep["mesh"])
+    for key in ("watertight", "boundary_edges", "boundary_loops", "nonmanifold_edges", "nonmanifold_vertices",
+                "oriented", "components", "euler", "genus"):
+        assert key in rep["topology"]
+    assert {"read", "normals", "sdf", "extract", "validate", "total"} <= set(rep["timings"])
+    # sparse evaluation: far fewer grid points evaluated than the grid holds
+    assert rep["grid"]["points_evaluated"] < 0.5 * np.prod(rep["grid"]["shape"])
+    json.dumps(rep)  # JSON-ready as it is
+
+
+def test_same_input_same_mesh():
+    a = reconstruct(sphere_cloud(), config=config()).mesh
+    b = reconstruct(sphere_cloud(), config=config()).mesh
+    np.testing.assert_array_equal(a.vertices, b.vertices)
+    np.testing.assert_array_equal(a.faces, b.faces)
+
+
+def test_estimated_normals_are_oriented_and_close():
+    cloud = sphere_cloud()
+    cloud = PointCloud(points=cloud.points, normals=None, source="<sphere without normals>")
+    res = reconstruct(cloud, config=config())
+    assert res.report["normals"]["source"] == "estimated"
+    assert res.report["topology"]["watertight"] and res.report["topology"]["genus"] == 0
+
+
+def test_hole_in_data_stays_open_and_is_reported_then_closes_on_request():
+    cloud = sphere_cloud(cap=0.6)  # a cap of radius 0.8 is missing: far wider than the band
+    open_res = reconstruct(cloud, config=config())
+    t = open_res.report["topology"]
+    assert not t["watertight"] and t["boundary_loops"] >= 1
+    assert any("open" in note for note in open_res.report["notes"])
+    # no phantom surface: every vertex lies within the band of an input point
+    band = open_res.report["grid"]["band"]
+    d = cKDTree(cloud.points).query(open_res.mesh.vertices)[0]
+    assert d.max() <= band * (1 + 1e-9)
+    # nothing is drawn over the hole itself
+    assert open_res.mesh.vertices[:, 2].max() < 0.3 + 0.6 + 0.5 * band
+
+    closed = reconstruct(cloud, config=config(sdf={"close_holes": True})).report["topology"]
+    assert closed["watertight"] and closed["components"] == 1 and closed["genus"] == 0
+
+
+def test_open_patch_gives_an_open_sheet_only_near_the_data():
+    rng = np.random.default_rng(1)
+    xy = rng.uniform(-1, 1, size=(4000, 2))
+    points = np.column_stack([xy, 0.05 * np.sin(2 * xy[:, 0])])
+    cloud = PointCloud(points=points, normals=None, source="<patch>")
+    res = reconstruct(cloud, config=config())
+    t = res.report["topology"]
+    assert t["boundary_edges"] > 0 and t["nonmanifold_edges"] == 0 and t["nonmanifold_vertices"] == 0
+    d = cKDTree(points).query(res.mesh.vertices)[0]
+    assert d.max() <= res.report["grid"]["band"] * (1 + 1e-9)
