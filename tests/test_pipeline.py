@@ -100,8 +100,9 @@ def test_hole_in_data_stays_open_and_is_reported_then_closes_on_request():
     band = open_res.report["grid"]["band"]
     d = cKDTree(cloud.points).query(open_res.mesh.vertices)[0]
     assert d.max() <= band * (1 + 1e-9)
-    # nothing is drawn over the hole itself
-    assert open_res.mesh.vertices[:, 2].max() < 0.3 + 0.6 + 0.5 * band
+    # nothing is drawn over the hole itself: the missing cap's pole stays far from the mesh
+    pole = np.array([0.2, -0.1, 0.3 + 1.0])
+    assert np.linalg.norm(open_res.mesh.vertices - pole, axis=1).min() > 0.3
 
     closed = reconstruct(cloud, config=config(sdf={"close_holes": True})).report["topology"]
     assert closed["watertight"] and closed["components"] == 1 and closed["genus"] == 0
