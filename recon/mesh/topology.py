@@ -1,0 +1,525 @@
+"""Manifold and watertight checks of a triangle mesh, counted and located.
+
+Every check is computed from one sorted table of the mesh's halfedges (face
+corners), so it works on *any* face array: non-manifold edges, bowties,
+flipped faces and duplicated faces are reported, never refused.  The halfedge
+structure of :mod:`recon.mesh.halfedge` is not needed (it refuses such meshes).
+
+Definitions (all indices refer to the input arrays)
+
+* halfedge ``3 * f + k`` goes from ``faces[f, k]`` to ``faces[f, (k + 1) % 3]``.
+* *degenerate face*: a face that repeats a vertex index (collapsed) or whose
+  three distinct corners span exactly zero area.  Collapsed faces are left out
+  of every edge, vertex and component count below (they have no proper edges);
+  zero-area faces with distinct indices take part like any other face.
+* *boundary edge*: an undirected edge used by exactly one face.
+* *non-manifold edge*: an undirected edge used by more than two faces.
+* *inconsistent edge*: an edge that some directed halfedge ``u -> v`` uses more
+  than once (two faces on it disagree on orientation, or a face is duplicated
+  with the same winding).
+* *non-manifold vertex*: the faces around the vertex form more than one fan,
+  fans being connected through edges incident to the vertex (a bowtie).
+  Endpoints of non-manifold edges are not counted again.
+* *boundary loop*: a connected set of boundary edges (loops that touch at a
+  vertex count as one).
+* *component*: faces connected through shared edges (not through a lone vertex).
+* *duplicated face*: a face with the same vertex set as an earlier face (any
+  winding); the later copies are counted and located.
+* *unreferenced vertex*: a vertex used by no face.  Reported; it does not break
+  watertightness.
+* *Euler characteristic*: ``V - E + F`` with ``V`` the referenced vertices,
+  ``E`` the distinct undirected edges and ``F`` the non-collapsed faces.
+* *genus*: per component, ``(2 - chi) / 2`` where the component is closed (no
+  boundary edge), edge- and vertex-manifold and orientable; otherwise None.
+  The report's ``genus`` is the sum over components when every component has
+  one, else None.
+* *orientable*: each component can be consistently oriented by flipping faces,
+  judged through the edges shared by exactly two faces; None when the mesh has
+  a non-manifold edge (orientation is then not defined).
+* *oriented*: no inconsistent edge.
+* *watertight*: at least one face, no boundary edge, no non-manifold edge or
+  vertex, no inconsistent edge, no degenerate or duplicated face.
+
+The volume sign is that of ``sum(a . (b x c)) / 6`` over the faces, positive
+when the faces are counter-clockwise seen from outside.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+from scipy.sparse import coo_matrix
+from scipy.sparse.csgraph import connected_components
+
+from recon.errors import InvalidInputError
+from recon.mesh.mesh import Mesh
+
+#: how many located indices of each defect :meth:`TopologyReport.to_dict` keeps
+MAX_EXAMPLES = 8
+
+
+def validate_mesh(mesh: Mesh, name: str = "mesh") -> None:
+    """Refuse a mesh whose arrays cannot be analysed.
+
+    Raises
+    ------
+    InvalidInputError
+        Non-finite vertex coordinates, or face indices that are negative or not
+        below ``n_vertices``; the message names the first offending vertex or face.
+    """
+    if not isinstance(mesh, Mesh):
+        raise InvalidInputError(f"{name} must be a recon Mesh, got {type(mesh).__name__}")
+    v = mesh.vertices
+    if not np.issubdtype(v.dtype, np.floating) and v.size:
+        raise InvalidInputError(f"{name}.vertices must be floating point, got dtype {v.dtype}")
+    finite = np.isfinite(v).all(axis=1)
+    if not finite.all():
+        i = int(np.flatnonzero(~finite)[0])
+        raise InvalidInputError(
+            f"{name}: vertex {i} is not finite ({v[i].tolist()}); "
+            f"{int((~finite).sum())} non-finite vertices in all"
+        )
+    f = mesh.faces
+    if f.size:
+        bad = (f < 0) | (f >= mesh.n_vertices)
+        if bad.any():
+            fi, k = (int(x) for x in np.argwhere(bad)[0])
+            raise InvalidInputError(
+                f"{name}: face {fi} has vertex index {int(f[fi, k])}, expected 0 <= index < "
+                f"{mesh.n_vertices} (n_vertices); {int(bad.any(axis=1).sum())} such faces in all"
+            )
+
+
+# --------------------------------------------------------------------------- edge table
+
+
+@dataclass(frozen=True)
+class EdgeTable:
+    """The undirected edges of a face array, from one sort of its halfedges.
+
+    Attributes
+    ----------
+    edges : (E, 2) int64
+        ``lo < hi`` vertex pairs, sorted lexicographically.
+    count : (E,) int64
+        How many halfedges (faces) use each edge.
+    n_forward : (E,) int64
+        How many of them go ``lo -> hi``.
+    he_edge : (3F,) int64
+        Edge of halfedge ``3 f + k``; -1 for halfedges of collapsed faces.
+    order : (H,) int64
+        The valid halfedges sorted by edge (stable), ``H = 3 * n_valid_faces``.
+    """
+
+    edges: np.ndarray
+    count: np.ndarray
+    n_forward: np.ndarray
+    he_edge: np.ndarray
+    order: np.ndarray
+
+
+def halfedge_endpoints(faces: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """``(from, to)`` of halfedge ``3 f + k``: ``faces[f, k] -> faces[f, (k + 1) % 3]``, each (3F,) int64."""
+    return faces.reshape(-1), faces[:, [1, 2, 0]].reshape(-1)
+
+
+def collapsed_faces(faces: np.ndarray) -> np.ndarray:
+    """(F,) bool: faces that repeat a vertex index."""
+    return (faces[:, 0] == faces[:, 1]) | (faces[:, 1] == faces[:, 2]) | (faces[:, 2] == faces[:, 0])
+
+
+def build_edge_table(faces: np.ndarray, n_vertices: int, valid: np.ndarray | None = None) -> EdgeTable:
+    """Sort the halfedges of ``faces`` (those of ``valid`` faces) by undirected edge.
+
+    Parameters
+    ----------
+    faces : (F, 3) int64
+    n_vertices : int
+    valid : (F,) bool, optional
+        Faces to include; default: those that do not repeat a vertex index.
+    """
+    faces = np.ascontiguousarray(faces, dtype=np.int64)
+    if valid is None:
+        valid = ~collapsed_faces(faces)
+    src, dst = halfedge_endpoints(faces)
+    hv = np.flatnonzero(np.repeat(valid, 3))
+    a, b = src[hv], dst[hv]
+    lo, hi = np.minimum(a, b), np.maximum(a, b)
+    key = lo * np.int64(max(n_vertices, 1)) + hi
+    srt = np.argsort(key, kind="stable")
+    ks = key[srt]
+    start = np.ones(ks.shape[0], dtype=bool)
+    start[1:] = ks[1:] != ks[:-1]
+    gid = np.cumsum(start) - 1
+    first = np.flatnonzero(start)
+    count = np.diff(np.append(first, ks.shape[0])).astype(np.int64)
+    fwd = (a[srt] < b[srt]).astype(np.int64)
+    n_forward = np.add.reduceat(fwd, first) if first.size else np.zeros(0, np.int64)
+    he_edge = np.full(src.shape[0], -1, dtype=np.int64)
+    order = hv[srt]
+    he_edge[order] = gid
+    edges = np.stack([lo[srt][first], hi[srt][first]], axis=1) if first.size else np.zeros((0, 2), np.int64)
+    return EdgeTable(edges=edges, count=count, n_forward=n_forward, he_edge=he_edge, order=order)
+
+
+def _components(n: int, i: np.ndarray, j: np.ndarray) -> tuple[int, np.ndarray]:
+    if n == 0:
+        return 0, np.zeros(0, dtype=np.int64)
+    g = coo_matrix((np.ones(i.shape[0], dtype=np.int8), (i, j)), shape=(n, n)).tocsr()
+    k, labels = connected_components(g, directed=False)
+    return int(k), labels.astype(np.int64)
+
+
+def _relabel(labels: np.ndarray, keep: np.ndarray) -> tuple[int, np.ndarray]:
+    """Labels of the ``keep`` entries renumbered 0.. in order of first appearance; -1 elsewhere."""
+    out = np.full(labels.shape[0], -1, dtype=np.int64)
+    if not keep.any():
+        return 0, out
+    kl = labels[keep]
+    uniq, first, inv = np.unique(kl, return_index=True, return_inverse=True)
+    rank = np.empty(uniq.shape[0], dtype=np.int64)
+    rank[np.argsort(first, kind="stable")] = np.arange(uniq.shape[0])
+    out[keep] = rank[inv]
+    return int(uniq.shape[0]), out
+
+
+# --------------------------------------------------------------------------- the report
+
+
+@dataclass
+class TopologyReport:
+    """Every check of :func:`check_mesh`, with full index arrays.
+
+    Array attributes hold *all* located defects (indices into the input);
+    :meth:`to_dict` keeps counts and the first few of each.
+    """
+
+    n_vertices: int
+    n_faces: int
+    n_edges: int
+    boundary_edges: np.ndarray  # (k, 2) vertex pairs
+    boundary_loop_lengths: np.ndarray  # (L,) edges per loop, longest first
+    nonmanifold_edges: np.ndarray  # (k, 2)
+    nonmanifold_edge_face_counts: np.ndarray  # (k,)
+    nonmanifold_vertices: np.ndarray  # (k,)
+    inconsistent_edges: np.ndarray  # (k, 2)
+    degenerate_faces: np.ndarray  # (k,) face indices, collapsed or zero area
+    collapsed_faces: np.ndarray  # (k,) the subset that repeats an index
+    duplicated_faces: np.ndarray  # (k,) later copies
+    unreferenced_vertices: np.ndarray  # (k,)
+    face_component: np.ndarray  # (F,) component of each face, -1 for collapsed faces
+    component_n_faces: np.ndarray  # (C,)
+    component_euler: np.ndarray  # (C,)
+    component_closed: np.ndarray  # (C,) bool
+    component_orientable: np.ndarray  # (C,) bool
+    component_genus: list  # (C,) int or None
+    euler: int
+    orientable: bool | None
+    signed_volume: float
+    volume_sign: int
+    self_intersecting_faces: np.ndarray | None = None
+    extra: dict = field(default_factory=dict)
+
+    @property
+    def n_components(self) -> int:
+        return int(self.component_n_faces.shape[0])
+
+    @property
+    def oriented(self) -> bool:
+        return self.inconsistent_edges.shape[0] == 0
+
+    @property
+    def is_edge_manifold(self) -> bool:
+        return self.nonmanifold_edges.shape[0] == 0
+
+    @property
+    def is_vertex_manifold(self) -> bool:
+        return self.nonmanifold_vertices.shape[0] == 0
+
+    @property
+    def genus(self) -> int | None:
+        if not self.component_genus or any(g is None for g in self.component_genus):
+            return None
+        return int(sum(self.component_genus))
+
+    @property
+    def watertight(self) -> bool:
+        ok = (
+            self.n_faces > 0
+            and self.boundary_edges.shape[0] == 0
+            and self.is_edge_manifold
+            and self.is_vertex_manifold
+            and self.oriented
+            and self.degenerate_faces.shape[0] == 0
+            and self.duplicated_faces.shape[0] == 0
+        )
+        if self.self_intersecting_faces is not None:
+            ok = ok and self.self_intersecting_faces.shape[0] == 0
+        return bool(ok)
+
+    def to_dict(self, max_examples: int = MAX_EXAMPLES) -> dict:
+        """JSON-ready counts, flags and the first ``max_examples`` located indices of each defect."""
+
+        def ex(a):
+            return np.asarray(a)[:max_examples].tolist()
+
+        d = {
+            "watertight": self.watertight,
+            "n_vertices": self.n_vertices,
+            "n_edges": self.n_edges,
+            "n_faces": self.n_faces,
+            "boundary_edges": int(self.boundary_edges.shape[0]),
+            "boundary_loops": int(self.boundary_loop_lengths.shape[0]),
+            "boundary_loop_lengths": ex(self.boundary_loop_lengths),
+            "nonmanifold_edges": int(self.nonmanifold_edges.shape[0]),
+            "nonmanifold_vertices": int(self.nonmanifold_vertices.shape[0]),
+            "inconsistent_edges": int(self.inconsistent_edges.shape[0]),
+            "oriented": self.oriented,
+            "orientable": self.orientable,
+            "degenerate_faces": int(self.degenerate_faces.shape[0]),
+            "duplicated_faces": int(self.duplicated_faces.shape[0]),
+            "unreferenced_vertices": int(self.unreferenced_vertices.shape[0]),
+            "components": self.n_components,
+            "euler": int(self.euler),
+            "genus": self.genus,
+            "component_genus": list(self.component_genus[:max_examples]),
+            "signed_volume": float(self.signed_volume),
+            "volume_sign": int(self.volume_sign),
+            "self_intersecting_faces": (
+                None if self.self_intersecting_faces is None else int(self.self_intersecting_faces.shape[0])
+            ),
+            "where": {
+                "boundary_edges": ex(self.boundary_edges),
+                "nonmanifold_edges": ex(self.nonmanifold_edges),
+                "nonmanifold_vertices": ex(self.nonmanifold_vertices),
+                "inconsistent_edges": ex(self.inconsistent_edges),
+                "degenerate_faces": ex(self.degenerate_faces),
+                "duplicated_faces": ex(self.duplicated_faces),
+                "unreferenced_vertices": ex(self.unreferenced_vertices),
+            },
+        }
+        if self.self_intersecting_faces is not None:
+            d["where"]["self_intersecting_faces"] = ex(self.self_intersecting_faces)
+        return d
+
+
+def check_mesh(mesh: Mesh, *, self_intersections: bool = False) -> TopologyReport:
+    """Run every topology check on ``mesh``; works on any face array.
+
+    Parameters
+    ----------
+    mesh : Mesh
+        ``vertices (V, 3) float``, ``faces (F, 3) int64``.
+    self_intersections : bool, default: False
+        Also look for pairs of faces that intersect away from shared vertices
+        (through pymeshlab); a self-intersecting mesh is then not watertight.
+
+    Returns
+    -------
+    TopologyReport
+
+    Raises
+    ------
+    InvalidInputError
+        Non-finite vertices or out-of-range face indices (see :func:`validate_mesh`).
+    """
+    validate_mesh(mesh)
+    faces = np.ascontiguousarray(mesh.faces, dtype=np.int64)
+    verts = np.asarray(mesh.vertices, dtype=np.float64)
+    nv, nf = mesh.n_vertices, mesh.n_faces
+
+    collapsed = collapsed_faces(faces)
+    valid = ~collapsed
+    # zero area: exact, so that the verdict does not depend on a tolerance
+    if nf:
+        p = verts[faces]
+        cr = np.cross(p[:, 1] - p[:, 0], p[:, 2] - p[:, 0])
+        zero_area = valid & ~(cr != 0).any(axis=1)
+    else:
+        p = np.zeros((0, 3, 3))
+        zero_area = np.zeros(0, dtype=bool)
+    degenerate = np.flatnonzero(collapsed | zero_area)
+
+    et = build_edge_table(faces, nv, valid)
+    count, nfwd = et.count, et.n_forward
+    boundary = count == 1
+    nonmanifold = count > 2
+    inconsistent = (nfwd > 1) | (count - nfwd > 1)
+
+    # consecutive halfedges of one edge in sorted order: their faces are adjacent
+    o = et.order
+    same = et.he_edge[o[1:]] == et.he_edge[o[:-1]] if o.size else np.zeros(0, bool)
+    h1, h2 = o[:-1][same], o[1:][same]
+    f1, f2 = h1 // 3, h2 // 3
+
+    # components: faces through shared edges
+    _, flab = _components(nf, f1, f2)
+    n_comp, face_comp = _relabel(flab, valid) if nf else (0, np.zeros(0, np.int64))
+
+    # fans: corners linked across each shared edge, on both of its endpoints
+    src, _dst = halfedge_endpoints(faces)
+    nxt = lambda h: 3 * (h // 3) + (h % 3 + 1) % 3  # noqa: E731
+    e12 = et.he_edge[h1]
+    lo = et.edges[e12, 0] if e12.size else np.zeros(0, np.int64)
+    c1_lo = np.where(src[h1] == lo, h1, nxt(h1))
+    c1_hi = np.where(src[h1] == lo, nxt(h1), h1)
+    c2_lo = np.where(src[h2] == lo, h2, nxt(h2))
+    c2_hi = np.where(src[h2] == lo, nxt(h2), h2)
+    _, clab = _components(3 * nf, np.concatenate([c1_lo, c1_hi]), np.concatenate([c2_lo, c2_hi]))
+    valid_corner = np.repeat(valid, 3)
+    n_fans, fan_of_corner = _relabel(clab, valid_corner) if nf else (0, np.zeros(0, np.int64))
+    fan_vertex = np.zeros(n_fans, dtype=np.int64)
+    fan_comp = np.zeros(n_fans, dtype=np.int64)
+    vc = np.flatnonzero(valid_corner)
+    fan_vertex[fan_of_corner[vc]] = src[vc]
+    fan_comp[fan_of_corner[vc]] = face_comp[vc // 3]
+    fans_per_vertex = np.bincount(fan_vertex, minlength=nv)
+    on_nm_edge = np.zeros(nv, dtype=bool)
+    on_nm_edge[et.edges[nonmanifold].ravel()] = True
+    nm_vertices = np.flatnonzero((fans_per_vertex > 1) & ~on_nm_edge)
+
+    # boundary loops: connected sets of boundary edges
+    bedges = et.edges[boundary]
+    _, vlab = _components(nv, bedges[:, 0], bedges[:, 1])
+    if bedges.shape[0]:
+        loop_of_edge = vlab[bedges[:, 0]]
+        _, loop_of_edge = np.unique(loop_of_edge, return_inverse=True)
+        loop_lengths = np.sort(np.bincount(loop_of_edge))[::-1].astype(np.int64)
+    else:
+        loop_lengths = np.zeros(0, dtype=np.int64)
+
+    # orientability: a face and its flipped copy as two nodes; an edge shared by two faces with the
+    # same direction links f to flip(g), with opposite directions f to g.  Orientable iff no face
+    # ends up in the same component as its own flip.
+    two = count[et.he_edge[h1]] == 2 if h1.size else np.zeros(0, bool)
+    g1, g2 = f1[two], f2[two]
+    flip = (src[h1[two]] == src[h2[two]]).astype(np.int64)
+    _, olab = _components(
+        2 * nf,
+        np.concatenate([g1, g1 + nf]),
+        np.concatenate([g2 + flip * nf, g2 + (1 - flip) * nf]),
+    )
+    comp_orientable = np.ones(n_comp, dtype=bool)
+    if nf:
+        bad_face = valid & (olab[:nf] == olab[nf:])
+        comp_orientable[face_comp[bad_face]] = False
+    orientable = None if nonmanifold.any() else bool(comp_orientable.all())
+
+    # per component: V (fans), E, F, closedness
+    edge_face = np.zeros(et.edges.shape[0], dtype=np.int64)
+    edge_face[et.he_edge[et.order]] = et.order // 3  # any face of each edge
+    edge_comp = face_comp[edge_face] if nf else np.zeros(0, np.int64)
+    comp_f = np.bincount(face_comp[valid], minlength=n_comp)
+    comp_e = np.bincount(edge_comp, minlength=n_comp)
+    comp_v = np.bincount(fan_comp, minlength=n_comp)
+    comp_chi = (comp_v - comp_e + comp_f).astype(np.int64)
+    comp_open = np.zeros(n_comp, dtype=bool)
+    comp_open[edge_comp[boundary | nonmanifold]] = True
+    nm_vmask = np.zeros(nv, dtype=bool)
+    nm_vmask[fans_per_vertex > 1] = True  # includes pinches between components
+    comp_open[fan_comp[nm_vmask[fan_vertex]]] = True
+    comp_genus = [
+        (int((2 - comp_chi[c]) // 2) if (not comp_open[c] and comp_orientable[c]) else None)
+        for c in range(n_comp)
+    ]
+
+    referenced = np.zeros(nv, dtype=bool)
+    referenced[faces.ravel()] = True
+    ref_valid = np.zeros(nv, dtype=bool)
+    ref_valid[faces[valid].ravel()] = True
+    euler = int(ref_valid.sum()) - int(et.edges.shape[0]) + int(valid.sum())
+
+    # duplicated faces: same vertex set as an earlier face
+    vf = np.flatnonzero(valid)
+    sf = np.sort(faces[vf], axis=1)
+    ordf = np.lexsort((sf[:, 2], sf[:, 1], sf[:, 0]))
+    ss = sf[ordf]
+    dup_sorted = np.zeros(ss.shape[0], dtype=bool)
+    if ss.shape[0] > 1:
+        dup_sorted[1:] = (ss[1:] == ss[:-1]).all(axis=1)
+    # within each group of equal faces keep the smallest index as the original (lexsort is stable)
+    duplicated = np.sort(vf[ordf[dup_sorted]])
+
+    # signed volume, about the centroid for accuracy
+    if nf and valid.any():
+        q = p[valid] - verts[ref_valid].mean(axis=0)
+        vol = float(np.einsum("ij,ij->i", q[:, 0], np.cross(q[:, 1], q[:, 2])).sum() / 6.0)
+        ext = float(np.ptp(verts[ref_valid], axis=0).max())
+        vsign = 0 if abs(vol) <= 1e-12 * ext**3 else (1 if vol > 0 else -1)
+    else:
+        vol, vsign = 0.0, 0
+
+    report = TopologyReport(
+        n_vertices=nv,
+        n_faces=nf,
+        n_edges=int(et.edges.shape[0]),
+        boundary_edges=bedges,
+        boundary_loop_lengths=loop_lengths,
+        nonmanifold_edges=et.edges[nonmanifold],
+        nonmanifold_edge_face_counts=count[nonmanifold],
+        nonmanifold_vertices=nm_vertices,
+        inconsistent_edges=et.edges[inconsistent],
+        degenerate_faces=degenerate,
+        collapsed_faces=np.flatnonzero(collapsed),
+        duplicated_faces=duplicated,
+        unreferenced_vertices=np.flatnonzero(~referenced),
+        face_component=face_comp,
+        component_n_faces=comp_f.astype(np.int64),
+        component_euler=comp_chi,
+        component_closed=~comp_open,
+        component_orientable=comp_orientable,
+        component_genus=comp_genus,
+        euler=euler,
+        orientable=orientable,
+        signed_volume=vol,
+        volume_sign=vsign,
+    )
+    if self_intersections:
+        report.self_intersecting_faces = find_self_intersections(mesh)
+    return report
+
+
+def analyze_mesh(mesh: Mesh, *, self_intersections: bool = False, max_examples: int = MAX_EXAMPLES) -> dict:
+    """The topology report of ``mesh`` as a small JSON-ready dict.
+
+    Keys: ``watertight``, ``n_vertices``, ``n_edges``, ``n_faces``, ``boundary_edges``,
+    ``boundary_loops``, ``boundary_loop_lengths``, ``nonmanifold_edges``,
+    ``nonmanifold_vertices``, ``inconsistent_edges``, ``oriented``, ``orientable``,
+    ``degenerate_faces``, ``duplicated_faces``, ``unreferenced_vertices``,
+    ``components``, ``euler``, ``genus`` (sum over components, None unless every
+    component is a closed orientable manifold), ``component_genus``,
+    ``signed_volume``, ``volume_sign``, ``self_intersecting_faces`` (None unless
+    asked) and ``where`` (the first ``max_examples`` located indices of each
+    defect).  Definitions: see the module docstring; the full index arrays are in
+    :func:`check_mesh`'s :class:`TopologyReport`.
+    """
+    return check_mesh(mesh, self_intersections=self_intersections).to_dict(max_examples)
+
+
+def is_watertight(mesh: Mesh) -> bool:
+    """``check_mesh(mesh).watertight`` (without the self-intersection test)."""
+    return check_mesh(mesh).watertight
+
+
+def find_self_intersections(mesh: Mesh) -> np.ndarray:
+    """Indices of faces that intersect another face of ``mesh``, (k,) int64, sorted.
+
+    Uses pymeshlab's ``compute_selection_by_self_intersections_per_face`` (faces
+    sharing a vertex or an edge are not counted as intersecting there).
+    """
+    import pymeshlab
+
+    validate_mesh(mesh)
+    if mesh.n_faces == 0:
+        return np.zeros(0, dtype=np.int64)
+    ms = pymeshlab.MeshSet()
+    ms.add_mesh(
+        pymeshlab.Mesh(
+            vertex_matrix=np.ascontiguousarray(mesh.vertices, dtype=np.float64),
+            face_matrix=np.ascontiguousarray(mesh.faces, dtype=np.int32),
+        )
+    )
+    ms.compute_selection_by_self_intersections_per_face()
+    sel = ms.current_mesh().face_selection_array()
+    return np.flatnonzero(sel).astype(np.int64)
