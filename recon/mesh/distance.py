@@ -1,0 +1,238 @@
+"""Distances between surfaces: points to a mesh, and mesh to mesh both ways.
+
+Point-to-mesh distances are exact point-to-triangle distances (the closest point
+over every triangle, found with Open3D's BVH, ``RaycastingScene.compute_distance``),
+not distances to the nearest vertex.  A mesh-to-mesh distance samples each mesh's
+surface area-uniformly (plus its vertices, for the maximum) and measures the
+samples against the other mesh exactly, in both directions.
+
+Every summary is a JSON-ready dict with the same keys::
+
+    mean, p99, hausdorff           world units
+    mean_rel, p99_rel, hausdorff_rel   the same divided by ``diagonal``
+    diagonal                       the length they are relative to (the bounding-box
+                                   diagonal of the reference unless given)
+    n                              how many distances were measured
+
+Open3D computes in float32.  Both surfaces are shifted by one common float64
+origin first, so a scan far from the origin (UTM coordinates, say) keeps the
+precision of its own extent: distances are good to ~1e-7 of that extent.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+
+from recon.errors import InvalidInputError
+from recon.mesh.mesh import Mesh
+
+DEFAULT_SAMPLES = 100_000
+
+
+def _check_mesh(mesh: Mesh, name: str) -> tuple[np.ndarray, np.ndarray]:
+    if not isinstance(mesh, Mesh):
+        raise InvalidInputError(f"{name}: expected a recon.mesh.Mesh, got {type(mesh).__name__}")
+    v = np.asarray(mesh.vertices, dtype=np.float64)
+    f = np.asarray(mesh.faces, dtype=np.int64)
+    if f.shape[0] == 0:
+        raise InvalidInputError(f"{name}: the mesh has no faces; a distance to it is undefined")
+    if not np.isfinite(v).all():
+        raise InvalidInputError(f"{name}: {int((~np.isfinite(v)).any(axis=1).sum())} vertices are not finite")
+    if f.min() < 0 or f.max() >= v.shape[0]:
+        raise InvalidInputError(
+            f"{name}: face indices must lie in [0, {v.shape[0] - 1}], got [{int(f.min())}, {int(f.max())}]"
+        )
+    return v, f
+
+
+def _check_points(points, name: str) -> np.ndarray:
+    p = np.asarray(points, dtype=np.float64)
+    if p.ndim != 2 or p.shape[1] != 3:
+        raise InvalidInputError(f"{name}: expected an (N, 3) array of points, got shape {p.shape}")
+    if p.shape[0] == 0:
+        raise InvalidInputError(f"{name}: no points")
+    if not np.isfinite(p).all():
+        raise InvalidInputError(f"{name}: {int((~np.isfinite(p)).any(axis=1).sum())} points are not finite")
+    return p
+
+
+def bounding_box_diagonal(points) -> float:
+    """Length of the diagonal of the axis-aligned bounding box of ``points : (N, 3)``."""
+    p = np.asarray(points, dtype=np.float64).reshape(-1, 3)
+    if p.shape[0] == 0:
+        return 0.0
+    return float(np.linalg.norm(p.max(axis=0) - p.min(axis=0)))
+
+
+def _distances(points: np.ndarray, vertices: np.ndarray, faces: np.ndarray, origin: np.ndarray) -> np.ndarray:
+    import open3d as o3d
+
+    scene = o3d.t.geometry.RaycastingScene()
+    scene.add_triangles(
+        o3d.core.Tensor(np.ascontiguousarray(vertices - origin, dtype=np.float32)),
+        o3d.core.Tensor(np.ascontiguousarray(faces, dtype=np.uint32)),
+    )
+    query = o3d.core.Tensor(np.ascontiguousarray(points - origin, dtype=np.float32))
+    return scene.compute_distance(query).numpy().astype(np.float64)
+
+
+def unsigned_distance(points, mesh: Mesh) -> np.ndarray:
+    """Exact unsigned distance from each point to the nearest point of the mesh's triangles.
+
+    Parameters
+    ----------
+    points : (N, 3) float array
+    mesh : Mesh
+        At least one face.
+
+    Returns
+    -------
+    (N,) float64
+        Distances in world units (computed in float32 about a common origin; see the module notes).
+    """
+    p = _check_points(points, "points")
+    v, f = _check_mesh(mesh, "mesh")
+    origin = 0.5 * (v.min(axis=0) + v.max(axis=0))
+    return _distances(p, v, f, origin)
+
+
+def sample_mesh_surface(mesh: Mesh, n: int, *, seed: int = 0) -> np.ndarray:
+    """Points drawn uniformly by area over the mesh's triangles.
+
+    A triangle is chosen with probability proportional to its area, then a point
+    uniformly inside it (barycentric ``(1 - sqrt(r1), sqrt(r1) (1 - r2), sqrt(r1) r2)``).
+
+    Parameters
+    ----------
+    mesh : Mesh
+    n : int
+        Number of samples (>= 1).
+    seed : int, default: 0
+        Same seed, same samples.
+
+    Returns
+    -------
+    (n, 3) float64
+    """
+    v, f = _check_mesh(mesh, "mesh")
+    if int(n) < 1:
+        raise InvalidInputError(f"sample_mesh_surface: n must be at least 1, got {n}")
+    a, b, c = v[f[:, 0]], v[f[:, 1]], v[f[:, 2]]
+    area = 0.5 * np.linalg.norm(np.cross(b - a, c - a), axis=1)
+    total = float(area.sum())
+    if not total > 0:
+        raise InvalidInputError("mesh: every face is degenerate (zero total area); nothing to sample")
+    rng = np.random.default_rng(seed)
+    cdf = np.cumsum(area)
+    tri = np.searchsorted(cdf, rng.random(int(n)) * cdf[-1], side="right")
+    tri = np.minimum(tri, len(f) - 1)
+    s = np.sqrt(rng.random(int(n)))[:, None]
+    r2 = rng.random(int(n))[:, None]
+    return (1.0 - s) * a[tri] + s * (1.0 - r2) * b[tri] + s * r2 * c[tri]
+
+
+def summarize_distances(d: np.ndarray, diagonal: float) -> dict[str, Any]:
+    """The summary dict (``mean``, ``p99``, ``hausdorff``, their ``_rel`` versions, ``diagonal``, ``n``) of ``d``."""
+    d = np.asarray(d, dtype=np.float64)
+    out: dict[str, Any] = {
+        "mean": float(d.mean()),
+        "p99": float(np.percentile(d, 99)),
+        "hausdorff": float(d.max()),
+    }
+    _add_relative(out, diagonal)
+    out["n"] = int(d.size)
+    return out
+
+
+def _add_relative(out: dict[str, Any], diagonal: float) -> None:
+    for key in ("mean", "p99", "hausdorff"):
+        out[f"{key}_rel"] = out[key] / diagonal if diagonal > 0 else None
+    out["diagonal"] = float(diagonal)
+
+
+def points_to_mesh_distance(points, mesh: Mesh, *, diagonal: float | None = None) -> dict[str, Any]:
+    """Distance from every point to the mesh (one way), summarised.
+
+    Only this direction is meaningful for a point set: the way back (mesh to the
+    nearest point) measures the spacing of the samples as much as the surface.
+
+    Parameters
+    ----------
+    points : (N, 3) float array
+    mesh : Mesh
+    diagonal : float, optional
+        Length the ``_rel`` values are relative to; default: the bounding-box diagonal of ``points``.
+
+    Returns
+    -------
+    dict
+        ``mean``, ``p99``, ``hausdorff`` (the largest point distance), ``mean_rel``,
+        ``p99_rel``, ``hausdorff_rel``, ``diagonal``, ``n``.
+    """
+    p = _check_points(points, "points")
+    d = unsigned_distance(p, mesh)
+    return summarize_distances(d, bounding_box_diagonal(p) if diagonal is None else float(diagonal))
+
+
+def two_sided_distance(
+    mesh_a: Mesh,
+    mesh_b: Mesh,
+    *,
+    n_samples: int = DEFAULT_SAMPLES,
+    seed: int = 0,
+    diagonal: float | None = None,
+) -> dict[str, Any]:
+    """Symmetric distance between two meshes, from area-uniform samples of each measured exactly to the other.
+
+    ``mean`` is the average of the two one-way means (each an area-weighted mean over
+    its mesh); ``p99`` the larger of the two one-way 99th percentiles; ``hausdorff`` the
+    largest distance found either way, over the samples and the vertices of both meshes
+    (sampled, so a lower bound of the true Hausdorff distance that tightens with
+    ``n_samples``).
+
+    Parameters
+    ----------
+    mesh_a, mesh_b : Mesh
+    n_samples : int, default: 100_000
+        Samples per mesh.
+    seed : int, default: 0
+    diagonal : float, optional
+        Length the ``_rel`` values are relative to; default: the bounding-box diagonal of ``mesh_b``
+        (pass the reference second).
+
+    Returns
+    -------
+    dict
+        The summary keys (see the module notes) plus ``a_to_b`` and ``b_to_a``, each a
+        one-way summary.
+    """
+    va, fa = _check_mesh(mesh_a, "mesh_a")
+    vb, fb = _check_mesh(mesh_b, "mesh_b")
+    diag = bounding_box_diagonal(vb) if diagonal is None else float(diagonal)
+    both = np.concatenate([va, vb])
+    origin = 0.5 * (both.min(axis=0) + both.max(axis=0))
+    sa = sample_mesh_surface(mesh_a, n_samples, seed=seed)
+    sb = sample_mesh_surface(mesh_b, n_samples, seed=seed + 1)
+    d_ab = _distances(sa, vb, fb, origin)
+    d_ba = _distances(sb, va, fa, origin)
+    # Vertices join only the maximum: they are not area-uniform, so they would bias the mean.
+    max_ab = max(float(d_ab.max()), float(_distances(va, vb, fb, origin).max()))
+    max_ba = max(float(d_ba.max()), float(_distances(vb, va, fa, origin).max()))
+    a_to_b = summarize_distances(d_ab, diag)
+    a_to_b["hausdorff"] = max_ab
+    b_to_a = summarize_distances(d_ba, diag)
+    b_to_a["hausdorff"] = max_ba
+    _add_relative(a_to_b, diag)
+    _add_relative(b_to_a, diag)
+    out: dict[str, Any] = {
+        "mean": 0.5 * (a_to_b["mean"] + b_to_a["mean"]),
+        "p99": max(a_to_b["p99"], b_to_a["p99"]),
+        "hausdorff": max(max_ab, max_ba),
+    }
+    _add_relative(out, diag)
+    out["n"] = int(d_ab.size + d_ba.size)
+    out["a_to_b"] = a_to_b
+    out["b_to_a"] = b_to_a
+    return out
