@@ -1,0 +1,237 @@
+"""numba kernels for normal estimation and orientation: contiguous typed arrays in, no validation.
+
+The public wrappers in `estimate` and `orient` validate, convert and call these.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from numba import njit, prange
+
+
+@njit(cache=True, inline="always")
+def _sym3_eigvals(a00, a01, a02, a11, a12, a22):
+    """Eigenvalues of a symmetric 3x3 matrix, ascending (trigonometric closed form)."""
+    p1 = a01 * a01 + a02 * a02 + a12 * a12
+    q = (a00 + a11 + a22) / 3.0
+    if p1 <= 1e-300:
+        l0, l1, l2 = a00, a11, a22
+        # sort three values
+        if l0 > l1:
+            l0, l1 = l1, l0
+        if l1 > l2:
+            l1, l2 = l2, l1
+        if l0 > l1:
+            l0, l1 = l1, l0
+        return l0, l1, l2
+    b00 = a00 - q
+    b11 = a11 - q
+    b22 = a22 - q
+    p2 = b00 * b00 + b11 * b11 + b22 * b22 + 2.0 * p1
+    p = np.sqrt(p2 / 6.0)
+    # det(B / p) / 2
+    c00 = b00 / p
+    c11 = b11 / p
+    c22 = b22 / p
+    c01 = a01 / p
+    c02 = a02 / p
+    c12 = a12 / p
+    r = 0.5 * (c00 * (c11 * c22 - c12 * c12) - c01 * (c01 * c22 - c12 * c02) + c02 * (c01 * c12 - c11 * c02))
+    if r <= -1.0:
+        phi = np.pi / 3.0
+    elif r >= 1.0:
+        phi = 0.0
+    else:
+        phi = np.arccos(r) / 3.0
+    l2 = q + 2.0 * p * np.cos(phi)
+    l0 = q + 2.0 * p * np.cos(phi + 2.0 * np.pi / 3.0)
+    l1 = 3.0 * q - l0 - l2
+    return l0, l1, l2
+
+
+@njit(cache=True, inline="always")
+def _null_vector(a00, a01, a02, a11, a12, a22, lam):
+    """Unit vector spanning the null space of (A - lam I), by the largest cross product of its rows.
+
+    Returns (x, y, z, norm2) with norm2 the squared length of that cross product before
+    normalisation: tiny when lam is (nearly) a repeated eigenvalue.
+    """
+    r0x, r0y, r0z = a00 - lam, a01, a02
+    r1x, r1y, r1z = a01, a11 - lam, a12
+    r2x, r2y, r2z = a02, a12, a22 - lam
+    c0x = r0y * r1z - r0z * r1y
+    c0y = r0z * r1x - r0x * r1z
+    c0z = r0x * r1y - r0y * r1x
+    c1x = r0y * r2z - r0z * r2y
+    c1y = r0z * r2x - r0x * r2z
+    c1z = r0x * r2y - r0y * r2x
+    c2x = r1y * r2z - r1z * r2y
+    c2y = r1z * r2x - r1x * r2z
+    c2z = r1x * r2y - r1y * r2x
+    d0 = c0x * c0x + c0y * c0y + c0z * c0z
+    d1 = c1x * c1x + c1y * c1y + c1z * c1z
+    d2 = c2x * c2x + c2y * c2y + c2z * c2z
+    if d0 >= d1 and d0 >= d2:
+        x, y, z, d = c0x, c0y, c0z, d0
+    elif d1 >= d2:
+        x, y, z, d = c1x, c1y, c1z, d1
+    else:
+        x, y, z, d = c2x, c2y, c2z, d2
+    if d > 0.0:
+        s = 1.0 / np.sqrt(d)
+        return x * s, y * s, z * s, d
+    return 0.0, 0.0, 1.0, 0.0
+
+
+@njit(cache=True, parallel=True)
+def pca_normals(points, nbr, normals, planarity):
+    """Normal = eigenvector of the smallest eigenvalue of each neighbourhood's covariance.
+
+    points (N, 3) float64; nbr (M, K) int32 neighbour rows of points[offset..]; writes normals
+    (M, 3) and planarity (M,) = (l1 - l0) / l1 = 1 - l0 / l1 in [0, 1] (1: flat;
+    0: a line, a point or an isotropic blob: the normal is undefined there).
+    Coordinates are taken relative to the neighbourhood's first point and the covariance scaled
+    to unit trace, so the result does not depend on the cloud's offset or scale (1e12, 1e-12).
+    A neighbourhood of identical points gets (0, 0, 1) and planarity 0; a collinear one gets a
+    vector perpendicular to its line.
+    """
+    m, k = nbr.shape
+    for i in prange(m):
+        j0 = nbr[i, 0]
+        ox = points[j0, 0]
+        oy = points[j0, 1]
+        oz = points[j0, 2]
+        sx = sy = sz = 0.0
+        sxx = sxy = sxz = syy = syz = szz = 0.0
+        for t in range(k):
+            j = nbr[i, t]
+            dx = points[j, 0] - ox
+            dy = points[j, 1] - oy
+            dz = points[j, 2] - oz
+            sx += dx
+            sy += dy
+            sz += dz
+            sxx += dx * dx
+            sxy += dx * dy
+            sxz += dx * dz
+            syy += dy * dy
+            syz += dy * dz
+            szz += dz * dz
+        mx = sx / k
+        my = sy / k
+        mz = sz / k
+        a00 = sxx / k - mx * mx
+        a01 = sxy / k - mx * my
+        a02 = sxz / k - mx * mz
+        a11 = syy / k - my * my
+        a12 = syz / k - my * mz
+        a22 = szz / k - mz * mz
+        tr = a00 + a11 + a22
+        if not tr > 0.0:
+            normals[i, 0] = 0.0
+            normals[i, 1] = 0.0
+            normals[i, 2] = 1.0
+            planarity[i] = 0.0
+            continue
+        a00 /= tr
+        a01 /= tr
+        a02 /= tr
+        a11 /= tr
+        a12 /= tr
+        a22 /= tr
+        l0, l1, l2 = _sym3_eigvals(a00, a01, a02, a11, a12, a22)
+        x, y, z, d = _null_vector(a00, a01, a02, a11, a12, a22, l0)
+        if d < 1e-18:
+            # l0 (nearly) repeated: a line (or a point).  Take the line's direction, from the
+            # well-separated largest eigenvalue, and any unit vector perpendicular to it.
+            ux, uy, uz, d2 = _null_vector(a00, a01, a02, a11, a12, a22, l2)
+            if abs(ux) <= abs(uy) and abs(ux) <= abs(uz):
+                x, y, z = 0.0, -uz, uy
+            elif abs(uy) <= abs(uz):
+                x, y, z = -uz, 0.0, ux
+            else:
+                x, y, z = -uy, ux, 0.0
+            s = 1.0 / np.sqrt(x * x + y * y + z * z)
+            x *= s
+            y *= s
+            z *= s
+        normals[i, 0] = x
+        normals[i, 1] = y
+        normals[i, 2] = z
+        p = (l1 - max(l0, 0.0)) / l1 if l1 > 1e-15 else 0.0
+        planarity[i] = min(max(p, 0.0), 1.0)
+
+
+@njit(cache=True)
+def propagate_signs(normals, indptr, indices):
+    """Walk each connected component of a tree breadth first, flipping children to agree with parents.
+
+    normals (N, 3) float64 (modified in place); the tree as a symmetric CSR (indptr, indices).
+    Roots are the lowest unvisited index, so the walk is deterministic.  Returns component labels
+    (N,) int32 and the number of components.
+    """
+    n = normals.shape[0]
+    label = np.full(n, -1, np.int32)
+    queue = np.empty(n, np.int64)
+    ncomp = 0
+    for root in range(n):
+        if label[root] >= 0:
+            continue
+        label[root] = ncomp
+        head = 0
+        tail = 1
+        queue[0] = root
+        while head < tail:
+            u = queue[head]
+            head += 1
+            for e in range(indptr[u], indptr[u + 1]):
+                v = indices[e]
+                if label[v] >= 0:
+                    continue
+                label[v] = ncomp
+                if normals[u, 0] * normals[v, 0] + normals[u, 1] * normals[v, 1] + normals[u, 2] * normals[v, 2] < 0.0:
+                    normals[v, 0] = -normals[v, 0]
+                    normals[v, 1] = -normals[v, 1]
+                    normals[v, 2] = -normals[v, 2]
+                queue[tail] = v
+                tail += 1
+        ncomp += 1
+    return label, ncomp
+
+
+@njit(cache=True)
+def extreme_votes(points, normals, label, ncomp, directions):
+    """Per component, sum over directions d of dot(n, d) at the component's extreme point along d.
+
+    For a closed surface the point farthest along d lies on the convex hull, where the outward
+    normal is (close to) d; so a positive total means the component's normals point outward.
+    Returns (ncomp,) float64.
+    """
+    n = points.shape[0]
+    nd = directions.shape[0]
+    best = np.full((ncomp, nd), -np.inf)
+    arg = np.full((ncomp, nd), -1, np.int64)
+    for i in range(n):
+        c = label[i]
+        for t in range(nd):
+            h = points[i, 0] * directions[t, 0] + points[i, 1] * directions[t, 1] + points[i, 2] * directions[t, 2]
+            if h > best[c, t]:
+                best[c, t] = h
+                arg[c, t] = i
+    votes = np.zeros(ncomp)
+    for c in range(ncomp):
+        for t in range(nd):
+            i = arg[c, t]
+            votes[c] += normals[i, 0] * directions[t, 0] + normals[i, 1] * directions[t, 1] + normals[i, 2] * directions[t, 2]
+    return votes
+
+
+@njit(cache=True, parallel=True)
+def edge_weights(normals, nbr, out):
+    """out[i, t] = 1 - |n_i . n_nbr[i, t]| for the (N, K) neighbour table."""
+    m, k = nbr.shape
+    for i in prange(m):
+        for t in range(k):
+            j = nbr[i, t]
+            d = normals[i, 0] * normals[j, 0] + normals[i, 1] * normals[j, 1] + normals[i, 2] * normals[j, 2]
+            out[i, t] = 1.0 - abs(d)

@@ -1,0 +1,135 @@
+"""Unoriented normals by PCA over the k nearest neighbours.
+
+For each point, the neighbourhood is the point itself and its ``k`` nearest other points (so
+``k + 1`` points; Open3D's ``KDTreeSearchParamKNN(k + 1)`` is the same neighbourhood).  The normal
+is the eigenvector of the smallest eigenvalue of the neighbourhood's covariance, found by a closed
+form symmetric 3x3 solver in a numba kernel (`_kernels.pca_normals`); the kNN query (scipy
+``cKDTree``, all cores) runs in chunks so that 10M points need ~1 GiB of scratch beyond the output.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+from recon.errors import InvalidInputError
+from recon.normals import _kernels
+
+CHUNK = 1 << 20  # points per kNN query: bounds the (chunk, k+1) int64/float64 scratch
+
+
+def _as_points(points, k: int, who: str) -> np.ndarray:
+    pts = np.ascontiguousarray(points, dtype=np.float64)
+    if pts.ndim != 2 or pts.shape[1] != 3:
+        raise InvalidInputError(f"{who}: points must be (N, 3), got shape {pts.shape}")
+    if not isinstance(k, (int, np.integer)) or k < 2:
+        raise InvalidInputError(f"{who}: k must be an integer >= 2, got {k!r}")
+    if pts.shape[0] < k + 1:
+        raise InvalidInputError(f"{who}: need at least k + 1 = {k + 1} points, got {pts.shape[0]}")
+    bad = ~np.isfinite(pts).all(axis=1)
+    if bad.any():
+        raise InvalidInputError(
+            f"{who}: {int(bad.sum())} of {len(pts)} points are NaN or infinite (first: row {int(np.argmax(bad))}); "
+            f"drop them first (recon.clean_points)"
+        )
+    return pts
+
+
+def _check_not_degenerate(pts: np.ndarray, who: str) -> None:
+    """Refuse clouds whose points all lie on one line (or one point): no normal is defined."""
+    c = pts - pts.mean(axis=0)
+    s = np.linalg.svd(c[:: max(1, len(c) // 100_000)], compute_uv=False)
+    if s[0] == 0 or s[1] <= 1e-9 * s[0]:
+        what = "identical" if s[0] == 0 else "collinear"
+        raise InvalidInputError(f"{who}: all {len(pts)} points are {what}: a surface normal is not defined")
+
+
+def knn(tree: cKDTree, points: np.ndarray, k: int, chunk: int = CHUNK) -> np.ndarray:
+    """(N, k + 1) int32 indices of each point's k + 1 nearest points (itself included), queried in chunks."""
+    n = len(points)
+    out = np.empty((n, k + 1), np.int32)
+    for s in range(0, n, chunk):
+        _, idx = tree.query(points[s:s + chunk], k=k + 1, workers=-1)
+        out[s:s + chunk] = idx
+    return out
+
+
+def estimate_normals(points, *, k: int = 16, return_planarity: bool = False):
+    """Unit normals (unoriented) by PCA over each point's k nearest neighbours.
+
+    Parameters
+    ----------
+    points : (N, 3) float64
+        Finite, N >= k + 1, not all on one line.
+    k : int, default: 16
+        Neighbours per point besides the point itself.
+    return_planarity : bool, default: False
+
+    Returns
+    -------
+    normals : (N, 3) float64
+        Unit length; sign arbitrary (see `recon.normals.orient.orient_normals`).
+    planarity : (N,) float64, only if ``return_planarity``
+        ``1 - l0 / l1`` with ``l0 <= l1 <= l2`` the covariance eigenvalues: 1 on a plane,
+        near 1 on a smooth surface sampled finer than it bends, 0 for a line, a single point or an isotropic blob (where the normal is
+        undefined).  Usable as a confidence.
+
+    Raises
+    ------
+    InvalidInputError
+        Wrong shape, non-finite points, fewer than k + 1 points, all points collinear.
+    """
+    pts = _as_points(points, k, "estimate_normals")
+    _check_not_degenerate(pts, "estimate_normals")
+    tree = cKDTree(pts)
+    n = len(pts)
+    normals = np.empty((n, 3))
+    planarity = np.empty(n)
+    for s in range(0, n, CHUNK):
+        _, idx = tree.query(pts[s:s + CHUNK], k=k + 1, workers=-1)
+        _kernels.pca_normals(pts, np.ascontiguousarray(idx, dtype=np.int32), normals[s:s + CHUNK], planarity[s:s + CHUNK])
+    return (normals, planarity) if return_planarity else normals
+
+
+def complete_normals(points, normals, *, k: int = 16, reestimate: bool = False):
+    """Keep given normals, re-estimating the zero or non-finite ones (all of them if ``reestimate``).
+
+    Parameters
+    ----------
+    points : (N, 3) float64
+    normals : (N, 3) float or None
+        None re-estimates every normal.
+    k : int, default: 16
+    reestimate : bool, default: False
+
+    Returns
+    -------
+    normals : (N, 3) float64
+        Unit length.  Kept normals are renormalised, not re-signed.
+    n_reestimated : int
+    """
+    pts = _as_points(points, k, "complete_normals")
+    if normals is None or reestimate:
+        return estimate_normals(pts, k=k), len(pts)
+    nrm = np.array(normals, dtype=np.float64)
+    if nrm.shape != pts.shape:
+        raise InvalidInputError(f"complete_normals: normals must be {pts.shape} like points, got {nrm.shape}")
+    length = np.linalg.norm(nrm, axis=1)
+    bad = ~(np.isfinite(length) & (length > 1e-12))
+    nbad = int(bad.sum())
+    good = ~bad
+    nrm[good] /= length[good, None]
+    if nbad:
+        _check_not_degenerate(pts, "complete_normals")
+        tree = cKDTree(pts)
+        where = np.flatnonzero(bad)
+        _, idx = tree.query(pts[where], k=k + 1, workers=-1)
+        out = np.empty((nbad, 3))
+        _kernels.pca_normals(pts, np.ascontiguousarray(idx, dtype=np.int32), out, np.empty(nbad))
+        nrm[where] = out
+        # give re-estimated normals the sign of their kept neighbours where there are any
+        nb = idx[:, 1:]
+        ref = np.where(good[nb][..., None], nrm[nb], 0.0).sum(axis=1)
+        flip = np.einsum("ij,ij->i", ref, out) < 0
+        nrm[where[flip]] *= -1
+    return nrm, nbad

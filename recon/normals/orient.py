@@ -1,0 +1,156 @@
+"""Consistent normal orientation: toward known viewpoints, or by propagation over a neighbour graph.
+
+Without a viewpoint (Hoppe et al. 1992): build the kNN graph, weight each edge ``1 - |n_i . n_j|``
+(plus a small distance term so that equal weights on flat parts are broken toward near neighbours
+and no weight is zero), take its minimum spanning forest (scipy, Kruskal), and walk each tree
+breadth first from its lowest-index point, flipping each child to agree with its parent.  The walk
+visits each point once: it cannot loop, whatever the input (flat, coplanar, duplicated).
+
+Then each connected component gets the sign that makes its normals point *out of the volume it
+encloses*.  The test: for 26 directions ``d`` (cube faces, edges, corners), the component's point
+farthest along ``d`` lies on its convex hull, where a closed surface's outward normal is close to
+``d``; the component is flipped when the sum of ``n . d`` over those extreme points is negative.
+Unlike ``sum n . (p - centroid)`` this holds for non-convex shapes (the hull points are always
+outside-facing); for an open scan it picks the side facing away from the scan's bulk, which is
+the scanner's side for the usual convex-ish views, but an open patch has no inside, so pass
+viewpoints when the scanner pose is known.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import scipy.sparse as sp
+from scipy.sparse.csgraph import minimum_spanning_tree
+from scipy.spatial import cKDTree
+
+from recon.errors import InvalidInputError
+from recon.normals import _kernels
+from recon.normals.estimate import _as_points, knn
+
+# cube faces, edges and corners, normalised: the directions of the outward test
+_DIRS = np.array([(x, y, z) for x in (-1, 0, 1) for y in (-1, 0, 1) for z in (-1, 0, 1) if (x, y, z) != (0, 0, 0)],
+                 dtype=np.float64)
+_DIRS /= np.linalg.norm(_DIRS, axis=1, keepdims=True)
+
+_DIST_WEIGHT = 1e-3  # weight of the (distance / median distance) tie-breaker against 1 - |cos|
+
+
+def _unit_normals(normals, n, who):
+    nrm = np.array(normals, dtype=np.float64)
+    if nrm.shape != (n, 3):
+        raise InvalidInputError(f"{who}: normals must be ({n}, 3) like points, got {nrm.shape}")
+    length = np.linalg.norm(nrm, axis=1)
+    bad = ~(np.isfinite(length) & (length > 1e-12))
+    if bad.any():
+        raise InvalidInputError(
+            f"{who}: {int(bad.sum())} normals are zero or non-finite (first: row {int(np.argmax(bad))}); "
+            f"fill them with recon.normals.estimate.complete_normals"
+        )
+    return np.ascontiguousarray(nrm / length[:, None])
+
+
+def _conflicts(normals, nbr) -> int:
+    """Undirected kNN edges whose normals disagree (dot < 0)."""
+    n, kk = nbr.shape
+    rows = np.repeat(np.arange(n, dtype=np.int64), kk)
+    cols = nbr.reshape(-1).astype(np.int64)
+    dots = np.einsum("ij,ij->i", normals[rows], normals[cols]) if n * kk <= 4_000_000 else _chunked_dots(normals, rows, cols)
+    bad = (dots < 0) & (rows != cols)
+    if not bad.any():
+        return 0
+    a, b = rows[bad], cols[bad]
+    return int(len(np.unique(np.minimum(a, b) * n + np.maximum(a, b))))
+
+
+def _chunked_dots(normals, rows, cols, chunk=4_000_000):
+    out = np.empty(len(rows))
+    for s in range(0, len(rows), chunk):
+        out[s:s + chunk] = np.einsum("ij,ij->i", normals[rows[s:s + chunk]], normals[cols[s:s + chunk]])
+    return out
+
+
+def orient_normals(points, normals, *, k: int = 16, viewpoints=None, view_directions=None):
+    """Orient normals consistently.
+
+    Parameters
+    ----------
+    points : (N, 3) float64
+    normals : (N, 3) float
+        Unoriented normals, nonzero and finite (any length; they are normalised).
+    k : int, default: 16
+        Neighbours per point of the propagation graph (also used for ``conflicting_edges``).
+    viewpoints : (3,) or (N, 3) float, optional
+        Sensor positions: each normal is flipped so that ``n . (vp - p) >= 0``.
+    view_directions : (N, 3) float, optional
+        Unit vectors from the surface toward the sensor: flipped so that ``n . d >= 0``.
+        Used when ``viewpoints`` is None.
+
+    Returns
+    -------
+    normals : (N, 3) float64
+        Unit length.
+    info : dict
+        ``method`` ("viewpoint" | "view_direction" | "mst"), ``components`` (connected parts of
+        the kNN graph; 1 for the viewpoint methods), ``flips`` (normals whose sign changed versus
+        the input), ``conflicting_edges`` (undirected kNN edges with ``n_i . n_j < 0`` after
+        orientation), ``component_flips`` (components whose propagated sign the outward test
+        reversed; mst only).
+    """
+    pts = _as_points(points, k, "orient_normals")
+    n = len(pts)
+    nrm = _unit_normals(normals, n, "orient_normals")
+    tree = cKDTree(pts)
+    nbr = knn(tree, pts, k)
+    info: dict = {}
+    if viewpoints is not None or view_directions is not None:
+        if viewpoints is not None:
+            vp = np.asarray(viewpoints, dtype=np.float64)
+            if vp.shape not in ((3,), (n, 3)):
+                raise InvalidInputError(f"orient_normals: viewpoints must be (3,) or ({n}, 3), got {vp.shape}")
+            toward = vp - pts
+            info["method"] = "viewpoint"
+        else:
+            toward = np.asarray(view_directions, dtype=np.float64)
+            if toward.shape != (n, 3):
+                raise InvalidInputError(f"orient_normals: view_directions must be ({n}, 3), got {toward.shape}")
+            info["method"] = "view_direction"
+        if not np.isfinite(toward).all():
+            raise InvalidInputError(f"orient_normals: {info['method']}s contain NaN or infinite values")
+        flip = np.einsum("ij,ij->i", nrm, toward) < 0
+        out = np.where(flip[:, None], -nrm, nrm)
+        info.update(components=1, flips=int(flip.sum()), conflicting_edges=_conflicts(out, nbr))
+        return out, info
+
+    # Hoppe's minimum spanning tree over the kNN graph
+    w = np.empty(nbr.shape)
+    _kernels.edge_weights(nrm, nbr, w)
+    d = np.sqrt(((pts[nbr[:, 1:]] - pts[:, None, :]) ** 2).sum(-1)) if n <= 2_000_000 else _chunked_dist(pts, nbr)
+    med = np.median(d[:, 0]) if d.size else 1.0
+    med = med if med > 0 else 1.0
+    w = w[:, 1:] + _DIST_WEIGHT * (d / med) + 1e-12  # > 0: scipy drops zero-weight edges
+    rows = np.repeat(np.arange(n, dtype=np.int32), k)
+    cols = nbr[:, 1:].reshape(-1)
+    keep = rows != cols  # duplicates of a point can push the point itself out of column 0
+    graph = sp.csr_matrix((w.reshape(-1)[keep], (rows[keep], cols[keep])), shape=(n, n))
+    del w, d, rows, cols, keep
+    tree_m = minimum_spanning_tree(graph)
+    del graph
+    tree_m = (tree_m + tree_m.T).tocsr()
+    out = nrm.copy()
+    label, ncomp = _kernels.propagate_signs(out, tree_m.indptr.astype(np.int64), tree_m.indices.astype(np.int64))
+    del tree_m
+    votes = _kernels.extreme_votes(pts, out, label, ncomp, _DIRS)
+    comp_flip = votes < 0
+    out[comp_flip[label]] *= -1
+    flips = int((np.einsum("ij,ij->i", out, nrm) < 0).sum())
+    info.update(method="mst", components=int(ncomp), component_flips=int(comp_flip.sum()), flips=flips,
+                conflicting_edges=_conflicts(out, nbr))
+    return out, info
+
+
+def _chunked_dist(pts, nbr, chunk=1 << 20):
+    out = np.empty((len(pts), nbr.shape[1] - 1))
+    for s in range(0, len(pts), chunk):
+        sl = slice(s, s + chunk)
+        out[sl] = np.sqrt(((pts[nbr[sl, 1:]] - pts[sl, None, :]) ** 2).sum(-1))
+    return out

@@ -1,0 +1,126 @@
+"""PCA normals against analytic shapes and Open3D."""
+
+from __future__ import annotations
+
+import numba
+import numpy as np
+import open3d as o3d
+import pytest
+
+from recon.errors import InvalidInputError
+from recon.normals import complete_normals, estimate_normals
+from tests.normals.shapes import sphere, torus
+
+
+def _abs_dot(a, b):
+    return np.abs(np.einsum("ij,ij->i", a, b))
+
+
+@pytest.mark.parametrize("shape", [sphere, torus])
+def test_matches_analytic_normals_up_to_sign(shape):
+    rng = np.random.default_rng(0)
+    p, true = shape(20_000, rng)
+    p += rng.normal(scale=1e-3, size=p.shape)
+    n, planarity = estimate_normals(p, k=16, return_planarity=True)
+    assert n.shape == (len(p), 3) and n.dtype == np.float64
+    np.testing.assert_allclose(np.linalg.norm(n, axis=1), 1.0, atol=1e-12)
+    assert np.median(_abs_dot(n, true)) > 0.998
+    assert np.all((planarity >= 0) & (planarity <= 1))
+    assert np.median(planarity) > 0.9
+
+
+def test_agrees_with_open3d_same_neighbourhood():
+    rng = np.random.default_rng(1)
+    p, _ = torus(10_000, rng)
+    p += rng.normal(scale=2e-3, size=p.shape)
+    ours = estimate_normals(p, k=16)
+    pc = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(p))
+    pc.estimate_normals(o3d.geometry.KDTreeSearchParamKNN(17))  # the point + its 16 neighbours
+    theirs = np.asarray(pc.normals)
+    assert np.quantile(_abs_dot(ours, theirs), 0.001) > 1 - 1e-6
+
+
+def test_plane_exact_and_planarity_one():
+    rng = np.random.default_rng(2)
+    p = np.c_[rng.uniform(-1, 1, (2000, 2)), np.zeros(2000)]
+    n, pl = estimate_normals(p, k=8, return_planarity=True)
+    np.testing.assert_allclose(np.abs(n[:, 2]), 1.0, atol=1e-12)
+    np.testing.assert_allclose(pl, 1.0, atol=1e-9)
+
+
+def test_isotropic_blob_low_planarity():
+    rng = np.random.default_rng(3)
+    _, pl = estimate_normals(rng.normal(size=(3000, 3)), k=30, return_planarity=True)
+    assert np.median(pl) < 0.5
+
+
+@pytest.mark.parametrize("scale,offset", [(1e12, 0.0), (1e-12, 0.0), (1.0, 1e6), (1e-3, 1e4)])
+def test_scale_and_offset_invariant(scale, offset):
+    rng = np.random.default_rng(4)
+    p, true = sphere(5000, rng)
+    ref = estimate_normals(p, k=12)
+    got = estimate_normals(p * scale + offset, k=12)
+    assert np.all(np.isfinite(got))
+    assert np.quantile(_abs_dot(ref, got), 0.001) > 1 - 1e-6
+    assert np.median(_abs_dot(got, true)) > 0.999
+
+
+def test_locally_collinear_neighbourhoods_get_a_perpendicular_unit_normal():
+    # scan lines far apart: each neighbourhood is a segment of one line
+    t = np.linspace(0, 1, 200)
+    lines = [np.c_[t, np.full_like(t, y), np.zeros_like(t)] for y in (0.0, 10.0, 20.0)]
+    p = np.concatenate(lines)
+    n, pl = estimate_normals(p, k=5, return_planarity=True)
+    np.testing.assert_allclose(np.linalg.norm(n, axis=1), 1.0, atol=1e-12)
+    np.testing.assert_allclose(n[:, 0], 0.0, atol=1e-9)  # perpendicular to the x lines
+    assert np.all(pl < 1e-6)
+
+
+def test_deterministic_across_thread_counts():
+    rng = np.random.default_rng(5)
+    p, _ = torus(20_000, rng)
+    a = estimate_normals(p)
+    before = numba.get_num_threads()
+    numba.set_num_threads(1)
+    try:
+        b = estimate_normals(p)
+    finally:
+        numba.set_num_threads(before)
+    assert np.array_equal(a, b)
+
+
+def _collinear():
+    t = np.linspace(0, 1, 50)
+    return np.c_[t, 2 * t, -t]
+
+
+@pytest.mark.parametrize("points,k,match", [
+    (np.zeros((10, 3)) + np.arange(10)[:, None] * 0 + 1.0, 4, "identical"),
+    (_collinear(), 8, "collinear"),
+    (np.random.default_rng(0).normal(size=(16, 3)), 16, "at least k \\+ 1 = 17"),
+    (np.full((40, 3), np.nan), 8, "40 of 40 points are NaN"),
+    (np.random.default_rng(0).normal(size=(40, 2)), 8, "\\(N, 3\\)"),
+    (np.random.default_rng(0).normal(size=(40, 3)), 1, "k must be an integer >= 2"),
+])
+def test_bad_input(points, k, match):
+    with pytest.raises(InvalidInputError, match=match):
+        estimate_normals(points, k=k)
+
+
+def test_complete_normals_keeps_given_and_fills_zero_and_nan():
+    rng = np.random.default_rng(6)
+    p, true = sphere(5000, rng)
+    given = true * 3.0  # outward, not unit
+    given[10] = 0.0
+    given[20] = np.nan
+    given[30:40] = 0.0
+    out, count = complete_normals(p, given, k=16)
+    assert count == 12
+    np.testing.assert_allclose(np.linalg.norm(out, axis=1), 1.0, atol=1e-12)
+    kept = np.ones(len(p), bool)
+    kept[[10, 20, *range(30, 40)]] = False
+    np.testing.assert_allclose(out[kept], true[kept], atol=1e-12)
+    # re-estimated ones take the sign of their kept neighbours: outward
+    assert np.all(np.einsum("ij,ij->i", out[~kept], true[~kept]) > 0.99)
+    again, count2 = complete_normals(p, given, k=16, reestimate=True)
+    assert count2 == len(p) and np.median(_abs_dot(again, true)) > 0.999
