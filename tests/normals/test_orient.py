@@ -1,0 +1,123 @@
+"""Orientation: outward on virtual scans of closed shapes, agreement with the scanner on real scans."""
+
+from __future__ import annotations
+
+import numba
+import numpy as np
+import pytest
+
+from recon.errors import InvalidInputError
+from recon.normals import estimate_normals, orient_normals
+from tests.normals.shapes import box_union, sphere, star_blob, torus
+
+
+def _outward_fraction(oriented, true):
+    return float(np.mean(np.einsum("ij,ij->i", oriented, true) > 0))
+
+
+@pytest.mark.parametrize("shape,n,noise", [
+    (sphere, 20_000, 2e-3),
+    (torus, 30_000, 2e-3),
+    (box_union, 40_000, 2e-3),
+    (star_blob, 30_000, 2e-3),
+])
+def test_virtual_scans_point_outward(shape, n, noise):
+    rng = np.random.default_rng(10)
+    p, true = shape(n, rng)
+    p = p + rng.normal(scale=noise, size=p.shape)
+    normals = estimate_normals(p, k=16)
+    out, info = orient_normals(p, normals, k=16)
+    assert info["method"] == "mst" and info["components"] == 1
+    assert _outward_fraction(out, true) >= 0.999
+    np.testing.assert_allclose(np.linalg.norm(out, axis=1), 1.0, atol=1e-12)
+    # flips counts exactly the rows whose sign changed
+    assert info["flips"] == int(np.sum(np.einsum("ij,ij->i", out, normals) < 0))
+
+
+def test_inward_input_is_turned_outward():
+    rng = np.random.default_rng(11)
+    p, true = sphere(5000, rng)
+    out, info = orient_normals(p, -true)
+    assert _outward_fraction(out, true) == 1.0
+    assert info["flips"] == len(p) and info["component_flips"] == 1 and info["conflicting_edges"] == 0
+
+
+def test_each_component_signed_on_its_own():
+    rng = np.random.default_rng(12)
+    a, ta = sphere(4000, rng)
+    b, tb = torus(6000, rng)
+    p = np.concatenate([a, b + [10.0, 0, 0]])
+    true = np.concatenate([ta, tb])
+    normals = estimate_normals(p)
+    signs = np.where(rng.uniform(size=len(p)) < 0.5, -1.0, 1.0)[:, None]
+    out, info = orient_normals(p, normals * signs)
+    assert info["components"] == 2
+    assert _outward_fraction(out, true) >= 0.999
+
+
+def test_coplanar_grid_terminates_and_is_consistent():
+    # a regular grid: every edge weight ties (the Open3D #4983 / #6482 trap)
+    g = np.stack(np.meshgrid(np.arange(150.0), np.arange(150.0), indexing="ij"), -1).reshape(-1, 2)
+    p = np.c_[g, np.zeros(len(g))]
+    n = np.tile([0.0, 0.0, 1.0], (len(p), 1))
+    n[::3] *= -1
+    out, info = orient_normals(p, n, k=8)
+    assert info["conflicting_edges"] == 0
+    assert np.all(out[:, 2] == out[0, 2])
+
+
+def test_viewpoint_and_view_direction():
+    rng = np.random.default_rng(13)
+    p = np.c_[rng.uniform(-1, 1, (3000, 2)), rng.normal(scale=1e-3, size=3000)]
+    n = estimate_normals(p)
+    out, info = orient_normals(p, n, viewpoints=[0.0, 0.0, 5.0])
+    assert info["method"] == "viewpoint" and np.all(out[:, 2] > 0)
+    out, info = orient_normals(p, n, viewpoints=np.tile([0.0, 0.0, -5.0], (len(p), 1)))
+    assert np.all(out[:, 2] < 0)
+    out, info = orient_normals(p, n, view_directions=np.tile([0.0, 0.0, 1.0], (len(p), 1)))
+    assert info["method"] == "view_direction" and np.all(out[:, 2] > 0)
+    assert info["conflicting_edges"] == 0
+
+
+def test_deterministic_across_thread_counts():
+    rng = np.random.default_rng(14)
+    p, _ = torus(20_000, rng)
+    n = estimate_normals(p)
+    a, ia = orient_normals(p, n)
+    before = numba.get_num_threads()
+    numba.set_num_threads(1)
+    try:
+        b, ib = orient_normals(p, n)
+    finally:
+        numba.set_num_threads(before)
+    assert np.array_equal(a, b) and ia == ib
+
+
+@pytest.mark.parametrize("kwargs,match", [
+    ({"normals": np.zeros((50, 3))}, "50 normals are zero or non-finite"),
+    ({"normals": np.ones((49, 3))}, "normals must be \\(50, 3\\)"),
+    ({"viewpoints": np.ones((7, 3))}, "viewpoints must be"),
+    ({"view_directions": np.ones(3)}, "view_directions must be"),
+    ({"viewpoints": [np.nan, 0, 0]}, "NaN"),
+])
+def test_bad_input(kwargs, match):
+    rng = np.random.default_rng(0)
+    p = rng.normal(size=(50, 3))
+    args = {"normals": np.ones((50, 3)), **kwargs}
+    with pytest.raises(InvalidInputError, match=match):
+        orient_normals(p, k=8, **args)
+
+
+def test_real_bunny_scans_mst_agrees_with_scanner(data_file):
+    """Each of the three Cyberware scans, and all three aligned: >= 99.5% agreement with the view direction."""
+    from recon.io.points import read_points
+
+    cloud = read_points(data_file("stanford_bunny/scans/bun3.conf"))
+    parts = [cloud.scan_index == s for s in range(3)] + [np.ones(cloud.n_points, bool)]
+    for m in parts:
+        p = cloud.points[m]
+        n = estimate_normals(p, k=16)
+        by_view, _ = orient_normals(p, n, k=16, view_directions=cloud.view_directions[m])
+        by_mst, info = orient_normals(p, n, k=16)
+        agree = np.mean(np.einsum("ij,ij->i", by_view, by_mst) > 0)
+        assert agree >= 0.995, (int(m.sum()), agree, info)
