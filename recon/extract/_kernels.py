@@ -1,0 +1,313 @@
+"""numba kernels of marching cubes: no validation, no I/O.
+
+Layout.  The volume is C-contiguous ``(n0, n1, n2)``.  A *point row* ``(i, j)``
+is the line of grid points ``(i, j, 0..n2-1)``; it owns the grid edges leaving
+its points toward +axis 0, +axis 1 and +axis 2.  Vertex ids are numbered by
+point row, then axis, then position along the row: ``vstart[i, j, a]`` is the
+first id of the crossings of axis ``a`` owned by row ``(i, j)``.  A *cell row*
+``(i, j)`` is the line of cells whose lowest corner lies on point row
+``(i, j)``; ``tstart[i, j]`` is its first triangle.  Both tables are prefix sums
+of counts made by :func:`count_rows`, so the output is the same for any number
+of threads, and every vertex is computed once, by the thread owning its edge,
+from the edge's two values in a fixed order (lower index first).
+
+Each cell walks along axis 2 keeping, for the 8 (point row, axis) streams its
+12 edges belong to, the number of vertex ids used so far; an edge's id is its
+stream's start plus that count (see :func:`emit_rows`), never a coordinate
+lookup.
+
+Inside means ``value < level``.  ``kept`` (uint8, one per cell) is used only
+when ``use_kept`` is set (a mask was given or the volume has non-finite
+values); then an edge gets a vertex only if a kept cell uses it, and an edge
+whose kept neighbours are two diagonally opposite cells gets two vertices (one
+per cell) so the two fans do not pinch into a non-manifold vertex.
+
+The cell kernel :func:`cell_case` / :func:`emit_cell` is shared with other
+drivers (an octree's leaf cells): given a cell's 8 corner values and its 12
+edges' vertex ids it writes the cell's triangles.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from numba import njit, prange
+
+
+@njit(cache=True, inline="always")
+def _inside(v, level):
+    return 1 if v < level else 0
+
+
+@njit(cache=True)
+def cell_case(values, level):
+    """Configuration (0..255) of one cell from its 8 corner values, corner order of ``tables``."""
+    case = 0
+    for c in range(8):
+        if values[c] < level:
+            case |= 1 << c
+    return case
+
+
+@njit(cache=True, inline="always")
+def emit_cell(case, ids, case_ntri, case_tris, faces, pos):
+    """Write the triangles of ``case`` into ``faces[pos:]``; ``ids`` (12,) are the
+    vertex ids of the cell's edges.  Returns the next free row."""
+    nt = case_ntri[case]
+    for t in range(nt):
+        faces[pos, 0] = ids[case_tris[case, 3 * t]]
+        faces[pos, 1] = ids[case_tris[case, 3 * t + 1]]
+        faces[pos, 2] = ids[case_tris[case, 3 * t + 2]]
+        pos += 1
+    return pos
+
+
+@njit(cache=True, inline="always")
+def _kept_at(kept, i, j, k):
+    if i < 0 or j < 0 or k < 0 or i >= kept.shape[0] or j >= kept.shape[1] or k >= kept.shape[2]:
+        return 0
+    return kept[i, j, k]
+
+
+@njit(cache=True)
+def _nv_masked(kept, i, j, k, axis):
+    """Vertices of the crossing edge from point (i, j, k) along ``axis`` when cells may be dropped."""
+    # the four cells around the edge, indexed by their offset -1/0 along the two other axes
+    if axis == 0:
+        mm = _kept_at(kept, i, j - 1, k - 1)
+        pm = _kept_at(kept, i, j, k - 1)
+        mp = _kept_at(kept, i, j - 1, k)
+        pp = _kept_at(kept, i, j, k)
+    elif axis == 1:
+        mm = _kept_at(kept, i - 1, j, k - 1)
+        pm = _kept_at(kept, i, j, k - 1)
+        mp = _kept_at(kept, i - 1, j, k)
+        pp = _kept_at(kept, i, j, k)
+    else:
+        mm = _kept_at(kept, i - 1, j - 1, k)
+        pm = _kept_at(kept, i, j - 1, k)
+        mp = _kept_at(kept, i - 1, j, k)
+        pp = _kept_at(kept, i, j, k)
+    n = mm + pm + mp + pp
+    if n == 2 and ((mm and pp) or (pm and mp)):
+        return 2
+    return 1 if n > 0 else 0
+
+
+@njit(cache=True, inline="always")
+def _nv(cross, kept, use_kept, i, j, k, axis):
+    if cross == 0:
+        return 0
+    if not use_kept:
+        return 1
+    return _nv_masked(kept, i, j, k, axis)
+
+
+@njit(cache=True, parallel=True)
+def count_rows(vol, level, kept, use_kept, case_ntri, vcount, tcount, smin, smax, snonfinite):
+    """Pass 1: vertices per (point row, axis) into ``vcount`` (n0, n1, 3), triangles
+    per cell row into ``tcount`` (n0 - 1, n1 - 1), and per slice the min / max of
+    the finite values and the number of non-finite ones (``smin``, ``smax``,
+    ``snonfinite``, each (n0,))."""
+    n0, n1, n2 = vol.shape
+    for ip in prange(n0):
+        i = np.int64(ip)
+        i1 = i + 1 if i + 1 < n0 else i
+        mn = np.inf
+        mx = -np.inf
+        nonfinite = 0
+        for j in range(n1):
+            j1 = j + 1 if j + 1 < n1 else j
+            cells = i + 1 < n0 and j + 1 < n1
+            c0 = 0
+            c1 = 0
+            c2 = 0
+            nt = 0
+            prev_col = 0
+            prev_b = 0
+            for k in range(n2):
+                v = vol[i, j, k]
+                if v - v == 0:
+                    if v < mn:
+                        mn = v
+                    if v > mx:
+                        mx = v
+                else:
+                    nonfinite += 1
+                b00 = _inside(v, level)
+                b10 = _inside(vol[i1, j, k], level)
+                b01 = _inside(vol[i, j1, k], level)
+                b11 = _inside(vol[i1, j1, k], level)
+                c0 += _nv(b00 ^ b10, kept, use_kept, i, j, k, 0)
+                c1 += _nv(b00 ^ b01, kept, use_kept, i, j, k, 1)
+                col = b00 | (b10 << 1) | (b01 << 2) | (b11 << 3)
+                if k > 0:
+                    c2 += _nv(b00 ^ prev_b, kept, use_kept, i, j, k - 1, 2)
+                    if cells:
+                        case = prev_col | (col << 4)
+                        if case != 0 and case != 255:
+                            if not use_kept or kept[i, j, k - 1]:
+                                nt += case_ntri[case]
+                prev_col = col
+                prev_b = b00
+            vcount[i, j, 0] = c0
+            vcount[i, j, 1] = c1
+            vcount[i, j, 2] = c2
+            if cells:
+                tcount[i, j] = nt
+        smin[i] = mn
+        smax[i] = mx
+        snonfinite[i] = nonfinite
+
+
+@njit(cache=True, inline="always")
+def _t(a, b, level):
+    """Crossing parameter from value ``a`` (t = 0) to ``b`` (t = 1), in float64."""
+    a = np.float64(a)
+    b = np.float64(b)
+    d = b - a
+    if np.isfinite(d):
+        t = (level - a) / d
+    else:  # huge magnitudes of opposite sign: halve to stay finite
+        t = (0.5 * level - 0.5 * a) / (0.5 * b - 0.5 * a)
+    return min(max(t, 0.0), 1.0)
+
+
+@njit(cache=True, inline="always")
+def _put(verts, vid, nv, x, y, z):
+    for r in range(nv):
+        verts[vid + r, 0] = x
+        verts[vid + r, 1] = y
+        verts[vid + r, 2] = z
+
+
+@njit(cache=True, parallel=True)
+def emit_rows(vol, level, kept, use_kept, case_ntri, case_tris, vstart, tstart, spacing, origin, verts, faces):
+    """Pass 2: write every vertex (world coordinates, float64) and every triangle.
+
+    ``vstart`` (n0, n1, 3) and ``tstart`` (n0 - 1, n1 - 1) are exclusive prefix
+    sums of :func:`count_rows`'s counts."""
+    n0, n1, n2 = vol.shape
+    s0, s1, s2 = spacing[0], spacing[1], spacing[2]
+    o0, o1, o2 = origin[0], origin[1], origin[2]
+    for ip in prange(n0):
+        i = np.int64(ip)
+        i1 = i + 1 if i + 1 < n0 else i
+        ids = np.empty(12, dtype=np.int64)
+        x_i = o0 + i * s0
+        for j in range(n1):
+            j1 = j + 1 if j + 1 < n1 else j
+            y_j = o1 + j * s1
+            # vertices owned by point row (i, j)
+            p0 = vstart[i, j, 0]
+            p1 = vstart[i, j, 1]
+            p2 = vstart[i, j, 2]
+            for k in range(n2):
+                a = vol[i, j, k]
+                ba = _inside(a, level)
+                z_k = o2 + k * s2
+                if i1 != i:
+                    b = vol[i1, j, k]
+                    nv = _nv(ba ^ _inside(b, level), kept, use_kept, i, j, k, 0)
+                    if nv:
+                        _put(verts, p0, nv, o0 + (i + _t(a, b, level)) * s0, y_j, z_k)
+                        p0 += nv
+                if j1 != j:
+                    b = vol[i, j1, k]
+                    nv = _nv(ba ^ _inside(b, level), kept, use_kept, i, j, k, 1)
+                    if nv:
+                        _put(verts, p1, nv, x_i, o1 + (j + _t(a, b, level)) * s1, z_k)
+                        p1 += nv
+                if k + 1 < n2:
+                    b = vol[i, j, k + 1]
+                    nv = _nv(ba ^ _inside(b, level), kept, use_kept, i, j, k, 2)
+                    if nv:
+                        _put(verts, p2, nv, x_i, y_j, o2 + (k + _t(a, b, level)) * s2)
+                        p2 += nv
+            if i1 == i or j1 == j:
+                continue
+            # triangles of cell row (i, j): 8 id streams, (point row, axis)
+            q0 = vstart[i, j, 0]  # edges 0, 2
+            q1 = vstart[i, j1, 0]  # edges 1, 3
+            q2 = vstart[i, j, 1]  # edges 4, 6
+            q3 = vstart[i1, j, 1]  # edges 5, 7
+            q4 = vstart[i, j, 2]  # edge 8
+            q5 = vstart[i1, j, 2]  # edge 9
+            q6 = vstart[i, j1, 2]  # edge 10
+            q7 = vstart[i1, j1, 2]  # edge 11
+            pos = tstart[i, j]
+            b00 = _inside(vol[i, j, 0], level)
+            b10 = _inside(vol[i1, j, 0], level)
+            b01 = _inside(vol[i, j1, 0], level)
+            b11 = _inside(vol[i1, j1, 0], level)
+            for k in range(1, n2):
+                c00 = _inside(vol[i, j, k], level)
+                c10 = _inside(vol[i1, j, k], level)
+                c01 = _inside(vol[i, j1, k], level)
+                c11 = _inside(vol[i1, j1, k], level)
+                # vertices on this cell's edges at k - 1, per stream
+                n0s = _nv(b00 ^ b10, kept, use_kept, i, j, k - 1, 0)
+                n1s = _nv(b01 ^ b11, kept, use_kept, i, j1, k - 1, 0)
+                n2s = _nv(b00 ^ b01, kept, use_kept, i, j, k - 1, 1)
+                n3s = _nv(b10 ^ b11, kept, use_kept, i1, j, k - 1, 1)
+                n4s = _nv(b00 ^ c00, kept, use_kept, i, j, k - 1, 2)
+                n5s = _nv(b10 ^ c10, kept, use_kept, i1, j, k - 1, 2)
+                n6s = _nv(b01 ^ c01, kept, use_kept, i, j1, k - 1, 2)
+                n7s = _nv(b11 ^ c11, kept, use_kept, i1, j1, k - 1, 2)
+                case = b00 | (b10 << 1) | (b01 << 2) | (b11 << 3) | (c00 << 4) | (c10 << 5) | (c01 << 6) | (c11 << 7)
+                if case != 0 and case != 255 and (not use_kept or kept[i, j, k - 1]):
+                    # an edge with two vertices (a pinch) gives its second to the cell on its +q side
+                    ids[0] = q0 + (1 if n0s == 2 else 0)
+                    ids[1] = q1 + (1 if n1s == 2 else 0)
+                    ids[4] = q2 + (1 if n2s == 2 else 0)
+                    ids[5] = q3 + (1 if n3s == 2 else 0)
+                    ids[8] = q4 + (1 if n4s == 2 else 0)
+                    ids[9] = q5 + (1 if n5s == 2 else 0)
+                    ids[10] = q6
+                    ids[11] = q7
+                    ids[2] = q0 + n0s
+                    ids[3] = q1 + n1s
+                    ids[6] = q2 + n2s
+                    ids[7] = q3 + n3s
+                    pos = emit_cell(case, ids, case_ntri, case_tris, faces, pos)
+                q0 += n0s
+                q1 += n1s
+                q2 += n2s
+                q3 += n3s
+                q4 += n4s
+                q5 += n5s
+                q6 += n6s
+                q7 += n7s
+                b00, b10, b01, b11 = c00, c10, c01, c11
+
+
+@njit(cache=True, parallel=True)
+def keep_cells(vol, mask, use_mask, kept):
+    """``kept[i, j, k]`` = 1 when all 8 corners of cell (i, j, k) are finite and
+    (if ``use_mask``) unmasked."""
+    n0, n1, n2 = vol.shape
+    for ip in prange(n0 - 1):
+        i = np.int64(ip)
+        for j in range(n1 - 1):
+            for k in range(n2 - 1):
+                ok = 1
+                for c in range(8):
+                    ii = i + (c & 1)
+                    jj = j + ((c >> 1) & 1)
+                    kk = k + ((c >> 2) & 1)
+                    v = vol[ii, jj, kk]
+                    if not (v - v == 0) or (use_mask and not mask[ii, jj, kk]):
+                        ok = 0
+                        break
+                kept[i, j, k] = ok
+
+
+@njit(cache=True)
+def exclusive_cumsum(a):
+    """In place: ``a.ravel()`` becomes its exclusive prefix sum; returns the total."""
+    flat = a.ravel()
+    total = 0
+    for n in range(flat.size):
+        c = flat[n]
+        flat[n] = total
+        total += c
+    return total
