@@ -1,0 +1,494 @@
+"""Band-limited signed distance to oriented samples, on a regular grid.
+
+The field is evaluated only at grid points within a *data-proximity band* of
+the samples; farther away it is undefined (NaN) unless the sign of the
+undefined region can be told from its surroundings.  So no surface can appear
+away from the data (the phantom sheets of Hoppe-style reconstructions that
+evaluate the whole volume), and the cost grows with the sampled surface, not
+the grid volume.
+
+Steps of :func:`sample_sdf`:
+
+1. *Spacing* ``s`` of the samples: ``sqrt(pi / k)`` times the median distance to
+   the k-th nearest neighbour, which is ``1 / sqrt(density)`` for samples on a
+   surface (the mean distance between neighbouring samples).
+2. *Band*: ``band_factor * s + band_voxels * h`` unless given.  A grid cell the
+   surface crosses has its corners within ``sqrt(3) h`` of the surface, and a
+   surface point lies within about ``2 s`` of a sample where the data has no
+   hole, so the defaults (2.5, 2.0) keep every such cell fully defined.
+3. *Geometry* (:func:`grid_geometry`): the padding is ``ceil(band / h) + 2``
+   voxels, so the grid border lies at least two layers beyond the band.
+4. *Evaluation*: every sample scatters into the grid points inside the ball of
+   radius ``band`` around it (kernels in ``_kernels.py``), which finds each
+   such point's nearest sample; then the chosen ``method`` gives the value.
+5. *Sign elsewhere* (:func:`resolve_sign`): the undefined points are split into
+   face-connected components.  A component whose defined neighbours are
+   (nearly) all negative is inside, one whose neighbours are positive or that
+   touches the grid border is outside; it is filled with ``-band`` or
+   ``+band``.  A component bordered by both signs is where inside and outside
+   meet through a hole in the data wider than the band: it stays NaN, so the
+   mesh stays open there, and ``info['open_regions']`` counts it.
+6. *Holes* (``close_holes=True``): the band is doubled (up to
+   ``close_holes_steps`` times) and the field re-evaluated inside the open
+   regions only, until inside and outside separate.  The patch across a hole is
+   then the zero set of the tangent planes of the hole's rim (Hoppe's
+   extrapolation): plausible for holes a few samples wide, a guess for larger
+   ones, and each doubling costs about 8x the evaluation time.
+
+Sign convention: positive outside (the side the normals point to), negative
+inside.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+from scipy import ndimage
+from scipy.spatial import cKDTree
+
+from recon.errors import InvalidInputError, ResourceLimitError
+from recon.sdf import _kernels
+
+METHODS = ("hoppe", "imls", "simls")
+"""Field definitions :func:`sample_sdf` accepts (see its ``method`` argument)."""
+
+MIN_RESOLUTION = 8
+MAX_RESOLUTION = 2048
+_SPACING_SUBSET = 20000  # samples used to estimate the spacing (a median needs few)
+
+
+@dataclass(frozen=True, eq=False)
+class SDFGrid:
+    """A signed distance field sampled on a regular grid.
+
+    Attributes
+    ----------
+    values : (nx, ny, nz) float32
+        Signed distance at grid point ``(i, j, k)``, positive outside; NaN where
+        it is undefined (far from the data and its sign not resolved).
+    origin : (3,) float64
+        World position of grid point ``(0, 0, 0)``.
+    voxel_size : float
+        Grid spacing ``h``, world units; grid point ``(i, j, k)`` is at
+        ``origin + h * (i, j, k)``.
+    resolution : int
+        Cells along the longest side (``max(values.shape) - 1``).
+    info : dict
+        What the run did: ``points_evaluated`` (grid points where the distance
+        to the samples was computed), ``band`` (world units), ``spacing``,
+        ``sigma``, ``method``, ``padding`` (voxels), ``defined`` (finite values),
+        ``sign_resolved`` (points outside the band given a sign), ``components``,
+        ``inside_regions``, ``outside_regions``, ``open_regions`` (undefined
+        regions bordered by both signs: holes in the data wider than the band),
+        ``open_region_points``, ``fill_dropped``, ``close_holes``,
+        ``holes_closed``, ``band_final``.
+    """
+
+    values: np.ndarray
+    origin: np.ndarray
+    voxel_size: float
+    resolution: int
+    info: dict = field(default_factory=dict)
+
+    @property
+    def shape(self) -> tuple[int, int, int]:
+        return tuple(int(n) for n in self.values.shape)
+
+
+def _as_points(points, name: str) -> np.ndarray:
+    try:
+        arr = np.asarray(points, dtype=np.float64)
+    except (TypeError, ValueError) as exc:
+        raise InvalidInputError(f"{name} must be an (N, 3) array of numbers: {exc}") from None
+    if arr.ndim != 2 or arr.shape[1] != 3:
+        raise InvalidInputError(f"{name} must have shape (N, 3), got {arr.shape}")
+    if not np.isfinite(arr).all():
+        bad = int(np.flatnonzero(~np.isfinite(arr).all(axis=1))[0])
+        raise InvalidInputError(f"{name} must be finite; row {bad} is {arr[bad].tolist()}")
+    return np.ascontiguousarray(arr)
+
+
+def grid_geometry(points, *, resolution=None, voxel_size=None, padding=4):
+    """Place a regular grid around ``points``.
+
+    Parameters
+    ----------
+    points : (N, 3) float64
+    resolution : int, optional
+        Cells along the longest side of the *padded* bounding box.  Exactly one
+        of ``resolution`` and ``voxel_size`` must be given.
+    voxel_size : float, optional
+        Grid spacing, world units.
+    padding : int, default: 4
+        Grid layers (voxels) between the bounding box of the points and the
+        grid border, on every side (at least; the box is centred).
+
+    Returns
+    -------
+    origin : (3,) float64
+        World position of grid point ``(0, 0, 0)``.
+    voxel_size : float
+    shape : tuple of 3 int
+        Grid points along x, y, z; the longest is ``resolution + 1``.
+    """
+    pts = _as_points(points, "points")
+    if len(pts) == 0:
+        raise InvalidInputError("points is empty: no grid can be placed around nothing")
+    if (resolution is None) == (voxel_size is None):
+        raise InvalidInputError(
+            f"give exactly one of resolution and voxel_size, got resolution={resolution!r}, "
+            f"voxel_size={voxel_size!r}"
+        )
+    padding = int(padding)
+    if padding < 0:
+        raise InvalidInputError(f"padding must be >= 0 voxels, got {padding}")
+    lo = pts.min(axis=0)
+    hi = pts.max(axis=0)
+    extent = hi - lo
+    longest = float(extent.max())
+    if voxel_size is not None:
+        h = float(voxel_size)
+        if not (math.isfinite(h) and h > 0):
+            raise InvalidInputError(f"voxel_size must be a positive number, got {voxel_size!r}")
+    else:
+        n = _check_resolution(resolution)
+        if n <= 2 * padding:
+            raise InvalidInputError(
+                f"resolution must exceed twice the padding ({2 * padding} voxels), got {n}"
+            )
+        if longest <= 0:
+            raise InvalidInputError("points all coincide: the bounding box has no extent to divide")
+        h = longest / (n - 2 * padding)
+    cells = np.ceil(extent / h * (1 - 1e-12)).astype(np.int64) + 2 * padding
+    if resolution is not None:
+        cells[int(np.argmax(extent))] = int(resolution)
+    shape = tuple(int(c) + 1 for c in cells)
+    origin = (lo + hi) / 2.0 - cells * h / 2.0
+    return origin.astype(np.float64), h, shape
+
+
+def _check_resolution(resolution) -> int:
+    if isinstance(resolution, bool) or not isinstance(resolution, (int, np.integer)):
+        raise InvalidInputError(f"resolution must be an integer, got {resolution!r}")
+    n = int(resolution)
+    if not MIN_RESOLUTION <= n <= MAX_RESOLUTION:
+        raise InvalidInputError(
+            f"resolution must be between {MIN_RESOLUTION} and {MAX_RESOLUTION} cells, got {n}"
+        )
+    return n
+
+
+def estimate_spacing(points, k: int = 8) -> float:
+    """Mean distance between neighbouring samples of a surface.
+
+    ``sqrt(pi / k)`` times the median distance to the k-th nearest neighbour
+    (over a fixed subset of at most 20,000 samples): for samples of density
+    ``rho`` per unit area that is ``1 / sqrt(rho)``.
+
+    Parameters
+    ----------
+    points : (N, 3) float64
+    k : int, default: 8
+
+    Returns
+    -------
+    float
+    """
+    pts = _as_points(points, "points")
+    if len(pts) <= k:
+        raise InvalidInputError(f"need more than k={k} points to estimate their spacing, got {len(pts)}")
+    tree = cKDTree(pts)
+    if len(pts) > _SPACING_SUBSET:
+        pick = np.linspace(0, len(pts) - 1, _SPACING_SUBSET).astype(np.int64)
+        query = pts[pick]
+    else:
+        query = pts
+    dist, _ = tree.query(query, k=k + 1)
+    rk = float(np.median(dist[:, k]))
+    if rk <= 0:
+        raise InvalidInputError(
+            f"points are mostly duplicates: the median distance to the {k}-th neighbour is 0"
+        )
+    return rk * math.sqrt(math.pi / k)
+
+
+def sample_sdf(
+    points,
+    normals,
+    *,
+    resolution=128,
+    voxel_size=None,
+    k=8,
+    method="simls",
+    band=None,
+    band_factor=2.5,
+    band_voxels=2.0,
+    sigma_factor=1.0,
+    close_holes=False,
+    close_holes_steps=3,
+    sign_tolerance=0.05,
+    max_memory=None,
+):
+    """Signed distance to oriented samples on a regular grid, defined near the data only.
+
+    Parameters
+    ----------
+    points : (N, 3) float64
+        Samples of the surface.
+    normals : (N, 3) float64
+        Their outward normals (normalised here; must not be zero).
+    resolution : int, default: 128
+        Cells along the longest side of the padded bounding box.  Ignored when
+        ``voxel_size`` is given.
+    voxel_size : float, optional
+        Grid spacing, world units.
+    k : int, default: 8
+        Neighbours used to estimate the sample spacing (see
+        :func:`estimate_spacing`).
+    method : {"simls", "hoppe", "imls"}, default: "simls"
+        ``"hoppe"``: ``(g - o_i) . n_i`` with ``o_i`` the nearest sample (Hoppe
+        et al. 1992); piecewise, with steps between samples' planes.
+        ``"imls"``: Kolluri's implicit MLS, the average of ``(g - o_i) . n_i``
+        over the samples within the band with weights
+        ``exp(-|g - o_i|**2 / sigma**2)``; smooth, averages noise, but biased
+        inward by about ``H sigma**2 / 2`` where the mean curvature is ``H``.
+        ``"simls"``: the same average of ``(g - o_i) . (n_i + n_bar) / 2``, with
+        ``n_bar`` the weighted mean normal at ``g``, which cancels that bias to
+        second order (chords of a smooth surface are perpendicular to the mean
+        of their end normals).  The default: it meets the accuracy target of
+        issue 4 (see ``benchmarks/bench_sdf.py``).
+    band : float, optional
+        Data-proximity band, world units: the field is evaluated at grid points
+        within ``band`` of a sample.  Default ``band_factor * spacing +
+        band_voxels * h``.
+    band_factor, band_voxels : float, default: 2.5, 2.0
+        See ``band``.
+    sigma_factor : float, default: 1.0
+        Gaussian width of ``"imls"``/``"simls"`` in units of the spacing.
+    close_holes : bool, default: False
+        Seal holes in the data wider than the band by growing the band inside
+        the regions where inside and outside meet (module docstring, step 6).
+    close_holes_steps : int, default: 3
+        At most this many doublings of the band when closing holes.
+    sign_tolerance : float, default: 0.05
+        An undefined region takes a sign when at most this fraction of its
+        defined neighbours has the other sign (stray samples); beyond it the
+        region is open.
+    max_memory : int, optional
+        Bytes; refuse with :class:`~recon.errors.ResourceLimitError` a run
+        predicted to need more.
+
+    Returns
+    -------
+    SDFGrid
+
+    Raises
+    ------
+    InvalidInputError
+        Bad arrays or arguments; the message names the argument.
+    ResourceLimitError
+        The predicted memory exceeds ``max_memory``.
+    """
+    pts = _as_points(points, "points")
+    nrm = _as_points(normals, "normals")
+    if nrm.shape != pts.shape:
+        raise InvalidInputError(f"normals must match points' shape {pts.shape}, got {nrm.shape}")
+    length = np.linalg.norm(nrm, axis=1)
+    if len(length) and not (length > 1e-12).all():
+        bad = int(np.flatnonzero(length <= 1e-12)[0])
+        raise InvalidInputError(f"normals must be non-zero; row {bad} is {nrm[bad].tolist()}")
+    nrm = np.ascontiguousarray(nrm / length[:, None])
+    if method not in METHODS:
+        raise InvalidInputError(f"method must be one of {METHODS}, got {method!r}")
+    if isinstance(k, bool) or not isinstance(k, (int, np.integer)) or k < 1:
+        raise InvalidInputError(f"k must be a positive integer, got {k!r}")
+    for name, val in (("band_factor", band_factor), ("band_voxels", band_voxels), ("sigma_factor", sigma_factor)):
+        if not (isinstance(val, (int, float, np.floating, np.integer)) and math.isfinite(val) and val >= 0):
+            raise InvalidInputError(f"{name} must be a finite number >= 0, got {val!r}")
+    if not sigma_factor > 0:
+        raise InvalidInputError(f"sigma_factor must be > 0, got {sigma_factor!r}")
+    if band is not None and not (math.isfinite(float(band)) and float(band) > 0):
+        raise InvalidInputError(f"band must be a positive number of world units, got {band!r}")
+    if not 0 <= float(sign_tolerance) < 0.5:
+        raise InvalidInputError(f"sign_tolerance must be in [0, 0.5), got {sign_tolerance!r}")
+    if voxel_size is None:
+        resolution = _check_resolution(resolution)
+
+    spacing = estimate_spacing(pts, k=int(k))
+    sigma = float(sigma_factor) * spacing
+
+    # The padding depends on the band, which may depend on h, which depends on the padding.
+    padding = 4
+    for _ in range(8):
+        origin, h, shape = grid_geometry(pts, resolution=None if voxel_size else resolution,
+                                         voxel_size=voxel_size, padding=padding)
+        bw = float(band) if band is not None else band_factor * spacing + band_voxels * h
+        need = int(math.ceil(bw / h)) + 2
+        if need <= padding:
+            break
+        padding = need
+    else:  # pragma: no cover - the iteration converges in two or three steps
+        raise InvalidInputError(f"could not fit a band of {bw:g} into the grid")
+    if bw < h * math.sqrt(3):
+        # Thinner than a cell diagonal: crossed cells would lose corners and the mesh holes.
+        raise InvalidInputError(
+            f"band must be at least a cell diagonal (sqrt(3) * voxel size = {h * math.sqrt(3):g}), got {bw:g}"
+        )
+    n_grid = int(np.prod(shape, dtype=np.int64))
+    if voxel_size is not None and max(shape) - 1 > MAX_RESOLUTION:
+        raise InvalidInputError(
+            f"voxel_size {voxel_size:g} gives {max(shape) - 1} cells along the longest side; "
+            f"at most {MAX_RESOLUTION} are allowed"
+        )
+    dense_bytes = 14 * n_grid  # values + nearest/slot/labels (4 B each), masks (1 B each)
+    if max_memory is not None and dense_bytes > max_memory:
+        raise ResourceLimitError(
+            f"a {shape[0]}x{shape[1]}x{shape[2]} grid needs about {dense_bytes / 2**20:.0f} MiB, "
+            f"over max_memory={max_memory / 2**20:.0f} MiB; lower the resolution"
+        )
+
+    # Samples in block order (blocks about a band wide): neighbouring samples then
+    # scatter into the same cache lines, 3-4x faster than in arbitrary order.
+    block = h * max(1, int(math.ceil(bw / h)))
+    cell = np.floor((pts - origin) / block).astype(np.int64)
+    order = np.argsort((cell[:, 0] * (shape[1] + 1) + cell[:, 1]) * (shape[2] + 1) + cell[:, 2], kind="stable")
+    pts = np.ascontiguousarray(pts[order])
+    nrm = np.ascontiguousarray(nrm[order])
+    del cell, order
+
+    info = {
+        "method": method,
+        "spacing": spacing,
+        "sigma": sigma,
+        "band": bw,
+        "padding": padding,
+        "k": int(k),
+        "close_holes": bool(close_holes),
+    }
+    flat, vals = _evaluate(pts, nrm, origin, h, shape, bw, method, sigma, max_memory, n_grid)
+    info["points_evaluated"] = int(len(flat))
+    values = np.full(shape, np.nan, dtype=np.float32)
+    values.reshape(-1)[flat] = np.clip(vals, -bw, bw)
+    del vals
+
+    sign = resolve_sign(values, bw, flat, tolerance=sign_tolerance)
+    band_now = bw
+    steps = 0
+    while close_holes and sign["open_regions"] and steps < int(close_holes_steps):
+        steps += 1
+        band_now = bw * 2.0**steps
+        open_mask = sign.pop("open_mask").reshape(-1)
+        big_flat, big_vals = _evaluate(pts, nrm, origin, h, shape, band_now, method, sigma, max_memory, n_grid)
+        grow = big_flat[open_mask[big_flat]]
+        info["points_evaluated"] += int(len(grow))
+        # Start over from the evaluated values (the earlier fill is re-derived) plus the grown band.
+        vflat = values.reshape(-1)
+        vflat[:] = np.nan
+        vflat[flat] = sign["evaluated"]
+        vflat[grow] = np.clip(big_vals[open_mask[big_flat]], -band_now, band_now)
+        del big_flat, big_vals, open_mask
+        flat = np.union1d(flat, grow)
+        sign = resolve_sign(values, band_now, flat, tolerance=sign_tolerance)
+    sign.pop("open_mask", None)
+    sign.pop("evaluated", None)
+    info.update(sign)
+    info["holes_closed"] = bool(close_holes and sign["open_regions"] == 0 and steps > 0)
+    info["band_final"] = band_now
+    info["defined"] = int(np.isfinite(values).sum())
+    return SDFGrid(values=values, origin=origin, voxel_size=float(h), resolution=int(max(shape) - 1), info=info)
+
+
+def _evaluate(pts, nrm, origin, h, shape, band, method, sigma, max_memory, n_grid):
+    """Flat indices of the grid points within ``band`` of a sample, and the field there."""
+    nx, ny, nz = shape
+    d2 = np.full(n_grid, np.inf, dtype=np.float32)
+    nearest = np.full(n_grid, -1, dtype=np.int32)
+    _kernels.scatter_nearest(pts, origin, float(h), nx, ny, nz, float(band), d2, nearest)
+    flat = np.flatnonzero(d2 <= np.float32(band * band)).astype(np.int64)
+    if max_memory is not None:
+        need = 14 * n_grid + len(flat) * (80 if method != "hoppe" else 16)
+        if need > max_memory:
+            raise ResourceLimitError(
+                f"the band holds {len(flat)} grid points; the field needs about {need / 2**20:.0f} MiB, "
+                f"over max_memory={max_memory / 2**20:.0f} MiB; lower the resolution or the band"
+            )
+    near = nearest[flat]
+    hop = _kernels.hoppe_values(pts, nrm, origin, float(h), ny, nz, flat, near)
+    if method == "hoppe":
+        return flat, hop
+    d2min = d2[flat].astype(np.float64)
+    del d2
+    slot = nearest  # reuse the dense int32 array as the slot map
+    slot.fill(-1)
+    slot[flat] = np.arange(len(flat), dtype=np.int32)
+    acc = np.zeros((len(flat), 8), dtype=np.float64)
+    _kernels.scatter_weighted(pts, nrm, origin, float(h), nx, ny, nz, float(band), float(sigma), slot, d2min, acc)
+    del slot, nearest
+    return flat, _kernels.weighted_values(acc, method == "simls", hop)
+
+
+def resolve_sign(values, band, flat, *, tolerance=0.05):
+    """Give a sign to the undefined points whose side of the surface is unambiguous; in place.
+
+    Parameters
+    ----------
+    values : (nx, ny, nz) float32
+        NaN where undefined, evaluated distance elsewhere; modified in place.
+    band : float
+        Magnitude of the fill value.
+    flat : (M,) int64
+        Flat indices of the evaluated (finite) points.
+    tolerance : float, default: 0.05
+        Fraction of other-sign neighbours a region may have and still take a sign.
+
+    Returns
+    -------
+    dict
+        ``components``, ``inside_regions``, ``outside_regions``,
+        ``open_regions``, ``open_region_points``, ``sign_resolved``,
+        ``fill_dropped``; plus ``open_mask`` ((nx, ny, nz) bool, the open
+        regions) and ``evaluated`` (the values at ``flat`` before filling) for
+        hole closing.
+    """
+    nx, ny, nz = values.shape
+    undefined = np.isnan(values)
+    evaluated = values.reshape(-1)[flat].astype(np.float64)
+    labels, n_comp = ndimage.label(undefined)
+    labels = labels.astype(np.int32, copy=False)
+    out = {"components": int(n_comp), "inside_regions": 0, "outside_regions": 0, "open_regions": 0,
+           "open_region_points": 0, "sign_resolved": 0, "fill_dropped": 0,
+           "open_mask": np.zeros(values.shape, dtype=bool), "evaluated": evaluated}
+    if n_comp == 0:
+        return out
+    vflat = values.reshape(-1)
+    votes = _kernels.count_votes(vflat, labels.reshape(-1), flat, ny, nz, nx, n_comp)
+    border = np.zeros(n_comp + 1, dtype=bool)
+    for face in (labels[0], labels[-1], labels[:, 0], labels[:, -1], labels[:, :, 0], labels[:, :, -1]):
+        border[np.unique(face)] = True
+    pos = votes[:, 0].astype(np.float64)
+    neg = votes[:, 1].astype(np.float64)
+    total = np.maximum(pos + neg, 1.0)
+    neg_frac = neg / total
+    inside = (~border) & (neg_frac >= 1.0 - tolerance) & (neg > 0)
+    outside = (border & (neg_frac <= tolerance)) | ((~border) & (neg_frac <= tolerance))
+    fill = np.full(n_comp + 1, np.nan, dtype=np.float32)
+    fill[outside] = band
+    fill[inside] = -band
+    fill[0] = np.nan
+    is_open = ~(inside | outside)
+    is_open[0] = False
+    sizes = np.bincount(labels.reshape(-1), minlength=n_comp + 1)
+    vflat[undefined.reshape(-1)] = fill[labels.reshape(-1)[undefined.reshape(-1)]]
+    dropped = _kernels.drop_contradicting_fill(vflat, undefined.reshape(-1), flat, nx, ny, nz)
+    out.update(
+        inside_regions=int(inside[1:].sum()),
+        outside_regions=int(outside[1:].sum()),
+        open_regions=int(is_open.sum()),
+        open_region_points=int(sizes[is_open].sum()),
+        sign_resolved=int(sizes[1:][(inside | outside)[1:]].sum()) - int(dropped),
+        fill_dropped=int(dropped),
+        open_mask=is_open[labels],
+    )
+    return out
