@@ -523,3 +523,175 @@ def find_self_intersections(mesh: Mesh) -> np.ndarray:
     ms.compute_selection_by_self_intersections_per_face()
     sel = ms.current_mesh().face_selection_array()
     return np.flatnonzero(sel).astype(np.int64)
+
+
+# --------------------------------------------------------------------------- peers
+
+
+def _edge_keys(e: np.ndarray, n: int) -> np.ndarray:
+    return e[:, 0].astype(np.int64) * max(n, 1) + e[:, 1]
+
+
+def cross_check(mesh: Mesh, report: TopologyReport | None = None) -> dict:
+    """Run Open3D's and trimesh's checks on ``mesh`` and explain every disagreement with ours.
+
+    Open3D: ``is_edge_manifold(allow_boundary_edges=True)``,
+    ``get_non_manifold_edges``, ``is_vertex_manifold``,
+    ``get_non_manifold_vertices``, ``is_orientable``,
+    ``euler_poincare_characteristic``, ``is_watertight``.  trimesh (built with
+    ``process=False``, so nothing is merged): ``is_watertight``,
+    ``is_winding_consistent``, ``euler_number``.
+
+    Returns
+    -------
+    dict
+        ``{"open3d": {...}, "trimesh": {...}, "comparisons": [...]}``; each
+        comparison has ``quantity``, ``peer``, ``recon``, ``theirs``, ``agree``
+        and, where they differ, ``why`` (derived from the located defects; the
+        word "unexplained" if no known difference in definitions accounts for it).
+    """
+    import open3d as o3d
+    import trimesh
+
+    r = report if report is not None else check_mesh(mesh)
+    nv = mesh.n_vertices
+    m = o3d.geometry.TriangleMesh(
+        o3d.utility.Vector3dVector(np.asarray(mesh.vertices, dtype=np.float64)),
+        o3d.utility.Vector3iVector(np.asarray(mesh.faces, dtype=np.int32)),
+    )
+    o = {
+        "is_edge_manifold": bool(m.is_edge_manifold(allow_boundary_edges=True)),
+        "non_manifold_edges": int(len(np.asarray(m.get_non_manifold_edges(allow_boundary_edges=True)))),
+        "is_vertex_manifold": bool(m.is_vertex_manifold()),
+        "non_manifold_vertices": sorted(int(x) for x in np.asarray(m.get_non_manifold_vertices())),
+        "is_orientable": bool(m.is_orientable()),
+        "euler": int(m.euler_poincare_characteristic()),
+        "is_watertight": bool(m.is_watertight()),
+    }
+    t = trimesh.Trimesh(np.asarray(mesh.vertices), np.asarray(mesh.faces), process=False, validate=False)
+    tm = {
+        "is_watertight": bool(t.is_watertight),
+        "is_winding_consistent": bool(t.is_winding_consistent),
+        "euler_number": int(t.euler_number),
+    }
+    n_col = int(r.collapsed_faces.shape[0])
+    col_note = (
+        f"{n_col} faces repeat a vertex (e.g. face {int(r.collapsed_faces[0])}); recon leaves them out of the "
+        "edge counts and reports them as degenerate, the peer counts their edges"
+        if n_col
+        else None
+    )
+    nm_keys = _edge_keys(r.nonmanifold_edges, nv)
+    inc_keys = _edge_keys(r.inconsistent_edges, nv)
+    inc_on_nm = int(np.isin(inc_keys, nm_keys).sum())
+    nm_endpoints = set(np.unique(r.nonmanifold_edges).tolist())
+    comps = []
+
+    def add(quantity, peer, ours, theirs, reasons):
+        agree = ours == theirs
+        item = {"quantity": quantity, "peer": peer, "recon": ours, "theirs": theirs, "agree": bool(agree)}
+        if not agree:
+            reasons = [x for x in reasons if x]
+            item["why"] = "; ".join(reasons) if reasons else "unexplained"
+        comps.append(item)
+
+    add("edge manifold", "open3d", r.is_edge_manifold, o["is_edge_manifold"], [col_note])
+    add("non-manifold edges", "open3d", int(r.nonmanifold_edges.shape[0]), o["non_manifold_edges"], [col_note])
+    ours_v = sorted(r.nonmanifold_vertices.tolist())
+    extra = [v for v in o["non_manifold_vertices"] if v not in ours_v]
+    add(
+        "vertex manifold",
+        "open3d",
+        r.is_vertex_manifold,
+        o["is_vertex_manifold"],
+        [
+            (
+                f"Open3D also flags {len(extra)} endpoints of non-manifold edges (e.g. vertex {extra[0]}), "
+                "which recon counts as non-manifold edges only"
+            )
+            if extra and all(v in nm_endpoints for v in extra)
+            else None,
+            col_note,
+        ],
+    )
+    add(
+        "orientable",
+        "open3d",
+        r.orientable,
+        o["is_orientable"],
+        [
+            (
+                f"the mesh has {int(r.nonmanifold_edges.shape[0])} non-manifold edges, where recon leaves "
+                "orientability undefined (None); Open3D answers from its own traversal"
+            )
+            if r.orientable is None
+            else None,
+            col_note,
+        ],
+    )
+    n_unref = int(r.unreferenced_vertices.shape[0])
+    add(
+        "euler characteristic",
+        "open3d",
+        r.euler,
+        o["euler"],
+        [
+            (
+                f"Open3D counts all {nv} vertices, recon only the referenced ones ({n_unref} unreferenced)"
+                if n_unref and o["euler"] - r.euler == n_unref
+                else None
+            ),
+            col_note,
+        ],
+    )
+    ours_defects = []
+    if r.n_faces == 0:
+        ours_defects.append("the mesh has no faces: recon calls it not watertight")
+    if r.inconsistent_edges.shape[0]:
+        ours_defects.append(
+            f"{int(r.inconsistent_edges.shape[0])} edges are used twice in one direction (orientation); "
+            "the peer's watertightness ignores orientation"
+        )
+    if r.nonmanifold_vertices.shape[0]:
+        ours_defects.append(
+            f"{int(r.nonmanifold_vertices.shape[0])} non-manifold vertices (e.g. vertex "
+            f"{int(r.nonmanifold_vertices[0])})"
+        )
+    if r.degenerate_faces.shape[0]:
+        ours_defects.append(f"{int(r.degenerate_faces.shape[0])} degenerate faces (e.g. face {int(r.degenerate_faces[0])})")
+    if r.duplicated_faces.shape[0]:
+        ours_defects.append(f"{int(r.duplicated_faces.shape[0])} duplicated faces")
+    add(
+        "watertight",
+        "open3d",
+        r.watertight,
+        o["is_watertight"],
+        ["Open3D's is_watertight = edge manifold + vertex manifold + no self-intersection"] + ours_defects
+        + ([col_note] if col_note else []),
+    )
+    add(
+        "watertight",
+        "trimesh",
+        r.watertight,
+        tm["is_watertight"],
+        ["trimesh's is_watertight = every edge shared by exactly two faces"] + ours_defects
+        + ([col_note] if col_note else []),
+    )
+    add(
+        "consistently oriented",
+        "trimesh",
+        r.oriented,
+        tm["is_winding_consistent"],
+        [
+            (
+                f"{inc_on_nm} of the {int(inc_keys.shape[0])} inconsistent edges are non-manifold edges, which "
+                "trimesh does not judge (it looks only at edges with exactly two faces)"
+            )
+            if inc_on_nm
+            else None,
+            "trimesh answers False for a mesh without faces" if r.n_faces == 0 else None,
+            col_note,
+        ],
+    )
+    add("euler characteristic", "trimesh", r.euler, tm["euler_number"], [col_note])
+    return {"open3d": o, "trimesh": tm, "comparisons": comps}
