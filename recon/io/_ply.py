@@ -166,7 +166,9 @@ def read_ply_vertices(path: str) -> tuple[dict, dict]:
             table = np.array(tokens, dtype=np.float64).reshape(n, m)
         except ValueError as exc:
             raise InvalidInputError(f"{path}: non-numeric vertex value ({exc})") from None
-        cols = {p[0]: table[:, j] for j, p in enumerate(vert.properties)}
+        # integer properties (colours) keep their type so their range is known; floats stay float64
+        cols = {p[0]: (table[:, j].astype(p[1]) if np.dtype(p[1]).kind in "ui" else table[:, j])
+                for j, p in enumerate(vert.properties)}
     else:
         endian = "<" if fmt == "binary_little_endian" else ">"
         offset = body_start
