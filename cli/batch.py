@@ -1,0 +1,83 @@
+"""``recon batch``: many point clouds in, a mesh and a report per scan and a summary out."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+
+
+def add_parser(sub) -> argparse.ArgumentParser:
+    p = sub.add_parser(
+        "batch",
+        help="reconstruct many scans, in parallel, resumably",
+        description=(
+            "Reconstruct every scan named (files, folders, globs), each in its own worker process, into "
+            "OUTDIR/<name>.ply with <name>.report.json and a <name>.png thumbnail; then write "
+            "OUTDIR/summary.csv, summary.json and index.html. A crashed, killed or timed-out scan fails "
+            "alone. A rerun skips scans whose outputs are complete and whose input and config are "
+            "unchanged. Exit status 0 only when every scan succeeded (or was unchanged), 1 otherwise, "
+            "130 when interrupted."
+        ),
+    )
+    p.add_argument("inputs", nargs="+", metavar="INPUT", help="point-cloud file, folder of them, or glob ('**' recurses)")
+    p.add_argument("-o", "--output", "--outdir", dest="outdir", required=True, metavar="OUTDIR", help="output folder")
+    p.add_argument("--config", metavar="FILE", help="YAML preset (default: configs/default.yaml)")
+    size = p.add_mutually_exclusive_group()
+    size.add_argument("--resolution", type=int, metavar="N", help="cells along the longest side of the padded box")
+    size.add_argument("--voxel-size", type=float, metavar="H", help="cell size in world units")
+    p.add_argument("--close-holes", action="store_true", help="seal data holes wider than the band (watertight meshes)")
+    p.add_argument("-j", "--jobs", type=int, default=1, metavar="N", help="scans at once (default: 1)")
+    p.add_argument(
+        "--scheduler", metavar="ADDRESS",
+        help="run on Dask: 'local' starts a LocalCluster of --jobs workers; tcp://HOST:PORT joins a running scheduler",
+    )
+    p.add_argument("--stage", action="store_true",
+                   help="with --scheduler: ship inputs to the workers and outputs back (no shared filesystem)")
+    p.add_argument("--timeout", type=float, metavar="SECONDS", help="kill a scan's attempt after this long (default: none)")
+    p.add_argument("--retries", type=int, default=1, metavar="N",
+                   help="further attempts after a crash, out-of-memory or timeout (default: 1)")
+    p.add_argument("--format", default="ply", choices=("ply", "obj", "stl", "off"), help="mesh format (default: ply)")
+    p.add_argument("--thumbnail-size", type=int, default=256, metavar="PX", help="thumbnail size (default: 256)")
+    p.add_argument("--force", action="store_true", help="redo scans whose outputs are complete and unchanged")
+    p.add_argument("--json", action="store_true", help='print {"scans": [...], "totals": {...}} as JSON on stdout')
+    p.add_argument("-q", "--quiet", action="store_true", help="no progress display")
+    p.set_defaults(run=run)
+    return p
+
+
+def run(args: argparse.Namespace) -> int:
+    from recon.config import load_config
+    from recon.errors import InvalidInputError
+    from recon.pipeline import to_json
+    from recon.report.batch import batch_exit_code, run_batch
+    from recon.report.progress import make_progress
+
+    if args.thumbnail_size < 16:
+        raise InvalidInputError(f"--thumbnail-size: expected at least 16 pixels, got {args.thumbnail_size}")
+    cfg = load_config(args.config)
+    overrides: dict = {}
+    if args.resolution is not None:
+        overrides.setdefault("grid", {})["resolution"] = args.resolution
+    if args.voxel_size is not None:
+        overrides.setdefault("grid", {})["voxel_size"] = args.voxel_size
+    if args.close_holes:
+        overrides.setdefault("sdf", {})["close_holes"] = True
+    if overrides:
+        cfg = cfg.replace(**overrides)
+    result = run_batch(
+        args.inputs,
+        args.outdir,
+        config=cfg,
+        jobs=args.jobs,
+        scheduler=args.scheduler,
+        timeout=args.timeout,
+        retries=args.retries,
+        suffix="." + args.format,
+        thumbnail_size=args.thumbnail_size,
+        force=args.force,
+        stage=args.stage,
+        progress=None if args.quiet else make_progress(sys.stderr),
+    )
+    if args.json:
+        sys.stdout.write(to_json(result))
+    return batch_exit_code(result)

@@ -1,0 +1,673 @@
+"""Many scans at once: ``recon batch``.
+
+:func:`run_batch` expands the inputs (files, folders, globs), plans one output name per scan, skips
+the scans whose outputs are complete for an unchanged input and config, and reconstructs the rest,
+each in its own fresh process (:mod:`recon.report._worker`) so that a crash, a kill or an
+out-of-memory death fails that scan only.  The processes run either from a local pool of ``jobs``
+slots or as one task per scan on a Dask distributed cluster (``scheduler="local"`` starts a
+``LocalCluster``; ``"tcp://host:port"`` joins an existing one).  It ends by writing the summary:
+``summary.csv``, ``summary.json`` and ``index.html`` (a thumbnail per mesh) in the output folder.
+
+Per scan, in the output folder::
+
+    <name>.ply           the mesh (or .obj/.stl/.off)
+    <name>.report.json   the run report (see the README, "The run report")
+    <name>.png           the thumbnail
+    <name>.done.json     the manifest, written last: input hash, config hash, file hashes
+
+A scan is *complete* when its manifest's key (sha256 of the input bytes, the config and the recon
+version) matches and every file it lists still has its recorded sha256.
+"""
+
+from __future__ import annotations
+
+import concurrent.futures as cf
+import csv
+import glob
+import hashlib
+import html
+import io
+import json
+import os
+import re
+import threading
+import time
+from collections import Counter, defaultdict
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Callable, Iterable, Sequence
+
+from recon import __version__
+from recon.config import PipelineConfig
+from recon.errors import InvalidInputError, ReconIOError
+from recon.io._atomic import atomic_write_text
+from recon.report._worker import (
+    DEFAULT_RECONSTRUCT,
+    ScanSpec,
+    cancel_all,
+    file_sha256,
+    output_paths,
+    reset_cancel,
+    run_isolated,
+)
+
+SUMMARY_FILES = ("summary.csv", "summary.json", "index.html")
+CSV_COLUMNS = (
+    "name", "input", "status", "error", "output", "attempts", "watertight", "vertices", "faces",
+    "genus", "components", "boundary_edges", "seconds", "wall_seconds", "peak_memory_mb", "thumbnail", "report",
+)
+
+
+@dataclass(frozen=True)
+class PlannedScan:
+    """One input and where its outputs go."""
+
+    input: Path
+    name: str
+    input_sha256: str
+    key: str
+
+
+# ----------------------------------------------------------------------------------------------
+# inputs, names, keys
+
+
+def _point_suffixes() -> frozenset[str]:
+    from recon.io.points import FORMATS
+
+    return frozenset(FORMATS)
+
+
+def _inside(path: Path, folder: Path | None) -> bool:
+    if folder is None:
+        return False
+    try:
+        path.resolve().relative_to(folder.resolve())
+        return True
+    except ValueError:
+        return False
+
+
+def expand_inputs(inputs: Iterable[str | os.PathLike], *, exclude: str | os.PathLike | None = None) -> list[Path]:
+    """Files named, point-cloud files directly inside folders named, and files matching globs.
+
+    Parameters
+    ----------
+    inputs : iterable of str or path
+        A file is taken as given (whatever its extension: the reader judges it); a folder gives its
+        files whose extension a reader knows (not recursing: ``'dir/**/*.ply'`` does); anything else
+        is a glob (``**`` recursive).
+    exclude : str or path, optional
+        A folder whose contents folders and globs never yield (the batch's output folder, so a rerun
+        does not take last run's meshes for scans).
+
+    Returns
+    -------
+    list of Path
+        Sorted within each argument, in argument order, each file once.
+
+    Raises
+    ------
+    ReconIOError
+        An argument that is no file, no folder, and matches nothing.
+    InvalidInputError
+        No inputs at all.
+    """
+    exclude_dir = Path(exclude) if exclude is not None else None
+    suffixes = _point_suffixes()
+    seen: set[Path] = set()
+    out: list[Path] = []
+
+    def add(p: Path) -> None:
+        key = p.resolve()
+        if key not in seen:
+            seen.add(key)
+            out.append(p)
+
+    args = [os.fspath(a) for a in inputs]
+    if not args:
+        raise InvalidInputError("batch: no inputs given; expected files, folders or globs")
+    for arg in args:
+        p = Path(arg)
+        if p.is_file():
+            add(p)
+        elif p.is_dir():
+            found = sorted(c for c in p.iterdir() if c.is_file() and c.suffix.lower() in suffixes
+                           and not c.name.startswith(".") and not _inside(c, exclude_dir))
+            if not found:
+                raise ReconIOError(f"{arg}: folder holds no point-cloud file (extensions: {', '.join(sorted(suffixes))})")
+            for c in found:
+                add(c)
+        else:
+            found = sorted(Path(m) for m in glob.glob(arg, recursive=True))
+            found = [m for m in found if m.is_file() and not _inside(m, exclude_dir)]
+            if not found:
+                raise ReconIOError(f"{arg}: no such file or folder, and no file matches it as a glob")
+            for m in found:
+                add(m)
+    return out
+
+
+_UNSAFE = re.compile(r"[^A-Za-z0-9._+-]+")
+
+
+def _safe(text: str) -> str:
+    return _UNSAFE.sub("_", text).strip("._") or "scan"
+
+
+def output_names(paths: Sequence[Path]) -> list[str]:
+    """One output stem per input, unique (case-insensitively), the same for the same input list.
+
+    A stem used once stays as it is (``scans/bunny.ply -> bunny``).  Inputs sharing a stem get the
+    folders that tell them apart (relative to their common folder) and, when those do not, their
+    extension: ``a/scan.ply, b/scan.ply -> scan-a, scan-b``; ``x/scan.ply, x/scan.xyz -> scan-ply,
+    scan-xyz``.  A name still clashing gets 8 hex digits of its path's hash.
+    """
+    stems = [_safe(p.stem) for p in paths]
+    groups: dict[str, list[int]] = defaultdict(list)
+    for i, s in enumerate(stems):
+        groups[s.lower()].append(i)
+    names = list(stems)
+    for members in groups.values():
+        if len(members) == 1:
+            continue
+        resolved = [paths[i].resolve() for i in members]
+        common = Path(os.path.commonpath([str(r.parent) for r in resolved]))
+        exts = [r.suffix.lower().lstrip(".") for r in resolved]
+        ext_differs = len(set(exts)) > 1
+        for i, r, ext in zip(members, resolved, exts):
+            bits = [_safe(part) for part in r.parent.relative_to(common).parts]
+            if ext_differs or not bits:
+                bits.append(_safe(ext) if ext else "noext")
+            names[i] = f"{stems[i]}-{'_'.join(bits)}"
+    counts = Counter(n.lower() for n in names)
+    for i, n in enumerate(names):
+        if counts[n.lower()] > 1:
+            names[i] = f"{n}-{hashlib.sha256(str(paths[i].resolve()).encode()).hexdigest()[:8]}"
+    return names
+
+
+def input_sha256(path: str | os.PathLike) -> str:
+    """sha256 of a scan's bytes; for a scanalyze ``.conf``, of it and of every scan file it names."""
+    path = Path(path)
+    try:
+        digest = file_sha256(path)
+    except OSError as exc:
+        raise ReconIOError(f"{path}: cannot read input: {exc.strerror or exc}") from None
+    if path.suffix.lower() != ".conf":
+        return digest
+    h = hashlib.sha256(digest.encode())
+    try:
+        from recon.io._conf import parse_conf
+
+        for scan, _, _ in parse_conf(str(path)):
+            h.update(file_sha256(scan).encode())
+    except (OSError, ValueError):
+        pass  # the worker's reader reports what is wrong with it; the key covers the .conf bytes
+    return h.hexdigest()
+
+
+def config_sha256(config: PipelineConfig) -> str:
+    text = json.dumps(config.to_dict(), sort_keys=True, separators=(",", ":"))
+    return hashlib.sha256(text.encode()).hexdigest()
+
+
+def scan_key(input_digest: str, config: PipelineConfig, *, suffix: str = ".ply", thumbnail_size: int = 256) -> str:
+    """What a scan's outputs depend on: its input bytes, the config, the output format and recon's version."""
+    text = json.dumps(
+        {"input": input_digest, "config": config_sha256(config), "suffix": suffix,
+         "thumbnail": thumbnail_size, "recon": __version__},
+        sort_keys=True,
+    )
+    return hashlib.sha256(text.encode()).hexdigest()
+
+
+def plan_scans(
+    inputs: Sequence[Path], config: PipelineConfig, *, suffix: str = ".ply", thumbnail_size: int = 256
+) -> list[PlannedScan]:
+    """Name, hash and key every input (reading each input once, in full)."""
+    names = output_names(inputs)
+    plans = []
+    for path, name in zip(inputs, names):
+        digest = input_sha256(path)
+        plans.append(PlannedScan(path, name, digest, scan_key(digest, config, suffix=suffix,
+                                                                 thumbnail_size=thumbnail_size)))
+    return plans
+
+
+def completed_row(outdir: str | os.PathLike, plan: PlannedScan, suffix: str) -> dict[str, Any] | None:
+    """The stored summary row when the scan's outputs are complete and current, else ``None``."""
+    paths = output_paths(outdir, plan.name, suffix)
+    try:
+        manifest = json.loads(paths["done"].read_text(encoding="utf-8"))
+    except (OSError, ValueError):
+        return None
+    if not isinstance(manifest, dict) or manifest.get("key") != plan.key:
+        return None
+    files = manifest.get("files") or {}
+    if "mesh" not in files:
+        return None
+    for role, info in files.items():
+        p = paths.get(role)
+        try:
+            if p is None or file_sha256(p) != info.get("sha256"):
+                return None
+        except OSError:
+            return None
+    row = dict(manifest.get("row") or {})
+    row.update(
+        status="skipped",
+        error=None,
+        output=str(paths["mesh"]),
+        report=str(paths["report"]) if "report" in files else None,
+        thumbnail=str(paths["thumbnail"]) if "thumbnail" in files else None,
+        attempts=0,
+        wall_seconds=0.0,
+    )
+    return row
+
+
+def remove_stale_temporaries(outdir: str | os.PathLike, names: Iterable[str]) -> int:
+    """Delete the temporary files (``.<file>.<random>.tmp``) a killed run left beside our outputs."""
+    outdir = Path(outdir)
+    removed = 0
+    for name in names:
+        for p in outdir.glob(f".{glob.escape(name)}.*.tmp"):
+            try:
+                p.unlink()
+                removed += 1
+            except OSError:
+                pass
+    for summary in SUMMARY_FILES:
+        for p in outdir.glob(f".{summary}.*.tmp"):
+            try:
+                p.unlink()
+                removed += 1
+            except OSError:
+                pass
+    return removed
+
+
+# ----------------------------------------------------------------------------------------------
+# running
+
+
+class _Events:
+    """Fan-in of progress events from worker threads (or the Dask loop) to one reporter."""
+
+    def __init__(self, progress) -> None:
+        self.progress = progress
+        self.lock = threading.Lock()
+
+    def start(self, name: str, attempt: int) -> None:
+        if self.progress is not None:
+            with self.lock:
+                self.progress.start(name, attempt)
+
+    def finish(self, name: str, row: dict[str, Any]) -> None:
+        if self.progress is not None:
+            with self.lock:
+                self.progress.finish(name, row)
+
+
+def _spec(plan: PlannedScan, outdir: Path, config: PipelineConfig, opts: dict[str, Any], stage: bool) -> ScanSpec:
+    return ScanSpec(
+        input=str(plan.input if stage else plan.input.resolve()),
+        name=plan.name,
+        outdir=str(outdir.resolve()),
+        config=config.to_dict(),
+        key=plan.key,
+        input_sha256=plan.input_sha256,
+        suffix=opts["suffix"],
+        thumbnail_size=opts["thumbnail_size"],
+        reconstruct=opts["reconstruct"],
+        staged_input=plan.input.read_bytes() if stage else None,
+    )
+
+
+def _run_local(todo, outdir, config, opts, events, rows) -> None:
+    jobs = opts["jobs"]
+    threads = max(1, (os.cpu_count() or 1) // jobs)
+    reset_cancel()
+    pool = cf.ThreadPoolExecutor(max_workers=jobs, thread_name_prefix="recon-batch")
+    futures = {}
+    try:
+        for i, plan in todo:
+            fut = pool.submit(
+                run_isolated, _spec(plan, outdir, config, opts, False), timeout=opts["timeout"],
+                retries=opts["retries"], threads=threads, on_start=events.start,
+            )
+            futures[fut] = (i, plan)
+        pending = set(futures)
+        while pending:
+            # a bounded wait keeps the main thread responsive to Ctrl-C
+            done, pending = cf.wait(pending, timeout=0.5, return_when=cf.FIRST_COMPLETED)
+            for fut in done:
+                i, plan = futures[fut]
+                rows[i] = _finish_row(plan, fut.result())
+                events.finish(plan.name, rows[i])
+    except BaseException:
+        cancel_all()
+        raise
+    finally:
+        pool.shutdown(wait=True, cancel_futures=True)
+
+
+def _write_staged(outdir: Path, plan: PlannedScan, outcome: dict[str, Any], suffix: str) -> None:
+    """Staged mode: write what a remote worker sent back, manifest last."""
+    files = outcome.pop("files", None) or {}
+    manifest = outcome.pop("manifest", None)
+    paths = output_paths(outdir, plan.name, suffix)
+    from recon.io._atomic import atomic_write_bytes
+
+    for role, data in files.items():
+        if role == "report":  # the report names the worker's scratch paths: point them at ours
+            report = json.loads(data)
+            report.setdefault("input", {})["path"] = str(plan.input)
+            report.setdefault("mesh", {})["path"] = str(paths["mesh"])
+            report["report_path"] = str(paths["report"])
+            data = (json.dumps(report, indent=2) + "\n").encode()
+            if manifest is not None:
+                manifest["files"]["report"]["sha256"] = hashlib.sha256(data).hexdigest()
+        atomic_write_bytes(paths[role], data)
+    for role in ("output", "report", "thumbnail"):
+        key = "mesh" if role == "output" else role
+        if outcome.get(role):
+            outcome[role] = str(paths[key])
+    if manifest is not None:
+        manifest["input"] = str(plan.input)
+        atomic_write_text(paths["done"], json.dumps(manifest, indent=2) + "\n")
+
+
+def _run_dask(todo, outdir, config, opts, events, rows) -> None:
+    import dask
+    from distributed import Client, LocalCluster, as_completed
+
+    scheduler = opts["scheduler"]
+    stage = opts["stage"]
+    cluster = None
+    # A worker that dies mid-scan makes the scheduler rerun the scan elsewhere; a scan that kills
+    # every worker it lands on is given up after this many deaths (its own retries come on top).
+    with dask.config.set({"distributed.scheduler.allowed-failures": max(3, opts["retries"] + 2)}):
+        if scheduler == "local":
+            cluster = LocalCluster(
+                n_workers=opts["jobs"], threads_per_worker=1, processes=True, dashboard_address=None,
+            )
+            client = Client(cluster)
+            threads = max(1, (os.cpu_count() or 1) // opts["jobs"])
+        else:
+            client = Client(scheduler, timeout=opts.get("connect_timeout", 30))
+            threads = None  # each worker divides its own cores among its task slots
+    futures = {}
+    try:
+        for i, plan in todo:
+            fut = client.submit(
+                run_isolated, _spec(plan, outdir, config, opts, stage), timeout=opts["timeout"],
+                retries=opts["retries"], threads=threads,
+                key=f"recon-scan-{plan.name}-{plan.key[:12]}-{os.urandom(4).hex()}", pure=False,
+            )
+            futures[fut] = (i, plan)
+        for fut in as_completed(list(futures)):
+            i, plan = futures[fut]
+            try:
+                outcome = fut.result()
+            except Exception as exc:  # KilledWorker: the scan took down allowed-failures workers
+                outcome = {"status": "failed", "attempts": None, "wall_seconds": None,
+                           "error": f"Dask gave up on this scan: {type(exc).__name__}: {' '.join(str(exc).split())}"}
+            if stage and outcome.get("status") == "ok":
+                _write_staged(outdir, plan, outcome, opts["suffix"])
+            rows[i] = _finish_row(plan, outcome)
+            events.finish(plan.name, rows[i])
+            fut.release()
+    except BaseException:
+        client.cancel(list(futures))
+        raise
+    finally:
+        client.close()
+        if cluster is not None:
+            cluster.close()
+
+
+def _finish_row(plan: PlannedScan, outcome: dict[str, Any]) -> dict[str, Any]:
+    outcome = dict(outcome)
+    outcome.pop("files", None)
+    outcome.pop("manifest", None)
+    return {"name": plan.name, "input": str(plan.input), **outcome}
+
+
+def run_batch(
+    inputs: Iterable[str | os.PathLike],
+    outdir: str | os.PathLike,
+    *,
+    config: PipelineConfig | None = None,
+    jobs: int = 1,
+    scheduler: str | None = None,
+    timeout: float | None = None,
+    retries: int = 1,
+    suffix: str = ".ply",
+    thumbnail_size: int = 256,
+    force: bool = False,
+    stage: bool = False,
+    progress=None,
+    reconstruct: str = DEFAULT_RECONSTRUCT,
+) -> dict[str, Any]:
+    """Reconstruct many scans, each in its own process, and write the summary.
+
+    Parameters
+    ----------
+    inputs : iterable of str or path
+        Files, folders and globs (see :func:`expand_inputs`).
+    outdir : str or path
+        The output folder (created).
+    config : PipelineConfig, default: the built-in defaults
+    jobs : int, default: 1
+        Scans running at once (local pool slots, or ``LocalCluster`` workers with ``scheduler="local"``).
+    scheduler : str, optional
+        ``None``: local process pool; ``"local"``: a Dask ``LocalCluster`` of ``jobs`` workers;
+        ``"tcp://host:port"``: an existing Dask scheduler.
+    timeout : float, optional
+        Seconds one attempt of one scan may take; its process is then killed.
+    retries : int, default: 1
+        Further attempts after a crash, out-of-memory or timeout (not after a scan's own error).
+    suffix : str, default: ".ply"
+        Mesh format of the outputs (``.ply .obj .stl .off``).
+    thumbnail_size : int, default: 256
+        Thumbnail width and height in pixels.
+    force : bool, default: False
+        Redo scans whose outputs are complete and current.
+    stage : bool, default: False
+        Dask only: send each input's bytes to the worker and write its outputs from here, for workers
+        that do not share this machine's filesystem.
+    progress : object, optional
+        Receives ``begin(names, skipped)``, ``start(name, attempt)``, ``finish(name, row)``, ``end(totals)``
+        (see ``recon.report.progress``).
+    reconstruct : str, default: "recon.pipeline:reconstruct"
+        ``module:function`` the workers call as ``f(input, output, config=cfg)``.
+
+    Returns
+    -------
+    dict
+        ``{"scans": [row, ...], "totals": {...}}``; a row has ``name``, ``input``, ``status``
+        (``"ok"``, ``"failed"`` or ``"skipped"``), ``output``, ``error``, ``attempts``, ``watertight``,
+        ``vertices``, ``faces``, ``genus``, ``seconds``, ``wall_seconds``, ``thumbnail``, ``report``, ...
+
+    Raises
+    ------
+    KeyboardInterrupt
+        After stopping the running scans (no partial file is left) and writing the summary of the
+        scans finished so far, the rest marked failed with ``error`` "interrupted".
+    """
+    from recon.pipeline import check_output_path
+
+    t0 = time.perf_counter()
+    config = config or PipelineConfig()
+    if jobs < 1:
+        raise InvalidInputError(f"jobs: expected 1 or more, got {jobs}")
+    if retries < 0:
+        raise InvalidInputError(f"retries: expected 0 or more, got {retries}")
+    if timeout is not None and timeout <= 0:
+        raise InvalidInputError(f"timeout: expected a positive number of seconds, got {timeout}")
+    suffix = suffix if suffix.startswith(".") else "." + suffix
+    check_output_path(Path("scan" + suffix))
+    if scheduler is not None and scheduler != "local" and "://" not in scheduler:
+        raise InvalidInputError(f"scheduler: expected 'local' or an address like tcp://host:8786, got {scheduler!r}")
+    if stage and scheduler is None:
+        raise InvalidInputError("stage: staged inputs need a Dask scheduler (--scheduler)")
+    outdir = Path(outdir)
+    if outdir.exists() and not outdir.is_dir():
+        raise ReconIOError(f"{outdir}: output folder is a file")
+    paths = expand_inputs(inputs, exclude=outdir)
+    plans = plan_scans(paths, config, suffix=suffix, thumbnail_size=thumbnail_size)
+    outdir.mkdir(parents=True, exist_ok=True)
+    remove_stale_temporaries(outdir, [p.name for p in plans])
+
+    rows: list[dict[str, Any] | None] = [None] * len(plans)
+    todo = []
+    for i, plan in enumerate(plans):
+        row = None if force else completed_row(outdir, plan, suffix)
+        if row is not None:
+            rows[i] = {"name": plan.name, "input": str(plan.input), **row}
+        else:
+            todo.append((i, plan))
+    opts = dict(jobs=jobs, scheduler=scheduler, timeout=timeout, retries=retries, suffix=suffix,
+                thumbnail_size=thumbnail_size, reconstruct=reconstruct, stage=stage)
+    events = _Events(progress)
+    if progress is not None:
+        progress.begin([p.name for p in plans], [rows[i]["name"] for i in range(len(plans)) if rows[i]])
+    interrupted = False
+    try:
+        if todo:
+            runner = _run_local if scheduler is None else _run_dask
+            runner(todo, outdir, config, opts, events, rows)
+    except KeyboardInterrupt:
+        interrupted = True
+    for i, plan in enumerate(plans):
+        if rows[i] is None:
+            rows[i] = {"name": plan.name, "input": str(plan.input), "status": "failed", "error": "interrupted",
+                       "output": None, "attempts": None}
+    totals = _totals(rows, jobs=jobs, scheduler=scheduler, seconds=time.perf_counter() - t0, outdir=outdir)
+    totals["interrupted"] = interrupted
+    result = {"scans": rows, "totals": totals}
+    write_summary(outdir, result)
+    if progress is not None:
+        progress.end(totals)
+    if interrupted:
+        raise KeyboardInterrupt
+    return result
+
+
+def _totals(rows, *, jobs, scheduler, seconds, outdir) -> dict[str, Any]:
+    status = Counter(r["status"] for r in rows)
+    return {
+        "scans": len(rows),
+        "ok": status["ok"],
+        "failed": status["failed"],
+        "skipped": status["skipped"],
+        "attempts": sum(r.get("attempts") or 0 for r in rows),
+        "seconds": round(seconds, 3),
+        "jobs": jobs,
+        "scheduler": scheduler or "processes",
+        "outdir": str(outdir),
+        "recon_version": __version__,
+    }
+
+
+def batch_exit_code(result: dict[str, Any]) -> int:
+    """0 when every scan is ok or skipped, else 1 (the README's "negative verdict")."""
+    return 0 if all(r["status"] in ("ok", "skipped") for r in result["scans"]) else 1
+
+
+# ----------------------------------------------------------------------------------------------
+# summary
+
+
+def _rel(path: str | None, outdir: Path) -> str | None:
+    if not path:
+        return None
+    try:
+        return os.path.relpath(path, outdir)
+    except ValueError:
+        return path
+
+
+def summary_csv(result: dict[str, Any]) -> str:
+    buf = io.StringIO()
+    writer = csv.DictWriter(buf, fieldnames=CSV_COLUMNS, extrasaction="ignore", lineterminator="\n")
+    writer.writeheader()
+    for row in result["scans"]:
+        writer.writerow({k: ("" if row.get(k) is None else row.get(k)) for k in CSV_COLUMNS})
+    return buf.getvalue()
+
+
+def _fmt(value, spec: str = "") -> str:
+    if value is None:
+        return "–"
+    if isinstance(value, bool):
+        return "yes" if value else "no"
+    return format(value, spec) if spec else str(value)
+
+
+def summary_html(result: dict[str, Any], outdir: str | os.PathLike) -> str:
+    """The summary as one self-contained page (thumbnails linked relative to ``outdir``)."""
+    outdir = Path(outdir)
+    t = result["totals"]
+    esc = html.escape
+    rows_html = []
+    for row in result["scans"]:
+        thumb = _rel(row.get("thumbnail"), outdir)
+        mesh = _rel(row.get("output"), outdir)
+        report = _rel(row.get("report"), outdir)
+        img = (f'<a href="{esc(mesh or thumb)}"><img src="{esc(thumb)}" alt="{esc(row["name"])}" width="160"></a>'
+               if thumb else "")
+        wt = row.get("watertight")
+        wt_cls = "" if wt is None else ("yes" if wt else "no")
+        links = " ".join(
+            f'<a href="{esc(href)}">{label}</a>' for href, label in ((mesh, "mesh"), (report, "report")) if href
+        )
+        rows_html.append(
+            "<tr>"
+            f"<td>{img}</td>"
+            f'<td><b>{esc(row["name"])}</b><br><small>{esc(row["input"])}</small><br>{links}</td>'
+            f'<td class="{esc(row["status"])}">{esc(row["status"])}</td>'
+            f'<td class="{wt_cls}">{_fmt(wt)}</td>'
+            f'<td class="n">{_fmt(row.get("vertices"), ",")}</td>'
+            f'<td class="n">{_fmt(row.get("faces"), ",")}</td>'
+            f'<td class="n">{_fmt(row.get("genus"))}</td>'
+            f'<td class="n">{_fmt(row.get("components"))}</td>'
+            f'<td class="n">{_fmt(row.get("seconds"), ".2f")}</td>'
+            f'<td class="n">{_fmt(row.get("attempts"))}</td>'
+            f'<td class="err">{esc(row.get("error") or "")}</td>'
+            "</tr>"
+        )
+    return f"""<!DOCTYPE html>
+<html lang="en"><head><meta charset="utf-8"><title>recon batch: {esc(str(outdir))}</title>
+<style>
+body {{ font-family: sans-serif; margin: 1.5em; }}
+table {{ border-collapse: collapse; }}
+td, th {{ border: 1px solid #ccc; padding: 4px 8px; vertical-align: middle; }}
+th {{ background: #eee; }}
+td.n {{ text-align: right; font-variant-numeric: tabular-nums; }}
+td.ok, td.yes {{ color: #186a1e; }} td.failed, td.no {{ color: #a31515; font-weight: bold; }}
+td.skipped {{ color: #666; }} td.err {{ max-width: 30em; font-size: 90%; }}
+</style></head><body>
+<h1>recon batch</h1>
+<p>{t["scans"]} scans: {t["ok"]} ok, {t["failed"]} failed, {t["skipped"]} skipped (unchanged) in {t["seconds"]:.1f} s,
+{t["jobs"]} job(s), scheduler {esc(str(t["scheduler"]))}, recon {esc(t["recon_version"])}.</p>
+<table>
+<tr><th>mesh</th><th>scan</th><th>status</th><th>watertight</th><th>vertices</th><th>faces</th><th>genus</th>
+<th>components</th><th>time (s)</th><th>attempts</th><th>error</th></tr>
+{chr(10).join(rows_html)}
+</table></body></html>
+"""
+
+
+def write_summary(outdir: str | os.PathLike, result: dict[str, Any]) -> dict[str, Path]:
+    """Write ``summary.csv``, ``summary.json`` and ``index.html`` into ``outdir``, atomically."""
+    from recon.pipeline import to_json
+
+    outdir = Path(outdir)
+    out = {name: outdir / name for name in SUMMARY_FILES}
+    atomic_write_text(out["summary.csv"], summary_csv(result))
+    atomic_write_text(out["summary.json"], to_json(result))
+    atomic_write_text(out["index.html"], summary_html(result, outdir))
+    return out
