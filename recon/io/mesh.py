@@ -226,6 +226,8 @@ def _binary_list_element(data, off, el, order, path):
     n = el["count"]
     props = el["props"]
     face_prop = _ply_face_prop(el, path) if el["name"] == "face" else None
+    if n == 0:
+        return None, off, np.zeros(0, np.int64), np.zeros(0, np.int64)
     # fast path: guess the list length from the first record, then verify every count
     fields, guess_ok = [], True
     cur = off
@@ -255,8 +257,6 @@ def _binary_list_element(data, off, el, order, path):
                 counts = np.full(n, col.shape[1], dtype=np.int64)
                 flat = col.astype(np.int64).ravel()
             return arr, off + n * dt.itemsize, counts, flat
-    if n == 0:
-        return None, off, np.zeros(0, np.int64), np.zeros(0, np.int64)
     # slow path: record by record
     counts, chunks = [], []
     cur = off
