@@ -1,0 +1,221 @@
+"""Band-limited signed distance: analytic references, sparsity, sign resolution, holes, bad input."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from recon import marching_cubes, synthetic
+from recon.errors import InvalidInputError, ResourceLimitError
+from recon.mesh.topology import analyze_mesh
+from recon.sdf.grid import METHODS, estimate_spacing, grid_geometry, sample_sdf
+
+
+def grid_points(g):
+    idx = np.indices(g.values.shape).reshape(3, -1).T
+    return g.origin + g.voxel_size * idx
+
+
+def mesh_of(g):
+    return marching_cubes(g.values, 0.0, spacing=(g.voxel_size,) * 3, origin=g.origin)
+
+
+@pytest.fixture(scope="module")
+def sphere_samples():
+    return synthetic.sample_surface(synthetic.Sphere(radius=1.0), 20000, seed=3)
+
+
+@pytest.fixture(scope="module")
+def torus_scan():
+    torus = synthetic.Torus(1.0, 0.4)
+    p, n, _ = synthetic.scan(torus, synthetic.viewpoints(torus, 14, seed=1), rays=64)
+    return torus, p, n
+
+
+@pytest.mark.parametrize("method", METHODS)
+def test_values_match_analytic_sphere(sphere_samples, method):
+    p, n = sphere_samples
+    g = sample_sdf(p, n, resolution=48, method=method)
+    x = grid_points(g).reshape(g.values.shape + (3,))
+    exact = np.linalg.norm(x, axis=-1) - 1.0
+    near = np.abs(exact) < 1.5 * g.voxel_size
+    assert np.isfinite(g.values[near]).all()
+    err = np.abs(g.values[near] - exact[near])
+    # Fractions of a voxel (h = 0.05 here); simls is the accurate one.
+    limit = {"hoppe": 0.1, "imls": 0.1, "simls": 0.02}[method]
+    assert err.mean() < limit * g.voxel_size, err.mean() / g.voxel_size
+    assert err.max() < 0.5 * g.voxel_size
+    # Signs: inside negative, outside positive, wherever defined.
+    finite = np.isfinite(g.values)
+    far = np.abs(exact) > 0.5 * g.voxel_size
+    assert (np.sign(g.values[finite & far]) == np.sign(exact[finite & far])).all()
+
+
+def test_error_falls_when_the_grid_is_refined():
+    # Mesh-to-surface error of simls, with the samples dense enough not to limit it.
+    torus = synthetic.Torus(1.0, 0.4)
+    p, n = synthetic.sample_surface(torus, 60000, seed=5)
+    errs = []
+    for res in (40, 80):
+        m = mesh_of(sample_sdf(p, n, resolution=res))
+        errs.append(np.abs(torus.sdf(m.vertices)).mean())
+    assert errs[1] < errs[0] / 2.5, errs
+
+
+def test_flat_patch_defines_values_only_near_the_patch():
+    rng = np.random.default_rng(0)
+    xy = rng.uniform(-1, 1, (5000, 2))
+    p = np.column_stack([xy, 0.3 * np.ones(len(xy))])
+    p = np.vstack([p, [[-1, -1, -1.0], [1, 1, 1.0]]])  # stretch the box so the patch is far from most of it
+    n = np.tile([0.0, 0.0, 1.0], (len(p), 1))
+    g = sample_sdf(p, n, resolution=40)
+    x = grid_points(g).reshape(g.values.shape + (3,))
+    finite = np.isfinite(g.values)
+    # Undefined away from the data: the open sheet's sides meet around its rim.
+    assert g.info["open_regions"] >= 1
+    dist_to_plane = np.abs(x[..., 2] - 0.3)
+    dist_to_corners = np.minimum(np.linalg.norm(x - p[-2], axis=-1), np.linalg.norm(x - p[-1], axis=-1))
+    far = (dist_to_plane > g.info["band"] + 1e-9) & (dist_to_corners > g.info["band"] + 1e-9)
+    assert not finite[far].any()
+    assert finite[dist_to_plane < 0.5 * g.info["band"]].mean() > 0.5
+    m = mesh_of(g)
+    # Each lone corner sample gives a small disc of its own plane; the rest is the patch itself.
+    v = m.vertices
+    v = v[np.minimum(np.linalg.norm(v - p[-2], axis=1), np.linalg.norm(v - p[-1], axis=1)) > g.info["band"]]
+    assert len(v) > 100
+    assert np.abs(v[:, 2] - 0.3).max() < 1e-6
+    assert (np.abs(v[:, :2]).max(axis=1) <= 1 + g.info["band"] + 1e-9).all()
+    assert not analyze_mesh(m)["watertight"]
+
+
+def test_points_evaluated_grow_with_area_not_volume():
+    p, n = synthetic.sample_surface(synthetic.Sphere(), 100000, seed=1)
+    # Halving the voxel size (the padding would skew a resolution ratio at coarse grids).
+    a = sample_sdf(p, n, voxel_size=0.08)
+    b = sample_sdf(p, n, voxel_size=0.04)
+    ratio = b.info["points_evaluated"] / a.info["points_evaluated"]
+    assert 3.0 < ratio < 5.5, ratio
+    # and far below the grid volume
+    assert b.info["points_evaluated"] < 0.25 * b.values.size
+
+
+def test_closed_scan_resolves_every_undefined_region(torus_scan):
+    _, p, n = torus_scan
+    g = sample_sdf(p, n, resolution=64)
+    assert g.info["open_regions"] == 0
+    assert g.info["inside_regions"] >= 1 and g.info["outside_regions"] >= 1
+    assert np.isfinite(g.values).all()
+    assert g.info["defined"] == g.values.size
+    r = analyze_mesh(mesh_of(g))
+    assert r["watertight"] and r["components"] == 1 and r["genus"] == 1
+
+
+def test_hole_stays_open_and_close_holes_seals_it():
+    torus = synthetic.Torus(1.0, 0.4)
+    p, n, _ = synthetic.scan(torus, synthetic.viewpoints(torus, 14, seed=1), rays=64, hole=((1.4, 0, 0), 0.25))
+    g = sample_sdf(p, n, resolution=64)
+    assert g.info["open_regions"] == 1 and g.info["open_region_points"] > 0
+    assert np.isnan(g.values).any()
+    r = analyze_mesh(mesh_of(g))
+    assert not r["watertight"] and r["boundary_loops"] == 1
+    # The boundary sits at the hole, not elsewhere.
+    m = mesh_of(g)
+    sealed = sample_sdf(p, n, resolution=64, close_holes=True)
+    assert sealed.info["holes_closed"] and sealed.info["open_regions"] == 0
+    assert sealed.info["band_final"] > sealed.info["band"]
+    ms = mesh_of(sealed)
+    rs = analyze_mesh(ms)
+    assert rs["watertight"] and rs["genus"] == 1
+    # Away from the hole the two meshes agree (same evaluated values there).
+    far = np.linalg.norm(m.vertices - [1.4, 0, 0], axis=1) > 0.25 + 2 * g.info["band"]
+    assert np.abs(torus.sdf(m.vertices[far])).max() < 0.1 * g.voxel_size
+    patch = np.linalg.norm(ms.vertices - [1.4, 0, 0], axis=1) < 0.25
+    # The cap is a guess: closer to the tube than a flat lid over the hole would be (sagitta
+    # 0.4 - sqrt(0.4**2 - 0.25**2) = 0.088), far from exact.
+    assert patch.any() and np.abs(torus.sdf(ms.vertices[patch])).max() < 0.08
+
+
+def test_deterministic_and_independent_of_input_order(torus_scan):
+    _, p, n = torus_scan
+    a = sample_sdf(p, n, resolution=48)
+    b = sample_sdf(p, n, resolution=48)
+    assert np.array_equal(a.values, b.values, equal_nan=True)
+    assert a.info == b.info
+
+
+def test_grid_geometry_padding_and_resolution():
+    p = np.array([[0, 0, 0], [2.0, 1.0, 0.5]])
+    origin, h, shape = grid_geometry(p, resolution=20, padding=3)
+    assert max(shape) == 21 and shape[0] == 21
+    assert np.isclose(h, 2.0 / 14)
+    assert (origin <= p.min(0) - 3 * h + 1e-12).all()
+    top = origin + h * (np.array(shape) - 1)
+    assert (top >= p.max(0) + 3 * h - 1e-12).all()
+    o2, h2, s2 = grid_geometry(p, voxel_size=0.1, padding=2)
+    assert h2 == 0.1 and s2[0] == 25
+
+
+def test_border_is_beyond_the_band(sphere_samples):
+    p, n = sphere_samples
+    g = sample_sdf(p, n, resolution=32)
+    x = grid_points(g).reshape(g.values.shape + (3,))
+    dist = np.abs(np.linalg.norm(x, axis=-1) - 1)
+    border = np.zeros(g.values.shape, bool)
+    border[[0, -1]] = border[:, [0, -1]] = border[:, :, [0, -1]] = True
+    assert dist[border].min() > g.info["band"] + 1.5 * g.voxel_size
+    assert (g.values[border] > 0).all()
+
+
+def test_spacing_estimate_is_the_inverse_root_density():
+    p, _ = synthetic.sample_surface(synthetic.Sphere(), 40000, seed=2)
+    s = estimate_spacing(p)
+    expected = np.sqrt(4 * np.pi / 40000)
+    assert 0.85 * expected < s < 1.15 * expected
+
+
+def test_max_memory_refuses_large_grid(sphere_samples):
+    p, n = sphere_samples
+    with pytest.raises(ResourceLimitError, match="max_memory"):
+        sample_sdf(p, n, resolution=512, max_memory=100 * 2**20)
+
+
+P = np.random.default_rng(0).normal(size=(50, 3))
+N = P / np.linalg.norm(P, axis=1, keepdims=True)
+
+
+@pytest.mark.parametrize(
+    "kwargs, match",
+    [
+        (dict(points=P[:, :2], normals=N), "points must have shape"),
+        (dict(points=P, normals=N[:10]), "normals must match"),
+        (dict(points=np.where(np.arange(150).reshape(50, 3) == 7, np.nan, P), normals=N), "points must be finite; row 2"),
+        (dict(points=P, normals=np.where(np.arange(50)[:, None] == 4, 0.0, N)), "normals must be non-zero; row 4"),
+        (dict(points=P, normals=N, resolution=4), "resolution must be between 8"),
+        (dict(points=P, normals=N, resolution=10**5), "resolution must be between"),
+        (dict(points=P, normals=N, resolution=64.0), "resolution must be an integer"),
+        (dict(points=P, normals=N, method="poisson"), "method must be one of"),
+        (dict(points=P, normals=N, k=0), "k must be a positive integer"),
+        (dict(points=P, normals=N, band=-1.0), "band must be a positive"),
+        (dict(points=P, normals=N, band=1e-6), "band must be at least a cell diagonal"),
+        (dict(points=P, normals=N, sigma_factor=0), "sigma_factor must be"),
+        (dict(points=P, normals=N, sign_tolerance=0.7), "sign_tolerance"),
+        (dict(points=P[:5], normals=N[:5]), "need more than k=8 points"),
+        (dict(points=np.zeros((20, 3)), normals=N[:20]), "duplicates"),
+        (dict(points="abc", normals=N), "points must"),
+    ],
+)
+def test_bad_input(kwargs, match):
+    with pytest.raises(InvalidInputError, match=match):
+        sample_sdf(**kwargs)
+
+
+def test_grid_geometry_bad_input():
+    p = np.array([[0, 0, 0], [1.0, 1, 1]])
+    with pytest.raises(InvalidInputError, match="exactly one of resolution and voxel_size"):
+        grid_geometry(p)
+    with pytest.raises(InvalidInputError, match="voxel_size must be a positive"):
+        grid_geometry(p, voxel_size=-1)
+    with pytest.raises(InvalidInputError, match="exceed twice the padding"):
+        grid_geometry(p, resolution=8, padding=4)
+    with pytest.raises(InvalidInputError, match="all coincide"):
+        grid_geometry(np.zeros((3, 3)), resolution=16)
