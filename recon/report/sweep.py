@@ -1,0 +1,918 @@
+"""Resolution sweep: the full pipeline at several grid resolutions, its error and cost at each.
+
+A piecewise-linear surface extracted from a grid of spacing ``h`` is within ``O(h^2)``
+of the surface the grid samples: doubling the resolution should quarter the error.
+:func:`run_sweep` measures that on the user's own scan and picks the smallest
+resolution that meets a target error.
+
+Per run it records the stage timings, the peak memory, the mesh's counts and
+topology, and its error (see :func:`measure_errors`):
+
+- with a reference mesh: the two-sided distance to it;
+- always: the distance from the input points to the mesh (one way only: from a
+  mesh back to a point set the distance measures the spacing of the samples as
+  much as the surface);
+- without a reference: also the two-sided distance to the finest run.
+
+All errors are also given relative to the bounding-box diagonal of the input
+points (``*_rel``).  The primary error (used for the convergence order and the
+recommendation) is the reference distance when there is a reference, else the
+points distance.
+
+Convergence order between successive runs ``i-1, i`` (see :func:`convergence_order`)::
+
+    order = log(err[i-1] / err[i]) / log(h[i-1] / h[i])      (log2 of the ratio when h halves)
+
+with ``h`` the voxel size each run actually had.  Not the resolution ratio: the
+sampler spends a few cells on padding around the data at every resolution, so
+doubling the resolution shrinks the voxel by more than 2 (2.7x from 24 to 48 on
+a sphere), and the resolution ratio would overstate the order.
+
+Memory: each run is predicted from its grid size before it starts
+(:func:`predict_memory`); a run predicted over the limit is refused (status
+``"refused"``) and the others go on.  Each run executes in a fresh spawned
+subprocess, so its peak resident memory is its own (a process's peak only ever
+grows, so runs sharing one process could not be told apart); a run that raises
+or whose worker dies is recorded as ``"failed"`` with the reason, and the others
+go on.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import multiprocessing
+import os
+import signal
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Callable, Sequence
+
+import numpy as np
+
+from recon.config import PipelineConfig
+from recon.errors import InvalidInputError, ResourceLimitError
+from recon.mesh.mesh import Mesh
+
+METRICS = ("mean", "p99", "hausdorff")
+STATUSES = ("ok", "failed", "refused")
+DEFAULT_MEMORY_FRACTION = 0.5
+DEFAULT_SAMPLES = 100_000
+
+# Bytes per unit of the memory model (predict_memory), measured on the pipeline at
+# resolutions 64-256 (see benchmarks/bench_sweep.py) and rounded up.
+BYTES_PER_NODE = 24  # sdf: float32 values, float32 d2, int32 nearest/labels, masks; the cross-check's copies
+BYTES_PER_FACE = 400  # the mesh, its halfedge table for the topology checks, the scikit-image cross-check
+BYTES_PER_BAND_POINT = 100  # per grid point the sdf evaluates: index, accumulators, value
+BYTES_PER_POINT = 400  # points, normals, neighbour indices and the k-d trees
+
+
+def predict_geometry(bbox_min, bbox_max, resolution: int, *, spacing: float, band: float | None = None):
+    """The grid :func:`recon.sdf.grid.sample_sdf` will lay over a box at ``resolution``.
+
+    Follows the sampler's own rule (:func:`recon.sdf.grid.grid_geometry`, the padding
+    grown until the grid border lies two layers beyond the band, the band
+    ``band_factor * spacing + band_voxels * h`` unless given), from the box alone.
+
+    Parameters
+    ----------
+    bbox_min, bbox_max : (3,) float
+    resolution : int
+    spacing : float
+        Sample spacing, as :func:`recon.sdf.grid.estimate_spacing` gives it.
+    band : float, optional
+        World units; default: the sampler's rule.
+
+    Returns
+    -------
+    shape : tuple of 3 int
+        Nodes per axis.
+    voxel_size : float
+    band : float
+    """
+    import inspect
+
+    from recon.sdf.grid import grid_geometry, sample_sdf
+
+    defaults = inspect.signature(sample_sdf).parameters
+    band_factor = defaults["band_factor"].default
+    band_voxels = defaults["band_voxels"].default
+    corners = np.stack([np.asarray(bbox_min, dtype=np.float64), np.asarray(bbox_max, dtype=np.float64)])
+    padding = 4
+    for _ in range(8):
+        _, h, shape = grid_geometry(corners, resolution=int(resolution), padding=padding)
+        bw = float(band) if band is not None else band_factor * spacing + band_voxels * h
+        need = int(math.ceil(bw / h)) + 2
+        if need <= padding:
+            break
+        padding = need
+    return tuple(int(x) for x in shape), float(h), float(bw)
+
+
+def predict_memory(
+    shape: Sequence[int], n_points: int, n_faces: float, *, band_cells: float = 5.0
+) -> int:
+    """Predicted peak extra memory of one pipeline run, in bytes.
+
+    ``BYTES_PER_NODE * nodes + (BYTES_PER_FACE + BYTES_PER_BAND_POINT * band_cells) * faces
+    + BYTES_PER_POINT * points``: the grid is dense; the grid points the signed distance
+    evaluates fill a shell ``2 * band`` thick around a surface of about ``faces / 2`` cell
+    areas, i.e. ``faces * band_cells`` of them.
+
+    Parameters
+    ----------
+    shape : (3,) int
+        Nodes per axis.
+    n_points : int
+    n_faces : float
+        Expected faces of the mesh (see :func:`expected_faces`).
+    band_cells : float, default: 5.0
+        The band's half-width in voxels.
+
+    Returns
+    -------
+    int
+    """
+    nx, ny, nz = (int(s) for s in shape)
+    per_face = BYTES_PER_FACE + BYTES_PER_BAND_POINT * float(band_cells)
+    return int(BYTES_PER_NODE * nx * ny * nz + per_face * float(n_faces) + BYTES_PER_POINT * int(n_points))
+
+
+def expected_faces(voxel_size: float, *, n_points: int, spacing: float, measured: tuple[int, int] | None = None,
+                   resolution: int | None = None) -> float:
+    """Faces a run will make: scaled as ``resolution^2`` from a measured run when there is one.
+
+    Before any run, from the data: ``n_points`` samples at mean spacing ``spacing``
+    cover an area of about ``n_points * spacing^2``, and marching cubes makes about two
+    triangles per ``voxel_size^2`` of it.
+
+    Parameters
+    ----------
+    voxel_size : float
+    n_points : int
+    spacing : float
+    measured : (resolution, faces), optional
+    resolution : int, optional
+        This run's, with ``measured``.
+    """
+    if measured is not None and resolution is not None and measured[1] > 0:
+        return float(measured[1]) * (resolution / measured[0]) ** 2
+    return 2.0 * n_points * spacing**2 / voxel_size**2
+
+
+def available_memory() -> int:
+    """Memory available to a new process now, in bytes (psutil, else /proc/meminfo)."""
+    try:
+        import psutil
+
+        return int(psutil.virtual_memory().available)
+    except ImportError:  # psutil comes with dask's distributed; be robust without it
+        with open("/proc/meminfo", encoding="ascii") as fh:
+            for line in fh:
+                if line.startswith("MemAvailable:"):
+                    return int(line.split()[1]) * 1024
+        raise
+
+
+def default_memory_limit(fraction: float = DEFAULT_MEMORY_FRACTION) -> int:
+    """``fraction`` of :func:`available_memory`, in bytes."""
+    return int(fraction * available_memory())
+
+
+# --------------------------------------------------------------------------------------------
+# errors, orders, recommendation
+
+
+def measure_errors(
+    mesh: Mesh,
+    points: np.ndarray,
+    *,
+    diagonal: float,
+    reference: Mesh | None = None,
+    finest: Mesh | None = None,
+    n_samples: int = DEFAULT_SAMPLES,
+    seed: int = 0,
+) -> dict[str, Any]:
+    """The error dict of one run.
+
+    Returns
+    -------
+    dict
+        ``points`` (points -> mesh summary), ``reference`` (two-sided, when a reference is
+        given), ``finest`` (two-sided to the finest run, when given and not this run),
+        ``primary`` (the name of the one used for orders), and the primary's ``mean``,
+        ``p99``, ``hausdorff``, ``mean_rel``, ``p99_rel``, ``hausdorff_rel`` copied to the top.
+        Each summary is as :func:`recon.mesh.distance.points_to_mesh_distance` returns.
+    """
+    from recon.mesh.distance import points_to_mesh_distance, two_sided_distance
+
+    err: dict[str, Any] = {"points": points_to_mesh_distance(points, mesh, diagonal=diagonal)}
+    if reference is not None:
+        err["reference"] = two_sided_distance(mesh, reference, n_samples=n_samples, seed=seed, diagonal=diagonal)
+    if finest is not None and finest is not mesh:
+        err["finest"] = two_sided_distance(mesh, finest, n_samples=n_samples, seed=seed, diagonal=diagonal)
+    primary = "reference" if reference is not None else "points"
+    err["primary"] = primary
+    for m in METRICS:
+        err[m] = err[primary][m]
+        err[f"{m}_rel"] = err[primary][f"{m}_rel"]
+    return err
+
+
+def convergence_order(err_coarse: float, err_fine: float, h_coarse: float, h_fine: float) -> float | None:
+    """Observed order ``log(err_coarse / err_fine) / log(h_coarse / h_fine)``; None where undefined.
+
+    ``h`` is the voxel size (or anything proportional to it, such as 1 / resolution
+    when no cells go to padding).
+    """
+    vals = (err_coarse, err_fine, h_coarse, h_fine)
+    if any(v is None or not math.isfinite(v) or v <= 0 for v in vals) or h_coarse == h_fine:
+        return None
+    return math.log(err_coarse / err_fine) / math.log(h_coarse / h_fine)
+
+
+def add_convergence_orders(runs: list[dict[str, Any]], metric: str = "mean") -> None:
+    """Set ``order`` (of ``metric``) and ``orders`` (of every metric) on each run, against the previous ok run."""
+    _check_metric(metric)
+    prev = None
+    for run in runs:
+        run["order"] = None
+        run["orders"] = {m: None for m in METRICS}
+        if run["status"] != "ok":
+            continue
+        if prev is not None:
+            for m in METRICS:
+                run["orders"][m] = convergence_order(
+                    prev["error"][m], run["error"][m], prev["voxel_size"], run["voxel_size"]
+                )
+            run["order"] = run["orders"][metric]
+        prev = run
+
+
+def recommend_resolution(
+    runs: list[dict[str, Any]], target_error: float | None, metric: str = "mean", *, memory_for=None
+) -> dict[str, Any]:
+    """The smallest ok resolution whose relative ``metric`` error is at most ``target_error``.
+
+    When none meets it, the resolution that would (extrapolated with the last observed
+    order, when that is positive) is given as ``estimated_resolution``, with its
+    predicted memory when ``memory_for(resolution) -> bytes`` is given.
+
+    Returns
+    -------
+    dict
+        ``target_error``, ``metric`` (e.g. ``"mean_rel"``), ``resolution`` (or None),
+        ``error``, ``reason``, and possibly ``estimated_resolution``,
+        ``estimated_memory_mb``, ``plateau`` (a note when the error stopped falling).
+    """
+    _check_metric(metric)
+    key = f"{metric}_rel"
+    ok = [r for r in runs if r["status"] == "ok" and r["error"].get(key) is not None]
+    rec: dict[str, Any] = {"target_error": target_error, "metric": key, "resolution": None, "error": None}
+    if len(ok) >= 2 and ok[-1]["order"] is not None and ok[-1]["order"] < 1.0:
+        rec["plateau"] = (
+            f"the error fell with order {ok[-1]['order']:.2f} (< 1) from {ok[-2]['resolution']} to "
+            f"{ok[-1]['resolution']}: beyond that the signed distance itself (sample spacing, noise, "
+            "smoothing) limits accuracy more than the grid"
+        )
+    if not ok:
+        rec["reason"] = "no run succeeded"
+        return rec
+    if target_error is None:
+        rec["reason"] = "no target error given"
+        return rec
+    for run in ok:
+        if run["error"][key] <= target_error:
+            rec.update(
+                resolution=run["resolution"],
+                error=run["error"][key],
+                reason=f"smallest resolution with {key} <= {target_error:g}",
+            )
+            return rec
+    last = ok[-1]
+    rec["reason"] = f"no run reached {key} <= {target_error:g} (best: {last['error'][key]:.3g} at {last['resolution']})"
+    order = last["order"]
+    if order is not None and order > 0.5:
+        est = last["resolution"] * (last["error"][key] / target_error) ** (1.0 / order)
+        est = int(8 * math.ceil(est / 8))
+        rec["estimated_resolution"] = est
+        rec["estimated_from_order"] = order
+        if memory_for is not None:
+            rec["estimated_memory_mb"] = round(memory_for(est) / 2**20, 1)
+    return rec
+
+
+def _check_metric(metric: str) -> None:
+    if metric not in METRICS:
+        raise InvalidInputError(f"error metric must be one of {', '.join(METRICS)}, got {metric!r}")
+
+
+def _last_measured(runs: list[dict[str, Any]]) -> tuple[int, int] | None:
+    """(resolution, faces) of the finest ok run so far."""
+    ok = [r for r in runs if r["status"] == "ok" and r.get("faces")]
+    return (ok[-1]["resolution"], ok[-1]["faces"]) if ok else None
+
+
+# --------------------------------------------------------------------------------------------
+# running
+
+
+@dataclass
+class SweepResult:
+    """What :func:`run_sweep` returns.
+
+    Attributes
+    ----------
+    runs : list of dict
+        One per resolution, ascending (keys in :data:`RUN_KEYS`).
+    recommendation : dict
+        As :func:`recommend_resolution` returns.
+    info : dict
+        ``input``, ``points``, ``diagonal``, ``reference``, ``metric``, ``memory_limit_mb``,
+        ``memory_measured``, ``grid_kind``.
+    meshes : dict of int to Mesh
+        The mesh of every ok run, by resolution.
+    """
+
+    runs: list[dict[str, Any]]
+    recommendation: dict[str, Any]
+    info: dict[str, Any]
+    meshes: dict[int, Mesh] = field(default_factory=dict, repr=False)
+
+    @property
+    def ok(self) -> bool:
+        return all(r["status"] == "ok" for r in self.runs)
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"info": self.info, "runs": self.runs, "recommendation": self.recommendation}
+
+
+RUN_KEYS = (
+    "resolution", "status", "message", "voxel_size", "grid_shape", "error", "order", "orders", "timings",
+    "wall_s", "peak_memory_mb", "baseline_memory_mb", "predicted_memory_mb", "vertices", "faces", "watertight",
+    "components", "genus", "boundary_loops", "mesh_path",
+)
+
+
+def _current_rss_mb() -> float:
+    try:
+        with open("/proc/self/statm", encoding="ascii") as fh:
+            return round(int(fh.read().split()[1]) * os.sysconf("SC_PAGE_SIZE") / 2**20, 1)
+    except (OSError, ValueError):
+        return float("nan")
+
+
+def _warm_imports() -> None:
+    # What every run loads anyway, so the baseline excludes it (the numba kernels load from cache).
+    import recon.extract.marching_cubes  # noqa: F401
+    import recon.io.points  # noqa: F401
+    import recon.mesh.topology  # noqa: F401
+    import recon.pipeline  # noqa: F401
+    import recon.sdf.grid  # noqa: F401
+
+
+def _run_in_worker(conn, reconstruct_fn, source, output, cfg) -> None:
+    """Spawned child: one pipeline run; sends ("ok", payload) or ("error", type, message)."""
+    try:
+        _warm_imports()
+        baseline = _current_rss_mb()
+        result = reconstruct_fn(source, output, config=cfg)
+        payload = {
+            "report": result.report,
+            "vertices": np.ascontiguousarray(result.mesh.vertices),
+            "faces": np.ascontiguousarray(result.mesh.faces),
+            "voxel_size": float(result.grid.voxel_size),
+            "grid_shape": [int(n) for n in np.shape(result.grid.values)],
+            "baseline_memory_mb": baseline,
+        }
+        conn.send(("ok", payload))
+    except BaseException as exc:  # reported to the parent, which records the run as failed
+        conn.send(("error", type(exc).__name__, " ".join(str(exc).split()) or type(exc).__name__))
+    finally:
+        conn.close()
+
+
+def _run_isolated(reconstruct_fn, source, output, cfg: PipelineConfig, timeout: float | None):
+    """One run in a fresh spawned process; returns the worker's message, or ("error", ...) when it died."""
+    ctx = multiprocessing.get_context("spawn")
+    parent_conn, child_conn = ctx.Pipe(duplex=False)
+    proc = ctx.Process(target=_run_in_worker, args=(child_conn, reconstruct_fn, source, output, cfg))
+    proc.start()
+    child_conn.close()
+    t0 = time.monotonic()
+    msg = None
+    try:
+        while True:
+            # receive before joining: a large mesh would otherwise fill the pipe and deadlock
+            if parent_conn.poll(0.1):
+                try:
+                    msg = parent_conn.recv()
+                except EOFError:
+                    msg = None
+                break
+            if not proc.is_alive():
+                if parent_conn.poll(0):
+                    continue
+                break
+            if timeout is not None and time.monotonic() - t0 > timeout:
+                proc.kill()
+                proc.join()
+                return ("error", "TimeoutError", f"timed out after {timeout:g} s")
+        proc.join()
+    except BaseException:
+        proc.kill()
+        proc.join()
+        raise
+    finally:
+        parent_conn.close()
+    if msg is None:
+        code = proc.exitcode
+        if code is not None and code < 0:
+            try:
+                name = signal.Signals(-code).name
+            except ValueError:
+                name = f"signal {-code}"
+            why = f"the worker process died ({name})"
+            if -code == signal.SIGKILL:
+                why += ", possibly killed by the kernel for lack of memory"
+        else:
+            why = f"the worker process exited with code {code} without a result"
+        return ("error", "WorkerDied", why)
+    return msg
+
+
+def _run_inline(reconstruct_fn, source, output, cfg: PipelineConfig):
+    try:
+        baseline = _current_rss_mb()
+        result = reconstruct_fn(source, output, config=cfg)
+    except Exception as exc:
+        return ("error", type(exc).__name__, " ".join(str(exc).split()) or type(exc).__name__)
+    return (
+        "ok",
+        {
+            "report": result.report,
+            "vertices": result.mesh.vertices,
+            "faces": result.mesh.faces,
+            "voxel_size": float(result.grid.voxel_size),
+            "grid_shape": [int(n) for n in np.shape(result.grid.values)],
+            "baseline_memory_mb": baseline,
+        },
+    )
+
+
+def _grid_kinds() -> tuple[str, ...]:
+    import typing
+
+    from recon.config import GridConfig
+
+    return tuple(typing.get_args(typing.get_type_hints(GridConfig)["kind"]))
+
+
+class _Progress:
+    """A bar redrawn in place on a terminal; one line per finished run otherwise."""
+
+    def __init__(self, total: int, stream=None, width: int = 24):
+        self.total = total
+        self.stream = sys.stderr if stream is None else stream
+        self.tty = bool(getattr(self.stream, "isatty", lambda: False)())
+        self.width = width
+        self.done = 0
+
+    def _bar(self) -> str:
+        filled = round(self.width * self.done / max(self.total, 1))
+        return "[" + "#" * filled + "-" * (self.width - filled) + f"] {self.done}/{self.total}"
+
+    def start(self, resolution: int) -> None:
+        if self.tty:
+            self.stream.write(f"\r\x1b[Ksweep {self._bar()}  resolution {resolution}: running")
+            self.stream.flush()
+
+    def finish(self, run: dict[str, Any]) -> None:
+        self.done += 1
+        what = _run_line(run)
+        if self.tty:
+            # the finished run's line stays above the bar
+            self.stream.write(f"\r\x1b[K  {what}\n")
+            self.stream.write(f"sweep {self._bar()}" + ("\n" if self.done == self.total else ""))
+        else:
+            self.stream.write(f"sweep {self.done}/{self.total}: {what}\n")
+        self.stream.flush()
+
+
+def _run_line(run: dict[str, Any]) -> str:
+    head = f"resolution {run['resolution']}: {run['status']}"
+    if run["status"] != "ok":
+        return f"{head}: {run['message']}"
+    return (
+        f"{head}, {run['faces']:,} faces, {run['timings'].get('total', float('nan')):.2f} s, "
+        f"peak {run['peak_memory_mb']:.0f} MiB"
+    )
+
+
+def run_sweep(
+    source,
+    resolutions: Sequence[int],
+    *,
+    config: PipelineConfig | None = None,
+    reference: Mesh | str | os.PathLike | None = None,
+    target_error: float | None = None,
+    metric: str = "mean",
+    grid_kind: str = "regular",
+    max_memory: int | None = None,
+    out_dir: str | os.PathLike | None = None,
+    n_samples: int = DEFAULT_SAMPLES,
+    isolate: bool = True,
+    timeout: float | None = None,
+    progress: bool | Any = False,
+    reconstruct_fn: Callable | None = None,
+) -> SweepResult:
+    """Run the pipeline at each resolution; measure error, order, time and memory.
+
+    Parameters
+    ----------
+    source : str or Path
+        The point cloud (any format :func:`recon.io.points.read_points` reads).
+    resolutions : sequence of int
+        Cells along the longest side; run in ascending order, duplicates dropped.
+    config : PipelineConfig, default: the built-in defaults
+        Everything but ``grid.resolution`` / ``grid.voxel_size`` / ``grid.kind`` is kept.
+    reference : Mesh or path, optional
+        The true surface; errors are two-sided distances to it.
+    target_error : float, optional
+        Relative to the input's bounding-box diagonal (``1e-3`` = 0.1 %): the recommendation
+        is the smallest resolution whose ``metric`` error meets it.
+    metric : {"mean", "p99", "hausdorff"}, default: "mean"
+        The error the order and the recommendation use.
+    grid_kind : str, default: "regular"
+        One of the kinds :class:`recon.config.GridConfig` accepts.
+    max_memory : int, optional
+        Bytes; a run predicted above it is refused.  Default: half the available memory.
+    out_dir : str or Path, optional
+        Where each run's mesh goes (``res_<N>.ply`` and its report); None writes nothing.
+    n_samples : int, default: 100_000
+        Surface samples per mesh for the two-sided distances.
+    isolate : bool, default: True
+        Run each resolution in a fresh spawned process (honest per-run peak memory, and a
+        crashing run cannot take the sweep down).  False runs them in this process: faster
+        to start, but ``peak_memory_mb`` is then the process's peak so far.
+    timeout : float, optional
+        Seconds per run (isolated runs only); a run over it is killed and recorded as failed.
+    progress : bool or text stream, default: False
+        Show progress on stderr (True) or on the given stream.
+    reconstruct_fn : callable, default: :func:`recon.pipeline.reconstruct`
+        What one run calls, with the signature of ``reconstruct``; picklable when isolated.
+
+    Returns
+    -------
+    SweepResult
+    """
+    from recon.io.points import read_points
+    from recon.mesh.distance import bounding_box_diagonal
+    from recon.sdf.grid import estimate_spacing
+
+    _check_metric(metric)
+    res = sorted({int(r) for r in resolutions})
+    if not res:
+        raise InvalidInputError("resolutions: expected at least one, got none")
+    if res[0] < 8:
+        raise InvalidInputError(f"resolutions: each must be at least 8, got {res[0]}")
+    kinds = _grid_kinds()
+    if grid_kind not in kinds:
+        raise InvalidInputError(
+            f"grid kind {grid_kind!r} is not available in this version of recon (available: {', '.join(kinds)})"
+        )
+    if target_error is not None and not target_error > 0:
+        raise InvalidInputError(f"target error must be positive (relative to the bounding-box diagonal), got {target_error}")
+    if reconstruct_fn is None:
+        from recon.pipeline import reconstruct as reconstruct_fn
+    cfg = config or PipelineConfig()
+    limit = int(max_memory) if max_memory is not None else default_memory_limit()
+    if limit <= 0:
+        raise InvalidInputError(f"max_memory must be positive, got {limit} bytes")
+
+    cloud = read_points(source)
+    points = np.asarray(cloud.points, dtype=np.float64)
+    lo, hi = points.min(axis=0), points.max(axis=0)
+    diagonal = bounding_box_diagonal(points)
+    spacing = estimate_spacing(points, k=cfg.sdf.k)
+
+    def predict_at(n: int, measured) -> int:
+        shape, h, bw = predict_geometry(lo, hi, n, spacing=spacing, band=cfg.sdf.band)
+        faces = expected_faces(h, n_points=len(points), spacing=spacing, measured=measured, resolution=n)
+        return predict_memory(shape, len(points), faces, band_cells=bw / h)
+    if isinstance(reference, (str, os.PathLike)):
+        from recon.io.mesh import read_mesh
+
+        ref_path = str(reference)
+        reference = read_mesh(reference)
+    else:
+        ref_path = None if reference is None else "<mesh>"
+    if reference is not None and reference.n_faces == 0:
+        raise InvalidInputError(f"reference {ref_path}: the mesh has no faces")
+    out = None if out_dir is None else Path(out_dir)
+    if out is not None:
+        out.mkdir(parents=True, exist_ok=True)
+
+    bar = None
+    if progress:
+        bar = _Progress(len(res), stream=None if progress is True else progress)
+
+    runs: list[dict[str, Any]] = []
+    meshes: dict[int, Mesh] = {}
+    for n in res:
+        run: dict[str, Any] = {k: None for k in RUN_KEYS}
+        run.update(resolution=n, error={}, timings={})
+        shape, _, _ = predict_geometry(lo, hi, n, spacing=spacing, band=cfg.sdf.band)
+        predicted = predict_at(n, _last_measured(runs))
+        run["predicted_memory_mb"] = round(predicted / 2**20, 1)
+        run["grid_shape"] = list(shape)
+        if bar is not None:
+            bar.start(n)
+        if predicted > limit:
+            run.update(
+                status="refused",
+                message=(
+                    f"predicted memory {predicted / 2**20:,.0f} MiB for a {'x'.join(map(str, shape))} grid exceeds "
+                    f"the limit of {limit / 2**20:,.0f} MiB (raise it with --max-memory)"
+                ),
+            )
+            runs.append(run)
+            if bar is not None:
+                bar.finish(run)
+            continue
+        # dataclasses.replace, not cfg.replace: the config given was validated when it was built,
+        # and this keeps a config built directly from the dataclasses as it is
+        run_cfg = dataclasses.replace(
+            cfg,
+            grid=dataclasses.replace(
+                cfg.grid, resolution=n, voxel_size=None, kind=grid_kind, max_memory_gb=limit / 2**30
+            ),
+        )
+        mesh_path = None if out is None else out / f"res_{n}.ply"
+        t0 = time.perf_counter()
+        if isolate:
+            msg = _run_isolated(reconstruct_fn, str(source), mesh_path, run_cfg, timeout)
+        else:
+            msg = _run_inline(reconstruct_fn, str(source), mesh_path, run_cfg)
+        run["wall_s"] = round(time.perf_counter() - t0, 3)
+        if msg[0] != "ok":
+            _, etype, text = msg
+            status = "refused" if etype == ResourceLimitError.__name__ else "failed"
+            run.update(status=status, message=f"{etype}: {text}")
+        else:
+            _fill_run(run, msg[1], mesh_path)
+            meshes[n] = Mesh(msg[1]["vertices"], msg[1]["faces"])
+            try:
+                run["error"] = measure_errors(
+                    meshes[n], points, diagonal=diagonal, reference=reference, n_samples=n_samples
+                )
+            except InvalidInputError as exc:  # e.g. an empty mesh: no distance to it
+                run.update(status="failed", message=f"error measurement: {exc}")
+                del meshes[n]
+        runs.append(run)
+        if bar is not None:
+            bar.finish(run)
+
+    ok = [r for r in runs if r["status"] == "ok"]
+    if reference is None and len(ok) >= 2:
+        from recon.mesh.distance import two_sided_distance
+
+        finest = meshes[ok[-1]["resolution"]]
+        for r in ok[:-1]:
+            r["error"]["finest"] = two_sided_distance(
+                meshes[r["resolution"]], finest, n_samples=n_samples, diagonal=diagonal
+            )
+    add_convergence_orders(runs, metric)
+    recommendation = recommend_resolution(
+        runs, target_error, metric, memory_for=lambda r: predict_at(r, _last_measured(runs))
+    )
+    info = {
+        "input": str(source),
+        "points": int(len(points)),
+        "diagonal": diagonal,
+        "bbox_min": [float(x) for x in lo],
+        "bbox_max": [float(x) for x in hi],
+        "reference": ref_path,
+        "metric": metric,
+        "primary_error": "reference" if reference is not None else "points",
+        "grid_kind": grid_kind,
+        "memory_limit_mb": round(limit / 2**20, 1),
+        "memory_measured": (
+            "per run, in a fresh spawned process: peak_memory_mb is that process's peak RSS, "
+            "baseline_memory_mb its RSS after imports, before the run"
+            if isolate
+            else "in this process: peak_memory_mb is the process's peak RSS so far (monotone across runs)"
+        ),
+        "n_samples": int(n_samples),
+        "config": cfg.to_dict(),
+    }
+    return SweepResult(runs=runs, recommendation=recommendation, info=info, meshes=meshes)
+
+
+def _fill_run(run: dict[str, Any], payload: dict[str, Any], mesh_path: Path | None) -> None:
+    report = payload["report"]
+    topo = report.get("topology") or {}
+    run.update(
+        status="ok",
+        voxel_size=payload["voxel_size"],
+        grid_shape=payload["grid_shape"],
+        timings=report.get("timings", {}),
+        peak_memory_mb=report.get("peak_memory_mb"),
+        baseline_memory_mb=payload["baseline_memory_mb"],
+        vertices=int(len(payload["vertices"])),
+        faces=int(len(payload["faces"])),
+        watertight=topo.get("watertight"),
+        components=topo.get("components"),
+        genus=topo.get("genus"),
+        boundary_loops=topo.get("boundary_loops"),
+        mesh_path=None if mesh_path is None else str(mesh_path),
+    )
+
+
+# --------------------------------------------------------------------------------------------
+# writing
+
+
+TABLE_COLUMNS = (
+    ("resolution", "resolution"),
+    ("status", "status"),
+    ("voxel_size", "voxel"),
+    ("vertices", "vertices"),
+    ("faces", "faces"),
+    ("watertight", "watertight"),
+    ("components", "components"),
+    ("genus", "genus"),
+    ("error.mean_rel", "mean/diag"),
+    ("error.p99_rel", "p99/diag"),
+    ("error.hausdorff_rel", "hausdorff/diag"),
+    ("order", "order"),
+    ("timings.total", "time s"),
+    ("peak_memory_mb", "peak MiB"),
+    ("predicted_memory_mb", "predicted MiB"),
+)
+
+
+def _get(run: dict[str, Any], dotted: str):
+    value: Any = run
+    for part in dotted.split("."):
+        if not isinstance(value, dict):
+            return None
+        value = value.get(part)
+    return value
+
+
+def _fmt(value) -> str:
+    if value is None:
+        return ""
+    if isinstance(value, bool):
+        return "yes" if value else "no"
+    if isinstance(value, float):
+        return f"{value:.4g}"
+    if isinstance(value, int):
+        return f"{value:,}" if abs(value) >= 10_000 else str(value)
+    return str(value)
+
+
+def flat_row(run: dict[str, Any]) -> dict[str, Any]:
+    """One CSV row: scalar keys as they are, nested dicts flattened with dots (``error.points.mean``)."""
+    row: dict[str, Any] = {}
+
+    def walk(prefix: str, value) -> None:
+        if isinstance(value, dict):
+            for k, v in value.items():
+                walk(f"{prefix}.{k}" if prefix else str(k), v)
+        elif isinstance(value, (list, tuple)):
+            row[prefix] = "x".join(str(v) for v in value)
+        else:
+            row[prefix] = value
+
+    walk("", run)
+    return row
+
+
+def format_table(result: SweepResult, *, markdown: bool = False) -> str:
+    """The sweep as a text (or Markdown) table, one row per run."""
+    heads = [h for _, h in TABLE_COLUMNS]
+    rows = [[_fmt(_get(r, key)) for key, _ in TABLE_COLUMNS] for r in result.runs]
+    if markdown:
+        lines = ["| " + " | ".join(heads) + " |", "|" + "---|" * len(heads)]
+        lines += ["| " + " | ".join(row) + " |" for row in rows]
+        return "\n".join(lines)
+    widths = [max(len(h), *(len(row[i]) for row in rows)) for i, h in enumerate(heads)]
+    lines = ["  ".join(h.rjust(w) for h, w in zip(heads, widths))]
+    lines += ["  ".join(c.rjust(w) for c, w in zip(row, widths)) for row in rows]
+    return "\n".join(lines)
+
+
+def format_recommendation(rec: dict[str, Any]) -> str:
+    if rec.get("resolution") is not None:
+        text = f"recommended resolution: {rec['resolution']} ({rec['metric']} {rec['error']:.3g}; {rec['reason']})"
+    else:
+        text = f"no recommendation: {rec.get('reason')}"
+        if rec.get("estimated_resolution"):
+            text += (
+                f"; extrapolating with order {rec['estimated_from_order']:.2f}, about {rec['estimated_resolution']}"
+                + (f" (predicted {rec['estimated_memory_mb']:,.0f} MiB)" if rec.get("estimated_memory_mb") else "")
+                + " would"
+            )
+    if rec.get("plateau"):
+        text += f"\nnote: {rec['plateau']}"
+    return text
+
+
+def format_summary(result: SweepResult) -> str:
+    """What the CLI prints without ``--json``: the table, the failures, the recommendation."""
+    lines = [
+        f"recon sweep: {result.info['input']} ({result.info['points']:,} points, diagonal "
+        f"{result.info['diagonal']:.4g}); error: {result.info['primary_error']}"
+        + (f" {result.info['reference']}" if result.info.get("reference") else "")
+        + f", order of the {result.info['metric']}",
+        format_table(result),
+    ]
+    for r in result.runs:
+        if r["status"] != "ok":
+            lines.append(f"resolution {r['resolution']} {r['status']}: {r['message']}")
+    lines.append(format_recommendation(result.recommendation))
+    return "\n".join(lines)
+
+
+def write_sweep_outputs(result: SweepResult, out_dir: str | os.PathLike, *, renders: bool = True) -> dict[str, Path]:
+    """Write ``sweep.csv``, ``sweep.json``, ``summary.md`` and the PNG plots into ``out_dir``.
+
+    Plots (:mod:`recon.report.plots`): ``error.png`` (error against voxel size, log-log,
+    with a slope-2 line), ``cost.png`` (time per stage and memory against resolution),
+    and ``renders.png`` (the meshes side by side) when ``renders`` and a renderer is
+    available.  Every file goes through :func:`recon.io._atomic.atomic_write`.
+
+    Returns
+    -------
+    dict of str to Path
+        What was written, by kind (``csv``, ``json``, ``summary``, ``error_plot``, ...).
+    """
+    import csv
+    import io
+
+    from recon.io._atomic import atomic_write_text
+    from recon.pipeline import to_json
+    from recon.report import plots
+
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    written: dict[str, Path] = {}
+
+    rows = [flat_row(r) for r in result.runs]
+    fieldnames: list[str] = []
+    for row in rows:
+        fieldnames += [k for k in row if k not in fieldnames]
+    buf = io.StringIO()
+    writer = csv.DictWriter(buf, fieldnames=fieldnames, lineterminator="\n")
+    writer.writeheader()
+    for row in rows:
+        writer.writerow({k: ("" if v is None else v) for k, v in row.items()})
+    atomic_write_text(out / "sweep.csv", buf.getvalue())
+    written["csv"] = out / "sweep.csv"
+    atomic_write_text(out / "sweep.json", to_json(result.to_dict()))
+    written["json"] = out / "sweep.json"
+
+    pictures: list[tuple[str, str]] = []
+    notes: list[str] = []
+    if any(r["status"] == "ok" for r in result.runs):
+        written["error_plot"] = plots.plot_error_convergence(result.runs, out / "error.png", metric=result.info["metric"])
+        pictures.append(("Error against voxel size", "error.png"))
+        written["cost_plot"] = plots.plot_cost(result.runs, out / "cost.png")
+        pictures.append(("Time and memory against resolution", "cost.png"))
+        if renders and result.meshes:
+            try:
+                written["renders"] = plots.render_side_by_side(result.meshes, out / "renders.png")
+                pictures.append(("The meshes", "renders.png"))
+            except Exception as exc:  # no renderer (e.g. no OpenGL): the rest of the outputs stand
+                notes.append(f"renders skipped: {type(exc).__name__}: {' '.join(str(exc).split())}")
+
+    md = [
+        f"# Resolution sweep: {result.info['input']}",
+        "",
+        f"{result.info['points']:,} input points; errors are the **{result.info['primary_error']}** distance"
+        + (f" (to `{result.info['reference']}`)" if result.info.get("reference") else " (input points to each mesh)")
+        + f", relative to the bounding-box diagonal {result.info['diagonal']:.4g}; the order is that of the "
+        f"{result.info['metric']} between successive resolutions (2 = error falls 4x when the resolution doubles).",
+        "",
+        format_table(result, markdown=True),
+        "",
+        format_recommendation(result.recommendation).replace("\n", "\n\n"),
+        "",
+    ]
+    for r in result.runs:
+        if r["status"] != "ok":
+            md.append(f"- resolution {r['resolution']} **{r['status']}**: {r['message']}")
+    md.append("")
+    md.append(f"Memory: {result.info['memory_measured']}; limit {result.info['memory_limit_mb']:,.0f} MiB.")
+    md.append("")
+    for title, name in pictures:
+        md += [f"## {title}", "", f"![{title}]({name})", ""]
+    for note in notes:
+        md += [f"- {note}", ""]
+    atomic_write_text(out / "summary.md", "\n".join(md))
+    written["summary"] = out / "summary.md"
+    return written
