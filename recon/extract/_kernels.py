@@ -189,6 +189,10 @@ def emit_rows(vol, level, kept, use_kept, case_ntri, case_tris, vstart, tstart, 
     n0, n1, n2 = vol.shape
     s0, s1, s2 = spacing[0], spacing[1], spacing[2]
     o0, o1, o2 = origin[0], origin[1], origin[2]
+    vflat = vstart.ravel()
+    tflat = tstart.ravel()
+    n_vertices = verts.shape[0]
+    n_faces = faces.shape[0]
     for ip in prange(n0):
         i = np.int64(ip)
         i1 = i + 1 if i + 1 < n0 else i
@@ -201,7 +205,9 @@ def emit_rows(vol, level, kept, use_kept, case_ntri, case_tris, vstart, tstart, 
             p0 = vstart[i, j, 0]
             p1 = vstart[i, j, 1]
             p2 = vstart[i, j, 2]
-            for k in range(n2):
+            r = (i * n1 + j) * 3 + 3
+            row_end = vflat[r] if r < vflat.size else n_vertices
+            for k in range(n2 if row_end > p0 else 0):  # rows without vertices are skipped
                 a = vol[i, j, k]
                 ba = _inside(a, level)
                 z_k = o2 + k * s2
@@ -225,6 +231,9 @@ def emit_rows(vol, level, kept, use_kept, case_ntri, case_tris, vstart, tstart, 
                         p2 += nv
             if i1 == i or j1 == j:
                 continue
+            r = i * (n1 - 1) + j + 1
+            if (tflat[r] if r < tflat.size else n_faces) == tstart[i, j]:
+                continue  # no triangle in this cell row
             # triangles of cell row (i, j): 8 id streams, (point row, axis)
             q0 = vstart[i, j, 0]  # edges 0, 2
             q1 = vstart[i, j1, 0]  # edges 1, 3

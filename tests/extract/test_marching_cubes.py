@@ -246,7 +246,8 @@ def test_random_fields_with_outside_border_are_closed(shape, data, dtype):
     vol = np.ones(tuple(s + 2 for s in shape), dtype=dtype)
     vol[1:-1, 1:-1, 1:-1] = inner
     if not np.any(vol < 0):
-        with pytest.raises(NoSurfaceError):
+        # nothing inside: the level is either below the data (refused) or equal to its minimum
+        with pytest.raises(InvalidInputError if vol.min() > 0 else NoSurfaceError):
             marching_cubes(vol, 0.0)
         return
     mesh = marching_cubes(vol, 0.0)
