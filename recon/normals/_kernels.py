@@ -226,12 +226,93 @@ def extreme_votes(points, normals, label, ncomp, directions):
     return votes
 
 
+@njit(cache=True, inline="always")
+def _in_row(nbr, j, i):
+    for t in range(nbr.shape[1]):
+        if nbr[j, t] == i:
+            return True
+    return False
+
+
 @njit(cache=True, parallel=True)
-def edge_weights(normals, nbr, out):
-    """out[i, t] = 1 - |n_i . n_nbr[i, t]| for the (N, K) neighbour table."""
-    m, k = nbr.shape
-    for i in prange(m):
+def knn_graph(points, normals, nbr, dist_scale):
+    """Undirected kNN graph as CSR rows: each edge once, weight 1 - |n_i . n_j| + dist_scale * |p_i - p_j|.
+
+    nbr (N, K) int32 holds each point's nearest points (itself included).  An edge i-j found from
+    both ends is kept in the row of the smaller index only; self entries are dropped.  Weights get
+    +1e-12 so none is zero (scipy drops zero entries).  Returns (indptr int64, indices int32,
+    weights float64).
+    """
+    n, k = nbr.shape
+    count = np.zeros(n + 1, np.int64)
+    for i in prange(n):
+        c = 0
         for t in range(k):
             j = nbr[i, t]
-            d = normals[i, 0] * normals[j, 0] + normals[i, 1] * normals[j, 1] + normals[i, 2] * normals[j, 2]
-            out[i, t] = 1.0 - abs(d)
+            if j != i and (i < j or not _in_row(nbr, j, i)):
+                c += 1
+        count[i + 1] = c
+    indptr = np.cumsum(count)
+    indices = np.empty(indptr[n], np.int32)
+    weights = np.empty(indptr[n], np.float64)
+    for i in prange(n):
+        e = indptr[i]
+        for t in range(k):
+            j = nbr[i, t]
+            if j != i and (i < j or not _in_row(nbr, j, i)):
+                d = normals[i, 0] * normals[j, 0] + normals[i, 1] * normals[j, 1] + normals[i, 2] * normals[j, 2]
+                dx = points[i, 0] - points[j, 0]
+                dy = points[i, 1] - points[j, 1]
+                dz = points[i, 2] - points[j, 2]
+                indices[e] = j
+                weights[e] = 1.0 - abs(d) + dist_scale * np.sqrt(dx * dx + dy * dy + dz * dz) + 1e-12
+                e += 1
+    return indptr, indices, weights
+
+
+@njit(cache=True, parallel=True)
+def count_conflicts(normals, nbr):
+    """Undirected kNN edges (each counted once) whose normals disagree: n_i . n_j < 0."""
+    n, k = nbr.shape
+    total = 0
+    for i in prange(n):
+        c = 0
+        for t in range(k):
+            j = nbr[i, t]
+            if j != i and (i < j or not _in_row(nbr, j, i)):
+                if normals[i, 0] * normals[j, 0] + normals[i, 1] * normals[j, 1] + normals[i, 2] * normals[j, 2] < 0.0:
+                    c += 1
+        total += c
+    return total
+
+
+@njit(cache=True, parallel=True)
+def morton_codes(points, lo, scale):
+    """63-bit Morton (z-order) codes of points quantised to 2^21 cells per axis from lo."""
+    n = points.shape[0]
+    out = np.empty(n, np.uint64)
+    top = (1 << 21) - 1
+    for i in prange(n):
+        code = np.uint64(0)
+        for a in range(3):
+            q = np.int64((points[i, a] - lo[a]) * scale)
+            q = min(max(q, 0), top)
+            for b in range(21):
+                code |= np.uint64((q >> b) & 1) << np.uint64(3 * b + a)
+        out[i] = code
+    return out
+
+
+@njit(cache=True, parallel=True)
+def count_conflicts_csr(normals, indptr, indices):
+    """Edges of a CSR graph (each stored once) whose normals disagree: n_i . n_j < 0."""
+    n = indptr.shape[0] - 1
+    total = 0
+    for i in prange(n):
+        c = 0
+        for e in range(indptr[i], indptr[i + 1]):
+            j = indices[e]
+            if normals[i, 0] * normals[j, 0] + normals[i, 1] * normals[j, 1] + normals[i, 2] * normals[j, 2] < 0.0:
+                c += 1
+        total += c
+    return total

@@ -44,6 +44,19 @@ def _check_not_degenerate(pts: np.ndarray, who: str) -> None:
         raise InvalidInputError(f"{who}: all {len(pts)} points are {what}: a surface normal is not defined")
 
 
+def spatial_order(points: np.ndarray) -> np.ndarray:
+    """(N,) int64 permutation putting points in Morton (z-curve) order, ties by index.
+
+    Working on points in this order keeps neighbours close in memory: the kNN queries and the
+    per-neighbour kernels then hit the cache instead of main memory (scans usually arrive in
+    scan-line order, but a shuffled or merged cloud does not).
+    """
+    lo = points.min(axis=0)
+    extent = float((points.max(axis=0) - lo).max())
+    scale = ((1 << 21) - 1) / extent if extent > 0 else 0.0
+    return np.argsort(_kernels.morton_codes(points, lo, scale), kind="stable")
+
+
 def knn(tree: cKDTree, points: np.ndarray, k: int, chunk: int = CHUNK) -> np.ndarray:
     """(N, k + 1) int32 indices of each point's k + 1 nearest points (itself included), queried in chunks."""
     n = len(points)
@@ -81,14 +94,23 @@ def estimate_normals(points, *, k: int = 16, return_planarity: bool = False):
     """
     pts = _as_points(points, k, "estimate_normals")
     _check_not_degenerate(pts, "estimate_normals")
-    tree = cKDTree(pts)
+    order = spatial_order(pts)
+    sorted_pts = pts[order]
+    tree = cKDTree(sorted_pts)
     n = len(pts)
     normals = np.empty((n, 3))
     planarity = np.empty(n)
     for s in range(0, n, CHUNK):
-        _, idx = tree.query(pts[s:s + CHUNK], k=k + 1, workers=-1)
-        _kernels.pca_normals(pts, np.ascontiguousarray(idx, dtype=np.int32), normals[s:s + CHUNK], planarity[s:s + CHUNK])
-    return (normals, planarity) if return_planarity else normals
+        _, idx = tree.query(sorted_pts[s:s + CHUNK], k=k + 1, workers=-1)
+        _kernels.pca_normals(sorted_pts, np.ascontiguousarray(idx, dtype=np.int32), normals[s:s + CHUNK],
+                             planarity[s:s + CHUNK])
+    out_n = np.empty_like(normals)
+    out_n[order] = normals
+    if not return_planarity:
+        return out_n
+    out_p = np.empty_like(planarity)
+    out_p[order] = planarity
+    return out_n, out_p
 
 
 def complete_normals(points, normals, *, k: int = 16, reestimate: bool = False):

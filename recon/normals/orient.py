@@ -25,7 +25,7 @@ from scipy.spatial import cKDTree
 
 from recon.errors import InvalidInputError
 from recon.normals import _kernels
-from recon.normals.estimate import _as_points, knn
+from recon.normals.estimate import _as_points, knn, spatial_order
 
 # cube faces, edges and corners, normalised: the directions of the outward test
 _DIRS = np.array([(x, y, z) for x in (-1, 0, 1) for y in (-1, 0, 1) for z in (-1, 0, 1) if (x, y, z) != (0, 0, 0)],
@@ -51,22 +51,7 @@ def _unit_normals(normals, n, who):
 
 def _conflicts(normals, nbr) -> int:
     """Undirected kNN edges whose normals disagree (dot < 0)."""
-    n, kk = nbr.shape
-    rows = np.repeat(np.arange(n, dtype=np.int64), kk)
-    cols = nbr.reshape(-1).astype(np.int64)
-    dots = np.einsum("ij,ij->i", normals[rows], normals[cols]) if n * kk <= 4_000_000 else _chunked_dots(normals, rows, cols)
-    bad = (dots < 0) & (rows != cols)
-    if not bad.any():
-        return 0
-    a, b = rows[bad], cols[bad]
-    return int(len(np.unique(np.minimum(a, b) * n + np.maximum(a, b))))
-
-
-def _chunked_dots(normals, rows, cols, chunk=4_000_000):
-    out = np.empty(len(rows))
-    for s in range(0, len(rows), chunk):
-        out[s:s + chunk] = np.einsum("ij,ij->i", normals[rows[s:s + chunk]], normals[cols[s:s + chunk]])
-    return out
+    return int(_kernels.count_conflicts(normals, nbr))
 
 
 def orient_normals(points, normals, *, k: int = 16, viewpoints=None, view_directions=None):
@@ -99,10 +84,9 @@ def orient_normals(points, normals, *, k: int = 16, viewpoints=None, view_direct
     pts = _as_points(points, k, "orient_normals")
     n = len(pts)
     nrm = _unit_normals(normals, n, "orient_normals")
-    tree = cKDTree(pts)
-    nbr = knn(tree, pts, k)
     info: dict = {}
     if viewpoints is not None or view_directions is not None:
+        nbr = knn(cKDTree(pts), pts, k)  # only for conflicting_edges
         if viewpoints is not None:
             vp = np.asarray(viewpoints, dtype=np.float64)
             if vp.shape not in ((3,), (n, 3)):
@@ -121,18 +105,17 @@ def orient_normals(points, normals, *, k: int = 16, viewpoints=None, view_direct
         info.update(components=1, flips=int(flip.sum()), conflicting_edges=_conflicts(out, nbr))
         return out, info
 
-    # Hoppe's minimum spanning tree over the kNN graph
-    w = np.empty(nbr.shape)
-    _kernels.edge_weights(nrm, nbr, w)
-    d = np.sqrt(((pts[nbr[:, 1:]] - pts[:, None, :]) ** 2).sum(-1)) if n <= 2_000_000 else _chunked_dist(pts, nbr)
-    med = np.median(d[:, 0]) if d.size else 1.0
+    # Hoppe's minimum spanning tree over the kNN graph, worked in Morton order for locality
+    order = spatial_order(pts)
+    pts = pts[order]
+    nrm = nrm[order]
+    nbr = knn(cKDTree(pts), pts, k)
+    d1 = np.linalg.norm(pts[nbr[:, 1]] - pts, axis=1)
+    med = float(np.median(d1))
     med = med if med > 0 else 1.0
-    w = w[:, 1:] + _DIST_WEIGHT * (d / med) + 1e-12  # > 0: scipy drops zero-weight edges
-    rows = np.repeat(np.arange(n, dtype=np.int32), k)
-    cols = nbr[:, 1:].reshape(-1)
-    keep = rows != cols  # duplicates of a point can push the point itself out of column 0
-    graph = sp.csr_matrix((w.reshape(-1)[keep], (rows[keep], cols[keep])), shape=(n, n))
-    del w, d, rows, cols, keep
+    indptr, indices, weights = _kernels.knn_graph(pts, nrm, nbr, _DIST_WEIGHT / med)
+    graph = sp.csr_matrix((weights, indices, indptr), shape=(n, n))
+    del weights
     tree_m = minimum_spanning_tree(graph)
     del graph
     tree_m = (tree_m + tree_m.T).tocsr()
@@ -144,13 +127,7 @@ def orient_normals(points, normals, *, k: int = 16, viewpoints=None, view_direct
     out[comp_flip[label]] *= -1
     flips = int((np.einsum("ij,ij->i", out, nrm) < 0).sum())
     info.update(method="mst", components=int(ncomp), component_flips=int(comp_flip.sum()), flips=flips,
-                conflicting_edges=_conflicts(out, nbr))
-    return out, info
-
-
-def _chunked_dist(pts, nbr, chunk=1 << 20):
-    out = np.empty((len(pts), nbr.shape[1] - 1))
-    for s in range(0, len(pts), chunk):
-        sl = slice(s, s + chunk)
-        out[sl] = np.sqrt(((pts[nbr[sl, 1:]] - pts[sl, None, :]) ** 2).sum(-1))
-    return out
+                conflicting_edges=int(_kernels.count_conflicts_csr(out, indptr, indices)))
+    result = np.empty_like(out)
+    result[order] = out
+    return result, info

@@ -1,0 +1,134 @@
+"""Normal estimation and orientation: recon vs Open3D, same neighbourhoods, in one run.
+
+Usage::
+
+    .venv/bin/python benchmarks/bench_normals.py [--sizes 100000 360000] [--repeat 3]
+        [--o3d-orient-max 400000] [--memory 1000000 3000000]
+
+- estimation: ``recon.estimate_normals(k=16)`` (the point + 16 neighbours) vs Open3D
+  ``estimate_normals(KDTreeSearchParamKNN(17))``, the same 17-point neighbourhood;
+- orientation without viewpoint: ``recon.orient_normals(k=16)`` vs Open3D
+  ``orient_normals_consistent_tangent_plane(16)``; Open3D is timed once per size (it takes
+  tens of seconds to minutes);
+- peak RSS of estimation + orientation, each size in a fresh subprocess, with the per-point
+  figure and its extrapolation to 10M points.
+
+Clouds: the three aligned bunny scans (110,732 points) when the shared data is present, a noisy
+torus otherwise, resampled with jitter to each size.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+
+def cloud(n: int, seed: int = 0) -> np.ndarray:
+    rng = np.random.default_rng(seed)
+    conf = Path(os.environ.get("RECON_DATA", ROOT.parent / "shared" / "data")) / "stanford_bunny/scans/bun3.conf"
+    if conf.is_file():
+        from recon.io.points import read_points
+
+        base = read_points(conf).points
+        idx = rng.integers(0, len(base), n) if n > len(base) else rng.permutation(len(base))[:n]
+        p = base[idx]
+        if n > len(base):
+            p = p + rng.normal(scale=2e-4, size=p.shape)
+        return p
+    u, v = rng.uniform(0, 2 * np.pi, (2, n))
+    return np.c_[(1 + 0.4 * np.cos(v)) * np.cos(u), (1 + 0.4 * np.cos(v)) * np.sin(u), 0.4 * np.sin(v)]
+
+
+def median_time(fn, repeat):
+    ts = []
+    for _ in range(repeat):
+        t = time.perf_counter()
+        fn()
+        ts.append(time.perf_counter() - t)
+    return float(np.median(ts))
+
+
+def memory_child(n: int) -> None:
+    """Run estimation + orientation on n points; print peak RSS (ru_maxrss) as JSON."""
+    import resource
+
+    from recon.normals import estimate_normals, orient_normals
+
+    rng = np.random.default_rng(0)
+    u, v = rng.uniform(0, 2 * np.pi, (2, n))
+    p = np.c_[(1 + 0.4 * np.cos(v)) * np.cos(u), (1 + 0.4 * np.cos(v)) * np.sin(u), 0.4 * np.sin(v)]
+    base = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    t = time.perf_counter()
+    nrm = estimate_normals(p, k=16)
+    t_est = time.perf_counter() - t
+    t = time.perf_counter()
+    _, info = orient_normals(p, nrm, k=16)
+    t_or = time.perf_counter() - t
+    peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    print(json.dumps({"n": n, "peak_kib": peak, "before_kib": base, "t_est": t_est, "t_orient": t_or,
+                      "components": info["components"]}))
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--sizes", type=int, nargs="+", default=[100_000, 360_000])
+    ap.add_argument("--repeat", type=int, default=3)
+    ap.add_argument("--o3d-orient-max", type=int, default=400_000, help="skip Open3D orientation above this size")
+    ap.add_argument("--memory", type=int, nargs="*", default=[1_000_000])
+    ap.add_argument("--memory-child", type=int, help=argparse.SUPPRESS)
+    args = ap.parse_args()
+    if args.memory_child:
+        memory_child(args.memory_child)
+        return
+
+    import open3d as o3d
+
+    from recon.normals import estimate_normals, orient_normals
+
+    k = 16
+    estimate_normals(cloud(2000), k=k)  # compile the numba kernels outside the timing
+    orient_normals(*(lambda p: (p, estimate_normals(p, k=k)))(cloud(2000)), k=k)
+    print(f"threads: numba {__import__('numba').get_num_threads()}, cpus {os.cpu_count()}; k = {k}")
+    for n in args.sizes:
+        p = cloud(n)
+        t_ours = median_time(lambda: estimate_normals(p, k=k), args.repeat)
+        pc = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(p))
+        t_o3d = median_time(lambda: pc.estimate_normals(o3d.geometry.KDTreeSearchParamKNN(k + 1)), args.repeat)
+        print(f"n={n:>9,}  estimate  recon {t_ours:8.3f} s   open3d {t_o3d:8.3f} s   recon/open3d {t_ours / t_o3d:5.2f}x")
+        nrm = estimate_normals(p, k=k)
+        t_or = median_time(lambda: orient_normals(p, nrm, k=k), args.repeat)
+        out, info = orient_normals(p, nrm, k=k)
+        if n <= args.o3d_orient_max:
+            pc.normals = o3d.utility.Vector3dVector(nrm)
+            t = time.perf_counter()
+            pc.orient_normals_consistent_tangent_plane(k)
+            t_o3o = time.perf_counter() - t
+            theirs = np.asarray(pc.normals)
+            agree = float(np.mean(np.einsum("ij,ij->i", out, theirs) > 0))
+            agree = max(agree, 1 - agree)  # Open3D has no outward rule: compare up to a global sign
+            print(f"n={n:>9,}  orient    recon {t_or:8.3f} s   open3d {t_o3o:8.3f} s (1 run)   "
+                  f"open3d/recon {t_o3o / t_or:6.1f}x   sign agreement {agree:.4f}   {info}")
+        else:
+            print(f"n={n:>9,}  orient    recon {t_or:8.3f} s   open3d skipped (> --o3d-orient-max)   {info}")
+    for n in args.memory:
+        res = subprocess.run([sys.executable, __file__, "--memory-child", str(n)], capture_output=True, text=True,
+                             check=True)
+        r = json.loads(res.stdout.strip().splitlines()[-1])
+        gib = r["peak_kib"] / 2**20
+        per_point = (r["peak_kib"] - r["before_kib"]) * 1024 / n
+        print(f"memory n={n:>10,}: peak RSS {gib:6.2f} GiB (estimate {r['t_est']:.1f} s, orient {r['t_orient']:.1f} s); "
+              f"{per_point:.0f} B/point above baseline -> 10M points ~ {(r['before_kib'] * 1024 + per_point * 1e7) / 2**30:.1f} GiB")
+
+
+if __name__ == "__main__":
+    main()
