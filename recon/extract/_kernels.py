@@ -103,21 +103,59 @@ def _nv(cross, kept, use_kept, i, j, k, axis):
 
 
 @njit(cache=True, parallel=True)
-def count_rows(vol, level, kept, use_kept, case_ntri, vcount, tcount, smin, smax, snonfinite):
-    """Pass 1: vertices per (point row, axis) into ``vcount`` (n0, n1, 3), triangles
-    per cell row into ``tcount`` (n0 - 1, n1 - 1), and per slice the min / max of
-    the finite values and the number of non-finite ones (``smin``, ``smax``,
-    ``snonfinite``, each (n0,))."""
+def row_states(vol, level, nlt, sgt, snonfinite):
+    """Pass 0: per point row the number of inside points ``nlt`` (n0, n1); per slice
+    the number of values above the level ``sgt`` and of non-finite values
+    ``snonfinite`` (each (n0,)).  Branch-free so it vectorises."""
+    n0, n1, n2 = vol.shape
+    for ip in prange(n0):
+        i = np.int64(ip)
+        gt = 0
+        bad = 0
+        for j in range(n1):
+            lt = 0
+            for k in range(n2):
+                v = vol[i, j, k]
+                lt += v < level
+                gt += v > level
+                bad += not (v - v == 0)
+            nlt[i, j] = lt
+        sgt[i] = gt
+        snonfinite[i] = bad
+
+
+@njit(cache=True, inline="always")
+def _uniform(nlt, i, j, n2):
+    """0: row all outside, 1: all inside, 2: mixed."""
+    c = nlt[i, j]
+    return 0 if c == 0 else (1 if c == n2 else 2)
+
+
+@njit(cache=True, parallel=True)
+def count_rows(vol, level, kept, use_kept, case_ntri, nlt, vcount, tcount):
+    """Pass 1: vertices per (point row, axis) into ``vcount`` (n0, n1, 3) and
+    triangles per cell row into ``tcount`` (n0 - 1, n1 - 1).  Rows whose
+    neighbourhood :func:`row_states` found all inside or all outside are skipped."""
     n0, n1, n2 = vol.shape
     for ip in prange(n0):
         i = np.int64(ip)
         i1 = i + 1 if i + 1 < n0 else i
-        mn = np.inf
-        mx = -np.inf
-        nonfinite = 0
         for j in range(n1):
             j1 = j + 1 if j + 1 < n1 else j
             cells = i + 1 < n0 and j + 1 < n1
+            st = _uniform(nlt, i, j, n2)
+            if (
+                st != 2
+                and _uniform(nlt, i1, j, n2) == st
+                and _uniform(nlt, i, j1, n2) == st
+                and _uniform(nlt, i1, j1, n2) == st
+            ):
+                vcount[i, j, 0] = 0
+                vcount[i, j, 1] = 0
+                vcount[i, j, 2] = 0
+                if cells:
+                    tcount[i, j] = 0
+                continue
             c0 = 0
             c1 = 0
             c2 = 0
@@ -125,15 +163,7 @@ def count_rows(vol, level, kept, use_kept, case_ntri, vcount, tcount, smin, smax
             prev_col = 0
             prev_b = 0
             for k in range(n2):
-                v = vol[i, j, k]
-                if v - v == 0:
-                    if v < mn:
-                        mn = v
-                    if v > mx:
-                        mx = v
-                else:
-                    nonfinite += 1
-                b00 = _inside(v, level)
+                b00 = _inside(vol[i, j, k], level)
                 b10 = _inside(vol[i1, j, k], level)
                 b01 = _inside(vol[i, j1, k], level)
                 b11 = _inside(vol[i1, j1, k], level)
@@ -154,9 +184,6 @@ def count_rows(vol, level, kept, use_kept, case_ntri, vcount, tcount, smin, smax
             vcount[i, j, 2] = c2
             if cells:
                 tcount[i, j] = nt
-        smin[i] = mn
-        smax[i] = mx
-        snonfinite[i] = nonfinite
 
 
 @njit(cache=True, inline="always")

@@ -108,7 +108,7 @@ def marching_cubes(volume, level=0.0, *, spacing=(1.0, 1.0, 1.0), origin=(0.0, 0
 
     Notes
     -----
-    Memory: besides the output, two int64 tables of ``n0 * n1 * 4`` entries;
+    Memory: besides the output, int64 tables of ``n0 * n1 * 5`` entries;
     with a mask or non-finite values, also one byte per cell.
     """
     vol = _validate_volume(volume)
@@ -126,36 +126,38 @@ def marching_cubes(volume, level=0.0, *, spacing=(1.0, 1.0, 1.0), origin=(0.0, 0
 
     case_ntri, case_tris = case_table()
     n0, n1, n2 = vol.shape
-    vcount = np.empty((n0, n1, 3), dtype=np.int64)
-    tcount = np.empty((n0 - 1, n1 - 1), dtype=np.int64)
-    smin = np.empty(n0)
-    smax = np.empty(n0)
+    nlt = np.empty((n0, n1), dtype=np.int64)
+    sgt = np.empty(n0, dtype=np.int64)
     snonfinite = np.empty(n0, dtype=np.int64)
-    kept = np.zeros((1, 1, 1), dtype=np.uint8)
-    _kernels.count_rows(vol, level, kept, False, case_ntri, vcount, tcount, smin, smax, snonfinite)
+    _kernels.row_states(vol, level, nlt, sgt, snonfinite)
     use_kept = use_mask or bool(snonfinite.sum())
     if use_kept:
+        # the data range over kept finite values, by numpy (the slower path)
+        sel = vol[mask] if use_mask else vol.ravel()
+        sel = sel[np.isfinite(sel)]
+        if sel.size == 0:
+            what = "unmasked finite" if use_mask else "finite"
+            raise InvalidInputError(f"volume has no {what} values")
+        in_range = sel.min() <= level <= sel.max()
         kept = np.empty((n0 - 1, n1 - 1, n2 - 1), dtype=np.uint8)
         _kernels.keep_cells(vol, mask if use_mask else kept, use_mask, kept)
-        if use_mask:
-            sel = vol[mask]
-            sel = sel[np.isfinite(sel)]
-            lo, hi = (float(sel.min()), float(sel.max())) if sel.size else (np.inf, -np.inf)
-        else:
-            lo, hi = float(smin.min()), float(smax.max())
-        _kernels.count_rows(vol, level, kept, True, case_ntri, vcount, tcount, smin, smax, snonfinite)
     else:
-        lo, hi = float(smin.min()), float(smax.max())
-    if lo > hi:
-        what = "unmasked finite" if use_mask else "finite"
-        raise InvalidInputError(f"volume has no {what} values")
-    if not lo <= level <= hi:
+        # all finite: min <= level iff some value is not above it, level <= max likewise
+        in_range = int(sgt.sum()) < vol.size and int(nlt.sum()) < vol.size
+        kept = np.zeros((1, 1, 1), dtype=np.uint8)
+    if not in_range:
+        sel = vol[mask] if use_mask else vol
+        lo, hi = np.nanmin(np.where(np.isfinite(sel), sel, np.nan)), np.nanmax(np.where(np.isfinite(sel), sel, np.nan))
         raise InvalidInputError(f"level must lie within the data range [{lo:g}, {hi:g}], got {level:g}")
+    vcount = np.empty((n0, n1, 3), dtype=np.int64)
+    tcount = np.empty((n0 - 1, n1 - 1), dtype=np.int64)
+    _kernels.count_rows(vol, level, kept, use_kept, case_ntri, nlt, vcount, tcount)
+    del nlt
 
     n_vertices = _kernels.exclusive_cumsum(vcount)
     n_faces = _kernels.exclusive_cumsum(tcount)
     if n_faces == 0:
-        raise NoSurfaceError(f"no surface found at level {level:g} (data range [{lo:g}, {hi:g}])")
+        raise NoSurfaceError(f"no surface found at level {level:g}")
     verts = np.empty((n_vertices, 3), dtype=np.float64)
     faces = np.empty((n_faces, 3), dtype=np.int64)
     _kernels.emit_rows(
