@@ -29,8 +29,11 @@ Steps of :func:`sample_sdf`:
    meet through a hole in the data wider than the band: it stays NaN, so the
    mesh stays open there, and ``info['open_regions']`` counts it.
 6. *Holes* (``close_holes=True``): the band is doubled (up to
-   ``close_holes_steps`` times) and the field re-evaluated inside the open
-   regions only, until inside and outside separate.  The patch across a hole is
+   ``close_holes_steps`` times, as far as the padding, which is sized for one
+   doubling, allows) and the field re-evaluated inside the open regions only,
+   until inside and outside separate.  Holes wider still are sealed by a
+   morphological closing of the data's band (:func:`seal_open_regions`), which
+   puts a lid near the hole's mouth and leaves the field defined everywhere.  The patch across a hole is
    then the zero set of the tangent planes of the hole's rim (Hoppe's
    extrapolation): plausible for holes a few samples wide, a guess for larger
    ones, and each doubling costs about 8x the evaluation time.
@@ -325,7 +328,8 @@ def sample_sdf(
         origin, h, shape = grid_geometry(pts, resolution=None if voxel_size else resolution,
                                          voxel_size=voxel_size, padding=padding)
         bw = float(band) if band is not None else band_factor * spacing + band_voxels * h
-        need = int(math.ceil(bw / h)) + 2
+        # close_holes grows the band once (step 6): leave room for it inside the padding.
+        need = int(math.ceil(bw * (2.0 if close_holes else 1.0) / h)) + 2
         if need <= padding:
             break
         padding = need
@@ -376,9 +380,13 @@ def sample_sdf(
     sign = resolve_sign(values, bw, flat, tolerance=sign_tolerance)
     band_now = bw
     steps = 0
+    # The grown band must stay a layer short of the grid border, or a patch could run into it.
+    band_cap = (padding - 1) * h
     while close_holes and sign["open_regions"] and steps < int(close_holes_steps):
+        if min(bw * 2.0 ** (steps + 1), band_cap) <= band_now:
+            break
         steps += 1
-        band_now = bw * 2.0**steps
+        band_now = min(bw * 2.0**steps, band_cap)
         open_mask = sign.pop("open_mask").reshape(-1)
         big_flat, big_vals = _evaluate(pts, nrm, origin, h, shape, band_now, method, sigma, max_memory, n_grid)
         grow = big_flat[open_mask[big_flat]]
@@ -391,11 +399,21 @@ def sample_sdf(
         del big_flat, big_vals, open_mask
         flat = np.union1d(flat, grow)
         sign = resolve_sign(values, band_now, flat, tolerance=sign_tolerance)
+    sealed_radius = 0
+    # Also mop up fills dropped for contradicting the data: close_holes promises a field defined
+    # everywhere, hence a closed zero set.
+    if close_holes and (sign["open_regions"] or sign["fill_dropped"]) and np.isnan(values).any():
+        evaluated = np.zeros(values.size, dtype=bool)
+        evaluated[flat] = True
+        sealed_radius = seal_open_regions(values, evaluated.reshape(shape), band_now, tolerance=sign_tolerance)
+        sign["open_regions"] = 0
+        sign["open_region_points"] = 0
     sign.pop("open_mask", None)
     sign.pop("evaluated", None)
     info.update(sign)
-    info["holes_closed"] = bool(close_holes and sign["open_regions"] == 0 and steps > 0)
+    info["holes_closed"] = bool(close_holes and sign["open_regions"] == 0 and (steps > 0 or sealed_radius > 0))
     info["band_final"] = band_now
+    info["seal_radius_voxels"] = int(sealed_radius)
     info["defined"] = int(np.isfinite(values).sum())
     return SDFGrid(values=values, origin=origin, voxel_size=float(h), resolution=int(max(shape) - 1), info=info)
 
@@ -427,6 +445,67 @@ def _evaluate(pts, nrm, origin, h, shape, band, method, sigma, max_memory, n_gri
     _kernels.scatter_weighted(pts, nrm, origin, float(h), nx, ny, nz, float(band), float(sigma), slot, d2min, acc)
     del slot, nearest
     return flat, _kernels.weighted_values(acc, method == "simls", hop)
+
+
+def seal_open_regions(values, evaluated, band, *, tolerance=0.05, max_radius=None):
+    """Give every still-undefined point a sign by closing the data morphologically; in place.
+
+    Hole closing's last resort, for holes wider than the grown band.  Free space
+    is the grid farther than ``r`` voxels (taxicab) from an evaluated point; the
+    part of it connected to the grid border is outside, and so is every point
+    within ``r`` of that part (the closing's erosion step).  The smallest
+    ``r = 1, 2, 4, ...`` is taken at which the undefined points next to negative
+    (positive) evaluated values come out inside (outside), all but a fraction
+    ``tolerance``: then the inside is sealed off.  Undefined points are filled
+    with ``-band`` inside and ``+band`` outside, so the field is defined
+    everywhere and its zero set closed; across a hole it is a lid near the mouth.
+
+    Parameters
+    ----------
+    values : (nx, ny, nz) float32
+        NaN where still undefined; modified in place.
+    evaluated : (nx, ny, nz) bool
+        The points where the distance was evaluated (the data's band).
+    band : float
+        Magnitude of the fill.
+    tolerance : float, default: 0.05
+    max_radius : int, optional
+        Largest ``r`` tried, default a quarter of the shortest grid side.
+
+    Returns
+    -------
+    int
+        The radius ``r`` used (voxels).
+    """
+    undefined = np.isnan(values)
+    if not undefined.any():
+        return 0
+    # undefined points beside evaluated ones, by the sign of their evaluated neighbours
+    ev_neg = evaluated & (values < 0)
+    ev_pos = evaluated & (values > 0)
+    next_to_neg = undefined & ndimage.binary_dilation(ev_neg)
+    next_to_pos = undefined & ndimage.binary_dilation(ev_pos)
+    dist = ndimage.distance_transform_cdt(~evaluated, metric="taxicab")
+    max_radius = int(max_radius or max(1, min(values.shape) // 4))
+    r = 1
+    while True:
+        free = dist > r
+        labels, _ = ndimage.label(free)
+        border = np.unique(np.concatenate([
+            labels[0].ravel(), labels[-1].ravel(), labels[:, 0].ravel(), labels[:, -1].ravel(),
+            labels[:, :, 0].ravel(), labels[:, :, -1].ravel(),
+        ]))
+        border = border[border > 0]
+        reach = np.isin(labels, border)
+        outside = ndimage.distance_transform_cdt(~reach, metric="taxicab") <= r
+        wrong = int((next_to_neg & outside).sum()) + int((next_to_pos & ~outside).sum())
+        total = int(next_to_neg.sum()) + int(next_to_pos.sum())
+        if wrong <= tolerance * max(total, 1) or 2 * r > max_radius:
+            break
+        r *= 2
+    values[undefined & outside] = band
+    values[undefined & ~outside] = -band
+    return r
 
 
 def resolve_sign(values, band, flat, *, tolerance=0.05):

@@ -122,7 +122,8 @@ def test_hole_stays_open_and_close_holes_seals_it():
     m = mesh_of(g)
     sealed = sample_sdf(p, n, resolution=64, close_holes=True)
     assert sealed.info["holes_closed"] and sealed.info["open_regions"] == 0
-    assert sealed.info["band_final"] > sealed.info["band"]
+    # some closing step acted: the band grew, or the morphological seal filled what was left
+    assert sealed.info["band_final"] > sealed.info["band"] or sealed.info["seal_radius_voxels"] > 0
     ms = mesh_of(sealed)
     rs = analyze_mesh(ms)
     assert rs["watertight"] and rs["genus"] == 1
