@@ -19,8 +19,8 @@ grid:
   max_memory_gb: null         # refuse runs predicted to need more (null = half of available memory)
 
 sdf:
-  method: imls                # hoppe (nearest tangent plane) | average | imls (weighted over k neighbours)
-  k: 8                        # neighbours for average / imls
+  method: simls               # hoppe (nearest tangent plane) | imls (weighted average) | simls (imls, bias-cancelled)
+  k: 8                        # neighbours for the sampling-spacing estimate (sets band and imls width)
   band: null                  # data-proximity band in world units (null = from the sampling density)
   close_holes: false          # seal data holes wider than the band (watertight, less faithful there)
 

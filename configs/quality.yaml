@@ -4,5 +4,4 @@ normals:
 grid:
   resolution: 384
 sdf:
-  method: imls
-  k: 12
+  method: simls

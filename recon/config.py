@@ -65,10 +65,11 @@ class GridConfig:
 class SDFConfig:
     """The signed distance: Hoppe's tangent-plane distance, limited to a band around the data."""
 
-    method: Literal["hoppe", "average", "imls"] = "imls"
-    """hoppe: plane of the nearest sample; average/imls: weighted over k neighbours (smoother on noisy scans)."""
+    method: Literal["simls", "imls", "hoppe"] = "simls"
+    """hoppe: plane of the nearest sample (Hoppe 1992); imls: Gaussian-weighted average of the samples'
+    plane distances (Kolluri); simls: imls with the curvature bias cancelled (the most accurate)."""
     k: int = 8
-    """Neighbours averaged by the average/imls methods."""
+    """Neighbours used to estimate the sampling spacing (which sets the band and the imls width)."""
     band: float | None = None
     """Data-proximity band in world units; null = set from the sampling density."""
     close_holes: bool = False

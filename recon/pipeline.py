@@ -294,7 +294,7 @@ def reconstruct(
 
 
 def _dropped(clean_info: dict[str, Any]) -> int:
-    return int(sum(v for k, v in clean_info.items() if k.startswith("dropped") and isinstance(v, (int, np.integer))))
+    return int(sum(int(clean_info.get(k, 0)) for k in ("non_finite", "duplicates", "voxel_merged", "outliers")))
 
 
 def _jsonable(obj):

@@ -44,6 +44,15 @@ def triangle_aspect_ratios(vertices: np.ndarray, faces: np.ndarray) -> np.ndarra
     return q
 
 
+def surface_area(mesh: Mesh) -> float:
+    """Sum of the triangle areas of ``mesh`` (float64)."""
+    v = np.asarray(mesh.vertices, dtype=np.float64)
+    p = v[mesh.faces]
+    if not len(p):
+        return 0.0
+    return float(0.5 * np.linalg.norm(np.cross(p[:, 1] - p[:, 0], p[:, 2] - p[:, 0]), axis=1).sum())
+
+
 def mesh_statistics(mesh: Mesh) -> dict:
     """V, E, F, valences, ratios, edge lengths, triangle quality, area and volume.
 

@@ -32,3 +32,13 @@ def test_write_creates_parent_folders(tmp_path):
     target = tmp_path / "a" / "b" / "c.txt"
     atomic_write_text(target, "x")
     assert target.read_text() == "x"
+
+
+def test_written_file_has_default_permissions(tmp_path):
+    import os
+
+    umask = os.umask(0)
+    os.umask(umask)
+    target = tmp_path / "m.ply"
+    atomic_write_text(target, "x")
+    assert target.stat().st_mode & 0o777 == 0o666 & ~umask
