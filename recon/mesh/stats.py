@@ -87,8 +87,7 @@ def mesh_statistics(mesh: Mesh) -> dict:
     hist_vals, hist_counts = np.unique(valence[referenced], return_counts=True)
     lengths = np.linalg.norm(v[edges[:, 0]] - v[edges[:, 1]], axis=1) if edges.size else np.zeros(0)
     p = v[f]
-    cr = np.cross(p[:, 1] - p[:, 0], p[:, 2] - p[:, 0]) if f.size else np.zeros((0, 3))
-    area = float(0.5 * np.linalg.norm(cr, axis=1).sum())
+    area = surface_area(mesh)
     if f.size:
         c = v[referenced].mean(axis=0)
         q = p - c
