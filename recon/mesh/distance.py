@@ -66,16 +66,23 @@ def bounding_box_diagonal(points) -> float:
     return float(np.linalg.norm(p.max(axis=0) - p.min(axis=0)))
 
 
-def _distances(points: np.ndarray, vertices: np.ndarray, faces: np.ndarray, origin: np.ndarray) -> np.ndarray:
-    import open3d as o3d
+class _Scene:
+    """Open3D's BVH over one mesh, shifted by ``origin``; built once, queried many times."""
 
-    scene = o3d.t.geometry.RaycastingScene()
-    scene.add_triangles(
-        o3d.core.Tensor(np.ascontiguousarray(vertices - origin, dtype=np.float32)),
-        o3d.core.Tensor(np.ascontiguousarray(faces, dtype=np.uint32)),
-    )
-    query = o3d.core.Tensor(np.ascontiguousarray(points - origin, dtype=np.float32))
-    return scene.compute_distance(query).numpy().astype(np.float64)
+    def __init__(self, vertices: np.ndarray, faces: np.ndarray, origin: np.ndarray):
+        import open3d as o3d
+
+        self._o3d = o3d
+        self.origin = origin
+        self.scene = o3d.t.geometry.RaycastingScene()
+        self.scene.add_triangles(
+            o3d.core.Tensor(np.ascontiguousarray(vertices - origin, dtype=np.float32)),
+            o3d.core.Tensor(np.ascontiguousarray(faces, dtype=np.uint32)),
+        )
+
+    def distance(self, points: np.ndarray) -> np.ndarray:
+        query = self._o3d.core.Tensor(np.ascontiguousarray(points - self.origin, dtype=np.float32))
+        return self.scene.compute_distance(query).numpy().astype(np.float64)
 
 
 def unsigned_distance(points, mesh: Mesh) -> np.ndarray:
@@ -95,7 +102,7 @@ def unsigned_distance(points, mesh: Mesh) -> np.ndarray:
     p = _check_points(points, "points")
     v, f = _check_mesh(mesh, "mesh")
     origin = 0.5 * (v.min(axis=0) + v.max(axis=0))
-    return _distances(p, v, f, origin)
+    return _Scene(v, f, origin).distance(p)
 
 
 def sample_mesh_surface(mesh: Mesh, n: int, *, seed: int = 0) -> np.ndarray:
@@ -215,11 +222,13 @@ def two_sided_distance(
     origin = 0.5 * (both.min(axis=0) + both.max(axis=0))
     sa = sample_mesh_surface(mesh_a, n_samples, seed=seed)
     sb = sample_mesh_surface(mesh_b, n_samples, seed=seed + 1)
-    d_ab = _distances(sa, vb, fb, origin)
-    d_ba = _distances(sb, va, fa, origin)
+    scene_a = _Scene(va, fa, origin)
+    scene_b = _Scene(vb, fb, origin)
+    d_ab = scene_b.distance(sa)
+    d_ba = scene_a.distance(sb)
     # Vertices join only the maximum: they are not area-uniform, so they would bias the mean.
-    max_ab = max(float(d_ab.max()), float(_distances(va, vb, fb, origin).max()))
-    max_ba = max(float(d_ba.max()), float(_distances(vb, va, fa, origin).max()))
+    max_ab = max(float(d_ab.max()), float(scene_b.distance(va).max()))
+    max_ba = max(float(d_ba.max()), float(scene_a.distance(vb).max()))
     a_to_b = summarize_distances(d_ab, diag)
     a_to_b["hausdorff"] = max_ab
     b_to_a = summarize_distances(d_ba, diag)

@@ -67,6 +67,7 @@ BYTES_PER_NODE = 24  # sdf: float32 values, float32 d2, int32 nearest/labels, ma
 BYTES_PER_FACE = 400  # the mesh, its halfedge table for the topology checks, the scikit-image cross-check
 BYTES_PER_BAND_POINT = 100  # per grid point the sdf evaluates: index, accumulators, value
 BYTES_PER_POINT = 400  # points, normals, neighbour indices and the k-d trees
+RUNTIME_OVERHEAD = 150 * 2**20  # what a run adds at any size: numba kernels loaded, first-call allocations
 
 
 def predict_geometry(bbox_min, bbox_max, resolution: int, *, spacing: float, band: float | None = None):
@@ -116,8 +117,8 @@ def predict_memory(
 ) -> int:
     """Predicted peak extra memory of one pipeline run, in bytes.
 
-    ``BYTES_PER_NODE * nodes + (BYTES_PER_FACE + BYTES_PER_BAND_POINT * band_cells) * faces
-    + BYTES_PER_POINT * points``: the grid is dense; the grid points the signed distance
+    ``RUNTIME_OVERHEAD + BYTES_PER_NODE * nodes + (BYTES_PER_FACE + BYTES_PER_BAND_POINT * band_cells)
+    * faces + BYTES_PER_POINT * points``: the grid is dense; the grid points the signed distance
     evaluates fill a shell ``2 * band`` thick around a surface of about ``faces / 2`` cell
     areas, i.e. ``faces * band_cells`` of them.
 
@@ -137,7 +138,9 @@ def predict_memory(
     """
     nx, ny, nz = (int(s) for s in shape)
     per_face = BYTES_PER_FACE + BYTES_PER_BAND_POINT * float(band_cells)
-    return int(BYTES_PER_NODE * nx * ny * nz + per_face * float(n_faces) + BYTES_PER_POINT * int(n_points))
+    return int(
+        RUNTIME_OVERHEAD + BYTES_PER_NODE * nx * ny * nz + per_face * float(n_faces) + BYTES_PER_POINT * int(n_points)
+    )
 
 
 def expected_faces(voxel_size: float, *, n_points: int, spacing: float, measured: tuple[int, int] | None = None,
@@ -351,7 +354,7 @@ class SweepResult:
 
 RUN_KEYS = (
     "resolution", "status", "message", "voxel_size", "grid_shape", "error", "order", "orders", "timings",
-    "wall_s", "peak_memory_mb", "baseline_memory_mb", "predicted_memory_mb", "vertices", "faces", "watertight",
+    "wall_s", "peak_memory_mb", "baseline_memory_mb", "memory_delta_mb", "predicted_memory_mb", "vertices", "faces", "watertight",
     "components", "genus", "boundary_loops", "mesh_path",
 )
 
@@ -445,7 +448,6 @@ def _run_isolated(reconstruct_fn, source, output, cfg: PipelineConfig, timeout: 
 
 def _run_inline(reconstruct_fn, source, output, cfg: PipelineConfig):
     try:
-        baseline = _current_rss_mb()
         result = reconstruct_fn(source, output, config=cfg)
     except Exception as exc:
         return ("error", type(exc).__name__, " ".join(str(exc).split()) or type(exc).__name__)
@@ -457,7 +459,8 @@ def _run_inline(reconstruct_fn, source, output, cfg: PipelineConfig):
             "faces": result.mesh.faces,
             "voxel_size": float(result.grid.voxel_size),
             "grid_shape": [int(n) for n in np.shape(result.grid.values)],
-            "baseline_memory_mb": baseline,
+            # a shared process has no per-run baseline: its peak only grows
+            "baseline_memory_mb": float("nan"),
         },
     )
 
@@ -701,9 +704,11 @@ def run_sweep(
         "memory_limit_mb": round(limit / 2**20, 1),
         "memory_measured": (
             "per run, in a fresh spawned process: peak_memory_mb is that process's peak RSS, "
-            "baseline_memory_mb its RSS after imports, before the run"
+            "baseline_memory_mb its RSS after imports, before the run, memory_delta_mb the difference "
+            "(what predicted_memory_mb predicts)"
             if isolate
-            else "in this process: peak_memory_mb is the process's peak RSS so far (monotone across runs)"
+            else "in this process: peak_memory_mb is the process's peak RSS so far (monotone across runs); "
+            "no per-run delta"
         ),
         "n_samples": int(n_samples),
         "config": cfg.to_dict(),
@@ -721,6 +726,11 @@ def _fill_run(run: dict[str, Any], payload: dict[str, Any], mesh_path: Path | No
         timings=report.get("timings", {}),
         peak_memory_mb=report.get("peak_memory_mb"),
         baseline_memory_mb=payload["baseline_memory_mb"],
+        memory_delta_mb=(
+            None
+            if report.get("peak_memory_mb") is None or not math.isfinite(payload["baseline_memory_mb"])
+            else round(report["peak_memory_mb"] - payload["baseline_memory_mb"], 1)
+        ),
         vertices=int(len(payload["vertices"])),
         faces=int(len(payload["faces"])),
         watertight=topo.get("watertight"),
@@ -750,6 +760,7 @@ TABLE_COLUMNS = (
     ("order", "order"),
     ("timings.total", "time s"),
     ("peak_memory_mb", "peak MiB"),
+    ("memory_delta_mb", "run MiB"),
     ("predicted_memory_mb", "predicted MiB"),
 )
 
