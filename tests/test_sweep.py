@@ -15,7 +15,7 @@ import trimesh
 
 from cli.main import main
 from cli.sweep import parse_memory, parse_resolutions
-from recon.config import PipelineConfig, SDFConfig, ValidationConfig
+from recon.config import PipelineConfig
 from recon.errors import InvalidInputError, NoSurfaceError
 from recon.mesh.mesh import Mesh
 from recon.report.sweep import (
@@ -28,9 +28,9 @@ from recon.report.sweep import (
 )
 from recon.synthetic import Sphere, Torus, sample_surface
 
-# The sampler's own default: its bias-corrected IMLS (see the note on imls below).
-SIMLS = PipelineConfig(sdf=SDFConfig(method="simls"), validation=ValidationConfig(compare_skimage=False))
-FAST = PipelineConfig(validation=ValidationConfig(compare_skimage=False))
+# The pipeline's defaults (sdf.method: simls), less the scikit-image cross-check, which the sweep
+# does not need.
+FAST = PipelineConfig().replace(validation={"compare_skimage": False})
 
 
 def _write_xyzn(path: Path, shape, n: int, seed: int = 1) -> Path:
@@ -72,7 +72,7 @@ def test_convergence_order_is_two_on_analytic_shapes(tmp_path, name):
     shape = Sphere() if name == "sphere" else Torus()
     src = _write_xyzn(tmp_path / f"{name}.xyzn", shape, 50_000)
     reference = _sphere_reference() if name == "sphere" else _torus_reference(shape)
-    result = run_sweep(src, [24, 48, 96], config=SIMLS, reference=reference, n_samples=50_000, isolate=False)
+    result = run_sweep(src, [24, 48, 96], config=FAST, reference=reference, n_samples=50_000, isolate=False)
     assert [r["status"] for r in result.runs] == ["ok", "ok", "ok"]
     errors = [r["error"]["mean"] for r in result.runs]
     assert errors[0] > errors[1] > errors[2]
@@ -93,12 +93,11 @@ def test_convergence_order_is_two_on_analytic_shapes(tmp_path, name):
         assert r["error"]["mean"] <= r["error"]["p99"] <= r["error"]["hausdorff"]
 
 
-# Note for the lead (see the final report): the pipeline's configured default, sdf.method: imls,
-# is Kolluri's IMLS, biased by about H sigma^2 / 2 (outward on these convex shapes), which cancels
-# part of the inward faceting error at these sizes: orders 2.27 and 2.84 on this sphere, 2.16 and
-# 2.76 on the torus, and on finer grids the error stops falling (a floor ~1e-5 of the diagonal at
-# 100k samples).  sample_sdf's own default, simls, cancels the bias: 2.03 / 2.14 and 2.04 / 2.09.
-# SDFConfig.method does not accept "simls" yet, so SIMLS above is built from the dataclasses directly.
+# Why simls (the default since the config follows the sampler): Kolluri's IMLS (sdf.method: imls)
+# is biased by about H sigma^2 / 2, outward on these convex shapes, which cancels part of the
+# inward faceting error at these sizes: orders 2.27 and 2.84 on this sphere, 2.16 and 2.76 on the
+# torus, and on finer grids the error stops falling (a floor ~1e-5 of the diagonal at 100k samples).
+# simls cancels the bias: 2.03 / 2.14 and 2.04 / 2.09.
 
 
 # --------------------------------------------------------------------------------------------
@@ -248,12 +247,10 @@ def test_cli_sweep_end_to_end(tmp_path, capsys):
     src = _write_xyzn(tmp_path / "sphere.xyzn", Sphere(), 20_000)
     ref = tmp_path / "ref.ply"
     write_mesh(ref, _sphere_reference(6))
-    cfg = tmp_path / "cfg.yaml"
-    cfg.write_text("validation:\n  compare_skimage: false\n")
     out = tmp_path / "out"
     code = main([
         "sweep", str(src), "--resolutions", "24,48,1024", "--reference", str(ref), "--target-error", "1.0",
-        "--max-memory", "3G", "--samples", "20000", "--config", str(cfg), "-o", str(out), "--json",
+        "--max-memory", "3G", "--samples", "20000", "-o", str(out), "--json",
     ])
     captured = capsys.readouterr()
     assert code == 1  # 1024 is refused
