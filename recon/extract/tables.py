@@ -29,7 +29,9 @@ segments on it.
 
 Every configuration is a canonical one moved by one of the cube's 48 symmetries
 (rotations first, then reflections), possibly complemented (inside and outside
-swapped).  Complementing turns "inside separated" into "outside separated", so
+swapped).  Case 14 is the mirror image of case 11, so with reflections in the
+group :func:`canonical_case` never returns it (case 11 plus a reflection comes
+first); it stays listed to keep Lorensen's numbering.  Complementing turns "inside separated" into "outside separated", so
 the complemented use of a canonical case takes the triangulation of that case
 under the opposite rule -- this is where plain complement of Lorensen's table
 cracks, and why each canonical case here has the two variants ``rule="inside"``
