@@ -110,8 +110,16 @@ def summary_row(report: dict[str, Any]) -> dict[str, Any]:
     }
 
 
-def execute_scan(spec: ScanSpec) -> dict[str, Any]:
+def staged_input_path(workdir: str | Path, spec: ScanSpec) -> Path:
+    """Where a staged input is written in the worker: its own name, so messages still name it."""
+    return Path(workdir) / "staged" / Path(spec.input).name
+
+
+def execute_scan(spec: ScanSpec, workdir: str | Path | None = None) -> dict[str, Any]:
     """Reconstruct one scan, render its thumbnail and write its manifest (in this process).
+
+    ``workdir`` (staged mode only; default: a new temporary folder) receives the staged input and
+    the outputs before they are returned.
 
     Returns
     -------
@@ -121,20 +129,23 @@ def execute_scan(spec: ScanSpec) -> dict[str, Any]:
     """
     from recon.config import config_from_dict
     from recon.io._atomic import atomic_write_text
-    from recon.report.render import render_mesh_png
 
     cfg = config_from_dict(spec.config, source=f"{spec.name}: config")
     reconstruct = _resolve(spec.reconstruct)
     scratch = None
     source, outdir = spec.input, spec.outdir
     if spec.staged_input is not None:
-        scratch = Path(tempfile.mkdtemp(prefix="recon-staged-"))
-        source = str(scratch / ("input" + Path(spec.input).suffix))
-        Path(source).write_bytes(spec.staged_input)
+        scratch = Path(workdir) if workdir is not None else Path(tempfile.mkdtemp(prefix="recon-staged-"))
+        staged = staged_input_path(scratch, spec)
+        staged.parent.mkdir(parents=True, exist_ok=True)
+        staged.write_bytes(spec.staged_input)
+        source = str(staged)
         outdir = str(scratch / "out")
     try:
         paths = output_paths(outdir, spec.name, spec.suffix)
         result = reconstruct(source, paths["mesh"], config=cfg)
+        from recon.report.render import render_mesh_png  # VTK loads only for scans that made a mesh
+
         renderer = render_mesh_png(result.mesh, paths["thumbnail"], size=spec.thumbnail_size)
         row = {
             "status": "ok",
@@ -200,13 +211,15 @@ def _child_main(scratch: str, parent_pid: int) -> int:
     from recon.errors import ReconError
 
     try:
-        outcome = execute_scan(spec)
+        outcome = execute_scan(spec, scratch_path / "work")
     except MemoryError as exc:  # also ResourceLimitError: another scan in parallel may have held the memory
         outcome = _failure(f"out of memory: {type(exc).__name__}: {exc}", retryable=True)
     except (ReconError, ValueError, OSError) as exc:  # the scan's own fault: the same again next time
         outcome = _failure(f"{type(exc).__name__}: {' '.join(str(exc).split())}", retryable=False)
     except Exception as exc:  # a bug in recon
         outcome = _failure(f"internal error: {type(exc).__name__}: {' '.join(str(exc).split())}", retryable=False)
+    if spec.staged_input is not None and outcome.get("error"):  # name the input as the user knows it
+        outcome["error"] = outcome["error"].replace(str(staged_input_path(scratch_path / "work", spec)), spec.input)
     from recon.io._atomic import atomic_write_bytes
 
     atomic_write_bytes(scratch_path / "result.pkl", pickle.dumps(outcome))

@@ -28,6 +28,7 @@ import hashlib
 import html
 import io
 import json
+import logging
 import os
 import re
 import threading
@@ -392,6 +393,7 @@ def _run_dask(todo, outdir, config, opts, events, rows) -> None:
         if scheduler == "local":
             cluster = LocalCluster(
                 n_workers=opts["jobs"], threads_per_worker=1, processes=True, dashboard_address=None,
+                silence_logs=logging.WARNING,  # not a line per worker start on the user's terminal
             )
             client = Client(cluster)
             threads = max(1, (os.cpu_count() or 1) // opts["jobs"])
