@@ -34,17 +34,28 @@ sys.path.insert(0, str(ROOT))
 
 
 def cloud(n: int, seed: int = 0) -> np.ndarray:
+    """n points: the aligned bunny scans (subsampled) up to their 110,732 points; above that, points
+    sampled area-uniformly on Stanford's reconstruction (bun_zipper_res2) with 0.1 mm noise; a torus
+    when the shared data is absent."""
     rng = np.random.default_rng(seed)
-    conf = Path(os.environ.get("RECON_DATA", ROOT.parent / "shared" / "data")) / "stanford_bunny/scans/bun3.conf"
-    if conf.is_file():
+    data = Path(os.environ.get("RECON_DATA", ROOT.parent / "shared" / "data")) / "stanford_bunny"
+    if (data / "scans/bun3.conf").is_file():
         from recon.io.points import read_points
 
-        base = read_points(conf).points
-        idx = rng.integers(0, len(base), n) if n > len(base) else rng.permutation(len(base))[:n]
-        p = base[idx]
-        if n > len(base):
-            p = p + rng.normal(scale=2e-4, size=p.shape)
-        return p
+        base = read_points(data / "scans/bun3.conf").points
+        if n <= len(base):
+            return base[np.sort(rng.permutation(len(base))[:n])]
+        import open3d as o3d
+
+        mesh = o3d.io.read_triangle_mesh(str(data / "reference/bun_zipper_res2.ply"))
+        v, f = np.asarray(mesh.vertices), np.asarray(mesh.triangles)
+        a, b, c = v[f[:, 0]], v[f[:, 1]], v[f[:, 2]]
+        area = np.linalg.norm(np.cross(b - a, c - a), axis=1)
+        tri = rng.choice(len(f), n, p=area / area.sum())
+        r1, r2 = rng.uniform(size=(2, n))
+        s1 = np.sqrt(r1)[:, None]
+        p = (1 - s1) * a[tri] + s1 * (1 - r2[:, None]) * b[tri] + s1 * r2[:, None] * c[tri]
+        return p + rng.normal(scale=1e-4, size=p.shape)
     u, v = rng.uniform(0, 2 * np.pi, (2, n))
     return np.c_[(1 + 0.4 * np.cos(v)) * np.cos(u), (1 + 0.4 * np.cos(v)) * np.sin(u), 0.4 * np.sin(v)]
 
@@ -64,10 +75,12 @@ def memory_child(n: int) -> None:
 
     from recon.normals import estimate_normals, orient_normals
 
+    base = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss  # interpreter + numpy/scipy/numba
     rng = np.random.default_rng(0)
-    u, v = rng.uniform(0, 2 * np.pi, (2, n))
-    p = np.c_[(1 + 0.4 * np.cos(v)) * np.cos(u), (1 + 0.4 * np.cos(v)) * np.sin(u), 0.4 * np.sin(v)]
-    base = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    p = np.empty((n, 3))
+    for s in range(0, n, 1 << 20):  # a torus, generated in chunks so the input costs only its 24 B/point
+        u, v = rng.uniform(0, 2 * np.pi, (2, min(1 << 20, n - s)))
+        p[s:s + len(u)] = np.c_[(1 + 0.4 * np.cos(v)) * np.cos(u), (1 + 0.4 * np.cos(v)) * np.sin(u), 0.4 * np.sin(v)]
     t = time.perf_counter()
     nrm = estimate_normals(p, k=16)
     t_est = time.perf_counter() - t
@@ -127,7 +140,8 @@ def main() -> None:
         gib = r["peak_kib"] / 2**20
         per_point = (r["peak_kib"] - r["before_kib"]) * 1024 / n
         print(f"memory n={n:>10,}: peak RSS {gib:6.2f} GiB (estimate {r['t_est']:.1f} s, orient {r['t_orient']:.1f} s); "
-              f"{per_point:.0f} B/point above baseline -> 10M points ~ {(r['before_kib'] * 1024 + per_point * 1e7) / 2**30:.1f} GiB")
+              f"{per_point:.0f} B/point above the {r['before_kib'] / 2**20:.2f} GiB baseline (input included) "
+              f"-> 10M points ~ {(r['before_kib'] * 1024 + per_point * 1e7) / 2**30:.1f} GiB")
 
 
 if __name__ == "__main__":

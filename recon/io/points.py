@@ -84,7 +84,7 @@ def _take(cloud: PointCloud, idx) -> PointCloud:
 def _check_attr(name, a, n, path, width=3):
     if a is None:
         return None
-    a = np.asarray(a, dtype=np.float64)
+    a = np.ascontiguousarray(a, dtype=np.float64)  # also materialises broadcast views
     if a.shape != (n, width):
         raise InvalidInputError(f"{path}: {name} must be ({n}, {width}), got {a.shape}")
     return a

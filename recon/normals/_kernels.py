@@ -316,3 +316,90 @@ def count_conflicts_csr(normals, indptr, indices):
                 c += 1
         total += c
     return total
+
+
+@njit(cache=True)
+def _radix_argsort_u32(keys):
+    """Stable argsort of uint32 keys: two counting passes over 16-bit digits, keys carried along."""
+    n = keys.shape[0]
+    order = np.arange(n).astype(np.int64)
+    k_cur = keys.copy()
+    tmp = np.empty(n, np.int64)
+    k_tmp = np.empty(n, np.uint32)
+    for shift in (0, 16):
+        count = np.zeros(65537, np.int64)
+        for i in range(n):
+            count[((k_cur[i] >> shift) & 0xFFFF) + 1] += 1
+        for d in range(65536):
+            count[d + 1] += count[d]
+        for i in range(n):
+            d = (k_cur[i] >> shift) & 0xFFFF
+            c = count[d]
+            tmp[c] = order[i]
+            k_tmp[c] = k_cur[i]
+            count[d] = c + 1
+        order, tmp = tmp, order
+        k_cur, k_tmp = k_tmp, k_cur
+    return order
+
+
+@njit(cache=True)
+def _find(parent, x):
+    while parent[x] != x:
+        parent[x] = parent[parent[x]]  # path halving
+        x = parent[x]
+    return x
+
+
+@njit(cache=True)
+def kruskal_forest(n, indptr, indices, weights):
+    """Minimum spanning forest of an undirected CSR graph (each edge stored once), Kruskal's way.
+
+    Weights (>= 0, < 2) are quantised to 32-bit keys (steps of 5e-10) and radix sorted, stably,
+    so ties go to the edge stored first: deterministic.  Returns the forest as a symmetric CSR
+    (indptr int64 (n+1,), indices int64).
+    """
+    m = indices.shape[0]
+    keys = np.empty(m, np.uint32)
+    scale = 4294967295.0 / 2.0
+    for e in range(m):
+        w = min(max(weights[e], 0.0), 2.0)
+        keys[e] = np.uint32(w * scale)
+    rows = np.empty(m, np.int64)
+    for i in range(n):
+        for e in range(indptr[i], indptr[i + 1]):
+            rows[e] = i
+    order = _radix_argsort_u32(keys)
+    parent = np.arange(n).astype(np.int64)
+    size = np.ones(n, np.int64)
+    tu = np.empty(max(n - 1, 0), np.int64)
+    tv = np.empty(max(n - 1, 0), np.int64)
+    t = 0
+    for q in range(m):
+        e = order[q]
+        a = _find(parent, rows[e])
+        b = _find(parent, np.int64(indices[e]))
+        if a == b:
+            continue
+        if size[a] < size[b]:
+            a, b = b, a
+        parent[b] = a
+        size[a] += size[b]
+        tu[t] = rows[e]
+        tv[t] = indices[e]
+        t += 1
+        if t == n - 1:
+            break
+    deg = np.zeros(n + 1, np.int64)
+    for s in range(t):
+        deg[tu[s] + 1] += 1
+        deg[tv[s] + 1] += 1
+    tree_ptr = np.cumsum(deg)
+    fill = tree_ptr[:-1].copy()
+    tree_idx = np.empty(2 * t, np.int64)
+    for s in range(t):
+        tree_idx[fill[tu[s]]] = tv[s]
+        fill[tu[s]] += 1
+        tree_idx[fill[tv[s]]] = tu[s]
+        fill[tv[s]] += 1
+    return tree_ptr, tree_idx

@@ -1,8 +1,9 @@
 """Consistent normal orientation: toward known viewpoints, or by propagation over a neighbour graph.
 
 Without a viewpoint (Hoppe et al. 1992): build the kNN graph, weight each edge ``1 - |n_i . n_j|``
-(plus a small distance term so that equal weights on flat parts are broken toward near neighbours
-and no weight is zero), take its minimum spanning forest (scipy, Kruskal), and walk each tree
+(plus a small distance term so that equal weights on flat parts are broken toward near neighbours),
+take its minimum spanning forest (Kruskal in numba over radix-sorted 32-bit weight keys: scipy's
+``minimum_spanning_tree`` spends most of its time in a float64 argsort), and walk each tree
 breadth first from its lowest-index point, flipping each child to agree with its parent.  The walk
 visits each point once: it cannot loop, whatever the input (flat, coplanar, duplicated).
 
@@ -19,8 +20,6 @@ viewpoints when the scanner pose is known.
 from __future__ import annotations
 
 import numpy as np
-import scipy.sparse as sp
-from scipy.sparse.csgraph import minimum_spanning_tree
 from scipy.spatial import cKDTree
 
 from recon.errors import InvalidInputError
@@ -114,14 +113,11 @@ def orient_normals(points, normals, *, k: int = 16, viewpoints=None, view_direct
     med = float(np.median(d1))
     med = med if med > 0 else 1.0
     indptr, indices, weights = _kernels.knn_graph(pts, nrm, nbr, _DIST_WEIGHT / med)
-    graph = sp.csr_matrix((weights, indices, indptr), shape=(n, n))
+    tree_ptr, tree_idx = _kernels.kruskal_forest(n, indptr, indices, weights)
     del weights
-    tree_m = minimum_spanning_tree(graph)
-    del graph
-    tree_m = (tree_m + tree_m.T).tocsr()
     out = nrm.copy()
-    label, ncomp = _kernels.propagate_signs(out, tree_m.indptr.astype(np.int64), tree_m.indices.astype(np.int64))
-    del tree_m
+    label, ncomp = _kernels.propagate_signs(out, tree_ptr, tree_idx)
+    del tree_ptr, tree_idx
     votes = _kernels.extreme_votes(pts, out, label, ncomp, _DIRS)
     comp_flip = votes < 0
     out[comp_flip[label]] *= -1

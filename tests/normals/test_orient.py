@@ -66,6 +66,15 @@ def test_coplanar_grid_terminates_and_is_consistent():
     assert np.all(out[:, 2] == out[0, 2])
 
 
+@pytest.mark.parametrize("scale,offset", [(1e12, 0.0), (1e-12, 0.0), (1.0, 1e6)])
+def test_outward_at_extreme_scales(scale, offset):
+    rng = np.random.default_rng(15)
+    p, true = torus(8000, rng)
+    p = p * scale + offset
+    out, info = orient_normals(p, estimate_normals(p))
+    assert _outward_fraction(out, true) >= 0.999 and info["components"] == 1
+
+
 def test_viewpoint_and_view_direction():
     rng = np.random.default_rng(13)
     p = np.c_[rng.uniform(-1, 1, (3000, 2)), rng.normal(scale=1e-3, size=3000)]
@@ -121,3 +130,30 @@ def test_real_bunny_scans_mst_agrees_with_scanner(data_file):
         by_mst, info = orient_normals(p, n, k=16)
         agree = np.mean(np.einsum("ij,ij->i", by_view, by_mst) > 0)
         assert agree >= 0.995, (int(m.sum()), agree, info)
+
+
+def test_kruskal_forest_matches_scipy_minimum_spanning_tree():
+    import scipy.sparse as sp
+    from scipy.sparse.csgraph import connected_components, minimum_spanning_tree
+
+    from recon.normals import _kernels
+
+    rng = np.random.default_rng(16)
+    n = 3000
+    rows = rng.integers(0, n, 12_000)
+    cols = rng.integers(0, n, 12_000)
+    keep = rows < cols
+    rows, cols = rows[keep], cols[keep]
+    pair, first = np.unique(rows * n + cols, return_index=True)
+    rows, cols = rows[first], cols[first]
+    w = rng.uniform(0.01, 1.9, len(rows))
+    g = sp.csr_matrix((w, (rows, cols)), shape=(n, n))
+    g.sort_indices()
+    ptr, idx = _kernels.kruskal_forest(n, g.indptr.astype(np.int64), g.indices.astype(np.int32), g.data)
+    ours = sp.csr_matrix((np.ones(len(idx)), idx, ptr), shape=(n, n))
+    sym = g.maximum(g.T)
+    total = sym.multiply(ours).sum() / 2
+    ref = minimum_spanning_tree(g)
+    assert np.isclose(total, ref.sum(), rtol=1e-8)
+    assert len(idx) // 2 == ref.nnz
+    assert connected_components(ours)[0] == connected_components(g, directed=False)[0]
