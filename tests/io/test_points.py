@@ -167,6 +167,8 @@ def test_las_numpy_and_meshes(tmp_path):
     np.testing.assert_allclose(c.points, big, atol=0.005 + 1e-9)
     np.testing.assert_allclose(c.colors, C8 / 255.0)
     assert c.info["scale"] == [0.01, 0.01, 0.01]
+    las.write(tmp_path / "a.laz")  # LAZ through laspy's lazrs backend
+    np.testing.assert_array_equal(read_points(tmp_path / "a.laz").points, c.points)
 
     np.save(tmp_path / "a.npy", np.c_[P, N])
     np.testing.assert_array_equal(read_points(tmp_path / "a.npy").normals, N)
