@@ -5,6 +5,7 @@ from __future__ import annotations
 import csv
 import io
 import json
+import os
 from pathlib import Path
 
 import numpy as np
@@ -283,3 +284,11 @@ def test_live_progress_redraws_running_scans_and_eta():
     assert "ok      a: 8 faces, open" in text
     assert "[1/2] 1 ok, 0 failed" in text and "ETA" in text
     assert text.endswith("recon batch: done: 1 ok, 0 failed, 0 unchanged in 1.0 s\n")
+
+
+def test_threads_per_scan_outside_a_dask_worker():
+    from recon.report._worker import _host_of, default_threads
+
+    assert _host_of("tcp://10.0.0.5:40123") == "10.0.0.5" and _host_of("tls://[::1]:8786") == "[::1]"
+    assert default_threads() == os.cpu_count()  # no worker: this process's cores, one slot
+    assert default_threads({"10.0.0.5": 3}) == os.cpu_count()

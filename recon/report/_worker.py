@@ -257,14 +257,25 @@ def reset_cancel() -> None:
     _cancelled.clear()
 
 
-def default_threads() -> int:
-    """Threads per scan inside a Dask worker: this machine's cores shared among its task slots."""
+def default_threads(by_host: dict[str, int] | None = None) -> int:
+    """Threads per scan inside a Dask worker: ``by_host[this worker's host]`` when given (the host's
+    cores shared among the task slots of all workers on it), else this worker's cores over its slots."""
     slots = 1
     with contextlib.suppress(Exception):
         from distributed import get_worker
 
-        slots = int(get_worker().state.nthreads)
+        worker = get_worker()
+        if by_host:
+            host = _host_of(worker.address)
+            if host in by_host:
+                return max(1, int(by_host[host]))
+        slots = int(worker.state.nthreads)
     return max(1, (os.cpu_count() or 1) // max(1, slots))
+
+
+def _host_of(address: str) -> str:
+    """``tcp://10.0.0.5:40123`` -> ``10.0.0.5``."""
+    return address.split("://", 1)[-1].rsplit(":", 1)[0]
 
 
 def _signal_reason(rc: int) -> str:
@@ -334,7 +345,7 @@ def run_isolated(
     *,
     timeout: float | None = None,
     retries: int = 1,
-    threads: int | None = None,
+    threads: int | dict[str, int] | None = None,
     on_start=None,
 ) -> dict[str, Any]:
     """Run one scan in a fresh child process, retrying crashes and timeouts.
@@ -347,8 +358,9 @@ def run_isolated(
     retries : int, default: 1
         Further attempts after a crash (signal, non-zero exit), an out-of-memory failure or a timeout.
         Failures the scan itself causes (unreadable or corrupt input, no surface) are not retried.
-    threads : int, optional
-        Thread count for the child's numba/OpenMP/BLAS pools; ``None``: :func:`default_threads`.
+    threads : int or dict, optional
+        Thread count for the child's numba/OpenMP/BLAS pools; a dict maps Dask worker hosts to counts;
+        ``None`` (or a host not in the dict): :func:`default_threads`.
     on_start : callable, optional
         Called as ``on_start(spec.name, attempt)`` before each attempt (progress display).
 
@@ -362,7 +374,7 @@ def run_isolated(
         raise ValueError(f"retries: expected 0 or more, got {retries}")
     if timeout is not None and timeout <= 0:
         raise ValueError(f"timeout: expected a positive number of seconds, got {timeout}")
-    threads = default_threads() if threads is None else max(1, int(threads))
+    threads = default_threads(threads) if threads is None or isinstance(threads, dict) else max(1, int(threads))
     t0 = time.perf_counter()
     errors = []
     for attempt in range(1, retries + 2):

@@ -399,7 +399,7 @@ def _run_dask(todo, outdir, config, opts, events, rows) -> None:
             threads = max(1, (os.cpu_count() or 1) // opts["jobs"])
         else:
             client = Client(scheduler, timeout=opts.get("connect_timeout", 30))
-            threads = None  # each worker divides its own cores among its task slots
+            threads = _threads_by_host(client)
     futures = {}
     try:
         for i, plan in todo:
@@ -428,6 +428,22 @@ def _run_dask(todo, outdir, config, opts, events, rows) -> None:
         client.close()
         if cluster is not None:
             cluster.close()
+
+
+def _threads_by_host(client) -> dict[str, int]:
+    """Per worker host, its cores divided among the task slots of all its workers (several workers
+    on one machine must not each take every core)."""
+    from recon.report._worker import _host_of
+
+    workers = client.scheduler_info().get("workers", {})
+    cores = client.run(os.cpu_count)
+    slots: Counter = Counter()
+    host_cores: dict[str, int] = {}
+    for address, info in workers.items():
+        host = _host_of(address)
+        slots[host] += int(info.get("nthreads") or 1)
+        host_cores[host] = max(host_cores.get(host, 1), int(cores.get(address) or 1))
+    return {host: max(1, host_cores[host] // slots[host]) for host in slots}
 
 
 def _finish_row(plan: PlannedScan, outcome: dict[str, Any]) -> dict[str, Any]:
