@@ -61,11 +61,12 @@ STATUSES = ("ok", "failed", "refused")
 DEFAULT_MEMORY_FRACTION = 0.5
 DEFAULT_SAMPLES = 100_000
 
-# Bytes per unit of the memory model (predict_memory), measured on the pipeline at
-# resolutions 64-256 (see benchmarks/bench_sweep.py) and rounded up.
+# Bytes per unit of the memory model (predict_memory), fitted on a 100k-point sphere at
+# resolutions 64-256 with the default pipeline (benchmarks/bench_sweep.py) and kept on the
+# safe side: predicted / measured was 1.3-2.6 there.
 BYTES_PER_NODE = 24  # sdf: float32 values, float32 d2, int32 nearest/labels, masks; the cross-check's copies
-BYTES_PER_FACE = 400  # the mesh, its halfedge table for the topology checks, the scikit-image cross-check
-BYTES_PER_BAND_POINT = 100  # per grid point the sdf evaluates: index, accumulators, value
+BYTES_PER_FACE = 250  # the mesh, its halfedge table for the topology checks, the scikit-image cross-check
+BYTES_PER_BAND_POINT = 60  # per grid point the sdf evaluates: index, accumulators, value
 BYTES_PER_POINT = 400  # points, normals, neighbour indices and the k-d trees
 RUNTIME_OVERHEAD = 150 * 2**20  # what a run adds at any size: numba kernels loaded, first-call allocations
 
@@ -367,6 +368,22 @@ def _current_rss_mb() -> float:
         return float("nan")
 
 
+def _peak_rss_mb() -> float | None:
+    """Peak RSS of this process's own address space (Linux ``VmHWM``), in MiB.
+
+    Not ``getrusage(...).ru_maxrss``: Linux carries that across ``exec``, so a spawned
+    worker would report at least its parent's RSS at the time of the spawn.
+    """
+    try:
+        with open("/proc/self/status", encoding="ascii") as fh:
+            for line in fh:
+                if line.startswith("VmHWM:"):
+                    return round(int(line.split()[1]) / 1024, 1)
+    except (OSError, ValueError):
+        pass
+    return None
+
+
 def _warm_imports() -> None:
     # What every run loads anyway, so the baseline excludes it (the numba kernels load from cache).
     import recon.extract.marching_cubes  # noqa: F401
@@ -384,6 +401,7 @@ def _run_in_worker(conn, reconstruct_fn, source, output, cfg) -> None:
         result = reconstruct_fn(source, output, config=cfg)
         payload = {
             "report": result.report,
+            "peak_memory_mb": _peak_rss_mb(),
             "vertices": np.ascontiguousarray(result.mesh.vertices),
             "faces": np.ascontiguousarray(result.mesh.faces),
             "voxel_size": float(result.grid.voxel_size),
@@ -703,7 +721,7 @@ def run_sweep(
         "grid_kind": grid_kind,
         "memory_limit_mb": round(limit / 2**20, 1),
         "memory_measured": (
-            "per run, in a fresh spawned process: peak_memory_mb is that process's peak RSS, "
+            "per run, in a fresh spawned process: peak_memory_mb is that process's peak RSS (VmHWM), "
             "baseline_memory_mb its RSS after imports, before the run, memory_delta_mb the difference "
             "(what predicted_memory_mb predicts)"
             if isolate
@@ -724,12 +742,12 @@ def _fill_run(run: dict[str, Any], payload: dict[str, Any], mesh_path: Path | No
         voxel_size=payload["voxel_size"],
         grid_shape=payload["grid_shape"],
         timings=report.get("timings", {}),
-        peak_memory_mb=report.get("peak_memory_mb"),
+        peak_memory_mb=payload.get("peak_memory_mb") or report.get("peak_memory_mb"),
         baseline_memory_mb=payload["baseline_memory_mb"],
         memory_delta_mb=(
             None
-            if report.get("peak_memory_mb") is None or not math.isfinite(payload["baseline_memory_mb"])
-            else round(report["peak_memory_mb"] - payload["baseline_memory_mb"], 1)
+            if payload.get("peak_memory_mb") is None or not math.isfinite(payload["baseline_memory_mb"])
+            else round(payload["peak_memory_mb"] - payload["baseline_memory_mb"], 1)
         ),
         vertices=int(len(payload["vertices"])),
         faces=int(len(payload["faces"])),
