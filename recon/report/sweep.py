@@ -278,8 +278,9 @@ def recommend_resolution(
     if len(ok) >= 2 and ok[-1]["order"] is not None and ok[-1]["order"] < 1.0:
         rec["plateau"] = (
             f"the error fell with order {ok[-1]['order']:.2f} (< 1) from {ok[-2]['resolution']} to "
-            f"{ok[-1]['resolution']}: beyond that the signed distance itself (sample spacing, noise, "
-            "smoothing) limits accuracy more than the grid"
+            f"{ok[-1]['resolution']}: beyond that something other than the grid limits accuracy (the signed "
+            "distance's sample spacing, noise or smoothing, or, against a reference, parts of it the data "
+            "does not cover: compare error.reference.a_to_b with b_to_a)"
         )
     if not ok:
         rec["reason"] = "no run succeeded"
