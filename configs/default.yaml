@@ -24,6 +24,10 @@ sdf:
   band: null                  # data-proximity band in world units (null = from the sampling density)
   close_holes: false          # seal data holes wider than the band (watertight, less faithful there)
 
+trim:
+  enabled: true               # remove flaps extending an open mesh beyond its data (closed meshes untouched)
+  radius: 1.0                 # a vertex is supported within this many sampling spacings of a sample
+
 validation:
   compare_skimage: true       # extract the same grid with scikit-image; report Hausdorff and area difference
   topology: true              # manifold / watertightness checks

@@ -77,6 +77,16 @@ class SDFConfig:
 
 
 @dataclass(frozen=True)
+class TrimConfig:
+    """Trimming of the flaps that extend an open mesh beyond its data (closed meshes are untouched)."""
+
+    enabled: bool = True
+    """Remove faces reached from the mesh boundary through faces no sample supports."""
+    radius: float = 1.0
+    """A vertex is supported when a sample lies within this many sampling spacings of it."""
+
+
+@dataclass(frozen=True)
 class ValidationConfig:
     """The checks each run does of its own result."""
 
@@ -98,6 +108,7 @@ class PipelineConfig:
     normals: NormalsConfig = field(default_factory=NormalsConfig)
     grid: GridConfig = field(default_factory=GridConfig)
     sdf: SDFConfig = field(default_factory=SDFConfig)
+    trim: TrimConfig = field(default_factory=TrimConfig)
     validation: ValidationConfig = field(default_factory=ValidationConfig)
     output: OutputConfig = field(default_factory=OutputConfig)
 
@@ -160,7 +171,7 @@ def _check_value(value: Any, annotation: Any, path: str, source: str) -> Any:
 
 _POSITIVE = {
     "clean.voxel_size", "clean.outlier_k", "clean.outlier_std_ratio", "normals.k", "grid.resolution",
-    "grid.voxel_size", "grid.max_memory_gb", "sdf.k", "sdf.band",
+    "grid.voxel_size", "grid.max_memory_gb", "sdf.k", "sdf.band", "trim.radius",
 }
 
 

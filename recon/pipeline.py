@@ -3,7 +3,8 @@
 :func:`reconstruct` chains the stages, each of which is also a public function::
 
     read_points -> clean_points -> estimate_normals -> orient_normals
-      -> sample_sdf -> marching_cubes -> analyze_mesh (+ scikit-image cross-check) -> write_mesh
+      -> sample_sdf -> marching_cubes (+ scikit-image cross-check) -> trim_unsupported
+      -> analyze_mesh -> write_mesh
 
 and assembles the run report (a JSON-ready dict whose keys are documented in
 the README, section "The run report").
@@ -60,7 +61,18 @@ class _Timer:
 
 
 def peak_memory_mb() -> float:
-    """Peak resident memory of this process so far, in MiB (Linux reports ru_maxrss in KiB)."""
+    """Peak resident memory of this process so far, in MiB.
+
+    Linux's ``VmHWM``; ``ru_maxrss`` is only the fallback, because Linux carries it across
+    exec, so a freshly spawned worker would report at least its parent's peak.
+    """
+    try:
+        with open("/proc/self/status", encoding="ascii") as fh:
+            for line in fh:
+                if line.startswith("VmHWM:"):
+                    return round(int(line.split()[1]) / 1024.0, 1)
+    except OSError:
+        pass
     return round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0, 1)
 
 
@@ -233,15 +245,27 @@ def reconstruct(
         h = float(grid.voxel_size)
         mesh = marching_cubes(grid.values, 0.0, spacing=(h, h, h), origin=grid.origin)
 
-    topology: dict[str, Any] | None = None
     validation: dict[str, Any] = {}
+    with timer.stage("validate"):
+        # scikit-image sees the same grid: compare before trimming changes the mesh
+        if cfg.validation.compare_skimage:
+            validation = compare_with_skimage(grid, mesh)
+
+    trim_info: dict[str, Any] = {"enabled": cfg.trim.enabled, "faces_removed": 0, "vertices_split": 0}
+    if cfg.trim.enabled:
+        from recon.mesh.trim import trim_unsupported
+
+        with timer.stage("trim"):
+            spacing = float(grid.info.get("spacing", h))
+            mesh, info = trim_unsupported(mesh, cloud.points, cfg.trim.radius * spacing)
+            trim_info.update(info)
+
+    topology: dict[str, Any] | None = None
     with timer.stage("validate"):
         if cfg.validation.topology:
             from recon.mesh.topology import analyze_mesh
 
             topology = analyze_mesh(mesh)
-        if cfg.validation.compare_skimage:
-            validation = compare_with_skimage(grid, mesh)
 
     notes: list[str] = []
     if topology is not None and topology.get("boundary_edges", 0) > 0:
@@ -270,7 +294,7 @@ def reconstruct(
             "points_evaluated": int(grid.info.get("points_evaluated", -1)),
             **{k: v for k, v in grid.info.items() if k != "points_evaluated"},
         },
-        "mesh": {"vertices": mesh.n_vertices, "faces": mesh.n_faces, "path": None},
+        "mesh": {"vertices": mesh.n_vertices, "faces": mesh.n_faces, "path": None, "trim": trim_info},
         "topology": topology,
         "validation": validation,
         "notes": notes,

@@ -1,0 +1,72 @@
+"""Trimming unsupported flaps keeps closed parts closed and the mesh a manifold."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from recon.extract.marching_cubes import marching_cubes
+from recon.mesh.halfedge import validate_connectivity
+from recon.mesh.mesh import Mesh
+from recon.mesh.topology import analyze_mesh
+from recon.mesh.trim import split_nonmanifold_vertices, trim_unsupported
+from tests import mesh_fixtures
+
+
+def test_bowtie_vertex_is_split_into_one_per_fan():
+    bow = mesh_fixtures.bowtie()
+    assert analyze_mesh(bow)["nonmanifold_vertices"] == 1
+    fixed, n = split_nonmanifold_vertices(bow)
+    assert n == 1 and fixed.n_vertices == bow.n_vertices + 1
+    t = analyze_mesh(fixed)
+    assert t["nonmanifold_vertices"] == 0 and t["components"] == 2 and t["boundary_loops"] == 2
+    np.testing.assert_array_equal(fixed.vertices[fixed.faces], bow.vertices[bow.faces])  # same geometry
+    validate_connectivity(fixed, require_manifold=True)
+
+
+def test_manifold_meshes_are_left_alone():
+    for name in ("tetrahedron", "torus", "open_cone"):
+        m = getattr(mesh_fixtures, name)()
+        out, n = split_nonmanifold_vertices(m)
+        assert n == 0 and out is m
+
+
+def _plane_mesh(n=40):
+    """A flat sheet z = 0 over [0, 1]^2 from marching cubes (vertices on a regular lattice)."""
+    x = np.linspace(-0.1, 1.1, n)
+    zz = np.linspace(-0.2, 0.2, 5)
+    vol = np.broadcast_to(zz[None, None, :], (n, n, 5)).copy()
+    h = x[1] - x[0]
+    return marching_cubes(vol, 0.0, spacing=(h, h, zz[1] - zz[0]), origin=(-0.1, -0.1, -0.2)), h
+
+
+def test_flap_beyond_the_data_is_removed_and_supported_part_kept():
+    sheet, h = _plane_mesh()
+    rng = np.random.default_rng(0)
+    data = np.column_stack([rng.uniform(-0.1, 0.5, 20000), rng.uniform(-0.1, 1.1, 20000), np.zeros(20000)])
+    trimmed, info = trim_unsupported(sheet, data, radius=2 * h)
+    assert info["faces_removed"] > 0
+    x = trimmed.vertices[:, 0]
+    # faces with one supported vertex stay, so the edge may reach one face width (sqrt(2) h) further
+    assert x.max() < 0.5 + 2 * h + np.sqrt(2) * h + 1e-9
+    assert x.min() < -0.1 + 1e-9  # the supported part is untouched, to the sheet's own border
+    t = analyze_mesh(trimmed)
+    assert t["nonmanifold_vertices"] == 0 and t["nonmanifold_edges"] == 0 and t["oriented"]
+    validate_connectivity(trimmed, require_manifold=True)
+
+
+def test_closed_mesh_is_never_trimmed():
+    g = np.linspace(-1.5, 1.5, 24)
+    x, y, z = np.meshgrid(g, g, g, indexing="ij")
+    sphere = marching_cubes(np.sqrt(x**2 + y**2 + z**2) - 1.0, 0.0)
+    data = sphere.vertices[sphere.vertices[:, 2] > 0]  # half of it unsupported
+    out, info = trim_unsupported(sphere, data, radius=1e-3)
+    assert out is sphere and info["faces_removed"] == 0
+
+
+def test_unsupported_faces_enclosed_by_supported_ones_stay():
+    sheet, h = _plane_mesh()
+    rng = np.random.default_rng(1)
+    data = np.column_stack([rng.uniform(-0.1, 1.1, 30000), rng.uniform(-0.1, 1.1, 30000), np.zeros(30000)])
+    hole = np.linalg.norm(data[:, :2] - 0.5, axis=1) < 0.2  # a gap in the data, inside the sheet
+    trimmed, info = trim_unsupported(sheet, data[~hole], radius=2 * h)
+    assert info["faces_removed"] == 0 and trimmed.n_faces == sheet.n_faces
