@@ -369,22 +369,6 @@ def _current_rss_mb() -> float:
         return float("nan")
 
 
-def _peak_rss_mb() -> float | None:
-    """Peak RSS of this process's own address space (Linux ``VmHWM``), in MiB.
-
-    Not ``getrusage(...).ru_maxrss``: Linux carries that across ``exec``, so a spawned
-    worker would report at least its parent's RSS at the time of the spawn.
-    """
-    try:
-        with open("/proc/self/status", encoding="ascii") as fh:
-            for line in fh:
-                if line.startswith("VmHWM:"):
-                    return round(int(line.split()[1]) / 1024, 1)
-    except (OSError, ValueError):
-        pass
-    return None
-
-
 def _warm_imports() -> None:
     # What every run loads anyway, so the baseline excludes it (the numba kernels load from cache).
     import recon.extract.marching_cubes  # noqa: F401
@@ -396,13 +380,15 @@ def _warm_imports() -> None:
 
 def _run_in_worker(conn, reconstruct_fn, source, output, cfg) -> None:
     """Spawned child: one pipeline run; sends ("ok", payload) or ("error", type, message)."""
+    from recon.pipeline import peak_memory_mb
+
     try:
         _warm_imports()
         baseline = _current_rss_mb()
         result = reconstruct_fn(source, output, config=cfg)
         payload = {
             "report": result.report,
-            "peak_memory_mb": _peak_rss_mb(),
+            "peak_memory_mb": peak_memory_mb(),
             "vertices": np.ascontiguousarray(result.mesh.vertices),
             "faces": np.ascontiguousarray(result.mesh.faces),
             "voxel_size": float(result.grid.voxel_size),
