@@ -401,16 +401,26 @@ def _run_dask(todo, outdir, config, opts, events, rows) -> None:
             client = Client(scheduler, timeout=opts.get("connect_timeout", 30))
             threads = _threads_by_host(client)
     futures = {}
+
+    def submit(i, plan):
+        fut = client.submit(
+            run_isolated, _spec(plan, outdir, config, opts, stage), timeout=opts["timeout"],
+            retries=opts["retries"], threads=threads,
+            key=f"recon-scan-{plan.name}-{plan.key[:12]}-{os.urandom(4).hex()}", pure=False,
+        )
+        futures[fut] = (i, plan)
+        return fut
+
+    queue = list(todo)
     try:
-        for i, plan in todo:
-            fut = client.submit(
-                run_isolated, _spec(plan, outdir, config, opts, stage), timeout=opts["timeout"],
-                retries=opts["retries"], threads=threads,
-                key=f"recon-scan-{plan.name}-{plan.key[:12]}-{os.urandom(4).hex()}", pure=False,
-            )
-            futures[fut] = (i, plan)
-        for fut in as_completed(list(futures)):
+        # Staged specs carry the input's bytes: keep a few per task slot in flight, not the whole batch.
+        slots = sum(int(w.get("nthreads") or 1) for w in client.scheduler_info().get("workers", {}).values())
+        window = max(2 * slots, 4) if stage else len(queue)
+        running = as_completed([submit(*queue.pop(0)) for _ in range(min(window, len(queue)))])
+        for fut in running:
             i, plan = futures[fut]
+            if queue:
+                running.add(submit(*queue.pop(0)))
             try:
                 outcome = fut.result()
             except Exception as exc:  # KilledWorker: the scan took down allowed-failures workers
@@ -546,6 +556,8 @@ def run_batch(
         if row is not None:
             rows[i] = {"name": plan.name, "input": str(plan.input), **row}
         else:
+            # a stale manifest (other input or config) must not outlive the outputs it described
+            output_paths(outdir, plan.name, suffix)["done"].unlink(missing_ok=True)
             todo.append((i, plan))
     opts = dict(jobs=jobs, scheduler=scheduler, timeout=timeout, retries=retries, suffix=suffix,
                 thumbnail_size=thumbnail_size, reconstruct=reconstruct, stage=stage)
@@ -559,6 +571,11 @@ def run_batch(
             runner(todo, outdir, config, opts, events, rows)
     except KeyboardInterrupt:
         interrupted = True
+    except BaseException:  # e.g. no Dask scheduler at that address: stop the live display, then report it
+        if progress is not None:
+            progress.end(_totals([r for r in rows if r], jobs=jobs, scheduler=scheduler,
+                                 seconds=time.perf_counter() - t0, outdir=outdir))
+        raise
     for i, plan in enumerate(plans):
         if rows[i] is None:
             rows[i] = {"name": plan.name, "input": str(plan.input), "status": "failed", "error": "interrupted",
