@@ -1,0 +1,594 @@
+"""Band-limited signed distance on an adaptive octree: refined only where the surface passes.
+
+The octree describes the same field as :func:`recon.sdf.grid.sample_sdf` at
+``resolution=2**depth`` (same padded box, same voxel size, same band, same
+values bit for bit) without ever allocating anything the size of that grid.
+
+The octree (:class:`Octree`)
+----------------------------
+Arrays, not pointers.  Node ``n`` has a ``level`` (0 = root, ``depth`` =
+finest), integer ``coords`` at its level (the cell spans finest-grid points
+``coords * 2**(depth - level)`` to ``(coords + 1) * 2**(depth - level)``) and
+``children[n]``, eight node ids or ``-1`` for a leaf.  Nodes are sorted by
+level (``offsets[l]:offsets[l + 1]`` are the nodes of level ``l``) and within a
+level by Morton code.
+
+**Octant bit order** (the one place it is spelled out here): child ``o`` (0..7)
+of a node at coords ``c`` has coords ``2 * c + ((o >> 0) & 1, (o >> 1) & 1,
+(o >> 2) & 1)``, bit 0 along axis 0 (x), bit 1 along y, bit 2 along z -- the
+corner order of :mod:`recon.extract.tables` (corner ``c`` of a cell is at
+offset ``CORNER_OFFSETS[c]``).  Morton codes interleave the coordinate bits in
+the same order (bit ``3 b + a`` is bit ``b`` of axis ``a``), so the children of
+a node are consecutive and in octant order.
+
+Where it is refined
+-------------------
+A node is split when its cell contains a *crossing cell*: a finest cell whose 8
+corners are all in the band (evaluated) and carry both signs.  These are
+exactly the cells the dense grid's marching cubes triangulates:
+
+* a kept (all 8 corners finite) dense cell with an evaluated corner of each
+  sign cannot have a filled corner: ``drop_contradicting_fill`` sets to NaN every
+  filled value sharing a cell with an evaluated value of the other sign, and a
+  filled value disagrees with one of the two;
+* a kept cell whose evaluated corners all have one sign has fills of that sign
+  only (the others were dropped), so no crossing;
+* a cell with no evaluated corner has its 8 corners face-connected through
+  its edges, so they lie in one undefined component and take one fill value.
+
+So the mesh depends on the evaluated band values alone, not on how the sign of
+the undefined region is resolved, and refining to the finest level around
+every crossing cell (and nowhere else) is exact, not a heuristic: no crossing
+cell stays coarse.  The finest leaves are the 8 children of each refined node
+at level ``depth - 1``; their corners (the 3 x 3 x 3 grid points of each such
+node) are stored once each, keyed by :func:`corner_key`.
+
+How it is evaluated
+-------------------
+The finest grid is cut into bricks of 32 cells; every brick a sample's band ball
+meets is evaluated alone by the dense grid's own arithmetic
+(``_octree_kernels.evaluate_bricks``), then only the finest leaves' corners are
+kept.  Time therefore follows the band's volume (as the dense grid's does: the
+band is ``2.5 * spacing + 2 h`` thick, so once ``h`` is below the sample
+spacing it is many voxels thick), memory follows the surface: per brick
+``(B + 1)**3`` scratch entries, globally the refined nodes and their corners.
+
+Sign away from the data
+-----------------------
+Coarse leaves carry ``leaf_sign`` (+1 outside, -1 inside, 0 unknown).  A leaf
+holding evaluated points takes their sign when they agree (a coarse leaf
+contains no crossing cell, so they agree unless the surface runs out at the
+band's rim: a hole in the data).  A leaf holding none takes the sign of its
+region, labelled on the grid of bricks (a flood fill at 32-voxel resolution):
+empty bricks face-connected to the grid border are outside, enclosed ones take
+the majority sign of the evaluated points of the bricks around them.  This is
+coarser than the dense grid's ``resolve_sign`` (which labels voxels), but it
+never touches the mesh (see above); it says which side of the surface the
+empty space lies on, e.g. for a later adaptive extraction.  Holes in the data
+wider than the band stay open exactly as in the dense grid: the cells there
+are not all evaluated, so none is triangulated.  ``close_holes`` is not
+offered here.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+from scipy import ndimage
+
+from recon.errors import InvalidInputError, ResourceLimitError
+from recon.sdf import _octree_kernels as _ok
+from recon.sdf.grid import METHODS, _as_points, _check_resolution, estimate_spacing, grid_geometry
+
+BRICK = 32
+"""Cells per side of an evaluation brick (a power of two)."""
+
+MAX_DEPTH = 11
+_METHOD_CODE = {"hoppe": 0, "imls": 1, "simls": 2}
+_CHUNK = 48  # bricks per kernel call: bounds the scratch buffers (about 2.5 MB a brick)
+
+
+@dataclass(frozen=True, eq=False)
+class Octree:
+    """An octree stored as flat arrays, nodes sorted by level then Morton code.
+
+    Attributes
+    ----------
+    depth : int
+        Level of the finest nodes (the root is level 0).
+    level : (N,) int8
+        Level of each node.
+    coords : (N, 3) int32
+        Integer cell coordinates of each node at its own level.
+    children : (N, 8) int32
+        Node ids of the 8 children in octant order (module docstring), ``-1``
+        for a leaf.  A node has all 8 children or none.
+    offsets : (depth + 2,) int64
+        Nodes of level ``l`` are ``offsets[l]:offsets[l + 1]``.
+    """
+
+    depth: int
+    level: np.ndarray
+    coords: np.ndarray
+    children: np.ndarray
+    offsets: np.ndarray
+
+    @property
+    def n_nodes(self) -> int:
+        return int(self.level.shape[0])
+
+    @property
+    def is_leaf(self) -> np.ndarray:
+        """(N,) bool."""
+        return self.children[:, 0] < 0
+
+    def nodes_per_level(self) -> list[int]:
+        return [int(n) for n in np.diff(self.offsets)]
+
+    def leaves_per_level(self) -> list[int]:
+        leaf = self.is_leaf
+        return [int(leaf[self.offsets[lv]:self.offsets[lv + 1]].sum()) for lv in range(self.depth + 1)]
+
+
+@dataclass(frozen=True, eq=False)
+class OctreeSDF:
+    """The band-limited signed distance on an adaptive octree.
+
+    Attributes
+    ----------
+    octree : Octree
+    corner_keys : (K,) int64, sorted
+        :func:`corner_key` of every distinct corner of the finest leaves.
+    corner_values : (K,) float32
+        Signed distance there, positive outside; NaN outside the band.  Equal
+        to the dense grid's value at that grid point.
+    key_bits : int
+        Bits per axis in the keys (``depth + 1``).
+    origin : (3,) float64
+        World position of finest-grid point ``(0, 0, 0)``.
+    voxel_size : float
+        Finest grid spacing ``h``.
+    shape : tuple of 3 int
+        Points per axis of the equivalent dense grid (``sample_sdf`` at
+        ``resolution=2**depth``); the octree's root spans ``2**depth`` cells on
+        every axis, which may reach past it on the shorter axes.
+    crossing : (M,) int64
+        Node ids of the crossing leaves (finest cells with 8 evaluated corners
+        of both signs), increasing.
+    crossing_corners : (M, 8) int64
+        Indices into ``corner_keys`` of each crossing leaf's corners, corner
+        order of :mod:`recon.extract.tables`.
+    leaf_sign : (N,) int8
+        Per node: +1 outside, -1 inside, 0 unknown/mixed or not a leaf (module
+        docstring, "Sign away from the data").
+    info : dict
+        ``depth``, ``method``, ``spacing``, ``sigma``, ``band``, ``padding``,
+        ``nodes_per_level``, ``leaves_per_level``, ``nodes``, ``leaves``,
+        ``crossing_leaves``, ``corners`` (distinct stored corners),
+        ``points_evaluated`` (distinct band points evaluated: the dense grid's
+        ``points_evaluated``), ``evaluations`` (including the brick faces
+        evaluated twice), ``bricks``, ``memory_bytes`` (the arrays returned),
+        ``dense_bytes`` (what the dense grid's values alone would take),
+        ``timings`` (seconds per step).
+    """
+
+    octree: Octree
+    corner_keys: np.ndarray
+    corner_values: np.ndarray
+    key_bits: int
+    origin: np.ndarray
+    voxel_size: float
+    shape: tuple
+    crossing: np.ndarray
+    crossing_corners: np.ndarray
+    leaf_sign: np.ndarray
+    info: dict = field(default_factory=dict)
+
+    @property
+    def depth(self) -> int:
+        return self.octree.depth
+
+    def corner_coords(self) -> np.ndarray:
+        """(K, 3) int64 finest-grid coordinates of the stored corners."""
+        return unpack_keys(self.corner_keys, self.key_bits)
+
+
+def corner_key(coords, bits: int) -> np.ndarray:
+    """Keys of finest-grid points: ``(x << 2 bits) | (y << bits) | z``.
+
+    Parameters
+    ----------
+    coords : (N, 3) int
+    bits : int
+        Bits per axis (``depth + 1``: coordinates run to ``2**depth``).
+
+    Returns
+    -------
+    (N,) int64
+    """
+    c = np.asarray(coords, dtype=np.int64)
+    return (c[:, 0] << (2 * bits)) | (c[:, 1] << bits) | c[:, 2]
+
+
+def unpack_keys(keys, bits: int) -> np.ndarray:
+    """Inverse of :func:`corner_key`: (N, 3) int64 coordinates."""
+    k = np.asarray(keys, dtype=np.int64)
+    mask = (1 << bits) - 1
+    return np.stack([(k >> (2 * bits)) & mask, (k >> bits) & mask, k & mask], axis=1)
+
+
+def _check_depth(depth) -> int:
+    if isinstance(depth, bool) or not isinstance(depth, (int, np.integer)):
+        raise InvalidInputError(f"depth must be an integer, got {depth!r}")
+    d = int(depth)
+    lo = int(math.ceil(math.log2(8)))
+    if not lo <= d <= MAX_DEPTH:
+        raise InvalidInputError(f"depth must be between {lo} and {MAX_DEPTH} (2**depth cells), got {d}")
+    _check_resolution(2**d)
+    return d
+
+
+def sample_sdf_octree(
+    points,
+    normals,
+    *,
+    depth,
+    k=8,
+    method="simls",
+    band=None,
+    band_factor=2.5,
+    band_voxels=2.0,
+    sigma_factor=1.0,
+    max_memory=None,
+):
+    """Signed distance to oriented samples on an octree refined only where the surface passes.
+
+    Parameters
+    ----------
+    points : (N, 3) float64
+        Samples of the surface.
+    normals : (N, 3) float64
+        Their outward normals (normalised here; must not be zero).
+    depth : int
+        Finest level: ``2**depth`` cells along the longest side of the padded
+        box, the grid of ``sample_sdf(..., resolution=2**depth)``; 3..11.
+    k, method, band, band_factor, band_voxels, sigma_factor
+        As in :func:`recon.sdf.grid.sample_sdf` (same defaults, same meaning).
+    max_memory : int, optional
+        Bytes; refuse with :class:`~recon.errors.ResourceLimitError` when the
+        predicted peak (scratch buffers plus the corners and nodes, estimated
+        from the band's size) exceeds it.
+
+    Returns
+    -------
+    OctreeSDF
+
+    Raises
+    ------
+    InvalidInputError
+        Bad arrays or arguments; the message names the argument.
+    ResourceLimitError
+        The predicted memory exceeds ``max_memory``.
+    """
+    timings = {}
+    t0 = time.perf_counter()
+    depth = _check_depth(depth)
+    pts = _as_points(points, "points")
+    nrm = _as_points(normals, "normals")
+    if nrm.shape != pts.shape:
+        raise InvalidInputError(f"normals must match points' shape {pts.shape}, got {nrm.shape}")
+    length = np.linalg.norm(nrm, axis=1)
+    if len(length) and not (length > 1e-12).all():
+        bad = int(np.flatnonzero(length <= 1e-12)[0])
+        raise InvalidInputError(f"normals must be non-zero; row {bad} is {nrm[bad].tolist()}")
+    nrm = np.ascontiguousarray(nrm / length[:, None])
+    if method not in METHODS:
+        raise InvalidInputError(f"method must be one of {METHODS}, got {method!r}")
+    if isinstance(k, bool) or not isinstance(k, (int, np.integer)) or k < 1:
+        raise InvalidInputError(f"k must be a positive integer, got {k!r}")
+    for name, val in (("band_factor", band_factor), ("band_voxels", band_voxels), ("sigma_factor", sigma_factor)):
+        if not (isinstance(val, (int, float, np.floating, np.integer)) and math.isfinite(val) and val >= 0):
+            raise InvalidInputError(f"{name} must be a finite number >= 0, got {val!r}")
+    if not sigma_factor > 0:
+        raise InvalidInputError(f"sigma_factor must be > 0, got {sigma_factor!r}")
+    if band is not None and not (math.isfinite(float(band)) and float(band) > 0):
+        raise InvalidInputError(f"band must be a positive number of world units, got {band!r}")
+    resolution = 2**depth
+
+    # Geometry, band and sample order: the statements of sample_sdf, so that every number matches.
+    spacing = estimate_spacing(pts, k=int(k))
+    sigma = float(sigma_factor) * spacing
+    padding = 4
+    for _ in range(8):
+        origin, h, shape = grid_geometry(pts, resolution=resolution, padding=padding)
+        bw = float(band) if band is not None else band_factor * spacing + band_voxels * h
+        need = int(math.ceil(bw / h)) + 2
+        if need <= padding:
+            break
+        padding = need
+    else:  # pragma: no cover - the iteration converges in two or three steps
+        raise InvalidInputError(f"could not fit a band of {bw:g} into the grid")
+    if bw < h * math.sqrt(3):
+        raise InvalidInputError(
+            f"band must be at least a cell diagonal (sqrt(3) * voxel size = {h * math.sqrt(3):g}), got {bw:g}"
+        )
+    block = h * max(1, int(math.ceil(bw / h)))
+    cell = np.floor((pts - origin) / block).astype(np.int64)
+    order = np.argsort((cell[:, 0] * (shape[1] + 1) + cell[:, 1]) * (shape[2] + 1) + cell[:, 2], kind="stable")
+    pts = np.ascontiguousarray(pts[order])
+    nrm = np.ascontiguousarray(nrm[order])
+    del cell, order
+    nx, ny, nz = shape
+    bsize = min(BRICK, resolution)
+    bits = depth + 1
+    timings["setup"] = time.perf_counter() - t0
+
+    # Bricks each sample's ball meets (closed boxes: a point on a shared face belongs to both).
+    t = time.perf_counter()
+    brick_ids, pair_start, pair_sample, nb_axes = _brick_pairs(pts, origin, h, bw, bsize, shape)
+    nb = len(brick_ids)
+    bz_ = brick_ids % nb_axes[2]
+    by_ = (brick_ids // nb_axes[2]) % nb_axes[1]
+    bx_ = brick_ids // (nb_axes[1] * nb_axes[2])
+    brick_lo = np.ascontiguousarray(np.stack([bx_, by_, bz_], axis=1) * bsize, dtype=np.int64)
+    if max_memory is not None:
+        # scratch per chunk, plus corners and nodes, bounded by the band's volume around the samples
+        per_brick = (bsize + 1) ** 3 * 28 + bsize**3 * 40
+        ball = 4.0 / 3.0 * math.pi * (bw / h) ** 3
+        est_band = min(nb * (bsize + 1) ** 3, len(pts) * ball)
+        need = _CHUNK * per_brick + int(est_band * 2)
+        if need > max_memory:
+            raise ResourceLimitError(
+                f"depth {depth} over {nb} bricks needs about {need / 2**20:.0f} MiB, over "
+                f"max_memory={max_memory / 2**20:.0f} MiB; lower the depth or the band"
+            )
+    timings["bricks"] = time.perf_counter() - t
+
+    t = time.perf_counter()
+    parts = _evaluate(pts, nrm, origin, h, shape, bw, sigma, _METHOD_CODE[method], bsize, bits,
+                      brick_lo, pair_start, pair_sample)
+    timings["evaluate"] = time.perf_counter() - t
+
+    t = time.perf_counter()
+    ckeys, inverse = np.unique(parts["corner_key"], return_inverse=True)
+    cvals = np.empty(len(ckeys), dtype=np.float32)
+    cvals[inverse] = parts["corner_val"]
+    cross_corners = inverse[parts["cross_corner"]].astype(np.int64).reshape(-1, 8)
+    del inverse
+    parent_coords = unpack_keys(parts["par_key"], bits) >> 1
+    tree, level_codes = _build_octree(parent_coords, depth)
+    cross_coords = unpack_keys(parts["cross_key"], bits)
+    cross_codes = _ok.morton_encode(np.ascontiguousarray(cross_coords), depth)
+    pos = np.searchsorted(level_codes[depth], cross_codes)
+    crossing = tree.offsets[depth] + pos
+    srt = np.argsort(crossing, kind="stable")
+    crossing = np.ascontiguousarray(crossing[srt])
+    cross_corners = np.ascontiguousarray(cross_corners[srt])
+    timings["octree"] = time.perf_counter() - t
+
+    t = time.perf_counter()
+    leaf_sign = _leaf_signs(tree, level_codes, parts, brick_ids, nb_axes, bsize, cvals, ckeys, bits, shape)
+    timings["sign"] = time.perf_counter() - t
+
+    leaves = tree.leaves_per_level()
+    memory = sum(a.nbytes for a in (tree.level, tree.coords, tree.children, ckeys, cvals, crossing,
+                                    cross_corners, leaf_sign))
+    info = {
+        "depth": depth,
+        "method": method,
+        "spacing": spacing,
+        "sigma": sigma,
+        "band": bw,
+        "band_voxels": bw / h,
+        "padding": padding,
+        "k": int(k),
+        "nodes": tree.n_nodes,
+        "nodes_per_level": tree.nodes_per_level(),
+        "leaves_per_level": leaves,
+        "leaves": int(sum(leaves)),
+        "crossing_leaves": int(len(crossing)),
+        "corners": int(len(ckeys)),
+        "points_evaluated": int(parts["n_band_owned"]),
+        "evaluations": int(parts["n_band_all"]),
+        "bricks": int(nb),
+        "brick_cells": int(bsize),
+        "memory_bytes": int(memory),
+        "dense_bytes": int(4 * nx * ny * nz),
+        "timings": {key: round(v, 4) for key, v in timings.items()},
+    }
+    info["timings"]["total"] = round(time.perf_counter() - t0, 4)
+    return OctreeSDF(
+        octree=tree, corner_keys=ckeys, corner_values=cvals, key_bits=bits, origin=origin, voxel_size=float(h),
+        shape=tuple(int(s) for s in shape), crossing=crossing, crossing_corners=cross_corners,
+        leaf_sign=leaf_sign, info=info,
+    )
+
+
+def _brick_pairs(pts, origin, h, band, bsize, shape):
+    """(brick id, sample) pairs, sorted by brick then sample, as CSR: ``(brick_ids, start, samples, nb_axes)``."""
+    nb_axes = np.array([max(1, -(-(n - 1) // bsize)) for n in shape], dtype=np.int64)
+    c = (pts - origin) / h
+    rb = band / h
+    # brick q holds points [q B, (q + 1) B]: the ball [c - rb, c + rb] meets it for
+    # ceil((c - rb) / B) - 1 <= q <= floor((c + rb) / B)
+    lo = np.clip(np.ceil((c - rb) / bsize).astype(np.int64) - 1, 0, nb_axes - 1)
+    hi = np.clip(np.floor((c + rb) / bsize).astype(np.int64), 0, nb_axes - 1)
+    span = hi - lo + 1
+    ids_list, smp_list = [], []
+    sample = np.arange(len(pts), dtype=np.int64)
+    for dx in range(int(span[:, 0].max())):
+        for dy in range(int(span[:, 1].max())):
+            for dz in range(int(span[:, 2].max())):
+                sel = (dx < span[:, 0]) & (dy < span[:, 1]) & (dz < span[:, 2])
+                q = lo[sel] + np.array([dx, dy, dz])
+                ids_list.append((q[:, 0] * nb_axes[1] + q[:, 1]) * nb_axes[2] + q[:, 2])
+                smp_list.append(sample[sel])
+    ids = np.concatenate(ids_list)
+    smp = np.concatenate(smp_list)
+    order = np.lexsort((smp, ids))
+    ids = ids[order]
+    smp = np.ascontiguousarray(smp[order])
+    brick_ids, start = np.unique(ids, return_index=True)
+    start = np.append(start, len(ids)).astype(np.int64)
+    return brick_ids, start, smp, nb_axes
+
+
+def _evaluate(pts, nrm, origin, h, shape, band, sigma, method, bsize, bits, brick_lo, pair_start, pair_sample):
+    """Run the brick kernel chunk by chunk and keep what it found (module docstring)."""
+    nx, ny, nz = shape
+    nb = len(brick_lo)
+    n_pt = (bsize + 1) ** 3
+    n_cell = bsize**3
+    n_par_max = (bsize // 2) ** 3
+    out = {key: [] for key in ("par_key", "cross_key", "cross_corner", "corner_key", "corner_val")}
+    totals = {"n_band_owned": 0, "n_band_all": 0}
+    sign_count = np.zeros((nb, 2), dtype=np.int64)
+    corner_base = 0
+    for c0 in range(0, nb, _CHUNK):
+        c1 = min(nb, c0 + _CHUNK)
+        m = c1 - c0
+        n_band_owned = np.zeros(m, np.int64)
+        n_band_all = np.zeros(m, np.int64)
+        n_cross = np.zeros(m, np.int64)
+        n_par = np.zeros(m, np.int64)
+        n_corner = np.zeros(m, np.int64)
+        par_key = np.empty((m, n_par_max), np.int64)
+        cross_key = np.empty((m, n_cell), np.int64)
+        cross_corner = np.empty((m, n_cell, 8), np.int32)
+        corner_key = np.empty((m, n_pt), np.int64)
+        corner_val = np.empty((m, n_pt), np.float32)
+        ps = pair_start[c0:c1 + 1]
+        _ok.evaluate_bricks(
+            pts, nrm, origin, float(h), nx, ny, nz, float(band), float(sigma), method, bsize, bits,
+            brick_lo[c0:c1], ps - ps[0], pair_sample[ps[0]:ps[-1]],
+            n_band_owned, n_band_all, n_cross, n_par, n_corner,
+            par_key, cross_key, cross_corner, corner_key, corner_val, sign_count[c0:c1],
+        )
+        totals["n_band_owned"] += int(n_band_owned.sum())
+        totals["n_band_all"] += int(n_band_all.sum())
+        keep_par = np.arange(n_par_max) < n_par[:, None]
+        keep_cross = np.arange(n_cell) < n_cross[:, None]
+        keep_corner = np.arange(n_pt) < n_corner[:, None]
+        out["par_key"].append(par_key[keep_par])
+        out["cross_key"].append(cross_key[keep_cross])
+        # corner positions within a brick's list -> positions in the concatenated list
+        base = corner_base + np.concatenate([[0], np.cumsum(n_corner)[:-1]])
+        out["cross_corner"].append((cross_corner + base[:, None, None])[keep_cross].astype(np.int64))
+        out["corner_key"].append(corner_key[keep_corner])
+        out["corner_val"].append(corner_val[keep_corner])
+        corner_base += int(n_corner.sum())
+    parts = {key: (np.concatenate(v) if v else np.empty(0)) for key, v in out.items()}
+    parts["par_key"] = parts["par_key"].astype(np.int64)
+    parts["cross_key"] = parts["cross_key"].astype(np.int64)
+    parts["cross_corner"] = parts["cross_corner"].astype(np.int64).reshape(-1, 8)
+    parts["corner_key"] = parts["corner_key"].astype(np.int64)
+    parts["corner_val"] = parts["corner_val"].astype(np.float32)
+    parts.update(totals)
+    parts["sign_count"] = sign_count
+    return parts
+
+
+def _build_octree(parent_coords, depth):
+    """The octree whose refined nodes at level ``depth - 1`` are ``parent_coords`` (and all their ancestors).
+
+    Returns the :class:`Octree` and, per level, the sorted Morton codes of its nodes.
+    """
+    internal = [None] * depth
+    if len(parent_coords):
+        internal[depth - 1] = np.unique(_ok.morton_encode(np.ascontiguousarray(parent_coords), depth - 1))
+        for lv in range(depth - 1, 0, -1):
+            internal[lv - 1] = np.unique(internal[lv] >> 3)
+    else:
+        for lv in range(depth):
+            internal[lv] = np.empty(0, np.int64)
+    codes = [np.zeros(1, np.int64)]
+    for lv in range(1, depth + 1):
+        par = internal[lv - 1]
+        codes.append(((par[:, None] << 3) | np.arange(8, dtype=np.int64)).reshape(-1))
+    sizes = np.array([len(c) for c in codes], dtype=np.int64)
+    offsets = np.concatenate([[0], np.cumsum(sizes)]).astype(np.int64)
+    n = int(offsets[-1])
+    if n >= 2**31:
+        raise ResourceLimitError(f"the octree would have {n} nodes, more than int32 child ids can name")
+    level = np.repeat(np.arange(depth + 1, dtype=np.int8), sizes)
+    coords = np.empty((n, 3), dtype=np.int32)
+    children = np.full((n, 8), -1, dtype=np.int32)
+    for lv in range(depth + 1):
+        coords[offsets[lv]:offsets[lv + 1]] = _ok.morton_decode(codes[lv], lv)
+        if lv < depth and len(internal[lv]):
+            where = offsets[lv] + np.searchsorted(codes[lv], internal[lv])
+            first = offsets[lv + 1] + 8 * np.arange(len(internal[lv]), dtype=np.int64)
+            children[where] = (first[:, None] + np.arange(8)).astype(np.int32)
+    return Octree(depth=depth, level=level, coords=coords, children=children, offsets=offsets), codes
+
+
+def _leaf_signs(tree, level_codes, parts, brick_ids, nb_axes, bsize, cvals, ckeys, bits, shape):
+    """+1 / -1 / 0 per node (module docstring, "Sign away from the data")."""
+    depth = tree.depth
+    sign = np.zeros(tree.n_nodes, dtype=np.int8)
+    leaf = tree.is_leaf
+    # finest leaves: from their corners' evaluated values, where those agree
+    lo, hi = tree.offsets[depth], tree.offsets[depth + 1]
+    fin = np.arange(lo, hi)
+    if len(fin):
+        base = tree.coords[fin].astype(np.int64)
+        pos = np.zeros(len(fin), np.int64)
+        neg = np.zeros(len(fin), np.int64)
+        for c in range(8):
+            off = np.array([(c >> 0) & 1, (c >> 1) & 1, (c >> 2) & 1])
+            idx = np.searchsorted(ckeys, corner_key(base + off, bits))
+            v = cvals[np.minimum(idx, len(cvals) - 1)]
+            pos += v >= 0
+            neg += v < 0
+        sign[fin] = np.where((pos > 0) & (neg == 0), 1, np.where((neg > 0) & (pos == 0), -1, 0))
+    # coarse leaves: the brick grid's labelling
+    nbx, nby, nbz = (int(n) for n in nb_axes)
+    counts = np.zeros((nbx * nby * nbz, 2), dtype=np.int64)
+    counts[brick_ids] = parts["sign_count"]
+    counts = counts.reshape(nbx, nby, nbz, 2)
+    has_data = counts.sum(axis=3) > 0
+    bsign = np.zeros((nbx, nby, nbz), dtype=np.int8)
+    bsign[has_data & (counts[..., 1] == 0)] = 1
+    bsign[has_data & (counts[..., 0] == 0)] = -1
+    labels, n_comp = ndimage.label(~has_data)
+    if n_comp:
+        border = np.zeros(n_comp + 1, dtype=bool)
+        for face in (labels[0], labels[-1], labels[:, 0], labels[:, -1], labels[:, :, 0], labels[:, :, -1]):
+            border[np.unique(face)] = True
+        # votes: evaluated points of the data bricks face-adjacent to each empty component
+        votes = np.zeros((n_comp + 1, 2), dtype=np.int64)
+        for axis in range(3):
+            for shift in (1, -1):
+                nb_lab = np.roll(labels, shift, axis=axis)
+                valid = np.ones(labels.shape, dtype=bool)
+                sl = [slice(None)] * 3
+                sl[axis] = 0 if shift == 1 else -1
+                valid[tuple(sl)] = False
+                sel = valid & has_data & (nb_lab > 0)
+                np.add.at(votes, nb_lab[sel], counts[sel])
+        comp_sign = np.where(border, 1, np.where(votes[:, 1] > votes[:, 0], -1, np.where(votes[:, 0] > 0, 1, 0)))
+        comp_sign[0] = 0
+        bsign = np.where(has_data, bsign, comp_sign[labels]).astype(np.int8)
+    # a coarse leaf at level l spans 2**(depth - l) cells; take the sign of the brick (or bricks) it lies in
+    for lv in range(depth):
+        ids = np.arange(tree.offsets[lv], tree.offsets[lv + 1])
+        ids = ids[leaf[ids]]
+        if not len(ids):
+            continue
+        size = 2 ** (depth - lv)
+        lo_pt = tree.coords[ids].astype(np.int64) * size
+        if size >= bsize:
+            # whole bricks: all of them empty (the leaf holds no crossing cell); they agree unless a hole
+            first = np.minimum(lo_pt // bsize, nb_axes - 1)
+            last = np.minimum((lo_pt + size - 1) // bsize, nb_axes - 1)
+            s_first = bsign[first[:, 0], first[:, 1], first[:, 2]]
+            s_last = bsign[last[:, 0], last[:, 1], last[:, 2]]
+            sign[ids] = np.where(s_first == s_last, s_first, 0)
+        else:
+            q = np.minimum(lo_pt // bsize, nb_axes - 1)
+            sign[ids] = bsign[q[:, 0], q[:, 1], q[:, 2]]
+    sign[~leaf] = 0
+    return sign
