@@ -10,7 +10,7 @@ Usage::
 - orientation without viewpoint: ``recon.orient_normals(k=16)`` vs Open3D
   ``orient_normals_consistent_tangent_plane(16)``; Open3D is timed once per size (it takes
   tens of seconds to minutes);
-- peak RSS of estimation + orientation, each size in a fresh subprocess, with the per-point
+- peak RSS (VmHWM) of estimation + orientation, each size in a fresh subprocess, with the per-point
   figure and its extrapolation to 10M points.
 
 Clouds: the three aligned bunny scans (110,732 points) when the shared data is present, a noisy
@@ -69,13 +69,20 @@ def median_time(fn, repeat):
     return float(np.median(ts))
 
 
-def memory_child(n: int) -> None:
-    """Run estimation + orientation on n points; print peak RSS (ru_maxrss) as JSON."""
-    import resource
+def _peak_rss_kib() -> int:
+    """This process's peak RSS (VmHWM).  Not ru_maxrss: Linux carries that across exec from the parent."""
+    with open("/proc/self/status") as fh:
+        for line in fh:
+            if line.startswith("VmHWM:"):
+                return int(line.split()[1])
+    raise RuntimeError("no VmHWM in /proc/self/status")
 
+
+def memory_child(n: int) -> None:
+    """Run estimation + orientation on n points; print peak RSS (VmHWM) as JSON."""
     from recon.normals import estimate_normals, orient_normals
 
-    base = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss  # interpreter + numpy/scipy/numba
+    base = _peak_rss_kib()  # interpreter + numpy/scipy/numba
     rng = np.random.default_rng(0)
     p = np.empty((n, 3))
     for s in range(0, n, 1 << 20):  # a torus, generated in chunks so the input costs only its 24 B/point
@@ -87,7 +94,7 @@ def memory_child(n: int) -> None:
     t = time.perf_counter()
     _, info = orient_normals(p, nrm, k=16)
     t_or = time.perf_counter() - t
-    peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    peak = _peak_rss_kib()
     print(json.dumps({"n": n, "peak_kib": peak, "before_kib": base, "t_est": t_est, "t_orient": t_or,
                       "components": info["components"]}))
 

@@ -3,8 +3,9 @@
 For each point, the neighbourhood is the point itself and its ``k`` nearest other points (so
 ``k + 1`` points; Open3D's ``KDTreeSearchParamKNN(k + 1)`` is the same neighbourhood).  The normal
 is the eigenvector of the smallest eigenvalue of the neighbourhood's covariance, found by a closed
-form symmetric 3x3 solver in a numba kernel (`_kernels.pca_normals`); the kNN query (scipy
-``cKDTree``, all cores) runs in chunks so that 10M points need ~1 GiB of scratch beyond the output.
+form symmetric 3x3 solver in a numba kernel (`_kernels.pca_normals`), on the points in Morton
+order for memory locality; the kNN query (scipy ``cKDTree``, all cores) runs in chunks so that
+its float64 distances stay bounded (10M points: 5.9 GiB peak for estimation + orientation).
 """
 
 from __future__ import annotations
@@ -57,11 +58,16 @@ def spatial_order(points: np.ndarray) -> np.ndarray:
     return np.argsort(_kernels.morton_codes(points, lo, scale), kind="stable")
 
 
-def knn(tree: cKDTree, points: np.ndarray, k: int, chunk: int = CHUNK) -> np.ndarray:
-    """(N, k + 1) int32 indices of each point's k + 1 nearest points (itself included), queried in chunks."""
-    n = len(points)
-    out = np.empty((n, k + 1), np.int32)
-    for s in range(0, n, chunk):
+def knn(points: np.ndarray, k: int, chunk: int = CHUNK) -> np.ndarray:
+    """(N, k + 1) int32 indices of each point's k + 1 nearest points (itself included), nearest first.
+
+    scipy's cKDTree on all cores, queried in chunks so the float64 distances it also returns
+    never exceed ``chunk * (k + 1)`` at a time.  Best on Morton-ordered points (`spatial_order`).
+    (A numba uniform-grid search was tried and measured no faster than cKDTree here.)
+    """
+    tree = cKDTree(points)
+    out = np.empty((len(points), k + 1), np.int32)
+    for s in range(0, len(points), chunk):
         _, idx = tree.query(points[s:s + chunk], k=k + 1, workers=-1)
         out[s:s + chunk] = idx
     return out
@@ -96,14 +102,10 @@ def estimate_normals(points, *, k: int = 16, return_planarity: bool = False):
     _check_not_degenerate(pts, "estimate_normals")
     order = spatial_order(pts)
     sorted_pts = pts[order]
-    tree = cKDTree(sorted_pts)
     n = len(pts)
     normals = np.empty((n, 3))
     planarity = np.empty(n)
-    for s in range(0, n, CHUNK):
-        _, idx = tree.query(sorted_pts[s:s + CHUNK], k=k + 1, workers=-1)
-        _kernels.pca_normals(sorted_pts, np.ascontiguousarray(idx, dtype=np.int32), normals[s:s + CHUNK],
-                             planarity[s:s + CHUNK])
+    _kernels.pca_normals(sorted_pts, knn(sorted_pts, k), normals, planarity)
     out_n = np.empty_like(normals)
     out_n[order] = normals
     if not return_planarity:

@@ -20,7 +20,6 @@ viewpoints when the scanner pose is known.
 from __future__ import annotations
 
 import numpy as np
-from scipy.spatial import cKDTree
 
 from recon.errors import InvalidInputError
 from recon.normals import _kernels
@@ -85,7 +84,7 @@ def orient_normals(points, normals, *, k: int = 16, viewpoints=None, view_direct
     nrm = _unit_normals(normals, n, "orient_normals")
     info: dict = {}
     if viewpoints is not None or view_directions is not None:
-        nbr = knn(cKDTree(pts), pts, k)  # only for conflicting_edges
+        nbr = knn(pts, k)  # only for conflicting_edges
         if viewpoints is not None:
             vp = np.asarray(viewpoints, dtype=np.float64)
             if vp.shape not in ((3,), (n, 3)):
@@ -108,7 +107,7 @@ def orient_normals(points, normals, *, k: int = 16, viewpoints=None, view_direct
     order = spatial_order(pts)
     pts = pts[order]
     nrm = nrm[order]
-    nbr = knn(cKDTree(pts), pts, k)
+    nbr = knn(pts, k)
     d1 = np.linalg.norm(pts[nbr[:, 1]] - pts, axis=1)
     med = float(np.median(d1))
     med = med if med > 0 else 1.0
