@@ -63,9 +63,10 @@ def knn(points: np.ndarray, k: int, chunk: int = CHUNK) -> np.ndarray:
 
     scipy's cKDTree on all cores, queried in chunks so the float64 distances it also returns
     never exceed ``chunk * (k + 1)`` at a time.  Best on Morton-ordered points (`spatial_order`).
-    (A numba uniform-grid search was tried and measured no faster than cKDTree here.)
+    (A numba uniform-grid search was tried and measured no faster than cKDTree here.)  The
+    sliding-midpoint build (``balanced_tree=False``) builds faster and queried faster on scans.
     """
-    tree = cKDTree(points)
+    tree = cKDTree(points, balanced_tree=False)
     out = np.empty((len(points), k + 1), np.int32)
     for s in range(0, len(points), chunk):
         _, idx = tree.query(points[s:s + chunk], k=k + 1, workers=-1)

@@ -4,7 +4,7 @@ Without a viewpoint (Hoppe et al. 1992): build the kNN graph, weight each edge `
 (plus a small distance term so that equal weights on flat parts are broken toward near neighbours),
 take its minimum spanning forest (Kruskal in numba over radix-sorted 32-bit weight keys: scipy's
 ``minimum_spanning_tree`` spends most of its time in a float64 argsort), and walk each tree
-breadth first from its lowest-index point, flipping each child to agree with its parent.  The walk
+breadth first from its first point in Morton order, flipping each child to agree with its parent.  The walk
 visits each point once: it cannot loop, whatever the input (flat, coplanar, duplicated).
 
 Then each connected component gets the sign that makes its normals point *out of the volume it
