@@ -17,7 +17,9 @@ saved once to an .npz; the parent computes the accuracy figures:
   same figure for the scan points themselves; "phantom" share = mesh vertices farther than
   recon's data-proximity band from every input point.
 
-Times are wall-clock medians over ``--repeat`` runs on this (shared, noisy, 2-core) machine;
+recon is timed twice in its process: "cold" is the first call (imports and numba's cached kernels
+load), "warm" the second, as in a batch; the peers have no such start-up inside their timing (their
+imports happen before it). Times are wall-clock medians over ``--repeat`` runs on this (shared, noisy, 2-core) machine;
 compare ratios, not seconds. Scaling: recon's cost grows with the surface (points evaluated
 ~ N^2), Poisson's with the octree depth (~4x per level), pyvista's with the volume (N^3).
 """
@@ -63,11 +65,16 @@ def worker(method: str, npz: str, out: str, resolution: int, given_normals: bool
 
         cloud = PointCloud(points=points, normals=normals, source=npz)
         cfg = PipelineConfig().replace(grid={"resolution": resolution})
+        # cold: the first call in a fresh process (imports and numba's cached kernels load);
+        # warm: the same call again, as in a batch or a long-lived process
+        t0 = time.perf_counter()
+        reconstruct(cloud, out, config=cfg)
+        cold = time.perf_counter() - t0
         t0 = time.perf_counter()
         res = reconstruct(cloud, out, config=cfg)
         elapsed = time.perf_counter() - t0
-        return {"time": elapsed, "peak_mb": _peak_mb(), "base_mb": base_mb, "timings": res.report["timings"],
-                "band": res.report["grid"]["band"], "faces": res.mesh.n_faces}
+        return {"time": elapsed, "cold_time": cold, "peak_mb": _peak_mb(), "base_mb": base_mb,
+                "timings": res.report["timings"], "band": res.report["grid"]["band"], "faces": res.mesh.n_faces}
     if method == "poisson":
         import open3d as o3d
 
@@ -148,6 +155,8 @@ def torus_case(args, tmp: Path) -> list[dict]:
         m2s = np.abs(torus.sdf(mesh.vertices)).mean()
         s2m = unsigned_distance(probe, mesh).mean()
         rows.append({"case": "torus", "method": method, "time": statistics.median(r["time"] for r in runs),
+                     "cold_time": statistics.median(r.get("cold_time", r["time"]) for r in runs),
+                     "stages": runs[0].get("timings"),
                      "peak_mb": max(r["peak_mb"] for r in runs), **q,
                      "mean_two_sided_rel": 0.5 * (m2s + s2m) / diag})
     return rows
@@ -190,6 +199,8 @@ def bunny_case(args, tmp: Path) -> list[dict]:
         d_data = tree.query(mesh.vertices, workers=-1)[0]
         rows.append({"case": "bunny", "method": method, "points": cloud.n_points,
                      "time": statistics.median(r["time"] for r in runs),
+                     "cold_time": statistics.median(r.get("cold_time", r["time"]) for r in runs),
+                     "stages": runs[0].get("timings"),
                      "peak_mb": max(r["peak_mb"] for r in runs), **q,
                      "p99_to_reference_rel": float(np.percentile(d_ref, 99)) / diag,
                      "scan_points_p99_rel": scan_p99,
@@ -247,10 +258,14 @@ def _print(rows: list[dict]) -> None:
             print(f"{r['method']:>8}: {r['time']:7.2f} s  peak {r['peak_mb']:6.0f} MiB  faces {r['faces']:>8,}  "
                   f"watertight {r['watertight']!s:5}  genus {r['genus']!s:4}  components {r['components']:>3}  {extra}")
         if "recon" in ref:
+            rc = ref["recon"]
+            stages = ", ".join(f"{k} {v:.2f}" for k, v in (rc.get("stages") or {}).items() if k != "total")
+            print(f"  recon stages (warm, s): {stages}")
             for other in ("poisson", "pyvista"):
                 if other in ref:
-                    print(f"  recon / {other}: time {ref['recon']['time'] / ref[other]['time']:.2f}x, "
-                          f"peak memory {ref['recon']['peak_mb'] / ref[other]['peak_mb']:.2f}x")
+                    print(f"  recon / {other}: time {rc['time'] / ref[other]['time']:.2f}x warm, "
+                          f"{rc['cold_time'] / ref[other]['time']:.2f}x cold (first call in a fresh process), "
+                          f"peak memory {rc['peak_mb'] / ref[other]['peak_mb']:.2f}x")
 
 
 if __name__ == "__main__":
