@@ -162,8 +162,9 @@ class OctreeSDF:
         Indices into ``corner_keys`` of each crossing leaf's corners, corner
         order of :mod:`recon.extract.tables`.
     leaf_sign : (N,) int8
-        Per node: +1 outside, -1 inside, 0 unknown/mixed or not a leaf (module
-        docstring, "Sign away from the data").
+        Per coarse leaf (level < depth): +1 outside, -1 inside, 0 unknown or
+        mixed (module docstring, "Sign away from the data"); 0 for internal
+        nodes and finest leaves (whose corners carry their values).
     info : dict
         ``depth``, ``method``, ``spacing``, ``sigma``, ``band``, ``padding``,
         ``nodes_per_level``, ``leaves_per_level``, ``nodes``, ``leaves``,
@@ -370,7 +371,7 @@ def sample_sdf_octree(
     timings["octree"] = time.perf_counter() - t
 
     t = time.perf_counter()
-    leaf_sign = _leaf_signs(tree, level_codes, parts, brick_ids, nb_axes, bsize, cvals, ckeys, bits, shape)
+    leaf_sign = _leaf_signs(tree, parts, brick_ids, nb_axes, bsize)
     timings["sign"] = time.perf_counter() - t
 
     leaves = tree.leaves_per_level()
@@ -525,25 +526,12 @@ def _build_octree(parent_coords, depth):
     return Octree(depth=depth, level=level, coords=coords, children=children, offsets=offsets), codes
 
 
-def _leaf_signs(tree, level_codes, parts, brick_ids, nb_axes, bsize, cvals, ckeys, bits, shape):
+def _leaf_signs(tree, parts, brick_ids, nb_axes, bsize):
     """+1 / -1 / 0 per node (module docstring, "Sign away from the data")."""
     depth = tree.depth
     sign = np.zeros(tree.n_nodes, dtype=np.int8)
     leaf = tree.is_leaf
-    # finest leaves: from their corners' evaluated values, where those agree
-    lo, hi = tree.offsets[depth], tree.offsets[depth + 1]
-    fin = np.arange(lo, hi)
-    if len(fin):
-        base = tree.coords[fin].astype(np.int64)
-        pos = np.zeros(len(fin), np.int64)
-        neg = np.zeros(len(fin), np.int64)
-        for c in range(8):
-            off = np.array([(c >> 0) & 1, (c >> 1) & 1, (c >> 2) & 1])
-            idx = np.searchsorted(ckeys, corner_key(base + off, bits))
-            v = cvals[np.minimum(idx, len(cvals) - 1)]
-            pos += v >= 0
-            neg += v < 0
-        sign[fin] = np.where((pos > 0) & (neg == 0), 1, np.where((neg > 0) & (pos == 0), -1, 0))
+    # finest leaves keep 0: their own corner values (corner_values) say more than one sign could
     # coarse leaves: the brick grid's labelling
     nbx, nby, nbz = (int(n) for n in nb_axes)
     counts = np.zeros((nbx * nby * nbz, 2), dtype=np.int64)
