@@ -137,19 +137,24 @@ def prepare_normals(cloud, cfg: PipelineConfig) -> tuple[np.ndarray, dict[str, A
 def compare_with_skimage(grid, mesh: Mesh) -> dict[str, Any]:
     """Extract the same grid with scikit-image (Lewiner) and compare: Hausdorff distance and area.
 
+    The Hausdorff distance is taken from each mesh's vertices to the other mesh's triangles.
+
     Cells with an undefined (NaN) corner are excluded from both extractions.
     """
-    from scipy.spatial import cKDTree
     from skimage.measure import marching_cubes as sk_marching_cubes
 
+    from recon.mesh.distance import unsigned_distance
     from recon.mesh.stats import surface_area
 
     values = grid.values
     finite = np.isfinite(values)
-    # scikit-image tests its mask at the cell's first corner only: give it the per-cell mask.
-    cell_ok = np.zeros_like(finite)
+    # scikit-image consults its mask once per cell, at the cell's far corner (i+1, j+1, k+1)
+    # (established by experiment: a mask there reproduces our exclusion of every cell with a
+    # NaN corner; at the near corner it drops or adds whole layers).  So hand it the per-cell
+    # verdict "all 8 corners finite", shifted by one along each axis.
     f = finite
-    cell_ok[:-1, :-1, :-1] = (
+    cell_ok = np.zeros_like(finite)
+    cell_ok[1:, 1:, 1:] = (
         f[:-1, :-1, :-1] & f[1:, :-1, :-1] & f[:-1, 1:, :-1] & f[:-1, :-1, 1:]
         & f[1:, 1:, :-1] & f[1:, :-1, 1:] & f[:-1, 1:, 1:] & f[1:, 1:, 1:]
     )
@@ -159,12 +164,14 @@ def compare_with_skimage(grid, mesh: Mesh) -> dict[str, Any]:
         filled, 0.0, spacing=(h, h, h), mask=cell_ok, method="lewiner", allow_degenerate=True
     )
     sk_verts = sk_verts + np.asarray(grid.origin)[None, :]
-    ours = np.asarray(mesh.vertices, dtype=np.float64)
-    d_ab = cKDTree(sk_verts).query(ours, workers=-1)[0]
-    d_ba = cKDTree(ours).query(sk_verts, workers=-1)[0]
+    theirs = Mesh(sk_verts, sk_faces)
+    # vertices of each to the other's triangles: Lewiner may add a vertex inside an ambiguous
+    # cell, which lies on our surface but is no vertex of ours
+    d_ab = unsigned_distance(mesh.vertices, theirs)
+    d_ba = unsigned_distance(sk_verts, mesh)
     hausdorff = float(max(d_ab.max(initial=0.0), d_ba.max(initial=0.0)))
     area_ours = float(surface_area(mesh))
-    area_sk = float(surface_area(Mesh(sk_verts, sk_faces)))
+    area_sk = float(surface_area(theirs))
     return {
         "reference": "skimage.measure.marching_cubes(method='lewiner')",
         "skimage_vertices": int(len(sk_verts)),

@@ -118,3 +118,6 @@ def test_open_patch_gives_an_open_sheet_only_near_the_data():
     assert t["boundary_edges"] > 0 and t["nonmanifold_edges"] == 0 and t["nonmanifold_vertices"] == 0
     d = cKDTree(points).query(res.mesh.vertices)[0]
     assert d.max() <= res.report["grid"]["band"] * (1 + 1e-9)
+    # the self-check agrees where cells are masked too (scikit-image given the same exclusion)
+    v = res.report["validation"]
+    assert v["hausdorff_voxels"] < 0.01 and v["area_rel_diff"] < 1e-3
