@@ -316,6 +316,273 @@ def emit_rows(vol, level, kept, use_kept, case_ntri, case_tris, vstart, tstart, 
                 b00, b10, b01, b11 = c00, c10, c01, c11
 
 
+# ----------------------------------------------------------- fast path: every value finite, no mask
+#
+# Flying-edges-style trimming (Schroeder, Maynard and Geveci 2015) without any
+# volume-sized temporary.  Pass 1 (:func:`classify_rows`) reads every point once
+# and records, per point row, its axis-2 crossings and the trim bounds
+# ``xl`` / ``xr``: the row's signs are constant on points ``[0, xl]`` and on
+# ``[xr, n2 - 1]``.  A group of rows (the 4 of a cell row) can then have a
+# crossing or a non-empty cell only on points ``[a, b]`` of :func:`_span`, and
+# passes 2 and 4 (:func:`count_cells`, :func:`emit_cells`) visit only that span.
+# There the 4 rows' signs are packed once into one byte per point (``col``:
+# bit 0 row (i, j), bit 1 row (i + 1, j), bit 2 row (i, j + 1), bit 3 row
+# (i + 1, j + 1)), a contiguous loop that vectorises; a cell's case is then
+# ``col[k] | col[k + 1] << 4`` in the corner order of ``tables``.  ``thr`` is a
+# threshold of the volume's dtype with ``v < thr`` exactly when ``v < level``.
+
+
+@njit(cache=True, parallel=True)
+def classify_rows(vol, thr, vcount, xl, xr, snonfinite):
+    """Pass 1: per point row (i, j) the number of crossing axis-2 edges into
+    ``vcount[i, j, 2]`` and the trim bounds ``xl[i, j]`` (first crossing edge,
+    ``n2 - 1`` if none) and ``xr[i, j]`` (last crossing edge + 1, ``0`` if
+    none); per slice the number of non-finite values ``snonfinite`` (n0,)."""
+    n0, n1, n2 = vol.shape
+    for ip in prange(n0):
+        i = np.int64(ip)
+        bad = 0
+        for j in range(n1):
+            row = vol[i, j]
+            cx = 0
+            for k in range(n2 - 1):  # branch-free: vectorises
+                v = row[k]
+                bad += not (v - v == 0)
+                cx += (v < thr) != (row[k + 1] < thr)
+            v = row[n2 - 1]
+            bad += not (v - v == 0)
+            vcount[i, j, 2] = cx
+            lo = n2 - 1
+            hi = 0
+            if cx:
+                lo = _first_change_up(row, thr)
+                hi = _first_change_down(row, thr)
+            xl[i, j] = lo
+            xr[i, j] = hi
+        snonfinite[i] = bad
+
+
+@njit(cache=True, inline="always")
+def _first_change_up(row, thr):
+    """First crossing edge of a row that has one (its lower point's index)."""
+    n = row.shape[0]
+    s = row[0] < thr
+    k = 0
+    # blocks of 32 points, each tested by one branch-free (vectorised) loop
+    while k + 33 <= n - 1:
+        d = 0
+        for m in range(k + 1, k + 33):
+            d += (row[m] < thr) != s
+        if d:
+            break
+        k += 32
+    while (row[k + 1] < thr) == s:
+        k += 1
+    return k
+
+
+@njit(cache=True, inline="always")
+def _first_change_down(row, thr):
+    """Last crossing edge + 1 of a row that has one (its upper point's index)."""
+    k = row.shape[0] - 1
+    s = row[k] < thr
+    while k - 33 >= 0:
+        d = 0
+        for m in range(k - 32, k):
+            d += (row[m] < thr) != s
+        if d:
+            break
+        k -= 32
+    while (row[k - 1] < thr) == s:
+        k -= 1
+    return k
+
+
+@njit(cache=True, inline="always")
+def _span(vol, thr, xl, xr, i, j, i1, j1):
+    """Points ``[a, b]`` outside which the 4 rows (i, j), (i1, j), (i, j1),
+    (i1, j1) are all constant with the same sign per row end; ``a > b`` when
+    they are uniform and equal (nothing there)."""
+    n2 = vol.shape[2]
+    a = min(min(xl[i, j], xl[i1, j]), min(xl[i, j1], xl[i1, j1]))
+    b = max(max(xr[i, j], xr[i1, j]), max(xr[i, j1], xr[i1, j1]))
+    s = vol[i, j, 0] < thr
+    if (vol[i1, j, 0] < thr) != s or (vol[i, j1, 0] < thr) != s or (vol[i1, j1, 0] < thr) != s:
+        a = 0
+    e = n2 - 1
+    s = vol[i, j, e] < thr
+    if (vol[i1, j, e] < thr) != s or (vol[i, j1, e] < thr) != s or (vol[i1, j1, e] < thr) != s:
+        b = e
+    return a, b
+
+
+@njit(cache=True, inline="always")
+def _fill_col(vol, thr, i, j, i1, j1, a, b, col):
+    r00 = vol[i, j]
+    r10 = vol[i1, j]
+    r01 = vol[i, j1]
+    r11 = vol[i1, j1]
+    for k in range(a, b + 1):  # vectorises
+        col[k] = np.uint8(
+            (r00[k] < thr) | ((r10[k] < thr) << 1) | ((r01[k] < thr) << 2) | ((r11[k] < thr) << 3)
+        )
+
+
+@njit(cache=True, parallel=True)
+def count_cells(vol, thr, xl, xr, case_ntri, vcount, tcount):
+    """Pass 2: crossing axis-0 and axis-1 edges per point row into
+    ``vcount[:, :, 0:2]`` and triangles per cell row into ``tcount``
+    (n0 - 1, n1 - 1), each over its row group's :func:`_span` only."""
+    n0, n1, n2 = vol.shape
+    for ip in prange(n0):
+        i = np.int64(ip)
+        i1 = min(i + 1, n0 - 1)
+        col, colw = _col_buffer(n2)
+        for j in range(n1):
+            j1 = min(j + 1, n1 - 1)
+            cells = i1 != i and j1 != j
+            a, b = _span(vol, thr, xl, xr, i, j, i1, j1)
+            c0 = 0
+            c1 = 0
+            nt = 0
+            if a <= b:
+                _fill_col(vol, thr, i, j, i1, j1, a, b, col)
+                for k in range(a, b + 1):
+                    c = col[k]
+                    c0 += (c ^ (c >> 1)) & 1
+                    c1 += (c ^ (c >> 2)) & 1
+                if cells:
+                    k = a
+                    while k < b:
+                        if _uniform_block(col, colw, k, b):
+                            k += 8
+                            continue
+                        nt += case_ntri[col[k] | (col[k + 1] << 4)]
+                        k += 1
+            vcount[i, j, 0] = c0
+            vcount[i, j, 1] = c1
+            if cells:
+                tcount[i, j] = nt
+
+
+@njit(cache=True, parallel=True)
+def emit_cells(vol, thr, level, xl, xr, case_ntri, case_tris, vstart, tstart, spacing, origin, verts, faces):
+    """Pass 4: every vertex (world coordinates, float64) and every triangle, in
+    the order of :func:`emit_rows` (so both paths number alike).
+
+    ``vstart`` (n0, n1, 3) and ``tstart`` (n0 - 1, n1 - 1) are exclusive prefix
+    sums of :func:`classify_rows`'s and :func:`count_cells`'s counts."""
+    n0, n1, n2 = vol.shape
+    s0, s1, s2 = spacing[0], spacing[1], spacing[2]
+    o0, o1, o2 = origin[0], origin[1], origin[2]
+    for ip in prange(n0):
+        i = np.int64(ip)
+        i1 = min(i + 1, n0 - 1)
+        col, colw = _col_buffer(n2)
+        ids = np.empty(12, dtype=np.int64)
+        x_i = o0 + i * s0
+        for j in range(n1):
+            j1 = min(j + 1, n1 - 1)
+            a, b = _span(vol, thr, xl, xr, i, j, i1, j1)
+            if a > b:
+                continue
+            _fill_col(vol, thr, i, j, i1, j1, a, b, col)
+            r00 = vol[i, j]
+            r10 = vol[i1, j]
+            r01 = vol[i, j1]
+            y_j = o1 + j * s1
+            cells = i1 != i and j1 != j
+            # vertices owned by point row (i, j), 3 streams; a border row's
+            # missing neighbour is the row itself, so its bits never differ
+            p0 = vstart[i, j, 0]
+            p1 = vstart[i, j, 1]
+            p2 = vstart[i, j, 2]
+            # triangles of cell row (i, j): 8 id streams, (point row, axis); every
+            # stream's crossings lie inside [a, b], so each starts at its row's start
+            q0 = p0  # edges 0, 2
+            q1 = vstart[i, j1, 0]  # edges 1, 3
+            q2 = p1  # edges 4, 6
+            q3 = vstart[i1, j, 1]  # edges 5, 7
+            q4 = p2  # edge 8
+            q5 = vstart[i1, j, 2]  # edge 9
+            q6 = vstart[i, j1, 2]  # edge 10
+            q7 = vstart[i1, j1, 2]  # edge 11
+            pos = tstart[i, j] if cells else 0
+            k = a
+            while k <= b:
+                if _uniform_block(col, colw, k, b):
+                    k += 8
+                    continue
+                lo = np.int64(col[k])
+                hi = np.int64(col[k + 1]) if k < b else lo
+                if lo == hi and (lo == 0 or lo == 15):
+                    k += 1
+                    continue  # no vertex at point k, no triangle in cell k
+                z_k = o2 + k * s2
+                n0s = (lo ^ (lo >> 1)) & 1
+                n2s = (lo ^ (lo >> 2)) & 1
+                x = lo ^ hi
+                if n0s:
+                    verts[p0, 0] = o0 + (i + _t(r00[k], r10[k], level)) * s0
+                    verts[p0, 1] = y_j
+                    verts[p0, 2] = z_k
+                    p0 += 1
+                if n2s:
+                    verts[p1, 0] = x_i
+                    verts[p1, 1] = o1 + (j + _t(r00[k], r01[k], level)) * s1
+                    verts[p1, 2] = z_k
+                    p1 += 1
+                if x & 1:
+                    verts[p2, 0] = x_i
+                    verts[p2, 1] = y_j
+                    verts[p2, 2] = o2 + (k + _t(r00[k], r00[k + 1], level)) * s2
+                    p2 += 1
+                if cells and k < b:
+                    n1s = ((lo >> 2) ^ (lo >> 3)) & 1
+                    n3s = ((lo >> 1) ^ (lo >> 3)) & 1
+                    case = lo | (hi << 4)
+                    ids[0] = q0
+                    ids[1] = q1
+                    ids[2] = q0 + n0s
+                    ids[3] = q1 + n1s
+                    ids[4] = q2
+                    ids[5] = q3
+                    ids[6] = q2 + n2s
+                    ids[7] = q3 + n3s
+                    ids[8] = q4
+                    ids[9] = q5
+                    ids[10] = q6
+                    ids[11] = q7
+                    pos = emit_cell(case, ids, case_ntri, case_tris, faces, pos)
+                    q0 += n0s
+                    q1 += n1s
+                    q2 += n2s
+                    q3 += n3s
+                    q4 += x & 1
+                    q5 += (x >> 1) & 1
+                    q6 += (x >> 2) & 1
+                    q7 += (x >> 3) & 1
+                k += 1
+
+
+@njit(cache=True, inline="always")
+def _col_buffer(n2):
+    """A ``col`` byte per point, and the same memory as uint64 words."""
+    col = np.zeros(8 * (n2 // 8 + 2), dtype=np.uint8)
+    return col, col.view(np.uint64)
+
+
+@njit(cache=True, inline="always")
+def _uniform_block(col, colw, k, b):
+    """Points k..k+7 (k a multiple of 8, k + 8 <= b) and point k + 8 all alike,
+    all inside or all outside: no crossing there and no cell with a triangle."""
+    if k & 7 or k + 8 > b:
+        return False
+    w = colw[k >> 3]
+    # uint64 constants: a mixed signed / unsigned comparison would go through float64
+    return (w == np.uint64(0) or w == np.uint64(0x0F0F0F0F0F0F0F0F)) and col[k + 8] == col[k]
+
+
 @njit(cache=True, parallel=True)
 def keep_cells(vol, mask, use_mask, kept):
     """``kept[i, j, k]`` = 1 when all 8 corners of cell (i, j, k) are finite and

@@ -124,8 +124,57 @@ def marching_cubes(volume, level=0.0, *, spacing=(1.0, 1.0, 1.0), origin=(0.0, 0
             raise InvalidInputError(f"mask must be a bool array (True = keep), got dtype {mask.dtype}")
         mask = np.ascontiguousarray(mask)
 
+    n0, n1, _ = vol.shape
+    if not use_mask:
+        # pass 1 of the fast path; it also tells whether every value is finite
+        thr = _threshold(level, vol.dtype)
+        vcount = np.empty((n0, n1, 3), dtype=np.int64)
+        xl = np.empty((n0, n1), dtype=np.int32)
+        xr = np.empty((n0, n1), dtype=np.int32)
+        snonfinite = np.empty(n0, dtype=np.int64)
+        _kernels.classify_rows(vol, thr, vcount, xl, xr, snonfinite)
+        if not snonfinite.any():
+            return _extract_finite(vol, level, thr, spacing, origin, vcount, xl, xr)
+        del vcount, xl, xr
+    return _extract_kept(vol, level, spacing, origin, mask)
+
+
+def _threshold(level: float, dtype) -> np.generic:
+    """The value ``thr`` of ``dtype`` with ``v < thr`` exactly when ``v < level``
+    (``level`` is float64; for float32 the smallest float32 not below it)."""
+    with np.errstate(over="ignore"):
+        thr = dtype.type(level)
+    if float(thr) < level:
+        thr = np.nextafter(thr, dtype.type(np.inf))
+    return thr
+
+
+def _extract_finite(vol, level, thr, spacing, origin, vcount, xl, xr) -> Mesh:
+    """Passes 2-4 of the trimmed path (no mask, every value finite)."""
+    case_ntri, case_tris = case_table()
+    n0, n1, _ = vol.shape
+    tcount = np.empty((n0 - 1, n1 - 1), dtype=np.int64)
+    _kernels.count_cells(vol, thr, xl, xr, case_ntri, vcount, tcount)
+    n_vertices = _kernels.exclusive_cumsum(vcount)
+    n_faces = _kernels.exclusive_cumsum(tcount)
+    if n_faces == 0:
+        lo, hi = float(vol.min()), float(vol.max())
+        if not lo <= level <= hi:
+            raise InvalidInputError(f"level must lie within the data range [{lo:g}, {hi:g}], got {level:g}")
+        raise NoSurfaceError(f"no surface found at level {level:g}")
+    verts = np.empty((n_vertices, 3), dtype=np.float64)
+    faces = np.empty((n_faces, 3), dtype=np.int64)
+    _kernels.emit_cells(
+        vol, thr, level, xl, xr, case_ntri, case_tris, vcount, tcount, spacing, origin, verts, faces
+    )
+    return Mesh(verts, faces)
+
+
+def _extract_kept(vol, level, spacing, origin, mask) -> Mesh:
+    """The path with a per-cell keep flag (a mask, or non-finite values)."""
     case_ntri, case_tris = case_table()
     n0, n1, n2 = vol.shape
+    use_mask = mask is not None
     nlt = np.empty((n0, n1), dtype=np.int64)
     sgt = np.empty(n0, dtype=np.int64)
     snonfinite = np.empty(n0, dtype=np.int64)
