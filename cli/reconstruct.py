@@ -23,6 +23,8 @@ def add_parser(sub) -> argparse.ArgumentParser:
     size = p.add_mutually_exclusive_group()
     size.add_argument("--resolution", type=int, metavar="N", help="cells along the longest side of the padded box")
     size.add_argument("--voxel-size", type=float, metavar="H", help="cell size in world units")
+    p.add_argument("--grid", choices=("regular", "octree"), help="sampling grid (default from the config: regular)")
+    p.add_argument("--depth", type=int, metavar="D", help="octree depth: 2**D cells along the longest side")
     p.add_argument("--close-holes", action="store_true", help="seal data holes wider than the band (watertight mesh)")
     p.add_argument("--json", action="store_true", help="print the report as JSON on stdout")
     p.set_defaults(run=run)
@@ -40,6 +42,10 @@ def run(args: argparse.Namespace) -> int:
         overrides.setdefault("grid", {})["resolution"] = args.resolution
     if args.voxel_size is not None:
         overrides.setdefault("grid", {})["voxel_size"] = args.voxel_size
+    if args.grid is not None:
+        overrides.setdefault("grid", {})["kind"] = args.grid
+    if args.depth is not None:
+        overrides.setdefault("grid", {})["depth"] = args.depth
     if args.close_holes:
         overrides.setdefault("sdf", {})["close_holes"] = True
     if overrides:

@@ -13,8 +13,9 @@ normals:
   orientation: auto           # auto | viewpoint | mst | keep
 
 grid:
-  kind: regular               # regular: dense grid, distance evaluated only near the data
+  kind: regular               # regular: dense grid, distance evaluated only near the data | octree
   resolution: 256             # cells along the longest side of the padded bounding box
+  depth: null                 # octree: 2**depth cells along the longest side (null = from resolution)
   voxel_size: null            # world units; overrides resolution when set
   max_memory_gb: null         # refuse runs predicted to need more (null = half of available memory)
 

@@ -51,10 +51,13 @@ class NormalsConfig:
 class GridConfig:
     """The sampling grid of the signed distance."""
 
-    kind: Literal["regular"] = "regular"
-    """Only the regular grid (dense values, sparse evaluation) exists so far."""
+    kind: Literal["regular", "octree"] = "regular"
+    """regular: dense values, evaluated only near the data; octree: refined only where the surface
+    passes, the same mesh as the regular grid at resolution 2**depth, at a cost that follows the area."""
     resolution: int = 256
     """Cells along the longest side of the padded bounding box."""
+    depth: int | None = None
+    """Octree depth (2**depth cells along the longest side); null = the smallest with 2**depth >= resolution."""
     voxel_size: float | None = None
     """Cell size in world units; overrides resolution when given."""
     max_memory_gb: float | None = None
@@ -171,7 +174,7 @@ def _check_value(value: Any, annotation: Any, path: str, source: str) -> Any:
 
 _POSITIVE = {
     "clean.voxel_size", "clean.outlier_k", "clean.outlier_std_ratio", "normals.k", "grid.resolution",
-    "grid.voxel_size", "grid.max_memory_gb", "sdf.k", "sdf.band", "trim.radius",
+    "grid.voxel_size", "grid.max_memory_gb", "grid.depth", "sdf.k", "sdf.band", "trim.radius",
 }
 
 

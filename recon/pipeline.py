@@ -134,6 +134,13 @@ def prepare_normals(cloud, cfg: PipelineConfig) -> tuple[np.ndarray, dict[str, A
     return normals, info
 
 
+def octree_depth(grid_cfg) -> int:
+    """``grid.depth``, or the smallest depth whose 2**depth reaches ``grid.resolution``."""
+    if grid_cfg.depth is not None:
+        return int(grid_cfg.depth)
+    return max(3, int(np.ceil(np.log2(grid_cfg.resolution))))
+
+
 def compare_with_skimage(grid, mesh: Mesh) -> dict[str, Any]:
     """Extract the same grid with scikit-image (Lewiner) and compare: Hausdorff distance and area.
 
@@ -233,30 +240,52 @@ def reconstruct(
     with timer.stage("normals"):
         normals, normals_info = prepare_normals(cloud, cfg)
 
+    g = cfg.grid
+    s = cfg.sdf
+    max_memory = None if g.max_memory_gb is None else g.max_memory_gb * 2**30
+    octree = g.kind == "octree"
+    if octree and s.close_holes:
+        raise InvalidInputError("sdf.close_holes is not available with grid.kind 'octree' yet; use the regular grid")
+    if octree and g.voxel_size is not None:
+        raise InvalidInputError("grid.voxel_size cannot be used with grid.kind 'octree'; give grid.depth")
     with timer.stage("sdf"):
-        g = cfg.grid
-        s = cfg.sdf
-        grid = sample_sdf(
-            cloud.points,
-            normals,
-            resolution=g.resolution,
-            voxel_size=g.voxel_size,
-            method=s.method,
-            k=s.k,
-            band=s.band,
-            close_holes=s.close_holes,
-            max_memory=None if g.max_memory_gb is None else g.max_memory_gb * 2**30,
-        )
+        if octree:
+            from recon.sdf.octree import sample_sdf_octree
+
+            grid = sample_sdf_octree(
+                cloud.points, normals, depth=octree_depth(g), method=s.method, k=s.k, band=s.band,
+                max_memory=max_memory,
+            )
+        else:
+            grid = sample_sdf(
+                cloud.points,
+                normals,
+                resolution=g.resolution,
+                voxel_size=g.voxel_size,
+                method=s.method,
+                k=s.k,
+                band=s.band,
+                close_holes=s.close_holes,
+                max_memory=max_memory,
+            )
 
     with timer.stage("extract"):
         h = float(grid.voxel_size)
-        mesh = marching_cubes(grid.values, 0.0, spacing=(h, h, h), origin=grid.origin)
+        if octree:
+            from recon.extract.octree import marching_cubes_octree
+
+            mesh = marching_cubes_octree(grid)
+        else:
+            mesh = marching_cubes(grid.values, 0.0, spacing=(h, h, h), origin=grid.origin)
 
     validation: dict[str, Any] = {}
     with timer.stage("validate"):
         # scikit-image sees the same grid: compare before trimming changes the mesh
-        if cfg.validation.compare_skimage:
+        if cfg.validation.compare_skimage and not octree:
             validation = compare_with_skimage(grid, mesh)
+        elif cfg.validation.compare_skimage:
+            validation = {"skipped": "the octree has no dense volume for scikit-image; its mesh equals the "
+                                     "regular grid's at resolution 2**depth (tests/sdf/test_octree.py)"}
 
     trim_info: dict[str, Any] = {"enabled": cfg.trim.enabled, "faces_removed": 0, "vertices_split": 0}
     if cfg.trim.enabled:
@@ -294,8 +323,8 @@ def reconstruct(
         "normals": normals_info,
         "grid": {
             "kind": cfg.grid.kind,
-            "resolution": int(grid.resolution),
-            "shape": [int(n) for n in grid.values.shape],
+            "resolution": int(2**grid.depth if octree else grid.resolution),
+            "shape": [int(n) for n in (grid.shape if octree else grid.values.shape)],
             "voxel_size": float(grid.voxel_size),
             "origin": [float(x) for x in grid.origin],
             "points_evaluated": int(grid.info.get("points_evaluated", -1)),

@@ -94,3 +94,15 @@ def test_console_script_help_and_exit_code(tmp_path):
     r = subprocess.run([str(exe), "reconstruct", str(tmp_path / "nope.ply"), "-o", str(tmp_path / "m.ply")],
                        capture_output=True, text=True)
     assert r.returncode == 4 and r.stderr.count("\n") == 1 and "nope.ply" in r.stderr
+
+
+def test_reconstruct_octree_flags(sphere_xyz, tmp_path, capsys):
+    out = tmp_path / "o.ply"
+    code, stdout, err = run_cli(capsys, "reconstruct", str(sphere_xyz), "-o", str(out), "--grid", "octree",
+                                "--depth", "5", "--json")
+    assert code == 0, err
+    rep = json.loads(stdout)
+    assert rep["grid"]["kind"] == "octree" and rep["grid"]["resolution"] == 32 and rep["topology"]["watertight"]
+    code, _, err = run_cli(capsys, "reconstruct", str(sphere_xyz), "-o", str(out), "--grid", "octree",
+                           "--depth", "5", "--close-holes")
+    assert code == 3 and "close_holes" in err

@@ -121,3 +121,30 @@ def test_open_patch_gives_an_open_sheet_only_near_the_data():
     # the self-check agrees where cells are masked too (scikit-image given the same exclusion)
     v = res.report["validation"]
     assert v["hausdorff_voxels"] < 0.01 and v["area_rel_diff"] < 1e-3
+
+
+def _sorted_vertices(mesh):
+    v = np.asarray(mesh.vertices)
+    return v[np.lexsort(v.T[::-1])]
+
+
+def test_octree_grid_gives_the_regular_grids_mesh():
+    cloud = sphere_cloud(cap=0.6)  # open, so the trim runs on both
+    regular = reconstruct(cloud, config=config(grid={"resolution": 32}))
+    octree = reconstruct(cloud, config=config(grid={"kind": "octree", "depth": 5}))
+    assert octree.report["grid"]["kind"] == "octree" and octree.report["grid"]["resolution"] == 32
+    assert octree.mesh.n_faces == regular.mesh.n_faces
+    np.testing.assert_array_equal(_sorted_vertices(octree.mesh), _sorted_vertices(regular.mesh))
+    keys = ("watertight", "boundary_edges", "boundary_loops", "components", "euler", "genus")
+    assert {k: octree.report["topology"][k] for k in keys} == {k: regular.report["topology"][k] for k in keys}
+    assert regular.report["topology"]["boundary_loops"] >= 1
+    assert "nodes_per_level" in octree.report["grid"] and "skipped" in octree.report["validation"]
+
+
+def test_octree_refuses_what_it_cannot_do():
+    from recon.errors import InvalidInputError
+
+    with pytest.raises(InvalidInputError, match="close_holes"):
+        reconstruct(sphere_cloud(), config=config(grid={"kind": "octree", "depth": 5}, sdf={"close_holes": True}))
+    with pytest.raises(InvalidInputError, match="voxel_size"):
+        reconstruct(sphere_cloud(), config=config(grid={"kind": "octree", "voxel_size": 0.1}))

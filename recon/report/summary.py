@@ -45,7 +45,9 @@ def format_reconstruct_summary(report: dict[str, Any]) -> str:
         "  " + _topology_line(report.get("topology")),
     ]
     v = report.get("validation") or {}
-    if v:
+    if v.get("skipped"):
+        lines.append(f"  vs scikit-image: skipped ({v['skipped']})")
+    elif v:
         rel = v.get("area_rel_diff")
         lines.append(
             f"  vs scikit-image: Hausdorff {v['hausdorff_voxels']:.3g} voxel, area difference "
