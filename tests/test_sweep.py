@@ -185,7 +185,7 @@ def test_parse_memory():
     [
         ({"resolutions": []}, "at least one"),
         ({"resolutions": [4, 32]}, "at least 8, got 4"),
-        ({"grid_kind": "octree"}, "grid kind 'octree' is not available.*available: regular"),
+        ({"grid_kind": "sparse"}, "grid kind 'sparse' is not available.*available: regular, octree"),
         ({"target_error": -1.0}, "target error must be positive"),
         ({"metric": "median"}, "metric must be one of"),
     ],
@@ -291,12 +291,25 @@ def test_cli_sweep_end_to_end(tmp_path, capsys):
     assert read_mesh(out / "res_48.ply").n_faces == runs[1]["faces"]
 
 
-def test_cli_sweep_refuses_octree_in_one_line(tmp_path, capsys):
+def test_cli_sweep_refuses_an_unknown_grid_in_one_line(tmp_path, capsys):
     src = _write_xyzn(tmp_path / "s.xyzn", Sphere(), 500)
-    code = main(["sweep", str(src), "--grid", "octree", "-o", str(tmp_path / "o")])
+    code = main(["sweep", str(src), "--grid", "sparse", "-o", str(tmp_path / "o")])
     err = capsys.readouterr().err
     assert code == 3
-    assert err.count("\n") == 1 and "grid kind 'octree' is not available" in err
+    assert err.count("\n") == 1 and "grid kind 'sparse' is not available" in err
+
+
+def test_cli_sweep_octree_matches_the_regular_grid(tmp_path, capsys):
+    src = _write_xyzn(tmp_path / "t.xyzn", Torus(), 8000)
+    runs = {}
+    for kind in ("regular", "octree"):
+        code = main(["sweep", str(src), "--resolutions", "16,32", "--grid", kind, "--no-renders",
+                     "-o", str(tmp_path / kind), "--json"])
+        assert code == 0
+        runs[kind] = json.loads(capsys.readouterr().out)["runs"]
+    for a, b in zip(runs["regular"], runs["octree"]):
+        assert (a["faces"], a["vertices"], a["watertight"], a["genus"]) == (b["faces"], b["vertices"], b["watertight"], b["genus"])
+        assert a["error"]["mean_rel"] == pytest.approx(b["error"]["mean_rel"], rel=1e-9)
 
 
 def test_cli_sweep_missing_input_is_an_io_error(tmp_path, capsys):

@@ -392,7 +392,7 @@ def _run_in_worker(conn, reconstruct_fn, source, output, cfg) -> None:
             "vertices": np.ascontiguousarray(result.mesh.vertices),
             "faces": np.ascontiguousarray(result.mesh.faces),
             "voxel_size": float(result.grid.voxel_size),
-            "grid_shape": [int(n) for n in np.shape(result.grid.values)],
+            "grid_shape": [int(n) for n in result.report["grid"]["shape"]],
             "baseline_memory_mb": baseline,
         }
         conn.send(("ok", payload))
@@ -463,7 +463,7 @@ def _run_inline(reconstruct_fn, source, output, cfg: PipelineConfig):
             "vertices": result.mesh.vertices,
             "faces": result.mesh.faces,
             "voxel_size": float(result.grid.voxel_size),
-            "grid_shape": [int(n) for n in np.shape(result.grid.values)],
+            "grid_shape": [int(n) for n in result.report["grid"]["shape"]],
             # a shared process has no per-run baseline: its peak only grows
             "baseline_memory_mb": float("nan"),
         },
