@@ -5,6 +5,8 @@ from __future__ import annotations
 import argparse
 import sys
 
+from cli._options import add_pipeline_options, config_from_args
+
 
 def add_parser(sub) -> argparse.ArgumentParser:
     p = sub.add_parser(
@@ -21,11 +23,7 @@ def add_parser(sub) -> argparse.ArgumentParser:
     )
     p.add_argument("inputs", nargs="+", metavar="INPUT", help="point-cloud file, folder of them, or glob ('**' recurses)")
     p.add_argument("-o", "--output", "--outdir", dest="outdir", required=True, metavar="OUTDIR", help="output folder")
-    p.add_argument("--config", metavar="FILE", help="YAML preset (default: configs/default.yaml)")
-    size = p.add_mutually_exclusive_group()
-    size.add_argument("--resolution", type=int, metavar="N", help="cells along the longest side of the padded box")
-    size.add_argument("--voxel-size", type=float, metavar="H", help="cell size in world units")
-    p.add_argument("--close-holes", action="store_true", help="seal data holes wider than the band (watertight meshes)")
+    add_pipeline_options(p)
     p.add_argument("-j", "--jobs", type=int, default=1, metavar="N", help="scans at once (default: 1)")
     p.add_argument(
         "--scheduler", metavar="ADDRESS",
@@ -46,7 +44,6 @@ def add_parser(sub) -> argparse.ArgumentParser:
 
 
 def run(args: argparse.Namespace) -> int:
-    from recon.config import load_config
     from recon.errors import InvalidInputError
     from recon.pipeline import to_json
     from recon.report.batch import batch_exit_code, run_batch
@@ -54,16 +51,7 @@ def run(args: argparse.Namespace) -> int:
 
     if args.thumbnail_size < 16:
         raise InvalidInputError(f"--thumbnail-size: expected at least 16 pixels, got {args.thumbnail_size}")
-    cfg = load_config(args.config)
-    overrides: dict = {}
-    if args.resolution is not None:
-        overrides.setdefault("grid", {})["resolution"] = args.resolution
-    if args.voxel_size is not None:
-        overrides.setdefault("grid", {})["voxel_size"] = args.voxel_size
-    if args.close_holes:
-        overrides.setdefault("sdf", {})["close_holes"] = True
-    if overrides:
-        cfg = cfg.replace(**overrides)
+    cfg = config_from_args(args)
     result = run_batch(
         args.inputs,
         args.outdir,

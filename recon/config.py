@@ -118,9 +118,12 @@ class PipelineConfig:
     def to_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)
 
-    def replace(self, **sections: Mapping[str, Any]) -> "PipelineConfig":
-        """A copy with some keys of some sections changed: ``cfg.replace(grid={"resolution": 64})``."""
-        return config_from_dict(_merge(self.to_dict(), sections), source="<replace>")
+    def replace(self, *, source: str = "<replace>", **sections: Mapping[str, Any]) -> "PipelineConfig":
+        """A copy with some keys of some sections changed: ``cfg.replace(grid={"resolution": 64})``.
+
+        ``source`` names where the changes come from in error messages.
+        """
+        return config_from_dict(_merge(self.to_dict(), sections), source=source)
 
 
 def _merge(base: dict, over: Mapping) -> dict:

@@ -217,6 +217,35 @@ def estimate_spacing(points, k: int = 8) -> float:
     return rk * math.sqrt(math.pi / k)
 
 
+def check_sampler_inputs(points, normals, *, method, k, band, band_factor, band_voxels, sigma_factor):
+    """Validate the arguments the samplers share; return contiguous points and unit normals.
+
+    Used by :func:`sample_sdf` and :func:`recon.sdf.octree.sample_sdf_octree`, so that
+    both refuse the same inputs with the same messages.
+    """
+    pts = _as_points(points, "points")
+    nrm = _as_points(normals, "normals")
+    if nrm.shape != pts.shape:
+        raise InvalidInputError(f"normals must match points' shape {pts.shape}, got {nrm.shape}")
+    length = np.linalg.norm(nrm, axis=1)
+    if len(length) and not (length > 1e-12).all():
+        bad = int(np.flatnonzero(length <= 1e-12)[0])
+        raise InvalidInputError(f"normals must be non-zero; row {bad} is {nrm[bad].tolist()}")
+    nrm = np.ascontiguousarray(nrm / length[:, None])
+    if method not in METHODS:
+        raise InvalidInputError(f"method must be one of {METHODS}, got {method!r}")
+    if isinstance(k, bool) or not isinstance(k, (int, np.integer)) or k < 1:
+        raise InvalidInputError(f"k must be a positive integer, got {k!r}")
+    for name, val in (("band_factor", band_factor), ("band_voxels", band_voxels), ("sigma_factor", sigma_factor)):
+        if not (isinstance(val, (int, float, np.floating, np.integer)) and math.isfinite(val) and val >= 0):
+            raise InvalidInputError(f"{name} must be a finite number >= 0, got {val!r}")
+    if not sigma_factor > 0:
+        raise InvalidInputError(f"sigma_factor must be > 0, got {sigma_factor!r}")
+    if band is not None and not (math.isfinite(float(band)) and float(band) > 0):
+        raise InvalidInputError(f"band must be a positive number of world units, got {band!r}")
+    return pts, nrm
+
+
 def sample_sdf(
     points,
     normals,
@@ -294,26 +323,8 @@ def sample_sdf(
     ResourceLimitError
         The predicted memory exceeds ``max_memory``.
     """
-    pts = _as_points(points, "points")
-    nrm = _as_points(normals, "normals")
-    if nrm.shape != pts.shape:
-        raise InvalidInputError(f"normals must match points' shape {pts.shape}, got {nrm.shape}")
-    length = np.linalg.norm(nrm, axis=1)
-    if len(length) and not (length > 1e-12).all():
-        bad = int(np.flatnonzero(length <= 1e-12)[0])
-        raise InvalidInputError(f"normals must be non-zero; row {bad} is {nrm[bad].tolist()}")
-    nrm = np.ascontiguousarray(nrm / length[:, None])
-    if method not in METHODS:
-        raise InvalidInputError(f"method must be one of {METHODS}, got {method!r}")
-    if isinstance(k, bool) or not isinstance(k, (int, np.integer)) or k < 1:
-        raise InvalidInputError(f"k must be a positive integer, got {k!r}")
-    for name, val in (("band_factor", band_factor), ("band_voxels", band_voxels), ("sigma_factor", sigma_factor)):
-        if not (isinstance(val, (int, float, np.floating, np.integer)) and math.isfinite(val) and val >= 0):
-            raise InvalidInputError(f"{name} must be a finite number >= 0, got {val!r}")
-    if not sigma_factor > 0:
-        raise InvalidInputError(f"sigma_factor must be > 0, got {sigma_factor!r}")
-    if band is not None and not (math.isfinite(float(band)) and float(band) > 0):
-        raise InvalidInputError(f"band must be a positive number of world units, got {band!r}")
+    pts, nrm = check_sampler_inputs(points, normals, method=method, k=k, band=band, band_factor=band_factor,
+                                    band_voxels=band_voxels, sigma_factor=sigma_factor)
     if not 0 <= float(sign_tolerance) < 0.5:
         raise InvalidInputError(f"sign_tolerance must be in [0, 0.5), got {sign_tolerance!r}")
     if voxel_size is None:

@@ -81,7 +81,7 @@ from scipy import ndimage
 
 from recon.errors import InvalidInputError, ResourceLimitError
 from recon.sdf import _octree_kernels as _ok
-from recon.sdf.grid import METHODS, _as_points, _check_resolution, estimate_spacing, grid_geometry
+from recon.sdf.grid import _check_resolution, check_sampler_inputs, estimate_spacing, grid_geometry
 
 BRICK = 32
 """Cells per side of an evaluation brick (a power of two)."""
@@ -277,26 +277,8 @@ def sample_sdf_octree(
     timings = {}
     t0 = time.perf_counter()
     depth = _check_depth(depth)
-    pts = _as_points(points, "points")
-    nrm = _as_points(normals, "normals")
-    if nrm.shape != pts.shape:
-        raise InvalidInputError(f"normals must match points' shape {pts.shape}, got {nrm.shape}")
-    length = np.linalg.norm(nrm, axis=1)
-    if len(length) and not (length > 1e-12).all():
-        bad = int(np.flatnonzero(length <= 1e-12)[0])
-        raise InvalidInputError(f"normals must be non-zero; row {bad} is {nrm[bad].tolist()}")
-    nrm = np.ascontiguousarray(nrm / length[:, None])
-    if method not in METHODS:
-        raise InvalidInputError(f"method must be one of {METHODS}, got {method!r}")
-    if isinstance(k, bool) or not isinstance(k, (int, np.integer)) or k < 1:
-        raise InvalidInputError(f"k must be a positive integer, got {k!r}")
-    for name, val in (("band_factor", band_factor), ("band_voxels", band_voxels), ("sigma_factor", sigma_factor)):
-        if not (isinstance(val, (int, float, np.floating, np.integer)) and math.isfinite(val) and val >= 0):
-            raise InvalidInputError(f"{name} must be a finite number >= 0, got {val!r}")
-    if not sigma_factor > 0:
-        raise InvalidInputError(f"sigma_factor must be > 0, got {sigma_factor!r}")
-    if band is not None and not (math.isfinite(float(band)) and float(band) > 0):
-        raise InvalidInputError(f"band must be a positive number of world units, got {band!r}")
+    pts, nrm = check_sampler_inputs(points, normals, method=method, k=k, band=band, band_factor=band_factor,
+                                    band_voxels=band_voxels, sigma_factor=sigma_factor)
     resolution = 2**depth
 
     # Geometry, band and sample order: the statements of sample_sdf, so that every number matches.
