@@ -12,6 +12,11 @@ numba kernels and friends load only when a stage that needs them is used).
 from __future__ import annotations
 
 import importlib
+import os
+
+# numba tries TBB first; the TBB some wheels bundle (open3d's) is too old for it, and numba then
+# prints a warning at the first parallel kernel.  Prefer OpenMP (libgomp), which the setup installs.
+os.environ.setdefault("NUMBA_THREADING_LAYER_PRIORITY", "omp tbb workqueue")
 
 __version__ = "0.1.0"
 
