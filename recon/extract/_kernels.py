@@ -446,33 +446,35 @@ def count_cells(vol, thr, xl, xr, case_ntri, vcount, tcount):
             c1 = 0
             nt = 0
             if a <= b:
-                _fill_col(vol, thr, i, j, i1, j1, a, b, col)
-                for k in range(a, b + 1):
+                a0 = _fill_blocks(vol, thr, i, j, i1, j1, a, b, col)
+                for k in range(a, b + 1):  # vectorises
                     c = col[k]
                     c0 += (c ^ (c >> 1)) & 1
                     c1 += (c ^ (c >> 2)) & 1
                 if cells:
-                    k = a
-                    while k < b:
-                        if _uniform_block(col, colw, k, b):
-                            k += 8
-                            continue
-                        nt += case_ntri[col[k] | (col[k + 1] << 4)]
-                        k += 1
+                    for k0 in range(a0, b + 1, 8):
+                        m = _marked(col, colw, k0, b)
+                        while m:
+                            q, m = _pop_lowest(m)
+                            k = k0 + q
+                            if k < b:
+                                nt += case_ntri[col[k] | (col[k + 1] << 4)]
             vcount[i, j, 0] = c0
             vcount[i, j, 1] = c1
             if cells:
                 tcount[i, j] = nt
 
 
-@njit(cache=True, parallel=True)
+@njit(cache=True, parallel=True, error_model="numpy")
 def emit_cells(vol, thr, level, xl, xr, case_ntri, case_tris, vstart, tstart, spacing, origin, verts, faces):
     """Pass 4: every vertex (world coordinates, float64) and every triangle, in
     the order of :func:`emit_rows` (so both paths number alike).
 
     ``vstart`` (n0, n1, 3) and ``tstart`` (n0 - 1, n1 - 1) are exclusive prefix
-    sums of :func:`classify_rows`'s and :func:`count_cells`'s counts."""
+    sums of :func:`classify_rows`'s and :func:`count_cells`'s counts; ``verts``
+    has ``n0`` scratch rows after the vertices, one per slab."""
     n0, n1, n2 = vol.shape
+    n_vertices = verts.shape[0] - n0
     s0, s1, s2 = spacing[0], spacing[1], spacing[2]
     o0, o1, o2 = origin[0], origin[1], origin[2]
     for ip in prange(n0):
@@ -480,13 +482,14 @@ def emit_cells(vol, thr, level, xl, xr, case_ntri, case_tris, vstart, tstart, sp
         i1 = min(i + 1, n0 - 1)
         col, colw = _col_buffer(n2)
         ids = np.empty(12, dtype=np.int64)
+        scratch = n_vertices + i
         x_i = o0 + i * s0
         for j in range(n1):
             j1 = min(j + 1, n1 - 1)
             a, b = _span(vol, thr, xl, xr, i, j, i1, j1)
             if a > b:
                 continue
-            _fill_col(vol, thr, i, j, i1, j1, a, b, col)
+            a0 = _fill_blocks(vol, thr, i, j, i1, j1, a, b, col)
             r00 = vol[i, j]
             r10 = vol[i1, j]
             r01 = vol[i, j1]
@@ -508,61 +511,59 @@ def emit_cells(vol, thr, level, xl, xr, case_ntri, case_tris, vstart, tstart, sp
             q6 = vstart[i, j1, 2]  # edge 10
             q7 = vstart[i1, j1, 2]  # edge 11
             pos = tstart[i, j] if cells else 0
-            k = a
-            while k <= b:
-                if _uniform_block(col, colw, k, b):
-                    k += 8
-                    continue
-                lo = np.int64(col[k])
-                hi = np.int64(col[k + 1]) if k < b else lo
-                if lo == hi and (lo == 0 or lo == 15):
-                    k += 1
-                    continue  # no vertex at point k, no triangle in cell k
-                z_k = o2 + k * s2
-                n0s = (lo ^ (lo >> 1)) & 1
-                n2s = (lo ^ (lo >> 2)) & 1
-                x = lo ^ hi
-                if n0s:
-                    verts[p0, 0] = o0 + (i + _t(r00[k], r10[k], level)) * s0
-                    verts[p0, 1] = y_j
-                    verts[p0, 2] = z_k
-                    p0 += 1
-                if n2s:
-                    verts[p1, 0] = x_i
-                    verts[p1, 1] = o1 + (j + _t(r00[k], r01[k], level)) * s1
-                    verts[p1, 2] = z_k
-                    p1 += 1
-                if x & 1:
-                    verts[p2, 0] = x_i
-                    verts[p2, 1] = y_j
-                    verts[p2, 2] = o2 + (k + _t(r00[k], r00[k + 1], level)) * s2
-                    p2 += 1
-                if cells and k < b:
-                    n1s = ((lo >> 2) ^ (lo >> 3)) & 1
-                    n3s = ((lo >> 1) ^ (lo >> 3)) & 1
-                    case = lo | (hi << 4)
-                    ids[0] = q0
-                    ids[1] = q1
-                    ids[2] = q0 + n0s
-                    ids[3] = q1 + n1s
-                    ids[4] = q2
-                    ids[5] = q3
-                    ids[6] = q2 + n2s
-                    ids[7] = q3 + n3s
-                    ids[8] = q4
-                    ids[9] = q5
-                    ids[10] = q6
-                    ids[11] = q7
-                    pos = emit_cell(case, ids, case_ntri, case_tris, faces, pos)
-                    q0 += n0s
-                    q1 += n1s
-                    q2 += n2s
-                    q3 += n3s
-                    q4 += x & 1
-                    q5 += (x >> 1) & 1
-                    q6 += (x >> 2) & 1
-                    q7 += (x >> 3) & 1
-                k += 1
+            for k0 in range(a0, b + 1, 8):
+                m = _marked(col, colw, k0, b)
+                while m:  # the marked points of the block, in increasing order
+                    q, m = _pop_lowest(m)
+                    k = k0 + q
+                    lo = np.int64(col[k])
+                    hi = np.int64(col[k + 1])  # equal to lo at k == b (see _fill_blocks)
+                    z_k = o2 + k * s2
+                    n0s = (lo ^ (lo >> 1)) & 1
+                    n2s = (lo ^ (lo >> 2)) & 1
+                    x = lo ^ hi
+                    # branch-free: an edge without crossing writes to this slab's
+                    # scratch row (its value there, maybe NaN, is never read)
+                    d = p0 if n0s else scratch
+                    verts[d, 0] = o0 + (i + _t(r00[k], r10[k], level)) * s0
+                    verts[d, 1] = y_j
+                    verts[d, 2] = z_k
+                    p0 += n0s
+                    d = p1 if n2s else scratch
+                    verts[d, 0] = x_i
+                    verts[d, 1] = o1 + (j + _t(r00[k], r01[k], level)) * s1
+                    verts[d, 2] = z_k
+                    p1 += n2s
+                    d = p2 if x & 1 else scratch
+                    verts[d, 0] = x_i
+                    verts[d, 1] = y_j
+                    verts[d, 2] = o2 + (k + _t(r00[k], r00[min(k + 1, n2 - 1)], level)) * s2
+                    p2 += x & 1
+                    if cells and k < b:
+                        n1s = ((lo >> 2) ^ (lo >> 3)) & 1
+                        n3s = ((lo >> 1) ^ (lo >> 3)) & 1
+                        case = lo | (hi << 4)
+                        ids[0] = q0
+                        ids[1] = q1
+                        ids[2] = q0 + n0s
+                        ids[3] = q1 + n1s
+                        ids[4] = q2
+                        ids[5] = q3
+                        ids[6] = q2 + n2s
+                        ids[7] = q3 + n3s
+                        ids[8] = q4
+                        ids[9] = q5
+                        ids[10] = q6
+                        ids[11] = q7
+                        pos = emit_cell(case, ids, case_ntri, case_tris, faces, pos)
+                        q0 += n0s
+                        q1 += n1s
+                        q2 += n2s
+                        q3 += n3s
+                        q4 += x & 1
+                        q5 += (x >> 1) & 1
+                        q6 += (x >> 2) & 1
+                        q7 += (x >> 3) & 1
 
 
 @njit(cache=True, inline="always")
@@ -572,15 +573,56 @@ def _col_buffer(n2):
     return col, col.view(np.uint64)
 
 
+def _lowest_bit_table():
+    # de Bruijn multiply: (lowest set bit * _DEBRUIJN) >> 58 is distinct for each bit
+    table = np.zeros(64, dtype=np.int64)
+    for bit in range(64):
+        table[((1 << bit) * 0x03F79D71B4CB0A89 % 2**64) >> 58] = bit
+    return table
+
+
+_DEBRUIJN = np.uint64(0x03F79D71B4CB0A89)
+_BIT_OF = _lowest_bit_table()  # frozen into the kernels as a constant
+_BYTES_01 = np.uint64(0x0101010101010101)
+_BYTES_0E = np.uint64(0x0E0E0E0E0E0E0E0E)
+
+
 @njit(cache=True, inline="always")
-def _uniform_block(col, colw, k, b):
-    """Points k..k+7 (k a multiple of 8, k + 8 <= b) and point k + 8 all alike,
-    all inside or all outside: no crossing there and no cell with a triangle."""
-    if k & 7 or k + 8 > b:
-        return False
-    w = colw[k >> 3]
-    # uint64 constants: a mixed signed / unsigned comparison would go through float64
-    return (w == np.uint64(0) or w == np.uint64(0x0F0F0F0F0F0F0F0F)) and col[k + 8] == col[k]
+def _fill_blocks(vol, thr, i, j, i1, j1, a, b, col):
+    """``col`` on the 8-point blocks covering ``[a, b]`` and the point after the
+    last; past the grid's end it repeats the last point.  Points outside
+    ``[a, b]`` are filled from the data too: :func:`_span` makes them alike and
+    all inside or all outside, so they mark nothing.  Returns the first block."""
+    n2 = vol.shape[2]
+    a0 = a & ~7
+    e = (b & ~7) + 8
+    last = min(e, n2 - 1)
+    _fill_col(vol, thr, i, j, i1, j1, a0, last, col)
+    for k in range(last + 1, e + 1):
+        col[k] = col[last]
+    return a0
+
+
+@njit(cache=True, inline="always")
+def _marked(col, colw, k0, b):
+    """Byte q (0..7) of the result is non-zero when point ``k0 + q <= b`` (k0 a
+    multiple of 8) has a crossing edge or starts a cell with triangles: its
+    byte is neither all-outside 0 nor all-inside 15, or differs from the next."""
+    w = colw[k0 >> 3]
+    nxt = (w >> np.uint64(8)) | (np.uint64(col[k0 + 8]) << np.uint64(56))
+    # bytes are 0..15, so adding 1 per byte never carries: 0 and 15 give no bit of 0x0E
+    m = (w ^ nxt) | ((w + _BYTES_01) & _BYTES_0E)
+    if b - k0 < 7:  # the padding past the grid's end repeats a point that may be marked
+        m &= (np.uint64(1) << np.uint64(8 * (b - k0 + 1))) - np.uint64(1)
+    return m
+
+
+@njit(cache=True, inline="always")
+def _pop_lowest(m):
+    """Byte index of the lowest non-zero byte of ``m`` (non-zero), and ``m`` without it."""
+    low = m & (~m + np.uint64(1))
+    q = _BIT_OF[(low * _DEBRUIJN) >> np.uint64(58)] >> 3
+    return q, m & ~(np.uint64(0xFF) << np.uint64(8 * q))
 
 
 @njit(cache=True, parallel=True)

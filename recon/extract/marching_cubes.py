@@ -162,12 +162,12 @@ def _extract_finite(vol, level, thr, spacing, origin, vcount, xl, xr) -> Mesh:
         if not lo <= level <= hi:
             raise InvalidInputError(f"level must lie within the data range [{lo:g}, {hi:g}], got {level:g}")
         raise NoSurfaceError(f"no surface found at level {level:g}")
-    verts = np.empty((n_vertices, 3), dtype=np.float64)
+    verts = np.empty((n_vertices + n0, 3), dtype=np.float64)  # + one scratch row per slab
     faces = np.empty((n_faces, 3), dtype=np.int64)
     _kernels.emit_cells(
         vol, thr, level, xl, xr, case_ntri, case_tris, vcount, tcount, spacing, origin, verts, faces
     )
-    return Mesh(verts, faces)
+    return Mesh(verts[:n_vertices], faces)
 
 
 def _extract_kept(vol, level, spacing, origin, mask) -> Mesh:
