@@ -1,15 +1,21 @@
 """Numba kernels of the band-limited signed distance.
 
 Contiguous typed arrays in, arrays out: no validation, no configuration, no I/O
-(the public wrappers in ``grid.py`` do that).  Every kernel is serial and walks
-its inputs in a fixed order, so the result does not depend on the thread count.
+(the public wrappers in ``grid.py`` and ``octree.py`` do that).  Every result is
+independent of the thread count: the one parallel kernel (:func:`evaluate_grid`)
+runs over disjoint windows of the grid, each evaluated alone in a fixed order
+and written only to its own points.
 
 Grid convention (shared with ``grid.py``): grid point ``(i, j, k)`` sits at
 ``origin + h * (i, j, k)``; its flat index is ``(i * ny + j) * nz + k`` (C order).
 
-All scatter kernels visit, for every sample ``p``, the grid points inside the
-ball of radius ``band`` around ``p``: the work is ``n_samples * (band / h)**3``,
-i.e. it grows with the sampled surface, not with the grid volume.
+:func:`evaluate_window` is the one copy of the field's arithmetic: the dense
+grid (:func:`evaluate_grid`) and the octree (``_octree_kernels.evaluate_bricks``)
+both call it per window.  A grid point's value depends only on the samples
+whose band ball holds it, visited in increasing sample index, with global
+coordinates; so it is the same whichever window holds the point, bit for bit.
+The work is ``n_samples * (band / h)**3``: it grows with the sampled surface,
+not with the grid volume.
 """
 
 from __future__ import annotations
@@ -17,7 +23,7 @@ from __future__ import annotations
 import math
 
 import numpy as np
-from numba import njit
+from numba import njit, prange
 
 
 # Weights below exp(-12) (6e-6 of the nearest sample's) are dropped: they change
@@ -25,56 +31,93 @@ from numba import njit
 _WEIGHT_CUTOFF = 12.0
 
 
-@njit(cache=True)
-def _ball_range(c, r, n):
-    """Index range [lo, hi] of grid coordinates within ``r`` of continuous coordinate ``c``."""
-    lo = int(math.ceil(c - r))
-    hi = int(math.floor(c + r))
-    if lo < 0:
-        lo = 0
-    if hi > n - 1:
-        hi = n - 1
-    return lo, hi
+@njit(cache=True, inline="always")
+def _ball_range(c, r, lo, hi):
+    """Index range [a, b] of grid coordinates within ``r`` of continuous coordinate ``c``, clipped to [lo, hi]."""
+    a = int(math.ceil(c - r))
+    b = int(math.floor(c + r))
+    if a < lo:
+        a = lo
+    if b > hi:
+        b = hi
+    return a, b
 
 
 @njit(cache=True)
-def scatter_nearest(points, origin, h, nx, ny, nz, band, d2, nearest):
-    """Nearest sample of every grid point within ``band`` of a sample.
+def evaluate_window(points, normals, origin, h, band, sigma, method, bx, by, bz, lx, ly, lz,
+                    samples, d2, nearest, slot, val):
+    """Field at the grid points of one window within ``band`` of a sample.
+
+    The window is the box of ``lx * ly * lz`` grid points from global
+    ``(bx, by, bz)``; local point ``(i, j, k)`` is entry ``(i * ly + j) * lz + k``
+    of the scratch arrays.  Two passes over ``samples``, each visiting the
+    window's points inside the sample's band ball:
+
+    1. nearest sample and squared distance ``dmin**2`` (ties keep the earlier
+       sample: replaced only on ``<``);
+    2. (``method`` 1, 2) Gaussian-weighted sums of the tangent-plane terms, the
+       weight of sample ``i`` at ``g`` being ``exp(-(|g - o_i|**2 - dmin**2) / sigma**2)``:
+       relative to the nearest sample, so nothing underflows however wide the
+       band is, and the constant factor cancels in every ratio taken.  Weights
+       below ``exp(-12)`` are skipped.
+
+    Then ``hoppe`` (0) is ``(g - o) . n`` of the nearest sample, ``imls`` (1)
+    and ``simls`` (2) come from :func:`weighted_values`; clipped to
+    ``[-band, band]`` and stored as float32.
 
     Parameters
     ----------
-    points : (N, 3) float64
+    points, normals : (N, 3) float64
+        All samples; normals of unit length.
     origin : (3,) float64
-    h : float
-    nx, ny, nz : int
-    band : float
-        World units.
-    d2 : (nx * ny * nz,) float32, in/out
-        Squared distance to the nearest sample; must come in as +inf.
-    nearest : (nx * ny * nz,) int32, in/out
-        Index of the nearest sample; must come in as -1.  Ties keep the lower
-        sample index (samples are visited in order and replaced only on ``<``).
+    h, band, sigma : float
+        Grid spacing, band and Gaussian width, world units.
+    method : int
+        0 hoppe, 1 imls, 2 simls.
+    bx, by, bz, lx, ly, lz : int
+        The window (inside the grid).
+    samples : (S,) int64
+        Indices of the samples whose band ball may meet the window, increasing
+        (the order every grid point's sums are taken in; others are harmless).
+    d2 : (lx * ly * lz,) float32, scratch
+    nearest : (lx * ly * lz,) int32, scratch
+    slot : (lx * ly * lz,) int32, out
+        Compact index of each band point, -1 elsewhere.
+    val : (lx * ly * lz,) float32, out
+        The field; NaN outside the band.
+
+    Returns
+    -------
+    int
+        Band points in the window.
     """
+    n_loc = lx * ly * lz
+    for t in range(n_loc):
+        d2[t] = np.inf
+        nearest[t] = -1
+        slot[t] = -1
+        val[t] = np.nan
     rb = band / h
     rb2 = rb * rb
-    for s in range(points.shape[0]):
+    for q in range(samples.shape[0]):
+        s = samples[q]
         cx = (points[s, 0] - origin[0]) / h
         cy = (points[s, 1] - origin[1]) / h
         cz = (points[s, 2] - origin[2]) / h
-        i0, i1 = _ball_range(cx, rb, nx)
+        i0, i1 = _ball_range(cx, rb, bx, bx + lx - 1)
         for i in range(i0, i1 + 1):
             dx = i - cx
             rx = rb2 - dx * dx
             if rx < 0.0:
                 continue
-            j0, j1 = _ball_range(cy, math.sqrt(rx), ny)
+            j0, j1 = _ball_range(cy, math.sqrt(rx), by, by + ly - 1)
             for j in range(j0, j1 + 1):
                 dy = j - cy
                 ry = rx - dy * dy
                 if ry < 0.0:
                     continue
-                k0, k1 = _ball_range(cz, math.sqrt(ry), nz)
-                base = (i * ny + j) * nz
+                k0, k1 = _ball_range(cz, math.sqrt(ry), bz, bz + lz - 1)
+                base = ((i - bx) * ly + (j - by)) * lz - bz
                 for k in range(k0, k1 + 1):
                     dz = k - cz
                     dd = (dx * dx + dy * dy + dz * dz) * h * h
@@ -82,109 +125,167 @@ def scatter_nearest(points, origin, h, nx, ny, nz, band, d2, nearest):
                     if dd < d2[f]:
                         d2[f] = dd
                         nearest[f] = s
-
-
-@njit(cache=True)
-def hoppe_values(points, normals, origin, h, ny, nz, flat, nearest_of):
-    """Tangent-plane distance ``(g - o_i) . n_i`` of each listed grid point to its nearest sample.
-
-    Parameters
-    ----------
-    flat : (M,) int64
-        Flat grid indices.
-    nearest_of : (M,) int32
-        Nearest sample of each.
-
-    Returns
-    -------
-    (M,) float64
-    """
-    m = flat.shape[0]
-    out = np.empty(m, np.float64)
-    for t in range(m):
-        f = flat[t]
-        k = f % nz
-        j = (f // nz) % ny
-        i = f // (ny * nz)
-        s = nearest_of[t]
-        gx = origin[0] + h * i - points[s, 0]
-        gy = origin[1] + h * j - points[s, 1]
-        gz = origin[2] + h * k - points[s, 2]
-        out[t] = gx * normals[s, 0] + gy * normals[s, 1] + gz * normals[s, 2]
-    return out
-
-
-@njit(cache=True)
-def scatter_weighted(points, normals, origin, h, nx, ny, nz, band, sigma, slot, d2min, acc):
-    """Accumulate Gaussian-weighted tangent-plane terms of every sample within ``band``.
-
-    The weight of sample ``i`` at grid point ``g`` is
-    ``exp(-(|g - o_i|**2 - dmin(g)**2) / sigma**2)``: relative to the nearest
-    sample, so nothing underflows however wide the band is, and the constant
-    factor cancels in every ratio taken later.  Weights below ``exp(-12)`` are
-    skipped.
-
-    Parameters
-    ----------
-    slot : (nx * ny * nz,) int32
-        Compact index of each grid point in the band, -1 elsewhere.
-    d2min : (M,) float64
-        Squared distance of each slot to its nearest sample.
-    acc : (M, 8) float64, in/out, zeros on entry
-        Per slot: ``sum w``, ``sum w (g - o_i) . n_i``, ``sum w n_i`` (3),
-        ``sum w (g - o_i)`` (3).
-    """
-    rb = band / h
-    rb2 = rb * rb
-    inv_s2 = 1.0 / (sigma * sigma)
-    for s in range(points.shape[0]):
-        px = points[s, 0]
-        py = points[s, 1]
-        pz = points[s, 2]
-        n0 = normals[s, 0]
-        n1 = normals[s, 1]
-        n2 = normals[s, 2]
-        cx = (px - origin[0]) / h
-        cy = (py - origin[1]) / h
-        cz = (pz - origin[2]) / h
-        i0, i1 = _ball_range(cx, rb, nx)
-        for i in range(i0, i1 + 1):
-            dxv = i - cx
-            rx = rb2 - dxv * dxv
-            if rx < 0.0:
-                continue
-            j0, j1 = _ball_range(cy, math.sqrt(rx), ny)
-            for j in range(j0, j1 + 1):
-                dyv = j - cy
-                ry = rx - dyv * dyv
-                if ry < 0.0:
+    cut = np.float32(band * band)
+    m = 0
+    for t in range(n_loc):
+        if d2[t] <= cut:
+            slot[t] = m
+            m += 1
+    if m == 0:
+        return 0
+    hop = np.empty(m, np.float64)
+    d2min = np.empty(m, np.float64)
+    for t in range(n_loc):
+        u = slot[t]
+        if u >= 0:
+            i = bx + t // (ly * lz)
+            j = by + (t // lz) % ly
+            k = bz + t % lz
+            s = nearest[t]
+            gx = origin[0] + h * i - points[s, 0]
+            gy = origin[1] + h * j - points[s, 1]
+            gz = origin[2] + h * k - points[s, 2]
+            hop[u] = gx * normals[s, 0] + gy * normals[s, 1] + gz * normals[s, 2]
+            d2min[u] = np.float64(d2[t])
+    if method == 0:
+        vals = hop
+    else:
+        acc = np.zeros((m, 8), np.float64)
+        inv_s2 = 1.0 / (sigma * sigma)
+        for q in range(samples.shape[0]):
+            s = samples[q]
+            px = points[s, 0]
+            py = points[s, 1]
+            pz = points[s, 2]
+            n0 = normals[s, 0]
+            n1 = normals[s, 1]
+            n2 = normals[s, 2]
+            cx = (px - origin[0]) / h
+            cy = (py - origin[1]) / h
+            cz = (pz - origin[2]) / h
+            i0, i1 = _ball_range(cx, rb, bx, bx + lx - 1)
+            for i in range(i0, i1 + 1):
+                dxv = i - cx
+                rx = rb2 - dxv * dxv
+                if rx < 0.0:
                     continue
-                k0, k1 = _ball_range(cz, math.sqrt(ry), nz)
-                base = (i * ny + j) * nz
-                for k in range(k0, k1 + 1):
-                    t = slot[base + k]
-                    if t < 0:
+                j0, j1 = _ball_range(cy, math.sqrt(rx), by, by + ly - 1)
+                for j in range(j0, j1 + 1):
+                    dyv = j - cy
+                    ry = rx - dyv * dyv
+                    if ry < 0.0:
                         continue
-                    gx = origin[0] + h * i - px
-                    gy = origin[1] + h * j - py
-                    gz = origin[2] + h * k - pz
-                    arg = (gx * gx + gy * gy + gz * gz - d2min[t]) * inv_s2
-                    if arg > _WEIGHT_CUTOFF:
-                        continue
-                    w = math.exp(-arg)
-                    acc[t, 0] += w
-                    acc[t, 1] += w * (gx * n0 + gy * n1 + gz * n2)
-                    acc[t, 2] += w * n0
-                    acc[t, 3] += w * n1
-                    acc[t, 4] += w * n2
-                    acc[t, 5] += w * gx
-                    acc[t, 6] += w * gy
-                    acc[t, 7] += w * gz
+                    k0, k1 = _ball_range(cz, math.sqrt(ry), bz, bz + lz - 1)
+                    base = ((i - bx) * ly + (j - by)) * lz - bz
+                    for k in range(k0, k1 + 1):
+                        t = slot[base + k]
+                        if t < 0:
+                            continue
+                        gx = origin[0] + h * i - px
+                        gy = origin[1] + h * j - py
+                        gz = origin[2] + h * k - pz
+                        arg = (gx * gx + gy * gy + gz * gz - d2min[t]) * inv_s2
+                        if arg > _WEIGHT_CUTOFF:
+                            continue
+                        w = math.exp(-arg)
+                        acc[t, 0] += w
+                        acc[t, 1] += w * (gx * n0 + gy * n1 + gz * n2)
+                        acc[t, 2] += w * n0
+                        acc[t, 3] += w * n1
+                        acc[t, 4] += w * n2
+                        acc[t, 5] += w * gx
+                        acc[t, 6] += w * gy
+                        acc[t, 7] += w * gz
+        vals = weighted_values(acc, method == 2, hop)
+    for t in range(n_loc):
+        u = slot[t]
+        if u >= 0:
+            v = vals[u]
+            if v < -band:
+                v = -band
+            if v > band:
+                v = band
+            val[t] = np.float32(v)
+    return m
+
+
+@njit(cache=True)
+def _any_in_box(mask, ny, nz, bx, by, bz, lx, ly, lz):
+    for i in range(bx, bx + lx):
+        for j in range(by, by + ly):
+            base = (i * ny + j) * nz
+            for k in range(bz, bz + lz):
+                if mask[base + k]:
+                    return True
+    return False
+
+
+@njit(cache=True, parallel=True)
+def evaluate_grid(points, normals, origin, h, nx, ny, nz, band, sigma, method, bsize,
+                  brick_lo, pair_start, pair_sample, mask, values, n_written):
+    """Evaluate the dense grid brick by brick, in parallel; write the field into ``values``.
+
+    Bricks are disjoint windows of ``bsize`` points a side (fewer at the grid's
+    far faces), so each grid point is written by exactly one brick: no races,
+    and the result does not depend on the thread count.  Scratch is per brick.
+
+    Parameters
+    ----------
+    points, normals, origin, h, band, sigma, method
+        As :func:`evaluate_window`.
+    nx, ny, nz : int
+        Grid points per axis.
+    bsize : int
+    brick_lo : (nb, 3) int64
+        Lowest grid point of each brick.
+    pair_start : (nb + 1,) int64, pair_sample : (P,) int64
+        Samples meeting brick ``b``: ``pair_sample[pair_start[b]:pair_start[b + 1]]``, increasing.
+    mask : (nx * ny * nz,) bool, or (0,) bool
+        Write only where true (bricks without such a point are skipped); empty: everywhere.
+    values : (nx * ny * nz,) float32, in/out
+        Band points (where ``mask``) get the field; the others are not touched.
+    n_written : (nb,) int64, out
+        Points written per brick.
+
+    Bricks differ widely in work: call with ``numba.set_parallel_chunksize(1)``
+    so that they are handed out one at a time (the wrapper does).
+    """
+    nb = brick_lo.shape[0]
+    masked = mask.shape[0] > 0
+    # bricks differ widely in work: hand them out one at a time
+    for b in prange(nb):
+        bx = brick_lo[b, 0]
+        by = brick_lo[b, 1]
+        bz = brick_lo[b, 2]
+        lx = min(bsize, nx - bx)
+        ly = min(bsize, ny - by)
+        lz = min(bsize, nz - bz)
+        n_written[b] = 0
+        if masked and not _any_in_box(mask, ny, nz, bx, by, bz, lx, ly, lz):
+            continue
+        n_loc = lx * ly * lz
+        d2 = np.empty(n_loc, np.float32)
+        nearest = np.empty(n_loc, np.int32)
+        slot = np.empty(n_loc, np.int32)
+        val = np.empty(n_loc, np.float32)
+        samples = pair_sample[pair_start[b]:pair_start[b + 1]]
+        m = evaluate_window(points, normals, origin, h, band, sigma, method, bx, by, bz, lx, ly, lz,
+                            samples, d2, nearest, slot, val)
+        if m == 0:
+            continue
+        count = 0
+        for t in range(n_loc):
+            if slot[t] >= 0:
+                g = ((bx + t // (ly * lz)) * ny + (by + (t // lz) % ly)) * nz + (bz + t % lz)
+                if not masked or mask[g]:
+                    values[g] = val[t]
+                    count += 1
+        n_written[b] = count
 
 
 @njit(cache=True)
 def weighted_values(acc, symmetric, fallback):
-    """Field values from the accumulated sums of ``scatter_weighted``.
+    """Field values from the weighted sums of :func:`evaluate_window` (its ``acc``).
 
     ``symmetric=False``: Kolluri's IMLS, ``sum w (g - o_i) . n_i / sum w``.
     ``symmetric=True``: the mean of that and ``(g - o_bar) . n_bar`` with

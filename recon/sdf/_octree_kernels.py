@@ -11,163 +11,18 @@ along each axis (closed: neighbouring bricks share their faces).  A brick is
 evaluated alone, from the samples whose band ball meets it, with local arrays
 of ``(B + 1)**3`` entries, so no array ever spans the grid.
 
-The arithmetic per grid point is the dense grid's, statement for statement
-(``recon.sdf._kernels.scatter_nearest`` / ``scatter_weighted``, then its
-``hoppe_values`` / ``weighted_values`` called as they are): the same samples
-visit the point in the same order with the same global coordinates, so every
-value equals the dense grid's bit for bit.
+Each brick is evaluated by the dense grid's own kernel,
+``recon.sdf._kernels.evaluate_window``: the same samples visit a point in the
+same order with the same global coordinates, so every value equals the dense
+grid's bit for bit.
 """
 
 from __future__ import annotations
-
-import math
 
 import numpy as np
 from numba import njit, prange
 
 from recon.sdf import _kernels as _sdf
-
-_WEIGHT_CUTOFF = _sdf._WEIGHT_CUTOFF
-
-
-@njit(cache=True, inline="always")
-def _clip_range(lo, hi, blo, bhi):
-    if lo < blo:
-        lo = blo
-    if hi > bhi:
-        hi = bhi
-    return lo, hi
-
-
-@njit(cache=True)
-def _evaluate_brick(points, normals, origin, h, nx, ny, nz, band, sigma, method, bx, by, bz, lx, ly, lz,
-                    samples, d2, nearest, slot, val):
-    """Field of one brick (``lx * ly * lz`` local points from global ``(bx, by, bz)``) into ``val``
-    (float32, NaN outside the band).  Returns the number of band points."""
-    n_loc = lx * ly * lz
-    for t in range(n_loc):
-        d2[t] = np.inf
-        nearest[t] = -1
-        slot[t] = -1
-        val[t] = np.nan
-    rb = band / h
-    rb2 = rb * rb
-    # pass 1: nearest sample (scatter_nearest, restricted to the brick)
-    for q in range(samples.shape[0]):
-        s = samples[q]
-        cx = (points[s, 0] - origin[0]) / h
-        cy = (points[s, 1] - origin[1]) / h
-        cz = (points[s, 2] - origin[2]) / h
-        i0, i1 = _sdf._ball_range(cx, rb, nx)
-        i0, i1 = _clip_range(i0, i1, bx, bx + lx - 1)
-        for i in range(i0, i1 + 1):
-            dx = i - cx
-            rx = rb2 - dx * dx
-            if rx < 0.0:
-                continue
-            j0, j1 = _sdf._ball_range(cy, math.sqrt(rx), ny)
-            j0, j1 = _clip_range(j0, j1, by, by + ly - 1)
-            for j in range(j0, j1 + 1):
-                dy = j - cy
-                ry = rx - dy * dy
-                if ry < 0.0:
-                    continue
-                k0, k1 = _sdf._ball_range(cz, math.sqrt(ry), nz)
-                k0, k1 = _clip_range(k0, k1, bz, bz + lz - 1)
-                base = ((i - bx) * ly + (j - by)) * lz - bz
-                for k in range(k0, k1 + 1):
-                    dz = k - cz
-                    dd = (dx * dx + dy * dy + dz * dz) * h * h
-                    f = base + k
-                    if dd < d2[f]:
-                        d2[f] = dd
-                        nearest[f] = s
-    cut = np.float32(band * band)
-    m = 0
-    for t in range(n_loc):
-        if d2[t] <= cut:
-            slot[t] = m
-            m += 1
-    if m == 0:
-        return 0
-    gflat = np.empty(m, np.int64)
-    near = np.empty(m, np.int32)
-    d2min = np.empty(m, np.float64)
-    for t in range(n_loc):
-        u = slot[t]
-        if u >= 0:
-            k = t % lz
-            j = (t // lz) % ly
-            i = t // (ly * lz)
-            gflat[u] = ((i + bx) * ny + (j + by)) * nz + (k + bz)
-            near[u] = nearest[t]
-            d2min[u] = np.float64(d2[t])
-    hop = _sdf.hoppe_values(points, normals, origin, h, ny, nz, gflat, near)
-    if method == 0:
-        vals = hop
-    else:
-        # pass 2: Gaussian-weighted sums (scatter_weighted, restricted to the brick)
-        acc = np.zeros((m, 8), np.float64)
-        inv_s2 = 1.0 / (sigma * sigma)
-        for q in range(samples.shape[0]):
-            s = samples[q]
-            px = points[s, 0]
-            py = points[s, 1]
-            pz = points[s, 2]
-            n0 = normals[s, 0]
-            n1 = normals[s, 1]
-            n2 = normals[s, 2]
-            cx = (px - origin[0]) / h
-            cy = (py - origin[1]) / h
-            cz = (pz - origin[2]) / h
-            i0, i1 = _sdf._ball_range(cx, rb, nx)
-            i0, i1 = _clip_range(i0, i1, bx, bx + lx - 1)
-            for i in range(i0, i1 + 1):
-                dxv = i - cx
-                rx = rb2 - dxv * dxv
-                if rx < 0.0:
-                    continue
-                j0, j1 = _sdf._ball_range(cy, math.sqrt(rx), ny)
-                j0, j1 = _clip_range(j0, j1, by, by + ly - 1)
-                for j in range(j0, j1 + 1):
-                    dyv = j - cy
-                    ry = rx - dyv * dyv
-                    if ry < 0.0:
-                        continue
-                    k0, k1 = _sdf._ball_range(cz, math.sqrt(ry), nz)
-                    k0, k1 = _clip_range(k0, k1, bz, bz + lz - 1)
-                    base = ((i - bx) * ly + (j - by)) * lz - bz
-                    for k in range(k0, k1 + 1):
-                        t = slot[base + k]
-                        if t < 0:
-                            continue
-                        gx = origin[0] + h * i - px
-                        gy = origin[1] + h * j - py
-                        gz = origin[2] + h * k - pz
-                        arg = (gx * gx + gy * gy + gz * gz - d2min[t]) * inv_s2
-                        if arg > _WEIGHT_CUTOFF:
-                            continue
-                        w = math.exp(-arg)
-                        acc[t, 0] += w
-                        acc[t, 1] += w * (gx * n0 + gy * n1 + gz * n2)
-                        acc[t, 2] += w * n0
-                        acc[t, 3] += w * n1
-                        acc[t, 4] += w * n2
-                        acc[t, 5] += w * gx
-                        acc[t, 6] += w * gy
-                        acc[t, 7] += w * gz
-        vals = _sdf.weighted_values(acc, method == 2, hop)
-    for t in range(n_loc):
-        u = slot[t]
-        if u >= 0:
-            v = vals[u]
-            # np.clip(v, -band, band), then the float32 store of the dense grid
-            if v < -band:
-                v = -band
-            if v > band:
-                v = band
-            val[t] = np.float32(v)
-    return m
 
 
 @njit(cache=True, inline="always")
@@ -225,8 +80,8 @@ def evaluate_bricks(points, normals, origin, h, nx, ny, nz, band, sigma, method,
         slot = np.empty(n_loc, np.int32)
         val = np.empty(n_loc, np.float32)
         samples = pair_sample[pair_start[b]:pair_start[b + 1]]
-        m = _evaluate_brick(points, normals, origin, h, nx, ny, nz, band, sigma, method, bx, by, bz,
-                            lx, ly, lz, samples, d2, nearest, slot, val)
+        m = _sdf.evaluate_window(points, normals, origin, h, band, sigma, method, bx, by, bz, lx, ly, lz,
+                                 samples, d2, nearest, slot, val)
         n_band_all[b] = m
         owned = 0
         pos = 0

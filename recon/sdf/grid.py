@@ -18,9 +18,12 @@ Steps of :func:`sample_sdf`:
    hole, so the defaults (2.5, 2.0) keep every such cell fully defined.
 3. *Geometry* (:func:`grid_geometry`): the padding is ``ceil(band / h) + 2``
    voxels, so the grid border lies at least two layers beyond the band.
-4. *Evaluation*: every sample scatters into the grid points inside the ball of
-   radius ``band`` around it (kernels in ``_kernels.py``), which finds each
-   such point's nearest sample; then the chosen ``method`` gives the value.
+4. *Evaluation*: the grid is cut into bricks of 32 points a side, evaluated in
+   parallel; in each brick every sample whose band ball meets it scatters into
+   the brick's points inside the ball, which finds each such point's nearest
+   sample, then the chosen ``method`` gives the value (``_kernels.evaluate_window``,
+   the octree's kernel too).  Scratch is per brick: the only grid-sized array
+   the evaluation allocates is ``values``.
 5. *Sign elsewhere* (:func:`resolve_sign`): the undefined points are split into
    face-connected components.  A component whose defined neighbours are
    (nearly) all negative is inside, one whose neighbours are positive or that
@@ -47,6 +50,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, field
 
+import numba
 import numpy as np
 from scipy import ndimage
 from scipy.spatial import cKDTree
@@ -60,6 +64,8 @@ METHODS = ("hoppe", "imls", "simls")
 MIN_RESOLUTION = 8
 MAX_RESOLUTION = 2048
 _SPACING_SUBSET = 20000  # samples used to estimate the spacing (a median needs few)
+_BRICK = 32  # grid points per side of an evaluation window: its scratch (~0.5 MB) stays in cache
+_METHOD_CODE = {"hoppe": 0, "imls": 1, "simls": 2}
 
 
 @dataclass(frozen=True, eq=False)
@@ -357,7 +363,7 @@ def sample_sdf(
             f"voxel_size {voxel_size:g} gives {max(shape) - 1} cells along the longest side; "
             f"at most {MAX_RESOLUTION} are allowed"
         )
-    dense_bytes = 14 * n_grid  # values + nearest/slot/labels (4 B each), masks (1 B each)
+    dense_bytes = 14 * n_grid  # values, labels and their temporaries in sign resolution (4 B each), masks (1 B each)
     if max_memory is not None and dense_bytes > max_memory:
         raise ResourceLimitError(
             f"a {shape[0]}x{shape[1]}x{shape[2]} grid needs about {dense_bytes / 2**20:.0f} MiB, "
@@ -382,11 +388,19 @@ def sample_sdf(
         "k": int(k),
         "close_holes": bool(close_holes),
     }
-    flat, vals = _evaluate(pts, nrm, origin, h, shape, bw, method, sigma, max_memory, n_grid)
-    info["points_evaluated"] = int(len(flat))
     values = np.full(shape, np.nan, dtype=np.float32)
-    values.reshape(-1)[flat] = np.clip(vals, -bw, bw)
-    del vals
+    n_band = _evaluate(pts, nrm, origin, h, shape, bw, method, sigma, values)
+    # the field is finite at every band point (the nearest sample's weight is ~1), so the band is where it is
+    flat = np.flatnonzero(~np.isnan(values.reshape(-1)))
+    _check_band(flat, n_band)
+    info["points_evaluated"] = n_band
+    if max_memory is not None:
+        need = dense_bytes + 8 * len(flat)
+        if need > max_memory:
+            raise ResourceLimitError(
+                f"the band holds {len(flat)} grid points; the field needs about {need / 2**20:.0f} MiB, "
+                f"over max_memory={max_memory / 2**20:.0f} MiB; lower the resolution or the band"
+            )
 
     sign = resolve_sign(values, bw, flat, tolerance=sign_tolerance)
     band_now = bw
@@ -399,16 +413,17 @@ def sample_sdf(
         steps += 1
         band_now = min(bw * 2.0**steps, band_cap)
         open_mask = sign.pop("open_mask").reshape(-1)
-        big_flat, big_vals = _evaluate(pts, nrm, origin, h, shape, band_now, method, sigma, max_memory, n_grid)
-        grow = big_flat[open_mask[big_flat]]
-        info["points_evaluated"] += int(len(grow))
-        # Start over from the evaluated values (the earlier fill is re-derived) plus the grown band.
+        # Start over from the evaluated values (the earlier fill is re-derived) plus the grown band
+        # inside the open regions (disjoint from the evaluated points, which were defined).
         vflat = values.reshape(-1)
         vflat[:] = np.nan
         vflat[flat] = sign["evaluated"]
-        vflat[grow] = np.clip(big_vals[open_mask[big_flat]], -band_now, band_now)
-        del big_flat, big_vals, open_mask
-        flat = np.union1d(flat, grow)
+        n_grow = _evaluate(pts, nrm, origin, h, shape, band_now, method, sigma, values, mask=open_mask)
+        info["points_evaluated"] += n_grow
+        del open_mask
+        n_flat = len(flat) + n_grow
+        flat = np.flatnonzero(~np.isnan(vflat))
+        _check_band(flat, n_flat)
         sign = resolve_sign(values, band_now, flat, tolerance=sign_tolerance)
     sealed_radius = 0
     # Also mop up fills dropped for contradicting the data: close_holes promises a field defined
@@ -429,33 +444,107 @@ def sample_sdf(
     return SDFGrid(values=values, origin=origin, voxel_size=float(h), resolution=int(max(shape) - 1), info=info)
 
 
-def _evaluate(pts, nrm, origin, h, shape, band, method, sigma, max_memory, n_grid):
-    """Flat indices of the grid points within ``band`` of a sample, and the field there."""
+def brick_pairs(pts, origin, h, band, bsize, shape, *, closed):
+    """The bricks of the grid that samples' band balls meet, and which samples meet each.
+
+    Brick ``q`` (per axis) holds the grid points ``[q * bsize, (q + 1) * bsize)``
+    (``closed=False``: disjoint, the dense grid's windows) or
+    ``[q * bsize, (q + 1) * bsize]`` (``closed=True``: neighbours share a face,
+    the octree's bricks).  Bricks no ball meets are left out.
+
+    Parameters
+    ----------
+    pts : (N, 3) float64
+    origin : (3,) float64
+    h, band : float
+    bsize : int
+        Cells (grid steps) per brick side.
+    shape : tuple of 3 int
+        Grid points per axis.
+    closed : bool
+
+    Returns
+    -------
+    brick_ids : (nb,) int64
+        Flat ids of the bricks met, increasing (C order over ``nb_axes``).
+    brick_lo : (nb, 3) int64
+        Their lowest grid points.
+    start : (nb + 1,) int64, samples : (P,) int64
+        Brick ``b`` is met by ``samples[start[b]:start[b + 1]]``, increasing: the
+        order every grid point's sums are taken in, whatever brick holds it.
+    nb_axes : (3,) int64
+        Bricks per axis.
+    """
+    if closed:
+        nb_axes = np.array([max(1, -(-(n - 1) // bsize)) for n in shape], dtype=np.int64)
+    else:
+        nb_axes = np.array([-(-n // bsize) for n in shape], dtype=np.int64)
+    c = (pts - origin) / h
+    rb = band / h
+    # the ball holds the points [c - rb, c + rb]; point x lies in the bricks
+    # ceil(x / B) - 1 <= q <= floor(x / B) (closed) or q = floor(x / B) (half-open)
+    if closed:
+        lo = np.ceil((c - rb) / bsize).astype(np.int64) - 1
+    else:
+        lo = np.floor((c - rb) / bsize).astype(np.int64)
+    lo = np.clip(lo, 0, nb_axes - 1)
+    hi = np.clip(np.floor((c + rb) / bsize).astype(np.int64), 0, nb_axes - 1)
+    span = hi - lo + 1
+    ids_list, smp_list = [], []
+    sample = np.arange(len(pts), dtype=np.int64)
+    for dx in range(int(span[:, 0].max())):
+        for dy in range(int(span[:, 1].max())):
+            for dz in range(int(span[:, 2].max())):
+                sel = (dx < span[:, 0]) & (dy < span[:, 1]) & (dz < span[:, 2])
+                q = lo[sel] + np.array([dx, dy, dz])
+                ids_list.append((q[:, 0] * nb_axes[1] + q[:, 1]) * nb_axes[2] + q[:, 2])
+                smp_list.append(sample[sel])
+    ids = np.concatenate(ids_list)
+    smp = np.concatenate(smp_list)
+    order = np.lexsort((smp, ids))
+    ids = ids[order]
+    smp = np.ascontiguousarray(smp[order])
+    brick_ids, start = np.unique(ids, return_index=True)
+    start = np.append(start, len(ids)).astype(np.int64)
+    q = np.stack([brick_ids // (nb_axes[1] * nb_axes[2]), (brick_ids // nb_axes[2]) % nb_axes[1],
+                  brick_ids % nb_axes[2]], axis=1)
+    brick_lo = np.ascontiguousarray(q * bsize, dtype=np.int64)
+    return brick_ids, brick_lo, start, smp, nb_axes
+
+
+def _evaluate(pts, nrm, origin, h, shape, band, method, sigma, values, mask=None):
+    """Write the field at the grid points within ``band`` of a sample (and in ``mask``) into ``values``.
+
+    Parameters
+    ----------
+    values : (nx, ny, nz) float32, C-contiguous, in/out
+        Points outside the band (or the mask) are not touched.
+    mask : (nx * ny * nz,) bool, optional
+        Where to write; bricks without a point of it are not evaluated.
+
+    Returns
+    -------
+    int
+        Points written.
+    """
     nx, ny, nz = shape
-    d2 = np.full(n_grid, np.inf, dtype=np.float32)
-    nearest = np.full(n_grid, -1, dtype=np.int32)
-    _kernels.scatter_nearest(pts, origin, float(h), nx, ny, nz, float(band), d2, nearest)
-    flat = np.flatnonzero(d2 <= np.float32(band * band)).astype(np.int64)
-    if max_memory is not None:
-        need = 14 * n_grid + len(flat) * (80 if method != "hoppe" else 16)
-        if need > max_memory:
-            raise ResourceLimitError(
-                f"the band holds {len(flat)} grid points; the field needs about {need / 2**20:.0f} MiB, "
-                f"over max_memory={max_memory / 2**20:.0f} MiB; lower the resolution or the band"
-            )
-    near = nearest[flat]
-    hop = _kernels.hoppe_values(pts, nrm, origin, float(h), ny, nz, flat, near)
-    if method == "hoppe":
-        return flat, hop
-    d2min = d2[flat].astype(np.float64)
-    del d2
-    slot = nearest  # reuse the dense int32 array as the slot map
-    slot.fill(-1)
-    slot[flat] = np.arange(len(flat), dtype=np.int32)
-    acc = np.zeros((len(flat), 8), dtype=np.float64)
-    _kernels.scatter_weighted(pts, nrm, origin, float(h), nx, ny, nz, float(band), float(sigma), slot, d2min, acc)
-    del slot, nearest
-    return flat, _kernels.weighted_values(acc, method == "simls", hop)
+    _, brick_lo, start, samples, _ = brick_pairs(pts, origin, h, band, _BRICK, shape, closed=False)
+    mask = np.zeros(0, dtype=bool) if mask is None else np.ascontiguousarray(mask, dtype=bool)
+    n_written = np.zeros(len(brick_lo), dtype=np.int64)
+    # bricks differ widely in work: hand them to the threads one at a time, not in equal runs
+    old_chunk = numba.set_parallel_chunksize(1)
+    try:
+        _kernels.evaluate_grid(pts, nrm, origin, float(h), nx, ny, nz, float(band), float(sigma),
+                               _METHOD_CODE[method], _BRICK, brick_lo, start, samples, mask, values.reshape(-1),
+                               n_written)
+    finally:
+        numba.set_parallel_chunksize(old_chunk)
+    return int(n_written.sum())
+
+
+def _check_band(flat, expected):
+    if len(flat) != expected:  # pragma: no cover - would mean a NaN field value inside the band
+        raise RuntimeError(f"{expected} band points were evaluated but {len(flat)} hold a value")
 
 
 def seal_open_regions(values, evaluated, band, *, tolerance=0.05, max_radius=None):

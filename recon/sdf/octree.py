@@ -47,7 +47,8 @@ How it is evaluated
 -------------------
 The finest grid is cut into bricks of 32 cells; every brick a sample's band ball
 meets is evaluated alone by the dense grid's own arithmetic
-(``_octree_kernels.evaluate_bricks``), then only the finest leaves' corners are
+(``_octree_kernels.evaluate_bricks``, calling the dense grid's window kernel
+``_kernels.evaluate_window``), then only the finest leaves' corners are
 kept.  Time therefore follows the band's volume (as the dense grid's does: the
 band is ``2.5 * spacing + 2 h`` thick, so once ``h`` is below the sample
 spacing it is many voxels thick), memory follows the surface: per brick
@@ -81,7 +82,9 @@ from scipy import ndimage
 
 from recon.errors import InvalidInputError, ResourceLimitError
 from recon.sdf import _octree_kernels as _ok
-from recon.sdf.grid import _check_resolution, check_sampler_inputs, estimate_spacing, grid_geometry
+from recon.sdf.grid import (
+    _check_resolution, brick_pairs, check_sampler_inputs, estimate_spacing, grid_geometry,
+)
 
 BRICK = 32
 """Cells per side of an evaluation brick (a power of two)."""
@@ -311,12 +314,9 @@ def sample_sdf_octree(
 
     # Bricks each sample's ball meets (closed boxes: a point on a shared face belongs to both).
     t = time.perf_counter()
-    brick_ids, pair_start, pair_sample, nb_axes = _brick_pairs(pts, origin, h, bw, bsize, shape)
+    brick_ids, brick_lo, pair_start, pair_sample, nb_axes = brick_pairs(pts, origin, h, bw, bsize, shape,
+                                                                        closed=True)
     nb = len(brick_ids)
-    bz_ = brick_ids % nb_axes[2]
-    by_ = (brick_ids // nb_axes[2]) % nb_axes[1]
-    bx_ = brick_ids // (nb_axes[1] * nb_axes[2])
-    brick_lo = np.ascontiguousarray(np.stack([bx_, by_, bz_], axis=1) * bsize, dtype=np.int64)
     if max_memory is not None:
         # scratch per chunk, plus corners and nodes, bounded by the band's volume around the samples
         per_brick = (bsize + 1) ** 3 * 28 + bsize**3 * 40
@@ -388,35 +388,6 @@ def sample_sdf_octree(
         shape=tuple(int(s) for s in shape), crossing=crossing, crossing_corners=cross_corners,
         leaf_sign=leaf_sign, info=info,
     )
-
-
-def _brick_pairs(pts, origin, h, band, bsize, shape):
-    """(brick id, sample) pairs, sorted by brick then sample, as CSR: ``(brick_ids, start, samples, nb_axes)``."""
-    nb_axes = np.array([max(1, -(-(n - 1) // bsize)) for n in shape], dtype=np.int64)
-    c = (pts - origin) / h
-    rb = band / h
-    # brick q holds points [q B, (q + 1) B]: the ball [c - rb, c + rb] meets it for
-    # ceil((c - rb) / B) - 1 <= q <= floor((c + rb) / B)
-    lo = np.clip(np.ceil((c - rb) / bsize).astype(np.int64) - 1, 0, nb_axes - 1)
-    hi = np.clip(np.floor((c + rb) / bsize).astype(np.int64), 0, nb_axes - 1)
-    span = hi - lo + 1
-    ids_list, smp_list = [], []
-    sample = np.arange(len(pts), dtype=np.int64)
-    for dx in range(int(span[:, 0].max())):
-        for dy in range(int(span[:, 1].max())):
-            for dz in range(int(span[:, 2].max())):
-                sel = (dx < span[:, 0]) & (dy < span[:, 1]) & (dz < span[:, 2])
-                q = lo[sel] + np.array([dx, dy, dz])
-                ids_list.append((q[:, 0] * nb_axes[1] + q[:, 1]) * nb_axes[2] + q[:, 2])
-                smp_list.append(sample[sel])
-    ids = np.concatenate(ids_list)
-    smp = np.concatenate(smp_list)
-    order = np.lexsort((smp, ids))
-    ids = ids[order]
-    smp = np.ascontiguousarray(smp[order])
-    brick_ids, start = np.unique(ids, return_index=True)
-    start = np.append(start, len(ids)).astype(np.int64)
-    return brick_ids, start, smp, nb_axes
 
 
 def _evaluate(pts, nrm, origin, h, shape, band, sigma, method, bsize, bits, brick_lo, pair_start, pair_sample):
