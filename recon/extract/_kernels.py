@@ -318,190 +318,190 @@ def emit_rows(vol, level, kept, use_kept, case_ntri, case_tris, vstart, tstart, 
 
 # ----------------------------------------------------------- fast path: every value finite, no mask
 #
-# Flying-edges-style trimming (Schroeder, Maynard and Geveci 2015) without any
-# volume-sized temporary.  Pass 1 (:func:`classify_rows`) reads every point once
-# and records, per point row, its axis-2 crossings and the trim bounds
-# ``xl`` / ``xr``: the row's signs are constant on points ``[0, xl]`` and on
-# ``[xr, n2 - 1]``.  A group of rows (the 4 of a cell row) can then have a
-# crossing or a non-empty cell only on points ``[a, b]`` of :func:`_span`, and
-# passes 2 and 4 (:func:`count_cells`, :func:`emit_cells`) visit only that span.
-# There the 4 rows' signs are packed once into one byte per point (``col``:
-# bit 0 row (i, j), bit 1 row (i + 1, j), bit 2 row (i, j + 1), bit 3 row
-# (i + 1, j + 1)), a contiguous loop that vectorises; a cell's case is then
-# ``col[k] | col[k + 1] << 4`` in the corner order of ``tables``.  ``thr`` is a
-# threshold of the volume's dtype with ``v < thr`` exactly when ``v < level``.
+# Pass 1 (:func:`classify_signs`) reads every value once and packs its sign
+# into ``signs`` (n0, n1, W) uint64, ``W = n2 // 64 + 1``: bit ``k % 64`` of
+# word ``k // 64`` of row (i, j) is set when point (i, j, k) is inside; the
+# bits past ``n2 - 1`` repeat the last point, so "the next point" of the last
+# one is itself.  That is n2 / 8 bytes a row, an eighth of a float32 volume,
+# and passes 2 and 4 (:func:`count_signs`, :func:`emit_signs`) read only these
+# bits -- 64 points per word of each of a cell row's 4 rows -- plus, in pass 4,
+# the two values of each crossing edge.  Within a word, the *marked* points
+# (a crossing edge leaves them, or the cell starting there has triangles) are
+# found by a few bit operations and visited in increasing order; the cell's
+# case is rebuilt from the 4 rows' bits at k and k + 1 in the corner order of
+# ``tables``.  ``thr`` is a threshold of the volume's dtype with ``v < thr``
+# exactly when ``v < level``.
+
+_ONES = np.uint64(0xFFFFFFFFFFFFFFFF)
+_TOP = np.uint64(1 << 63)
+_DEBRUIJN = np.uint64(0x03F79D71B4CB0A89)
+
+
+def _lowest_bit_table():
+    # de Bruijn multiply: (lowest set bit * _DEBRUIJN) >> 58 is distinct for each bit
+    table = np.zeros(64, dtype=np.int64)
+    for bit in range(64):
+        table[((1 << bit) * 0x03F79D71B4CB0A89 % 2**64) >> 58] = bit
+    return table
+
+
+_BIT_OF = _lowest_bit_table()  # frozen into the kernels as a constant
 
 
 @njit(cache=True, parallel=True)
-def classify_rows(vol, thr, vcount, xl, xr, snonfinite):
-    """Pass 1: per point row (i, j) the number of crossing axis-2 edges into
-    ``vcount[i, j, 2]`` and the trim bounds ``xl[i, j]`` (first crossing edge,
-    ``n2 - 1`` if none) and ``xr[i, j]`` (last crossing edge + 1, ``0`` if
-    none); per slice the number of non-finite values ``snonfinite`` (n0,)."""
+def classify_signs(vol, thr, signs, snonfinite):
+    """Pass 1: the sign bits ``signs`` (n0, n1, n2 // 64 + 1) uint64 of every
+    point, and per slice the number of non-finite values ``snonfinite`` (n0,)."""
     n0, n1, n2 = vol.shape
+    nw = signs.shape[2]
     for ip in prange(n0):
         i = np.int64(ip)
         bad = 0
         for j in range(n1):
             row = vol[i, j]
-            cx = 0
-            for k in range(n2 - 1):  # branch-free: vectorises
-                v = row[k]
+            for w in range(n2 // 64):
+                word = np.uint64(0)
+                for q in range(64):  # branch-free: vectorises
+                    v = row[64 * w + q]
+                    bad += not (v - v == 0)
+                    word |= np.uint64(v < thr) << np.uint64(q)
+                signs[i, j, w] = word
+            w = n2 // 64
+            word = np.uint64(0) if row[n2 - 1] < thr else _ONES
+            word = ~word  # all bits: the last point's sign
+            for q in range(n2 - 64 * w):
+                v = row[64 * w + q]
                 bad += not (v - v == 0)
-                cx += (v < thr) != (row[k + 1] < thr)
-            v = row[n2 - 1]
-            bad += not (v - v == 0)
-            vcount[i, j, 2] = cx
-            lo = n2 - 1
-            hi = 0
-            if cx:
-                lo = _first_change_up(row, thr)
-                hi = _first_change_down(row, thr)
-            xl[i, j] = lo
-            xr[i, j] = hi
+                word = (word & ~(np.uint64(1) << np.uint64(q))) | (np.uint64(v < thr) << np.uint64(q))
+            signs[i, j, w] = word
+            for w in range(n2 // 64 + 1, nw):
+                signs[i, j, w] = word
         snonfinite[i] = bad
 
 
 @njit(cache=True, inline="always")
-def _first_change_up(row, thr):
-    """First crossing edge of a row that has one (its lower point's index)."""
-    n = row.shape[0]
-    s = row[0] < thr
-    k = 0
-    # blocks of 32 points, each tested by one branch-free (vectorised) loop
-    while k + 33 <= n - 1:
-        d = 0
-        for m in range(k + 1, k + 33):
-            d += (row[m] < thr) != s
-        if d:
-            break
-        k += 32
-    while (row[k + 1] < thr) == s:
-        k += 1
-    return k
+def _next(r, w, nw):
+    """Word ``w`` of bit row ``r`` shifted down one point: bit t is point t + 1's."""
+    up = r[w + 1] << np.uint64(63) if w + 1 < nw else r[w] & _TOP
+    return (r[w] >> np.uint64(1)) | up
 
 
 @njit(cache=True, inline="always")
-def _first_change_down(row, thr):
-    """Last crossing edge + 1 of a row that has one (its upper point's index)."""
-    k = row.shape[0] - 1
-    s = row[k] < thr
-    while k - 33 >= 0:
-        d = 0
-        for m in range(k - 32, k):
-            d += (row[m] < thr) != s
-        if d:
-            break
-        k -= 32
-    while (row[k - 1] < thr) == s:
-        k -= 1
-    return k
+def _below(n):
+    """Mask of the bits 0..n-1 of a word (n clipped to 0..64)."""
+    if n >= 64:
+        return _ONES
+    if n <= 0:
+        return np.uint64(0)
+    return (np.uint64(1) << np.uint64(n)) - np.uint64(1)
 
 
 @njit(cache=True, inline="always")
-def _span(vol, thr, xl, xr, i, j, i1, j1):
-    """Points ``[a, b]`` outside which the 4 rows (i, j), (i1, j), (i, j1),
-    (i1, j1) are all constant with the same sign per row end; ``a > b`` when
-    they are uniform and equal (nothing there)."""
-    n2 = vol.shape[2]
-    a = min(min(xl[i, j], xl[i1, j]), min(xl[i, j1], xl[i1, j1]))
-    b = max(max(xr[i, j], xr[i1, j]), max(xr[i, j1], xr[i1, j1]))
-    s = vol[i, j, 0] < thr
-    if (vol[i1, j, 0] < thr) != s or (vol[i, j1, 0] < thr) != s or (vol[i1, j1, 0] < thr) != s:
-        a = 0
-    e = n2 - 1
-    s = vol[i, j, e] < thr
-    if (vol[i1, j, e] < thr) != s or (vol[i, j1, e] < thr) != s or (vol[i1, j1, e] < thr) != s:
-        b = e
-    return a, b
+def _popcount(x):
+    x = x - ((x >> np.uint64(1)) & np.uint64(0x5555555555555555))
+    x = (x & np.uint64(0x3333333333333333)) + ((x >> np.uint64(2)) & np.uint64(0x3333333333333333))
+    x = (x + (x >> np.uint64(4))) & np.uint64(0x0F0F0F0F0F0F0F0F)
+    return np.int64((x * np.uint64(0x0101010101010101)) >> np.uint64(56))
 
 
 @njit(cache=True, inline="always")
-def _fill_col(vol, thr, i, j, i1, j1, a, b, col):
-    r00 = vol[i, j]
-    r10 = vol[i1, j]
-    r01 = vol[i, j1]
-    r11 = vol[i1, j1]
-    for k in range(a, b + 1):  # vectorises
-        col[k] = np.uint8(
-            (r00[k] < thr) | ((r10[k] < thr) << 1) | ((r01[k] < thr) << 2) | ((r11[k] < thr) << 3)
-        )
+def _lowest(m):
+    """Index of the lowest set bit of ``m`` (non-zero), and ``m`` without it."""
+    low = m & (~m + np.uint64(1))
+    return _BIT_OF[(low * _DEBRUIJN) >> np.uint64(58)], m ^ low
+
+
+@njit(cache=True, inline="always")
+def _bits4(a, b, c, d, t):
+    """The 4 rows' bits at bit ``t``, packed as a cell's low (or high) 4 corners."""
+    s = np.uint64(t)
+    one = np.uint64(1)
+    return np.int64(((a >> s) & one) | (((b >> s) & one) << one) | (((c >> s) & one) << np.uint64(2))
+                    | (((d >> s) & one) << np.uint64(3)))
 
 
 @njit(cache=True, parallel=True)
-def count_cells(vol, thr, xl, xr, case_ntri, vcount, tcount):
-    """Pass 2: crossing axis-0 and axis-1 edges per point row into
-    ``vcount[:, :, 0:2]`` and triangles per cell row into ``tcount``
-    (n0 - 1, n1 - 1), each over its row group's :func:`_span` only."""
-    n0, n1, n2 = vol.shape
+def count_signs(signs, n2, case_ntri, vcount, tcount):
+    """Pass 2: crossing edges per (point row, axis) into ``vcount`` (n0, n1, 3)
+    and triangles per cell row into ``tcount`` (n0 - 1, n1 - 1)."""
+    n0, n1, nw = signs.shape
     for ip in prange(n0):
         i = np.int64(ip)
         i1 = min(i + 1, n0 - 1)
-        col, colw = _col_buffer(n2)
         for j in range(n1):
             j1 = min(j + 1, n1 - 1)
             cells = i1 != i and j1 != j
-            a, b = _span(vol, thr, xl, xr, i, j, i1, j1)
+            r00 = signs[i, j]
+            r10 = signs[i1, j]
+            r01 = signs[i, j1]
+            r11 = signs[i1, j1]
             c0 = 0
             c1 = 0
+            c2 = 0
             nt = 0
-            if a <= b:
-                a0 = _fill_blocks(vol, thr, i, j, i1, j1, a, b, col)
-                for k in range(a, b + 1):  # vectorises
-                    c = col[k]
-                    c0 += (c ^ (c >> 1)) & 1
-                    c1 += (c ^ (c >> 2)) & 1
+            for w in range(nw):
+                points = _below(n2 - 64 * w)
+                a = r00[w]
+                b = r10[w]
+                c = r01[w]
+                d = r11[w]
+                na = _next(r00, w, nw)
+                c0 += _popcount((a ^ b) & points)
+                c1 += _popcount((a ^ c) & points)
+                c2 += _popcount((a ^ na) & points)  # the last point's next is itself
                 if cells:
-                    for k0 in range(a0, b + 1, 8):
-                        m = _marked(col, colw, k0, b)
-                        while m:
-                            q, m = _pop_lowest(m)
-                            k = k0 + q
-                            if k < b:
-                                nt += case_ntri[col[k] | (col[k + 1] << 4)]
+                    nb = _next(r10, w, nw)
+                    nc = _next(r01, w, nw)
+                    nd = _next(r11, w, nw)
+                    m = ((a ^ b) | (a ^ c) | (a ^ d) | (a ^ na) | (b ^ nb) | (c ^ nc) | (d ^ nd)) & _below(
+                        n2 - 1 - 64 * w
+                    )
+                    while m:
+                        t, m = _lowest(m)
+                        nt += case_ntri[_bits4(a, b, c, d, t) | (_bits4(na, nb, nc, nd, t) << 4)]
             vcount[i, j, 0] = c0
             vcount[i, j, 1] = c1
+            vcount[i, j, 2] = c2
             if cells:
                 tcount[i, j] = nt
 
 
 @njit(cache=True, parallel=True, error_model="numpy")
-def emit_cells(vol, thr, level, xl, xr, case_ntri, case_tris, vstart, tstart, spacing, origin, verts, faces):
+def emit_signs(vol, signs, level, case_ntri, case_tris, vstart, tstart, spacing, origin, verts, faces):
     """Pass 4: every vertex (world coordinates, float64) and every triangle, in
     the order of :func:`emit_rows` (so both paths number alike).
 
     ``vstart`` (n0, n1, 3) and ``tstart`` (n0 - 1, n1 - 1) are exclusive prefix
-    sums of :func:`classify_rows`'s and :func:`count_cells`'s counts; ``verts``
-    has ``n0`` scratch rows after the vertices, one per slab."""
+    sums of :func:`count_signs`'s counts; ``verts`` has ``n0`` scratch rows
+    after the vertices, one per slab."""
     n0, n1, n2 = vol.shape
+    nw = signs.shape[2]
     n_vertices = verts.shape[0] - n0
     s0, s1, s2 = spacing[0], spacing[1], spacing[2]
     o0, o1, o2 = origin[0], origin[1], origin[2]
     for ip in prange(n0):
         i = np.int64(ip)
         i1 = min(i + 1, n0 - 1)
-        col, colw = _col_buffer(n2)
         ids = np.empty(12, dtype=np.int64)
         scratch = n_vertices + i
         x_i = o0 + i * s0
         for j in range(n1):
             j1 = min(j + 1, n1 - 1)
-            a, b = _span(vol, thr, xl, xr, i, j, i1, j1)
-            if a > b:
-                continue
-            a0 = _fill_blocks(vol, thr, i, j, i1, j1, a, b, col)
-            r00 = vol[i, j]
-            r10 = vol[i1, j]
-            r01 = vol[i, j1]
-            y_j = o1 + j * s1
             cells = i1 != i and j1 != j
+            r00 = signs[i, j]
+            r10 = signs[i1, j]
+            r01 = signs[i, j1]
+            r11 = signs[i1, j1]
+            v00 = vol[i, j]
+            v10 = vol[i1, j]
+            v01 = vol[i, j1]
+            y_j = o1 + j * s1
             # vertices owned by point row (i, j), 3 streams; a border row's
             # missing neighbour is the row itself, so its bits never differ
             p0 = vstart[i, j, 0]
             p1 = vstart[i, j, 1]
             p2 = vstart[i, j, 2]
-            # triangles of cell row (i, j): 8 id streams, (point row, axis); every
-            # stream's crossings lie inside [a, b], so each starts at its row's start
+            # triangles of cell row (i, j): 8 id streams, (point row, axis)
             q0 = p0  # edges 0, 2
             q1 = vstart[i, j1, 0]  # edges 1, 3
             q2 = p1  # edges 4, 6
@@ -511,38 +511,52 @@ def emit_cells(vol, thr, level, xl, xr, case_ntri, case_tris, vstart, tstart, sp
             q6 = vstart[i, j1, 2]  # edge 10
             q7 = vstart[i1, j1, 2]  # edge 11
             pos = tstart[i, j] if cells else 0
-            for k0 in range(a0, b + 1, 8):
-                m = _marked(col, colw, k0, b)
-                while m:  # the marked points of the block, in increasing order
-                    q, m = _pop_lowest(m)
-                    k = k0 + q
-                    lo = np.int64(col[k])
-                    hi = np.int64(col[k + 1])  # equal to lo at k == b (see _fill_blocks)
+            for w in range(nw):
+                a = r00[w]
+                b = r10[w]
+                c = r01[w]
+                d = r11[w]
+                na = _next(r00, w, nw)
+                if cells:
+                    nb = _next(r10, w, nw)
+                    nc = _next(r01, w, nw)
+                    nd = _next(r11, w, nw)
+                    m = (a ^ b) | (a ^ c) | (a ^ d) | (a ^ na) | (b ^ nb) | (c ^ nc) | (d ^ nd)
+                else:
+                    nb = b
+                    nc = c
+                    nd = d
+                    m = (a ^ b) | (a ^ c) | (a ^ na)
+                m &= _below(n2 - 64 * w)
+                while m:  # the marked points of the word, in increasing order
+                    t, m = _lowest(m)
+                    k = 64 * w + t
+                    lo = _bits4(a, b, c, d, t)
+                    hi = _bits4(na, nb, nc, nd, t)
                     z_k = o2 + k * s2
                     n0s = (lo ^ (lo >> 1)) & 1
                     n2s = (lo ^ (lo >> 2)) & 1
                     x = lo ^ hi
                     # branch-free: an edge without crossing writes to this slab's
                     # scratch row (its value there, maybe NaN, is never read)
-                    d = p0 if n0s else scratch
-                    verts[d, 0] = o0 + (i + _t(r00[k], r10[k], level)) * s0
-                    verts[d, 1] = y_j
-                    verts[d, 2] = z_k
+                    e = p0 if n0s else scratch
+                    verts[e, 0] = o0 + (i + _t(v00[k], v10[k], level)) * s0
+                    verts[e, 1] = y_j
+                    verts[e, 2] = z_k
                     p0 += n0s
-                    d = p1 if n2s else scratch
-                    verts[d, 0] = x_i
-                    verts[d, 1] = o1 + (j + _t(r00[k], r01[k], level)) * s1
-                    verts[d, 2] = z_k
+                    e = p1 if n2s else scratch
+                    verts[e, 0] = x_i
+                    verts[e, 1] = o1 + (j + _t(v00[k], v01[k], level)) * s1
+                    verts[e, 2] = z_k
                     p1 += n2s
-                    d = p2 if x & 1 else scratch
-                    verts[d, 0] = x_i
-                    verts[d, 1] = y_j
-                    verts[d, 2] = o2 + (k + _t(r00[k], r00[min(k + 1, n2 - 1)], level)) * s2
+                    e = p2 if x & 1 else scratch
+                    verts[e, 0] = x_i
+                    verts[e, 1] = y_j
+                    verts[e, 2] = o2 + (k + _t(v00[k], v00[min(k + 1, n2 - 1)], level)) * s2
                     p2 += x & 1
-                    if cells and k < b:
+                    if cells and k < n2 - 1:
                         n1s = ((lo >> 2) ^ (lo >> 3)) & 1
                         n3s = ((lo >> 1) ^ (lo >> 3)) & 1
-                        case = lo | (hi << 4)
                         ids[0] = q0
                         ids[1] = q1
                         ids[2] = q0 + n0s
@@ -555,7 +569,7 @@ def emit_cells(vol, thr, level, xl, xr, case_ntri, case_tris, vstart, tstart, sp
                         ids[9] = q5
                         ids[10] = q6
                         ids[11] = q7
-                        pos = emit_cell(case, ids, case_ntri, case_tris, faces, pos)
+                        pos = emit_cell(lo | (hi << 4), ids, case_ntri, case_tris, faces, pos)
                         q0 += n0s
                         q1 += n1s
                         q2 += n2s
@@ -564,65 +578,6 @@ def emit_cells(vol, thr, level, xl, xr, case_ntri, case_tris, vstart, tstart, sp
                         q5 += (x >> 1) & 1
                         q6 += (x >> 2) & 1
                         q7 += (x >> 3) & 1
-
-
-@njit(cache=True, inline="always")
-def _col_buffer(n2):
-    """A ``col`` byte per point, and the same memory as uint64 words."""
-    col = np.zeros(8 * (n2 // 8 + 2), dtype=np.uint8)
-    return col, col.view(np.uint64)
-
-
-def _lowest_bit_table():
-    # de Bruijn multiply: (lowest set bit * _DEBRUIJN) >> 58 is distinct for each bit
-    table = np.zeros(64, dtype=np.int64)
-    for bit in range(64):
-        table[((1 << bit) * 0x03F79D71B4CB0A89 % 2**64) >> 58] = bit
-    return table
-
-
-_DEBRUIJN = np.uint64(0x03F79D71B4CB0A89)
-_BIT_OF = _lowest_bit_table()  # frozen into the kernels as a constant
-_BYTES_01 = np.uint64(0x0101010101010101)
-_BYTES_0E = np.uint64(0x0E0E0E0E0E0E0E0E)
-
-
-@njit(cache=True, inline="always")
-def _fill_blocks(vol, thr, i, j, i1, j1, a, b, col):
-    """``col`` on the 8-point blocks covering ``[a, b]`` and the point after the
-    last; past the grid's end it repeats the last point.  Points outside
-    ``[a, b]`` are filled from the data too: :func:`_span` makes them alike and
-    all inside or all outside, so they mark nothing.  Returns the first block."""
-    n2 = vol.shape[2]
-    a0 = a & ~7
-    e = (b & ~7) + 8
-    last = min(e, n2 - 1)
-    _fill_col(vol, thr, i, j, i1, j1, a0, last, col)
-    for k in range(last + 1, e + 1):
-        col[k] = col[last]
-    return a0
-
-
-@njit(cache=True, inline="always")
-def _marked(col, colw, k0, b):
-    """Byte q (0..7) of the result is non-zero when point ``k0 + q <= b`` (k0 a
-    multiple of 8) has a crossing edge or starts a cell with triangles: its
-    byte is neither all-outside 0 nor all-inside 15, or differs from the next."""
-    w = colw[k0 >> 3]
-    nxt = (w >> np.uint64(8)) | (np.uint64(col[k0 + 8]) << np.uint64(56))
-    # bytes are 0..15, so adding 1 per byte never carries: 0 and 15 give no bit of 0x0E
-    m = (w ^ nxt) | ((w + _BYTES_01) & _BYTES_0E)
-    if b - k0 < 7:  # the padding past the grid's end repeats a point that may be marked
-        m &= (np.uint64(1) << np.uint64(8 * (b - k0 + 1))) - np.uint64(1)
-    return m
-
-
-@njit(cache=True, inline="always")
-def _pop_lowest(m):
-    """Byte index of the lowest non-zero byte of ``m`` (non-zero), and ``m`` without it."""
-    low = m & (~m + np.uint64(1))
-    q = _BIT_OF[(low * _DEBRUIJN) >> np.uint64(58)] >> 3
-    return q, m & ~(np.uint64(0xFF) << np.uint64(8 * q))
 
 
 @njit(cache=True, parallel=True)

@@ -124,18 +124,16 @@ def marching_cubes(volume, level=0.0, *, spacing=(1.0, 1.0, 1.0), origin=(0.0, 0
             raise InvalidInputError(f"mask must be a bool array (True = keep), got dtype {mask.dtype}")
         mask = np.ascontiguousarray(mask)
 
-    n0, n1, _ = vol.shape
+    n0, n1, n2 = vol.shape
     if not use_mask:
         # pass 1 of the fast path; it also tells whether every value is finite
         thr = _threshold(level, vol.dtype)
-        vcount = np.empty((n0, n1, 3), dtype=np.int64)
-        xl = np.empty((n0, n1), dtype=np.int32)
-        xr = np.empty((n0, n1), dtype=np.int32)
+        signs = np.empty((n0, n1, n2 // 64 + 1), dtype=np.uint64)
         snonfinite = np.empty(n0, dtype=np.int64)
-        _kernels.classify_rows(vol, thr, vcount, xl, xr, snonfinite)
+        _kernels.classify_signs(vol, thr, signs, snonfinite)
         if not snonfinite.any():
-            return _extract_finite(vol, level, thr, spacing, origin, vcount, xl, xr)
-        del vcount, xl, xr
+            return _extract_finite(vol, level, spacing, origin, signs)
+        del signs
     return _extract_kept(vol, level, spacing, origin, mask)
 
 
@@ -149,12 +147,13 @@ def _threshold(level: float, dtype) -> np.generic:
     return thr
 
 
-def _extract_finite(vol, level, thr, spacing, origin, vcount, xl, xr) -> Mesh:
-    """Passes 2-4 of the trimmed path (no mask, every value finite)."""
+def _extract_finite(vol, level, spacing, origin, signs) -> Mesh:
+    """Passes 2-4 of the path without a keep flag (no mask, every value finite)."""
     case_ntri, case_tris = case_table()
-    n0, n1, _ = vol.shape
+    n0, n1, n2 = vol.shape
+    vcount = np.empty((n0, n1, 3), dtype=np.int64)
     tcount = np.empty((n0 - 1, n1 - 1), dtype=np.int64)
-    _kernels.count_cells(vol, thr, xl, xr, case_ntri, vcount, tcount)
+    _kernels.count_signs(signs, n2, case_ntri, vcount, tcount)
     n_vertices = _kernels.exclusive_cumsum(vcount)
     n_faces = _kernels.exclusive_cumsum(tcount)
     if n_faces == 0:
@@ -164,9 +163,7 @@ def _extract_finite(vol, level, thr, spacing, origin, vcount, xl, xr) -> Mesh:
         raise NoSurfaceError(f"no surface found at level {level:g}")
     verts = np.empty((n_vertices + n0, 3), dtype=np.float64)  # + one scratch row per slab
     faces = np.empty((n_faces, 3), dtype=np.int64)
-    _kernels.emit_cells(
-        vol, thr, level, xl, xr, case_ntri, case_tris, vcount, tcount, spacing, origin, verts, faces
-    )
+    _kernels.emit_signs(vol, signs, level, case_ntri, case_tris, vcount, tcount, spacing, origin, verts, faces)
     return Mesh(verts[:n_vertices], faces)
 
 
