@@ -13,6 +13,7 @@ a numpy array) minus the output's own size.
 from __future__ import annotations
 
 import argparse
+import os
 import statistics
 import time
 import tracemalloc
@@ -84,7 +85,7 @@ def main() -> int:
     from recon.extract.marching_cubes import marching_cubes
 
     marching_cubes(make_field("sphere", 16))  # compile / load the kernels
-    print(f"numba threads: {numba.get_num_threads()}")
+    print(f"numba threads: {numba.get_num_threads()}; load average (1, 5, 15 min): {os.getloadavg()}")
     header = (
         f"{'field':7} {'n':>4} {'faces':>9} {'recon s':>8} {'vtk_fe s':>8} {'lewiner s':>9} {'lorensen s':>10}"
         f" {'r/vtk':>6} {'r/lew':>6} {'r/lor':>6} {'extra MB':>8} {'out MB':>7} {'extra/out':>9}"
@@ -121,6 +122,7 @@ def main() -> int:
                 print(f"        (VTK made {vtk_faces} triangles)")
             del vol, mesh, _keep
     print("ratios: recon time / peer time (below 1: recon faster); extra = recon's peak allocation minus its output")
+    print(f"load average at the end: {os.getloadavg()}")
     return 0
 
 

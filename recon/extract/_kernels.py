@@ -7,20 +7,28 @@ point row, then axis, then position along the row: ``vstart[i, j, a]`` is the
 first id of the crossings of axis ``a`` owned by row ``(i, j)``.  A *cell row*
 ``(i, j)`` is the line of cells whose lowest corner lies on point row
 ``(i, j)``; ``tstart[i, j]`` is its first triangle.  Both tables are prefix sums
-of counts made by :func:`count_rows`, so the output is the same for any number
-of threads, and every vertex is computed once, by the thread owning its edge,
-from the edge's two values in a fixed order (lower index first).
+of per-row counts, so the output is the same for any number of threads (each
+thread takes whole slabs ``i``), and every vertex is computed once, by the
+thread owning its edge, from the edge's two values in a fixed order (lower
+index first).
 
 Each cell walks along axis 2 keeping, for the 8 (point row, axis) streams its
 12 edges belong to, the number of vertex ids used so far; an edge's id is its
-stream's start plus that count (see :func:`emit_rows`), never a coordinate
-lookup.
+stream's start plus that count, never a coordinate lookup.
+
+Two drivers share that numbering, so they give the same mesh:
+
+* the fast path (no mask, every value finite): :func:`classify_signs`,
+  :func:`count_signs`, :func:`emit_signs` over packed sign bits (see the
+  comment above them);
+* the kept path: :func:`row_states`, :func:`keep_cells`, :func:`count_rows`,
+  :func:`emit_rows`, reading values.
 
 Inside means ``value < level``.  ``kept`` (uint8, one per cell) is used only
-when ``use_kept`` is set (a mask was given or the volume has non-finite
-values); then an edge gets a vertex only if a kept cell uses it, and an edge
-whose kept neighbours are two diagonally opposite cells gets two vertices (one
-per cell) so the two fans do not pinch into a non-manifold vertex.
+on the kept path (a mask was given or the volume has non-finite values); then
+an edge gets a vertex only if a kept cell uses it, and an edge whose kept
+neighbours are two diagonally opposite cells gets two vertices (one per cell)
+so the two fans do not pinch into a non-manifold vertex.
 
 The cell kernel :func:`cell_case` / :func:`emit_cell` is shared with other
 drivers (an octree's leaf cells): given a cell's 8 corner values and its 12
@@ -104,9 +112,9 @@ def _nv(cross, kept, use_kept, i, j, k, axis):
 
 @njit(cache=True, parallel=True)
 def row_states(vol, level, nlt, sgt, snonfinite):
-    """Pass 0: per point row the number of inside points ``nlt`` (n0, n1); per slice
-    the number of values above the level ``sgt`` and of non-finite values
-    ``snonfinite`` (each (n0,)).  Branch-free so it vectorises."""
+    """Kept path, pass 0: per point row the number of inside points ``nlt`` (n0, n1);
+    per slice the number of values above the level ``sgt`` and of non-finite
+    values ``snonfinite`` (each (n0,)).  Branch-free so it vectorises."""
     n0, n1, n2 = vol.shape
     for ip in prange(n0):
         i = np.int64(ip)
@@ -353,7 +361,6 @@ def classify_signs(vol, thr, signs, snonfinite):
     """Pass 1: the sign bits ``signs`` (n0, n1, n2 // 64 + 1) uint64 of every
     point, and per slice the number of non-finite values ``snonfinite`` (n0,)."""
     n0, n1, n2 = vol.shape
-    nw = signs.shape[2]
     for ip in prange(n0):
         i = np.int64(ip)
         bad = 0
@@ -374,8 +381,6 @@ def classify_signs(vol, thr, signs, snonfinite):
                 bad += not (v - v == 0)
                 word = (word & ~(np.uint64(1) << np.uint64(q))) | (np.uint64(v < thr) << np.uint64(q))
             signs[i, j, w] = word
-            for w in range(n2 // 64 + 1, nw):
-                signs[i, j, w] = word
         snonfinite[i] = bad
 
 

@@ -1,7 +1,9 @@
 """Marching cubes over a regular grid: validation, then the numba kernels.
 
 See :mod:`recon.extract.tables` for the case table and its ambiguous-face rule,
-and :mod:`recon.extract._kernels` for the two passes.
+and :mod:`recon.extract._kernels` for the passes (a fast path over packed sign
+bits when there is no mask and every value is finite, a per-cell keep flag
+otherwise; both number the output alike).
 """
 
 from __future__ import annotations
@@ -108,8 +110,10 @@ def marching_cubes(volume, level=0.0, *, spacing=(1.0, 1.0, 1.0), origin=(0.0, 0
 
     Notes
     -----
-    Memory: besides the output, int64 tables of ``n0 * n1 * 5`` entries;
-    with a mask or non-finite values, also one byte per cell.
+    Memory: besides the output, int64 tables of ``n0 * n1 * 4`` entries and
+    the sign bits, ``n0 * n1 * (n2 // 64 + 1)`` uint64 (about one bit per grid
+    point); with a mask or non-finite values instead int64 tables of
+    ``n0 * n1 * 5`` entries and one byte per cell.
     """
     vol = _validate_volume(volume)
     level = _validate_level(level)
