@@ -374,8 +374,7 @@ def classify_signs(vol, thr, signs, snonfinite):
                     word |= np.uint64(v < thr) << np.uint64(q)
                 signs[i, j, w] = word
             w = n2 // 64
-            word = np.uint64(0) if row[n2 - 1] < thr else _ONES
-            word = ~word  # all bits: the last point's sign
+            word = _ONES if row[n2 - 1] < thr else np.uint64(0)  # padding: the last point's sign
             for q in range(n2 - 64 * w):
                 v = row[64 * w + q]
                 bad += not (v - v == 0)
@@ -421,8 +420,9 @@ def _bits4(a, b, c, d, t):
     """The 4 rows' bits at bit ``t``, packed as a cell's low (or high) 4 corners."""
     s = np.uint64(t)
     one = np.uint64(1)
-    return np.int64(((a >> s) & one) | (((b >> s) & one) << one) | (((c >> s) & one) << np.uint64(2))
-                    | (((d >> s) & one) << np.uint64(3)))
+    bits = ((a >> s) & one) | (((b >> s) & one) << one)
+    bits |= (((c >> s) & one) << np.uint64(2)) | (((d >> s) & one) << np.uint64(3))
+    return np.int64(bits)
 
 
 @njit(cache=True, parallel=True)
