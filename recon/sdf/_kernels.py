@@ -252,7 +252,6 @@ def evaluate_grid(points, normals, origin, h, nx, ny, nz, band, sigma, method, b
     """
     nb = brick_lo.shape[0]
     masked = mask.shape[0] > 0
-    # bricks differ widely in work: hand them out one at a time
     for b in prange(nb):
         bx = brick_lo[b, 0]
         by = brick_lo[b, 1]
