@@ -14,11 +14,19 @@ analytic torus, divided by the bounding-box diagonal.  Mesh -> surface is the
 mean |sdf| of the mesh vertices; surface -> mesh the mean point-to-triangle
 distance of 200k fresh uniform surface samples (Open3D raycasting scene).
 Open3D Poisson depth 8 on the same torus samples is measured the same way.
+
+Scaling: the evaluation does ``n_samples * (band / h)**3`` point visits, and the
+band is ``2.5 * spacing + 2 h``, so once ``h`` is well below the spacing time grows
+about 8x per doubling of the resolution (and falls with the thread count); the
+grid-sized arrays (values, and sign resolution's labels and masks, now the
+memory peak) grow 8x too.
 """
 
 from __future__ import annotations
 
 import argparse
+import ctypes
+import gc
 import statistics
 import sys
 import time
@@ -53,6 +61,11 @@ def _status_mib(field):
 
 def timed_peak(fn, repeat):
     """``timed`` plus the peak resident memory the calls added, MiB (NaN where VmHWM cannot be reset)."""
+    gc.collect()
+    try:  # hand freed heap back to the system, or the calls reuse it unseen by VmHWM
+        ctypes.CDLL("libc.so.6").malloc_trim(0)
+    except (OSError, AttributeError):
+        pass
     try:
         with open("/proc/self/clear_refs", "w") as fh:  # "5" resets VmHWM to the current RSS
             fh.write("5")
@@ -123,7 +136,8 @@ def bunny_section(repeat):
         t, g, mem = timed_peak(lambda: sample_sdf(pts, nrm, resolution=res), repeat)
         m = recon.marching_cubes(g.values, 0.0, spacing=(g.voxel_size,) * 3, origin=g.origin)
         ev = g.info["points_evaluated"]
-        print(f"{res:>4} {t:7.2f} {mem:8.0f} {ev:10d} {ev / g.values.size:7.4f} {g.info['open_regions']:>5} {m.n_faces:8d} {g.info['band']:9.2e}")
+        print(f"{res:>4} {t:7.2f} {mem:8.0f} {ev:10d} {ev / g.values.size:7.4f} {g.info['open_regions']:>5} "
+              f"{m.n_faces:8d} {g.info['band']:9.2e}")
 
 
 def main(argv=None) -> int:
