@@ -404,3 +404,23 @@ def test_package_exports_marching_cubes_and_integer_volumes_work():
     mesh = marching_cubes(ints, 0.5)
     assert_closed(mesh)
     assert T.case_table()[0].sum() > 0
+
+
+# ------------------------------------------------------------- the packed-sign fast path
+
+@pytest.mark.parametrize("n2", [63, 64, 65, 127, 128, 129, 191, 192, 193])
+@pytest.mark.parametrize("dtype", [np.float32, np.float64])
+def test_fast_path_equals_the_masked_path_across_word_boundaries(n2, dtype):
+    """Finite unmasked grids take the packed-sign path (64 points a word along axis 2); an
+    all-True mask takes the per-value path.  Same vertices and faces, bit for bit, at every
+    last-axis length around the word size."""
+    rng = np.random.default_rng(n2)
+    base = rng.standard_normal((6, 5, n2)).cumsum(axis=2) * 0.3
+    vol = np.pad(base, 1, constant_values=5.0).astype(dtype)  # outside border: closed surfaces
+    vol[2, 2, ::7] = 0.0  # values exactly at the level
+    fast = marching_cubes(vol, 0.0)
+    kept = marching_cubes(vol, 0.0, mask=np.ones(vol.shape, dtype=bool))
+    np.testing.assert_array_equal(fast.vertices, kept.vertices)
+    np.testing.assert_array_equal(fast.faces, kept.faces)
+    assert same_rows(fast.vertices, crossing_vertices(vol, 0.0))
+    assert_closed(fast)
