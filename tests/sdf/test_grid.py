@@ -220,3 +220,21 @@ def test_grid_geometry_bad_input():
         grid_geometry(p, resolution=8, padding=4)
     with pytest.raises(InvalidInputError, match="all coincide"):
         grid_geometry(np.zeros((3, 3)), resolution=16)
+
+
+@pytest.mark.parametrize("method", ["hoppe", "simls"])
+def test_same_field_whatever_the_thread_count(method):
+    import numba
+
+    p, n = synthetic.sample_surface(synthetic.Torus(1.0, 0.4), 20000, seed=4)
+    before = numba.get_num_threads()
+    try:
+        grids = []
+        for threads in (1, before):
+            numba.set_num_threads(threads)
+            grids.append(sample_sdf(p, n, resolution=96, method=method))
+    finally:
+        numba.set_num_threads(before)
+    a, b = grids
+    assert np.array_equal(a.values, b.values, equal_nan=True)
+    assert a.info["points_evaluated"] == b.info["points_evaluated"]
