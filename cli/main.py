@@ -12,12 +12,14 @@ Exit codes (documented in the README):
     6  a resource limit would be exceeded (refused before starting)
     70 internal error (a bug in recon: please report it)
     130 interrupted (Ctrl-C)
+    141 the output pipe was closed (e.g. ``recon check ... | head``); nothing is printed
 """
 
 from __future__ import annotations
 
 import argparse
 import importlib
+import os
 import sys
 
 from recon.errors import (
@@ -36,6 +38,7 @@ EXIT_NO_SURFACE = 5
 EXIT_RESOURCE = 6
 EXIT_INTERNAL = 70
 EXIT_INTERRUPTED = 130
+EXIT_BROKEN_PIPE = 141
 
 # subcommand -> module in cli/ that provides add_parser(subparsers) and run(args) -> int
 COMMANDS = {
@@ -92,7 +95,13 @@ def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
     try:
-        return int(args.run(args) or 0)
+        code = int(args.run(args) or 0)
+        sys.stdout.flush()
+        return code
+    except BrokenPipeError:
+        # the reader went away (| head): stop quietly, and keep Python from complaining at exit
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        return EXIT_BROKEN_PIPE
     except KeyboardInterrupt:
         print("recon: interrupted", file=sys.stderr)
         return EXIT_INTERRUPTED
