@@ -225,6 +225,7 @@ def reconstruct(
     with timer.stage("read"):
         cloud = source if isinstance(source, PointCloud) else read_points(source)
     n_read = int(cloud.info.get("points_read", cloud.n_points))
+    dropped_on_read = int(cloud.info.get("non_finite_dropped", 0))  # readers drop NaN holes themselves
     with timer.stage("clean"):
         cc = cfg.clean
         cloud, clean_info = clean_points(
@@ -317,7 +318,8 @@ def reconstruct(
             "format": cloud.info.get("format"),
             "points_read": n_read,
             "points_used": int(cloud.n_points),
-            "dropped": _dropped(clean_info),
+            "dropped": dropped_on_read + _dropped(clean_info),
+            "non_finite_on_read": dropped_on_read,
             "clean": clean_info,
         },
         "normals": normals_info,

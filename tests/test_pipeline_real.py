@@ -40,3 +40,14 @@ def test_real_scan_reconstructs_to_a_manifold_near_its_data(data_file, rel):
     assert v["area_rel_diff"] < 1.5e-2 and v["hausdorff_voxels"] < 0.75
     if not t["watertight"]:
         assert any("open" in n for n in res.report["notes"])
+
+
+def test_organized_cloud_reports_its_nan_holes_as_dropped(data_file):
+    path = data_file("pcl/table_scene_mug_stereo_textured.pcd")
+    rep = reconstruct(path, config=PipelineConfig().replace(grid={"resolution": 32},
+                                                            validation={"compare_skimage": False})).report
+    # 640 x 480 organized capture with 209,280 valid points (data README)
+    assert rep["input"]["points_read"] == 640 * 480
+    assert rep["input"]["non_finite_on_read"] == 640 * 480 - 209_280
+    assert rep["input"]["dropped"] >= rep["input"]["non_finite_on_read"]
+    assert rep["input"]["points_used"] == rep["input"]["points_read"] - rep["input"]["dropped"]

@@ -344,6 +344,10 @@ def read_points(path: str | os.PathLike, *, format: str | None = None) -> PointC
         Content wrong: no points, wrong column count, bad header.
     """
     path = str(path)
+    if not os.path.exists(path):
+        raise ReconIOError(f"{path}: no such file")
+    if os.path.isdir(path):
+        raise ReconIOError(f"{path}: is a directory, not a point-cloud file")
     if format is None:
         ext = Path(path).suffix.lower()
         if ext not in FORMATS:
@@ -351,10 +355,6 @@ def read_points(path: str | os.PathLike, *, format: str | None = None) -> PointC
         format = FORMATS[ext]
     elif format not in set(FORMATS.values()):
         raise ReconIOError(f"{path}: unknown format {format!r}; expected one of {sorted(set(FORMATS.values()))}")
-    if not os.path.exists(path):
-        raise ReconIOError(f"{path}: no such file")
-    if os.path.isdir(path):
-        raise ReconIOError(f"{path}: is a directory, not a point-cloud file")
     try:
         if os.path.getsize(path) == 0:
             raise InvalidInputError(f"{path}: empty file")
