@@ -315,71 +315,290 @@ def weighted_values(acc, symmetric, fallback):
     return out
 
 
+# Sign resolution works on the undefined (NaN) points as *runs*: maximal stretches of
+# consecutive undefined points along the last axis (z) of one grid row (i, j).  Row
+# r = i * ny + j holds runs row_start[r]:row_start[r + 1], increasing in z; run t covers
+# z in [run_k0[t], run_k1[t]).  Runs are numbered in C (raster) order, so they cost
+# memory in proportion to the rows and the surface crossings, not the grid volume.
+
+
+@njit(cache=True, parallel=True)
+def defined_indices(values):
+    """Flat indices of the finite entries of ``values``, increasing (``np.flatnonzero(np.isfinite(values))``).
+
+    Parameters
+    ----------
+    values : (n,) float32
+
+    Returns
+    -------
+    (m,) int64
+    """
+    n = values.shape[0]
+    n_chunks = max(1, min(256, n // 65536))
+    step = -(-n // n_chunks)
+    count = np.zeros(n_chunks + 1, np.int64)
+    for c in prange(n_chunks):
+        m = 0
+        for f in range(c * step, min(n, (c + 1) * step)):
+            if np.isfinite(values[f]):
+                m += 1
+        count[c + 1] = m
+    for c in range(n_chunks):
+        count[c + 1] += count[c]
+    out = np.empty(count[n_chunks], np.int64)
+    for c in prange(n_chunks):
+        m = count[c]
+        for f in range(c * step, min(n, (c + 1) * step)):
+            if np.isfinite(values[f]):
+                out[m] = f
+                m += 1
+    return out
+
+
+@njit(cache=True, parallel=True)
+def nan_runs(values, nx, ny, nz):
+    """The runs of NaN points of the grid, row by row (see the comment above).
+
+    Parameters
+    ----------
+    values : (nx * ny * nz,) float32
+
+    Returns
+    -------
+    row_start : (nx * ny + 1,) int64
+    run_k0, run_k1 : (R,) int32
+        First and one-past-last z of each run.
+    """
+    n_rows = nx * ny
+    row_start = np.zeros(n_rows + 1, np.int64)
+    for r in prange(n_rows):
+        base = r * nz
+        m = 0
+        prev = False
+        for k in range(nz):
+            cur = np.isnan(values[base + k])
+            if cur and not prev:
+                m += 1
+            prev = cur
+        row_start[r + 1] = m
+    for r in range(n_rows):
+        row_start[r + 1] += row_start[r]
+    n_runs = row_start[n_rows]
+    run_k0 = np.empty(n_runs, np.int32)
+    run_k1 = np.empty(n_runs, np.int32)
+    for r in prange(n_rows):
+        base = r * nz
+        t = row_start[r]
+        prev = False
+        for k in range(nz):
+            cur = np.isnan(values[base + k])
+            if cur and not prev:
+                run_k0[t] = k
+            elif prev and not cur:
+                run_k1[t] = k
+                t += 1
+            prev = cur
+        if prev:
+            run_k1[t] = nz
+    return row_start, run_k0, run_k1
+
+
+@njit(cache=True, inline="always")
+def _find_root(parent, t):
+    while parent[t] != t:
+        parent[t] = parent[parent[t]]  # path halving
+        t = parent[t]
+    return t
+
+
 @njit(cache=True)
-def count_votes(values, labels, flat, ny, nz, nx, n_labels):
+def _union_rows(parent, run_k0, run_k1, a0, a1, b0, b1):
+    """Join the overlapping runs of two neighbouring rows (runs a0:a1 and b0:b1, each increasing in z)."""
+    a = a0
+    b = b0
+    while a < a1 and b < b1:
+        if run_k0[a] < run_k1[b] and run_k0[b] < run_k1[a]:
+            ra = _find_root(parent, a)
+            rb = _find_root(parent, b)
+            # the smaller run index becomes the root: a component's root is its first run in C order
+            if ra < rb:
+                parent[rb] = ra
+            elif rb < ra:
+                parent[ra] = rb
+        # step past whichever run ends first
+        if run_k1[a] <= run_k1[b]:
+            a += 1
+        else:
+            b += 1
+
+
+@njit(cache=True)
+def label_runs(row_start, run_k0, run_k1, nx, ny):
+    """Face-connected components of the NaN points, labelled through their runs.
+
+    Union-find over the runs: a run joins the runs it overlaps in z in rows
+    ``(i, j - 1)`` and ``(i - 1, j)``, which are all the face contacts between
+    runs (contacts along z are inside a run).  Components are numbered 1, 2, ...
+    in the C order of their first point, as :func:`scipy.ndimage.label` numbers
+    them; the partition is the same as its (default, face-connected) one.
+
+    Returns
+    -------
+    run_label : (R,) int32
+        Component of each run, 1-based.
+    n_components : int
+    """
+    n_runs = run_k0.shape[0]
+    parent = np.arange(n_runs).astype(np.int32)
+    for i in range(nx):
+        for j in range(ny):
+            r = i * ny + j
+            a0 = row_start[r]
+            a1 = row_start[r + 1]
+            if a0 == a1:
+                continue
+            if j > 0:
+                _union_rows(parent, run_k0, run_k1, a0, a1, row_start[r - 1], row_start[r])
+            if i > 0:
+                _union_rows(parent, run_k0, run_k1, a0, a1, row_start[r - ny], row_start[r - ny + 1])
+    run_label = np.empty(n_runs, np.int32)
+    n = 0
+    for t in range(n_runs):
+        root = _find_root(parent, t)
+        if root == t:
+            n += 1
+            run_label[t] = n
+        else:
+            run_label[t] = run_label[root]  # root < t: labelled already
+    return run_label, n
+
+
+@njit(cache=True)
+def component_sizes(row_start, run_k0, run_k1, run_label, nx, ny, nz, n_labels):
+    """Points per component and whether it touches the grid border.
+
+    Returns
+    -------
+    sizes : (n_labels + 1,) int64
+        ``sizes[c]`` points of component ``c``; ``sizes[0]`` is 0.
+    border : (n_labels + 1,) bool
+    """
+    sizes = np.zeros(n_labels + 1, np.int64)
+    border = np.zeros(n_labels + 1, np.bool_)
+    for i in range(nx):
+        for j in range(ny):
+            r = i * ny + j
+            edge_row = i == 0 or i == nx - 1 or j == 0 or j == ny - 1
+            for t in range(row_start[r], row_start[r + 1]):
+                c = run_label[t]
+                sizes[c] += run_k1[t] - run_k0[t]
+                if edge_row or run_k0[t] == 0 or run_k1[t] == nz:
+                    border[c] = True
+    return sizes, border
+
+
+@njit(cache=True, inline="always")
+def _label_at(row_start, run_k0, run_label, r, k):
+    """Component of NaN point ``k`` of row ``r``: the last run of the row starting at or before ``k``."""
+    lo = row_start[r]
+    hi = row_start[r + 1] - 1
+    while lo < hi:
+        mid = (lo + hi + 1) >> 1
+        if run_k0[mid] <= k:
+            lo = mid
+        else:
+            hi = mid - 1
+    return run_label[lo]
+
+
+@njit(cache=True)
+def count_votes(values, flat, row_start, run_k0, run_label, nx, ny, nz, n_labels):
     """Count, per undefined component, the defined face-neighbours of each sign.
 
     Parameters
     ----------
     values : (nx * ny * nz,) float32
-        Field; defined where finite.
-    labels : (nx * ny * nz,) int32
-        Component label of undefined points (0 on defined points).
+        Field; NaN exactly at the undefined points (the runs).
     flat : (M,) int64
         Flat indices of the defined points.
+    row_start, run_k0, run_label
+        The runs (:func:`nan_runs`) and their components (:func:`label_runs`).
 
     Returns
     -------
     votes : (n_labels + 1, 2) int64
-        ``votes[c, 0]`` positive neighbours, ``votes[c, 1]`` negative ones.
+        ``votes[c, 0]`` positive neighbours (``>= 0``), ``votes[c, 1]`` negative ones;
+        a defined point beside ``c`` across several faces votes once per face.
     """
     votes = np.zeros((n_labels + 1, 2), np.int64)
-    sy = nz
     sx = ny * nz
     for t in range(flat.shape[0]):
         f = flat[t]
-        v = values[f]
-        col = 0 if v >= 0.0 else 1
+        col = 0 if values[f] >= 0.0 else 1
         k = f % nz
-        j = (f // nz) % ny
-        i = f // sx
-        if i > 0 and labels[f - sx] > 0:
-            votes[labels[f - sx], col] += 1
-        if i < nx - 1 and labels[f + sx] > 0:
-            votes[labels[f + sx], col] += 1
-        if j > 0 and labels[f - sy] > 0:
-            votes[labels[f - sy], col] += 1
-        if j < ny - 1 and labels[f + sy] > 0:
-            votes[labels[f + sy], col] += 1
-        if k > 0 and labels[f - 1] > 0:
-            votes[labels[f - 1], col] += 1
-        if k < nz - 1 and labels[f + 1] > 0:
-            votes[labels[f + 1], col] += 1
+        r = f // nz  # row i * ny + j
+        j = r % ny
+        i = r // ny
+        if i > 0 and np.isnan(values[f - sx]):
+            votes[_label_at(row_start, run_k0, run_label, r - ny, k), col] += 1
+        if i < nx - 1 and np.isnan(values[f + sx]):
+            votes[_label_at(row_start, run_k0, run_label, r + ny, k), col] += 1
+        if j > 0 and np.isnan(values[f - nz]):
+            votes[_label_at(row_start, run_k0, run_label, r - 1, k), col] += 1
+        if j < ny - 1 and np.isnan(values[f + nz]):
+            votes[_label_at(row_start, run_k0, run_label, r + 1, k), col] += 1
+        if k > 0 and np.isnan(values[f - 1]):
+            votes[_label_at(row_start, run_k0, run_label, r, k - 1), col] += 1
+        if k < nz - 1 and np.isnan(values[f + 1]):
+            votes[_label_at(row_start, run_k0, run_label, r, k + 1), col] += 1
     return votes
 
 
 @njit(cache=True)
-def drop_contradicting_fill(values, is_fill, flat, nx, ny, nz):
-    """Set to NaN every filled point that shares a cell with a defined point of the other sign.
+def drop_contradicting_fill(values, flat, row_start, run_k0, run_label, fill, nx, ny, nz):
+    """Mark every undefined point whose fill would share a cell with a defined point of the other sign.
 
     A filled value (``+-band``, away from the data) next to an evaluated value
     of the other sign would put a zero crossing where no sample is: a phantom
-    piece of surface.  Removing the fill point excludes those cells instead.
+    piece of surface.  Leaving the point undefined excludes those cells instead.
+
+    Runs before :func:`fill_runs`: a marked point gets the value 0 (any number
+    would do: undefined points are NaN until the fill, so a number there is a
+    mark), which :func:`fill_runs` turns back into NaN.
+
+    Parameters
+    ----------
+    values : (nx * ny * nz,) float32, in/out
+    flat : (M,) int64
+        The defined points.
+    row_start, run_k0, run_label
+        The runs and their components.
+    fill : (n_labels + 1,) float32
+        Each component's fill; NaN: none.
 
     Returns
     -------
     int
-        Number of points set to NaN.
+        Points marked.
     """
+    any_pos = False
+    any_neg = False
+    for c in range(fill.shape[0]):
+        if fill[c] >= 0.0:
+            any_pos = True
+        elif fill[c] < 0.0:
+            any_neg = True
     dropped = 0
     for t in range(flat.shape[0]):
         f = flat[t]
         v = values[f]
-        if not (v == v):
+        if (v >= 0.0 and not any_neg) or (v < 0.0 and not any_pos):
             continue
         k = f % nz
-        j = (f // nz) % ny
-        i = f // (ny * nz)
+        r = f // nz
+        j = r % ny
+        i = r // ny
         for di in range(-1, 2):
             ii = i + di
             if ii < 0 or ii >= nx:
@@ -388,14 +607,56 @@ def drop_contradicting_fill(values, is_fill, flat, nx, ny, nz):
                 jj = j + dj
                 if jj < 0 or jj >= ny:
                     continue
+                rr = ii * ny + jj
                 for dk in range(-1, 2):
                     kk = k + dk
                     if kk < 0 or kk >= nz:
                         continue
-                    g = (ii * ny + jj) * nz + kk
-                    if is_fill[g]:
-                        w = values[g]
+                    g = rr * nz + kk
+                    if np.isnan(values[g]):
+                        w = fill[_label_at(row_start, run_k0, run_label, rr, kk)]
                         if w == w and (w >= 0.0) != (v >= 0.0):
-                            values[g] = np.nan
+                            values[g] = 0.0
                             dropped += 1
     return dropped
+
+
+@njit(cache=True, parallel=True)
+def fill_runs(values, row_start, run_k0, run_k1, run_label, fill, nz):
+    """Write each component's fill into its points, in parallel over rows; in place.
+
+    Points marked by :func:`drop_contradicting_fill` (a number where the runs
+    hold NaN) become NaN instead.  Components whose fill is NaN are left as
+    they are.
+    """
+    n_rows = row_start.shape[0] - 1
+    for r in prange(n_rows):
+        base = r * nz
+        for t in range(row_start[r], row_start[r + 1]):
+            w = fill[run_label[t]]
+            if not (w == w):
+                continue
+            for k in range(base + run_k0[t], base + run_k1[t]):
+                values[k] = w if np.isnan(values[k]) else np.float32(np.nan)
+
+
+@njit(cache=True, parallel=True)
+def runs_mask(row_start, run_k0, run_k1, run_label, select, nz, out):
+    """Set ``out`` true at the points of the runs whose component ``c`` has ``select[c]``; others untouched."""
+    n_rows = row_start.shape[0] - 1
+    for r in prange(n_rows):
+        base = r * nz
+        for t in range(row_start[r], row_start[r + 1]):
+            if select[run_label[t]]:
+                for k in range(base + run_k0[t], base + run_k1[t]):
+                    out[k] = True
+
+
+@njit(cache=True, parallel=True)
+def count_finite(values):
+    """Number of finite entries of ``values`` ((n,) float32)."""
+    m = 0
+    for f in prange(values.shape[0]):
+        if np.isfinite(values[f]):
+            m += 1
+    return m

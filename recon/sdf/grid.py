@@ -391,7 +391,8 @@ def sample_sdf(
     values = np.full(shape, np.nan, dtype=np.float32)
     n_band = _evaluate(pts, nrm, origin, h, shape, bw, method, sigma, values)
     # the field is finite at every band point (the nearest sample's weight is ~1), so the band is where it is
-    flat = np.flatnonzero(~np.isnan(values.reshape(-1)))
+    vflat = values.reshape(-1)
+    flat = _kernels.defined_indices(vflat)
     _check_band(flat, n_band)
     info["points_evaluated"] = n_band
     if max_memory is not None:
@@ -402,7 +403,9 @@ def sample_sdf(
                 f"over max_memory={max_memory / 2**20:.0f} MiB; lower the resolution or the band"
             )
 
-    sign = resolve_sign(values, bw, flat, tolerance=sign_tolerance)
+    # hole closing starts each step over from the evaluated values (float32, as stored)
+    evaluated = vflat[flat] if close_holes else None
+    sign, runs, is_open = _resolve_sign(values, bw, flat, sign_tolerance)
     band_now = bw
     steps = 0
     # The grown band must stay a layer short of the grid border, or a patch could run into it.
@@ -412,35 +415,38 @@ def sample_sdf(
             break
         steps += 1
         band_now = min(bw * 2.0**steps, band_cap)
-        open_mask = sign.pop("open_mask").reshape(-1)
+        open_mask = np.zeros(values.size, dtype=bool)
+        _kernels.runs_mask(*runs, is_open, shape[2], open_mask)
+        del runs
         # Start over from the evaluated values (the earlier fill is re-derived) plus the grown band
         # inside the open regions (disjoint from the evaluated points, which were defined).
-        vflat = values.reshape(-1)
         vflat[:] = np.nan
-        vflat[flat] = sign["evaluated"]
+        vflat[flat] = evaluated
         n_grow = _evaluate(pts, nrm, origin, h, shape, band_now, method, sigma, values, mask=open_mask)
         info["points_evaluated"] += n_grow
         del open_mask
         n_flat = len(flat) + n_grow
-        flat = np.flatnonzero(~np.isnan(vflat))
+        flat = _kernels.defined_indices(vflat)
         _check_band(flat, n_flat)
-        sign = resolve_sign(values, band_now, flat, tolerance=sign_tolerance)
+        evaluated = vflat[flat]
+        sign, runs, is_open = _resolve_sign(values, band_now, flat, sign_tolerance)
+    del runs, evaluated
     sealed_radius = 0
     # Also mop up fills dropped for contradicting the data: close_holes promises a field defined
-    # everywhere, hence a closed zero set.
-    if close_holes and (sign["open_regions"] or sign["fill_dropped"]) and np.isnan(values).any():
+    # everywhere, hence a closed zero set.  (The field is never infinite: NaN or finite.)
+    if close_holes and (sign["open_regions"] or sign["fill_dropped"]) and _kernels.count_finite(vflat) < vflat.size:
         evaluated = np.zeros(values.size, dtype=bool)
         evaluated[flat] = True
         sealed_radius = seal_open_regions(values, evaluated.reshape(shape), band_now, tolerance=sign_tolerance)
+        del evaluated
         sign["open_regions"] = 0
         sign["open_region_points"] = 0
-    sign.pop("open_mask", None)
-    sign.pop("evaluated", None)
+    del flat
     info.update(sign)
     info["holes_closed"] = bool(close_holes and sign["open_regions"] == 0 and (steps > 0 or sealed_radius > 0))
     info["band_final"] = band_now
     info["seal_radius_voxels"] = int(sealed_radius)
-    info["defined"] = int(np.isfinite(values).sum())
+    info["defined"] = int(_kernels.count_finite(vflat))
     return SDFGrid(values=values, origin=origin, voxel_size=float(h), resolution=int(max(shape) - 1), info=info)
 
 
@@ -613,7 +619,7 @@ def resolve_sign(values, band, flat, *, tolerance=0.05):
 
     Parameters
     ----------
-    values : (nx, ny, nz) float32
+    values : (nx, ny, nz) float32, C-contiguous
         NaN where undefined, evaluated distance elsewhere; modified in place.
     band : float
         Magnitude of the fill value.
@@ -628,24 +634,53 @@ def resolve_sign(values, band, flat, *, tolerance=0.05):
         ``components``, ``inside_regions``, ``outside_regions``,
         ``open_regions``, ``open_region_points``, ``sign_resolved``,
         ``fill_dropped``; plus ``open_mask`` ((nx, ny, nz) bool, the open
-        regions) and ``evaluated`` (the values at ``flat`` before filling) for
+        regions) and ``evaluated`` ((M,) float64, the values at ``flat``) for
         hole closing.
     """
+    if not (isinstance(values, np.ndarray) and values.dtype == np.float32 and values.ndim == 3
+            and values.flags.c_contiguous):
+        raise InvalidInputError(
+            f"values must be a C-contiguous (nx, ny, nz) float32 array (filled in place), got "
+            f"{getattr(values, 'dtype', type(values).__name__)} of shape {np.shape(values)}"
+        )
+    flat = np.ascontiguousarray(flat, dtype=np.int64)
+    out, runs, is_open = _resolve_sign(values, band, flat, tolerance)
+    open_mask = np.zeros(values.shape, dtype=bool)
+    if is_open.any():
+        _kernels.runs_mask(*runs, is_open, values.shape[2], open_mask.reshape(-1))
+    out["open_mask"] = open_mask
+    out["evaluated"] = values.reshape(-1)[flat].astype(np.float64)
+    return out
+
+
+def _resolve_sign(values, band, flat, tolerance):
+    """:func:`resolve_sign` without its hole-closing extras.
+
+    Works on the runs of undefined points (``_kernels.nan_runs``), never on a
+    grid-sized label array: besides ``values`` it allocates memory in proportion
+    to the grid rows and the components only.
+
+    Returns
+    -------
+    out : dict
+        The counts of :func:`resolve_sign`.
+    runs : tuple
+        ``(row_start, run_k0, run_k1, run_label)`` of the points that were
+        undefined on entry.
+    is_open : (components + 1,) bool
+        The open components (index 0 unused).
+    """
     nx, ny, nz = values.shape
-    undefined = np.isnan(values)
-    evaluated = values.reshape(-1)[flat].astype(np.float64)
-    labels, n_comp = ndimage.label(undefined)
-    labels = labels.astype(np.int32, copy=False)
-    out = {"components": int(n_comp), "inside_regions": 0, "outside_regions": 0, "open_regions": 0,
-           "open_region_points": 0, "sign_resolved": 0, "fill_dropped": 0,
-           "open_mask": np.zeros(values.shape, dtype=bool), "evaluated": evaluated}
-    if n_comp == 0:
-        return out
     vflat = values.reshape(-1)
-    votes = _kernels.count_votes(vflat, labels.reshape(-1), flat, ny, nz, nx, n_comp)
-    border = np.zeros(n_comp + 1, dtype=bool)
-    for face in (labels[0], labels[-1], labels[:, 0], labels[:, -1], labels[:, :, 0], labels[:, :, -1]):
-        border[np.unique(face)] = True
+    row_start, run_k0, run_k1 = _kernels.nan_runs(vflat, nx, ny, nz)
+    run_label, n_comp = _kernels.label_runs(row_start, run_k0, run_k1, nx, ny)
+    runs = (row_start, run_k0, run_k1, run_label)
+    out = {"components": int(n_comp), "inside_regions": 0, "outside_regions": 0, "open_regions": 0,
+           "open_region_points": 0, "sign_resolved": 0, "fill_dropped": 0}
+    if n_comp == 0:
+        return out, runs, np.zeros(1, dtype=bool)
+    votes = _kernels.count_votes(vflat, flat, row_start, run_k0, run_label, nx, ny, nz, n_comp)
+    sizes, border = _kernels.component_sizes(row_start, run_k0, run_k1, run_label, nx, ny, nz, n_comp)
     pos = votes[:, 0].astype(np.float64)
     neg = votes[:, 1].astype(np.float64)
     total = np.maximum(pos + neg, 1.0)
@@ -658,9 +693,9 @@ def resolve_sign(values, band, flat, *, tolerance=0.05):
     fill[0] = np.nan
     is_open = ~(inside | outside)
     is_open[0] = False
-    sizes = np.bincount(labels.reshape(-1), minlength=n_comp + 1)
-    vflat[undefined.reshape(-1)] = fill[labels.reshape(-1)[undefined.reshape(-1)]]
-    dropped = _kernels.drop_contradicting_fill(vflat, undefined.reshape(-1), flat, nx, ny, nz)
+    # mark the fills that would contradict the data first (they are still NaN), then fill
+    dropped = _kernels.drop_contradicting_fill(vflat, flat, row_start, run_k0, run_label, fill, nx, ny, nz)
+    _kernels.fill_runs(vflat, row_start, run_k0, run_k1, run_label, fill, nz)
     out.update(
         inside_regions=int(inside[1:].sum()),
         outside_regions=int(outside[1:].sum()),
@@ -668,6 +703,5 @@ def resolve_sign(values, band, flat, *, tolerance=0.05):
         open_region_points=int(sizes[is_open].sum()),
         sign_resolved=int(sizes[1:][(inside | outside)[1:]].sum()) - int(dropped),
         fill_dropped=int(dropped),
-        open_mask=is_open[labels],
     )
-    return out
+    return out, runs, is_open

@@ -238,3 +238,112 @@ def test_same_field_whatever_the_thread_count(method):
     a, b = grids
     assert np.array_equal(a.values, b.values, equal_nan=True)
     assert a.info["points_evaluated"] == b.info["points_evaluated"]
+
+
+def _labels_from_runs(shape, row_start, run_k0, run_k1, run_label):
+    nx, ny, nz = shape
+    labels = np.zeros(nx * ny * nz, dtype=np.int64)
+    for r in range(nx * ny):
+        for t in range(row_start[r], row_start[r + 1]):
+            labels[r * nz + run_k0[t]:r * nz + run_k1[t]] = run_label[t]
+    return labels.reshape(shape)
+
+
+@pytest.mark.parametrize("seed", range(6))
+def test_run_labelling_is_ndimage_labels_partition(seed):
+    # Random masks around the percolation threshold give many components of every shape:
+    # the runs' union-find must split the NaN points exactly as scipy.ndimage.label does.
+    from scipy import ndimage
+
+    from recon.sdf import _kernels
+
+    rng = np.random.default_rng(seed)
+    shape = tuple(int(s) for s in rng.integers(1, 24, size=3))
+    undefined = rng.random(shape) < rng.uniform(0.2, 0.8)
+    values = np.where(undefined, np.nan, rng.normal(size=shape)).astype(np.float32)
+    row_start, k0, k1 = _kernels.nan_runs(values.reshape(-1), *shape)
+    run_label, n = _kernels.label_runs(row_start, k0, k1, shape[0], shape[1])
+    ours = _labels_from_runs(shape, row_start, k0, k1, run_label)
+    ref, n_ref = ndimage.label(undefined)
+    assert n == n_ref
+    assert ((ours > 0) == undefined).all()
+    # the same partition: label pairs are one to one
+    pairs = np.unique(np.stack([ours[undefined], ref[undefined]]), axis=1)
+    assert pairs.shape[1] == n
+    sizes, border = _kernels.component_sizes(row_start, k0, k1, run_label, *shape, n)
+    assert (sizes[1:] == np.bincount(ours.reshape(-1), minlength=n + 1)[1:]).all()
+    faces = np.zeros(shape, dtype=bool)
+    faces[[0, -1]] = faces[:, [0, -1]] = faces[:, :, [0, -1]] = True
+    assert (border[1:] == np.isin(np.arange(1, n + 1), ours[faces & undefined])).all()
+    assert (_kernels.defined_indices(values.reshape(-1)) == np.flatnonzero(~undefined)).all()
+
+
+def _resolve_sign_by_labels(values, band, tolerance):
+    """resolve_sign written plainly over ndimage labels: the reference for the run kernels."""
+    from scipy import ndimage
+
+    nx, ny, nz = values.shape
+    undefined = np.isnan(values)
+    labels, n = ndimage.label(undefined)
+    defined = np.flatnonzero(~undefined.reshape(-1))
+    pos = np.zeros(n + 1)
+    neg = np.zeros(n + 1)
+    idx = np.stack(np.unravel_index(defined, values.shape), axis=1)
+    negative = values.reshape(-1)[defined] < 0
+    for axis in range(3):
+        for step in (-1, 1):
+            nb = idx.copy()
+            nb[:, axis] += step
+            ok = (nb[:, axis] >= 0) & (nb[:, axis] < values.shape[axis])
+            lab = labels[tuple(nb[ok].T)]
+            np.add.at(neg, lab, negative[ok])
+            np.add.at(pos, lab, ~negative[ok])
+    faces = np.zeros(values.shape, dtype=bool)
+    faces[[0, -1]] = faces[:, [0, -1]] = faces[:, :, [0, -1]] = True
+    border = np.isin(np.arange(n + 1), labels[faces])
+    frac = neg / np.maximum(pos + neg, 1)
+    inside = ~border & (frac >= 1 - tolerance) & (neg > 0)
+    outside = frac <= tolerance
+    fill = np.where(inside, -band, np.where(outside, band, np.nan)).astype(np.float32)
+    fill[0] = np.nan
+    out = values.copy()
+    out[undefined] = fill[labels[undefined]]
+    # a fill point is dropped when a defined 26-neighbour has the other sign
+    pad = np.pad(values, 1, constant_values=np.nan)
+    drop = np.zeros(values.shape, dtype=bool)
+    for d in np.ndindex(3, 3, 3):
+        nb = pad[d[0]:d[0] + nx, d[1]:d[1] + ny, d[2]:d[2] + nz]
+        drop |= ~np.isnan(nb) & ((nb >= 0) != (out >= 0))
+    drop &= undefined & ~np.isnan(out)
+    out[drop] = np.nan
+    return out, int(drop.sum()), (~(inside | outside))[1:].sum()
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_resolve_sign_equals_a_plain_labels_reference(seed):
+    # Blobs of both signs in a NaN sea, some touching the border, with stray other-sign
+    # points: every decision (inside, outside, open, dropped) occurs.
+    from recon.sdf.grid import resolve_sign
+
+    rng = np.random.default_rng(seed)
+    shape = (17, 13, 19)
+    x = np.indices(shape).transpose(1, 2, 3, 0)
+    values = np.full(shape, np.nan, dtype=np.float32)
+    for _ in range(6):
+        c = rng.uniform(0, shape)
+        r = rng.uniform(2, 6)
+        d = np.linalg.norm(x - c, axis=-1) - r
+        shell = np.abs(d) < 1.2
+        values[shell] = d[shell] * (1 if rng.random() < 0.7 else -1)
+    stray = rng.random(shape) < 0.01
+    values[stray] = rng.normal(size=int(stray.sum()))
+    expected, dropped, n_open = _resolve_sign_by_labels(values, 2.0, 0.05)
+    flat = np.flatnonzero(~np.isnan(values.reshape(-1)))
+    got = values.copy()
+    info = resolve_sign(got, 2.0, flat, tolerance=0.05)
+    assert np.array_equal(got, expected, equal_nan=True)
+    assert info["fill_dropped"] == dropped and info["open_regions"] == n_open
+    assert np.array_equal(info["evaluated"], values.reshape(-1)[flat])
+    # the open mask is the points left NaN that were not dropped fills
+    assert info["open_mask"].sum() == info["open_region_points"]
+    assert np.isnan(got[info["open_mask"]]).all()
