@@ -89,9 +89,16 @@ from recon.sdf.grid import (
 BRICK = 32
 """Cells per side of an evaluation brick (a power of two)."""
 
+BLOCK = 8
+"""Cells per side of an evaluation block, at every level (even: a refined parent never straddles two)."""
+
+COARSE_BAND_CELLS = 4.0
+"""The evaluation starts at the coarsest level whose spacing is at most ``band / COARSE_BAND_CELLS``."""
+
 MAX_DEPTH = 11
 _METHOD_CODE = {"hoppe": 0, "imls": 1, "simls": 2}
-_CHUNK = 48  # bricks per kernel call: bounds the scratch buffers (about 2.5 MB a brick)
+_CHUNK = 2048  # blocks per kernel call: bounds the scratch buffers
+_BLOCK_SCRATCH = (BLOCK + 1) ** 3 * 24 + BLOCK**3 * 48  # bytes a block in a chunk (values, emitted parts)
 
 
 @dataclass(frozen=True, eq=False)
@@ -308,31 +315,35 @@ def sample_sdf_octree(
     nrm = np.ascontiguousarray(nrm[order])
     del cell, order
     nx, ny, nz = shape
-    bsize = min(BRICK, resolution)
     bits = depth + 1
+    coarsest = _coarsest_level(depth, h, bw)
     timings["setup"] = time.perf_counter() - t0
 
-    # Bricks each sample's ball meets (closed boxes: a point on a shared face belongs to both).
+    # Finest bricks (closed boxes: a point on a shared face belongs to both): the samples of every
+    # finest block, the dense grid's band count, the coarse sign labelling.
     t = time.perf_counter()
+    bsize = min(BRICK, resolution)
     brick_ids, brick_lo, pair_start, pair_sample, nb_axes = brick_pairs(pts, origin, h, bw, bsize, shape,
                                                                         closed=True)
     nb = len(brick_ids)
     if max_memory is not None:
-        # scratch per chunk, plus corners and nodes, bounded by the band's volume around the samples
-        per_brick = (bsize + 1) ** 3 * 28 + bsize**3 * 40
-        ball = 4.0 / 3.0 * math.pi * (bw / h) ** 3
-        est_band = min(nb * (bsize + 1) ** 3, len(pts) * ball)
-        need = _CHUNK * per_brick + int(est_band * 2)
+        # chunk scratch, the pair lists, and the finest shell: about (spacing / h)**2 crossing cells a sample
+        shell = len(pts) * max(1.0, spacing / h) ** 2
+        need = _CHUNK * _BLOCK_SCRATCH + 24 * len(pair_sample) + int(shell * 160)
         if need > max_memory:
             raise ResourceLimitError(
-                f"depth {depth} over {nb} bricks needs about {need / 2**20:.0f} MiB, over "
+                f"depth {depth} needs about {need / 2**20:.0f} MiB, over "
                 f"max_memory={max_memory / 2**20:.0f} MiB; lower the depth or the band"
             )
+    n_band = np.zeros(nb, dtype=np.int64)
+    _ok.count_band_points(pts, origin, float(h), nx, ny, nz, float(bw), bsize, brick_lo, pair_start, pair_sample,
+                          n_band)
     timings["bricks"] = time.perf_counter() - t
 
     t = time.perf_counter()
-    parts = _evaluate(pts, nrm, origin, h, shape, bw, sigma, _METHOD_CODE[method], bsize, bits,
-                      brick_lo, pair_start, pair_sample)
+    parts = _evaluate_levels(pts, nrm, origin, h, shape, bw, sigma, _METHOD_CODE[method], depth, coarsest,
+                             (brick_ids, pair_start, pair_sample, nb_axes, bsize))
+    parts["n_band_owned"] = int(n_band.sum())
     timings["evaluate"] = time.perf_counter() - t
 
     t = time.perf_counter()
@@ -353,7 +364,7 @@ def sample_sdf_octree(
     timings["octree"] = time.perf_counter() - t
 
     t = time.perf_counter()
-    leaf_sign = _leaf_signs(tree, parts, brick_ids, nb_axes, bsize)
+    leaf_sign = _leaf_signs(tree, parts["sign_count"].reshape(*(int(n) for n in nb_axes), 2), nb_axes, bsize)
     timings["sign"] = time.perf_counter() - t
 
     leaves = tree.leaves_per_level()
@@ -375,9 +386,15 @@ def sample_sdf_octree(
         "crossing_leaves": int(len(crossing)),
         "corners": int(len(ckeys)),
         "points_evaluated": int(parts["n_band_owned"]),
-        "evaluations": int(parts["n_band_all"]),
+        "evaluations": int(sum(parts["evaluated_per_level"])),
+        "finest_evaluated": int(parts["evaluated_per_level"][-1]),
+        "coarsest_level": int(coarsest),
+        "evaluated_per_level": [int(n) for n in parts["evaluated_per_level"]],
+        "blocks_per_level": [int(n) for n in parts["blocks_per_level"]],
+        "closure_rounds_per_level": [int(n) for n in parts["rounds_per_level"]],
         "bricks": int(nb),
         "brick_cells": int(bsize),
+        "block_cells": BLOCK,
         "memory_bytes": int(memory),
         "dense_bytes": int(4 * nx * ny * nz),
         "timings": {key: round(v, 4) for key, v in timings.items()},
@@ -390,59 +407,160 @@ def sample_sdf_octree(
     )
 
 
-def _evaluate(pts, nrm, origin, h, shape, band, sigma, method, bsize, bits, brick_lo, pair_start, pair_sample):
-    """Run the brick kernel chunk by chunk and keep what it found (module docstring)."""
-    nx, ny, nz = shape
-    nb = len(brick_lo)
-    n_pt = (bsize + 1) ** 3
-    n_cell = bsize**3
-    n_par_max = (bsize // 2) ** 3
+def _coarsest_level(depth, h, band):
+    """The level the evaluation starts at: the coarsest whose spacing is at most ``band / COARSE_BAND_CELLS``."""
+    level = depth
+    while level > 3 and band / (h * 2 ** (depth - level + 1)) >= COARSE_BAND_CELLS:
+        level -= 1
+    return level
+
+
+_KEY_BITS = 21  # bits per axis of a block key (block coordinates stay below 2**12)
+
+
+def _block_keys(q):
+    q = np.asarray(q, dtype=np.int64)
+    return (q[:, 0] << (2 * _KEY_BITS)) | (q[:, 1] << _KEY_BITS) | q[:, 2]
+
+
+def _block_coords(keys):
+    mask = (1 << _KEY_BITS) - 1
+    return np.stack([keys >> (2 * _KEY_BITS), (keys >> _KEY_BITS) & mask, keys & mask], axis=1)
+
+
+def _in_grid(q, shape_l):
+    """Blocks whose lowest point holds a cell of the level's grid."""
+    lo = q * BLOCK
+    return np.all((q >= 0) & (lo < np.asarray(shape_l, dtype=np.int64) - 1), axis=1)
+
+
+def _evaluate_levels(pts, nrm, origin, h, shape, band, sigma, method, depth, coarsest, finest_pairs):
+    """Evaluate level by level, refining only blocks where the surface may pass (module docstring)."""
     out = {key: [] for key in ("par_key", "cross_key", "cross_corner", "corner_key", "corner_val")}
-    totals = {"n_band_owned": 0, "n_band_all": 0}
-    sign_count = np.zeros((nb, 2), dtype=np.int64)
-    corner_base = 0
-    for c0 in range(0, nb, _CHUNK):
-        c1 = min(nb, c0 + _CHUNK)
-        m = c1 - c0
-        n_band_owned = np.zeros(m, np.int64)
-        n_band_all = np.zeros(m, np.int64)
-        n_cross = np.zeros(m, np.int64)
-        n_par = np.zeros(m, np.int64)
-        n_corner = np.zeros(m, np.int64)
-        par_key = np.empty((m, n_par_max), np.int64)
-        cross_key = np.empty((m, n_cell), np.int64)
-        cross_corner = np.empty((m, n_cell, 8), np.int32)
-        corner_key = np.empty((m, n_pt), np.int64)
-        corner_val = np.empty((m, n_pt), np.float32)
-        ps = pair_start[c0:c1 + 1]
-        _ok.evaluate_bricks(
-            pts, nrm, origin, float(h), nx, ny, nz, float(band), float(sigma), method, bsize, bits,
-            brick_lo[c0:c1], ps - ps[0], pair_sample[ps[0]:ps[-1]],
-            n_band_owned, n_band_all, n_cross, n_par, n_corner,
-            par_key, cross_key, cross_corner, corner_key, corner_val, sign_count[c0:c1],
-        )
-        totals["n_band_owned"] += int(n_band_owned.sum())
-        totals["n_band_all"] += int(n_band_all.sum())
-        keep_par = np.arange(n_par_max) < n_par[:, None]
-        keep_cross = np.arange(n_cell) < n_cross[:, None]
-        keep_corner = np.arange(n_pt) < n_corner[:, None]
-        out["par_key"].append(par_key[keep_par])
-        out["cross_key"].append(cross_key[keep_cross])
-        # corner positions within a brick's list -> positions in the concatenated list
-        base = corner_base + np.concatenate([[0], np.cumsum(n_corner)[:-1]])
-        out["cross_corner"].append((cross_corner + base[:, None, None])[keep_cross].astype(np.int64))
-        out["corner_key"].append(corner_key[keep_corner])
-        out["corner_val"].append(corner_val[keep_corner])
-        corner_base += int(n_corner.sum())
+    brick_ids_f, _, _, nb_axes_f, brick_f = finest_pairs
+    sign_count = np.zeros((int(np.prod(nb_axes_f)), 2), dtype=np.int64)
+    per_level, blocks_level, rounds_level = [], [], []
+    corner_base = [0]
+    blocks = None
+    for lv in range(coarsest, depth + 1):
+        stride = 2 ** (depth - lv)
+        hl = h * stride  # exactly h at the finest level
+        shape_l = tuple((int(n) - 1) // stride + 1 for n in shape)
+        if lv == depth:
+            ids, _, start, smp, nb_axes, psize = (*finest_pairs[:1], None, *finest_pairs[1:])
+        else:
+            psize = BLOCK if lv == coarsest else BRICK
+            ids, _, start, smp, nb_axes = brick_pairs(pts, origin, hl, band, psize, shape_l, closed=True)
+        pairs = (ids, start, smp, np.asarray(nb_axes, dtype=np.int64), psize)
+        if lv == coarsest:
+            # every block of every brick a band ball meets
+            q = np.stack([ids // (nb_axes[1] * nb_axes[2]), (ids // nb_axes[2]) % nb_axes[1], ids % nb_axes[2]],
+                         axis=1)
+            per = psize // BLOCK
+            sub = np.stack(np.meshgrid(*[np.arange(per)] * 3, indexing="ij"), axis=-1).reshape(-1, 3)
+            q = (per * q[:, None, :] + sub[None]).reshape(-1, 3)
+            blocks = q[_in_grid(q, shape_l)]
+        done = np.empty(0, dtype=np.int64)
+        frontier = np.unique(_block_keys(blocks))
+        children = []
+        n_eval = 0
+        rounds = 0
+        while len(frontier):
+            rounds += 1
+            done = np.union1d(done, frontier)
+            q = _block_coords(frontier)
+            faces = np.empty(len(q), dtype=np.uint8)
+            for c0 in range(0, len(q), _CHUNK):
+                qc = np.ascontiguousarray(q[c0:c0 + _CHUNK])
+                vals, n_band = _evaluate_chunk(pts, nrm, origin, hl, shape_l, band, sigma, method, qc, pairs)
+                n_eval += int(n_band.sum())
+                cmask = np.empty(len(qc), dtype=np.uint8)
+                _ok.classify_blocks(vals, BLOCK, cmask, faces[c0:c0 + _CHUNK])
+                if lv == coarsest:
+                    _ok.sign_votes(vals, qc * BLOCK, BLOCK, stride, brick_f, int(nb_axes_f[1]), int(nb_axes_f[2]),
+                                   sign_count)
+                if lv == depth:
+                    _emit_chunk(vals, qc * BLOCK, depth + 1, out, corner_base)
+                else:
+                    octs = np.flatnonzero(np.unpackbits(cmask[:, None], axis=1, bitorder="little").reshape(-1))
+                    oct_off = np.stack([octs % 8 & 1, (octs % 8 >> 1) & 1, (octs % 8 >> 2) & 1], axis=1)
+                    children.append(2 * qc[octs // 8] + oct_off)
+            # close over the faces the surface leaves a block through
+            nbrs = []
+            for a in range(3):
+                for side, step in ((0, -1), (1, 1)):
+                    sel = (faces >> (2 * a + side)) & 1 == 1
+                    nq = q[sel].copy()
+                    nq[:, a] += step
+                    nbrs.append(nq)
+            nq = np.concatenate(nbrs)
+            nq = nq[_in_grid(nq, shape_l)]
+            frontier = np.setdiff1d(np.unique(_block_keys(nq)), done, assume_unique=True)
+        per_level.append(n_eval)
+        blocks_level.append(len(done))
+        rounds_level.append(rounds)
+        if lv < depth:
+            blocks = np.concatenate(children) if children else np.empty((0, 3), dtype=np.int64)
+            nxt = tuple((int(n) - 1) // (stride // 2) + 1 for n in shape)
+            blocks = blocks[_in_grid(blocks, nxt)]
     parts = {key: (np.concatenate(v) if v else np.empty(0)) for key, v in out.items()}
     parts["par_key"] = parts["par_key"].astype(np.int64)
     parts["cross_key"] = parts["cross_key"].astype(np.int64)
     parts["cross_corner"] = parts["cross_corner"].astype(np.int64).reshape(-1, 8)
     parts["corner_key"] = parts["corner_key"].astype(np.int64)
     parts["corner_val"] = parts["corner_val"].astype(np.float32)
-    parts.update(totals)
     parts["sign_count"] = sign_count
+    parts["evaluated_per_level"] = per_level
+    parts["blocks_per_level"] = blocks_level
+    parts["rounds_per_level"] = rounds_level
     return parts
+
+
+def _evaluate_chunk(pts, nrm, origin, hl, shape_l, band, sigma, method, q, pairs):
+    """Values of the blocks ``q`` (level coordinates) of one level: ((m, (B + 1)**3) float32, (m,) int64)."""
+    ids, start, smp, nb_axes, psize = pairs
+    qq = q * BLOCK // psize
+    flat = (qq[:, 0] * nb_axes[1] + qq[:, 1]) * nb_axes[2] + qq[:, 2]
+    pos = np.minimum(np.searchsorted(ids, flat), max(len(ids) - 1, 0))
+    found = (ids[pos] == flat) if len(ids) else np.zeros(len(q), dtype=bool)
+    first = np.where(found, start[pos], 0).astype(np.int64)
+    end = np.where(found, start[pos + 1], 0).astype(np.int64)
+    m = len(q)
+    vals = np.empty((m, (BLOCK + 1) ** 3), dtype=np.float32)
+    n_band = np.zeros(m, dtype=np.int64)
+    nx, ny, nz = shape_l
+    _ok.evaluate_blocks(pts, nrm, origin, float(hl), nx, ny, nz, float(band), float(sigma), method, BLOCK,
+                        np.ascontiguousarray(q * BLOCK), first, end, smp, vals, n_band)
+    return vals, n_band
+
+
+def _emit_chunk(vals, blk_lo, bits, out, corner_base):
+    """Append the octree parts of a chunk of finest blocks to ``out`` (corner positions made global)."""
+    m = len(vals)
+    n_pt = (BLOCK + 1) ** 3
+    n_cell = BLOCK**3
+    n_par_max = (BLOCK // 2) ** 3
+    n_cross = np.zeros(m, np.int64)
+    n_par = np.zeros(m, np.int64)
+    n_corner = np.zeros(m, np.int64)
+    par_key = np.empty((m, n_par_max), np.int64)
+    cross_key = np.empty((m, n_cell), np.int64)
+    cross_corner = np.empty((m, n_cell, 8), np.int32)
+    corner_key = np.empty((m, n_pt), np.int64)
+    corner_val = np.empty((m, n_pt), np.float32)
+    _ok.emit_finest(vals, np.ascontiguousarray(blk_lo), BLOCK, bits, n_cross, n_par, n_corner, par_key, cross_key,
+                    cross_corner, corner_key, corner_val)
+    keep_par = np.arange(n_par_max) < n_par[:, None]
+    keep_cross = np.arange(n_cell) < n_cross[:, None]
+    keep_corner = np.arange(n_pt) < n_corner[:, None]
+    out["par_key"].append(par_key[keep_par])
+    out["cross_key"].append(cross_key[keep_cross])
+    # corner positions within a block's list -> positions in the concatenated list
+    base = corner_base[0] + np.concatenate([[0], np.cumsum(n_corner)[:-1]])
+    out["cross_corner"].append((cross_corner + base[:, None, None])[keep_cross].astype(np.int64))
+    out["corner_key"].append(corner_key[keep_corner])
+    out["corner_val"].append(corner_val[keep_corner])
+    corner_base[0] += int(n_corner.sum())
 
 
 def _build_octree(parent_coords, depth):
@@ -479,19 +597,18 @@ def _build_octree(parent_coords, depth):
     return Octree(depth=depth, level=level, coords=coords, children=children, offsets=offsets), codes
 
 
-def _leaf_signs(tree, parts, brick_ids, nb_axes, bsize):
-    """+1 / -1 / 0 per node (module docstring, "Sign away from the data")."""
+def _leaf_signs(tree, counts, nb_axes, bsize):
+    """+1 / -1 / 0 per node (module docstring, "Sign away from the data").
+
+    ``counts`` : (nbx, nby, nbz, 2) int64, per finest brick the evaluated points of each sign.
+    """
     depth = tree.depth
     sign = np.zeros(tree.n_nodes, dtype=np.int8)
     leaf = tree.is_leaf
     # finest leaves keep 0: their own corner values (corner_values) say more than one sign could
     # coarse leaves: the brick grid's labelling
-    nbx, nby, nbz = (int(n) for n in nb_axes)
-    counts = np.zeros((nbx * nby * nbz, 2), dtype=np.int64)
-    counts[brick_ids] = parts["sign_count"]
-    counts = counts.reshape(nbx, nby, nbz, 2)
     has_data = counts.sum(axis=3) > 0
-    bsign = np.zeros((nbx, nby, nbz), dtype=np.int8)
+    bsign = np.zeros(counts.shape[:3], dtype=np.int8)
     bsign[has_data & (counts[..., 1] == 0)] = 1
     bsign[has_data & (counts[..., 0] == 0)] = -1
     labels, n_comp = ndimage.label(~has_data)
