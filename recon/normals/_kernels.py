@@ -403,3 +403,262 @@ def kruskal_forest(n, indptr, indices, weights):
         tree_idx[fill[tv[s]]] = tu[s]
         fill[tv[s]] += 1
     return tree_ptr, tree_idx
+
+
+# --- grid kNN over Morton-sorted points (estimation) -------------------------------------------
+#
+# Points sorted by their 63-bit Morton code (`morton_codes`) are also sorted by the code of the
+# level-L cell holding them (the code's top 3L bits), so every cell is one contiguous run of the
+# sorted array.  `cell_counts_by_level` picks L from one pass; `cell_runs` lists the runs;
+# `grid_knn` searches the 3x3x3 block of cells around each point's cell (a larger block where
+# that cannot prove the answer exact) and flags the few points it could not settle.
+
+
+@njit(cache=True, inline="always")
+def _spread3(v):
+    """The low 21 bits of v spread to every third bit (bit b -> bit 3b)."""
+    x = np.uint64(v) & np.uint64(0x1FFFFF)
+    x = (x | (x << np.uint64(32))) & np.uint64(0x1F00000000FFFF)
+    x = (x | (x << np.uint64(16))) & np.uint64(0x1F0000FF0000FF)
+    x = (x | (x << np.uint64(8))) & np.uint64(0x100F00F00F00F00F)
+    x = (x | (x << np.uint64(4))) & np.uint64(0x10C30C30C30C30C3)
+    x = (x | (x << np.uint64(2))) & np.uint64(0x1249249249249249)
+    return x
+
+
+@njit(cache=True)
+def cell_counts_by_level(codes):
+    """(22,) int64: the number of distinct level-L cells among sorted Morton codes, L = 0..21.
+
+    Consecutive codes fall in different level-L cells exactly when their highest differing bit
+    is at or above 3 (21 - L); one pass histograms that bit.
+    """
+    hist = np.zeros(64, np.int64)
+    for i in range(1, codes.shape[0]):
+        x = codes[i] ^ codes[i - 1]
+        if x == 0:
+            continue
+        b = 0
+        while x > np.uint64(1):
+            x >>= np.uint64(1)
+            b += 1
+        hist[b] += 1
+    out = np.ones(22, np.int64)
+    for lev in range(22):
+        lowest = 3 * (21 - lev)
+        for b in range(lowest, 64):
+            out[lev] += hist[b]
+    return out
+
+
+@njit(cache=True)
+def cell_runs(codes, shift):
+    """Cells of sorted Morton codes at one level: keys (C,) uint64 = code >> shift, ascending, and
+    starts (C + 1,) int64 so that cell c holds sorted points starts[c] .. starts[c + 1] - 1."""
+    n = codes.shape[0]
+    sh = np.uint64(shift)
+    c = 1
+    for i in range(1, n):
+        if (codes[i] >> sh) != (codes[i - 1] >> sh):
+            c += 1
+    keys = np.empty(c, np.uint64)
+    starts = np.empty(c + 1, np.int64)
+    keys[0] = codes[0] >> sh
+    starts[0] = 0
+    c = 1
+    for i in range(1, n):
+        key = codes[i] >> sh
+        if key != keys[c - 1]:
+            keys[c] = key
+            starts[c] = i
+            c += 1
+    starts[c] = n
+    return keys, starts
+
+
+_HASH_MUL = np.uint64(0x9E3779B97F4A7C15)  # Fibonacci hashing
+
+
+@njit(cache=True)
+def cell_table(keys):
+    """Open-addressing hash table of the cell keys: (T,) uint64 slots of key + 1 (0 = empty) and
+    (T,) int64 cell indices, T a power of two >= 2 C.  Built in key order: deterministic."""
+    c = keys.shape[0]
+    bits = 1
+    while (1 << bits) < 2 * c:
+        bits += 1
+    size = 1 << bits
+    slot_key = np.zeros(size, np.uint64)
+    slot_val = np.empty(size, np.int64)
+    mask = np.uint64(size - 1)
+    sh = np.uint64(64 - bits)
+    for i in range(c):
+        h = (keys[i] * _HASH_MUL) >> sh
+        while slot_key[h] != 0:
+            h = (h + np.uint64(1)) & mask
+        slot_key[h] = keys[i] + np.uint64(1)
+        slot_val[h] = i
+    return slot_key, slot_val
+
+
+@njit(cache=True, inline="always")
+def _find_cell(slot_key, slot_val, key, sh, mask):
+    """Index of the cell with this key in a `cell_table` (sh = 64 - log2 size, mask = size - 1), or -1."""
+    h = (key * _HASH_MUL) >> sh
+    want = key + np.uint64(1)
+    while True:
+        k = slot_key[h]
+        if k == want:
+            return slot_val[h]
+        if k == 0:
+            return -1
+        h = (h + np.uint64(1)) & mask
+
+
+@njit(cache=True, inline="always")
+def _cell_coord(key, axis):
+    """One axis's coordinate from a cell's Morton key (the inverse of _spread3 on its bits)."""
+    x = (key >> np.uint64(axis)) & np.uint64(0x1249249249249249)
+    x = (x | (x >> np.uint64(2))) & np.uint64(0x10C30C30C30C30C3)
+    x = (x | (x >> np.uint64(4))) & np.uint64(0x100F00F00F00F00F)
+    x = (x | (x >> np.uint64(8))) & np.uint64(0x1F0000FF0000FF)
+    x = (x | (x >> np.uint64(16))) & np.uint64(0x1F00000000FFFF)
+    x = (x | (x >> np.uint64(32))) & np.uint64(0x1FFFFF)
+    return np.int64(x)
+
+
+@njit(cache=True, parallel=True)
+def grid_knn(points, keys, starts, slot_key, slot_val, level, lo, cell_size, margin, kk, max_ring, nbr, unsettled):
+    max_cell = 1
+    for c in range(keys.shape[0]):
+        max_cell = max(max_cell, starts[c + 1] - starts[c])
+    """The kk nearest sorted points of every sorted point (itself first), searched cell by cell.
+
+    points (N, 3) float64 in Morton order; keys/starts from `cell_runs` at ``level``; lo (3,)
+    and cell_size: the world position of cell (0, 0, 0) and a cell's side; margin: a distance
+    subtracted from the proven radius to absorb the rounding of the quantisation.  Writes nbr
+    (N, kk) int32, nearest first, ties at equal distance to the lower index, and unsettled (N,)
+    uint8 = 1 where the block of (2 max_ring + 1)^3 cells did not prove the kk found exact
+    (those rows are to be redone by another search).  Rings grow one at a time: a point whose kk-th
+    distance fits inside its 3x3x3 block never looks further.  The result of each point depends
+    only on the input, not on the thread that computed it.
+    """
+    ncell = keys.shape[0]
+    side = 1 << level
+    bits = 0
+    while (1 << bits) < slot_key.shape[0]:
+        bits += 1
+    hsh = np.uint64(64 - bits)
+    hmask = np.uint64(slot_key.shape[0] - 1)
+    nblock = (ncell + 63) // 64
+    for blk in prange(nblock):
+        bd = np.empty(kk, np.float64)
+        bi = np.empty(kk, np.int64)
+        width = 2 * max_ring + 1
+        rs = np.empty(width * width * width, np.int64)
+        re = np.empty(width * width * width, np.int64)
+        rlo = np.empty((width * width * width, 3), np.float64)  # each run's cell, lower corner
+        dbuf = np.empty(max_cell, np.float64)
+        for c in range(blk * 64, min(ncell, blk * 64 + 64)):
+            key = keys[c]
+            cx = _cell_coord(key, 0)
+            cy = _cell_coord(key, 1)
+            cz = _cell_coord(key, 2)
+            # the point's own cell first: its points are the likely neighbours, so the kk-th
+            # distance shrinks early and most other cells are passed over by their box distance
+            rs[0] = starts[c]
+            re[0] = starts[c + 1]
+            rlo[0, 0] = lo[0] + cx * cell_size
+            rlo[0, 1] = lo[1] + cy * cell_size
+            rlo[0, 2] = lo[2] + cz * cell_size
+            nr = 1
+            for ring in range(1, max_ring + 1):
+                # add the runs of the cells on this ring: the shell max(|dx|, |dy|, |dz|) == ring (ring 1: all 27)
+                for dz in range(-ring, ring + 1):
+                    z = cz + dz
+                    if z < 0 or z >= side:
+                        continue
+                    for dy in range(-ring, ring + 1):
+                        y = cy + dy
+                        if y < 0 or y >= side:
+                            continue
+                        on_shell = abs(dz) == ring or abs(dy) == ring
+                        for dx in range(-ring, ring + 1):
+                            if ring > 1 and not on_shell and abs(dx) != ring:
+                                continue  # inside: added on an earlier ring
+                            x = cx + dx
+                            if x < 0 or x >= side or (dx == 0 and dy == 0 and dz == 0):
+                                continue
+                            q = _find_cell(slot_key, slot_val, _spread3(x) | (_spread3(y) << np.uint64(1))
+                                           | (_spread3(z) << np.uint64(2)), hsh, hmask)
+                            if q >= 0:
+                                rs[nr] = starts[q]
+                                re[nr] = starts[q + 1]
+                                rlo[nr, 0] = lo[0] + x * cell_size
+                                rlo[nr, 1] = lo[1] + y * cell_size
+                                rlo[nr, 2] = lo[2] + z * cell_size
+                                nr += 1
+                # a ball around a point of cell c that stays inside the block misses no point
+                blo_x = lo[0] + (cx - ring) * cell_size
+                bhi_x = lo[0] + (cx + ring + 1) * cell_size
+                blo_y = lo[1] + (cy - ring) * cell_size
+                bhi_y = lo[1] + (cy + ring + 1) * cell_size
+                blo_z = lo[2] + (cz - ring) * cell_size
+                bhi_z = lo[2] + (cz + ring + 1) * cell_size
+                pending = False
+                for i in range(starts[c], starts[c + 1]):
+                    if ring > 1 and unsettled[i] == 0:
+                        continue
+                    px = points[i, 0]
+                    py = points[i, 1]
+                    pz = points[i, 2]
+                    for t in range(kk):
+                        bd[t] = np.inf
+                        bi[t] = -1
+                    bd[0] = -1.0  # the point itself comes first, whatever its duplicates
+                    bi[0] = i
+                    found = 1
+                    worst = np.inf  # bd[kk - 1], bi[kk - 1] kept in registers
+                    worst_j = -1
+                    for r in range(nr):
+                        if found >= kk:
+                            # the cell's box, widened by margin, is farther than the kk-th found
+                            ex = max(rlo[r, 0] - margin - px, 0.0, px - rlo[r, 0] - cell_size - margin)
+                            ey = max(rlo[r, 1] - margin - py, 0.0, py - rlo[r, 1] - cell_size - margin)
+                            ez = max(rlo[r, 2] - margin - pz, 0.0, pz - rlo[r, 2] - cell_size - margin)
+                            if ex * ex + ey * ey + ez * ez > worst:
+                                continue
+                        a = rs[r]
+                        m = re[r] - a
+                        for u in range(m):  # plain loop: vectorised
+                            dx = points[a + u, 0] - px
+                            dy = points[a + u, 1] - py
+                            dz = points[a + u, 2] - pz
+                            dbuf[u] = dx * dx + dy * dy + dz * dz
+                        for u in range(m):
+                            d2 = dbuf[u]
+                            if d2 > worst:
+                                continue
+                            j = a + u
+                            if j == i or (d2 == worst and j > worst_j):
+                                continue
+                            t = kk - 1
+                            while t > 1 and (bd[t - 1] > d2 or (bd[t - 1] == d2 and bi[t - 1] > j)):
+                                bd[t] = bd[t - 1]
+                                bi[t] = bi[t - 1]
+                                t -= 1
+                            bd[t] = d2
+                            bi[t] = j
+                            found += 1
+                            worst = bd[kk - 1]
+                            worst_j = bi[kk - 1]
+                    g = min(px - blo_x, bhi_x - px, py - blo_y, bhi_y - py, pz - blo_z, bhi_z - pz) - margin
+                    if found >= kk and g > 0.0 and worst <= g * g:
+                        unsettled[i] = 0
+                    else:
+                        unsettled[i] = 1
+                        pending = True
+                    for t in range(kk):
+                        nbr[i, t] = bi[t]
+                if not pending:
+                    break

@@ -16,7 +16,10 @@ from scipy.spatial import cKDTree
 from recon.errors import InvalidInputError
 from recon.normals import _kernels
 
-CHUNK = 1 << 20  # points per kNN query: bounds the (chunk, k+1) int64/float64 scratch
+CHUNK = 1 << 20  # points per cKDTree query or remap: bounds the (chunk, k+1) int64/float64 scratch
+CELL_POINTS = 12.0  # aimed-at points per occupied cell of the kNN grid (measured best between 7 and 27)
+MAX_RING = 2  # the kNN grid searches at most the 5x5x5 cells around a point's cell before cKDTree
+MAX_CELL_POINTS = 4096  # more points in one cell (coincident piles): cKDTree instead of the grid
 
 
 def _as_points(points, k: int, who: str) -> np.ndarray:
@@ -45,6 +48,13 @@ def _check_not_degenerate(pts: np.ndarray, who: str) -> None:
         raise InvalidInputError(f"{who}: all {len(pts)} points are {what}: a surface normal is not defined")
 
 
+def _morton_frame(points: np.ndarray) -> tuple[np.ndarray, float]:
+    """Lower corner and scale of the 2^21-per-axis quantisation of `_kernels.morton_codes`."""
+    lo = points.min(axis=0)
+    extent = float((points.max(axis=0) - lo).max())
+    return lo, ((1 << 21) - 1) / extent if extent > 0 else 0.0
+
+
 def spatial_order(points: np.ndarray) -> np.ndarray:
     """(N,) int64 permutation putting points in Morton (z-curve) order, ties by index.
 
@@ -52,25 +62,75 @@ def spatial_order(points: np.ndarray) -> np.ndarray:
     per-neighbour kernels then hit the cache instead of main memory (scans usually arrive in
     scan-line order, but a shuffled or merged cloud does not).
     """
-    lo = points.min(axis=0)
-    extent = float((points.max(axis=0) - lo).max())
-    scale = ((1 << 21) - 1) / extent if extent > 0 else 0.0
+    lo, scale = _morton_frame(points)
     return np.argsort(_kernels.morton_codes(points, lo, scale), kind="stable")
 
 
-def knn(points: np.ndarray, k: int, chunk: int = CHUNK) -> np.ndarray:
-    """(N, k + 1) int32 indices of each point's k + 1 nearest points (itself included), nearest first.
+def _knn_sorted(points: np.ndarray, codes: np.ndarray, scale: float, lo: np.ndarray, k: int) -> np.ndarray:
+    """`knn` of points already in Morton order, ``codes`` their (ascending) Morton codes."""
+    n = len(points)
+    kk = k + 1
+    nbr = np.empty((n, kk), np.int32)
+    # the cell level: about CELL_POINTS points per occupied cell (one pass over the codes)
+    counts = _kernels.cell_counts_by_level(codes)
+    level = int(np.argmin(np.abs(np.log(n / counts[1:]) - np.log(CELL_POINTS)))) + 1
+    keys, starts = _kernels.cell_runs(codes, 3 * (21 - level))
+    if scale == 0.0 or np.diff(starts).max() > MAX_CELL_POINTS:
+        # piles of (nearly) coincident points: a cell search would be quadratic in the pile
+        unsettled = np.ones(n, np.uint8)
+    else:
+        slot_key, slot_val = _kernels.cell_table(keys)
+        cell_size = (1 << (21 - level)) / scale
+        extent = ((1 << 21) - 1) / scale
+        unsettled = np.empty(n, np.uint8)
+        _kernels.grid_knn(points, keys, starts, slot_key, slot_val, level, lo, cell_size, 1e-9 * extent, kk,
+                          MAX_RING, nbr, unsettled)
+    rows = np.flatnonzero(unsettled)
+    if len(rows):
+        tree = cKDTree(points, balanced_tree=False)
+        for s in range(0, len(rows), CHUNK):
+            r = rows[s:s + CHUNK]
+            _, idx = tree.query(points[r], k=kk, workers=-1)
+            nbr[r] = _self_first(idx, r)
+    return nbr
 
-    scipy's cKDTree on all cores, queried in chunks so the float64 distances it also returns
-    never exceed ``chunk * (k + 1)`` at a time.  Best on Morton-ordered points (`spatial_order`).
-    (A numba uniform-grid search was tried and measured no faster than cKDTree here.)  The
-    sliding-midpoint build (``balanced_tree=False``) builds faster and queried faster on scans.
+
+def _self_first(idx: np.ndarray, rows: np.ndarray) -> np.ndarray:
+    """kNN rows with each query point moved to the front (cKDTree may list a duplicate first)."""
+    at = idx == rows[:, None]
+    has = at.any(axis=1)
+    wrong = np.flatnonzero(idx[:, 0] != rows)
+    for w in wrong:  # only where the point has exact duplicates among its neighbours
+        if has[w]:
+            p = int(np.argmax(at[w]))
+            idx[w, 0], idx[w, p] = idx[w, p], idx[w, 0]
+        else:
+            idx[w, 1:] = idx[w, :-1].copy()
+            idx[w, 0] = rows[w]
+    return idx
+
+
+def knn(points: np.ndarray, k: int) -> np.ndarray:
+    """(N, k + 1) int32 indices of each point's k + 1 nearest points (itself first), nearest first.
+
+    Exact (up to the order of ties at equal distance).  The points are put in Morton order
+    (skipped when they already are) and binned in the cells of one Morton level, each cell a run
+    of the sorted points; each point's neighbours are searched in the 3x3x3 cells around its own
+    (5x5x5 where its k-th distance reaches past the 3x3x3 block), nearest cells first, cells farther
+    than the k-th found skipped.  The few points that even the larger block cannot settle (isolated
+    ones) are queried in scipy's cKDTree.  Ties go to the lower index in Morton order, so the result
+    does not depend on the number of threads.
     """
-    tree = cKDTree(points, balanced_tree=False)
-    out = np.empty((len(points), k + 1), np.int32)
-    for s in range(0, len(points), chunk):
-        _, idx = tree.query(points[s:s + chunk], k=k + 1, workers=-1)
-        out[s:s + chunk] = idx
+    pts = np.ascontiguousarray(points, dtype=np.float64)
+    lo, scale = _morton_frame(pts)
+    codes = _kernels.morton_codes(pts, lo, scale)
+    if np.all(codes[1:] >= codes[:-1]):
+        return _knn_sorted(pts, codes, scale, lo, k)
+    order = np.argsort(codes, kind="stable")
+    nbr = _knn_sorted(np.ascontiguousarray(pts[order]), codes[order], scale, lo, k)
+    out = np.empty_like(nbr)
+    for s in range(0, len(pts), CHUNK):  # chunks: order[nbr] is int64, twice nbr's size
+        out[order[s:s + CHUNK]] = order[nbr[s:s + CHUNK]]
     return out
 
 
@@ -101,12 +161,14 @@ def estimate_normals(points, *, k: int = 16, return_planarity: bool = False):
     """
     pts = _as_points(points, k, "estimate_normals")
     _check_not_degenerate(pts, "estimate_normals")
-    order = spatial_order(pts)
-    sorted_pts = pts[order]
+    lo, scale = _morton_frame(pts)
+    codes = _kernels.morton_codes(pts, lo, scale)
+    order = np.argsort(codes, kind="stable")
+    sorted_pts = np.ascontiguousarray(pts[order])
     n = len(pts)
     normals = np.empty((n, 3))
     planarity = np.empty(n)
-    _kernels.pca_normals(sorted_pts, knn(sorted_pts, k), normals, planarity)
+    _kernels.pca_normals(sorted_pts, _knn_sorted(sorted_pts, codes[order], scale, lo, k), normals, planarity)
     out_n = np.empty_like(normals)
     out_n[order] = normals
     if not return_planarity:
