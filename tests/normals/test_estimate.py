@@ -124,3 +124,94 @@ def test_complete_normals_keeps_given_and_fills_zero_and_nan():
     assert np.all(np.einsum("ij,ij->i", out[~kept], true[~kept]) > 0.99)
     again, count2 = complete_normals(p, given, k=16, reestimate=True)
     assert count2 == len(p) and np.median(_abs_dot(again, true)) > 0.999
+
+
+# --- the kNN search against scipy's cKDTree ------------------------------------------------------
+
+def _assert_exact_knn(p, nbr, k):
+    """Same k + 1 distances as cKDTree (ties may pick other points), the point itself first."""
+    from scipy.spatial import cKDTree
+
+    d, _ = cKDTree(p).query(p, k=k + 1)
+    assert nbr.shape == (len(p), k + 1) and nbr.dtype == np.int32
+    np.testing.assert_array_equal(nbr[:, 0], np.arange(len(p)))
+    assert np.all(np.sort(nbr, axis=1)[:, 1:] != np.sort(nbr, axis=1)[:, :-1])  # no point twice
+    got = np.sqrt(((p[nbr] - p[:, None]) ** 2).sum(-1))
+    assert np.all(np.diff(got, axis=1) >= -1e-15 * max(1.0, float(np.abs(p).max())))  # nearest first
+    np.testing.assert_allclose(got, d, rtol=1e-12, atol=1e-15 * float(np.abs(p).max()))
+
+
+def _clusters_and_outliers(rng):
+    # dense blobs, a sparse scatter (far beyond any 5x5x5 block: the cKDTree path) and a plane
+    blobs = np.concatenate([rng.normal(c, 0.01, (3000, 3)) for c in ((0, 0, 0), (1, 1, 1), (0, 1, 0))])
+    scatter = rng.uniform(-5, 5, (300, 3))
+    plane = np.c_[rng.uniform(2, 3, (4000, 2)), np.full(4000, 2.5)]
+    return np.concatenate([blobs, scatter, plane])
+
+
+@pytest.mark.parametrize("make", [
+    lambda rng: torus(20_000, rng)[0] + rng.normal(scale=2e-3, size=(20_000, 3)),
+    lambda rng: rng.uniform(size=(15_000, 3)),  # a volume, not a surface
+    _clusters_and_outliers,
+    lambda rng: np.repeat(rng.uniform(size=(2000, 3)), 5, axis=0),  # every point five times
+    lambda rng: np.round(rng.uniform(0, 30, (12_000, 3))),  # an integer lattice: ties everywhere
+    lambda rng: np.concatenate([np.zeros((5000, 3)), rng.uniform(size=(2000, 3))]),  # a pile: cKDTree path
+], ids=["torus", "volume", "clusters+outliers", "duplicates", "lattice", "pile"])
+def test_knn_exact_against_ckdtree(make):
+    from recon.normals.estimate import knn
+
+    p = make(np.random.default_rng(20))
+    for k in (4, 16):
+        _assert_exact_knn(p, knn(p, k), k)
+
+
+def test_knn_exact_on_real_bunny_scans(data_file):
+    from recon.io.points import read_points
+    from recon.normals.estimate import knn
+
+    p = read_points(data_file("stanford_bunny/scans/bun3.conf")).points
+    _assert_exact_knn(p, knn(p, 16), 16)
+
+
+def test_knn_same_neighbours_in_any_input_order():
+    from recon.normals.estimate import knn
+
+    rng = np.random.default_rng(21)
+    p = _clusters_and_outliers(rng)
+    perm = rng.permutation(len(p))
+    a = knn(p, 12)
+    b = knn(p[perm], 12)
+    inv = np.argsort(perm)
+    # map b back to p's numbering: identical sets (the data has no ties)
+    np.testing.assert_array_equal(np.sort(a, axis=1), np.sort(perm[b[inv]], axis=1))
+
+
+def test_knn_deterministic_across_thread_counts():
+    from recon.normals.estimate import knn
+
+    p = _clusters_and_outliers(np.random.default_rng(22))
+    p = np.concatenate([p, np.round(p * 20) / 20])  # and ties
+    a = knn(p, 16)
+    before = numba.get_num_threads()
+    numba.set_num_threads(1)
+    try:
+        b = knn(p, 16)
+    finally:
+        numba.set_num_threads(before)
+    assert np.array_equal(a, b)
+
+
+def test_normals_equal_pca_over_ckdtree_neighbours():
+    # the grid search changes how neighbours are found, not the normals: same sets, same PCA
+    from scipy.spatial import cKDTree
+
+    from recon.normals import _kernels
+
+    rng = np.random.default_rng(23)
+    p, _ = torus(20_000, rng)
+    p += rng.normal(scale=2e-3, size=p.shape)
+    _, idx = cKDTree(p).query(p, k=17)
+    ref = np.empty((len(p), 3))
+    _kernels.pca_normals(p, np.ascontiguousarray(idx, dtype=np.int32), ref, np.empty(len(p)))
+    got = estimate_normals(p, k=16)
+    assert np.max(1 - _abs_dot(got, ref)) < 1e-9
