@@ -3,10 +3,14 @@
 Usage::
 
     .venv/bin/python benchmarks/bench_normals.py [--sizes 100000 360000] [--repeat 3]
-        [--o3d-orient-max 400000] [--memory 1000000 3000000]
+        [--o3d-orient-max 400000] [--memory 1000000 3000000] [--no-orient]
 
 - estimation: ``recon.estimate_normals(k=16)`` (the point + 16 neighbours) vs Open3D
-  ``estimate_normals(KDTreeSearchParamKNN(17))``, the same 17-point neighbourhood;
+  ``estimate_normals(KDTreeSearchParamKNN(17))``, the same 17-point neighbourhood, run interleaved,
+  medians of ``--repeat`` runs;
+- the kNN alone on Morton-ordered points: ``recon.normals.estimate.knn`` (grid search) vs scipy's
+  cKDTree (build + query, all cores; recon's search before the grid) vs Open3D's
+  ``core.nns.NearestNeighborSearch.knn_search``;
 - orientation without viewpoint: ``recon.orient_normals(k=16)`` vs Open3D
   ``orient_normals_consistent_tangent_plane(16)``; Open3D is timed once per size (it takes
   tens of seconds to minutes);
@@ -69,6 +73,34 @@ def median_time(fn, repeat):
     return float(np.median(ts))
 
 
+def median_times(fns, repeat):
+    """Median wall time of each function, run interleaved (a, b, c, a, b, c, ...) so that a burst of
+    load on a shared machine falls on all of them alike."""
+    ts = [[] for _ in fns]
+    for _ in range(repeat):
+        for t_list, fn in zip(ts, fns):
+            t = time.perf_counter()
+            fn()
+            t_list.append(time.perf_counter() - t)
+    return [float(np.median(t)) for t in ts]
+
+
+def _ckdtree_knn(points, k):
+    """scipy's cKDTree kNN as recon used it before the grid search: build + query on all cores."""
+    from scipy.spatial import cKDTree
+
+    return cKDTree(points, balanced_tree=False).query(points, k=k + 1, workers=-1)[1]
+
+
+def _o3d_knn(points, k):
+    """Open3D's multi-threaded kNN (nanoflann): index + query."""
+    import open3d.core as o3c
+
+    nns = o3c.nns.NearestNeighborSearch(o3c.Tensor(points))
+    nns.knn_index()
+    return nns.knn_search(o3c.Tensor(points), k + 1)[0].numpy()
+
+
 def _peak_rss_kib() -> int:
     """This process's peak RSS (VmHWM).  Not ru_maxrss: Linux carries that across exec from the parent."""
     with open("/proc/self/status") as fh:
@@ -102,7 +134,8 @@ def memory_child(n: int) -> None:
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--sizes", type=int, nargs="+", default=[100_000, 360_000])
-    ap.add_argument("--repeat", type=int, default=3)
+    ap.add_argument("--repeat", type=int, default=5)
+    ap.add_argument("--no-orient", action="store_true", help="estimation (and kNN) only")
     ap.add_argument("--o3d-orient-max", type=int, default=400_000, help="skip Open3D orientation above this size")
     ap.add_argument("--memory", type=int, nargs="*", default=[1_000_000])
     ap.add_argument("--memory-child", type=int, help=argparse.SUPPRESS)
@@ -114,6 +147,7 @@ def main() -> None:
     import open3d as o3d
 
     from recon.normals import estimate_normals, orient_normals
+    from recon.normals.estimate import knn, spatial_order
 
     k = 16
     estimate_normals(cloud(2000), k=k)  # compile the numba kernels outside the timing
@@ -121,10 +155,19 @@ def main() -> None:
     print(f"threads: numba {__import__('numba').get_num_threads()}, cpus {os.cpu_count()}; k = {k}")
     for n in args.sizes:
         p = cloud(n)
-        t_ours = median_time(lambda: estimate_normals(p, k=k), args.repeat)
         pc = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(p))
-        t_o3d = median_time(lambda: pc.estimate_normals(o3d.geometry.KDTreeSearchParamKNN(k + 1)), args.repeat)
+        t_ours, t_o3d = median_times([lambda: estimate_normals(p, k=k),
+                                      lambda: pc.estimate_normals(o3d.geometry.KDTreeSearchParamKNN(k + 1))],
+                                     args.repeat)
         print(f"n={n:>9,}  estimate  recon {t_ours:8.3f} s   open3d {t_o3d:8.3f} s   recon/open3d {t_ours / t_o3d:5.2f}x")
+        # the kNN alone (what estimation spends most of its time on), on the Morton-ordered points
+        sp = np.ascontiguousarray(p[spatial_order(p)])
+        t_knn, t_ckd, t_nns = median_times([lambda: knn(sp, k), lambda: _ckdtree_knn(sp, k), lambda: _o3d_knn(sp, k)],
+                                           args.repeat)
+        print(f"n={n:>9,}  kNN       recon {t_knn:8.3f} s   cKDTree {t_ckd:6.3f} s   open3d nns {t_nns:6.3f} s   "
+              f"recon/cKDTree {t_knn / t_ckd:5.2f}x")
+        if args.no_orient:
+            continue
         nrm = estimate_normals(p, k=k)
         t_or = median_time(lambda: orient_normals(p, nrm, k=k), args.repeat)
         out, info = orient_normals(p, nrm, k=k)
@@ -140,7 +183,7 @@ def main() -> None:
                   f"open3d/recon {t_o3o / t_or:6.1f}x   sign agreement {agree:.4f}   {info}")
         else:
             print(f"n={n:>9,}  orient    recon {t_or:8.3f} s   open3d skipped (> --o3d-orient-max)   {info}")
-    for n in args.memory:
+    for n in [] if args.no_orient else args.memory:
         res = subprocess.run([sys.executable, __file__, "--memory-child", str(n)], capture_output=True, text=True,
                              check=True)
         r = json.loads(res.stdout.strip().splitlines()[-1])

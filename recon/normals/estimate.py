@@ -4,8 +4,9 @@ For each point, the neighbourhood is the point itself and its ``k`` nearest othe
 ``k + 1`` points; Open3D's ``KDTreeSearchParamKNN(k + 1)`` is the same neighbourhood).  The normal
 is the eigenvector of the smallest eigenvalue of the neighbourhood's covariance, found by a closed
 form symmetric 3x3 solver in a numba kernel (`_kernels.pca_normals`), on the points in Morton
-order for memory locality; the kNN query (scipy ``cKDTree``, all cores) runs in chunks so that
-its float64 distances stay bounded (10M points: 5.9 GiB peak for estimation + orientation).
+order for memory locality.  The exact kNN (`knn`) is a numba search over the cells of one Morton
+level, each cell a run of the sorted points (`_kernels.grid_knn`), 1.6-1.8x faster than scipy's
+cKDTree on the same cores; cKDTree answers only the points the grid cannot settle (isolated ones).
 """
 
 from __future__ import annotations
