@@ -6,7 +6,7 @@ The public wrappers in `estimate` and `orient` validate, convert and call these.
 from __future__ import annotations
 
 import numpy as np
-from numba import njit, prange, set_parallel_chunksize
+from numba import njit, prange
 
 
 @njit(cache=True, inline="always")
@@ -551,9 +551,6 @@ def grid_knn(points, keys, starts, slot_key, slot_val, level, lo, cell_size, mar
     hsh = np.uint64(64 - bits)
     hmask = np.uint64(slot_key.shape[0] - 1)
     nblock = (ncell + 63) // 64
-    # blocks handed out a few at a time, not split evenly up front: a thread slowed by other load
-    # on the machine then does less (the result of each point does not depend on who computes it)
-    prev_chunk = set_parallel_chunksize(4)
     for blk in prange(nblock):
         bd = np.empty(kk, np.float64)
         bi = np.empty(kk, np.int64)
@@ -665,4 +662,3 @@ def grid_knn(points, keys, starts, slot_key, slot_val, level, lo, cell_size, mar
                         nbr[i, t] = bi[t]
                 if not pending:
                     break
-    set_parallel_chunksize(prev_chunk)

@@ -5,12 +5,14 @@ For each point, the neighbourhood is the point itself and its ``k`` nearest othe
 is the eigenvector of the smallest eigenvalue of the neighbourhood's covariance, found by a closed
 form symmetric 3x3 solver in a numba kernel (`_kernels.pca_normals`), on the points in Morton
 order for memory locality.  The exact kNN (`knn`) is a numba search over the cells of one Morton
-level, each cell a run of the sorted points (`_kernels.grid_knn`), 1.6-1.8x faster than scipy's
-cKDTree on the same cores; cKDTree answers only the points the grid cannot settle (isolated ones).
+level, each cell a run of the sorted points (`_kernels.grid_knn`): 1.5-1.8x faster than scipy's
+cKDTree on the same cores (bunny scans, 100k-360k points).  cKDTree answers only the points the
+grid cannot settle (isolated ones).
 """
 
 from __future__ import annotations
 
+import numba
 import numpy as np
 from scipy.spatial import cKDTree
 
@@ -84,8 +86,11 @@ def _knn_sorted(points: np.ndarray, codes: np.ndarray, scale: float, lo: np.ndar
         cell_size = (1 << (21 - level)) / scale
         extent = ((1 << 21) - 1) / scale
         unsettled = np.empty(n, np.uint8)
-        _kernels.grid_knn(points, keys, starts, slot_key, slot_val, level, lo, cell_size, 1e-9 * extent, kk,
-                          MAX_RING, nbr, unsettled)
+        # blocks of cells handed out a few at a time, not split evenly up front: a thread slowed by
+        # other load then does less (each point's result does not depend on who computes it)
+        with numba.parallel_chunksize(4):
+            _kernels.grid_knn(points, keys, starts, slot_key, slot_val, level, lo, cell_size, 1e-9 * extent, kk,
+                              MAX_RING, nbr, unsettled)
     rows = np.flatnonzero(unsettled)
     if len(rows):
         tree = cKDTree(points, balanced_tree=False)
