@@ -2,9 +2,10 @@
 
 Contiguous typed arrays in, arrays out: no validation, no configuration, no I/O
 (the public wrappers in ``grid.py`` and ``octree.py`` do that).  Every result is
-independent of the thread count: the one parallel kernel (:func:`evaluate_grid`)
-runs over disjoint windows of the grid, each evaluated alone in a fixed order
-and written only to its own points.
+independent of the thread count: the parallel kernels split the work into fixed
+pieces (bricks of the grid, rows, x-slabs, fixed chunks of an array) that write
+disjoint points, each piece done alone in a fixed order, and integer counts are
+summed exactly.
 
 Grid convention (shared with ``grid.py``): grid point ``(i, j, k)`` sits at
 ``origin + h * (i, j, k)``; its flat index is ``(i * ny + j) * nz + k`` (C order).
@@ -556,45 +557,13 @@ def count_votes(values, flat, row_start, run_k0, run_label, nx, ny, nz, n_labels
 
 
 @njit(cache=True)
-def drop_contradicting_fill(values, flat, row_start, run_k0, run_label, fill, nx, ny, nz):
-    """Mark every undefined point whose fill would share a cell with a defined point of the other sign.
-
-    A filled value (``+-band``, away from the data) next to an evaluated value
-    of the other sign would put a zero crossing where no sample is: a phantom
-    piece of surface.  Leaving the point undefined excludes those cells instead.
-
-    Runs before :func:`fill_runs`: a marked point gets the value 0 (any number
-    would do: undefined points are NaN until the fill, so a number there is a
-    mark), which :func:`fill_runs` turns back into NaN.
-
-    Parameters
-    ----------
-    values : (nx * ny * nz,) float32, in/out
-    flat : (M,) int64
-        The defined points.
-    row_start, run_k0, run_label
-        The runs and their components.
-    fill : (n_labels + 1,) float32
-        Each component's fill; NaN: none.
-
-    Returns
-    -------
-    int
-        Points marked.
-    """
-    any_pos = False
-    any_neg = False
-    for c in range(fill.shape[0]):
-        if fill[c] >= 0.0:
-            any_pos = True
-        elif fill[c] < 0.0:
-            any_neg = True
+def _drop_in_range(values, flat, t0, t1, row_start, run_k0, run_label, fill, any_pos, any_neg, nx, ny, nz):
     dropped = 0
-    for t in range(flat.shape[0]):
+    for t in range(t0, t1):
         f = flat[t]
         v = values[f]
         if (v >= 0.0 and not any_neg) or (v < 0.0 and not any_pos):
-            continue
+            continue  # no fill of the other sign anywhere
         k = f % nz
         r = f // nz
         j = r % ny
@@ -619,6 +588,57 @@ def drop_contradicting_fill(values, flat, row_start, run_k0, run_label, fill, nx
                             values[g] = 0.0
                             dropped += 1
     return dropped
+
+
+@njit(cache=True, parallel=True)
+def drop_contradicting_fill(values, flat, row_start, run_k0, run_label, fill, nx, ny, nz):
+    """Mark every undefined point whose fill would share a cell with a defined point of the other sign.
+
+    A filled value (``+-band``, away from the data) next to an evaluated value
+    of the other sign would put a zero crossing where no sample is: a phantom
+    piece of surface.  Leaving the point undefined excludes those cells instead.
+
+    Runs before :func:`fill_runs`: a marked point gets the value 0 (any number
+    would do: undefined points are NaN until the fill, so a number there is a
+    mark), which :func:`fill_runs` turns back into NaN.  Which points are
+    marked does not depend on the order the defined points are visited in.  In
+    parallel over x-slabs in three rounds (slabs ``i = 0, 1, 2 mod 3``): the
+    defined points of slab ``i`` mark only slabs ``i - 1 .. i + 1``, so the
+    slabs of one round never touch the same point and every mark is counted
+    once, whatever the thread count.
+
+    Parameters
+    ----------
+    values : (nx * ny * nz,) float32, in/out
+    flat : (M,) int64
+        The defined points, increasing.
+    row_start, run_k0, run_label
+        The runs and their components.
+    fill : (n_labels + 1,) float32
+        Each component's fill; NaN: none.
+
+    Returns
+    -------
+    int
+        Points marked.
+    """
+    any_pos = False
+    any_neg = False
+    for c in range(fill.shape[0]):
+        if fill[c] >= 0.0:
+            any_pos = True
+        elif fill[c] < 0.0:
+            any_neg = True
+    if not (any_pos or any_neg):
+        return 0
+    slab_start = np.searchsorted(flat, np.arange(nx + 1) * (ny * nz))
+    per_slab = np.zeros(nx, np.int64)
+    for colour in range(3):
+        for q in prange((nx - colour + 2) // 3):
+            i = colour + 3 * q
+            per_slab[i] = _drop_in_range(values, flat, slab_start[i], slab_start[i + 1], row_start, run_k0,
+                                         run_label, fill, any_pos, any_neg, nx, ny, nz)
+    return per_slab.sum()
 
 
 @njit(cache=True, parallel=True)
@@ -660,3 +680,202 @@ def count_finite(values):
         if np.isfinite(values[f]):
             m += 1
     return m
+
+
+# Hole closing's morphological seal (``grid.seal_open_regions``): taxicab distances in
+# uint16 (a grid of at most 2049 points a side is at most 6144 steps across), _FAR where
+# no source is reachable.
+_FAR = 65535
+
+
+@njit(cache=True, parallel=True)
+def taxicab_distance(dist, nx, ny, nz):
+    """Taxicab (L1) distance to the nearest 0 entry, in place: exact, one axis after the other.
+
+    The L1 distance is separable (the nearest source's offsets add), so three
+    1-D passes (forward and backward along z, then y, then x) give it exactly,
+    as ``scipy.ndimage.distance_transform_cdt(..., metric="taxicab")`` does.
+
+    Parameters
+    ----------
+    dist : (nx * ny * nz,) uint16, in/out
+        0 at the sources, 65535 elsewhere on entry; the distance on return
+        (65535 where there is no source).
+    """
+    for i in prange(nx):
+        for j in range(ny):
+            base = (i * ny + j) * nz
+            for k in range(1, nz):
+                d = min(dist[base + k - 1], _FAR - 1) + 1
+                if d < dist[base + k]:
+                    dist[base + k] = d
+            for k in range(nz - 2, -1, -1):
+                d = min(dist[base + k + 1], _FAR - 1) + 1
+                if d < dist[base + k]:
+                    dist[base + k] = d
+        for j in range(1, ny):
+            base = (i * ny + j) * nz
+            for k in range(nz):
+                d = min(dist[base - nz + k], _FAR - 1) + 1
+                if d < dist[base + k]:
+                    dist[base + k] = d
+        for j in range(ny - 2, -1, -1):
+            base = (i * ny + j) * nz
+            for k in range(nz):
+                d = min(dist[base + nz + k], _FAR - 1) + 1
+                if d < dist[base + k]:
+                    dist[base + k] = d
+    sx = ny * nz
+    for j in prange(ny):
+        for i in range(1, nx):
+            base = (i * ny + j) * nz
+            for k in range(nz):
+                d = min(dist[base - sx + k], _FAR - 1) + 1
+                if d < dist[base + k]:
+                    dist[base + k] = d
+        for i in range(nx - 2, -1, -1):
+            base = (i * ny + j) * nz
+            for k in range(nz):
+                d = min(dist[base + sx + k], _FAR - 1) + 1
+                if d < dist[base + k]:
+                    dist[base + k] = d
+
+
+@njit(cache=True, parallel=True)
+def runs_above(dist, r, nx, ny, nz):
+    """The runs (as :func:`nan_runs`) of the points with ``dist > r`` ((nx * ny * nz,) uint16)."""
+    n_rows = nx * ny
+    row_start = np.zeros(n_rows + 1, np.int64)
+    for q in prange(n_rows):
+        base = q * nz
+        m = 0
+        prev = False
+        for k in range(nz):
+            cur = dist[base + k] > r
+            if cur and not prev:
+                m += 1
+            prev = cur
+        row_start[q + 1] = m
+    for q in range(n_rows):
+        row_start[q + 1] += row_start[q]
+    n_runs = row_start[n_rows]
+    run_k0 = np.empty(n_runs, np.int32)
+    run_k1 = np.empty(n_runs, np.int32)
+    for q in prange(n_rows):
+        base = q * nz
+        t = row_start[q]
+        prev = False
+        for k in range(nz):
+            cur = dist[base + k] > r
+            if cur and not prev:
+                run_k0[t] = k
+            elif prev and not cur:
+                run_k1[t] = k
+                t += 1
+            prev = cur
+        if prev:
+            run_k1[t] = nz
+    return row_start, run_k0, run_k1
+
+
+@njit(cache=True, parallel=True)
+def seeds_of_runs(row_start, run_k0, run_k1, run_label, select, nz, dist):
+    """Set ``dist`` to 0 on the runs whose component ``c`` has ``select[c]``, to 65535 elsewhere."""
+    n_rows = row_start.shape[0] - 1
+    for q in prange(n_rows):
+        base = q * nz
+        for k in range(nz):
+            dist[base + k] = _FAR
+        for t in range(row_start[q], row_start[q + 1]):
+            if select[run_label[t]]:
+                for k in range(base + run_k0[t], base + run_k1[t]):
+                    dist[k] = 0
+
+
+@njit(cache=True, inline="always")
+def _beside_flags(values, evaluated, g, i, j, k, nx, ny, nz):
+    """Bit 1: an evaluated face-neighbour of ``g`` is negative; bit 2: one is positive."""
+    fl = 0
+    sx = ny * nz
+    for step in range(6):
+        if step == 0:
+            ok = i > 0
+            nb = g - sx
+        elif step == 1:
+            ok = i < nx - 1
+            nb = g + sx
+        elif step == 2:
+            ok = j > 0
+            nb = g - nz
+        elif step == 3:
+            ok = j < ny - 1
+            nb = g + nz
+        elif step == 4:
+            ok = k > 0
+            nb = g - 1
+        else:
+            ok = k < nz - 1
+            nb = g + 1
+        if ok and evaluated[nb]:
+            v = values[nb]
+            if v < 0.0:
+                fl |= 1
+            elif v > 0.0:
+                fl |= 2
+    return fl
+
+
+@njit(cache=True)
+def undefined_beside_evaluated(values, evaluated, nx, ny, nz):
+    """The undefined (NaN) points with an evaluated face-neighbour, and that neighbour's sign.
+
+    ``undefined & binary_dilation(evaluated & (values < 0))`` and the same for
+    ``> 0`` (the dilation by the 6-neighbour cross), as a list of points.
+
+    Parameters
+    ----------
+    values : (nx * ny * nz,) float32
+    evaluated : (nx * ny * nz,) bool
+
+    Returns
+    -------
+    points : (m,) int64
+        Flat indices, increasing.
+    next_neg, next_pos : (m,) bool
+        Beside a negative (positive) evaluated value.
+    """
+    m = 0
+    points = np.empty(0, np.int64)
+    next_neg = np.empty(0, np.bool_)
+    next_pos = np.empty(0, np.bool_)
+    for rep in range(2):
+        if rep == 1:
+            points = np.empty(m, np.int64)
+            next_neg = np.empty(m, np.bool_)
+            next_pos = np.empty(m, np.bool_)
+            m = 0
+        for i in range(nx):
+            for j in range(ny):
+                base = (i * ny + j) * nz
+                for k in range(nz):
+                    g = base + k
+                    if not np.isnan(values[g]):
+                        continue
+                    fl = _beside_flags(values, evaluated, g, i, j, k, nx, ny, nz)
+                    if fl:
+                        if rep == 1:
+                            points[m] = g
+                            next_neg[m] = (fl & 1) > 0
+                            next_pos[m] = (fl & 2) > 0
+                        m += 1
+    return points, next_neg, next_pos
+
+
+@njit(cache=True, parallel=True)
+def fill_undefined(values, outside_dist, r, band):
+    """Undefined (NaN) points get ``band`` where ``outside_dist <= r``, ``-band`` elsewhere; in place."""
+    plus = np.float32(band)
+    minus = np.float32(-band)
+    for g in prange(values.shape[0]):
+        if np.isnan(values[g]):
+            values[g] = plus if outside_dist[g] <= r else minus

@@ -52,7 +52,6 @@ from dataclasses import dataclass, field
 
 import numba
 import numpy as np
-from scipy import ndimage
 from scipy.spatial import cKDTree
 
 from recon.errors import InvalidInputError, ResourceLimitError
@@ -66,6 +65,11 @@ MAX_RESOLUTION = 2048
 _SPACING_SUBSET = 20000  # samples used to estimate the spacing (a median needs few)
 _BRICK = 32  # grid points per side of an evaluation window: its scratch (~0.5 MB) stays in cache
 _METHOD_CODE = {"hoppe": 0, "imls": 1, "simls": 2}
+# Memory :func:`sample_sdf` predicts (``max_memory``), bytes: per grid point, per sample; plus
+# 8 B per band point once the band is known.  Upper bounds of measured peaks (see there).
+_BYTES_PER_POINT = 6
+_BYTES_PER_POINT_CLOSE_HOLES = 40
+_BYTES_PER_SAMPLE = 400
 
 
 @dataclass(frozen=True, eq=False)
@@ -363,7 +367,12 @@ def sample_sdf(
             f"voxel_size {voxel_size:g} gives {max(shape) - 1} cells along the longest side; "
             f"at most {MAX_RESOLUTION} are allowed"
         )
-    dense_bytes = 14 * n_grid  # values, labels and their temporaries in sign resolution (4 B each), masks (1 B each)
+    # Measured peaks (VmHWM over the call, 2 threads): 4.5-5.9 B a grid point at resolution 512
+    # (values, 4 B, and the band's indices), ~260 B a sample (its copies, the brick pairs) on
+    # small grids; hole closing's morphological seal up to 35 B a grid point (masks, labels,
+    # distance maps).  The constants are rounded up from those, so the prediction bounds the peak.
+    per_point = _BYTES_PER_POINT_CLOSE_HOLES if close_holes else _BYTES_PER_POINT
+    dense_bytes = per_point * n_grid + _BYTES_PER_SAMPLE * len(pts)
     if max_memory is not None and dense_bytes > max_memory:
         raise ResourceLimitError(
             f"a {shape[0]}x{shape[1]}x{shape[2]} grid needs about {dense_bytes / 2**20:.0f} MiB, "
@@ -583,34 +592,48 @@ def seal_open_regions(values, evaluated, band, *, tolerance=0.05, max_radius=Non
     int
         The radius ``r`` used (voxels).
     """
-    undefined = np.isnan(values)
-    if not undefined.any():
+    if not (isinstance(values, np.ndarray) and values.dtype == np.float32 and values.ndim == 3
+            and values.flags.c_contiguous):
+        raise InvalidInputError(
+            f"values must be a C-contiguous (nx, ny, nz) float32 array (filled in place), got "
+            f"{getattr(values, 'dtype', type(values).__name__)} of shape {np.shape(values)}"
+        )
+    evaluated = np.asarray(evaluated)
+    if evaluated.shape != values.shape:
+        raise InvalidInputError(f"evaluated must have values' shape {values.shape}, got {evaluated.shape}")
+    nx, ny, nz = values.shape
+    vflat = values.reshape(-1)
+    if _kernels.count_finite(vflat) == vflat.size:
         return 0
+    ev = np.ascontiguousarray(evaluated, dtype=bool).reshape(-1)
     # undefined points beside evaluated ones, by the sign of their evaluated neighbours
-    ev_neg = evaluated & (values < 0)
-    ev_pos = evaluated & (values > 0)
-    next_to_neg = undefined & ndimage.binary_dilation(ev_neg)
-    next_to_pos = undefined & ndimage.binary_dilation(ev_pos)
-    dist = ndimage.distance_transform_cdt(~evaluated, metric="taxicab")
+    points, next_neg, next_pos = _kernels.undefined_beside_evaluated(vflat, ev, nx, ny, nz)
+    total = int(next_neg.sum()) + int(next_pos.sum())
+    dist = np.where(ev, np.uint16(0), np.uint16(_kernels._FAR))  # taxicab distance to the data's band
+    _kernels.taxicab_distance(dist, nx, ny, nz)
+    del ev
     max_radius = int(max_radius or max(1, min(values.shape) // 4))
+    reach_dist = np.empty_like(dist)
     r = 1
     while True:
-        free = dist > r
-        labels, _ = ndimage.label(free)
-        border = np.unique(np.concatenate([
-            labels[0].ravel(), labels[-1].ravel(), labels[:, 0].ravel(), labels[:, -1].ravel(),
-            labels[:, :, 0].ravel(), labels[:, :, -1].ravel(),
-        ]))
-        border = border[border > 0]
-        reach = np.isin(labels, border)
-        outside = ndimage.distance_transform_cdt(~reach, metric="taxicab") <= r
-        wrong = int((next_to_neg & outside).sum()) + int((next_to_pos & ~outside).sum())
-        total = int(next_to_neg.sum()) + int(next_to_pos.sum())
+        # free space: farther than r from the data; outside: within r of its part that meets the border
+        row_start, run_k0, run_k1 = _kernels.runs_above(dist, r, nx, ny, nz)
+        run_label, n_free = _kernels.label_runs(row_start, run_k0, run_k1, nx, ny)
+        _, border = _kernels.component_sizes(row_start, run_k0, run_k1, run_label, nx, ny, nz, n_free)
+        border[0] = False
+        if border.any():
+            _kernels.seeds_of_runs(row_start, run_k0, run_k1, run_label, border, nz, reach_dist)
+            _kernels.taxicab_distance(reach_dist, nx, ny, nz)
+        else:
+            reach_dist[:] = 0  # nothing reaches the border: all of it counts as outside
+        del row_start, run_k0, run_k1, run_label
+        outside_at = reach_dist[points] <= r
+        wrong = int((next_neg & outside_at).sum()) + int((next_pos & ~outside_at).sum())
         if wrong <= tolerance * max(total, 1) or 2 * r > max_radius:
             break
         r *= 2
-    values[undefined & outside] = band
-    values[undefined & ~outside] = -band
+    del dist
+    _kernels.fill_undefined(vflat, reach_dist, r, float(band))
     return r
 
 

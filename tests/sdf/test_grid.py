@@ -347,3 +347,64 @@ def test_resolve_sign_equals_a_plain_labels_reference(seed):
     # the open mask is the points left NaN that were not dropped fills
     assert info["open_mask"].sum() == info["open_region_points"]
     assert np.isnan(got[info["open_mask"]]).all()
+
+
+def _seal_by_ndimage(values, evaluated, band, tolerance, max_radius):
+    """seal_open_regions written plainly with scipy.ndimage: the reference for its kernels."""
+    from scipy import ndimage
+
+    undefined = np.isnan(values)
+    next_to_neg = undefined & ndimage.binary_dilation(evaluated & (values < 0))
+    next_to_pos = undefined & ndimage.binary_dilation(evaluated & (values > 0))
+    dist = ndimage.distance_transform_cdt(~evaluated, metric="taxicab")
+    faces = np.zeros(values.shape, dtype=bool)
+    faces[[0, -1]] = faces[:, [0, -1]] = faces[:, :, [0, -1]] = True
+    r = 1
+    while True:
+        labels, _ = ndimage.label(dist > r)
+        border = np.unique(labels[faces])
+        reach = np.isin(labels, border[border > 0])
+        # (no background at all: scipy answers -1 everywhere, so everything is "outside")
+        outside = ndimage.distance_transform_cdt(~reach, metric="taxicab") <= r
+        wrong = (next_to_neg & outside).sum() + (next_to_pos & ~outside).sum()
+        if wrong <= tolerance * max(next_to_neg.sum() + next_to_pos.sum(), 1) or 2 * r > max_radius:
+            break
+        r *= 2
+    out = values.copy()
+    out[undefined & outside] = band
+    out[undefined & ~outside] = -band
+    return out, r
+
+
+@pytest.mark.parametrize("seed", range(5))
+def test_seal_open_regions_equals_ndimage_closing(seed):
+    # A shell of data around a cavity with a gap in it (a hole), at random sizes; the
+    # seal must pick the same radius and fill the same points as the ndimage formulation.
+    from recon.sdf._kernels import taxicab_distance
+    from recon.sdf.grid import seal_open_regions
+    from scipy import ndimage
+
+    rng = np.random.default_rng(seed)
+    shape = tuple(int(s) for s in rng.integers(14, 30, size=3))
+    x = np.indices(shape).transpose(1, 2, 3, 0).astype(float)
+    c = np.array(shape) / 2 + rng.uniform(-1, 1, 3)
+    d = np.linalg.norm(x - c, axis=-1) - rng.uniform(3, min(shape) / 2 - 3)
+    evaluated = np.abs(d) < rng.uniform(1.0, 2.5)
+    gap = np.linalg.norm(x - (c + [0, 0, min(shape) / 2]), axis=-1) < rng.uniform(2, 6)
+    evaluated &= ~gap
+    values = np.where(evaluated, d, np.nan).astype(np.float32)
+    if seed == 4:  # no data at all near the border is reachable: a grid full of data but one cavity
+        evaluated = np.abs(d) >= 0
+        evaluated[tuple(np.array(shape) // 2)] = False
+        values = np.where(evaluated, d, np.nan).astype(np.float32)
+    max_radius = max(1, min(shape) // 4)
+    expected, r_expected = _seal_by_ndimage(values, evaluated, 1.5, 0.05, max_radius)
+    got = values.copy()
+    r = seal_open_regions(got, evaluated, 1.5, tolerance=0.05)
+    assert r == r_expected
+    assert np.array_equal(got, expected, equal_nan=True) and np.isfinite(got).all()
+    # the distance kernel alone, against scipy's
+    dist = np.where(evaluated, 0, 65535).astype(np.uint16).reshape(-1)
+    taxicab_distance(dist, *shape)
+    ref = ndimage.distance_transform_cdt(~evaluated, metric="taxicab")
+    assert np.array_equal(dist.reshape(shape).astype(np.int64), ref)
