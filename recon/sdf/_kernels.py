@@ -557,41 +557,55 @@ def count_votes(values, flat, row_start, run_k0, run_label, nx, ny, nz, n_labels
 
 
 @njit(cache=True)
-def _drop_in_range(values, flat, t0, t1, row_start, run_k0, run_label, fill, any_pos, any_neg, nx, ny, nz):
-    dropped = 0
-    for t in range(t0, t1):
-        f = flat[t]
-        v = values[f]
-        if (v >= 0.0 and not any_neg) or (v < 0.0 and not any_pos):
-            continue  # no fill of the other sign anywhere
-        k = f % nz
-        r = f // nz
-        j = r % ny
-        i = r // ny
-        for di in range(-1, 2):
-            ii = i + di
-            if ii < 0 or ii >= nx:
-                continue
-            for dj in range(-1, 2):
-                jj = j + dj
-                if jj < 0 or jj >= ny:
-                    continue
+def _drop_in_row(values, row_start, run_k0, run_k1, run_label, fill, r, nx, ny, nz):
+    """Mark the points of row ``r``'s runs that contradict a defined 26-neighbour; return how many."""
+    i = r // ny
+    j = r % ny
+    base = r * nz
+    marked = 0
+    for t in range(row_start[r], row_start[r + 1]):
+        w = fill[run_label[t]]
+        if not (w == w):
+            continue
+        w_pos = w >= 0.0
+        a = run_k0[t]
+        b = run_k1[t]
+        lo = max(a - 1, 0)
+        hi = min(b, nz - 1)  # the defined points that can touch the run lie in z [lo, hi]
+        for ii in range(max(i - 1, 0), min(i + 2, nx)):
+            for jj in range(max(j - 1, 0), min(j + 2, ny)):
                 rr = ii * ny + jj
-                for dk in range(-1, 2):
-                    kk = k + dk
-                    if kk < 0 or kk >= nz:
+                e = row_start[rr + 1]
+                # first run of row rr ending after lo
+                p = row_start[rr]
+                q = e
+                while p < q:
+                    mid = (p + q) >> 1
+                    if run_k1[mid] <= lo:
+                        p = mid + 1
+                    else:
+                        q = mid
+                pos = lo
+                while pos <= hi:
+                    if p < e and run_k0[p] <= pos:
+                        pos = run_k1[p]  # skip the undefined stretch
+                        p += 1
                         continue
-                    g = rr * nz + kk
-                    if np.isnan(values[g]):
-                        w = fill[_label_at(row_start, run_k0, run_label, rr, kk)]
-                        if w == w and (w >= 0.0) != (v >= 0.0):
-                            values[g] = 0.0
-                            dropped += 1
-    return dropped
+                    end = hi if p >= e else min(hi, run_k0[p] - 1)
+                    # pos..end: defined points of row rr (never written here: marks go into runs)
+                    for d in range(pos, end + 1):
+                        v = values[rr * nz + d]
+                        if (v >= 0.0) != w_pos:
+                            for kk in range(max(d - 1, a), min(d + 2, b)):
+                                if np.isnan(values[base + kk]):
+                                    values[base + kk] = 0.0
+                                    marked += 1
+                    pos = end + 1
+    return marked
 
 
 @njit(cache=True, parallel=True)
-def drop_contradicting_fill(values, flat, row_start, run_k0, run_label, fill, nx, ny, nz):
+def drop_contradicting_fill(values, row_start, run_k0, run_k1, run_label, fill, nx, ny, nz):
     """Mark every undefined point whose fill would share a cell with a defined point of the other sign.
 
     A filled value (``+-band``, away from the data) next to an evaluated value
@@ -600,19 +614,18 @@ def drop_contradicting_fill(values, flat, row_start, run_k0, run_label, fill, nx
 
     Runs before :func:`fill_runs`: a marked point gets the value 0 (any number
     would do: undefined points are NaN until the fill, so a number there is a
-    mark), which :func:`fill_runs` turns back into NaN.  Which points are
-    marked does not depend on the order the defined points are visited in.  In
-    parallel over x-slabs in three rounds (slabs ``i = 0, 1, 2 mod 3``): the
-    defined points of slab ``i`` mark only slabs ``i - 1 .. i + 1``, so the
-    slabs of one round never touch the same point and every mark is counted
-    once, whatever the thread count.
+    mark), which :func:`fill_runs` turns back into NaN.  Each run is checked
+    against the defined points of the 9 rows around it within one step of its
+    z range, found as the gaps between those rows' runs: the work follows the
+    band's boundary, not its volume.  In parallel over rows: a row's marks go
+    into its own runs and the defined points read are never marked, so the
+    result and its count do not depend on the thread count.
 
     Parameters
     ----------
     values : (nx * ny * nz,) float32, in/out
-    flat : (M,) int64
-        The defined points, increasing.
-    row_start, run_k0, run_label
+        NaN exactly at the runs' points.
+    row_start, run_k0, run_k1, run_label
         The runs and their components.
     fill : (n_labels + 1,) float32
         Each component's fill; NaN: none.
@@ -622,23 +635,12 @@ def drop_contradicting_fill(values, flat, row_start, run_k0, run_label, fill, nx
     int
         Points marked.
     """
-    any_pos = False
-    any_neg = False
-    for c in range(fill.shape[0]):
-        if fill[c] >= 0.0:
-            any_pos = True
-        elif fill[c] < 0.0:
-            any_neg = True
-    if not (any_pos or any_neg):
-        return 0
-    slab_start = np.searchsorted(flat, np.arange(nx + 1) * (ny * nz))
-    per_slab = np.zeros(nx, np.int64)
-    for colour in range(3):
-        for q in prange((nx - colour + 2) // 3):
-            i = colour + 3 * q
-            per_slab[i] = _drop_in_range(values, flat, slab_start[i], slab_start[i + 1], row_start, run_k0,
-                                         run_label, fill, any_pos, any_neg, nx, ny, nz)
-    return per_slab.sum()
+    n_rows = nx * ny
+    per_row = np.zeros(n_rows, np.int64)
+    for r in prange(n_rows):
+        if row_start[r + 1] > row_start[r]:
+            per_row[r] = _drop_in_row(values, row_start, run_k0, run_k1, run_label, fill, r, nx, ny, nz)
+    return per_row.sum()
 
 
 @njit(cache=True, parallel=True)

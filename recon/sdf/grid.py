@@ -65,11 +65,12 @@ MAX_RESOLUTION = 2048
 _SPACING_SUBSET = 20000  # samples used to estimate the spacing (a median needs few)
 _BRICK = 32  # grid points per side of an evaluation window: its scratch (~0.5 MB) stays in cache
 _METHOD_CODE = {"hoppe": 0, "imls": 1, "simls": 2}
-# Memory :func:`sample_sdf` predicts (``max_memory``), bytes: per grid point, per sample; plus
-# 8 B per band point once the band is known.  Upper bounds of measured peaks (see there).
+# Memory :func:`sample_sdf` predicts (``max_memory``), bytes: per grid point, per sample, once;
+# plus 8 B per band point once the band is known.  Upper bounds of measured peaks (see there).
 _BYTES_PER_POINT = 6
-_BYTES_PER_POINT_CLOSE_HOLES = 40
+_BYTES_PER_POINT_CLOSE_HOLES = 16
 _BYTES_PER_SAMPLE = 400
+_BYTES_FIXED = 4 * 2**20
 
 
 @dataclass(frozen=True, eq=False)
@@ -367,12 +368,13 @@ def sample_sdf(
             f"voxel_size {voxel_size:g} gives {max(shape) - 1} cells along the longest side; "
             f"at most {MAX_RESOLUTION} are allowed"
         )
-    # Measured peaks (VmHWM over the call, 2 threads): 4.5-5.9 B a grid point at resolution 512
-    # (values, 4 B, and the band's indices), ~260 B a sample (its copies, the brick pairs) on
-    # small grids; hole closing's morphological seal up to 35 B a grid point (masks, labels,
-    # distance maps).  The constants are rounded up from those, so the prediction bounds the peak.
+    # Measured peaks (VmHWM over the call, 2 threads, torus and bunny): 4.5-5.9 B a grid point
+    # at resolution 512 (values, 4 B, and the band's indices), ~260 B a sample on small grids
+    # (their sorted copies, the brick pairs); with close_holes 8.6-11 B a grid point at 256
+    # (the seal's two uint16 distance maps, the masks).  The constants are rounded up from
+    # those, so the prediction bounds the peak.
     per_point = _BYTES_PER_POINT_CLOSE_HOLES if close_holes else _BYTES_PER_POINT
-    dense_bytes = per_point * n_grid + _BYTES_PER_SAMPLE * len(pts)
+    dense_bytes = per_point * n_grid + _BYTES_PER_SAMPLE * len(pts) + _BYTES_FIXED
     if max_memory is not None and dense_bytes > max_memory:
         raise ResourceLimitError(
             f"a {shape[0]}x{shape[1]}x{shape[2]} grid needs about {dense_bytes / 2**20:.0f} MiB, "
@@ -717,7 +719,7 @@ def _resolve_sign(values, band, flat, tolerance):
     is_open = ~(inside | outside)
     is_open[0] = False
     # mark the fills that would contradict the data first (they are still NaN), then fill
-    dropped = _kernels.drop_contradicting_fill(vflat, flat, row_start, run_k0, run_label, fill, nx, ny, nz)
+    dropped = _kernels.drop_contradicting_fill(vflat, row_start, run_k0, run_k1, run_label, fill, nx, ny, nz)
     _kernels.fill_runs(vflat, row_start, run_k0, run_k1, run_label, fill, nz)
     out.update(
         inside_regions=int(inside[1:].sum()),
