@@ -5,10 +5,11 @@
 Each run is a fresh subprocess (so ``ru_maxrss`` is that run's peak): input
 (bunny: read the three scans + estimate_normals + orient_normals; sphere:
 200k exact samples), ``sample_sdf_octree`` at depth D, ``marching_cubes_octree``.
-Printed per depth: nodes per level, crossing leaves, stored corners, band
-points evaluated, seconds (sdf, extract, end to end), peak memory, and the ratio
-of each figure to the previous depth (4x means the cost follows the surface,
-8x the volume).  The bunny scans hold 110,732 points (issue 6 says ~360k; the
+Printed per depth: nodes per level, crossing leaves, stored corners, the
+band's points (what the dense grid evaluates), the points evaluated at the
+finest level and at all levels (the hierarchical evaluation), seconds (sdf,
+extract, end to end), peak memory, and the ratio of each figure to the previous
+depth (4x means the cost follows the surface, 8x the volume).  The bunny scans hold 110,732 points (issue 6 says ~360k; the
 three scans in ../shared/data are what there is).  For the bunny at depth 10,
 Open3D's screened Poisson at depth 10 runs on the same points and normals, and
 both meshes get the p99 of the distance from 200k samples of the mesh to
@@ -77,7 +78,8 @@ def child(which, depth, tool):
         out["extract_s"] = time.perf_counter() - t
         v, f = mesh.vertices, mesh.faces
         keep = ("nodes_per_level", "crossing_leaves", "corners", "points_evaluated", "nodes", "leaves",
-                "band_voxels", "memory_bytes", "dense_bytes", "timings")
+                "band_voxels", "memory_bytes", "dense_bytes", "timings", "finest_evaluated", "evaluations",
+                "evaluated_per_level", "coarsest_level")
         out.update({k: o.info[k] for k in keep})
     else:
         import open3d as o3d
@@ -120,7 +122,7 @@ def main():
     for which in ["bunny"] + ([] if args.no_sphere else ["sphere"]):
         print(f"\n{which}: octree per depth (subprocess per run; ratio = this depth / previous)")
         print(f"{'D':>3} {'band/h':>6} {'nodes':>10} {'x':>5} {'crossing':>9} {'x':>5} {'corners':>9} {'x':>5} "
-              f"{'band pts':>11} {'x':>5} {'sdf s':>7} {'x':>5} {'ext s':>6} {'total s':>7} {'peak MiB':>8} "
+              f"{'band pts':>11} {'x':>5} {'finest ev':>10} {'x':>5} {'all ev':>10} {'x':>5} {'sdf s':>7} {'x':>5} {'ext s':>6} {'total s':>7} {'peak MiB':>8} "
               f"{'x':>5} {'faces':>9} {'p99/diag':>9}")
         prev = None
         rows = []
@@ -136,11 +138,13 @@ def main():
             acc = f"{r['p99_over_diag']:9.2e}" if "p99_over_diag" in r else ""
             print(f"{d:3d} {r['band_voxels']:6.1f} {r['nodes']:10d} {ratio('nodes')} {r['crossing_leaves']:9d} "
                   f"{ratio('crossing_leaves')} {r['corners']:9d} {ratio('corners')} {r['points_evaluated']:11d} "
-                  f"{ratio('points_evaluated')} {r['sdf_s']:7.2f} {ratio('sdf_s')} {r['extract_s']:6.2f} "
+                  f"{ratio('points_evaluated')} {r['finest_evaluated']:10d} {ratio('finest_evaluated')} "
+                  f"{r['evaluations']:10d} {ratio('evaluations')} {r['sdf_s']:7.2f} {ratio('sdf_s')} {r['extract_s']:6.2f} "
                   f"{r['total_s']:7.2f} {r['peak_mib']:8.0f} {ratio('peak_mib')} {r['faces']:9d} {acc}")
             prev = r
         for r in rows:
-            print(f"  D={r['depth']} nodes per level: {r['nodes_per_level']}")
+            print(f"  D={r['depth']} nodes per level: {r['nodes_per_level']}; evaluated per level from "
+                  f"{r['coarsest_level']}: {r['evaluated_per_level']}")
         if which == "bunny" and not args.no_poisson and 10 in args.depths:
             po = run("bunny", 10, "open3d")
             me = next((r for r in rows if r["depth"] == 10), None)

@@ -88,14 +88,16 @@ def evaluate_blocks(points, normals, origin, h, nx, ny, nz, band, sigma, method,
 
 
 @njit(cache=True, parallel=True)
-def classify_blocks(vals, bsize, child_mask, face_mask):
+def classify_blocks(vals, bsize, near, child_mask, face_mask):
     """Where the surface may pass in each evaluated block: which octants to refine, which faces to cross.
 
     A cell is *mixed* when its corners in the band carry both signs (inside =
     ``v < 0``).  Every crossing cell (8 corners in the band, both signs) is
     mixed, and so is its neighbour across any face whose 4 corners carry both
     signs: following such faces from one crossing cell reaches every crossing
-    cell of its piece of mesh.
+    cell of its piece of mesh.  A cell (or face) is *near* when it is mixed or
+    one of its band corners has ``|v| <= near``: the surface may pass through
+    it between its corners.
 
     Parameters
     ----------
@@ -103,14 +105,16 @@ def classify_blocks(vals, bsize, child_mask, face_mask):
         From :func:`evaluate_blocks`.
     bsize : int
         ``B``, even.
+    near : float
+        See above (0: mixed cells and faces only).
     child_mask : (m,) uint8, out
         Bit ``o`` set when octant ``o`` of the block (``B / 2`` cells a side,
-        octant bit order of ``octree.py``) holds a mixed cell: the next level's
+        octant bit order of ``octree.py``) holds a near cell: the next level's
         block ``2 q + (o & 1, (o >> 1) & 1, (o >> 2) & 1)`` must be evaluated.
     face_mask : (m,) uint8, out
-        Bit ``2 a`` (``2 a + 1``) set when a mixed cell's face on the block's low
-        (high) face along axis ``a`` has both signs among its band corners: the
-        neighbouring block across it must be evaluated too.
+        Bit ``2 a`` (``2 a + 1``) set when a near face of a cell lies on the
+        block's low (high) face along axis ``a``: the neighbouring block across
+        it must be evaluated too.
     """
     m = vals.shape[0]
     w = bsize + 1
@@ -123,6 +127,7 @@ def classify_blocks(vals, bsize, child_mask, face_mask):
                 for k in range(bsize):
                     pos = 0
                     neg = 0
+                    low = 0
                     for c in range(8):
                         v = vals[b, ((i + (c & 1)) * w + (j + ((c >> 1) & 1))) * w + (k + ((c >> 2) & 1))]
                         if v == v:
@@ -130,7 +135,9 @@ def classify_blocks(vals, bsize, child_mask, face_mask):
                                 neg |= 1 << c
                             else:
                                 pos |= 1 << c
-                    if pos == 0 or neg == 0:
+                            if abs(v) <= near:
+                                low |= 1 << c
+                    if (pos == 0 or neg == 0) and low == 0:
                         continue
                     cm |= 1 << ((i >= hb) + 2 * (j >= hb) + 4 * (k >= hb))
                     # faces of the cell on the block's faces: corners with bit a equal to 0 (low) or 1 (high)
@@ -142,7 +149,7 @@ def classify_blocks(vals, bsize, child_mask, face_mask):
                             for c in range(8):
                                 if ((c >> a) & 1) == side:
                                     sel |= 1 << c
-                            if (pos & sel) != 0 and (neg & sel) != 0:
+                            if ((pos & sel) != 0 and (neg & sel) != 0) or (low & sel) != 0:
                                 fm |= 1 << (2 * a + side)
         child_mask[b] = cm
         face_mask[b] = fm

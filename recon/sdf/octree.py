@@ -45,14 +45,38 @@ node) are stored once each, keyed by :func:`corner_key`.
 
 How it is evaluated
 -------------------
-The finest grid is cut into bricks of 32 cells; every brick a sample's band ball
-meets is evaluated alone by the dense grid's own arithmetic
-(``_octree_kernels.evaluate_bricks``, calling the dense grid's window kernel
-``_kernels.evaluate_window``), then only the finest leaves' corners are
-kept.  Time therefore follows the band's volume (as the dense grid's does: the
-band is ``2.5 * spacing + 2 h`` thick, so once ``h`` is below the sample
-spacing it is many voxels thick), memory follows the surface: per brick
-``(B + 1)**3`` scratch entries, globally the refined nodes and their corners.
+Level by level, in blocks of ``BLOCK`` cells a side (``_octree_kernels``),
+each block evaluated alone by the dense grid's window kernel
+``_kernels.evaluate_window`` from the samples whose band ball meets it.  Level
+``l`` samples the finest grid every ``2**(depth - l)`` points with the finest
+band and sigma (its spacing is ``2**(depth - l) * h``; at the finest level it
+is ``h`` itself, so every finest value equals the dense grid's bit for bit).
+
+1. The coarsest level (the coarsest whose spacing is at most ``band /
+   COARSE_BAND_CELLS``, or ``coarsest_level``) is evaluated over the whole band.
+2. In every evaluated block, a cell is *near* when its band corners carry both
+   signs or, above the finest level, one of them lies within ``NEAR_DIAGONALS``
+   cell diagonals of zero (``NEAR_LAST`` cell widths at the level above the
+   finest).  The next level evaluates the blocks under the near cells.
+3. *Closure*: at every level, a block whose near (at the finest level: mixed
+   sign) cell has a face on the block's face makes the block across that face
+   evaluated too, until no block asks for another.  From one crossing cell the
+   closure therefore reaches every crossing cell of its connected piece of
+   mesh (pieces meet through faces whose corners carry both signs), however far
+   it strays from the coarse levels' guess.
+
+So the finest level is evaluated only in a shell of a few cells around the
+zero set, and the work grows with the surface (about 4x per level), not with
+the band's volume (towards 8x per level: the band is ``2.5 * spacing + 2 h``
+thick, so once ``h`` is below the sample spacing it is many voxels thick).
+What the closure cannot reach is a piece of mesh no coarser level saw near
+(a bubble smaller than the coarse cells with no near corner); the near test
+is there for these, and the tests compare the mesh with the whole band's on
+the real scans (noisy, with such bubbles) starting one to three levels up.
+It is a tested heuristic, not a proof: the field is not Lipschitz (Hoppe's
+steps between samples, the weight cut-off), so no corner bound excludes a
+crossing for certain.  ``points_evaluated`` is still the dense grid's band
+size, counted (not evaluated) row by row (``_octree_kernels.count_band_points``).
 
 Sign away from the data
 -----------------------
@@ -62,7 +86,9 @@ contains no crossing cell, so they agree unless the surface runs out at the
 band's rim: a hole in the data).  A leaf holding none takes the sign of its
 region, labelled on the grid of bricks (a flood fill at 32-voxel resolution):
 empty bricks face-connected to the grid border are outside, enclosed ones take
-the majority sign of the evaluated points of the bricks around them.  This is
+the majority sign of the evaluated points of the bricks around them.  The
+points counted per brick are the coarsest level's (the only level evaluated
+over the whole band).  This is
 coarser than the dense grid's ``resolve_sign`` (which labels voxels), but it
 never touches the mesh (see above); it says which side of the surface the
 empty space lies on, e.g. for a later adaptive extraction.  Holes in the data
@@ -87,13 +113,20 @@ from recon.sdf.grid import (
 )
 
 BRICK = 32
-"""Cells per side of an evaluation brick (a power of two)."""
+"""Cells per side of a brick: the unit of the sample lists, the band count and the coarse sign labelling."""
 
-BLOCK = 8
+BLOCK = 4
 """Cells per side of an evaluation block, at every level (even: a refined parent never straddles two)."""
 
-COARSE_BAND_CELLS = 4.0
+COARSE_BAND_CELLS = 2.5
 """The evaluation starts at the coarsest level whose spacing is at most ``band / COARSE_BAND_CELLS``."""
+
+NEAR_DIAGONALS = 1.0
+"""Above the finest level, a cell is refined when its corners have both signs or one is within this many
+cell diagonals of zero."""
+
+NEAR_LAST = 0.5
+"""At the level above the finest, the same test with ``NEAR_LAST`` cell widths."""
 
 MAX_DEPTH = 11
 _METHOD_CODE = {"hoppe": 0, "imls": 1, "simls": 2}
@@ -179,9 +212,11 @@ class OctreeSDF:
         ``depth``, ``method``, ``spacing``, ``sigma``, ``band``, ``padding``,
         ``nodes_per_level``, ``leaves_per_level``, ``nodes``, ``leaves``,
         ``crossing_leaves``, ``corners`` (distinct stored corners),
-        ``points_evaluated`` (distinct band points evaluated: the dense grid's
-        ``points_evaluated``), ``evaluations`` (including the brick faces
-        evaluated twice), ``bricks``, ``memory_bytes`` (the arrays returned),
+        ``points_evaluated`` (band points: the dense grid's ``points_evaluated``,
+        counted), ``evaluations`` (points evaluated at all levels, block faces
+        counted once per block), ``evaluated_per_level``, ``blocks_per_level``
+        and ``closure_rounds_per_level`` (from ``coarsest_level`` to ``depth``),
+        ``finest_evaluated``, ``bricks``, ``memory_bytes`` (the arrays returned),
         ``dense_bytes`` (what the dense grid's values alone would take),
         ``timings`` (seconds per step).
     """
@@ -254,6 +289,7 @@ def sample_sdf_octree(
     band_voxels=2.0,
     sigma_factor=1.0,
     max_memory=None,
+    coarsest_level=None,
 ):
     """Signed distance to oriented samples on an octree refined only where the surface passes.
 
@@ -272,6 +308,11 @@ def sample_sdf_octree(
         Bytes; refuse with :class:`~recon.errors.ResourceLimitError` when the
         predicted peak (scratch buffers plus the corners and nodes, estimated
         from the band's size) exceeds it.
+    coarsest_level : int, optional
+        Level the evaluation starts at (module docstring, "How it is
+        evaluated"); default the coarsest whose spacing is at most
+        ``band / COARSE_BAND_CELLS``.  ``depth`` evaluates the whole band at the
+        finest level.  The mesh does not depend on it (tests check it).
 
     Returns
     -------
@@ -316,7 +357,13 @@ def sample_sdf_octree(
     del cell, order
     nx, ny, nz = shape
     bits = depth + 1
-    coarsest = _coarsest_level(depth, h, bw)
+    if coarsest_level is None:
+        coarsest = _coarsest_level(depth, h, bw)
+    elif isinstance(coarsest_level, (int, np.integer)) and not isinstance(coarsest_level, bool) \
+            and 1 <= int(coarsest_level) <= depth:
+        coarsest = int(coarsest_level)
+    else:
+        raise InvalidInputError(f"coarsest_level must be an integer in [1, depth={depth}], got {coarsest_level!r}")
     timings["setup"] = time.perf_counter() - t0
 
     # Finest bricks (closed boxes: a point on a shared face belongs to both): the samples of every
@@ -460,6 +507,13 @@ def _evaluate_levels(pts, nrm, origin, h, shape, band, sigma, method, depth, coa
             sub = np.stack(np.meshgrid(*[np.arange(per)] * 3, indexing="ij"), axis=-1).reshape(-1, 3)
             q = (per * q[:, None, :] + sub[None]).reshape(-1, 3)
             blocks = q[_in_grid(q, shape_l)]
+        # the surface may pass between corners within about a cell diagonal of it (a 1-Lipschitz field)
+        if lv == depth:
+            near = 0.0
+        elif lv == depth - 1:
+            near = NEAR_LAST * hl  # thinner: this layer sets the finest evaluation's volume
+        else:
+            near = NEAR_DIAGONALS * math.sqrt(3.0) * hl
         done = np.empty(0, dtype=np.int64)
         frontier = np.unique(_block_keys(blocks))
         children = []
@@ -475,7 +529,7 @@ def _evaluate_levels(pts, nrm, origin, h, shape, band, sigma, method, depth, coa
                 vals, n_band = _evaluate_chunk(pts, nrm, origin, hl, shape_l, band, sigma, method, qc, pairs)
                 n_eval += int(n_band.sum())
                 cmask = np.empty(len(qc), dtype=np.uint8)
-                _ok.classify_blocks(vals, BLOCK, cmask, faces[c0:c0 + _CHUNK])
+                _ok.classify_blocks(vals, BLOCK, near, cmask, faces[c0:c0 + _CHUNK])
                 if lv == coarsest:
                     _ok.sign_votes(vals, qc * BLOCK, BLOCK, stride, brick_f, int(nb_axes_f[1]), int(nb_axes_f[2]),
                                    sign_count)

@@ -195,3 +195,62 @@ def test_no_surface(sphere):
                       o.crossing[:0], o.crossing_corners[:0], o.leaf_sign, o.info)
     with pytest.raises(NoSurfaceError, match="no surface"):
         marching_cubes_octree(empty)
+
+
+# --- hierarchical evaluation: coarse levels first, the finest level only where the surface passes ---
+
+
+def same_octree(a, b):
+    """Same crossing leaves with the same corner values, bit for bit."""
+    np.testing.assert_array_equal(a.corner_keys[a.crossing_corners], b.corner_keys[b.crossing_corners])
+    np.testing.assert_array_equal(a.corner_values[a.crossing_corners], b.corner_values[b.crossing_corners])
+    assert a.octree.nodes_per_level() == b.octree.nodes_per_level()
+
+
+@pytest.mark.parametrize("start", [4, 5, 6])
+def test_hierarchy_same_mesh_bunny(bunny, start):
+    """Starting 1-3 levels above the finest on the real scans (noisy: small bubbles at the surface)
+    gives the dense grid's mesh, and the octree of the whole band evaluated at the finest level."""
+    p, n = bunny
+    o = sample_sdf_octree(p, n, depth=7, coarsest_level=start)
+    assert o.info["coarsest_level"] == start and len(o.info["evaluated_per_level"]) == 8 - start
+    g = sample_sdf(p, n, resolution=128)
+    check_structure(o)
+    check_against_dense(o, g)
+    assert_same_mesh(marching_cubes_octree(o), dense_mesh(g))
+    same_octree(o, sample_sdf_octree(p, n, depth=7, coarsest_level=7))
+
+
+@pytest.mark.parametrize("shape", ["sphere", "torus"])
+def test_hierarchy_same_mesh_analytic(request, shape):
+    p, n = request.getfixturevalue(shape)
+    o = sample_sdf_octree(p, n, depth=8, coarsest_level=5)
+    g = sample_sdf(p, n, resolution=256)
+    check_against_dense(o, g)
+    assert_same_mesh(marching_cubes_octree(o), dense_mesh(g))
+
+
+def test_finest_evaluation_follows_the_surface(sphere):
+    """Points evaluated at the finest level grow about 4x per level (the surface), while the band's
+    points grow towards 8x (it is thicker in voxels at every level); the mesh still equals dense."""
+    p, n = sphere
+    ev, band = [], []
+    for d in (6, 7, 8, 9):
+        o = sample_sdf_octree(p, n, depth=d, coarsest_level=d - 3)
+        ev.append(o.info["finest_evaluated"])
+        band.append(o.info["points_evaluated"])
+        assert o.info["evaluated_per_level"][-1] == o.info["finest_evaluated"]
+    ratios = [ev[i + 1] / ev[i] for i in range(3)]
+    band_ratios = [band[i + 1] / band[i] for i in range(3)]
+    # D=6 is too coarse for 4-cell blocks to hug the surface; from there on below 5x, approaching 4x
+    assert 3.0 < ratios[0] < 6.0 and all(3.0 < r < 5.0 for r in ratios[1:]), ratios
+    assert ratios[-1] < ratios[0]
+    assert band_ratios[-1] > 6.0, band_ratios
+    assert ev[-1] < 0.5 * band[-1]
+
+
+@pytest.mark.parametrize("bad", [0, 8, 2.0, True])
+def test_bad_coarsest_level(sphere, bad):
+    p, n = sphere
+    with pytest.raises(InvalidInputError, match="coarsest_level must be an integer"):
+        sample_sdf_octree(p, n, depth=7, coarsest_level=bad)
