@@ -408,3 +408,23 @@ def test_seal_open_regions_equals_ndimage_closing(seed):
     taxicab_distance(dist, *shape)
     ref = ndimage.distance_transform_cdt(~evaluated, metric="taxicab")
     assert np.array_equal(dist.reshape(shape).astype(np.int64), ref)
+
+
+def test_hole_closing_is_the_same_whatever_the_thread_count():
+    # sign resolution, contradicting-fill drops and the seal run in parallel over rows and slabs
+    import numba
+
+    torus = synthetic.Torus(1.0, 0.4)
+    p, n, _ = synthetic.scan(torus, synthetic.viewpoints(torus, 14, seed=1), rays=64, hole=((1.4, 0, 0), 0.25))
+    before = numba.get_num_threads()
+    try:
+        grids = []
+        for threads in (1, before):
+            numba.set_num_threads(threads)
+            grids.append(sample_sdf(p, n, resolution=64, close_holes=True))
+    finally:
+        numba.set_num_threads(before)
+    a, b = grids
+    assert a.info["fill_dropped"] > 0 and a.info["seal_radius_voxels"] > 0  # every stage ran
+    assert np.array_equal(a.values, b.values, equal_nan=True)
+    assert a.info == b.info
