@@ -11,7 +11,7 @@ Grid convention (shared with ``grid.py``): grid point ``(i, j, k)`` sits at
 ``origin + h * (i, j, k)``; its flat index is ``(i * ny + j) * nz + k`` (C order).
 
 :func:`evaluate_window` is the one copy of the field's arithmetic: the dense
-grid (:func:`evaluate_grid`) and the octree (``_octree_kernels.evaluate_bricks``)
+grid (:func:`evaluate_grid`) and the octree (``_octree_kernels.evaluate_blocks``)
 both call it per window.  A grid point's value depends only on the samples
 whose band ball holds it, visited in increasing sample index, with global
 coordinates; so it is the same whichever window holds the point, bit for bit.
