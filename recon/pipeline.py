@@ -134,6 +134,13 @@ def prepare_normals(cloud, cfg: PipelineConfig) -> tuple[np.ndarray, dict[str, A
     return normals, info
 
 
+def default_memory_limit() -> float:
+    """Bytes a run may plan to use when ``grid.max_memory_gb`` is null: half the available memory."""
+    import psutil
+
+    return 0.5 * float(psutil.virtual_memory().available)
+
+
 def octree_depth(grid_cfg) -> int:
     """``grid.depth``, or the smallest depth whose 2**depth reaches ``grid.resolution``."""
     if grid_cfg.depth is not None:
@@ -243,7 +250,7 @@ def reconstruct(
 
     g = cfg.grid
     s = cfg.sdf
-    max_memory = None if g.max_memory_gb is None else g.max_memory_gb * 2**30
+    max_memory = default_memory_limit() if g.max_memory_gb is None else g.max_memory_gb * 2**30
     octree = g.kind == "octree"
     if octree and s.close_holes:
         raise InvalidInputError("sdf.close_holes is not available with grid.kind 'octree' yet; use the regular grid")

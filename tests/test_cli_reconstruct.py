@@ -106,3 +106,15 @@ def test_reconstruct_octree_flags(sphere_xyz, tmp_path, capsys):
     code, _, err = run_cli(capsys, "reconstruct", str(sphere_xyz), "-o", str(out), "--grid", "octree",
                            "--depth", "5", "--close-holes")
     assert code == 3 and "close_holes" in err
+
+
+def test_a_grid_too_big_for_memory_is_refused_before_work(sphere_xyz, tmp_path, capsys):
+    out = tmp_path / "big.ply"
+    # 2049^3 grid points: tens of GB, far over half of this machine's memory
+    code, _, err = run_cli(capsys, "reconstruct", str(sphere_xyz), "-o", str(out), "--resolution", "2048")
+    assert code == 6 and "max_memory" in err and err.count("\n") == 1
+    assert not out.exists()
+    cfg = tmp_path / "limit.yaml"
+    cfg.write_text("grid:\n  max_memory_gb: 0.01\n")
+    code, _, err = run_cli(capsys, "reconstruct", str(sphere_xyz), "-o", str(out), "--config", str(cfg))
+    assert code == 6 and not out.exists()
