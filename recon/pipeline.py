@@ -148,16 +148,37 @@ def octree_depth(grid_cfg) -> int:
     return max(3, int(np.ceil(np.log2(grid_cfg.resolution))))
 
 
+def _vertex_to_mesh_max(points: np.ndarray, mesh: Mesh, tol: float) -> float:
+    """Largest distance from ``points`` to ``mesh``'s triangles, exact to within ``tol`` (an upper bound).
+
+    A point's distance to the triangles is at most its distance to the nearest vertex; where that is
+    already below ``tol`` (the two extractions share almost every vertex), the exact distance is
+    not computed and the vertex distance stands in for it.
+    """
+    from scipy.spatial import cKDTree
+
+    from recon.mesh.distance import unsigned_distance
+
+    if len(points) == 0:
+        return 0.0
+    d_vertex = cKDTree(np.asarray(mesh.vertices, dtype=np.float64)).query(points, workers=-1)[0]
+    far = d_vertex > tol
+    near_max = float(d_vertex[~far].max(initial=0.0))
+    if not far.any():
+        return near_max
+    return max(near_max, float(unsigned_distance(np.asarray(points)[far], mesh).max()))
+
+
 def compare_with_skimage(grid, mesh: Mesh) -> dict[str, Any]:
     """Extract the same grid with scikit-image (Lewiner) and compare: Hausdorff distance and area.
 
-    The Hausdorff distance is taken from each mesh's vertices to the other mesh's triangles.
+    The Hausdorff distance is taken from each mesh's vertices to the other mesh's triangles
+    (an upper bound, exact to 1e-4 voxel).
 
     Cells with an undefined (NaN) corner are excluded from both extractions.
     """
     from skimage.measure import marching_cubes as sk_marching_cubes
 
-    from recon.mesh.distance import unsigned_distance
     from recon.mesh.stats import surface_area
 
     values = grid.values
@@ -181,9 +202,8 @@ def compare_with_skimage(grid, mesh: Mesh) -> dict[str, Any]:
     theirs = Mesh(sk_verts, sk_faces)
     # vertices of each to the other's triangles: Lewiner may add a vertex inside an ambiguous
     # cell, which lies on our surface but is no vertex of ours
-    d_ab = unsigned_distance(mesh.vertices, theirs)
-    d_ba = unsigned_distance(sk_verts, mesh)
-    hausdorff = float(max(d_ab.max(initial=0.0), d_ba.max(initial=0.0)))
+    hausdorff = max(_vertex_to_mesh_max(mesh.vertices, theirs, 1e-4 * h),
+                    _vertex_to_mesh_max(sk_verts, mesh, 1e-4 * h))
     area_ours = float(surface_area(mesh))
     area_sk = float(surface_area(theirs))
     return {

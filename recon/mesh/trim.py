@@ -77,18 +77,20 @@ def split_nonmanifold_vertices(mesh: Mesh) -> tuple[Mesh, int]:
     graph = coo_matrix((np.ones(len(rows), dtype=np.int8), (rows, cols)), shape=(n_c, n_c))
     _, fan = connected_components(graph, directed=False)
     vertex = faces.reshape(-1)
-    # one output vertex per distinct (vertex, fan); the first fan of each vertex keeps its index
-    pair = np.unique(np.stack([vertex, fan], axis=1), axis=0, return_inverse=True)
-    pairs, inverse = pair[0], pair[1].reshape(-1)
-    first = np.r_[True, pairs[1:, 0] != pairs[:-1, 0]]
-    new_index = np.empty(len(pairs), dtype=np.int64)
-    new_index[first] = pairs[first, 0]
+    # one output vertex per distinct (vertex, fan), as one int64 key sorted by vertex, then fan;
+    # the first fan of each vertex keeps its index
+    n_fans = int(fan.max()) + 1
+    keys, inverse = np.unique(vertex * n_fans + fan, return_inverse=True)
+    pair_vertex = keys // n_fans
+    first = np.r_[True, pair_vertex[1:] != pair_vertex[:-1]]
     extra = np.flatnonzero(~first)
-    new_index[extra] = mesh.n_vertices + np.arange(len(extra))
     if len(extra) == 0:
         return mesh, 0
-    vertices = np.concatenate([np.asarray(mesh.vertices), np.asarray(mesh.vertices)[pairs[extra, 0]]])
-    return Mesh(vertices, new_index[inverse].reshape(-1, 3)), int(len(extra))
+    new_index = np.empty(len(keys), dtype=np.int64)
+    new_index[first] = pair_vertex[first]
+    new_index[extra] = mesh.n_vertices + np.arange(len(extra))
+    vertices = np.concatenate([np.asarray(mesh.vertices), np.asarray(mesh.vertices)[pair_vertex[extra]]])
+    return Mesh(vertices, new_index[inverse.reshape(-1)].reshape(-1, 3)), int(len(extra))
 
 
 def trim_unsupported(mesh: Mesh, points: np.ndarray, radius: float) -> tuple[Mesh, dict]:
