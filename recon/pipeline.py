@@ -157,7 +157,7 @@ def _vertex_to_mesh_max(points: np.ndarray, mesh: Mesh, tol: float) -> float:
     """
     from scipy.spatial import cKDTree
 
-    from recon.mesh.distance import unsigned_distance
+    from recon.mesh.distance import local_distance
 
     if len(points) == 0:
         return 0.0
@@ -166,7 +166,7 @@ def _vertex_to_mesh_max(points: np.ndarray, mesh: Mesh, tol: float) -> float:
     near_max = float(d_vertex[~far].max(initial=0.0))
     if not far.any():
         return near_max
-    return max(near_max, float(unsigned_distance(np.asarray(points)[far], mesh).max()))
+    return max(near_max, float(local_distance(np.asarray(points)[far], mesh, d_vertex[far]).max()))
 
 
 def compare_with_skimage(grid, mesh: Mesh) -> dict[str, Any]:

@@ -105,6 +105,82 @@ def unsigned_distance(points, mesh: Mesh) -> np.ndarray:
     return _Scene(v, f, origin).distance(p)
 
 
+def _segment_distance(p, u, w):
+    d = w - u
+    dd = np.einsum("ij,ij->i", d, d)
+    t = np.clip(np.einsum("ij,ij->i", p - u, d) / np.where(dd > 0, dd, 1.0), 0.0, 1.0)
+    return np.linalg.norm(p - (u + t[:, None] * d), axis=1)
+
+
+def _point_triangle_distance(p, a, b, c):
+    """Row-wise exact distance from ``p`` to triangle ``(a, b, c)``: the interior projection when
+    it falls inside, else the nearest of the three edges (all arrays (M, 3) float64)."""
+    n = np.cross(b - a, c - a)
+    nn = np.linalg.norm(n, axis=1)
+    ok = nn > 0
+    n = n / np.where(ok, nn, 1.0)[:, None]
+    dist_plane = np.einsum("ij,ij->i", p - a, n)
+    q = p - dist_plane[:, None] * n
+    v0, v1, v2 = b - a, c - a, q - a
+    d00, d01, d11 = (np.einsum("ij,ij->i", x, y) for x, y in ((v0, v0), (v0, v1), (v1, v1)))
+    d20, d21 = np.einsum("ij,ij->i", v2, v0), np.einsum("ij,ij->i", v2, v1)
+    den = d00 * d11 - d01 * d01
+    den = np.where(den != 0, den, 1.0)
+    bv = (d11 * d20 - d01 * d21) / den
+    bw = (d00 * d21 - d01 * d20) / den
+    inside = ok & (bv >= 0) & (bw >= 0) & (bv + bw <= 1)
+    interior = np.where(inside, np.abs(dist_plane), np.inf)
+    return np.minimum.reduce([interior, _segment_distance(p, a, b), _segment_distance(p, b, c),
+                              _segment_distance(p, c, a)])
+
+
+def local_distance(points, mesh: Mesh, bound) -> np.ndarray:
+    """Exact distance from a few points to a mesh, given an upper bound of each (no Open3D).
+
+    For points already known to lie within ``bound`` of the mesh (e.g. their distance to its
+    nearest vertex): the nearest triangle then has a vertex within ``bound`` plus the longest
+    edge, so only the triangles around those vertices are measured, in numpy.  Meant for
+    hundreds of points, where loading :func:`unsigned_distance`'s BVH costs more than it saves.
+
+    Parameters
+    ----------
+    points : (N, 3) float
+    mesh : Mesh
+    bound : float or (N,) float
+        An upper bound of each point's distance to the mesh.
+
+    Returns
+    -------
+    (N,) float64
+    """
+    from scipy.spatial import cKDTree
+
+    pts = _check_points(points, "points")
+    v, f = _check_mesh(mesh, "mesh")
+    bound = np.broadcast_to(np.asarray(bound, dtype=np.float64), (len(pts),))
+    if len(pts) == 0:
+        return np.zeros(0)
+    edges = v[f] - v[f[:, [1, 2, 0]]]
+    longest = float(np.sqrt(np.einsum("ijk,ijk->ij", edges, edges).max())) if len(f) else 0.0
+    near = cKDTree(v).query_ball_point(pts, bound + longest * (1 + 1e-9) + 1e-12)
+    # faces incident to each vertex, as CSR
+    order = np.argsort(f.reshape(-1), kind="stable")
+    starts = np.searchsorted(f.reshape(-1)[order], np.arange(len(v) + 1))
+    pi, fi = [], []
+    for i, vs in enumerate(near):
+        if not vs:
+            continue
+        faces_i = np.unique(np.concatenate([order[starts[j]:starts[j + 1]] // 3 for j in vs]))
+        pi.append(np.full(len(faces_i), i))
+        fi.append(faces_i)
+    out = np.full(len(pts), np.inf)
+    if pi:
+        pi, fi = np.concatenate(pi), np.concatenate(fi)
+        d = _point_triangle_distance(pts[pi], v[f[fi, 0]], v[f[fi, 1]], v[f[fi, 2]])
+        np.minimum.at(out, pi, d)
+    return out
+
+
 def sample_mesh_surface(mesh: Mesh, n: int, *, seed: int = 0) -> np.ndarray:
     """Points drawn uniformly by area over the mesh's triangles.
 

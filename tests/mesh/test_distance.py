@@ -162,3 +162,18 @@ def test_self_distance_is_zero_and_points_summary():
 def test_bad_input_is_refused(call, match):
     with pytest.raises(InvalidInputError, match=match):
         call(_icosphere(1))
+
+
+def test_local_distance_is_exact_given_a_bound():
+    from recon.mesh.distance import local_distance
+    from scipy.spatial import cKDTree
+
+    sphere = _icosphere(3)
+    rng = np.random.default_rng(7)
+    pts = rng.normal(size=(300, 3))
+    pts *= (rng.uniform(0.7, 1.3, 300) / np.linalg.norm(pts, axis=1))[:, None]
+    bound = cKDTree(sphere.vertices).query(pts)[0]  # the nearest vertex bounds the distance
+    np.testing.assert_allclose(local_distance(pts, sphere, bound), _brute_force_distance(pts, sphere),
+                               rtol=0, atol=1e-12)
+    # and it agrees with the BVH
+    np.testing.assert_allclose(local_distance(pts, sphere, bound), unsigned_distance(pts, sphere), atol=1e-6)
