@@ -6,7 +6,6 @@ import numpy as np
 
 from recon.extract.marching_cubes import marching_cubes
 from recon.mesh.halfedge import validate_connectivity
-from recon.mesh.mesh import Mesh
 from recon.mesh.topology import analyze_mesh
 from recon.mesh.trim import split_nonmanifold_vertices, trim_unsupported
 from tests import mesh_fixtures
