@@ -26,6 +26,7 @@ from recon.errors import InvalidInputError
 from recon.mesh.mesh import Mesh
 
 MESH_SUFFIXES = (".ply", ".obj", ".stl", ".off")
+SKIMAGE_SLAB = 32  # cells along axis 0 per scikit-image call in the self-check
 
 
 @dataclass
@@ -182,22 +183,38 @@ def compare_with_skimage(grid, mesh: Mesh) -> dict[str, Any]:
     from recon.mesh.stats import surface_area
 
     values = grid.values
-    finite = np.isfinite(values)
-    # scikit-image consults its mask once per cell, at the cell's far corner (i+1, j+1, k+1)
-    # (established by experiment: a mask there reproduces our exclusion of every cell with a
-    # NaN corner; at the near corner it drops or adds whole layers).  So hand it the per-cell
-    # verdict "all 8 corners finite", shifted by one along each axis.
-    f = finite
-    cell_ok = np.zeros_like(finite)
-    cell_ok[1:, 1:, 1:] = (
-        f[:-1, :-1, :-1] & f[1:, :-1, :-1] & f[:-1, 1:, :-1] & f[:-1, :-1, 1:]
-        & f[1:, 1:, :-1] & f[1:, :-1, 1:] & f[:-1, 1:, 1:] & f[1:, 1:, 1:]
-    )
-    filled = np.where(finite, values, np.float32(0)).astype(np.float32, copy=False)
     h = float(grid.voxel_size)
-    sk_verts, sk_faces, _, _ = sk_marching_cubes(
-        filled, 0.0, spacing=(h, h, h), mask=cell_ok, method="lewiner", allow_degenerate=True
-    )
+    # Slabs of cells along axis 0 (each with its closing layer of grid points), so the filled copy
+    # scikit-image needs is a slab, not the grid; the cells partition, so areas add up exactly, and
+    # vertices on slab faces repeat, which no distance minds.
+    verts, faces, n_verts = [], [], 0
+    for x0 in range(0, values.shape[0] - 1, SKIMAGE_SLAB):
+        sub = values[x0:min(x0 + SKIMAGE_SLAB, values.shape[0] - 1) + 1]
+        f = np.isfinite(sub)
+        # scikit-image consults its mask once per cell, at the cell's far corner (i+1, j+1, k+1)
+        # (established by experiment: a mask there reproduces our exclusion of every cell with a
+        # NaN corner; at the near corner it drops or adds whole layers).  So hand it the per-cell
+        # verdict "all 8 corners finite", shifted by one along each axis.
+        cell_ok = np.zeros_like(f)
+        ok = cell_ok[1:, 1:, 1:]
+        np.copyto(ok, f[:-1, :-1, :-1])
+        for a, b, c in ((1, 0, 0), (0, 1, 0), (0, 0, 1), (1, 1, 0), (1, 0, 1), (0, 1, 1), (1, 1, 1)):
+            ok &= f[a:f.shape[0] - 1 + a, b:f.shape[1] - 1 + b, c:f.shape[2] - 1 + c]
+        if not ok.any():
+            continue
+        filled = np.where(f, sub, np.float32(0)).astype(np.float32, copy=False)
+        try:
+            v, tri, _, _ = sk_marching_cubes(
+                filled, 0.0, spacing=(h, h, h), mask=cell_ok, method="lewiner", allow_degenerate=True
+            )
+        except (ValueError, RuntimeError):
+            continue  # no crossing in this slab: scikit-image refuses a level outside its values
+        v[:, 0] += np.float32(x0 * h)
+        verts.append(v)
+        faces.append(tri + n_verts)
+        n_verts += len(v)
+    sk_verts = np.concatenate(verts) if verts else np.zeros((0, 3), np.float32)
+    sk_faces = np.concatenate(faces) if faces else np.zeros((0, 3), np.int64)
     sk_verts = sk_verts + np.asarray(grid.origin)[None, :]
     theirs = Mesh(sk_verts, sk_faces)
     # vertices of each to the other's triangles: Lewiner may add a vertex inside an ambiguous
@@ -208,7 +225,6 @@ def compare_with_skimage(grid, mesh: Mesh) -> dict[str, Any]:
     area_sk = float(surface_area(theirs))
     return {
         "reference": "skimage.measure.marching_cubes(method='lewiner')",
-        "skimage_vertices": int(len(sk_verts)),
         "skimage_faces": int(len(sk_faces)),
         "hausdorff": hausdorff,
         "hausdorff_voxels": hausdorff / h,
