@@ -257,6 +257,49 @@ def check_sampler_inputs(points, normals, *, method, k, band, band_factor, band_
     return pts, nrm
 
 
+def fit_band(pts, spacing, *, resolution, voxel_size, band, band_factor, band_voxels, room=1.0):
+    """The grid and the band together: ``(origin, h, shape, band, padding)``.
+
+    The padding depends on the band, which may depend on ``h``, which depends on the padding;
+    iterate until the grid border lies two layers beyond ``room`` times the band.  Shared by the
+    dense grid and the octree, so both lay the same grid and band to the last bit.
+
+    Raises
+    ------
+    InvalidInputError
+        The band is thinner than a cell diagonal (crossed cells would lose corners), or does
+        not fit.
+    """
+    padding = 4
+    for _ in range(8):
+        origin, h, shape = grid_geometry(pts, resolution=resolution, voxel_size=voxel_size, padding=padding)
+        bw = float(band) if band is not None else band_factor * spacing + band_voxels * h
+        need = int(math.ceil(bw * room / h)) + 2
+        if need <= padding:
+            break
+        padding = need
+    else:  # pragma: no cover - the iteration converges in two or three steps
+        raise InvalidInputError(f"could not fit a band of {bw:g} into the grid")
+    if bw < h * math.sqrt(3):
+        raise InvalidInputError(
+            f"band must be at least a cell diagonal (sqrt(3) * voxel size = {h * math.sqrt(3):g}), got {bw:g}"
+        )
+    return origin, h, shape, bw, padding
+
+
+def block_order(pts, nrm, origin, h, band, shape):
+    """Samples (and normals) sorted into blocks about a band wide, stably.
+
+    Neighbouring samples then scatter into the same cache lines (3-4x faster than arbitrary
+    order); the order also fixes the summation order, so the dense grid and the octree must
+    both take it from here.
+    """
+    block = h * max(1, int(math.ceil(band / h)))
+    cell = np.floor((pts - origin) / block).astype(np.int64)
+    order = np.argsort((cell[:, 0] * (shape[1] + 1) + cell[:, 1]) * (shape[2] + 1) + cell[:, 2], kind="stable")
+    return np.ascontiguousarray(pts[order]), np.ascontiguousarray(nrm[order])
+
+
 def sample_sdf(
     points,
     normals,
@@ -344,24 +387,11 @@ def sample_sdf(
     spacing = estimate_spacing(pts, k=int(k))
     sigma = float(sigma_factor) * spacing
 
-    # The padding depends on the band, which may depend on h, which depends on the padding.
-    padding = 4
-    for _ in range(8):
-        origin, h, shape = grid_geometry(pts, resolution=None if voxel_size else resolution,
-                                         voxel_size=voxel_size, padding=padding)
-        bw = float(band) if band is not None else band_factor * spacing + band_voxels * h
-        # close_holes grows the band once (step 6): leave room for it inside the padding.
-        need = int(math.ceil(bw * (2.0 if close_holes else 1.0) / h)) + 2
-        if need <= padding:
-            break
-        padding = need
-    else:  # pragma: no cover - the iteration converges in two or three steps
-        raise InvalidInputError(f"could not fit a band of {bw:g} into the grid")
-    if bw < h * math.sqrt(3):
-        # Thinner than a cell diagonal: crossed cells would lose corners and the mesh holes.
-        raise InvalidInputError(
-            f"band must be at least a cell diagonal (sqrt(3) * voxel size = {h * math.sqrt(3):g}), got {bw:g}"
-        )
+    # close_holes grows the band once (step 6): leave room for it inside the padding.
+    origin, h, shape, bw, padding = fit_band(
+        pts, spacing, resolution=None if voxel_size else resolution, voxel_size=voxel_size, band=band,
+        band_factor=band_factor, band_voxels=band_voxels, room=2.0 if close_holes else 1.0,
+    )
     n_grid = int(np.prod(shape, dtype=np.int64))
     if voxel_size is not None and max(shape) - 1 > MAX_RESOLUTION:
         raise InvalidInputError(
@@ -381,14 +411,7 @@ def sample_sdf(
             f"over max_memory={max_memory / 2**20:.0f} MiB; lower the resolution"
         )
 
-    # Samples in block order (blocks about a band wide): neighbouring samples then
-    # scatter into the same cache lines, 3-4x faster than in arbitrary order.
-    block = h * max(1, int(math.ceil(bw / h)))
-    cell = np.floor((pts - origin) / block).astype(np.int64)
-    order = np.argsort((cell[:, 0] * (shape[1] + 1) + cell[:, 1]) * (shape[2] + 1) + cell[:, 2], kind="stable")
-    pts = np.ascontiguousarray(pts[order])
-    nrm = np.ascontiguousarray(nrm[order])
-    del cell, order
+    pts, nrm = block_order(pts, nrm, origin, h, bw, shape)
 
     info = {
         "method": method,

@@ -109,7 +109,7 @@ from scipy import ndimage
 from recon.errors import InvalidInputError, ResourceLimitError
 from recon.sdf import _octree_kernels as _ok
 from recon.sdf.grid import (
-    _check_resolution, brick_pairs, check_sampler_inputs, estimate_spacing, grid_geometry,
+    _check_resolution, block_order, brick_pairs, check_sampler_inputs, estimate_spacing, fit_band,
 )
 
 BRICK = 32
@@ -335,26 +335,9 @@ def sample_sdf_octree(
     # Geometry, band and sample order: the statements of sample_sdf, so that every number matches.
     spacing = estimate_spacing(pts, k=int(k))
     sigma = float(sigma_factor) * spacing
-    padding = 4
-    for _ in range(8):
-        origin, h, shape = grid_geometry(pts, resolution=resolution, padding=padding)
-        bw = float(band) if band is not None else band_factor * spacing + band_voxels * h
-        need = int(math.ceil(bw / h)) + 2
-        if need <= padding:
-            break
-        padding = need
-    else:  # pragma: no cover - the iteration converges in two or three steps
-        raise InvalidInputError(f"could not fit a band of {bw:g} into the grid")
-    if bw < h * math.sqrt(3):
-        raise InvalidInputError(
-            f"band must be at least a cell diagonal (sqrt(3) * voxel size = {h * math.sqrt(3):g}), got {bw:g}"
-        )
-    block = h * max(1, int(math.ceil(bw / h)))
-    cell = np.floor((pts - origin) / block).astype(np.int64)
-    order = np.argsort((cell[:, 0] * (shape[1] + 1) + cell[:, 1]) * (shape[2] + 1) + cell[:, 2], kind="stable")
-    pts = np.ascontiguousarray(pts[order])
-    nrm = np.ascontiguousarray(nrm[order])
-    del cell, order
+    origin, h, shape, bw, padding = fit_band(pts, spacing, resolution=resolution, voxel_size=None, band=band,
+                                             band_factor=band_factor, band_voxels=band_voxels)
+    pts, nrm = block_order(pts, nrm, origin, h, bw, shape)
     nx, ny, nz = shape
     bits = depth + 1
     if coarsest_level is None:
