@@ -8,6 +8,8 @@ from __future__ import annotations
 import numpy as np
 from numba import njit, prange
 
+from recon._unionfind import find_root
+
 
 @njit(cache=True, inline="always")
 def _sym3_eigvals(a00, a01, a02, a11, a12, a22):
@@ -344,14 +346,6 @@ def _radix_argsort_u32(keys):
 
 
 @njit(cache=True)
-def _find(parent, x):
-    while parent[x] != x:
-        parent[x] = parent[parent[x]]  # path halving
-        x = parent[x]
-    return x
-
-
-@njit(cache=True)
 def kruskal_forest(n, indptr, indices, weights):
     """Minimum spanning forest of an undirected CSR graph (each edge stored once), Kruskal's way.
 
@@ -377,8 +371,8 @@ def kruskal_forest(n, indptr, indices, weights):
     t = 0
     for q in range(m):
         e = order[q]
-        a = _find(parent, rows[e])
-        b = _find(parent, np.int64(indices[e]))
+        a = find_root(parent, rows[e])
+        b = find_root(parent, np.int64(indices[e]))
         if a == b:
             continue
         if size[a] < size[b]:

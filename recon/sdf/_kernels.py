@@ -26,6 +26,7 @@ import math
 import numpy as np
 from numba import njit, prange
 
+from recon._unionfind import find_root
 
 # Weights below exp(-12) (6e-6 of the nearest sample's) are dropped: they change
 # no value by more than rounding, and skipping them halves the work.
@@ -405,14 +406,6 @@ def nan_runs(values, nx, ny, nz):
     return row_start, run_k0, run_k1
 
 
-@njit(cache=True, inline="always")
-def _find_root(parent, t):
-    while parent[t] != t:
-        parent[t] = parent[parent[t]]  # path halving
-        t = parent[t]
-    return t
-
-
 @njit(cache=True)
 def _union_rows(parent, run_k0, run_k1, a0, a1, b0, b1):
     """Join the overlapping runs of two neighbouring rows (runs a0:a1 and b0:b1, each increasing in z)."""
@@ -420,8 +413,8 @@ def _union_rows(parent, run_k0, run_k1, a0, a1, b0, b1):
     b = b0
     while a < a1 and b < b1:
         if run_k0[a] < run_k1[b] and run_k0[b] < run_k1[a]:
-            ra = _find_root(parent, a)
-            rb = _find_root(parent, b)
+            ra = find_root(parent, a)
+            rb = find_root(parent, b)
             # the smaller run index becomes the root: a component's root is its first run in C order
             if ra < rb:
                 parent[rb] = ra
@@ -466,7 +459,7 @@ def label_runs(row_start, run_k0, run_k1, nx, ny):
     run_label = np.empty(n_runs, np.int32)
     n = 0
     for t in range(n_runs):
-        root = _find_root(parent, t)
+        root = find_root(parent, t)
         if root == t:
             n += 1
             run_label[t] = n
