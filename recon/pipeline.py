@@ -331,7 +331,8 @@ def reconstruct(
             validation = {"skipped": "the octree has no dense volume for scikit-image; its mesh equals the "
                                      "regular grid's at resolution 2**depth (tests/sdf/test_octree.py)"}
 
-    trim_info: dict[str, Any] = {"enabled": cfg.trim.enabled, "faces_removed": 0, "vertices_split": 0}
+    trim_info: dict[str, Any] = {"enabled": cfg.trim.enabled, "faces_removed": 0, "faces_clipped": 0,
+                                 "vertices_split": 0}
     if cfg.trim.enabled:
         from recon.mesh.trim import trim_unsupported
 

@@ -2,10 +2,11 @@
 
 Where a scan is open, the band-limited signed distance extrapolates the last
 samples' tangent planes up to the band's edge, so the mesh ends in a *flap*
-that no sample supports.  :func:`trim_unsupported` removes those flaps: faces
-reached from the mesh boundary through faces whose vertices are all farther
-than ``radius`` from every sample.  Faces enclosed by supported ones are never
-touched, so a closed part of the mesh stays closed, and a mesh without
+that no sample supports.  :func:`trim_unsupported` cuts those flaps off where
+the support ends: at ``radius`` from the nearest sample, clipping the faces
+the cut crosses.  Only what is reached from the mesh boundary through
+unsupported vertices goes, so unsupported pockets enclosed by supported
+surface stay, a closed part of the mesh stays closed, and a mesh without
 boundary is returned as it is.
 
 Removing faces can leave a vertex whose remaining faces form two fans (a
@@ -94,7 +95,18 @@ def split_nonmanifold_vertices(mesh: Mesh) -> tuple[Mesh, int]:
 
 
 def trim_unsupported(mesh: Mesh, points: np.ndarray, radius: float) -> tuple[Mesh, dict]:
-    """Remove the flaps that extend open boundaries beyond the data.
+    """Cut away the flaps that extend open boundaries beyond the data, at ``radius`` from it.
+
+    A vertex is *unsupported* when no sample lies within ``radius`` of it; the flap is
+    the set of unsupported vertices joined, through edges between unsupported
+    vertices, to an unsupported vertex of the mesh boundary.  Faces with all three
+    corners in the flap are removed; a face with one or two is clipped along the
+    line where the distance to the data, interpolated linearly along its edges,
+    equals ``radius`` (one new vertex per cut edge, shared by the faces on both
+    sides).  So the new boundary follows the support's edge instead of stopping at
+    whole faces up to a voxel beyond it.  Vertices outside the flap keep every face
+    around them (in part), so no vertex loses a fan: the mesh stays a manifold, and
+    unsupported pockets enclosed by supported surface are not touched.
 
     Parameters
     ----------
@@ -108,15 +120,16 @@ def trim_unsupported(mesh: Mesh, points: np.ndarray, radius: float) -> tuple[Mes
     Returns
     -------
     mesh : Mesh
-        Without the unsupported faces connected to the boundary; unreferenced vertices
-        removed, non-manifold vertices split.
+        Without the flap; unreferenced vertices removed (and, as a safeguard,
+        non-manifold vertices split).  A mesh without boundary is returned as it is.
     info : dict
-        ``faces_removed``, ``vertices_split``, ``radius``.
+        ``faces_removed`` (faces of the input removed or clipped), ``faces_clipped``,
+        ``vertices_split``, ``radius``.
     """
     from scipy.spatial import cKDTree
 
     faces = np.asarray(mesh.faces, dtype=np.int64)
-    info = {"faces_removed": 0, "vertices_split": 0, "radius": float(radius)}
+    info = {"faces_removed": 0, "faces_clipped": 0, "vertices_split": 0, "radius": float(radius)}
     if len(faces) == 0:
         return mesh, info
     a, b = _halfedges(faces)
@@ -125,26 +138,63 @@ def trim_unsupported(mesh: Mesh, points: np.ndarray, radius: float) -> tuple[Mes
     paired[h1] = paired[h2] = True
     if paired.all():
         return mesh, info  # closed: nothing to trim
-    d = cKDTree(points).query(np.asarray(mesh.vertices), workers=-1)[0]
-    unsupported_face = (d[faces] > radius).all(axis=1)
-    # seeds: unsupported faces with a boundary edge; grow through shared edges of unsupported faces
-    seed = np.zeros(len(faces), dtype=bool)
-    seed[np.flatnonzero(~paired) // 3] = True
-    seed &= unsupported_face
+    vertices = np.asarray(mesh.vertices, dtype=np.float64)
+    n_v = len(vertices)
+    excess = cKDTree(points).query(vertices, workers=-1)[0] - float(radius)  # > 0: unsupported
+    out = excess > 0
+    boundary = np.zeros(n_v, dtype=bool)
+    boundary[a[~paired]] = True
+    seed = boundary & out
     if not seed.any():
         return mesh, info
-    f1, f2 = h1 // 3, h2 // 3
-    both = unsupported_face[f1] & unsupported_face[f2]
-    n = len(faces)
-    graph = coo_matrix((np.ones(int(both.sum()), dtype=np.int8), (f1[both], f2[both])), shape=(n, n))
+    # the flap: components of unsupported vertices (over edges between two of them) with a seed
+    both = out[a] & out[b]
+    graph = coo_matrix((np.ones(int(both.sum()), dtype=np.int8), (a[both], b[both])), shape=(n_v, n_v))
     _, label = connected_components(graph, directed=False)
-    flap_labels = np.unique(label[seed])
-    remove = unsupported_face & np.isin(label, flap_labels)
-    kept = faces[~remove]
-    used = np.zeros(mesh.n_vertices, dtype=bool)
+    flap = np.isin(label, np.unique(label[seed])) & out
+    in_flap = flap[faces]
+    n_in = in_flap.sum(axis=1)
+    keep = faces[n_in == 0]
+    cut = np.flatnonzero((n_in == 1) | (n_in == 2))
+    info["faces_removed"] = int((n_in == 3).sum() + len(cut))
+    info["faces_clipped"] = int(len(cut))
+    pieces = [keep]
+    new_vertices = np.empty((0, 3))
+    if len(cut):
+        cf = faces[cut]
+        cin = in_flap[cut]
+        # roll each clipped face so that corner 0 is the odd one out: the only flap corner
+        # (one in the flap) or the only kept corner (two in the flap); orientation is kept
+        odd = np.where(cin.sum(axis=1) == 1, np.argmax(cin, axis=1), np.argmin(cin, axis=1))
+        roll = (odd[:, None] + np.arange(3)[None, :]) % 3
+        f = np.take_along_axis(cf, roll, axis=1)
+        one_out = cin.sum(axis=1) == 1
+        # the cut edges are (f0, f1) and (f2, f0); one new vertex per distinct edge
+        e01 = np.sort(f[:, [0, 1]], axis=1)
+        e20 = np.sort(f[:, [2, 0]], axis=1)
+        keys, inv = np.unique(np.concatenate([e01, e20]), axis=0, return_inverse=True)
+        inv = inv.reshape(-1)
+        lo, hi = keys[:, 0], keys[:, 1]
+        p_out = np.where(flap[lo], lo, hi)
+        p_in = np.where(flap[lo], hi, lo)
+        t = excess[p_out] / (excess[p_out] - excess[p_in])  # excess[p_in] <= 0 < excess[p_out]
+        t = np.clip(t, 0.0, 0.99)[:, None]  # never on the kept corner: no zero-length edge
+        new_vertices = vertices[p_out] + t * (vertices[p_in] - vertices[p_out])
+        x01 = n_v + inv[: len(f)]
+        x20 = n_v + inv[len(f):]
+        # one flap corner (f0): keep the quad f1 f2 x20 x01 as two triangles
+        q = one_out
+        pieces.append(np.column_stack([x01[q], f[q, 1], f[q, 2]]))
+        pieces.append(np.column_stack([x01[q], f[q, 2], x20[q]]))
+        # one kept corner (f0): keep the triangle f0 x01 x20
+        r = ~one_out
+        pieces.append(np.column_stack([f[r, 0], x01[r], x20[r]]))
+    kept = np.concatenate(pieces)
+    all_vertices = np.concatenate([vertices, new_vertices])
+    used = np.zeros(len(all_vertices), dtype=bool)
     used[kept.reshape(-1)] = True
     remap = np.cumsum(used) - 1
-    trimmed = Mesh(np.asarray(mesh.vertices)[used], remap[kept])
+    trimmed = Mesh(all_vertices[used], remap[kept])
     trimmed, n_split = split_nonmanifold_vertices(trimmed)
-    info.update(faces_removed=int(remove.sum()), vertices_split=n_split)
+    info["vertices_split"] = n_split
     return trimmed, info

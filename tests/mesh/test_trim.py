@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import numpy as np
+from scipy.spatial import cKDTree
 
 from recon.extract.marching_cubes import marching_cubes
 from recon.mesh.halfedge import validate_connectivity
@@ -42,12 +43,22 @@ def test_flap_beyond_the_data_is_removed_and_supported_part_kept():
     sheet, h = _plane_mesh()
     rng = np.random.default_rng(0)
     data = np.column_stack([rng.uniform(-0.1, 0.5, 20000), rng.uniform(-0.1, 1.1, 20000), np.zeros(20000)])
-    trimmed, info = trim_unsupported(sheet, data, radius=2 * h)
-    assert info["faces_removed"] > 0
+    radius = 2 * h
+    trimmed, info = trim_unsupported(sheet, data, radius=radius)
+    assert info["faces_removed"] > 0 and info["faces_clipped"] > 0
     x = trimmed.vertices[:, 0]
-    # faces with one supported vertex stay, so the edge may reach one face width (sqrt(2) h) further
-    assert x.max() < 0.5 + 2 * h + np.sqrt(2) * h + 1e-9
+    edge = data[:, 0].max()
+    # the cut follows the support's edge (distance interpolated along the cut edges),
+    # not whole faces up to a face width (sqrt(2) h) beyond it
+    assert edge + radius - 0.1 * h < x.max() < edge + radius + 0.1 * h
+    d = cKDTree(data).query(trimmed.vertices)[0]
+    assert d.max() < radius + 0.1 * h
     assert x.min() < -0.1 + 1e-9  # the supported part is untouched, to the sheet's own border
+    # what is kept is the sheet up to the cut: area (1.2 wide) to within the cut's zigzag
+    kept_area = float(np.linalg.norm(np.cross(*(trimmed.vertices[trimmed.faces[:, 1:]]
+                                                 - trimmed.vertices[trimmed.faces[:, :1]]).transpose(1, 0, 2)),
+                                     axis=1).sum() / 2)
+    assert abs(kept_area - 1.2 * (edge + radius + 0.1)) < 1.2 * 0.1 * h
     t = analyze_mesh(trimmed)
     assert t["nonmanifold_vertices"] == 0 and t["nonmanifold_edges"] == 0 and t["oriented"]
     validate_connectivity(trimmed, require_manifold=True)
