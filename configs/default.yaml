@@ -23,6 +23,7 @@ sdf:
   method: simls               # hoppe (nearest tangent plane) | imls (weighted average) | simls (imls, bias-cancelled)
   k: 8                        # neighbours for the sampling-spacing estimate (sets band and imls width)
   band: null                  # data-proximity band in world units (null = from the sampling density)
+  adaptive_sigma: true        # widen the imls Gaussian where samples are sparser (never narrower than global)
   close_holes: false          # seal data holes wider than the band (watertight, less faithful there)
 
 trim:

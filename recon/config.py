@@ -75,6 +75,8 @@ class SDFConfig:
     """Neighbours used to estimate the sampling spacing (which sets the band and the imls width)."""
     band: float | None = None
     """Data-proximity band in world units; null = set from the sampling density."""
+    adaptive_sigma: bool = True
+    """Widen the imls/simls Gaussian where the samples are sparser than the global spacing (never narrower)."""
     close_holes: bool = False
     """Seal holes in the data wider than the band so the mesh is watertight (less faithful there)."""
 

@@ -298,7 +298,7 @@ def reconstruct(
 
             grid = sample_sdf_octree(
                 cloud.points, normals, depth=octree_depth(g), method=s.method, k=s.k, band=s.band,
-                max_memory=max_memory,
+                adaptive_sigma=s.adaptive_sigma, max_memory=max_memory,
             )
         else:
             grid = sample_sdf(
@@ -309,6 +309,7 @@ def reconstruct(
                 method=s.method,
                 k=s.k,
                 band=s.band,
+                adaptive_sigma=s.adaptive_sigma,
                 close_holes=s.close_holes,
                 max_memory=max_memory,
             )

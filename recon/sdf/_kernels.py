@@ -58,10 +58,13 @@ def evaluate_window(points, normals, origin, h, band, sigma, method, bx, by, bz,
     1. nearest sample and squared distance ``dmin**2`` (ties keep the earlier
        sample: replaced only on ``<``);
     2. (``method`` 1, 2) Gaussian-weighted sums of the tangent-plane terms, the
-       weight of sample ``i`` at ``g`` being ``exp(-(|g - o_i|**2 - dmin**2) / sigma**2)``:
-       relative to the nearest sample, so nothing underflows however wide the
+       weight of sample ``i`` at ``g`` being
+       ``exp(-(|g - o_i|**2 / sigma_i**2 - ref))`` with ``ref`` the smallest
+       ``|g - o_j|**2 / sigma_j**2`` met so far (starting from the nearest
+       sample's, and the sums rescaled when a wider sample lowers it): so the
+       largest weight is 1, nothing overflows or underflows however wide the
        band is, and the constant factor cancels in every ratio taken.  Weights
-       below ``exp(-12)`` are skipped.
+       below ``exp(-12)`` relative to the reference are skipped.
 
     Then ``hoppe`` (0) is ``(g - o) . n`` of the nearest sample, ``imls`` (1)
     and ``simls`` (2) come from :func:`weighted_values`; clipped to
@@ -72,8 +75,10 @@ def evaluate_window(points, normals, origin, h, band, sigma, method, bx, by, bz,
     points, normals : (N, 3) float64
         All samples; normals of unit length.
     origin : (3,) float64
-    h, band, sigma : float
-        Grid spacing, band and Gaussian width, world units.
+    h, band : float
+        Grid spacing and band, world units.
+    sigma : (N,) float64
+        Gaussian width of each sample, world units (``recon.sdf.grid.sample_widths``).
     method : int
         0 hoppe, 1 imls, 2 simls.
     bx, by, bz, lx, ly, lz : int
@@ -148,12 +153,11 @@ def evaluate_window(points, normals, origin, h, band, sigma, method, bx, by, bz,
             gy = origin[1] + h * j - points[s, 1]
             gz = origin[2] + h * k - points[s, 2]
             hop[u] = gx * normals[s, 0] + gy * normals[s, 1] + gz * normals[s, 2]
-            d2min[u] = np.float64(d2[t])
+            d2min[u] = np.float64(d2[t]) / (sigma[s] * sigma[s])
     if method == 0:
         vals = hop
     else:
         acc = np.zeros((m, 8), np.float64)
-        inv_s2 = 1.0 / (sigma * sigma)
         for q in range(samples.shape[0]):
             s = samples[q]
             px = points[s, 0]
@@ -162,6 +166,7 @@ def evaluate_window(points, normals, origin, h, band, sigma, method, bx, by, bz,
             n0 = normals[s, 0]
             n1 = normals[s, 1]
             n2 = normals[s, 2]
+            inv_s2 = 1.0 / (sigma[s] * sigma[s])
             cx = (px - origin[0]) / h
             cy = (py - origin[1]) / h
             cz = (pz - origin[2]) / h
@@ -186,9 +191,17 @@ def evaluate_window(points, normals, origin, h, band, sigma, method, bx, by, bz,
                         gx = origin[0] + h * i - px
                         gy = origin[1] + h * j - py
                         gz = origin[2] + h * k - pz
-                        arg = (gx * gx + gy * gy + gz * gz - d2min[t]) * inv_s2
+                        arg = (gx * gx + gy * gy + gz * gz) * inv_s2 - d2min[t]
                         if arg > _WEIGHT_CUTOFF:
                             continue
+                        if arg < 0.0:
+                            # a wider sample outweighs the nearest: rescale the sums to it
+                            # (streaming log-sum-exp), so no weight overflows
+                            scale = math.exp(arg)
+                            for c in range(8):
+                                acc[t, c] *= scale
+                            d2min[t] += arg
+                            arg = 0.0
                         w = math.exp(-arg)
                         acc[t, 0] += w
                         acc[t, 1] += w * (gx * n0 + gy * n1 + gz * n2)

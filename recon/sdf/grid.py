@@ -194,7 +194,7 @@ def _check_resolution(resolution) -> int:
     return n
 
 
-def estimate_spacing(points, k: int = 8) -> float:
+def estimate_spacing(points, k: int = 8, *, local: bool = False):
     """Mean distance between neighbouring samples of a surface.
 
     ``sqrt(pi / k)`` times the median distance to the k-th nearest neighbour
@@ -205,27 +205,74 @@ def estimate_spacing(points, k: int = 8) -> float:
     ----------
     points : (N, 3) float64
     k : int, default: 8
+    local : bool, default: False
+        Also return every sample's own spacing, the same formula on its own k-th
+        neighbour distance averaged over its k neighbours (one tree serves both).
 
     Returns
     -------
-    float
+    spacing : float
+    local_spacing : (N,) float64
+        Only with ``local``.
     """
     pts = _as_points(points, "points")
     if len(pts) <= k:
         raise InvalidInputError(f"need more than k={k} points to estimate their spacing, got {len(pts)}")
     tree = cKDTree(pts)
-    if len(pts) > _SPACING_SUBSET:
-        pick = np.linspace(0, len(pts) - 1, _SPACING_SUBSET).astype(np.int64)
-        query = pts[pick]
+    pick = np.linspace(0, len(pts) - 1, _SPACING_SUBSET).astype(np.int64) if len(pts) > _SPACING_SUBSET else None
+    if local:
+        dist, idx = tree.query(pts, k=k + 1, workers=-1)
+        sub = dist[pick] if pick is not None else dist
     else:
-        query = pts
-    dist, _ = tree.query(query, k=k + 1)
-    rk = float(np.median(dist[:, k]))
+        sub, _ = tree.query(pts[pick] if pick is not None else pts, k=k + 1)
+    rk = float(np.median(sub[:, k]))
     if rk <= 0:
         raise InvalidInputError(
             f"points are mostly duplicates: the median distance to the {k}-th neighbour is 0"
         )
-    return rk * math.sqrt(math.pi / k)
+    scale = math.sqrt(math.pi / k)
+    if not local:
+        return rk * scale
+    return rk * scale, (dist[:, k] * scale)[idx].mean(axis=1)
+
+
+def sample_widths(spacing, sigma_factor, local_spacing=None):
+    """Gaussian width of every sample for ``"imls"``/``"simls"``, world units.
+
+    ``sigma_factor * max(spacing, s_i)`` with ``s_i`` the local spacing at sample
+    ``i`` (``estimate_spacing(..., local=True)``): where a scan is sparse (grazing
+    angles, the rims of its coverage) the average then takes in as many samples
+    as elsewhere, instead of following the nearest one's noise.  Never narrower
+    than the global width, so densely sampled detail is kept.
+
+    Parameters
+    ----------
+    spacing, sigma_factor : float
+    local_spacing : (N,) float64
+        In the order the kernels will see the samples (after :func:`block_order`).
+
+    Returns
+    -------
+    (N,) float64, C-contiguous
+    """
+    sigma = float(sigma_factor) * float(spacing)
+    return np.ascontiguousarray(np.maximum(sigma, float(sigma_factor) * np.asarray(local_spacing, dtype=np.float64)))
+
+
+def sampler_spacing(pts, k, adaptive):
+    """``(spacing, local spacing or None)``: one kNN query serves both (shared by both samplers)."""
+    if adaptive:
+        return estimate_spacing(pts, k=int(k), local=True)
+    return estimate_spacing(pts, k=int(k)), None
+
+
+def order_samples(pts, nrm, origin, h, band, shape, spacing, sigma_factor, local):
+    """Samples, normals and their Gaussian widths in :func:`block_order` (shared by both samplers)."""
+    if local is None:
+        pts, nrm = block_order(pts, nrm, origin, h, band, shape)
+        return pts, nrm, np.full(len(pts), float(sigma_factor) * spacing)
+    pts, nrm, local = block_order(pts, nrm, origin, h, band, shape, local)
+    return pts, nrm, sample_widths(spacing, sigma_factor, local)
 
 
 def check_sampler_inputs(points, normals, *, method, k, band, band_factor, band_voxels, sigma_factor):
@@ -287,8 +334,8 @@ def fit_band(pts, spacing, *, resolution, voxel_size, band, band_factor, band_vo
     return origin, h, shape, bw, padding
 
 
-def block_order(pts, nrm, origin, h, band, shape):
-    """Samples (and normals) sorted into blocks about a band wide, stably.
+def block_order(pts, nrm, origin, h, band, shape, *extra):
+    """Samples (and normals, and any ``extra`` per-sample arrays) sorted into blocks about a band wide, stably.
 
     Neighbouring samples then scatter into the same cache lines (3-4x faster than arbitrary
     order); the order also fixes the summation order, so the dense grid and the octree must
@@ -297,7 +344,7 @@ def block_order(pts, nrm, origin, h, band, shape):
     block = h * max(1, int(math.ceil(band / h)))
     cell = np.floor((pts - origin) / block).astype(np.int64)
     order = np.argsort((cell[:, 0] * (shape[1] + 1) + cell[:, 1]) * (shape[2] + 1) + cell[:, 2], kind="stable")
-    return np.ascontiguousarray(pts[order]), np.ascontiguousarray(nrm[order])
+    return tuple(np.ascontiguousarray(a[order]) for a in (pts, nrm, *extra))
 
 
 def sample_sdf(
@@ -312,6 +359,7 @@ def sample_sdf(
     band_factor=2.5,
     band_voxels=2.0,
     sigma_factor=1.0,
+    adaptive_sigma=True,
     close_holes=False,
     close_holes_steps=3,
     sign_tolerance=0.05,
@@ -353,6 +401,9 @@ def sample_sdf(
         See ``band``.
     sigma_factor : float, default: 1.0
         Gaussian width of ``"imls"``/``"simls"`` in units of the spacing.
+    adaptive_sigma : bool, default: True
+        Widen each sample's Gaussian where the local spacing is larger than the
+        global one (see :func:`sample_widths`).
     close_holes : bool, default: False
         Seal holes in the data wider than the band by growing the band inside
         the regions where inside and outside meet (module docstring, step 6).
@@ -384,7 +435,7 @@ def sample_sdf(
     if voxel_size is None:
         resolution = _check_resolution(resolution)
 
-    spacing = estimate_spacing(pts, k=int(k))
+    spacing, local = sampler_spacing(pts, k, adaptive_sigma and method != "hoppe")
     sigma = float(sigma_factor) * spacing
 
     # close_holes grows the band once (step 6): leave room for it inside the padding.
@@ -411,19 +462,21 @@ def sample_sdf(
             f"over max_memory={max_memory / 2**20:.0f} MiB; lower the resolution"
         )
 
-    pts, nrm = block_order(pts, nrm, origin, h, bw, shape)
+    pts, nrm, widths = order_samples(pts, nrm, origin, h, bw, shape, spacing, sigma_factor, local)
 
     info = {
         "method": method,
         "spacing": spacing,
         "sigma": sigma,
+        "sigma_adaptive": local is not None,
+        "sigma_p99": float(np.percentile(widths, 99)) if len(widths) else sigma,
         "band": bw,
         "padding": padding,
         "k": int(k),
         "close_holes": bool(close_holes),
     }
     values = np.full(shape, np.nan, dtype=np.float32)
-    n_band = _evaluate(pts, nrm, origin, h, shape, bw, method, sigma, values)
+    n_band = _evaluate(pts, nrm, origin, h, shape, bw, method, widths, values)
     # the field is finite at every band point (the nearest sample's weight is ~1), so the band is where it is
     vflat = values.reshape(-1)
     flat = _kernels.defined_indices(vflat)
@@ -456,7 +509,7 @@ def sample_sdf(
         # inside the open regions (disjoint from the evaluated points, which were defined).
         vflat[:] = np.nan
         vflat[flat] = evaluated
-        n_grow = _evaluate(pts, nrm, origin, h, shape, band_now, method, sigma, values, mask=open_mask)
+        n_grow = _evaluate(pts, nrm, origin, h, shape, band_now, method, widths, values, mask=open_mask)
         info["points_evaluated"] += n_grow
         del open_mask
         n_flat = len(flat) + n_grow
@@ -557,6 +610,8 @@ def _evaluate(pts, nrm, origin, h, shape, band, method, sigma, values, mask=None
 
     Parameters
     ----------
+    sigma : (N,) float64
+        Per-sample Gaussian widths (:func:`sample_widths`).
     values : (nx, ny, nz) float32, C-contiguous, in/out
         Points outside the band (or the mask) are not touched.
     mask : (nx * ny * nz,) bool, optional
@@ -574,7 +629,7 @@ def _evaluate(pts, nrm, origin, h, shape, band, method, sigma, values, mask=None
     # bricks differ widely in work: hand them to the threads one at a time, not in equal runs
     old_chunk = numba.set_parallel_chunksize(1)
     try:
-        _kernels.evaluate_grid(pts, nrm, origin, float(h), nx, ny, nz, float(band), float(sigma),
+        _kernels.evaluate_grid(pts, nrm, origin, float(h), nx, ny, nz, float(band), sigma,
                                _METHOD_CODE[method], _BRICK, brick_lo, start, samples, mask, values.reshape(-1),
                                n_written)
     finally:

@@ -109,7 +109,7 @@ from scipy import ndimage
 from recon.errors import InvalidInputError, ResourceLimitError
 from recon.sdf import _octree_kernels as _ok
 from recon.sdf.grid import (
-    _check_resolution, block_order, brick_pairs, check_sampler_inputs, estimate_spacing, fit_band,
+    _check_resolution, brick_pairs, check_sampler_inputs, fit_band, order_samples, sampler_spacing,
 )
 
 BRICK = 32
@@ -288,6 +288,7 @@ def sample_sdf_octree(
     band_factor=2.5,
     band_voxels=2.0,
     sigma_factor=1.0,
+    adaptive_sigma=True,
     max_memory=None,
     coarsest_level=None,
 ):
@@ -302,7 +303,7 @@ def sample_sdf_octree(
     depth : int
         Finest level: ``2**depth`` cells along the longest side of the padded
         box, the grid of ``sample_sdf(..., resolution=2**depth)``; 3..11.
-    k, method, band, band_factor, band_voxels, sigma_factor
+    k, method, band, band_factor, band_voxels, sigma_factor, adaptive_sigma
         As in :func:`recon.sdf.grid.sample_sdf` (same defaults, same meaning).
     max_memory : int, optional
         Bytes; refuse with :class:`~recon.errors.ResourceLimitError` when the
@@ -333,11 +334,11 @@ def sample_sdf_octree(
     resolution = 2**depth
 
     # Geometry, band and sample order: the statements of sample_sdf, so that every number matches.
-    spacing = estimate_spacing(pts, k=int(k))
+    spacing, local = sampler_spacing(pts, k, adaptive_sigma and method != "hoppe")
     sigma = float(sigma_factor) * spacing
     origin, h, shape, bw, padding = fit_band(pts, spacing, resolution=resolution, voxel_size=None, band=band,
                                              band_factor=band_factor, band_voxels=band_voxels)
-    pts, nrm = block_order(pts, nrm, origin, h, bw, shape)
+    pts, nrm, widths = order_samples(pts, nrm, origin, h, bw, shape, spacing, sigma_factor, local)
     nx, ny, nz = shape
     bits = depth + 1
     if coarsest_level is None:
@@ -371,7 +372,7 @@ def sample_sdf_octree(
     timings["bricks"] = time.perf_counter() - t
 
     t = time.perf_counter()
-    parts = _evaluate_levels(pts, nrm, origin, h, shape, bw, sigma, _METHOD_CODE[method], depth, coarsest,
+    parts = _evaluate_levels(pts, nrm, origin, h, shape, bw, widths, _METHOD_CODE[method], depth, coarsest,
                              (brick_ids, pair_start, pair_sample, nb_axes, bsize))
     parts["n_band_owned"] = int(n_band.sum())
     timings["evaluate"] = time.perf_counter() - t
@@ -405,6 +406,8 @@ def sample_sdf_octree(
         "method": method,
         "spacing": spacing,
         "sigma": sigma,
+        "sigma_adaptive": local is not None,
+        "sigma_p99": float(np.percentile(widths, 99)) if len(widths) else sigma,
         "band": bw,
         "band_voxels": bw / h,
         "padding": padding,
@@ -566,7 +569,7 @@ def _evaluate_chunk(pts, nrm, origin, hl, shape_l, band, sigma, method, q, pairs
     vals = np.empty((m, (BLOCK + 1) ** 3), dtype=np.float32)
     n_band = np.zeros(m, dtype=np.int64)
     nx, ny, nz = shape_l
-    _ok.evaluate_blocks(pts, nrm, origin, float(hl), nx, ny, nz, float(band), float(sigma), method, BLOCK,
+    _ok.evaluate_blocks(pts, nrm, origin, float(hl), nx, ny, nz, float(band), sigma, method, BLOCK,
                         np.ascontiguousarray(q * BLOCK), first, end, smp, vals, n_band)
     return vals, n_band
 

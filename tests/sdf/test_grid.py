@@ -428,3 +428,50 @@ def test_hole_closing_is_the_same_whatever_the_thread_count():
     assert a.info["fill_dropped"] > 0 and a.info["seal_radius_voxels"] > 0  # every stage ran
     assert np.array_equal(a.values, b.values, equal_nan=True)
     assert a.info == b.info
+
+
+def _two_density_plane(seed=0, noise=0.004):
+    """Samples of the plane z = 0: dense for x < 0, 16x sparser for x > 0, with normal noise in z."""
+    rng = np.random.default_rng(seed)
+    dense = np.column_stack([rng.uniform(-1, 0, 32000), rng.uniform(-1, 1, 32000)])
+    sparse = np.column_stack([rng.uniform(0, 1, 2000), rng.uniform(-1, 1, 2000)])
+    xy = np.concatenate([dense, sparse])
+    p = np.column_stack([xy, rng.normal(0.0, noise, len(xy))])
+    n = np.tile([0.0, 0.0, 1.0], (len(p), 1))
+    return p, n
+
+
+def test_local_spacing_follows_the_density():
+    p, _ = _two_density_plane(noise=0.0)
+    spacing, local = estimate_spacing(p, local=True)
+    assert spacing == estimate_spacing(p)  # the same global figure either way
+    dense, sparse = local[p[:, 0] < -0.1], local[p[:, 0] > 0.1]
+    # 1 / sqrt(density): 16x sparser is 4x the spacing
+    assert np.median(dense) == pytest.approx(1 / np.sqrt(16000), rel=0.15)
+    assert np.median(sparse) == pytest.approx(4 / np.sqrt(16000), rel=0.15)
+
+
+def test_adaptive_sigma_averages_the_noise_of_sparse_samples():
+    p, n = _two_density_plane()
+    errs = {}
+    for adaptive in (False, True):
+        g = sample_sdf(p, n, resolution=96, adaptive_sigma=adaptive)
+        m = mesh_of(g)
+        v = m.vertices[(m.vertices[:, 0] > 0.2) & (m.vertices[:, 0] < 0.8) & (np.abs(m.vertices[:, 1]) < 0.8)]
+        errs[adaptive] = np.sqrt(np.mean(v[:, 2] ** 2))
+        assert g.info["sigma_adaptive"] is adaptive
+    # the plane is z = 0: where the samples are sparse the wider average is closer to it
+    assert errs[True] < 0.7 * errs[False], errs
+
+
+def test_adaptive_sigma_keeps_uniform_sampling_as_it_was(sphere_samples):
+    p, n = sphere_samples
+    a = sample_sdf(p, n, resolution=48, adaptive_sigma=True)
+    b = sample_sdf(p, n, resolution=48, adaptive_sigma=False)
+    assert a.info["sigma_p99"] < 1.3 * a.info["sigma"]
+    both = np.isfinite(a.values) & np.isfinite(b.values)
+    assert np.array_equal(np.isfinite(a.values), np.isfinite(b.values))
+    diff = np.abs(a.values[both] - b.values[both]) / a.voxel_size
+    assert diff.max() < 0.15 and diff.mean() < 0.005  # widened only where the random sampling thins
+    ra, rb = (np.abs(np.linalg.norm(mesh_of(g).vertices, axis=1) - 1.0).mean() for g in (a, b))
+    assert ra < 1.05 * rb  # and the mesh as accurate
