@@ -149,25 +149,56 @@ def octree_depth(grid_cfg) -> int:
     return max(3, int(np.ceil(np.log2(grid_cfg.resolution))))
 
 
-def _vertex_to_mesh_max(points: np.ndarray, mesh: Mesh, tol: float) -> float:
+def grid_edge_keys(vertices: np.ndarray, origin, h: float, shape) -> np.ndarray:
+    """Id of the grid edge each vertex lies on (marching cubes puts every vertex on one), or -1.
+
+    Two of a vertex's grid coordinates are integers (to 1e-3 voxel: scikit-image's float32
+    positions included); the edge is the one from the lower grid point along the third axis,
+    numbered ``((i * ny + j) * nz + k) * 3 + axis``.  A vertex on a grid point (all three
+    integer) or off the lattice gets -1.
+    """
+    g = (np.asarray(vertices, dtype=np.float64) - np.asarray(origin, dtype=np.float64)) / h
+    r = np.rint(g)
+    on = np.abs(g - r) < 1e-3
+    ok = on.sum(axis=1) == 2
+    axis = np.argmin(on, axis=1)
+    low = np.where(on, r, np.floor(g)).astype(np.int64)
+    _, ny, nz = shape
+    key = ((low[:, 0] * ny + low[:, 1]) * nz + low[:, 2]) * 3 + axis
+    return np.where(ok, key, -1)
+
+
+def _vertex_to_mesh_max(points: np.ndarray, point_keys: np.ndarray, mesh: Mesh, mesh_keys: np.ndarray,
+                        tol: float) -> float:
     """Largest distance from ``points`` to ``mesh``'s triangles, exact to within ``tol`` (an upper bound).
 
-    A point's distance to the triangles is at most its distance to the nearest vertex; where that is
-    already below ``tol`` (the two extractions share almost every vertex), the exact distance is
-    not computed and the vertex distance stands in for it.
+    A point's distance to the triangles is at most its distance to any vertex of the mesh; the two
+    extractions share almost every vertex (the same grid edge, :func:`grid_edge_keys`), and where
+    that shared vertex lies within ``tol`` its distance stands in for the exact one.  The rest (a
+    vertex scikit-image adds inside an ambiguous cell, any disagreement) are measured exactly.
     """
     from scipy.spatial import cKDTree
 
     from recon.mesh.distance import local_distance
 
+    points = np.asarray(points, dtype=np.float64)
     if len(points) == 0:
         return 0.0
-    d_vertex = cKDTree(np.asarray(mesh.vertices, dtype=np.float64)).query(points, workers=-1)[0]
-    far = d_vertex > tol
-    near_max = float(d_vertex[~far].max(initial=0.0))
+    mv = np.asarray(mesh.vertices, dtype=np.float64)
+    order = np.argsort(mesh_keys, kind="stable")
+    sk = mesh_keys[order]
+    pos = np.minimum(np.searchsorted(sk, point_keys), max(len(sk) - 1, 0))
+    matched = (point_keys >= 0) & (len(sk) > 0) & (sk[pos] == point_keys) if len(sk) else np.zeros(len(points), bool)
+    d_match = np.full(len(points), np.inf)
+    if matched.any():
+        d_match[matched] = np.linalg.norm(points[matched] - mv[order[pos[matched]]], axis=1)
+    far = d_match > tol
+    near_max = float(d_match[~far].max(initial=0.0))
     if not far.any():
         return near_max
-    return max(near_max, float(local_distance(np.asarray(points)[far], mesh, d_vertex[far]).max()))
+    tree = cKDTree(mv)
+    d_vertex = tree.query(points[far], workers=-1)[0]
+    return max(near_max, float(local_distance(points[far], mesh, d_vertex, tree=tree).max()))
 
 
 def compare_with_skimage(grid, mesh: Mesh) -> dict[str, Any]:
@@ -219,8 +250,10 @@ def compare_with_skimage(grid, mesh: Mesh) -> dict[str, Any]:
     theirs = Mesh(sk_verts, sk_faces)
     # vertices of each to the other's triangles: Lewiner may add a vertex inside an ambiguous
     # cell, which lies on our surface but is no vertex of ours
-    hausdorff = max(_vertex_to_mesh_max(mesh.vertices, theirs, 1e-4 * h),
-                    _vertex_to_mesh_max(sk_verts, mesh, 1e-4 * h))
+    keys_ours = grid_edge_keys(mesh.vertices, grid.origin, h, values.shape)
+    keys_sk = grid_edge_keys(sk_verts, grid.origin, h, values.shape)
+    hausdorff = max(_vertex_to_mesh_max(mesh.vertices, keys_ours, theirs, keys_sk, 1e-4 * h),
+                    _vertex_to_mesh_max(sk_verts, keys_sk, mesh, keys_ours, 1e-4 * h))
     area_ours = float(surface_area(mesh))
     area_sk = float(surface_area(theirs))
     return {

@@ -134,7 +134,7 @@ def _point_triangle_distance(p, a, b, c):
                               _segment_distance(p, c, a)])
 
 
-def local_distance(points, mesh: Mesh, bound) -> np.ndarray:
+def local_distance(points, mesh: Mesh, bound, *, tree=None) -> np.ndarray:
     """Exact distance from a few points to a mesh, given an upper bound of each (no Open3D).
 
     For points already known to lie within ``bound`` of the mesh (e.g. their distance to its
@@ -148,6 +148,8 @@ def local_distance(points, mesh: Mesh, bound) -> np.ndarray:
     mesh : Mesh
     bound : float or (N,) float
         An upper bound of each point's distance to the mesh.
+    tree : scipy.spatial.cKDTree, optional
+        Of the mesh's vertices, when the caller has one.
 
     Returns
     -------
@@ -162,17 +164,24 @@ def local_distance(points, mesh: Mesh, bound) -> np.ndarray:
         return np.zeros(0)
     edges = v[f] - v[f[:, [1, 2, 0]]]
     longest = float(np.sqrt(np.einsum("ijk,ijk->ij", edges, edges).max())) if len(f) else 0.0
-    near = cKDTree(v).query_ball_point(pts, bound + longest * (1 + 1e-9) + 1e-12)
-    # faces incident to each vertex, as CSR
-    order = np.argsort(f.reshape(-1), kind="stable")
-    starts = np.searchsorted(f.reshape(-1)[order], np.arange(len(v) + 1))
+    near = (tree if tree is not None else cKDTree(v)).query_ball_point(pts, bound + longest * (1 + 1e-9) + 1e-12)
+    # faces incident to each near vertex, as CSR over the candidate faces only (those touching one)
+    mark = np.zeros(len(v), dtype=bool)
+    for vs in near:
+        mark[vs] = True
+    cand = np.flatnonzero(mark[f].any(axis=1))
+    corner_vertex = f[cand].reshape(-1)
+    order = np.argsort(corner_vertex, kind="stable")
+    sorted_vertex = corner_vertex[order]
     pi, fi = [], []
     for i, vs in enumerate(near):
         if not vs:
             continue
-        faces_i = np.unique(np.concatenate([order[starts[j]:starts[j + 1]] // 3 for j in vs]))
+        vs = np.asarray(vs)
+        lo, hi = np.searchsorted(sorted_vertex, vs), np.searchsorted(sorted_vertex, vs, side="right")
+        faces_i = np.unique(np.concatenate([order[a:b] for a, b in zip(lo, hi)]) // 3)
         pi.append(np.full(len(faces_i), i))
-        fi.append(faces_i)
+        fi.append(cand[faces_i])
     out = np.full(len(pts), np.inf)
     if pi:
         pi, fi = np.concatenate(pi), np.concatenate(fi)

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from recon.mesh._kernels import triangle_area_sum
 from recon.mesh.mesh import Mesh
 from recon.mesh.topology import build_edge_table, collapsed_faces, validate_mesh
 
@@ -45,12 +46,11 @@ def triangle_aspect_ratios(vertices: np.ndarray, faces: np.ndarray) -> np.ndarra
 
 
 def surface_area(mesh: Mesh) -> float:
-    """Sum of the triangle areas of ``mesh`` (float64)."""
-    v = np.asarray(mesh.vertices, dtype=np.float64)
-    p = v[mesh.faces]
-    if not len(p):
+    """Sum of the triangle areas of ``mesh`` (float64, summed in face order)."""
+    faces = np.ascontiguousarray(mesh.faces, dtype=np.int64)
+    if not len(faces):
         return 0.0
-    return float(0.5 * np.linalg.norm(np.cross(p[:, 1] - p[:, 0], p[:, 2] - p[:, 0]), axis=1).sum())
+    return float(triangle_area_sum(np.ascontiguousarray(mesh.vertices, dtype=np.float64), faces))
 
 
 def mesh_statistics(mesh: Mesh) -> dict:

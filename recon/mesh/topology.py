@@ -49,9 +49,8 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 import numpy as np
-from scipy.sparse import coo_matrix
-from scipy.sparse.csgraph import connected_components
 
+from recon._unionfind import label_components
 from recon.errors import InvalidInputError
 from recon.mesh.mesh import Mesh
 
@@ -163,25 +162,18 @@ def build_edge_table(faces: np.ndarray, n_vertices: int, valid: np.ndarray | Non
     return EdgeTable(edges=edges, count=count, n_forward=n_forward, he_edge=he_edge, order=order)
 
 
-def _components(n: int, i: np.ndarray, j: np.ndarray) -> tuple[int, np.ndarray]:
+def _components(n: int, i: np.ndarray, j: np.ndarray, keep: np.ndarray | None = None) -> tuple[int, np.ndarray]:
+    """Components of the graph on ``n`` nodes with edges ``(i, j)``: ``(count, labels)``.
+
+    Nodes in ``keep`` (default: all) are numbered ``0..count-1`` in order of their component's
+    first node; the others get -1.
+    """
     if n == 0:
         return 0, np.zeros(0, dtype=np.int64)
-    g = coo_matrix((np.ones(i.shape[0], dtype=np.int8), (i, j)), shape=(n, n)).tocsr()
-    k, labels = connected_components(g, directed=False)
-    return int(k), labels.astype(np.int64)
-
-
-def _relabel(labels: np.ndarray, keep: np.ndarray) -> tuple[int, np.ndarray]:
-    """Labels of the ``keep`` entries renumbered 0.. in order of first appearance; -1 elsewhere."""
-    out = np.full(labels.shape[0], -1, dtype=np.int64)
-    if not keep.any():
-        return 0, out
-    kl = labels[keep]
-    uniq, first, inv = np.unique(kl, return_index=True, return_inverse=True)
-    rank = np.empty(uniq.shape[0], dtype=np.int64)
-    rank[np.argsort(first, kind="stable")] = np.arange(uniq.shape[0])
-    out[keep] = rank[inv]
-    return int(uniq.shape[0]), out
+    keep = np.ones(n, dtype=bool) if keep is None else np.ascontiguousarray(keep, dtype=bool)
+    count, labels = label_components(int(n), np.ascontiguousarray(i, dtype=np.int64),
+                                     np.ascontiguousarray(j, dtype=np.int64), keep)
+    return int(count), labels
 
 
 # --------------------------------------------------------------------------- the report
@@ -354,8 +346,7 @@ def check_mesh(mesh: Mesh, *, self_intersections: bool = False) -> TopologyRepor
     f1, f2 = h1 // 3, h2 // 3
 
     # components: faces through shared edges
-    _, flab = _components(nf, f1, f2)
-    n_comp, face_comp = _relabel(flab, valid) if nf else (0, np.zeros(0, np.int64))
+    n_comp, face_comp = _components(nf, f1, f2, valid)
 
     # fans: corners linked across each shared edge, on both of its endpoints
     src, _dst = halfedge_endpoints(faces)
@@ -366,9 +357,9 @@ def check_mesh(mesh: Mesh, *, self_intersections: bool = False) -> TopologyRepor
     c1_hi = np.where(src[h1] == lo, nxt(h1), h1)
     c2_lo = np.where(src[h2] == lo, h2, nxt(h2))
     c2_hi = np.where(src[h2] == lo, nxt(h2), h2)
-    _, clab = _components(3 * nf, np.concatenate([c1_lo, c1_hi]), np.concatenate([c2_lo, c2_hi]))
     valid_corner = np.repeat(valid, 3)
-    n_fans, fan_of_corner = _relabel(clab, valid_corner) if nf else (0, np.zeros(0, np.int64))
+    n_fans, fan_of_corner = _components(3 * nf, np.concatenate([c1_lo, c1_hi]), np.concatenate([c2_lo, c2_hi]),
+                                        valid_corner)
     fan_vertex = np.zeros(n_fans, dtype=np.int64)
     fan_comp = np.zeros(n_fans, dtype=np.int64)
     vc = np.flatnonzero(valid_corner)

@@ -17,9 +17,8 @@ vertex, so the result stays an oriented 2-manifold with boundary.
 from __future__ import annotations
 
 import numpy as np
-from scipy.sparse import coo_matrix
-from scipy.sparse.csgraph import connected_components
-
+from recon._unionfind import label_components
+from recon.mesh._kernels import interior_pairs
 from recon.mesh.mesh import Mesh
 
 
@@ -32,18 +31,7 @@ def _halfedges(faces: np.ndarray):
 
 def _interior_pairs(faces: np.ndarray, n_vertices: int):
     """Pairs of opposite halfedges (h1: a->b, h2: b->a) over edges used by exactly two faces."""
-    a, b = _halfedges(faces)
-    lo = np.minimum(a, b).astype(np.int64)
-    hi = np.maximum(a, b).astype(np.int64)
-    key = lo * n_vertices + hi
-    order = np.argsort(key, kind="stable")
-    k = key[order]
-    starts = np.flatnonzero(np.r_[True, k[1:] != k[:-1]])
-    counts = np.diff(np.r_[starts, len(k)])
-    two = starts[counts == 2]
-    h1, h2 = order[two], order[two + 1]
-    opposite = a[h1] == b[h2]  # consistently oriented pair
-    return h1[opposite], h2[opposite]
+    return interior_pairs(np.ascontiguousarray(faces, dtype=np.int64), int(n_vertices))
 
 
 def split_nonmanifold_vertices(mesh: Mesh) -> tuple[Mesh, int]:
@@ -75,8 +63,7 @@ def split_nonmanifold_vertices(mesh: Mesh) -> tuple[Mesh, int]:
     rows = np.concatenate([h1, nxt(h1)])
     cols = np.concatenate([nxt(h2), h2])
     n_c = 3 * n_f
-    graph = coo_matrix((np.ones(len(rows), dtype=np.int8), (rows, cols)), shape=(n_c, n_c))
-    _, fan = connected_components(graph, directed=False)
+    _, fan = label_components(n_c, rows, cols, np.ones(n_c, dtype=bool))
     vertex = faces.reshape(-1)
     # one output vertex per distinct (vertex, fan), as one int64 key sorted by vertex, then fan;
     # the first fan of each vertex keeps its index
@@ -149,8 +136,7 @@ def trim_unsupported(mesh: Mesh, points: np.ndarray, radius: float) -> tuple[Mes
         return mesh, info
     # the flap: components of unsupported vertices (over edges between two of them) with a seed
     both = out[a] & out[b]
-    graph = coo_matrix((np.ones(int(both.sum()), dtype=np.int8), (a[both], b[both])), shape=(n_v, n_v))
-    _, label = connected_components(graph, directed=False)
+    _, label = label_components(n_v, a[both], b[both], np.ones(n_v, dtype=bool))
     flap = np.isin(label, np.unique(label[seed])) & out
     in_flap = flap[faces]
     n_in = in_flap.sum(axis=1)

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import numpy as np
+import pytest
 from scipy.spatial import cKDTree
 
 from recon.extract.marching_cubes import marching_cubes
@@ -80,3 +81,43 @@ def test_unsupported_faces_enclosed_by_supported_ones_stay():
     hole = np.linalg.norm(data[:, :2] - 0.5, axis=1) < 0.2  # a gap in the data, inside the sheet
     trimmed, info = trim_unsupported(sheet, data[~hole], radius=2 * h)
     assert info["faces_removed"] == 0 and trimmed.n_faces == sheet.n_faces
+
+
+def _pairs_by_sorting(faces, n_vertices):
+    """Reference for the linear-time kernel: sort halfedges by undirected edge."""
+    a = faces.reshape(-1)
+    b = faces[:, [1, 2, 0]].reshape(-1)
+    key = np.minimum(a, b) * n_vertices + np.maximum(a, b)
+    order = np.argsort(key, kind="stable")
+    k = key[order]
+    starts = np.flatnonzero(np.r_[True, k[1:] != k[:-1]])
+    counts = np.diff(np.r_[starts, len(k)])
+    two = starts[counts == 2]
+    h1, h2 = order[two], order[two + 1]
+    opposite = a[h1] == b[h2]
+    return h1[opposite], h2[opposite]
+
+
+@pytest.mark.parametrize("name", ["tetrahedron", "torus", "open_cone", "bowtie", "three_faces_on_edge",
+                                  "flipped_face", "duplicated_face", "mobius", "degenerate_face"])
+def test_interior_pairs_kernel_equals_sorting(name):
+    from recon.mesh._kernels import interior_pairs
+
+    m = getattr(mesh_fixtures, name)()
+    faces = np.ascontiguousarray(m.faces, dtype=np.int64)
+    got = interior_pairs(faces, m.n_vertices)
+    want = _pairs_by_sorting(faces, m.n_vertices)
+    np.testing.assert_array_equal(got[0], want[0])
+    np.testing.assert_array_equal(got[1], want[1])
+
+
+def test_interior_pairs_kernel_on_a_shuffled_marching_cubes_mesh():
+    from recon.mesh._kernels import interior_pairs
+
+    sheet, _ = _plane_mesh()
+    rng = np.random.default_rng(3)
+    faces = np.ascontiguousarray(sheet.faces[rng.permutation(sheet.n_faces)], dtype=np.int64)
+    got = interior_pairs(faces, sheet.n_vertices)
+    want = _pairs_by_sorting(faces, sheet.n_vertices)
+    np.testing.assert_array_equal(got[0], want[0])
+    np.testing.assert_array_equal(got[1], want[1])
