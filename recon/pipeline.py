@@ -105,11 +105,12 @@ def prepare_normals(cloud, cfg: PipelineConfig) -> tuple[np.ndarray, dict[str, A
     points = cloud.points
     info: dict[str, Any] = {"k": ncfg.k}
     given = cloud.normals is not None and not ncfg.reestimate
+    neighbors = None
     if given:
-        normals, n_fixed = complete_normals(points, cloud.normals, k=ncfg.k)
+        normals, n_fixed, neighbors = complete_normals(points, cloud.normals, k=ncfg.k, return_neighbors=True)
         info.update(source="file", reestimated=int(n_fixed))
     else:
-        normals = estimate_normals(points, k=ncfg.k)
+        normals, neighbors = estimate_normals(points, k=ncfg.k, return_neighbors=True)
         info.update(source="estimated", reestimated=int(len(points)))
 
     mode = ncfg.orientation
@@ -127,10 +128,11 @@ def prepare_normals(cloud, cfg: PipelineConfig) -> tuple[np.ndarray, dict[str, A
         return normals, info
     if mode == "viewpoint":
         normals, oinfo = orient_normals(
-            points, normals, k=ncfg.k, viewpoints=cloud.viewpoints, view_directions=cloud.view_directions
+            points, normals, k=ncfg.k, viewpoints=cloud.viewpoints, view_directions=cloud.view_directions,
+            neighbors=neighbors,
         )
     else:
-        normals, oinfo = orient_normals(points, normals, k=ncfg.k)
+        normals, oinfo = orient_normals(points, normals, k=ncfg.k, neighbors=neighbors)
     info.update(oinfo)
     return normals, info
 

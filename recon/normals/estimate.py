@@ -133,14 +133,10 @@ def knn(points: np.ndarray, k: int) -> np.ndarray:
     if np.all(codes[1:] >= codes[:-1]):
         return _knn_sorted(pts, codes, scale, lo, k)
     order = np.argsort(codes, kind="stable")
-    nbr = _knn_sorted(np.ascontiguousarray(pts[order]), codes[order], scale, lo, k)
-    out = np.empty_like(nbr)
-    for s in range(0, len(pts), CHUNK):  # chunks: order[nbr] is int64, twice nbr's size
-        out[order[s:s + CHUNK]] = order[nbr[s:s + CHUNK]]
-    return out
+    return _unsort_neighbors(_knn_sorted(np.ascontiguousarray(pts[order]), codes[order], scale, lo, k), order)
 
 
-def estimate_normals(points, *, k: int = 16, return_planarity: bool = False):
+def estimate_normals(points, *, k: int = 16, return_planarity: bool = False, return_neighbors: bool = False):
     """Unit normals (unoriented) by PCA over each point's k nearest neighbours.
 
     Parameters
@@ -150,6 +146,9 @@ def estimate_normals(points, *, k: int = 16, return_planarity: bool = False):
     k : int, default: 16
         Neighbours per point besides the point itself.
     return_planarity : bool, default: False
+    return_neighbors : bool, default: False
+        Also return the kNN it used (what :func:`knn` gives), for
+        :func:`recon.normals.orient.orient_normals` to reuse.
 
     Returns
     -------
@@ -174,17 +173,29 @@ def estimate_normals(points, *, k: int = 16, return_planarity: bool = False):
     n = len(pts)
     normals = np.empty((n, 3))
     planarity = np.empty(n)
-    _kernels.pca_normals(sorted_pts, _knn_sorted(sorted_pts, codes[order], scale, lo, k), normals, planarity)
+    nbr = _knn_sorted(sorted_pts, codes[order], scale, lo, k)
+    _kernels.pca_normals(sorted_pts, nbr, normals, planarity)
     out_n = np.empty_like(normals)
     out_n[order] = normals
-    if not return_planarity:
-        return out_n
-    out_p = np.empty_like(planarity)
-    out_p[order] = planarity
-    return out_n, out_p
+    out = [out_n]
+    if return_planarity:
+        out_p = np.empty_like(planarity)
+        out_p[order] = planarity
+        out.append(out_p)
+    if return_neighbors:
+        out.append(_unsort_neighbors(nbr, order))
+    return out[0] if len(out) == 1 else tuple(out)
 
 
-def complete_normals(points, normals, *, k: int = 16, reestimate: bool = False):
+def _unsort_neighbors(nbr: np.ndarray, order: np.ndarray) -> np.ndarray:
+    """kNN rows of points in ``order`` back in the input's indices and rows (as :func:`knn` returns them)."""
+    out = np.empty_like(nbr)
+    for s in range(0, len(order), CHUNK):  # chunks: order[nbr] is int64, twice nbr's size
+        out[order[s:s + CHUNK]] = order[nbr[s:s + CHUNK]]
+    return out
+
+
+def complete_normals(points, normals, *, k: int = 16, reestimate: bool = False, return_neighbors: bool = False):
     """Keep given normals, re-estimating the zero or non-finite ones (all of them if ``reestimate``).
 
     Parameters
@@ -194,22 +205,28 @@ def complete_normals(points, normals, *, k: int = 16, reestimate: bool = False):
         None re-estimates every normal.
     k : int, default: 16
     reestimate : bool, default: False
+    return_neighbors : bool, default: False
+        Also return ``knn(points, k)`` when every normal was re-estimated (None otherwise).
 
     Returns
     -------
     normals : (N, 3) float64
         Unit length.  Kept normals are renormalised, not re-signed.
     n_reestimated : int
+    neighbors : (N, k + 1) int32 or None, only if ``return_neighbors``
     """
     pts = _as_points(points, k, "complete_normals")
-    if normals is None or reestimate:
-        return estimate_normals(pts, k=k), len(pts)
-    nrm = np.array(normals, dtype=np.float64)
-    if nrm.shape != pts.shape:
-        raise InvalidInputError(f"complete_normals: normals must be {pts.shape} like points, got {nrm.shape}")
-    length = np.linalg.norm(nrm, axis=1)
-    bad = ~(np.isfinite(length) & (length > 1e-12))
-    nbad = int(bad.sum())
+    nrm = None
+    if normals is not None and not reestimate:
+        nrm = np.array(normals, dtype=np.float64)
+        if nrm.shape != pts.shape:
+            raise InvalidInputError(f"complete_normals: normals must be {pts.shape} like points, got {nrm.shape}")
+        length = np.linalg.norm(nrm, axis=1)
+        bad = ~(np.isfinite(length) & (length > 1e-12))
+        nbad = int(bad.sum())
+    if nrm is None or nbad == len(pts):  # nothing to keep: the full estimation (grid kNN)
+        est, nbr = estimate_normals(pts, k=k, return_neighbors=True)
+        return (est, len(pts), nbr) if return_neighbors else (est, len(pts))
     good = ~bad
     nrm[good] /= length[good, None]
     if nbad:
@@ -225,4 +242,4 @@ def complete_normals(points, normals, *, k: int = 16, reestimate: bool = False):
         ref = np.where(good[nb][..., None], nrm[nb], 0.0).sum(axis=1)
         flip = np.einsum("ij,ij->i", ref, out) < 0
         nrm[where[flip]] *= -1
-    return nrm, nbad
+    return (nrm, nbad, None) if return_neighbors else (nrm, nbad)

@@ -52,7 +52,7 @@ def _conflicts(normals, nbr) -> int:
     return int(_kernels.count_conflicts(normals, nbr))
 
 
-def orient_normals(points, normals, *, k: int = 16, viewpoints=None, view_directions=None):
+def orient_normals(points, normals, *, k: int = 16, viewpoints=None, view_directions=None, neighbors=None):
     """Orient normals consistently.
 
     Parameters
@@ -67,6 +67,9 @@ def orient_normals(points, normals, *, k: int = 16, viewpoints=None, view_direct
     view_directions : (N, 3) float, optional
         Unit vectors from the surface toward the sensor: flipped so that ``n . d >= 0``.
         Used when ``viewpoints`` is None.
+    neighbors : (N, k + 1) int, optional
+        ``knn(points, k)`` when the caller has it (``estimate_normals(...,
+        return_neighbors=True)``); the result is the same, the search is saved.
 
     Returns
     -------
@@ -82,9 +85,17 @@ def orient_normals(points, normals, *, k: int = 16, viewpoints=None, view_direct
     pts = _as_points(points, k, "orient_normals")
     n = len(pts)
     nrm = _unit_normals(normals, n, "orient_normals")
+    if neighbors is not None:
+        neighbors = np.asarray(neighbors)
+        if neighbors.shape != (n, k + 1) or neighbors.dtype.kind not in "iu" or \
+                (n and (neighbors.min() < 0 or neighbors.max() >= n)):
+            raise InvalidInputError(
+                f"orient_normals: neighbors must be ({n}, {k + 1}) indices into the points, got "
+                f"{neighbors.shape} {neighbors.dtype}"
+            )
     info: dict = {}
     if viewpoints is not None or view_directions is not None:
-        nbr = knn(pts, k)  # only for conflicting_edges
+        nbr = knn(pts, k) if neighbors is None else neighbors  # only for conflicting_edges
         if viewpoints is not None:
             vp = np.asarray(viewpoints, dtype=np.float64)
             if vp.shape not in ((3,), (n, 3)):
@@ -107,7 +118,12 @@ def orient_normals(points, normals, *, k: int = 16, viewpoints=None, view_direct
     order = spatial_order(pts)
     pts = pts[order]
     nrm = nrm[order]
-    nbr = knn(pts, k)
+    if neighbors is None:
+        nbr = knn(pts, k)
+    else:  # the same rows in Morton order, as knn(pts[order]) would give them
+        rank = np.empty(n, dtype=np.int32)
+        rank[order] = np.arange(n, dtype=np.int32)
+        nbr = rank[neighbors[order]]
     d1 = np.linalg.norm(pts[nbr[:, 1]] - pts, axis=1)
     med = float(np.median(d1))
     med = med if med > 0 else 1.0

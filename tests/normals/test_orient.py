@@ -157,3 +157,33 @@ def test_kruskal_forest_matches_scipy_minimum_spanning_tree():
     assert np.isclose(total, ref.sum(), rtol=1e-8)
     assert len(idx) // 2 == ref.nnz
     assert connected_components(ours)[0] == connected_components(g, directed=False)[0]
+
+
+def test_neighbors_from_the_estimation_give_the_same_orientation():
+    from recon.normals.estimate import complete_normals, knn
+
+    rng = np.random.default_rng(21)
+    p, true = torus(20_000, rng)
+    p = p + rng.normal(scale=2e-3, size=p.shape)
+    p = p[rng.permutation(len(p))]  # not in Morton order
+    normals, nbr = estimate_normals(p, k=16, return_neighbors=True)
+    np.testing.assert_array_equal(nbr, knn(p, 16))
+    # zero normals in a file are all re-estimated the same way, with the same neighbours
+    again, n_fixed, nbr2 = complete_normals(p, np.zeros_like(p), k=16, return_neighbors=True)
+    assert n_fixed == len(p)
+    np.testing.assert_array_equal(again, normals)
+    np.testing.assert_array_equal(nbr2, nbr)
+    for kwargs in ({}, {"view_directions": true}):
+        a, ia = orient_normals(p, normals, k=16, **kwargs)
+        b, ib = orient_normals(p, normals, k=16, neighbors=nbr, **kwargs)
+        np.testing.assert_array_equal(a, b)
+        assert ia == ib
+
+
+@pytest.mark.parametrize("bad", [np.zeros((10, 17), np.int32), np.full((100, 17), 100), np.zeros((100, 17)),
+                                 np.full((100, 17), -1)])
+def test_bad_neighbors_are_refused(bad):
+    rng = np.random.default_rng(22)
+    p, true = sphere(100, rng)
+    with pytest.raises(InvalidInputError, match="neighbors"):
+        orient_normals(p, true, k=16, neighbors=bad)
