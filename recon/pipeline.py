@@ -12,6 +12,7 @@ the README, section "The run report").
 
 from __future__ import annotations
 
+import math
 import resource
 import time
 from dataclasses import dataclass, field
@@ -96,8 +97,12 @@ def report_path_for(mesh_path: str | Path) -> Path:
     return mesh_path.with_name(mesh_path.stem + ".report.json")
 
 
-def prepare_normals(cloud, cfg: PipelineConfig) -> tuple[np.ndarray, dict[str, Any]]:
-    """Estimate (or keep) and orient the normals of a cleaned cloud, per ``cfg.normals``."""
+def prepare_normals(cloud, cfg: PipelineConfig, *, return_neighbors: bool = False):
+    """Estimate (or keep) and orient the normals of a cleaned cloud, per ``cfg.normals``.
+
+    Returns ``(normals, info)``, and with ``return_neighbors`` also the kNN of the points
+    (``knn(points, normals.k)``) when the estimation computed it, else None.
+    """
     from recon.normals.estimate import complete_normals, estimate_normals
     from recon.normals.orient import orient_normals
 
@@ -125,7 +130,7 @@ def prepare_normals(cloud, cfg: PipelineConfig) -> tuple[np.ndarray, dict[str, A
         )
     if mode == "keep":
         info.update(method="keep", components=None, flips=0, conflicting_edges=None)
-        return normals, info
+        return (normals, info, neighbors) if return_neighbors else (normals, info)
     if mode == "viewpoint":
         normals, oinfo = orient_normals(
             points, normals, k=ncfg.k, viewpoints=cloud.viewpoints, view_directions=cloud.view_directions,
@@ -134,7 +139,7 @@ def prepare_normals(cloud, cfg: PipelineConfig) -> tuple[np.ndarray, dict[str, A
     else:
         normals, oinfo = orient_normals(points, normals, k=ncfg.k, neighbors=neighbors)
     info.update(oinfo)
-    return normals, info
+    return (normals, info, neighbors) if return_neighbors else (normals, info)
 
 
 def default_memory_limit() -> float:
@@ -171,7 +176,7 @@ def grid_edge_keys(vertices: np.ndarray, origin, h: float, shape) -> np.ndarray:
 
 
 def _vertex_to_mesh_max(points: np.ndarray, point_keys: np.ndarray, mesh: Mesh, mesh_keys: np.ndarray,
-                        tol: float) -> float:
+                        tol: float, longest_edge: float) -> float:
     """Largest distance from ``points`` to ``mesh``'s triangles, exact to within ``tol`` (an upper bound).
 
     A point's distance to the triangles is at most its distance to any vertex of the mesh; the two
@@ -200,7 +205,8 @@ def _vertex_to_mesh_max(points: np.ndarray, point_keys: np.ndarray, mesh: Mesh, 
         return near_max
     tree = cKDTree(mv)
     d_vertex = tree.query(points[far], workers=-1)[0]
-    return max(near_max, float(local_distance(points[far], mesh, d_vertex, tree=tree).max()))
+    return max(near_max, float(local_distance(points[far], mesh, d_vertex, tree=tree,
+                                              longest_edge=longest_edge).max()))
 
 
 def compare_with_skimage(grid, mesh: Mesh) -> dict[str, Any]:
@@ -254,8 +260,10 @@ def compare_with_skimage(grid, mesh: Mesh) -> dict[str, Any]:
     # cell, which lies on our surface but is no vertex of ours
     keys_ours = grid_edge_keys(mesh.vertices, grid.origin, h, values.shape)
     keys_sk = grid_edge_keys(sk_verts, grid.origin, h, values.shape)
-    hausdorff = max(_vertex_to_mesh_max(mesh.vertices, keys_ours, theirs, keys_sk, 1e-4 * h),
-                    _vertex_to_mesh_max(sk_verts, keys_sk, mesh, keys_ours, 1e-4 * h))
+    # both meshes keep every triangle inside one cell: no edge is longer than its diagonal
+    diagonal = math.sqrt(3.0) * h * (1 + 1e-6)
+    hausdorff = max(_vertex_to_mesh_max(mesh.vertices, keys_ours, theirs, keys_sk, 1e-4 * h, diagonal),
+                    _vertex_to_mesh_max(sk_verts, keys_sk, mesh, keys_ours, 1e-4 * h, diagonal))
     area_ours = float(surface_area(mesh))
     area_sk = float(surface_area(theirs))
     return {
@@ -317,7 +325,7 @@ def reconstruct(
         raise InvalidInputError(f"{cloud.source}: only {cloud.n_points} usable points after cleaning; need at least 4")
 
     with timer.stage("normals"):
-        normals, normals_info = prepare_normals(cloud, cfg)
+        normals, normals_info, neighbors = prepare_normals(cloud, cfg, return_neighbors=True)
 
     g = cfg.grid
     s = cfg.sdf
@@ -333,7 +341,7 @@ def reconstruct(
 
             grid = sample_sdf_octree(
                 cloud.points, normals, depth=octree_depth(g), method=s.method, k=s.k, band=s.band,
-                adaptive_sigma=s.adaptive_sigma, max_memory=max_memory,
+                adaptive_sigma=s.adaptive_sigma, neighbors=neighbors, max_memory=max_memory,
             )
         else:
             grid = sample_sdf(
@@ -345,6 +353,7 @@ def reconstruct(
                 k=s.k,
                 band=s.band,
                 adaptive_sigma=s.adaptive_sigma,
+                neighbors=neighbors,
                 close_holes=s.close_holes,
                 max_memory=max_memory,
             )

@@ -134,7 +134,7 @@ def _point_triangle_distance(p, a, b, c):
                               _segment_distance(p, c, a)])
 
 
-def local_distance(points, mesh: Mesh, bound, *, tree=None) -> np.ndarray:
+def local_distance(points, mesh: Mesh, bound, *, tree=None, longest_edge=None) -> np.ndarray:
     """Exact distance from a few points to a mesh, given an upper bound of each (no Open3D).
 
     For points already known to lie within ``bound`` of the mesh (e.g. their distance to its
@@ -150,6 +150,9 @@ def local_distance(points, mesh: Mesh, bound, *, tree=None) -> np.ndarray:
         An upper bound of each point's distance to the mesh.
     tree : scipy.spatial.cKDTree, optional
         Of the mesh's vertices, when the caller has one.
+    longest_edge : float, optional
+        An upper bound of the mesh's edge lengths when the caller knows one (a marching-cubes
+        mesh: the cell diagonal); default: measured.
 
     Returns
     -------
@@ -162,8 +165,11 @@ def local_distance(points, mesh: Mesh, bound, *, tree=None) -> np.ndarray:
     bound = np.broadcast_to(np.asarray(bound, dtype=np.float64), (len(pts),))
     if len(pts) == 0:
         return np.zeros(0)
-    edges = v[f] - v[f[:, [1, 2, 0]]]
-    longest = float(np.sqrt(np.einsum("ijk,ijk->ij", edges, edges).max())) if len(f) else 0.0
+    if longest_edge is not None:
+        longest = float(longest_edge)
+    else:
+        edges = v[f] - v[f[:, [1, 2, 0]]]
+        longest = float(np.sqrt(np.einsum("ijk,ijk->ij", edges, edges).max())) if len(f) else 0.0
     near = (tree if tree is not None else cKDTree(v)).query_ball_point(pts, bound + longest * (1 + 1e-9) + 1e-12)
     # faces incident to each near vertex, as CSR over the candidate faces only (those touching one)
     mark = np.zeros(len(v), dtype=bool)

@@ -194,7 +194,7 @@ def _check_resolution(resolution) -> int:
     return n
 
 
-def estimate_spacing(points, k: int = 8, *, local: bool = False):
+def estimate_spacing(points, k: int = 8, *, local: bool = False, neighbors=None):
     """Mean distance between neighbouring samples of a surface.
 
     ``sqrt(pi / k)`` times the median distance to the k-th nearest neighbour
@@ -208,6 +208,10 @@ def estimate_spacing(points, k: int = 8, *, local: bool = False):
     local : bool, default: False
         Also return every sample's own spacing, the same formula on its own k-th
         neighbour distance averaged over its k neighbours (one tree serves both).
+    neighbors : (N, m) int, m > k, optional
+        Each point's nearest points, itself first, nearest first (``recon.normals.estimate.knn``
+        with at least ``k`` neighbours, e.g. the normals' own): used instead of a new search.
+        The figures are the same (distances to the k-th neighbour do not depend on tie order).
 
     Returns
     -------
@@ -218,14 +222,24 @@ def estimate_spacing(points, k: int = 8, *, local: bool = False):
     pts = _as_points(points, "points")
     if len(pts) <= k:
         raise InvalidInputError(f"need more than k={k} points to estimate their spacing, got {len(pts)}")
-    tree = cKDTree(pts)
     pick = np.linspace(0, len(pts) - 1, _SPACING_SUBSET).astype(np.int64) if len(pts) > _SPACING_SUBSET else None
-    if local:
-        dist, idx = tree.query(pts, k=k + 1, workers=-1)
-        sub = dist[pick] if pick is not None else dist
-    else:
-        sub, _ = tree.query(pts[pick] if pick is not None else pts, k=k + 1)
-    rk = float(np.median(sub[:, k]))
+    idx = None
+    if neighbors is not None:
+        nb = np.asarray(neighbors)
+        if nb.ndim != 2 or nb.shape[0] != len(pts) or nb.shape[1] <= k or nb.dtype.kind not in "iu" \
+                or nb.min() < 0 or nb.max() >= len(pts):
+            raise InvalidInputError(
+                f"neighbors must be ({len(pts)}, > {k}) indices into the points, got {nb.shape} {nb.dtype}"
+            )
+        idx = nb[:, :k + 1]
+        kth = np.linalg.norm(pts[idx[:, k]] - pts, axis=1)
+    elif local:
+        dist, idx = cKDTree(pts).query(pts, k=k + 1, workers=-1)
+        kth = dist[:, k]
+    else:  # the subset only
+        kth = cKDTree(pts).query(pts[pick] if pick is not None else pts, k=k + 1)[0][:, k]
+        pick = None
+    rk = float(np.median(kth[pick] if pick is not None else kth))
     if rk <= 0:
         raise InvalidInputError(
             f"points are mostly duplicates: the median distance to the {k}-th neighbour is 0"
@@ -233,7 +247,7 @@ def estimate_spacing(points, k: int = 8, *, local: bool = False):
     scale = math.sqrt(math.pi / k)
     if not local:
         return rk * scale
-    return rk * scale, (dist[:, k] * scale)[idx].mean(axis=1)
+    return rk * scale, (kth * scale)[idx].mean(axis=1)
 
 
 def sample_widths(spacing, sigma_factor, local_spacing=None):
@@ -259,11 +273,11 @@ def sample_widths(spacing, sigma_factor, local_spacing=None):
     return np.ascontiguousarray(np.maximum(sigma, float(sigma_factor) * np.asarray(local_spacing, dtype=np.float64)))
 
 
-def sampler_spacing(pts, k, adaptive):
+def sampler_spacing(pts, k, adaptive, neighbors=None):
     """``(spacing, local spacing or None)``: one kNN query serves both (shared by both samplers)."""
     if adaptive:
-        return estimate_spacing(pts, k=int(k), local=True)
-    return estimate_spacing(pts, k=int(k)), None
+        return estimate_spacing(pts, k=int(k), local=True, neighbors=neighbors)
+    return estimate_spacing(pts, k=int(k), neighbors=neighbors), None
 
 
 def order_samples(pts, nrm, origin, h, band, shape, spacing, sigma_factor, local):
@@ -360,6 +374,7 @@ def sample_sdf(
     band_voxels=2.0,
     sigma_factor=1.0,
     adaptive_sigma=True,
+    neighbors=None,
     close_holes=False,
     close_holes_steps=3,
     sign_tolerance=0.05,
@@ -404,6 +419,9 @@ def sample_sdf(
     adaptive_sigma : bool, default: True
         Widen each sample's Gaussian where the local spacing is larger than the
         global one (see :func:`sample_widths`).
+    neighbors : (N, m) int, m > k, optional
+        The points' kNN when the caller has it (e.g. from the normal estimation); saves the
+        spacing's own search, same result (see :func:`estimate_spacing`).
     close_holes : bool, default: False
         Seal holes in the data wider than the band by growing the band inside
         the regions where inside and outside meet (module docstring, step 6).
@@ -435,7 +453,7 @@ def sample_sdf(
     if voxel_size is None:
         resolution = _check_resolution(resolution)
 
-    spacing, local = sampler_spacing(pts, k, adaptive_sigma and method != "hoppe")
+    spacing, local = sampler_spacing(pts, k, adaptive_sigma and method != "hoppe", neighbors)
     sigma = float(sigma_factor) * spacing
 
     # close_holes grows the band once (step 6): leave room for it inside the padding.

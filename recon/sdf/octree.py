@@ -289,6 +289,7 @@ def sample_sdf_octree(
     band_voxels=2.0,
     sigma_factor=1.0,
     adaptive_sigma=True,
+    neighbors=None,
     max_memory=None,
     coarsest_level=None,
 ):
@@ -303,7 +304,7 @@ def sample_sdf_octree(
     depth : int
         Finest level: ``2**depth`` cells along the longest side of the padded
         box, the grid of ``sample_sdf(..., resolution=2**depth)``; 3..11.
-    k, method, band, band_factor, band_voxels, sigma_factor, adaptive_sigma
+    k, method, band, band_factor, band_voxels, sigma_factor, adaptive_sigma, neighbors
         As in :func:`recon.sdf.grid.sample_sdf` (same defaults, same meaning).
     max_memory : int, optional
         Bytes; refuse with :class:`~recon.errors.ResourceLimitError` when the
@@ -334,7 +335,7 @@ def sample_sdf_octree(
     resolution = 2**depth
 
     # Geometry, band and sample order: the statements of sample_sdf, so that every number matches.
-    spacing, local = sampler_spacing(pts, k, adaptive_sigma and method != "hoppe")
+    spacing, local = sampler_spacing(pts, k, adaptive_sigma and method != "hoppe", neighbors)
     sigma = float(sigma_factor) * spacing
     origin, h, shape, bw, padding = fit_band(pts, spacing, resolution=resolution, voxel_size=None, band=band,
                                              band_factor=band_factor, band_voxels=band_voxels)

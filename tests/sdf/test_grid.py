@@ -475,3 +475,20 @@ def test_adaptive_sigma_keeps_uniform_sampling_as_it_was(sphere_samples):
     assert diff.max() < 0.15 and diff.mean() < 0.005  # widened only where the random sampling thins
     ra, rb = (np.abs(np.linalg.norm(mesh_of(g).vertices, axis=1) - 1.0).mean() for g in (a, b))
     assert ra < 1.05 * rb  # and the mesh as accurate
+
+
+def test_spacing_from_given_neighbors_equals_its_own_search(torus_scan):
+    from recon.normals.estimate import knn
+
+    _, p, n = torus_scan
+    nbr = knn(p, 16)
+    s0, l0 = estimate_spacing(p, local=True)
+    s1, l1 = estimate_spacing(p, local=True, neighbors=nbr)
+    assert s1 == pytest.approx(s0, rel=1e-12)
+    np.testing.assert_allclose(l1, l0, rtol=1e-9)
+    assert estimate_spacing(p, neighbors=nbr) == pytest.approx(estimate_spacing(p), rel=1e-12)
+    a = sample_sdf(p, n, resolution=48)
+    b = sample_sdf(p, n, resolution=48, neighbors=nbr)
+    np.testing.assert_allclose(np.nan_to_num(b.values, nan=9.0), np.nan_to_num(a.values, nan=9.0), atol=1e-6)
+    with pytest.raises(InvalidInputError, match="neighbors"):
+        sample_sdf(p, n, resolution=48, neighbors=nbr[:, :5])
