@@ -28,6 +28,40 @@ def triangle_area_sum(v, f):
 
 
 @njit(cache=True)
+def face_geometry(v, f, valid, centroid, zero_area):
+    """Flag the ``valid`` faces of exactly zero area (``zero_area``, out); return the signed volume.
+
+    The volume is ``sum (a - c) . ((b - c) x (d - c)) / 6`` over the valid faces ``(a, b, d)``, about
+    ``centroid`` ``c`` (for accuracy), summed in face order.  A face has zero area when the cross
+    product of its edges from the first corner is exactly zero.
+    """
+    total = 0.0
+    for t in range(f.shape[0]):
+        if not valid[t]:
+            continue
+        a, b, c = f[t, 0], f[t, 1], f[t, 2]
+        ux = v[b, 0] - v[a, 0]
+        uy = v[b, 1] - v[a, 1]
+        uz = v[b, 2] - v[a, 2]
+        wx = v[c, 0] - v[a, 0]
+        wy = v[c, 1] - v[a, 1]
+        wz = v[c, 2] - v[a, 2]
+        if uy * wz - uz * wy == 0.0 and uz * wx - ux * wz == 0.0 and ux * wy - uy * wx == 0.0:
+            zero_area[t] = True
+        ax = v[a, 0] - centroid[0]
+        ay = v[a, 1] - centroid[1]
+        az = v[a, 2] - centroid[2]
+        bx = v[b, 0] - centroid[0]
+        by = v[b, 1] - centroid[1]
+        bz = v[b, 2] - centroid[2]
+        cx = v[c, 0] - centroid[0]
+        cy = v[c, 1] - centroid[1]
+        cz = v[c, 2] - centroid[2]
+        total += ax * (by * cz - bz * cy) + ay * (bz * cx - bx * cz) + az * (bx * cy - by * cx)
+    return total / 6.0
+
+
+@njit(cache=True)
 def interior_pairs(faces, n_vertices):
     """Opposite halfedge pairs ``(h1, h2)`` over the edges used by exactly two faces, consistently.
 

@@ -51,6 +51,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from recon._unionfind import label_components
+from recon.mesh._kernels import face_geometry
 from recon.errors import InvalidInputError
 from recon.mesh.mesh import Mesh
 
@@ -323,14 +324,13 @@ def check_mesh(mesh: Mesh, *, self_intersections: bool = False) -> TopologyRepor
 
     collapsed = collapsed_faces(faces)
     valid = ~collapsed
-    # zero area: exact, so that the verdict does not depend on a tolerance
-    if nf:
-        p = verts[faces]
-        cr = np.cross(p[:, 1] - p[:, 0], p[:, 2] - p[:, 0])
-        zero_area = valid & ~(cr != 0).any(axis=1)
-    else:
-        p = np.zeros((0, 3, 3))
-        zero_area = np.zeros(0, dtype=bool)
+    ref_valid = np.zeros(nv, dtype=bool)
+    ref_valid[faces[valid].ravel()] = True
+    # zero area (exact, so that the verdict does not depend on a tolerance) and the signed
+    # volume about the centroid of the used vertices (for accuracy), in one pass
+    centroid = verts[ref_valid].mean(axis=0) if ref_valid.any() else np.zeros(3)
+    zero_area = np.zeros(nf, dtype=bool)
+    vol = float(face_geometry(np.ascontiguousarray(verts), faces, valid, centroid, zero_area)) if nf else 0.0
     degenerate = np.flatnonzero(collapsed | zero_area)
 
     et = build_edge_table(faces, nv, valid)
@@ -417,14 +417,15 @@ def check_mesh(mesh: Mesh, *, self_intersections: bool = False) -> TopologyRepor
 
     referenced = np.zeros(nv, dtype=bool)
     referenced[faces.ravel()] = True
-    ref_valid = np.zeros(nv, dtype=bool)
-    ref_valid[faces[valid].ravel()] = True
     euler = int(ref_valid.sum()) - int(et.edges.shape[0]) + int(valid.sum())
 
     # duplicated faces: same vertex set as an earlier face
     vf = np.flatnonzero(valid)
     sf = np.sort(faces[vf], axis=1)
-    ordf = np.lexsort((sf[:, 2], sf[:, 1], sf[:, 0]))
+    if nv < 2**21:  # one 63-bit key per face: one argsort instead of a three-key lexsort
+        ordf = np.argsort((sf[:, 0] << 42) | (sf[:, 1] << 21) | sf[:, 2], kind="stable")
+    else:
+        ordf = np.lexsort((sf[:, 2], sf[:, 1], sf[:, 0]))
     ss = sf[ordf]
     dup_sorted = np.zeros(ss.shape[0], dtype=bool)
     if ss.shape[0] > 1:
@@ -432,10 +433,7 @@ def check_mesh(mesh: Mesh, *, self_intersections: bool = False) -> TopologyRepor
     # within each group of equal faces keep the smallest index as the original (lexsort is stable)
     duplicated = np.sort(vf[ordf[dup_sorted]])
 
-    # signed volume, about the centroid for accuracy
     if nf and valid.any():
-        q = p[valid] - verts[ref_valid].mean(axis=0)
-        vol = float(np.einsum("ij,ij->i", q[:, 0], np.cross(q[:, 1], q[:, 2])).sum() / 6.0)
         ext = float(np.ptp(verts[ref_valid], axis=0).max())
         vsign = 0 if abs(vol) <= 1e-12 * ext**3 else (1 if vol > 0 else -1)
     else:

@@ -65,9 +65,13 @@ def split_nonmanifold_vertices(mesh: Mesh) -> tuple[Mesh, int]:
     n_c = 3 * n_f
     _, fan = label_components(n_c, rows, cols, np.ones(n_c, dtype=bool))
     vertex = faces.reshape(-1)
+    n_fans = int(fan.max()) + 1
+    fan_vertex = np.zeros(n_fans, dtype=np.int64)
+    fan_vertex[fan] = vertex
+    if np.bincount(fan_vertex, minlength=mesh.n_vertices).max() <= 1:
+        return mesh, 0  # every vertex has one fan (the usual case): nothing to split
     # one output vertex per distinct (vertex, fan), as one int64 key sorted by vertex, then fan;
     # the first fan of each vertex keeps its index
-    n_fans = int(fan.max()) + 1
     keys, inverse = np.unique(vertex * n_fans + fan, return_inverse=True)
     pair_vertex = keys // n_fans
     first = np.r_[True, pair_vertex[1:] != pair_vertex[:-1]]
