@@ -47,6 +47,12 @@ def _unit_normals(normals, n, who):
     return np.ascontiguousarray(nrm / length[:, None])
 
 
+#: |cos| of the angle between a normal and its view direction below which the viewpoint's sign is not
+#: trusted (about 78.5 degrees off the view): the normal takes its confident neighbours' sign instead
+GRAZING_COS = 0.2
+_GRAZING_LAYERS = 8  # neighbour layers the confident signs spread into a grazing strip (then left as seen)
+
+
 def _conflicts(normals, nbr) -> int:
     """Undirected kNN edges whose normals disagree (dot < 0)."""
     return int(_kernels.count_conflicts(normals, nbr))
@@ -63,7 +69,10 @@ def orient_normals(points, normals, *, k: int = 16, viewpoints=None, view_direct
     k : int, default: 16
         Neighbours per point of the propagation graph (also used for ``conflicting_edges``).
     viewpoints : (3,) or (N, 3) float, optional
-        Sensor positions: each normal is flipped so that ``n . (vp - p) >= 0``.
+        Sensor positions: each normal is flipped so that ``n . (vp - p) >= 0``, except at
+        grazing angles (``|cos| < GRAZING_COS`` to the view), where the sign is a coin toss:
+        those take the sign of the sum of their already oriented kNN neighbours, layer by layer
+        from the confident ones (up to 8 layers; farther ones keep the viewpoint's sign).
     view_directions : (N, 3) float, optional
         Unit vectors from the surface toward the sensor: flipped so that ``n . d >= 0``.
         Used when ``viewpoints`` is None.
@@ -80,7 +89,8 @@ def orient_normals(points, normals, *, k: int = 16, viewpoints=None, view_direct
         the kNN graph; 1 for the viewpoint methods), ``flips`` (normals whose sign changed versus
         the input), ``conflicting_edges`` (undirected kNN edges with ``n_i . n_j < 0`` after
         orientation), ``component_flips`` (components whose propagated sign the outward test
-        reversed; mst only).
+        reversed; mst only), ``grazing`` and ``grazing_resigned`` (normals seen at a grazing
+        angle, and those of them whose sign their neighbours reversed; viewpoint methods only).
     """
     pts = _as_points(points, k, "orient_normals")
     n = len(pts)
@@ -109,8 +119,31 @@ def orient_normals(points, normals, *, k: int = 16, viewpoints=None, view_direct
             info["method"] = "view_direction"
         if not np.isfinite(toward).all():
             raise InvalidInputError(f"orient_normals: {info['method']}s contain NaN or infinite values")
-        flip = np.einsum("ij,ij->i", nrm, toward) < 0
+        dot = np.einsum("ij,ij->i", nrm, toward)
+        flip = dot < 0
         out = np.where(flip[:, None], -nrm, nrm)
+        # At grazing angles the sign test is a coin toss (noise tips a normal across the
+        # perpendicular): such normals take the sign of their confidently oriented neighbours.
+        cos = np.abs(dot) / np.maximum(np.linalg.norm(toward, axis=1), 1e-300)
+        # Layer by layer from the confident ones inward, so a wide grazing strip is reached too.
+        trusted = cos >= GRAZING_COS
+        pending = np.flatnonzero(~trusted)
+        info["grazing"] = int(len(pending))
+        n_resigned = 0
+        for _ in range(_GRAZING_LAYERS):
+            nb = nbr[pending, 1:]
+            reached = trusted[nb].any(axis=1)
+            if not reached.any():
+                break
+            now, nb = pending[reached], nb[reached]
+            ref = np.where(trusted[nb][..., None], out[nb], 0.0).sum(axis=1)
+            resign = now[np.einsum("ij,ij->i", out[now], ref) < 0]
+            out[resign] *= -1
+            flip[resign] = ~flip[resign]
+            n_resigned += len(resign)
+            trusted[now] = True
+            pending = pending[~reached]
+        info["grazing_resigned"] = int(n_resigned)
         info.update(components=1, flips=int(flip.sum()), conflicting_edges=_conflicts(out, nbr))
         return out, info
 

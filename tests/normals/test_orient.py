@@ -187,3 +187,27 @@ def test_bad_neighbors_are_refused(bad):
     p, true = sphere(100, rng)
     with pytest.raises(InvalidInputError, match="neighbors"):
         orient_normals(p, true, k=16, neighbors=bad)
+
+
+def test_grazing_normals_take_their_confident_neighbours_sign():
+    from recon.normals.orient import GRAZING_COS
+
+    rng = np.random.default_rng(23)
+    p, true = sphere(20_000, rng)
+    # one scanner far along +z sees the upper half; near the silhouette the view is grazing
+    up = p[:, 2] > 0.0
+    p, true = p[up], true[up]
+    view = np.tile([0.0, 0.0, 1.0], (len(p), 1))
+    # grazing normals with confidently seen neighbours (closer to the rim, all neighbours are grazing)
+    grazing = (true[:, 2] > 0.12) & (true[:, 2] < GRAZING_COS)
+    # noise there can tip a normal across the perpendicular to the view: the plain sign test
+    # then turns it inward
+    tipped = true.copy()
+    tipped[grazing, 2] *= -1
+    out, info = orient_normals(p, tipped, k=16, view_directions=view)
+    assert info["method"] == "view_direction"
+    assert info["grazing"] >= grazing.sum() and info["grazing_resigned"] >= 0.95 * grazing.sum()
+    assert np.mean(np.einsum("ij,ij->i", out[grazing], true[grazing]) > 0) >= 0.95
+    # and normals seen head-on keep the viewpoint's sign whatever their neighbours say
+    confident = np.abs(true[:, 2]) > 2 * GRAZING_COS
+    np.testing.assert_array_equal(np.sign(out[confident, 2]), np.sign(true[confident, 2]))
