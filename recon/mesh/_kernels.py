@@ -8,21 +8,24 @@ import numpy as np
 from numba import njit
 
 
+@njit(cache=True, inline="always")
+def _edge_cross(v, a, b, c):
+    """``(v[b] - v[a]) x (v[c] - v[a])``, as three floats (twice the area vector of the triangle)."""
+    ux = v[b, 0] - v[a, 0]
+    uy = v[b, 1] - v[a, 1]
+    uz = v[b, 2] - v[a, 2]
+    wx = v[c, 0] - v[a, 0]
+    wy = v[c, 1] - v[a, 1]
+    wz = v[c, 2] - v[a, 2]
+    return uy * wz - uz * wy, uz * wx - ux * wz, ux * wy - uy * wx
+
+
 @njit(cache=True)
 def triangle_area_sum(v, f):
     """Sum of the areas of triangles ``f`` (F, 3) int64 over vertices ``v`` (V, 3) float64, in face order."""
     total = 0.0
     for t in range(f.shape[0]):
-        a, b, c = f[t, 0], f[t, 1], f[t, 2]
-        ux = v[b, 0] - v[a, 0]
-        uy = v[b, 1] - v[a, 1]
-        uz = v[b, 2] - v[a, 2]
-        wx = v[c, 0] - v[a, 0]
-        wy = v[c, 1] - v[a, 1]
-        wz = v[c, 2] - v[a, 2]
-        cx = uy * wz - uz * wy
-        cy = uz * wx - ux * wz
-        cz = ux * wy - uy * wx
+        cx, cy, cz = _edge_cross(v, f[t, 0], f[t, 1], f[t, 2])
         total += 0.5 * math.sqrt(cx * cx + cy * cy + cz * cz)
     return total
 
@@ -40,13 +43,8 @@ def face_geometry(v, f, valid, centroid, zero_area):
         if not valid[t]:
             continue
         a, b, c = f[t, 0], f[t, 1], f[t, 2]
-        ux = v[b, 0] - v[a, 0]
-        uy = v[b, 1] - v[a, 1]
-        uz = v[b, 2] - v[a, 2]
-        wx = v[c, 0] - v[a, 0]
-        wy = v[c, 1] - v[a, 1]
-        wz = v[c, 2] - v[a, 2]
-        if uy * wz - uz * wy == 0.0 and uz * wx - ux * wz == 0.0 and ux * wy - uy * wx == 0.0:
+        nx, ny, nz = _edge_cross(v, a, b, c)
+        if nx == 0.0 and ny == 0.0 and nz == 0.0:
             zero_area[t] = True
         ax = v[a, 0] - centroid[0]
         ay = v[a, 1] - centroid[1]
