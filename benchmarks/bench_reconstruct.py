@@ -17,9 +17,15 @@ saved once to an .npz; the parent computes the accuracy figures:
   same figure for the scan points themselves; "phantom" share = mesh vertices farther than
   recon's data-proximity band from every input point.
 
-recon is timed twice in its process: "cold" is the first call (imports and numba's cached kernels
-load), "warm" the second, as in a batch; the peers have no such start-up inside their timing (their
-imports happen before it). Times are wall-clock medians over ``--repeat`` runs on this (shared, noisy, 2-core) machine;
+recon is timed twice in its process: "cold" is the first call (numba loads its cached kernels,
+~0.7 s), "warm" the second, as in a batch; imports happen before either timing, recon's as the
+peers' (a one-off ``recon reconstruct`` also pays ~0.5 s of interpreter start and imports, as would
+an Open3D script).
+
+* bunny-dense (``--case bunny-dense``, not in ``all``): ~360k points (the size the issue quotes for
+  the full scan set, which the shared data does not hold) sampled area-uniformly on
+  ``bun_zipper_res2`` with 0.1 mm noise, as ``bench_normals.py`` does; time and memory against
+  Poisson as above (its p99 to the reference it was sampled from is reported but says little). Times are wall-clock medians over ``--repeat`` runs on this (shared, noisy, 2-core) machine;
 compare ratios, not seconds. Scaling: recon's cost grows with the surface (points evaluated
 ~ N^2), Poisson's with the octree depth (~4x per level), pyvista's with the volume (N^3).
 """
@@ -65,6 +71,7 @@ def worker(method: str, npz: str, out: str, resolution: int, given_normals: bool
 
         cloud = PointCloud(points=points, normals=normals, source=npz)
         cfg = PipelineConfig().replace(grid={"resolution": resolution})
+        _import_stage_modules()  # as the peers' imports, outside the timing
         # cold: the first call in a fresh process (imports and numba's cached kernels load);
         # warm: the same call again, as in a batch or a long-lived process
         t0 = time.perf_counter()
@@ -109,6 +116,19 @@ def worker(method: str, npz: str, out: str, resolution: int, given_normals: bool
         write_mesh(out, Mesh(np.asarray(surf.points, dtype=np.float64), faces))
         return {"time": elapsed, "peak_mb": _peak_mb(), "base_mb": base_mb}
     raise SystemExit(f"unknown method {method}")
+
+
+def _import_stage_modules() -> None:
+    """The modules reconstruct() imports lazily (numba, scipy.spatial, scikit-image: ~0.45 s)."""
+    import skimage.measure  # noqa: F401
+
+    import recon.extract.marching_cubes  # noqa: F401
+    import recon.mesh.stats  # noqa: F401
+    import recon.mesh.topology  # noqa: F401
+    import recon.mesh.trim  # noqa: F401
+    import recon.normals.estimate  # noqa: F401
+    import recon.normals.orient  # noqa: F401
+    import recon.sdf.grid  # noqa: F401
 
 
 def run_worker(method, npz, out, resolution, given_normals) -> dict:
@@ -162,7 +182,16 @@ def torus_case(args, tmp: Path) -> list[dict]:
     return rows
 
 
-def bunny_case(args, tmp: Path) -> list[dict]:
+def _dense_bunny(n: int, ref, seed: int = 0) -> np.ndarray:
+    """n points sampled area-uniformly on the reference mesh, with 0.1 mm Gaussian noise."""
+    from recon.mesh.distance import sample_mesh_surface
+
+    rng = np.random.default_rng(seed)
+    p = sample_mesh_surface(ref, n, seed=seed)
+    return p + rng.normal(scale=1e-4, size=p.shape)
+
+
+def bunny_case(args, tmp: Path, dense: int | None = None) -> list[dict]:
     from scipy.spatial import cKDTree
 
     from recon.io.mesh import read_mesh
@@ -174,10 +203,15 @@ def bunny_case(args, tmp: Path) -> list[dict]:
     if not conf.is_file():
         print(f"bunny case skipped: {conf} not found (set RECON_DATA)")
         return []
+    ref = read_mesh(ref_path)
+    case = "bunny" if dense is None else "bunny-dense"
     cloud = read_points(conf)
+    if dense is not None:
+        from recon.io.points import PointCloud
+
+        cloud = PointCloud(points=_dense_bunny(dense, ref), source=f"{ref_path} (sampled)")
     npz = tmp / "bunny.npz"
     np.savez(npz, points=cloud.points, normals=np.zeros_like(cloud.points))
-    ref = read_mesh(ref_path)
     diag = bounding_box_diagonal(cloud.points)
     scan_p99 = float(np.percentile(unsigned_distance(cloud.points, ref), 99)) / diag
     tree = cKDTree(cloud.points)
@@ -190,14 +224,14 @@ def bunny_case(args, tmp: Path) -> list[dict]:
         runs = [run_worker(method, str(npz), str(tmp / f"bunny_{method}.ply"), args.resolution, False)
                 for _ in range(repeat)]
         if "error" in runs[0]:
-            rows.append({"case": "bunny", "method": method, "error": runs[0]["error"]})
+            rows.append({"case": case, "method": method, "error": runs[0]["error"]})
             continue
         if method == "recon":
             band = runs[0]["band"]
         mesh, q = mesh_quality(str(tmp / f"bunny_{method}.ply"))
         d_ref = unsigned_distance(sample_mesh_surface(mesh, 200_000, seed=5), ref)
         d_data = tree.query(mesh.vertices, workers=-1)[0]
-        rows.append({"case": "bunny", "method": method, "points": cloud.n_points,
+        rows.append({"case": case, "method": method, "points": cloud.n_points,
                      "time": statistics.median(r["time"] for r in runs),
                      "cold_time": statistics.median(r.get("cold_time", r["time"]) for r in runs),
                      "stages": runs[0].get("timings"),
@@ -211,7 +245,8 @@ def bunny_case(args, tmp: Path) -> list[dict]:
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("--case", choices=("torus", "bunny", "all"), default="all")
+    ap.add_argument("--case", choices=("torus", "bunny", "bunny-dense", "all"), default="all")
+    ap.add_argument("--dense-points", type=int, default=360_000, help="points of the bunny-dense case")
     ap.add_argument("--repeat", type=int, default=3)
     ap.add_argument("--resolution", type=int, default=256, help="recon's grid on the bunny")
     ap.add_argument("--torus-resolution", type=int, default=240, help="recon's grid on the torus (~300k faces)")
@@ -227,6 +262,8 @@ def main(argv=None) -> int:
             rows += torus_case(args, tmp)
         if args.case in ("bunny", "all"):
             rows += bunny_case(args, tmp)
+        if args.case == "bunny-dense":
+            rows += bunny_case(args, tmp, dense=args.dense_points)
     _print(rows)
     if args.json:
         Path(args.json).write_text(json.dumps(rows, indent=2))
@@ -242,7 +279,7 @@ def _warm_input(tmp: Path):
 
 
 def _print(rows: list[dict]) -> None:
-    for case in ("torus", "bunny"):
+    for case in ("torus", "bunny", "bunny-dense"):
         sel = [r for r in rows if r["case"] == case]
         if not sel:
             continue
