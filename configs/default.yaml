@@ -29,6 +29,7 @@ sdf:
 trim:
   enabled: true               # remove flaps extending an open mesh beyond its data (closed meshes untouched)
   radius: 1.0                 # a vertex is supported within this many sampling spacings of a sample
+  min_fragment_area: 50.0     # drop open pieces under this many squared spacings (rim debris; 0 keeps all)
 
 validation:
   compare_skimage: true       # extract the same grid with scikit-image; report Hausdorff and area difference

@@ -89,6 +89,8 @@ class TrimConfig:
     """Remove faces reached from the mesh boundary through faces no sample supports."""
     radius: float = 1.0
     """A vertex is supported when a sample lies within this many sampling spacings of it."""
+    min_fragment_area: float = 50.0
+    """Drop open pieces smaller than this many squared sampling spacings (rim debris); 0 keeps them."""
 
 
 @dataclass(frozen=True)
@@ -183,6 +185,9 @@ _POSITIVE = {
 }
 
 
+_NON_NEGATIVE = {"trim.min_fragment_area"}
+
+
 def _build(cls, data: Any, prefix: str, source: str):
     if not isinstance(data, Mapping):
         where = prefix.rstrip(".") or "top level"
@@ -201,6 +206,8 @@ def _build(cls, data: Any, prefix: str, source: str):
         value = _check_value(value, hint, path, source)
         if path in _POSITIVE and value is not None and value <= 0:
             raise InvalidInputError(f"{source}: {path}: must be positive, got {value!r}")
+        if path in _NON_NEGATIVE and value is not None and value < 0:
+            raise InvalidInputError(f"{source}: {path}: must be >= 0, got {value!r}")
         kwargs[key] = value
     return cls(**kwargs)
 

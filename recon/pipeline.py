@@ -377,13 +377,14 @@ def reconstruct(
                                      "regular grid's at resolution 2**depth (tests/sdf/test_octree.py)"}
 
     trim_info: dict[str, Any] = {"enabled": cfg.trim.enabled, "faces_removed": 0, "faces_clipped": 0,
-                                 "vertices_split": 0}
+                                 "vertices_split": 0, "fragments_removed": 0, "fragment_faces_removed": 0}
     if cfg.trim.enabled:
         from recon.mesh.trim import trim_unsupported
 
         with timer.stage("trim"):
             spacing = float(grid.info.get("spacing", h))
-            mesh, info = trim_unsupported(mesh, cloud.points, cfg.trim.radius * spacing)
+            mesh, info = trim_unsupported(mesh, cloud.points, cfg.trim.radius * spacing,
+                                          min_fragment_area=cfg.trim.min_fragment_area * spacing**2)
             trim_info.update(info)
 
     topology: dict[str, Any] | None = None

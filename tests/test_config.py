@@ -38,6 +38,8 @@ def test_fast_and_quality_differ_from_default():
         ({"grid": {"resolution": 4}}, r"grid\.resolution: must be at least 8"),
         ({"grid": {"resolution": True}}, r"grid\.resolution: expected an integer"),
         ({"sdf": {"band": -1.0}}, r"sdf\.band: must be positive"),
+        ({"trim": {"min_fragment_area": -1}}, r"trim\.min_fragment_area: must be >= 0"),
+        ({"sdf": {"adaptive_sigma": "no"}}, r"sdf\.adaptive_sigma: expected true or false"),
         ({"sdf": {"method": "poisson"}}, r"sdf\.method: expected one of"),
         ({"normals": {"reestimate": "yes"}}, r"normals\.reestimate: expected true or false"),
         ({"normals": 3}, r"normals: expected a mapping"),

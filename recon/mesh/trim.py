@@ -85,7 +85,50 @@ def split_nonmanifold_vertices(mesh: Mesh) -> tuple[Mesh, int]:
     return Mesh(vertices, new_index[inverse.reshape(-1)].reshape(-1, 3)), int(len(extra))
 
 
-def trim_unsupported(mesh: Mesh, points: np.ndarray, radius: float) -> tuple[Mesh, dict]:
+def drop_fragments(mesh: Mesh, min_area: float) -> tuple[Mesh, int, int]:
+    """Remove the open pieces (components with a boundary) smaller than ``min_area``.
+
+    Where a scan thins out, cutting the flaps at the support's edge can leave small islands
+    of surface around a few samples, cut off from the rest: debris, not surface.  Closed pieces
+    are kept whatever their size.
+
+    Returns
+    -------
+    mesh : Mesh
+        Without those pieces (unreferenced vertices removed); the input itself when none.
+    n_fragments, n_faces : int
+        Pieces and faces removed.
+    """
+    faces = np.asarray(mesh.faces, dtype=np.int64)
+    if len(faces) == 0 or not min_area > 0:
+        return mesh, 0, 0
+    n_v = mesh.n_vertices
+    a, b = _halfedges(faces)
+    _, label = label_components(n_v, a, b, np.ones(n_v, dtype=bool))
+    face_label = label[faces[:, 0]]
+    n_labels = int(label.max()) + 1
+    h1, h2 = _interior_pairs(faces, n_v)
+    paired = np.zeros(len(a), dtype=bool)
+    paired[h1] = paired[h2] = True
+    is_open = np.zeros(n_labels, dtype=bool)
+    is_open[face_label[np.flatnonzero(~paired) // 3]] = True
+    v = np.asarray(mesh.vertices, dtype=np.float64)
+    p = v[faces]
+    area = 0.5 * np.linalg.norm(np.cross(p[:, 1] - p[:, 0], p[:, 2] - p[:, 0]), axis=1)
+    piece_area = np.bincount(face_label, weights=area, minlength=n_labels)
+    small = is_open & (piece_area < float(min_area))
+    drop = small[face_label]
+    if not drop.any():
+        return mesh, 0, 0
+    kept = faces[~drop]
+    used = np.zeros(n_v, dtype=bool)
+    used[kept.reshape(-1)] = True
+    remap = np.cumsum(used) - 1
+    return Mesh(v[used], remap[kept]), int(small.sum()), int(drop.sum())  # (only pieces with faces are open)
+
+
+def trim_unsupported(mesh: Mesh, points: np.ndarray, radius: float, *,
+                     min_fragment_area: float = 0.0) -> tuple[Mesh, dict]:
     """Cut away the flaps that extend open boundaries beyond the data, at ``radius`` from it.
 
     A vertex is *unsupported* when no sample lies within ``radius`` of it; the flap is
@@ -107,6 +150,9 @@ def trim_unsupported(mesh: Mesh, points: np.ndarray, radius: float) -> tuple[Mes
         The samples it was reconstructed from.
     radius : float
         A vertex is supported when a sample lies within ``radius`` of it.
+    min_fragment_area : float, default: 0
+        Then drop the open pieces smaller than this (world units squared; see
+        :func:`drop_fragments`).
 
     Returns
     -------
@@ -115,12 +161,13 @@ def trim_unsupported(mesh: Mesh, points: np.ndarray, radius: float) -> tuple[Mes
         non-manifold vertices split).  A mesh without boundary is returned as it is.
     info : dict
         ``faces_removed`` (faces of the input removed or clipped), ``faces_clipped``,
-        ``vertices_split``, ``radius``.
+        ``vertices_split``, ``radius``, ``fragments_removed``, ``fragment_faces_removed``.
     """
     from scipy.spatial import cKDTree
 
     faces = np.asarray(mesh.faces, dtype=np.int64)
-    info = {"faces_removed": 0, "faces_clipped": 0, "vertices_split": 0, "radius": float(radius)}
+    info = {"faces_removed": 0, "faces_clipped": 0, "vertices_split": 0, "radius": float(radius),
+            "fragments_removed": 0, "fragment_faces_removed": 0}
     if len(faces) == 0:
         return mesh, info
     a, b = _halfedges(faces)
@@ -137,7 +184,7 @@ def trim_unsupported(mesh: Mesh, points: np.ndarray, radius: float) -> tuple[Mes
     boundary[a[~paired]] = True
     seed = boundary & out
     if not seed.any():
-        return mesh, info
+        return _drop_fragments_into(mesh, min_fragment_area, info)
     # the flap: components of unsupported vertices (over edges between two of them) with a seed
     both = out[a] & out[b]
     _, label = label_components(n_v, a[both], b[both], np.ones(n_v, dtype=bool))
@@ -187,4 +234,10 @@ def trim_unsupported(mesh: Mesh, points: np.ndarray, radius: float) -> tuple[Mes
     trimmed = Mesh(all_vertices[used], remap[kept])
     trimmed, n_split = split_nonmanifold_vertices(trimmed)
     info["vertices_split"] = n_split
-    return trimmed, info
+    return _drop_fragments_into(trimmed, min_fragment_area, info)
+
+
+def _drop_fragments_into(mesh: Mesh, min_area: float, info: dict) -> tuple[Mesh, dict]:
+    mesh, n_pieces, n_faces = drop_fragments(mesh, min_area)
+    info.update(fragments_removed=n_pieces, fragment_faces_removed=n_faces)
+    return mesh, info

@@ -121,3 +121,42 @@ def test_interior_pairs_kernel_on_a_shuffled_marching_cubes_mesh():
     want = _pairs_by_sorting(faces, sheet.n_vertices)
     np.testing.assert_array_equal(got[0], want[0])
     np.testing.assert_array_equal(got[1], want[1])
+
+
+def test_small_open_pieces_are_dropped_and_closed_ones_kept():
+    from recon.mesh.mesh import Mesh
+    from recon.mesh.trim import drop_fragments
+
+    sheet, h = _plane_mesh()  # 1.2 x 1.2, open
+    g = np.linspace(-1.5, 1.5, 16)
+    x, y, z = np.meshgrid(g, g, g, indexing="ij")
+    ball = marching_cubes(np.sqrt(x**2 + y**2 + z**2) - 1.0, 0.0, spacing=(0.01,) * 3, origin=(3, 3, 3))
+    # debris: two loose triangles of the sheet, moved away
+    chip = Mesh(sheet.vertices[sheet.faces[:2]].reshape(-1, 3) + 5.0, np.arange(6).reshape(2, 3))
+    parts = [sheet, ball, chip]
+    offsets = np.cumsum([0] + [p.n_vertices for p in parts[:-1]])
+    mesh = Mesh(np.concatenate([p.vertices for p in parts]),
+                np.concatenate([p.faces + o for p, o in zip(parts, offsets)]))
+    chip_area = 2 * 0.5 * h * h
+    out, n_pieces, n_faces = drop_fragments(mesh, min_area=10 * chip_area)
+    assert (n_pieces, n_faces) == (2, 2)
+    assert out.n_faces == sheet.n_faces + ball.n_faces  # the closed ball (area ~0.001) stays
+    t = analyze_mesh(out)
+    assert t["components"] == 2 and t["nonmanifold_vertices"] == 0
+    # nothing under the threshold, or threshold 0: the mesh itself
+    assert drop_fragments(mesh, min_area=0.1 * chip_area)[0] is mesh
+    assert drop_fragments(mesh, min_area=0.0)[0] is mesh
+
+
+def test_trim_reports_the_fragments_it_drops():
+    sheet, h = _plane_mesh()
+    rng = np.random.default_rng(4)
+    data = np.column_stack([rng.uniform(-0.1, 0.5, 20000), rng.uniform(-0.1, 1.1, 20000), np.zeros(20000)])
+    lone = np.array([[0.9, 0.5, 0.0]])  # one stray sample beyond the edge: an island once the flap goes
+    data = np.concatenate([data, lone])
+    kept, info = trim_unsupported(sheet, data, radius=2 * h)
+    assert info["fragments_removed"] == 0 and analyze_mesh(kept)["components"] == 2
+    cleaned, info = trim_unsupported(sheet, data, radius=2 * h, min_fragment_area=(10 * h) ** 2)
+    assert info["fragments_removed"] == 1 and info["fragment_faces_removed"] > 0
+    assert analyze_mesh(cleaned)["components"] == 1
+    assert np.linalg.norm(cleaned.vertices[:, :2] - lone[0, :2], axis=1).min() > 2 * h
