@@ -9,9 +9,12 @@ unsupported vertices goes, so unsupported pockets enclosed by supported
 surface stay, a closed part of the mesh stays closed, and a mesh without
 boundary is returned as it is.
 
-Removing faces can leave a vertex whose remaining faces form two fans (a
-bowtie); :func:`split_nonmanifold_vertices` gives each fan its own copy of the
-vertex, so the result stays an oriented 2-manifold with boundary.
+On a manifold input the cut cannot leave a vertex whose faces form two fans (a
+bowtie: every kept vertex keeps all its faces, in part); for other inputs
+:func:`split_nonmanifold_vertices` gives each fan its own copy of the vertex,
+so the result is an oriented 2-manifold with boundary either way.  The cut can
+leave small islands around a few samples where a scan thins out;
+:func:`drop_fragments` removes open pieces below an area.
 """
 
 from __future__ import annotations
