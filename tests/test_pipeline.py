@@ -163,3 +163,26 @@ def test_self_check_in_slabs_equals_one_call(monkeypatch):
     # (scikit-image returns float32 vertices; shifting a slab rounds them at float32 precision)
     assert a["area_skimage"] == pytest.approx(b["area_skimage"], rel=1e-7)
     assert a["hausdorff"] == pytest.approx(b["hausdorff"], abs=1e-6 * res.report["grid"]["voxel_size"])
+
+
+def test_same_mesh_whatever_the_thread_count():
+    """An open scan with estimated normals goes through every stage that cuts, clips and drops
+    (adaptive widths, the support cut, fragments): 1 and 2 numba threads give the same bytes."""
+    import numba
+
+    rng = np.random.default_rng(5)
+    cloud = sphere_cloud(n=8000, cap=0.5, seed=5)
+    cloud = PointCloud(points=cloud.points + rng.normal(scale=0.004, size=cloud.points.shape), source="noisy cap")
+    cfg = config(grid={"resolution": 64})
+    meshes = []
+    old = numba.get_num_threads()
+    try:
+        for threads in (1, min(2, numba.config.NUMBA_NUM_THREADS)):
+            numba.set_num_threads(threads)
+            res = reconstruct(cloud, config=cfg)
+            meshes.append(res.mesh)
+    finally:
+        numba.set_num_threads(old)
+    assert res.report["mesh"]["trim"]["faces_clipped"] > 0
+    np.testing.assert_array_equal(meshes[0].vertices, meshes[1].vertices)
+    np.testing.assert_array_equal(meshes[0].faces, meshes[1].faces)
