@@ -186,3 +186,21 @@ def test_same_mesh_whatever_the_thread_count():
     assert res.report["mesh"]["trim"]["faces_clipped"] > 0
     np.testing.assert_array_equal(meshes[0].vertices, meshes[1].vertices)
     np.testing.assert_array_equal(meshes[0].faces, meshes[1].faces)
+
+
+@pytest.mark.parametrize("cap", [0.5, 0.0])
+def test_close_holes_seals_a_wide_opening(cap):
+    """A sphere cut open at z = cap: the opening is far wider than the band, so the seal's morphological
+    closing decides the lid, at a radius beyond the gap between the data's band and the grid border:
+    the closing must see the space beyond the grid as free, or the outside is walled off (before that
+    fix: not watertight, ~350 components)."""
+    cloud = sphere_cloud(n=8000, cap=cap)
+    res = reconstruct(cloud, config=config(grid={"resolution": 64}, sdf={"close_holes": True}))
+    g, t = res.report["grid"], res.report["topology"]
+    assert g["holes_closed"] and g["seal_radius_voxels"] > 0
+    assert t["watertight"] and t["components"] == 1 and t["genus"] == 0
+    assert res.report["mesh"]["trim"]["faces_removed"] == 0  # closed: nothing to trim
+    # the lid stays near the opening: nothing far outside the data's box
+    lo, hi = cloud.points.min(axis=0), cloud.points.max(axis=0)
+    reach = g["band_final"] + 2 * g["voxel_size"]
+    assert (res.mesh.vertices > lo - reach).all() and (res.mesh.vertices < hi + reach).all()

@@ -68,7 +68,8 @@ _METHOD_CODE = {"hoppe": 0, "imls": 1, "simls": 2}
 # Memory :func:`sample_sdf` predicts (``max_memory``), bytes: per grid point, per sample, once;
 # plus 8 B per band point once the band is known.  Upper bounds of measured peaks (see there).
 _BYTES_PER_POINT = 6
-_BYTES_PER_POINT_CLOSE_HOLES = 16
+_BYTES_PER_POINT_CLOSE_HOLES = 4  # on top of _BYTES_PER_POINT
+_BYTES_PER_PADDED_POINT = 6  # the seal's maps on its padded grid (seal_open_regions)
 _BYTES_PER_SAMPLE = 400
 _BYTES_FIXED = 4 * 2**20
 
@@ -469,11 +470,15 @@ def sample_sdf(
         )
     # Measured peaks (VmHWM over the call, 2 threads, torus and bunny): 4.5-5.9 B a grid point
     # at resolution 512 (values, 4 B, and the band's indices), ~260 B a sample on small grids
-    # (their sorted copies, the brick pairs); with close_holes 8.6-11 B a grid point at 256
-    # (the seal's two uint16 distance maps, the masks).  The constants are rounded up from
-    # those, so the prediction bounds the peak.
-    per_point = _BYTES_PER_POINT_CLOSE_HOLES if close_holes else _BYTES_PER_POINT
-    dense_bytes = per_point * n_grid + _BYTES_PER_SAMPLE * len(pts) + _BYTES_FIXED
+    # (their sorted copies, the brick pairs); with close_holes 17.3 B a grid point on the bunny
+    # at 256 (the masks, and the seal's two uint16 distance maps and mask on the grid padded by
+    # its largest radius, 3x the grid's points there).  The constants are rounded up from those,
+    # so the prediction bounds the peak.
+    dense_bytes = _BYTES_PER_POINT * n_grid + _BYTES_PER_SAMPLE * len(pts) + _BYTES_FIXED
+    if close_holes:
+        pad = 2 * (max(1, min(shape) // 4) + 1)  # seal_open_regions' padding, both sides
+        n_padded = int(np.prod([n + pad for n in shape], dtype=np.int64))
+        dense_bytes += _BYTES_PER_POINT_CLOSE_HOLES * n_grid + _BYTES_PER_PADDED_POINT * n_padded
     if max_memory is not None and dense_bytes > max_memory:
         raise ResourceLimitError(
             f"a {shape[0]}x{shape[1]}x{shape[2]} grid needs about {dense_bytes / 2**20:.0f} MiB, "
@@ -664,9 +669,12 @@ def seal_open_regions(values, evaluated, band, *, tolerance=0.05, max_radius=Non
     """Give every still-undefined point a sign by closing the data morphologically; in place.
 
     Hole closing's last resort, for holes wider than the grown band.  Free space
-    is the grid farther than ``r`` voxels (taxicab) from an evaluated point; the
-    part of it connected to the grid border is outside, and so is every point
-    within ``r`` of that part (the closing's erosion step).  The smallest
+    is the grid farther than ``r`` voxels (taxicab) from an evaluated point, and
+    the space beyond the grid (worked as a padding of ``max_radius + 1`` points on
+    every side: the grid's own margin is only the band's, so without it the data's
+    band could wall the outside off); the part of it connected to the padded
+    border is outside, and so is every point within ``r`` of that part (the
+    closing's erosion step).  The smallest
     ``r = 1, 2, 4, ...`` is taken at which the undefined points next to negative
     (positive) evaluated values come out inside (outside), all but a fraction
     ``tolerance``: then the inside is sealed off.  Undefined points are filled
@@ -703,35 +711,46 @@ def seal_open_regions(values, evaluated, band, *, tolerance=0.05, max_radius=Non
     vflat = values.reshape(-1)
     if _kernels.count_finite(vflat) == vflat.size:
         return 0
-    ev = np.ascontiguousarray(evaluated, dtype=bool).reshape(-1)
+    ev = np.ascontiguousarray(evaluated, dtype=bool)
     # undefined points beside evaluated ones, by the sign of their evaluated neighbours
-    points, next_neg, next_pos = _kernels.undefined_beside_evaluated(vflat, ev, nx, ny, nz)
+    points, next_neg, next_pos = _kernels.undefined_beside_evaluated(vflat, ev.reshape(-1), nx, ny, nz)
     total = int(next_neg.sum()) + int(next_pos.sum())
-    dist = np.where(ev, np.uint16(0), np.uint16(_kernels._FAR))  # taxicab distance to the data's band
-    _kernels.taxicab_distance(dist, nx, ny, nz)
-    del ev
     max_radius = int(max_radius or max(1, min(values.shape) // 4))
+    # The closing works on the grid padded by the largest radius on every side: space beyond the
+    # grid is free space too, so the data's band near the border does not wall the outside off
+    # (the grid's own padding is only the band's width, far less than a closing radius).
+    pad = max_radius + 1
+    shape_p = (nx + 2 * pad, ny + 2 * pad, nz + 2 * pad)
+    ev_p = np.zeros(shape_p, dtype=bool)
+    ev_p[pad:pad + nx, pad:pad + ny, pad:pad + nz] = ev
+    del ev
+    dist = np.where(ev_p.reshape(-1), np.uint16(0), np.uint16(_kernels._FAR))  # taxicab distance to the band
+    del ev_p
+    _kernels.taxicab_distance(dist, *shape_p)
+    pi, pj, pk = np.unravel_index(points, values.shape)
+    points_p = np.ravel_multi_index((pi + pad, pj + pad, pk + pad), shape_p)
+    del pi, pj, pk
     reach_dist = np.empty_like(dist)
     r = 1
     while True:
         # free space: farther than r from the data; outside: within r of its part that meets the border
-        row_start, run_k0, run_k1 = _kernels.runs_above(dist, r, nx, ny, nz)
-        run_label, n_free = _kernels.label_runs(row_start, run_k0, run_k1, nx, ny)
-        _, border = _kernels.component_sizes(row_start, run_k0, run_k1, run_label, nx, ny, nz, n_free)
+        row_start, run_k0, run_k1 = _kernels.runs_above(dist, r, *shape_p)
+        run_label, n_free = _kernels.label_runs(row_start, run_k0, run_k1, shape_p[0], shape_p[1])
+        _, border = _kernels.component_sizes(row_start, run_k0, run_k1, run_label, *shape_p, n_free)
         border[0] = False
-        if border.any():
-            _kernels.seeds_of_runs(row_start, run_k0, run_k1, run_label, border, nz, reach_dist)
-            _kernels.taxicab_distance(reach_dist, nx, ny, nz)
-        else:
-            reach_dist[:] = 0  # nothing reaches the border: all of it counts as outside
+        # (the padded border is farther than r from the data, so some free space always meets it)
+        _kernels.seeds_of_runs(row_start, run_k0, run_k1, run_label, border, shape_p[2], reach_dist)
+        _kernels.taxicab_distance(reach_dist, *shape_p)
         del row_start, run_k0, run_k1, run_label
-        outside_at = reach_dist[points] <= r
+        outside_at = reach_dist[points_p] <= r
         wrong = int((next_neg & outside_at).sum()) + int((next_pos & ~outside_at).sum())
         if wrong <= tolerance * max(total, 1) or 2 * r > max_radius:
             break
         r *= 2
     del dist
-    _kernels.fill_undefined(vflat, reach_dist, r, float(band))
+    reach = np.ascontiguousarray(reach_dist.reshape(shape_p)[pad:pad + nx, pad:pad + ny, pad:pad + nz]).reshape(-1)
+    del reach_dist
+    _kernels.fill_undefined(vflat, reach, r, float(band))
     return r
 
 

@@ -356,16 +356,18 @@ def _seal_by_ndimage(values, evaluated, band, tolerance, max_radius):
     undefined = np.isnan(values)
     next_to_neg = undefined & ndimage.binary_dilation(evaluated & (values < 0))
     next_to_pos = undefined & ndimage.binary_dilation(evaluated & (values > 0))
-    dist = ndimage.distance_transform_cdt(~evaluated, metric="taxicab")
-    faces = np.zeros(values.shape, dtype=bool)
+    # the closing sees the space beyond the grid as free: work on the grid padded by max_radius + 1
+    pad = max_radius + 1
+    crop = tuple(slice(pad, pad + n) for n in values.shape)
+    dist = ndimage.distance_transform_cdt(~np.pad(evaluated, pad), metric="taxicab")
+    faces = np.zeros(dist.shape, dtype=bool)
     faces[[0, -1]] = faces[:, [0, -1]] = faces[:, :, [0, -1]] = True
     r = 1
     while True:
         labels, _ = ndimage.label(dist > r)
         border = np.unique(labels[faces])
         reach = np.isin(labels, border[border > 0])
-        # (no background at all: scipy answers -1 everywhere, so everything is "outside")
-        outside = ndimage.distance_transform_cdt(~reach, metric="taxicab") <= r
+        outside = (ndimage.distance_transform_cdt(~reach, metric="taxicab") <= r)[crop]
         wrong = (next_to_neg & outside).sum() + (next_to_pos & ~outside).sum()
         if wrong <= tolerance * max(next_to_neg.sum() + next_to_pos.sum(), 1) or 2 * r > max_radius:
             break
@@ -393,7 +395,7 @@ def test_seal_open_regions_equals_ndimage_closing(seed):
     gap = np.linalg.norm(x - (c + [0, 0, min(shape) / 2]), axis=-1) < rng.uniform(2, 6)
     evaluated &= ~gap
     values = np.where(evaluated, d, np.nan).astype(np.float32)
-    if seed == 4:  # no data at all near the border is reachable: a grid full of data but one cavity
+    if seed == 4:  # a grid full of data but one cavity: sealed inside (the outside lies beyond the grid)
         evaluated = np.abs(d) >= 0
         evaluated[tuple(np.array(shape) // 2)] = False
         values = np.where(evaluated, d, np.nan).astype(np.float32)
@@ -403,6 +405,8 @@ def test_seal_open_regions_equals_ndimage_closing(seed):
     r = seal_open_regions(got, evaluated, 1.5, tolerance=0.05)
     assert r == r_expected
     assert np.array_equal(got, expected, equal_nan=True) and np.isfinite(got).all()
+    if seed == 4:
+        assert got[tuple(np.array(shape) // 2)] < 0  # the enclosed cavity is inside
     # the distance kernel alone, against scipy's
     dist = np.where(evaluated, 0, 65535).astype(np.uint16).reshape(-1)
     taxicab_distance(dist, *shape)
