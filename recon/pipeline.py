@@ -395,6 +395,13 @@ def reconstruct(
             topology = analyze_mesh(mesh)
 
     notes: list[str] = []
+    if not grid.info.get("seal_faithful", True):
+        notes.append(
+            f"close_holes: the holes are wider than the seal can follow (a morphological closing of "
+            f"{grid.info['seal_radius_voxels']} voxels leaves {grid.info['seal_contradiction']:.1%} of the data's rim on "
+            "the other side of its lid): the mesh is closed, but the lid is a guess there and may add spurious "
+            "pieces along the data (see topology.components and genus)"
+        )
     if topology is not None and topology.get("boundary_edges", 0) > 0:
         notes.append(
             f"the mesh is open: {topology['boundary_loops']} boundary loop(s) where the data has holes wider "

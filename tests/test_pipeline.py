@@ -200,6 +200,9 @@ def test_close_holes_seals_a_wide_opening(cap):
     assert g["holes_closed"] and g["seal_radius_voxels"] > 0
     assert t["watertight"] and t["components"] == 1 and t["genus"] == 0
     assert res.report["mesh"]["trim"]["faces_removed"] == 0  # closed: nothing to trim
+    # how much of the rim the lid contradicts is measured; past the tolerance the report says so
+    assert g["seal_faithful"] == (g["seal_contradiction"] <= 0.05)
+    assert any("close_holes" in n for n in res.report["notes"]) == (not g["seal_faithful"])
     # the lid stays near the opening: nothing far outside the data's box
     lo, hi = cloud.points.min(axis=0), cloud.points.max(axis=0)
     reach = g["band_final"] + 2 * g["voxel_size"]

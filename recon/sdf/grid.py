@@ -98,7 +98,9 @@ class SDFGrid:
         ``inside_regions``, ``outside_regions``, ``open_regions`` (undefined
         regions bordered by both signs: holes in the data wider than the band),
         ``open_region_points``, ``fill_dropped``, ``close_holes``,
-        ``holes_closed``, ``band_final``.
+        ``holes_closed``, ``band_final``, ``seal_radius_voxels``, ``seal_contradiction`` and
+        ``seal_faithful`` (see :func:`seal_open_regions`; false when even its largest closing
+        left more than ``sign_tolerance`` of the rim on the wrong side).
     """
 
     values: np.ndarray
@@ -541,13 +543,14 @@ def sample_sdf(
         evaluated = vflat[flat]
         sign, runs, is_open = _resolve_sign(values, band_now, flat, sign_tolerance)
     del runs, evaluated
-    sealed_radius = 0
+    sealed_radius, contradiction = 0, 0.0
     # Also mop up fills dropped for contradicting the data: close_holes promises a field defined
     # everywhere, hence a closed zero set.  (The field is never infinite: NaN or finite.)
     if close_holes and (sign["open_regions"] or sign["fill_dropped"]) and _kernels.count_finite(vflat) < vflat.size:
         evaluated = np.zeros(values.size, dtype=bool)
         evaluated[flat] = True
-        sealed_radius = seal_open_regions(values, evaluated.reshape(shape), band_now, tolerance=sign_tolerance)
+        sealed_radius, contradiction = seal_open_regions(values, evaluated.reshape(shape), band_now,
+                                                         tolerance=sign_tolerance, return_contradiction=True)
         del evaluated
         sign["open_regions"] = 0
         sign["open_region_points"] = 0
@@ -556,6 +559,8 @@ def sample_sdf(
     info["holes_closed"] = bool(close_holes and sign["open_regions"] == 0 and (steps > 0 or sealed_radius > 0))
     info["band_final"] = band_now
     info["seal_radius_voxels"] = int(sealed_radius)
+    info["seal_contradiction"] = float(contradiction)
+    info["seal_faithful"] = bool(contradiction <= sign_tolerance)
     info["defined"] = int(_kernels.count_finite(vflat))
     return SDFGrid(values=values, origin=origin, voxel_size=float(h), resolution=int(max(shape) - 1), info=info)
 
@@ -665,7 +670,7 @@ def _check_band(flat, expected):
         raise RuntimeError(f"{expected} band points were evaluated but {len(flat)} hold a value")
 
 
-def seal_open_regions(values, evaluated, band, *, tolerance=0.05, max_radius=None):
+def seal_open_regions(values, evaluated, band, *, tolerance=0.05, max_radius=None, return_contradiction=False):
     """Give every still-undefined point a sign by closing the data morphologically; in place.
 
     Hole closing's last resort, for holes wider than the grown band.  Free space
@@ -692,11 +697,17 @@ def seal_open_regions(values, evaluated, band, *, tolerance=0.05, max_radius=Non
     tolerance : float, default: 0.05
     max_radius : int, optional
         Largest ``r`` tried, default a quarter of the shortest grid side.
+    return_contradiction : bool, default: False
+        Also return the fraction of the undefined points next to the data whose side the seal
+        got against their evaluated neighbours' sign (above ``tolerance``: even the largest
+        closing did not separate inside from outside; the zero set then has spurious pieces
+        along the band's edge).
 
     Returns
     -------
-    int
-        The radius ``r`` used (voxels).
+    r : int
+        The radius used (voxels).
+    contradiction : float, only if ``return_contradiction``
     """
     if not (isinstance(values, np.ndarray) and values.dtype == np.float32 and values.ndim == 3
             and values.flags.c_contiguous):
@@ -710,7 +721,7 @@ def seal_open_regions(values, evaluated, band, *, tolerance=0.05, max_radius=Non
     nx, ny, nz = values.shape
     vflat = values.reshape(-1)
     if _kernels.count_finite(vflat) == vflat.size:
-        return 0
+        return (0, 0.0) if return_contradiction else 0
     ev = np.ascontiguousarray(evaluated, dtype=bool)
     # undefined points beside evaluated ones, by the sign of their evaluated neighbours
     points, next_neg, next_pos = _kernels.undefined_beside_evaluated(vflat, ev.reshape(-1), nx, ny, nz)
@@ -751,7 +762,7 @@ def seal_open_regions(values, evaluated, band, *, tolerance=0.05, max_radius=Non
     reach = np.ascontiguousarray(reach_dist.reshape(shape_p)[pad:pad + nx, pad:pad + ny, pad:pad + nz]).reshape(-1)
     del reach_dist
     _kernels.fill_undefined(vflat, reach, r, float(band))
-    return r
+    return (r, wrong / max(total, 1)) if return_contradiction else r
 
 
 def resolve_sign(values, band, flat, *, tolerance=0.05):
