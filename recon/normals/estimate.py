@@ -116,6 +116,25 @@ def _self_first(idx: np.ndarray, rows: np.ndarray) -> np.ndarray:
     return idx
 
 
+def check_neighbors(neighbors, n_points: int, columns: int, *, at_least: bool = False, name: str = "neighbors"):
+    """Validate a kNN array as :func:`knn` returns it; return it as an array.
+
+    ``(n_points, columns)`` (``columns`` or more with ``at_least``) integer indices into the points.
+
+    Raises
+    ------
+    InvalidInputError
+        Naming ``name``, the expected and the given shape and dtype.
+    """
+    nb = np.asarray(neighbors)
+    cols_ok = nb.ndim == 2 and (nb.shape[1] >= columns if at_least else nb.shape[1] == columns)
+    if not (cols_ok and nb.shape[0] == n_points and nb.dtype.kind in "iu") or \
+            (nb.size and (nb.min() < 0 or nb.max() >= n_points)):
+        want = f"({n_points}, {'>= ' if at_least else ''}{columns})"
+        raise InvalidInputError(f"{name} must be {want} indices into the points, got {nb.shape} {nb.dtype}")
+    return nb
+
+
 def knn(points: np.ndarray, k: int) -> np.ndarray:
     """(N, k + 1) int32 indices of each point's k + 1 nearest points (itself first), nearest first.
 

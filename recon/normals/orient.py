@@ -23,7 +23,7 @@ import numpy as np
 
 from recon.errors import InvalidInputError
 from recon.normals import _kernels
-from recon.normals.estimate import _as_points, knn, spatial_order
+from recon.normals.estimate import _as_points, check_neighbors, knn, spatial_order
 
 # cube faces, edges and corners, normalised: the directions of the outward test
 _DIRS = np.array([(x, y, z) for x in (-1, 0, 1) for y in (-1, 0, 1) for z in (-1, 0, 1) if (x, y, z) != (0, 0, 0)],
@@ -96,13 +96,7 @@ def orient_normals(points, normals, *, k: int = 16, viewpoints=None, view_direct
     n = len(pts)
     nrm = _unit_normals(normals, n, "orient_normals")
     if neighbors is not None:
-        neighbors = np.asarray(neighbors)
-        if neighbors.shape != (n, k + 1) or neighbors.dtype.kind not in "iu" or \
-                (n and (neighbors.min() < 0 or neighbors.max() >= n)):
-            raise InvalidInputError(
-                f"orient_normals: neighbors must be ({n}, {k + 1}) indices into the points, got "
-                f"{neighbors.shape} {neighbors.dtype}"
-            )
+        neighbors = check_neighbors(neighbors, n, k + 1, name="orient_normals: neighbors")
     info: dict = {}
     if viewpoints is not None or view_directions is not None:
         nbr = knn(pts, k) if neighbors is None else neighbors  # only for conflicting_edges

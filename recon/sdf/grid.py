@@ -228,13 +228,9 @@ def estimate_spacing(points, k: int = 8, *, local: bool = False, neighbors=None)
     pick = np.linspace(0, len(pts) - 1, _SPACING_SUBSET).astype(np.int64) if len(pts) > _SPACING_SUBSET else None
     idx = None
     if neighbors is not None:
-        nb = np.asarray(neighbors)
-        if nb.ndim != 2 or nb.shape[0] != len(pts) or nb.shape[1] <= k or nb.dtype.kind not in "iu" \
-                or nb.min() < 0 or nb.max() >= len(pts):
-            raise InvalidInputError(
-                f"neighbors must be ({len(pts)}, > {k}) indices into the points, got {nb.shape} {nb.dtype}"
-            )
-        idx = nb[:, :k + 1]
+        from recon.normals.estimate import check_neighbors
+
+        idx = check_neighbors(neighbors, len(pts), k + 1, at_least=True)[:, :k + 1]
         kth = np.linalg.norm(pts[idx[:, k]] - pts, axis=1)
     elif local:
         dist, idx = cKDTree(pts).query(pts, k=k + 1, workers=-1)
