@@ -194,8 +194,10 @@ def _vertex_to_mesh_max(points: np.ndarray, point_keys: np.ndarray, mesh: Mesh, 
     mv = np.asarray(mesh.vertices, dtype=np.float64)
     order = np.argsort(mesh_keys, kind="stable")
     sk = mesh_keys[order]
-    pos = np.minimum(np.searchsorted(sk, point_keys), max(len(sk) - 1, 0))
-    matched = (point_keys >= 0) & (len(sk) > 0) & (sk[pos] == point_keys) if len(sk) else np.zeros(len(points), bool)
+    matched = np.zeros(len(points), dtype=bool)
+    if len(sk):
+        pos = np.minimum(np.searchsorted(sk, point_keys), len(sk) - 1)
+        matched = (point_keys >= 0) & (sk[pos] == point_keys)
     d_match = np.full(len(points), np.inf)
     if matched.any():
         d_match[matched] = np.linalg.norm(points[matched] - mv[order[pos[matched]]], axis=1)

@@ -27,6 +27,7 @@ import numpy as np
 
 from recon.errors import InvalidInputError
 from recon.mesh.mesh import Mesh
+from recon.mesh.stats import face_areas
 
 DEFAULT_SAMPLES = 100_000
 
@@ -218,7 +219,7 @@ def sample_mesh_surface(mesh: Mesh, n: int, *, seed: int = 0) -> np.ndarray:
     if int(n) < 1:
         raise InvalidInputError(f"sample_mesh_surface: n must be at least 1, got {n}")
     a, b, c = v[f[:, 0]], v[f[:, 1]], v[f[:, 2]]
-    area = 0.5 * np.linalg.norm(np.cross(b - a, c - a), axis=1)
+    area = face_areas(v, f)
     total = float(area.sum())
     if not total > 0:
         raise InvalidInputError("mesh: every face is degenerate (zero total area); nothing to sample")

@@ -45,6 +45,13 @@ def triangle_aspect_ratios(vertices: np.ndarray, faces: np.ndarray) -> np.ndarra
     return q
 
 
+def face_areas(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
+    """(F,) float64 area of each triangle, ``|(b - a) x (c - a)| / 2``."""
+    v = np.asarray(vertices, dtype=np.float64)
+    a, b, c = v[faces[:, 0]], v[faces[:, 1]], v[faces[:, 2]]
+    return 0.5 * np.linalg.norm(np.cross(b - a, c - a), axis=1)
+
+
 def surface_area(mesh: Mesh) -> float:
     """Sum of the triangle areas of ``mesh`` (float64, summed in face order)."""
     faces = np.ascontiguousarray(mesh.faces, dtype=np.int64)

@@ -23,6 +23,7 @@ import numpy as np
 from recon._unionfind import label_components
 from recon.mesh._kernels import interior_pairs
 from recon.mesh.mesh import Mesh
+from recon.mesh.stats import face_areas
 
 
 def _halfedges(faces: np.ndarray):
@@ -54,11 +55,16 @@ def split_nonmanifold_vertices(mesh: Mesh) -> tuple[Mesh, int]:
     n_split : int
         Number of vertex copies added.
     """
+    return _split_fans(mesh, _interior_pairs(mesh.faces, mesh.n_vertices))
+
+
+def _split_fans(mesh: Mesh, pairs) -> tuple[Mesh, int]:
+    """:func:`split_nonmanifold_vertices` given the mesh's :func:`_interior_pairs`."""
     faces = np.asarray(mesh.faces, dtype=np.int64)
     n_f = len(faces)
     if n_f == 0:
         return mesh, 0
-    h1, h2 = _interior_pairs(faces, mesh.n_vertices)
+    h1, h2 = pairs
     # corner c = 3 f + i holds vertex faces[f, i]; halfedge h = 3 f + i runs from corner h to
     # corner next(h).  Across an interior edge a->b (h1) / b->a (h2): a's corners are h1 and
     # next(h2); b's corners are next(h1) and h2.
@@ -102,6 +108,13 @@ def drop_fragments(mesh: Mesh, min_area: float) -> tuple[Mesh, int, int]:
     n_fragments, n_faces : int
         Pieces and faces removed.
     """
+    if mesh.n_faces == 0 or not min_area > 0:
+        return mesh, 0, 0
+    return _drop_open_pieces(mesh, min_area, _interior_pairs(mesh.faces, mesh.n_vertices))
+
+
+def _drop_open_pieces(mesh: Mesh, min_area: float, pairs) -> tuple[Mesh, int, int]:
+    """:func:`drop_fragments` given the mesh's :func:`_interior_pairs`."""
     faces = np.asarray(mesh.faces, dtype=np.int64)
     if len(faces) == 0 or not min_area > 0:
         return mesh, 0, 0
@@ -110,15 +123,13 @@ def drop_fragments(mesh: Mesh, min_area: float) -> tuple[Mesh, int, int]:
     _, label = label_components(n_v, a, b, np.ones(n_v, dtype=bool))
     face_label = label[faces[:, 0]]
     n_labels = int(label.max()) + 1
-    h1, h2 = _interior_pairs(faces, n_v)
+    h1, h2 = pairs
     paired = np.zeros(len(a), dtype=bool)
     paired[h1] = paired[h2] = True
     is_open = np.zeros(n_labels, dtype=bool)
     is_open[face_label[np.flatnonzero(~paired) // 3]] = True
     v = np.asarray(mesh.vertices, dtype=np.float64)
-    p = v[faces]
-    area = 0.5 * np.linalg.norm(np.cross(p[:, 1] - p[:, 0], p[:, 2] - p[:, 0]), axis=1)
-    piece_area = np.bincount(face_label, weights=area, minlength=n_labels)
+    piece_area = np.bincount(face_label, weights=face_areas(v, faces), minlength=n_labels)
     small = is_open & (piece_area < float(min_area))
     drop = small[face_label]
     if not drop.any():
@@ -187,7 +198,7 @@ def trim_unsupported(mesh: Mesh, points: np.ndarray, radius: float, *,
     boundary[a[~paired]] = True
     seed = boundary & out
     if not seed.any():
-        return _drop_fragments_into(mesh, min_fragment_area, info)
+        return _drop_fragments_into(mesh, min_fragment_area, info, (h1, h2))
     # the flap: components of unsupported vertices (over edges between two of them) with a seed
     both = out[a] & out[b]
     _, label = label_components(n_v, a[both], b[both], np.ones(n_v, dtype=bool))
@@ -235,12 +246,16 @@ def trim_unsupported(mesh: Mesh, points: np.ndarray, radius: float, *,
     used[kept.reshape(-1)] = True
     remap = np.cumsum(used) - 1
     trimmed = Mesh(all_vertices[used], remap[kept])
-    trimmed, n_split = split_nonmanifold_vertices(trimmed)
+    # the trimmed mesh's halfedge pairs serve the split and, when it changes nothing, the fragments
+    pairs = _interior_pairs(trimmed.faces, trimmed.n_vertices)
+    trimmed, n_split = _split_fans(trimmed, pairs)
     info["vertices_split"] = n_split
-    return _drop_fragments_into(trimmed, min_fragment_area, info)
+    if n_split:
+        pairs = _interior_pairs(trimmed.faces, trimmed.n_vertices)
+    return _drop_fragments_into(trimmed, min_fragment_area, info, pairs)
 
 
-def _drop_fragments_into(mesh: Mesh, min_area: float, info: dict) -> tuple[Mesh, dict]:
-    mesh, n_pieces, n_faces = drop_fragments(mesh, min_area)
+def _drop_fragments_into(mesh: Mesh, min_area: float, info: dict, pairs) -> tuple[Mesh, dict]:
+    mesh, n_pieces, n_faces = _drop_open_pieces(mesh, min_area, pairs)
     info.update(fragments_removed=n_pieces, fragment_faces_removed=n_faces)
     return mesh, info
