@@ -48,6 +48,9 @@ COMMANDS = {
     "batch": "cli.batch",
 }
 
+# the commands that run numba kernels: a cold cache is compiled first, with one line on stderr
+COMPILING_COMMANDS = frozenset({"reconstruct", "check", "sweep", "batch"})
+
 
 def _available_commands():
     for name, module in COMMANDS.items():
@@ -95,6 +98,10 @@ def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
     try:
+        if args.command in COMPILING_COMMANDS:
+            from recon.warmup import ensure_compiled
+
+            ensure_compiled()
         code = int(args.run(args) or 0)
         sys.stdout.flush()
         return code

@@ -1,0 +1,193 @@
+"""Compile recon's numba kernels ahead of use, and say so when a run will have to.
+
+numba compiles each kernel on its first call and keeps the machine code in its
+cache (``cache=True``): the first run on a fresh install pays ~25 s on a 2-core
+machine, every later run loads the cache in well under a second.  Two things
+here:
+
+* :func:`compile_kernels` runs every stage on tiny inputs (a regular grid, the
+  octree, hole closing, the trim and the checks), so that the setup script
+  (``scripts/setup.sh``) and ``python -m recon.warmup`` fill the cache once;
+* :func:`ensure_compiled` is called by the command line before a run: when the
+  cache has not been filled for these kernel sources, it prints one line on
+  stderr ("compiling kernels, once, about N s") and compiles them all, instead
+  of a silent wait (and of compiling again later for a stage not yet used).
+
+The cache is judged warm by a marker file written after a full
+:func:`compile_kernels`: it is keyed by the
+recon version, the numba and Python versions and a digest of every kernel
+source file, so an upgraded or edited recon is judged cold again.  The marker
+lives where numba keeps its cache: ``$NUMBA_CACHE_DIR`` when set, otherwise
+the ``__pycache__`` folder of the ``recon`` package (numba's default place).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import os
+import re
+import sys
+import time
+from pathlib import Path
+
+PACKAGE = Path(__file__).resolve().parent
+_DECORATOR = re.compile(r"^\s*@(numba\.)?n?jit\b", re.MULTILINE)
+#: measured on this project's 2-core machine (setup's warm-up: 24-28 s); told to the user as "about"
+COMPILE_SECONDS = 30
+
+
+def _kernel_sources() -> list[Path]:
+    """Every module of recon that defines numba kernels (their text decides whether the cache is valid)."""
+    out = []
+    for path in sorted(PACKAGE.rglob("*.py")):
+        if "__pycache__" in path.parts:
+            continue
+        try:
+            text = path.read_text(encoding="utf-8")
+        except OSError:
+            continue
+        if _DECORATOR.search(text):
+            out.append(path)
+    return out
+
+
+def cache_key() -> str:
+    """Digest of what the compiled kernels depend on: kernel sources, recon, numba and Python versions."""
+    import numba
+
+    from recon import __version__
+
+    h = hashlib.sha256()
+    h.update(f"{__version__}|{numba.__version__}|{sys.version_info[:3]}|{sys.platform}".encode())
+    for path in _kernel_sources():
+        h.update(str(path.relative_to(PACKAGE)).encode())
+        h.update(path.read_bytes())
+    return h.hexdigest()[:20]
+
+
+def _marker_dir() -> Path:
+    env = os.environ.get("NUMBA_CACHE_DIR")
+    return Path(env) if env else PACKAGE / "__pycache__"
+
+
+def marker_path() -> Path:
+    return _marker_dir() / f"recon-kernels-{cache_key()}.warm"
+
+
+def is_warm() -> bool:
+    try:
+        return marker_path().is_file()
+    except OSError:
+        return False
+
+
+def mark_warm() -> None:
+    """Record that the kernels are compiled for these sources (silently skipped where nothing can be written)."""
+    try:
+        path = marker_path()
+        path.parent.mkdir(parents=True, exist_ok=True)
+        path.write_text(time.strftime("%Y-%m-%dT%H:%M:%S") + "\n", encoding="utf-8")
+    except OSError:
+        pass
+
+
+def _writable(folder: Path) -> bool:
+    probe = folder
+    while not probe.exists() and probe != probe.parent:
+        probe = probe.parent
+    return os.access(probe, os.W_OK)
+
+
+def ensure_compiled(stream=None) -> bool:
+    """Before a command: compile every kernel now, saying so in one line, when the cache is cold.
+
+    Returns whether it compiled.  Where the cache folder cannot be written (numba then compiles on every
+    run), it only says so, once per run, and leaves compilation to first use.
+    """
+    stream = stream if stream is not None else sys.stderr
+    try:
+        if is_warm():
+            return False
+        folder = _marker_dir()
+        if not _writable(folder):
+            print(f"recon: compiling kernels on use (about {COMPILE_SECONDS} s): their cache folder {folder} "
+                  "cannot be written, so every run compiles; set NUMBA_CACHE_DIR to a writable folder",
+                  file=stream, flush=True)
+            return False
+    except Exception:  # the notice must never be what fails a run
+        return False
+    print(f"recon: compiling kernels, once, about {COMPILE_SECONDS} s (later runs start at once)",
+          file=stream, flush=True)
+    compile_kernels()
+    return True
+
+
+def compile_kernels(*, verbose: bool = False) -> float:
+    """Run every stage once on tiny inputs so that numba compiles and caches its kernels; return the seconds.
+
+    Covers what the commands call: reading a PLY, cleaning, normal estimation and both orientations
+    (propagation and viewpoint), the regular grid with and without hole closing, the octree, marching
+    cubes (dense and octree), the scikit-image self-check, the trim, and the topology check.
+    """
+    import tempfile
+
+    import numpy as np
+
+    from recon import synthetic
+    from recon.config import PipelineConfig
+    from recon.io.mesh import read_mesh, write_mesh
+    from recon.io.points import PointCloud, read_points
+    from recon.mesh.stats import mesh_statistics
+    from recon.mesh.topology import check_mesh
+    from recon.pipeline import reconstruct
+
+    t0 = time.perf_counter()
+
+    def say(what: str) -> None:
+        if verbose:
+            print(f"recon warmup: {what} ({time.perf_counter() - t0:.1f} s)", file=sys.stderr, flush=True)
+
+    points, normals = synthetic.sample_surface(synthetic.Torus(), 3000, seed=0)
+    base = PipelineConfig().replace(grid={"resolution": 32}, source="warmup")
+    with tempfile.TemporaryDirectory(prefix="recon-warmup-") as tmp:
+        scan = Path(tmp) / "scan.ply"
+        header = f"ply\nformat binary_little_endian 1.0\nelement vertex {len(points)}\n" + "".join(
+            f"property float {c}\n" for c in "xyz") + "end_header\n"
+        scan.write_bytes(header.encode("ascii") + np.ascontiguousarray(points, dtype="<f4").tobytes())
+        cloud = read_points(scan)
+        say("read")
+        result = reconstruct(cloud, Path(tmp) / "mesh.ply", config=base)  # estimated + propagated normals
+        say("regular grid")
+        mesh = read_mesh(Path(tmp) / "mesh.ply")
+        check_mesh(mesh)
+        mesh_statistics(mesh)
+        say("check")
+        viewed = PointCloud(points=points, normals=None, source="warmup",
+                            viewpoints=np.tile([0.0, 0.0, 5.0], (len(points), 1)))
+        reconstruct(viewed, None, config=base)
+        say("viewpoint orientation")
+        given = PointCloud(points=points, normals=normals, source="warmup")
+        reconstruct(given, None, config=base.replace(sdf={"close_holes": True}, source="warmup"))
+        say("hole closing")
+        reconstruct(given, None, config=base.replace(grid={"kind": "octree", "depth": 5},
+                                                     source="warmup"))
+        say("octree")
+        write_mesh(Path(tmp) / "mesh.obj", result.mesh)
+    mark_warm()
+    return time.perf_counter() - t0
+
+
+def main(argv: list[str] | None = None) -> int:
+    import argparse
+
+    parser = argparse.ArgumentParser(prog="python -m recon.warmup", description=__doc__.split("\n\n")[0])
+    parser.add_argument("--quiet", action="store_true", help="print nothing but errors")
+    args = parser.parse_args(argv)
+    seconds = compile_kernels(verbose=not args.quiet)
+    if not args.quiet:
+        print(f"recon: kernels compiled and cached in {seconds:.1f} s ({marker_path().parent})", file=sys.stderr)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
