@@ -20,20 +20,15 @@ from pathlib import Path
 
 import numpy as np
 
-from recon.errors import InvalidInputError, ReconIOError
+from recon.errors import InvalidInputError, ReconError, ReconIOError
+from recon.io import _ply
 from recon.io._atomic import atomic_write
+from recon.io._limits import check_read_budget
 from recon.mesh.halfedge import from_face_set
 from recon.mesh.mesh import Mesh
 from recon.mesh.topology import validate_mesh
 
 FORMATS = (".ply", ".obj", ".stl", ".off")
-
-_PLY_TYPES = {
-    "char": "i1", "int8": "i1", "uchar": "u1", "uint8": "u1",
-    "short": "i2", "int16": "i2", "ushort": "u2", "uint16": "u2",
-    "int": "i4", "int32": "i4", "uint": "u4", "uint32": "u4",
-    "float": "f4", "float32": "f4", "double": "f8", "float64": "f8",
-}
 
 
 def _format_of(path: Path) -> str:
@@ -48,7 +43,7 @@ def _format_of(path: Path) -> str:
 # --------------------------------------------------------------------------- reading
 
 
-def read_mesh(path: str | os.PathLike, *, polygons: str = "triangulate") -> Mesh:
+def read_mesh(path: str | os.PathLike, *, polygons: str = "triangulate", require_faces: bool = True) -> Mesh:
     """Read a triangle mesh from PLY (ascii / binary), OBJ, STL (ascii / binary) or OFF.
 
     Parameters
@@ -57,6 +52,9 @@ def read_mesh(path: str | os.PathLike, *, polygons: str = "triangulate") -> Mesh
     polygons : {"triangulate", "refuse"}, default: "triangulate"
         What to do with faces of more than three corners: split into a fan, or
         raise :class:`InvalidInputError` naming the first one.
+    require_faces : bool, default: True
+        Refuse a file with no faces (a point cloud, or a file of another kind that
+        parses as nothing).  ``False`` returns its vertices with an empty face array.
 
     Returns
     -------
@@ -66,26 +64,71 @@ def read_mesh(path: str | os.PathLike, *, polygons: str = "triangulate") -> Mesh
     Raises
     ------
     ReconIOError
-        Missing or unreadable file, unknown extension, truncated or malformed content.
+        Missing, empty or unreadable file, unknown extension, no magic of the format,
+        truncated content.
     InvalidInputError
-        Negative or out-of-range indices, non-finite coordinates, refused polygons.
+        Malformed content (the line, record or byte named, never quoted), negative counts,
+        negative or out-of-range indices, non-finite coordinates, refused polygons, no faces.
+    ResourceLimitError
+        Parsing the file would need more memory than the limit (refused before reading it).
     """
     path = Path(path)
     ext = _format_of(path)
     if polygons not in ("triangulate", "refuse"):
         raise InvalidInputError(f"polygons must be 'triangulate' or 'refuse', got {polygons!r}")
-    try:
-        data = path.read_bytes()
-    except OSError as exc:
-        raise ReconIOError(f"{path}: cannot read mesh: {exc.strerror or exc}") from exc
+    data = _read_bytes(path, ext)
     reader = {".ply": _read_ply, ".obj": _read_obj, ".stl": _read_stl, ".off": _read_off}[ext]
     try:
         vertices, faces = reader(data, path, polygons)
-    except (InvalidInputError, ReconIOError):
+    except ReconError:
         raise
-    except (ValueError, IndexError, UnicodeDecodeError) as exc:
-        raise ReconIOError(f"{path}: malformed {ext[1:].upper()} file: {exc}") from exc
-    return _checked(vertices, faces, path)
+    except (ValueError, IndexError, OverflowError, UnicodeDecodeError) as exc:
+        # a reader's own gap: say so without quoting the file (the exception text may hold its tokens)
+        raise InvalidInputError(f"{path}: malformed {ext[1:].upper()} file ({type(exc).__name__})") from None
+    mesh = _checked(vertices, faces, path)
+    if require_faces and mesh.n_faces == 0:
+        raise InvalidInputError(f"{path}: no faces ({mesh.n_vertices} vertices): not a surface mesh")
+    return mesh
+
+
+# bytes of memory a parse holds per byte of file (lines, tokens, numbers, the welded STL soup)
+_BYTES_PER_BYTE = {".obj": 16, ".off": 16, ".stl": 8, ".ply": _ply.ASCII_BYTES_PER_BYTE}
+_SNIFF_BYTES = _ply.MAX_HEADER_BYTES
+
+
+def _read_bytes(path: Path, ext: str) -> bytes:
+    """The file's bytes, once its first bytes look like ``ext`` and its parse fits the memory limit."""
+    try:
+        with open(path, "rb") as fh:
+            size = os.fstat(fh.fileno()).st_size
+            head = fh.read(_SNIFF_BYTES)
+            if not head:
+                raise ReconIOError(f"{path}: empty file")
+            factor = _sniff(head, size, path, ext)
+            check_read_budget(path, size, factor, f"{ext[1:].upper()} mesh")
+            return head + fh.read()
+    except ReconError:
+        raise
+    except OSError as exc:
+        raise ReconIOError(f"{path}: cannot read mesh: {exc.strerror or exc}") from exc
+
+
+def _sniff(head: bytes, size: int, path: Path, ext: str) -> float:
+    """Check the magic on the first bytes; the memory factor of the parse."""
+    if ext == ".ply":
+        if not head.startswith(b"ply"):
+            raise ReconIOError(f"{path}: not a PLY file (no 'ply' magic on line 1)")
+        fmt = _ply.parse_header(head, path).format
+        return _ply.ASCII_BYTES_PER_BYTE if fmt == "ascii" else _ply.BINARY_BYTES_PER_BYTE
+    if ext == ".off":
+        first = next((ln.split(b"#", 1)[0].strip() for ln in head.splitlines() if ln.split(b"#", 1)[0].strip()), b"")
+        if not first.startswith(b"OFF"):
+            raise ReconIOError(f"{path}: not an OFF file (first line should start with 'OFF')")
+    if ext == ".stl" and _stl_binary_count(head, size) is not None:
+        return _BYTES_PER_BYTE[".stl"]
+    if ext == ".stl" and not head.lstrip().startswith(b"solid"):
+        raise ReconIOError(f"{path}: not an STL file: {_stl_size_note(head, size)}")
+    return _BYTES_PER_BYTE[ext]
 
 
 def _checked(vertices: np.ndarray, faces: np.ndarray, path: Path) -> Mesh:
@@ -111,7 +154,9 @@ def _fan(counts: np.ndarray, flat: np.ndarray, path: Path, polygons: str, what: 
         raise InvalidInputError(
             f"{path}: {what} {i} has {int(counts[i])} corners; only triangles accepted (polygons='refuse')"
         )
-    if counts.size and (counts == 3).all():
+    if not counts.size:
+        return np.zeros((0, 3), np.int64)
+    if (counts == 3).all():
         return flat.reshape(-1, 3)
     start = np.concatenate([[0], np.cumsum(counts)[:-1]])
     ntri = counts - 2
@@ -121,257 +166,143 @@ def _fan(counts: np.ndarray, flat: np.ndarray, path: Path, polygons: str, what: 
     return np.stack([flat[s], flat[s + k + 1], flat[s + k + 2]], axis=1)
 
 
-def _parse_ply_header(data: bytes, path: Path):
-    end = data.find(b"end_header")
-    if not data.startswith(b"ply") or end < 0:
-        raise ReconIOError(f"{path}: not a PLY file (no 'ply' magic or no 'end_header')")
-    nl = data.find(b"\n", end)
-    if nl < 0:
-        raise ReconIOError(f"{path}: PLY header ends without a newline (truncated)")
-    header = data[:end].decode("ascii", errors="replace").splitlines()
-    fmt, elements = None, []
-    for ln, line in enumerate(header, start=1):
-        tok = line.split()
-        if not tok or tok[0] in ("comment", "obj_info", "ply"):
-            continue
-        if tok[0] == "format":
-            fmt = tok[1]
-        elif tok[0] == "element":
-            elements.append({"name": tok[1], "count": int(tok[2]), "props": []})
-        elif tok[0] == "property":
-            if not elements:
-                raise ReconIOError(f"{path}: line {ln}: property before any element")
-            if tok[1] == "list":
-                if tok[2] not in _PLY_TYPES or tok[3] not in _PLY_TYPES:
-                    raise ReconIOError(f"{path}: line {ln}: unknown PLY type in {line!r}")
-                elements[-1]["props"].append((tok[4], _PLY_TYPES[tok[2]], _PLY_TYPES[tok[3]]))
-            else:
-                if tok[1] not in _PLY_TYPES:
-                    raise ReconIOError(f"{path}: line {ln}: unknown PLY type {tok[1]!r}")
-                elements[-1]["props"].append((tok[2], _PLY_TYPES[tok[1]], None))
-        else:
-            raise ReconIOError(f"{path}: line {ln}: unexpected PLY header line {line!r}")
-    if fmt not in ("ascii", "binary_little_endian", "binary_big_endian"):
-        raise ReconIOError(f"{path}: unknown PLY format {fmt!r}")
-    return fmt, elements, nl + 1
+# --------------------------------------------------------------------------- PLY (header and walkers: recon.io._ply)
 
 
 def _ply_face_prop(el, path):
-    lists = [p for p in el["props"] if p[2] is not None]
+    lists = [p for p in el.properties if len(p) == 3]
     for name in ("vertex_indices", "vertex_index"):
         for p in lists:
             if p[0] == name:
-                return p
+                return p[0]
     if len(lists) == 1:
-        return lists[0]
+        return lists[0][0]
     raise ReconIOError(f"{path}: PLY face element has no 'vertex_indices' list")
 
 
 def _read_ply(data: bytes, path: Path, polygons: str):
-    fmt, elements, body = _parse_ply_header(data, path)
-    names = [e["name"] for e in elements]
-    if "vertex" not in names:
+    header = _ply.parse_header(data, path)
+    vert = header.element("vertex")
+    if vert is None:
         raise ReconIOError(f"{path}: PLY file has no 'vertex' element")
-    vertices, faces = None, np.zeros((0, 3), np.int64)
-    if fmt == "ascii":
-        text = data[body:].decode("ascii", errors="replace")
-        lines = text.splitlines()
-        pos = 0
-        for el in elements:
-            n = el["count"]
-            chunk = lines[pos : pos + n]
-            if len(chunk) < n:
-                raise ReconIOError(
-                    f"{path}: truncated: element '{el['name']}' declares {n} lines, found {len(chunk)}"
-                )
-            pos += n
-            if el["name"] == "vertex":
-                vertices = _ascii_vertex_table(chunk, el, path)
-            elif el["name"] == "face":
-                faces = _ascii_face_table(chunk, el, path, polygons, pos - n + 1)
-        return vertices, faces
-    order = "<" if fmt == "binary_little_endian" else ">"
-    off = body
-    for el in elements:
-        n = el["count"]
-        scalars_only = all(p[2] is None for p in el["props"])
-        if scalars_only:
-            dt = np.dtype([(p[0], order + p[1]) for p in el["props"]])
-            need = n * dt.itemsize
-            if off + need > len(data):
-                raise ReconIOError(
-                    f"{path}: truncated: element '{el['name']}' needs {need} bytes at offset {off}, "
-                    f"file has {len(data) - off}"
-                )
-            arr = np.frombuffer(data, dtype=dt, count=n, offset=off)
-            off += need
-            if el["name"] == "vertex":
-                vertices = _xyz(arr, path)
-            continue
-        arr, off, counts, flat = _binary_list_element(data, off, el, order, path)
-        if el["name"] == "face":
-            faces = _fan(counts, flat, path, polygons)
-    return vertices, faces
-
-
-def _xyz(arr, path):
-    try:
-        return np.stack([arr["x"], arr["y"], arr["z"]], axis=1).astype(np.float64)
-    except (ValueError, KeyError) as exc:
-        raise ReconIOError(f"{path}: PLY vertex element lacks x, y, z properties") from exc
-
-
-def _binary_list_element(data, off, el, order, path):
-    """Read an element with a list property: fast when every list has the same length."""
-    n = el["count"]
-    props = el["props"]
-    face_prop = _ply_face_prop(el, path) if el["name"] == "face" else None
-    if n == 0:
-        return None, off, np.zeros(0, np.int64), np.zeros(0, np.int64)
-    # fast path: guess the list length from the first record, then verify every count
-    fields, guess_ok = [], True
-    cur = off
-    for name, t, it in props:
-        if it is None:
-            fields.append((name, order + t))
-            cur += np.dtype(t).itemsize
-        else:
-            if cur + np.dtype(t).itemsize > len(data):
-                raise ReconIOError(f"{path}: truncated inside element '{el['name']}' at offset {cur}")
-            k = int(np.frombuffer(data, dtype=order + t, count=1, offset=cur)[0])
-            fields.append((name + "__n", order + t))
-            fields.append((name, order + it, (k,)))
-            cur += np.dtype(t).itemsize + k * np.dtype(it).itemsize
-    dt = np.dtype(fields)
-    if off + n * dt.itemsize <= len(data) and n > 0:
-        arr = np.frombuffer(data, dtype=dt, count=n, offset=off)
-        for name, t, it in props:
-            if it is not None:
-                k = dt[name].shape[0] if dt[name].shape else 1
-                if not (arr[name + "__n"] == k).all():
-                    guess_ok = False
-        if guess_ok:
-            counts = flat = None
-            if face_prop is not None:
-                col = arr[face_prop[0]].reshape(n, -1)
-                counts = np.full(n, col.shape[1], dtype=np.int64)
-                flat = col.astype(np.int64).ravel()
-            return arr, off + n * dt.itemsize, counts, flat
-    # slow path: record by record
-    counts, chunks = [], []
-    cur = off
-    for i in range(n):
-        for name, t, it in props:
-            ts = np.dtype(t).itemsize
-            if it is None:
-                cur += ts
-                continue
-            if cur + ts > len(data):
-                raise ReconIOError(f"{path}: truncated in '{el['name']}' record {i} at offset {cur}")
-            k = int(np.frombuffer(data, dtype=order + t, count=1, offset=cur)[0])
-            cur += ts
-            isz = np.dtype(it).itemsize
-            if cur + k * isz > len(data):
-                raise ReconIOError(f"{path}: truncated in '{el['name']}' record {i} at offset {cur}")
-            if face_prop is not None and name == face_prop[0]:
-                counts.append(k)
-                chunks.append(np.frombuffer(data, dtype=order + it, count=k, offset=cur).astype(np.int64))
-            cur += k * isz
-    flat = np.concatenate(chunks) if chunks else np.zeros(0, np.int64)
-    return None, cur, np.array(counts, dtype=np.int64), flat
-
-
-def _ascii_vertex_table(lines, el, path):
-    if any(p[2] is not None for p in el["props"]):
+    if vert.has_lists:
         raise ReconIOError(f"{path}: PLY vertex element with list properties is not supported")
-    names = [p[0] for p in el["props"]]
+    names = [p[0] for p in vert.properties]
+    if not all(c in names for c in "xyz"):
+        raise ReconIOError(f"{path}: PLY vertex element lacks x, y, z properties")
+    face = header.element("face")
+    face_prop = _ply_face_prop(face, path) if face is not None else None
+    counts = flat = np.zeros(0, np.int64)
+    if header.format == "ascii":
+        per = _ply.ascii_lines(data, header, path)
+        rows, first_line = per["vertex"]
+        table = _ply.ascii_table(rows, len(names), path, first_line, "vertex")
+        vertices = table[:, [names.index(c) for c in "xyz"]]
+        if face is not None:
+            rows, first_line = per["face"]
+            counts, flat = _ply.ascii_lists(rows, face, path, first_line, face_prop)
+    else:
+        want = {"vertex": None, "face": face_prop} if face is not None else {"vertex": None}
+        got = _ply.binary_walk(data, header, path, want)
+        rec = got["vertex"][0]
+        vertices = np.stack([rec["x"], rec["y"], rec["z"]], axis=1).astype(np.float64)
+        if face is not None:
+            counts, flat = got["face"][1]
+    return vertices, _fan(counts, flat, path, polygons)
+
+
+# --------------------------------------------------------------------------- OFF, OBJ
+
+
+def _numbered_lines(data: bytes, comment: bytes | None = None):
+    """(file line number, stripped content) of every line that is not blank (after a comment)."""
+    out = []
+    for ln, line in enumerate(data.splitlines(), start=1):
+        if comment is not None:
+            line = line.split(comment, 1)[0]
+        line = line.strip()
+        if line:
+            out.append((ln, line))
+    return out
+
+
+def _int(t: bytes, path: Path, ln: int, what: str) -> int:
+    return _ply._int_token(t, f"{path}: line {ln}", what)
+
+
+def _floats(rows: list, path: Path, what: str) -> np.ndarray:
+    """(n, 3) float64 from (line number, tokens) rows; the first bad line is named."""
     try:
-        ix = [names.index(c) for c in "xyz"]
+        return np.array([t for _, t in rows], dtype=np.float64).reshape(-1, 3)
     except ValueError:
-        raise ReconIOError(f"{path}: PLY vertex element lacks x, y, z properties") from None
-    if not lines:
-        return np.zeros((0, 3))
-    tok = " ".join(lines).split()
-    if len(tok) != len(lines) * len(names):
-        raise ReconIOError(
-            f"{path}: PLY vertex lines should have {len(names)} values each ({len(lines)} lines, {len(tok)} values)"
-        )
-    vals = np.array(tok, dtype=np.float64).reshape(len(lines), len(names))
-    return vals[:, ix]
-
-
-def _ascii_face_table(lines, el, path, polygons, first_line):
-    props = el["props"]
-    fp = _ply_face_prop(el, path)
-    if len(props) == 1 and lines:
-        tok = " ".join(lines).split()
-        arr = np.array(tok, dtype=np.int64) if tok else np.zeros(0, np.int64)
-        if arr.size == 4 * len(lines) and (arr[0::4] == 3).all():
-            return arr.reshape(-1, 4)[:, 1:]
-    counts, flat = [], []
-    for i, line in enumerate(lines):
-        tok = line.split()
-        j = 0
-        for name, _t, it in props:
-            if it is None:
-                j += 1
-                continue
-            k = int(tok[j])
-            vals = tok[j + 1 : j + 1 + k]
-            if len(vals) != k:
-                raise ReconIOError(f"{path}: face {i}: list declares {k} indices, found {len(vals)}")
-            if name == fp[0]:
-                counts.append(k)
-                flat.extend(int(x) for x in vals)
-            j += 1 + k
-    return _fan(np.array(counts, np.int64), np.array(flat, np.int64), path, polygons)
+        pass
+    for ln, t in rows:
+        try:
+            [float(x) for x in t]
+        except ValueError:
+            raise InvalidInputError(f"{path}: line {ln}: a {what} coordinate is not a number") from None
+    raise InvalidInputError(f"{path}: {what} coordinates are not numbers")  # unreachable
 
 
 def _read_off(data: bytes, path: Path, polygons: str):
-    text = data.decode("ascii", errors="replace")
-    lines = [ln.split("#", 1)[0].strip() for ln in text.splitlines()]
-    lines = [ln for ln in lines if ln]
-    if not lines or not lines[0].startswith("OFF"):
+    lines = _numbered_lines(data, b"#")
+    if not lines or not lines[0][1].startswith(b"OFF"):
         raise ReconIOError(f"{path}: not an OFF file (first line should start with 'OFF')")
-    head = lines[0][3:].split()
+    head_ln, head = lines[0][0], lines[0][1][3:].split()
     rest = lines[1:]
     if not head:
         if not rest:
             raise ReconIOError(f"{path}: OFF file has no counts line")
-        head, rest = rest[0].split(), rest[1:]
-    nv, nf = int(head[0]), int(head[1])
+        head_ln, head = rest[0][0], rest[0][1].split()
+        rest = rest[1:]
+    if len(head) not in (2, 3):
+        raise InvalidInputError(f"{path}: line {head_ln}: expected the counts 'NV NF [NE]'")
+    nv, nf = (_int(t, path, head_ln, "count") for t in head[:2])
+    if nv < 0 or nf < 0:
+        raise InvalidInputError(f"{path}: line {head_ln}: a vertex or face count is negative")
     if len(rest) < nv + nf:
-        raise ReconIOError(f"{path}: truncated: OFF declares {nv} vertices and {nf} faces, found {len(rest)} lines")
-    vt = [ln.split()[:3] for ln in rest[:nv]]
-    if any(len(t) < 3 for t in vt):
-        i = next(i for i, t in enumerate(vt) if len(t) < 3)
-        raise ReconIOError(f"{path}: vertex {i} has fewer than 3 coordinates")
-    v = np.array(vt, dtype=np.float64).reshape(-1, 3)
+        raise ReconIOError(
+            f"{path}: truncated: OFF declares {nv} vertices and {nf} faces, found {len(rest)} lines"
+        )
+    if len(rest) > nv + nf:
+        raise InvalidInputError(
+            f"{path}: line {rest[nv + nf][0]}: {len(rest) - nv - nf} lines more than the {nv} vertices and "
+            f"{nf} faces the OFF counts declare"
+        )
+    vt = []
+    for ln, line in rest[:nv]:
+        t = line.split()
+        if len(t) < 3:
+            raise InvalidInputError(f"{path}: line {ln}: an OFF vertex needs 3 coordinates, has {len(t)}")
+        vt.append((ln, t[:3]))
+    v = _floats(vt, path, "vertex")
     counts, flat = [], []
-    for i, ln in enumerate(rest[nv : nv + nf]):
-        tok = ln.split()
-        k = int(tok[0])
-        if len(tok) < k + 1:
-            raise ReconIOError(f"{path}: face {i} declares {k} indices, found {len(tok) - 1}")
+    for ln, line in rest[nv:]:
+        tok = line.split()
+        k = _int(tok[0], path, ln, "face corner count")
+        if k < 0 or len(tok) < k + 1:
+            raise InvalidInputError(f"{path}: line {ln}: face declares {k} indices, found {len(tok) - 1}")
         counts.append(k)
-        flat.extend(int(x) for x in tok[1 : k + 1])
+        flat.extend(_int(x, path, ln, "vertex index") for x in tok[1:k + 1])
     return v, _fan(np.array(counts, np.int64), np.array(flat, np.int64), path, polygons)
 
 
 def _read_obj(data: bytes, path: Path, polygons: str):
-    text = data.decode("utf-8", errors="replace")
     verts, counts, flat = [], [], []
-    for ln, line in enumerate(text.splitlines(), start=1):
-        if line.startswith("v "):
-            t = line.split()
-            if len(t) < 4:
-                raise ReconIOError(f"{path}: line {ln}: vertex needs 3 coordinates: {line.strip()!r}")
-            verts.append(t[1:4])
-        elif line.startswith("f "):
-            t = line.split()[1:]
+    for ln, line in _numbered_lines(data):
+        tok = line.split()
+        key = tok[0]
+        if key == b"v":
+            if len(tok) < 4:
+                raise InvalidInputError(f"{path}: line {ln}: an OBJ vertex needs 3 coordinates, has {len(tok) - 1}")
+            try:
+                verts.append((float(tok[1]), float(tok[2]), float(tok[3])))
+            except ValueError:
+                raise InvalidInputError(f"{path}: line {ln}: an OBJ vertex coordinate is not a number") from None
+        elif key == b"f":
             idx = []
-            for s in t:
-                i = int(s.split("/", 1)[0])
+            for s in tok[1:]:
+                i = _int(s.split(b"/", 1)[0], path, ln, "face index")
                 if i > 0:
                     idx.append(i - 1)
                 elif i < 0:  # relative to the vertices read so far (OBJ spec)
@@ -380,7 +311,7 @@ def _read_obj(data: bytes, path: Path, polygons: str):
                     raise InvalidInputError(f"{path}: line {ln}: OBJ index 0 (indices start at 1)")
                 if idx[-1] < 0:
                     raise InvalidInputError(
-                        f"{path}: line {ln}: OBJ index {i} refers before the first vertex"
+                        f"{path}: line {ln}: OBJ index {i} refers before the first vertex ({len(verts)} read so far)"
                     )
             counts.append(len(idx))
             flat.extend(idx)
@@ -388,29 +319,70 @@ def _read_obj(data: bytes, path: Path, polygons: str):
     return v, _fan(np.array(counts, np.int64), np.array(flat, np.int64), path, polygons)
 
 
+# --------------------------------------------------------------------------- STL
+
+
 _STL_DTYPE = np.dtype([("normal", "<f4", (3,)), ("corners", "<f4", (3, 3)), ("attr", "<u2")])
 
 
+def _stl_binary_count(head: bytes, size: int) -> int | None:
+    """The triangle count of a binary STL whose length matches its header's count, else None."""
+    if size < 84 or len(head) < 84:
+        return None
+    n = int.from_bytes(head[80:84], "little")
+    return n if size == 84 + 50 * n else None
+
+
+def _stl_size_note(head: bytes, size: int) -> str:
+    if size < 84 or len(head) < 84:
+        return f"binary STL needs at least 84 bytes, file has {size}; ascii STL starts with 'solid'"
+    n = int.from_bytes(head[80:84], "little")
+    return (f"binary STL header declares {n} triangles (84 + 50 x {n} = {84 + 50 * n} bytes), file has {size}; "
+            f"ascii STL starts with 'solid'")
+
+
+_STL_VERTEX = re.compile(rb"^[ \t]*vertex\b([^\r\n]*)", re.MULTILINE)
+_STL_FACET = re.compile(rb"^[ \t]*facet\b", re.MULTILINE)
+
+
 def _read_stl(data: bytes, path: Path, polygons: str):
-    if len(data) >= 84:
-        n = int(np.frombuffer(data, dtype="<u4", count=1, offset=80)[0])
-        if len(data) == 84 + 50 * n:
-            tri = np.frombuffer(data, dtype=_STL_DTYPE, count=n, offset=84)["corners"].astype(np.float64)
-            m = from_face_set(tri) if n else Mesh(np.zeros((0, 3)), np.zeros((0, 3), np.int64))
-            return m.vertices, m.faces
+    n = _stl_binary_count(data, len(data))
+    if n is not None:
+        tri = np.frombuffer(data, dtype=_STL_DTYPE, count=n, offset=84)["corners"].astype(np.float64)
+        m = from_face_set(tri)
+        return m.vertices, m.faces
     if not data.lstrip().startswith(b"solid"):
-        raise ReconIOError(
-            f"{path}: not an STL file: binary STL needs 84 + 50 n bytes, ascii STL starts with 'solid'"
+        raise ReconIOError(f"{path}: not an STL file: {_stl_size_note(data, len(data))}")
+    rows = []
+    for mt in _STL_VERTEX.finditer(data):
+        t = mt.group(1).split()
+        if len(t) != 3:
+            ln = data.count(b"\n", 0, mt.start()) + 1
+            raise InvalidInputError(f"{path}: line {ln}: an ascii STL vertex needs 3 coordinates, has {len(t)}")
+        rows.append((mt.start(), t))
+    if len(rows) % 3:
+        raise ReconIOError(f"{path}: truncated ascii STL: {len(rows)} vertex lines, not a multiple of 3")
+    facets = len(_STL_FACET.findall(data))
+    if facets != len(rows) // 3:
+        raise InvalidInputError(
+            f"{path}: ascii STL has {facets} facets but {len(rows)} vertex lines (expected 3 per facet)"
         )
-    text = data.decode("ascii", errors="replace")
-    nums = re.findall(r"^\s*vertex\s+(\S+)\s+(\S+)\s+(\S+)", text, flags=re.MULTILINE)
-    if len(nums) % 3:
-        raise ReconIOError(f"{path}: truncated ascii STL: {len(nums)} vertex lines, not a multiple of 3")
-    tri = np.array(nums, dtype=np.float64).reshape(-1, 3, 3)
-    if not len(tri):
-        return np.zeros((0, 3)), np.zeros((0, 3), np.int64)
+    try:
+        tri = np.array([t for _, t in rows], dtype=np.float64).reshape(-1, 3, 3)
+    except ValueError:
+        bad = next(pos for pos, t in rows if not _all_floats(t))
+        ln = data.count(b"\n", 0, bad) + 1
+        raise InvalidInputError(f"{path}: line {ln}: an ascii STL vertex coordinate is not a number") from None
     m = from_face_set(tri)
     return m.vertices, m.faces
+
+
+def _all_floats(tokens) -> bool:
+    try:
+        [float(t) for t in tokens]
+    except ValueError:
+        return False
+    return True
 
 
 # --------------------------------------------------------------------------- writing

@@ -18,7 +18,7 @@ from tests.mesh_fixtures import FIXTURES, torus
 def test_indexed_formats_round_trip_exactly(tmp_path, ext, name):
     m = FIXTURES[name]()
     p = write_mesh(tmp_path / f"m.{ext}", m)
-    r = read_mesh(p)
+    r = read_mesh(p, require_faces=name != "empty")
     validate_connectivity(r)
     assert np.array_equal(r.vertices, m.vertices) and np.array_equal(r.faces, m.faces)
 

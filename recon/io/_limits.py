@@ -1,0 +1,32 @@
+"""The memory bound a reader checks before it reads a whole file.
+
+A reader that parses text holds each line, its tokens and their numbers at once: many bytes of
+memory per byte of file.  ``check_read_budget`` refuses, before reading, a file whose parse
+would pass the limit (:func:`recon.pipeline.default_memory_limit`, half the available memory),
+with the figures.
+"""
+
+from __future__ import annotations
+
+from recon.errors import ResourceLimitError
+
+
+def read_limit_bytes() -> float:
+    from recon.pipeline import default_memory_limit
+
+    return default_memory_limit()
+
+
+def _gib(x: float) -> str:
+    return f"{x / 2**30:.2f} GiB"
+
+
+def check_read_budget(path, nbytes: int, bytes_per_byte: float, what: str) -> None:
+    """Raise ResourceLimitError when parsing ``nbytes`` of ``what`` would need more than the limit."""
+    need = float(nbytes) * bytes_per_byte
+    limit = read_limit_bytes()
+    if need > limit:
+        raise ResourceLimitError(
+            f"{path}: reading this {_gib(nbytes)} {what} file needs about {_gib(need)} of memory "
+            f"({bytes_per_byte:g} bytes per file byte), over the limit of {_gib(limit)}"
+        )
