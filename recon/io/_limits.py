@@ -17,8 +17,12 @@ def read_limit_bytes() -> float:
     return default_memory_limit()
 
 
-def _gib(x: float) -> str:
-    return f"{x / 2**30:.2f} GiB"
+def _size(x: float) -> str:
+    if x >= 2**30:
+        return f"{x / 2**30:.2f} GiB"
+    if x >= 2**20:
+        return f"{x / 2**20:.1f} MiB"
+    return f"{x:.0f} bytes"
 
 
 def check_read_budget(path, nbytes: int, bytes_per_byte: float, what: str) -> None:
@@ -27,6 +31,6 @@ def check_read_budget(path, nbytes: int, bytes_per_byte: float, what: str) -> No
     limit = read_limit_bytes()
     if need > limit:
         raise ResourceLimitError(
-            f"{path}: reading this {_gib(nbytes)} {what} file needs about {_gib(need)} of memory "
-            f"({bytes_per_byte:g} bytes per file byte), over the limit of {_gib(limit)}"
+            f"{path}: reading this {_size(nbytes)} {what} file needs about {_size(need)} of memory "
+            f"({bytes_per_byte:g} bytes per file byte), over the limit of {_size(limit)}"
         )

@@ -257,7 +257,7 @@ def _read_off(data: bytes, path: Path, polygons: str):
         rest = rest[1:]
     if len(head) not in (2, 3):
         raise InvalidInputError(f"{path}: line {head_ln}: expected the counts 'NV NF [NE]'")
-    nv, nf = (_int(t, path, head_ln, "count") for t in head[:2])
+    nv, nf, *_ = (_int(t, path, head_ln, "count") for t in head)
     if nv < 0 or nf < 0:
         raise InvalidInputError(f"{path}: line {head_ln}: a vertex or face count is negative")
     if len(rest) < nv + nf:
