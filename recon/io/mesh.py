@@ -72,6 +72,21 @@ def read_mesh(path: str | os.PathLike, *, polygons: str = "triangulate", require
     ResourceLimitError
         Parsing the file would need more memory than the limit (refused before reading it).
     """
+    return read_mesh_and_attributes(path, polygons=polygons, require_faces=require_faces)[0]
+
+
+def read_mesh_and_attributes(path: str | os.PathLike, *, polygons: str = "triangulate",
+                             require_faces: bool = True) -> tuple[Mesh, dict]:
+    """`read_mesh`, and the per-vertex attributes the file carries that a Mesh does not keep.
+
+    Returns
+    -------
+    mesh : Mesh
+    attributes : dict
+        ``normals`` and ``colors`` ((V, 3) float64, colours in 0..1) where the file has them:
+        OFF's ``NOFF`` / ``COFF`` / ``CNOFF`` columns, OBJ's ``v x y z r g b`` colours and its
+        ``vn`` normals when there is one per vertex (taken in order).  PLY and STL: none.
+    """
     path = Path(path)
     ext = _format_of(path)
     if polygons not in ("triangulate", "refuse"):
@@ -79,7 +94,7 @@ def read_mesh(path: str | os.PathLike, *, polygons: str = "triangulate", require
     data = _read_bytes(path, ext)
     reader = {".ply": _read_ply, ".obj": _read_obj, ".stl": _read_stl, ".off": _read_off}[ext]
     try:
-        vertices, faces = reader(data, path, polygons)
+        vertices, faces, attributes = reader(data, path, polygons)
     except ReconError:
         raise
     except (ValueError, IndexError, OverflowError, UnicodeDecodeError) as exc:
@@ -88,7 +103,14 @@ def read_mesh(path: str | os.PathLike, *, polygons: str = "triangulate", require
     mesh = _checked(vertices, faces, path)
     if require_faces and mesh.n_faces == 0:
         raise InvalidInputError(f"{path}: no faces ({mesh.n_vertices} vertices): not a surface mesh")
-    return mesh
+    return mesh, attributes
+
+
+def _unit_colors(c: np.ndarray | None) -> np.ndarray | None:
+    """Colours as 0..1: 0..255 integers divided, when any channel passes 1."""
+    if c is None or not c.size:
+        return c
+    return c / 255.0 if c.max() > 1.0 else c
 
 
 # bytes of memory a parse holds per byte of file (lines, tokens, numbers, the welded STL soup)
@@ -122,8 +144,7 @@ def _sniff(head: bytes, size: int, path: Path, ext: str) -> float:
         return _ply.ASCII_BYTES_PER_BYTE if fmt == "ascii" else _ply.BINARY_BYTES_PER_BYTE
     if ext == ".off":
         first = next((ln.split(b"#", 1)[0].strip() for ln in head.splitlines() if ln.split(b"#", 1)[0].strip()), b"")
-        if not first.startswith(b"OFF"):
-            raise ReconIOError(f"{path}: not an OFF file (first line should start with 'OFF')")
+        _off_keyword(first.split()[0] if first else b"", path)
     if ext == ".stl" and _stl_binary_count(head, size) is not None:
         return _BYTES_PER_BYTE[".stl"]
     if ext == ".stl" and not head.lstrip().startswith(b"solid"):
@@ -208,7 +229,7 @@ def _read_ply(data: bytes, path: Path, polygons: str):
         vertices = np.stack([rec["x"], rec["y"], rec["z"]], axis=1).astype(np.float64)
         if face is not None:
             counts, flat = got["face"][1]
-    return vertices, _fan(counts, flat, path, polygons)
+    return vertices, _fan(counts, flat, path, polygons), {}
 
 
 # --------------------------------------------------------------------------- OFF, OBJ
@@ -230,10 +251,10 @@ def _int(t: bytes, path: Path, ln: int, what: str) -> int:
     return _ply._int_token(t, f"{path}: line {ln}", what)
 
 
-def _floats(rows: list, path: Path, what: str) -> np.ndarray:
-    """(n, 3) float64 from (line number, tokens) rows; the first bad line is named."""
+def _floats(rows: list, path: Path, what: str, width: int = 3) -> np.ndarray:
+    """(n, width) float64 from (line number, tokens) rows; the first bad line is named."""
     try:
-        return np.array([t for _, t in rows], dtype=np.float64).reshape(-1, 3)
+        return np.array([t for _, t in rows], dtype=np.float64).reshape(-1, width)
     except ValueError:
         pass
     for ln, t in rows:
@@ -244,11 +265,26 @@ def _floats(rows: list, path: Path, what: str) -> np.ndarray:
     raise InvalidInputError(f"{path}: {what} coordinates are not numbers")  # unreachable
 
 
+# OFF keyword -> (normals, colours) columns after x y z (geomview: x y z [nx ny nz] [r g b [a]])
+_OFF_KEYWORDS = {b"OFF": (False, False), b"NOFF": (True, False), b"COFF": (False, True), b"CNOFF": (True, True)}
+
+
+def _off_keyword(kw: bytes, path: Path) -> tuple[bool, bool]:
+    if kw in _OFF_KEYWORDS:
+        return _OFF_KEYWORDS[kw]
+    if kw.endswith(b"OFF") and len(kw) <= 8:
+        raise ReconIOError(f"{path}: OFF variant with texture coordinates or other than 3 dimensions is not supported "
+                           f"(OFF, NOFF, COFF, CNOFF are)")
+    raise ReconIOError(f"{path}: not an OFF file (first line should start with 'OFF')")
+
+
 def _read_off(data: bytes, path: Path, polygons: str):
     lines = _numbered_lines(data, b"#")
-    if not lines or not lines[0][1].startswith(b"OFF"):
+    if not lines:
         raise ReconIOError(f"{path}: not an OFF file (first line should start with 'OFF')")
-    head_ln, head = lines[0][0], lines[0][1][3:].split()
+    first = lines[0][1].split()
+    has_n, has_c = _off_keyword(first[0], path)
+    head_ln, head = lines[0][0], first[1:]
     rest = lines[1:]
     if not head:
         if not rest:
@@ -269,13 +305,19 @@ def _read_off(data: bytes, path: Path, polygons: str):
             f"{path}: line {rest[nv + nf][0]}: {len(rest) - nv - nf} lines more than the {nv} vertices and "
             f"{nf} faces the OFF counts declare"
         )
+    width = 3 + 3 * has_n + 3 * has_c
     vt = []
     for ln, line in rest[:nv]:
         t = line.split()
-        if len(t) < 3:
-            raise InvalidInputError(f"{path}: line {ln}: an OFF vertex needs 3 coordinates, has {len(t)}")
-        vt.append((ln, t[:3]))
-    v = _floats(vt, path, "vertex")
+        if len(t) < width:
+            raise InvalidInputError(f"{path}: line {ln}: an OFF vertex needs {width} values here, has {len(t)}")
+        vt.append((ln, t[:width]))
+    table = _floats(vt, path, "vertex", width)
+    attributes = {}
+    if has_n:
+        attributes["normals"] = table[:, 3:6]
+    if has_c:
+        attributes["colors"] = _unit_colors(table[:, 3 + 3 * has_n:width])
     counts, flat = [], []
     for ln, line in rest[nv:]:
         tok = line.split()
@@ -284,11 +326,11 @@ def _read_off(data: bytes, path: Path, polygons: str):
             raise InvalidInputError(f"{path}: line {ln}: face declares {k} indices, found {len(tok) - 1}")
         counts.append(k)
         flat.extend(_int(x, path, ln, "vertex index") for x in tok[1:k + 1])
-    return v, _fan(np.array(counts, np.int64), np.array(flat, np.int64), path, polygons)
+    return table[:, :3], _fan(np.array(counts, np.int64), np.array(flat, np.int64), path, polygons), attributes
 
 
 def _read_obj(data: bytes, path: Path, polygons: str):
-    verts, counts, flat = [], [], []
+    verts, colors, normals, counts, flat = [], [], [], [], []
     for ln, line in _numbered_lines(data):
         tok = line.split()
         key = tok[0]
@@ -297,8 +339,17 @@ def _read_obj(data: bytes, path: Path, polygons: str):
                 raise InvalidInputError(f"{path}: line {ln}: an OBJ vertex needs 3 coordinates, has {len(tok) - 1}")
             try:
                 verts.append((float(tok[1]), float(tok[2]), float(tok[3])))
+                if len(tok) >= 7:  # v x y z r g b (vertex colours, MeshLab and others)
+                    colors.append((float(tok[4]), float(tok[5]), float(tok[6])))
             except ValueError:
-                raise InvalidInputError(f"{path}: line {ln}: an OBJ vertex coordinate is not a number") from None
+                raise InvalidInputError(f"{path}: line {ln}: an OBJ vertex value is not a number") from None
+        elif key == b"vn":
+            if len(tok) < 4:
+                raise InvalidInputError(f"{path}: line {ln}: an OBJ normal needs 3 components, has {len(tok) - 1}")
+            try:
+                normals.append((float(tok[1]), float(tok[2]), float(tok[3])))
+            except ValueError:
+                raise InvalidInputError(f"{path}: line {ln}: an OBJ normal component is not a number") from None
         elif key == b"f":
             idx = []
             for s in tok[1:]:
@@ -316,7 +367,12 @@ def _read_obj(data: bytes, path: Path, polygons: str):
             counts.append(len(idx))
             flat.extend(idx)
     v = np.array(verts, dtype=np.float64).reshape(-1, 3)
-    return v, _fan(np.array(counts, np.int64), np.array(flat, np.int64), path, polygons)
+    attributes = {}
+    if colors and len(colors) == len(verts):
+        attributes["colors"] = _unit_colors(np.array(colors, dtype=np.float64))
+    if normals and len(normals) == len(verts):
+        attributes["normals"] = np.array(normals, dtype=np.float64)
+    return v, _fan(np.array(counts, np.int64), np.array(flat, np.int64), path, polygons), attributes
 
 
 # --------------------------------------------------------------------------- STL
@@ -350,7 +406,7 @@ def _read_stl(data: bytes, path: Path, polygons: str):
     if n is not None:
         tri = np.frombuffer(data, dtype=_STL_DTYPE, count=n, offset=84)["corners"].astype(np.float64)
         m = from_face_set(tri)
-        return m.vertices, m.faces
+        return m.vertices, m.faces, {}
     if not data.lstrip().startswith(b"solid"):
         raise ReconIOError(f"{path}: not an STL file: {_stl_size_note(data, len(data))}")
     rows = []
@@ -374,7 +430,7 @@ def _read_stl(data: bytes, path: Path, polygons: str):
         ln = data.count(b"\n", 0, bad) + 1
         raise InvalidInputError(f"{path}: line {ln}: an ascii STL vertex coordinate is not a number") from None
     m = from_face_set(tri)
-    return m.vertices, m.faces
+    return m.vertices, m.faces, {}
 
 
 def _all_floats(tokens) -> bool:

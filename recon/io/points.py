@@ -10,8 +10,8 @@ Readers, and why each is what it is:
 - LAS/LAZ: laspy; coordinates as scaled by the header's scale and offset.
 - XYZ / XYZN / PTS / TXT / CSV: whitespace or comma separated columns (see `_read_text`).
 - NPY (N, 3|6|9) and NPZ (``points`` [, ``normals``, ``colors``]).
-- OBJ / OFF / STL: our mesh reader (`recon.io.mesh`), vertices only (Open3D's adds normals and colours
-  it reads); an empty result is raised, not returned.
+- OBJ / OFF / STL: our mesh reader (`recon.io.mesh`): vertices, and the normals and colours OFF and OBJ
+  carry; an empty result is raised, not returned.
 
 Every reader drops non-finite points (``info["non_finite_dropped"]``) and refuses to return an
 empty cloud.
@@ -307,25 +307,15 @@ def _read_npy(path: str, fmt: str) -> PointCloud:
 
 
 def _read_mesh_vertices(path: str) -> PointCloud:
-    """A mesh file's vertices, read and checked by our own reader (``read_mesh``, total on hostile
-    input); normals and colours, which it does not keep, from Open3D's reader when that one reads
-    the same vertices (OBJ, OFF; STL's welded corners do not line up, and carry none)."""
-    from recon.io.mesh import read_mesh
+    """A mesh file's vertices, normals and colours, read by our own reader (total on hostile input;
+    Open3D's follows an OBJ's ``mtllib`` to any path and returns an empty mesh on failure)."""
+    from recon.io.mesh import read_mesh_and_attributes
 
-    mesh = read_mesh(path, require_faces=False)
-    v = mesh.vertices
-    if v.shape[0] == 0:
+    mesh, attributes = read_mesh_and_attributes(path, require_faces=False)
+    if mesh.n_vertices == 0:
         raise InvalidInputError(f"{path}: no vertices read (the file holds none)")
-    normals = colors = None
-    if Path(path).suffix.lower() != ".stl":
-        import open3d as o3d
-
-        o = o3d.io.read_triangle_mesh(path, enable_post_processing=False, print_progress=False)
-        if np.asarray(o.vertices).shape == v.shape and np.allclose(np.asarray(o.vertices), v, rtol=1e-6, atol=0):
-            normals = np.asarray(o.vertex_normals) if o.has_vertex_normals() else None
-            colors = np.asarray(o.vertex_colors) if o.has_vertex_colors() else None
     info = {"format": Path(path).suffix.lower().lstrip("."), "faces": mesh.n_faces}
-    return _finish(path, v, normals=normals, colors=colors, info=info)
+    return _finish(path, mesh.vertices, normals=attributes.get("normals"), colors=attributes.get("colors"), info=info)
 
 
 def read_points(path: str | os.PathLike, *, format: str | None = None) -> PointCloud:

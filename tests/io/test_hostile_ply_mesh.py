@@ -240,7 +240,7 @@ def test_regression_obj_index_out_of_range(tmp_path, face, exc, match, capsys):
 
 def test_regression_obj_vertex_malformed(tmp_path):
     p = _write(tmp_path, "v.obj", b"v 0 0 " + SECRET + b"\nv 1 0 0\nv 0 1 0\nf 1 2 3\n")
-    with pytest.raises(InvalidInputError, match=r"v.obj: line 1: an OBJ vertex coordinate is not a number") as e:
+    with pytest.raises(InvalidInputError, match=r"v.obj: line 1: an OBJ vertex value is not a number") as e:
         read_mesh(p)
     _no_leak(e)
     p = _write(tmp_path, "w.obj", b"v 0 0\nf 1 1 1\n")
@@ -323,3 +323,23 @@ def test_regression_huge_file_refused_before_reading(tmp_path, monkeypatch):
     with pytest.raises(ResourceLimitError, match=r"OBJ mesh file needs about"):
         read_mesh(_write(tmp_path, "big.obj", OBJ_V * 40))
     assert main(["check", str(tmp_path / "big.obj")]) == 6
+
+
+def test_regression_mesh_vertices_read_by_our_reader_follow_no_paths(tmp_path):
+    # Open3D's OBJ reader opened whatever `mtllib` names; ours reads the one file.  A FIFO there
+    # would block any reader that opens it (the test's timeout catches that).
+    os = pytest.importorskip("os")
+    fifo = tmp_path / "trap.mtl"
+    os.mkfifo(fifo)
+    obj = _write(tmp_path, "m.obj", f"mtllib {fifo}\nusemtl x\n".encode() + OBJ_V + b"vn 0 0 1\n" * 3
+                 + b"f 1//1 2//2 3//3\n")
+    cloud = read_points(obj)
+    assert cloud.n_points == 3 and np.array_equal(cloud.normals, np.tile([0.0, 0.0, 1.0], (3, 1)))
+    # OBJ vertex colours, OFF normals and colours
+    cobj = _write(tmp_path, "c.obj", b"v 0 0 0 255 0 0\nv 1 0 0 0 255 0\nv 0 1 0 0 0 255\n")
+    assert np.array_equal(read_points(cobj).colors, np.eye(3))
+    off = _write(tmp_path, "c.off", b"CNOFF\n3 0 0\n0 0 0 0 0 1 1 0 0\n1 0 0 0 0 1 0 1 0\n0 1 0 0 0 1 0 0 1\n")
+    c = read_points(off)
+    assert np.array_equal(c.colors, np.eye(3)) and np.array_equal(c.normals, np.tile([0.0, 0.0, 1.0], (3, 1)))
+    with pytest.raises(ReconIOError, match=r"OFF variant .* is not supported"):
+        read_mesh(_write(tmp_path, "four.off", b"4OFF\n1 0 0\n0 0 0 0\n"))
