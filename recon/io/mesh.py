@@ -306,18 +306,23 @@ def _read_off(data: bytes, path: Path, polygons: str):
             f"{nf} faces the OFF counts declare"
         )
     width = 3 + 3 * has_n + 3 * has_c
-    vt = []
-    for ln, line in rest[:nv]:
-        t = line.split()
-        if len(t) < width:
-            raise InvalidInputError(f"{path}: line {ln}: an OFF vertex needs {width} values here, has {len(t)}")
-        vt.append((ln, t[:width]))
-    table = _floats(vt, path, "vertex", width)
+    table = _bulk([line for _, line in rest[:nv]], width, np.float64)
+    if table is None:  # ragged or not numbers: find the line
+        vt = []
+        for ln, line in rest[:nv]:
+            t = line.split()
+            if len(t) < width:
+                raise InvalidInputError(f"{path}: line {ln}: an OFF vertex needs {width} values here, has {len(t)}")
+            vt.append((ln, t[:width]))
+        table = _floats(vt, path, "vertex", width)
     attributes = {}
     if has_n:
         attributes["normals"] = table[:, 3:6]
     if has_c:
         attributes["colors"] = _unit_colors(table[:, 3 + 3 * has_n:width])
+    tri = _bulk([line for _, line in rest[nv:]], 4, np.int64)
+    if tri is not None and (tri[:, 0] == 3).all() and np.abs(tri).max(initial=0) < _ply._INT64_BOUND:
+        return table[:, :3], _fan(tri[:, 0], tri[:, 1:].ravel(), path, polygons), attributes
     counts, flat = [], []
     for ln, line in rest[nv:]:
         tok = line.split()
@@ -329,50 +334,95 @@ def _read_off(data: bytes, path: Path, polygons: str):
     return table[:, :3], _fan(np.array(counts, np.int64), np.array(flat, np.int64), path, polygons), attributes
 
 
+def _bulk(lines: list, width: int, dtype) -> np.ndarray | None:
+    """(len(lines), width) array when every line holds exactly ``width`` numbers, else None."""
+    tokens = b" ".join(lines).split()
+    if len(tokens) != len(lines) * width:
+        return None
+    try:
+        return np.array(tokens, dtype=dtype).reshape(len(lines), width)
+    except (ValueError, OverflowError):
+        return None
+
+
 def _read_obj(data: bytes, path: Path, polygons: str):
     verts, colors, normals, counts, flat = [], [], [], [], []
-    for ln, line in _numbered_lines(data):
+    face_lines, seen = [], []  # each face's line, and how many vertices precede it (relative indices)
+    lines = data.splitlines()
+    for ln, line in enumerate(lines, start=1):
         tok = line.split()
+        if not tok:
+            continue
         key = tok[0]
         if key == b"v":
             if len(tok) < 4:
                 raise InvalidInputError(f"{path}: line {ln}: an OBJ vertex needs 3 coordinates, has {len(tok) - 1}")
-            try:
-                verts.append((float(tok[1]), float(tok[2]), float(tok[3])))
-                if len(tok) >= 7:  # v x y z r g b (vertex colours, MeshLab and others)
-                    colors.append((float(tok[4]), float(tok[5]), float(tok[6])))
-            except ValueError:
-                raise InvalidInputError(f"{path}: line {ln}: an OBJ vertex value is not a number") from None
+            verts.append(tok[1:4])
+            if len(tok) >= 7:  # v x y z r g b (vertex colours, MeshLab and others)
+                colors.append(tok[4:7])
         elif key == b"vn":
             if len(tok) < 4:
                 raise InvalidInputError(f"{path}: line {ln}: an OBJ normal needs 3 components, has {len(tok) - 1}")
-            try:
-                normals.append((float(tok[1]), float(tok[2]), float(tok[3])))
-            except ValueError:
-                raise InvalidInputError(f"{path}: line {ln}: an OBJ normal component is not a number") from None
+            normals.append(tok[1:4])
         elif key == b"f":
-            idx = []
-            for s in tok[1:]:
-                i = _int(s.split(b"/", 1)[0], path, ln, "face index")
-                if i > 0:
-                    idx.append(i - 1)
-                elif i < 0:  # relative to the vertices read so far (OBJ spec)
-                    idx.append(len(verts) + i)
-                else:
-                    raise InvalidInputError(f"{path}: line {ln}: OBJ index 0 (indices start at 1)")
-                if idx[-1] < 0:
-                    raise InvalidInputError(
-                        f"{path}: line {ln}: OBJ index {i} refers before the first vertex ({len(verts)} read so far)"
-                    )
+            idx = tok[1:]
+            if b"/" in line:  # v/vt/vn: the vertex index is the first
+                idx = [t.split(b"/", 1)[0] for t in idx]
             counts.append(len(idx))
             flat.extend(idx)
-    v = np.array(verts, dtype=np.float64).reshape(-1, 3)
+            face_lines.append(ln)
+            seen.append(len(verts))
+    flat = _obj_indices(flat, counts, face_lines, seen, path)
+    v = _obj_floats(verts, lines, b"v", 1, path, "vertex")
     attributes = {}
     if colors and len(colors) == len(verts):
-        attributes["colors"] = _unit_colors(np.array(colors, dtype=np.float64))
+        attributes["colors"] = _unit_colors(_obj_floats(colors, lines, b"v", 4, path, "vertex colour"))
     if normals and len(normals) == len(verts):
-        attributes["normals"] = np.array(normals, dtype=np.float64)
-    return v, _fan(np.array(counts, np.int64), np.array(flat, np.int64), path, polygons), attributes
+        attributes["normals"] = _obj_floats(normals, lines, b"vn", 1, path, "normal")
+    return v, _fan(np.array(counts, np.int64), flat, path, polygons), attributes
+
+
+def _obj_floats(rows: list, lines: list, key: bytes, at: int, path: Path, what: str) -> np.ndarray:
+    """(n, 3) float64 of token triples; on a bad one, the line it came from is found and named."""
+    try:
+        return np.array(rows, dtype=np.float64).reshape(-1, 3)
+    except ValueError:
+        pass
+    for ln, line in enumerate(lines, start=1):
+        tok = line.split()
+        if tok and tok[0] == key and len(tok) >= at + 3:
+            try:
+                [float(t) for t in tok[at:at + 3]]
+            except ValueError:
+                raise InvalidInputError(f"{path}: line {ln}: an OBJ {what} value is not a number") from None
+    raise InvalidInputError(f"{path}: an OBJ {what} value is not a number")  # unreachable
+
+
+def _obj_indices(tokens: list, counts: list, face_lines: list, seen: list, path: Path) -> np.ndarray:
+    """0-based indices from OBJ's 1-based and negative (relative) index tokens; the first bad face's line named."""
+    if not tokens:
+        return np.zeros(0, np.int64)
+    counts = np.asarray(counts, np.int64)
+    face_of = np.repeat(np.arange(counts.size), counts)
+    try:
+        a = np.array(tokens, dtype=np.int64)
+    except (ValueError, OverflowError):
+        a = None
+    if a is None or np.abs(a).max() >= _ply._INT64_BOUND:
+        for j, t in enumerate(tokens):  # find the first bad one
+            _int(t, path, face_lines[face_of[j]], "face index")
+        a = np.array([int(t) for t in tokens], dtype=np.int64)  # all good by Python's reading
+    if (a == 0).any():
+        raise InvalidInputError(f"{path}: line {face_lines[face_of[np.flatnonzero(a == 0)[0]]]}: OBJ index 0 (indices start at 1)")
+    before = np.asarray(seen, np.int64)[face_of]
+    out = np.where(a > 0, a - 1, before + a)  # negative: relative to the vertices read so far (OBJ spec)
+    if (out < 0).any():
+        j = int(np.flatnonzero(out < 0)[0])
+        raise InvalidInputError(
+            f"{path}: line {face_lines[face_of[j]]}: OBJ index {int(a[j])} refers before the first vertex "
+            f"({int(before[j])} read so far)"
+        )
+    return out
 
 
 # --------------------------------------------------------------------------- STL
