@@ -476,8 +476,19 @@ def read_ply_vertices(path: str) -> tuple[dict, dict]:
         rows, first_line = ascii_lines(raw, header, path)["vertex"]
         table = ascii_table(rows, len(vert.properties), path, first_line, "vertex")
         # integer properties (colours) keep their type so their range is known; floats stay float64
-        cols = {p[0]: (table[:, j].astype(p[1]) if np.dtype(p[1]).kind in "ui" else table[:, j])
-                for j, p in enumerate(vert.properties)}
+        cols = {}
+        for j, p in enumerate(vert.properties):
+            col = table[:, j]
+            if np.dtype(p[1]).kind in "ui":
+                info_t = np.iinfo(p[1])
+                bad = ~((col >= info_t.min) & (col <= info_t.max) & (col == np.floor(col)))
+                if bad.any():
+                    raise InvalidInputError(
+                        f"{path}: line {first_line + int(np.flatnonzero(bad)[0])}: vertex property {j} is declared "
+                        f"{np.dtype(p[1]).name} but holds a value outside its integers {info_t.min}..{info_t.max}"
+                    )
+                col = col.astype(p[1])
+            cols[p[0]] = col
     else:
         rec = binary_walk(raw, header, path, {"vertex": None})["vertex"][0]
         cols = {p[0]: rec[p[0]].astype(np.dtype(p[1]).newbyteorder("=")) for p in vert.properties}

@@ -343,3 +343,12 @@ def test_regression_mesh_vertices_read_by_our_reader_follow_no_paths(tmp_path):
     assert np.array_equal(c.colors, np.eye(3)) and np.array_equal(c.normals, np.tile([0.0, 0.0, 1.0], (3, 1)))
     with pytest.raises(ReconIOError, match=r"OFF variant .* is not supported"):
         read_mesh(_write(tmp_path, "four.off", b"4OFF\n1 0 0\n0 0 0 0\n"))
+
+
+@pytest.mark.parametrize("value", [b"300", b"-1", b"nan", b"1.5", b"1e300"])
+def test_regression_ply_ascii_integer_property_out_of_range(tmp_path, value):
+    head = _head("ascii", ("vertex", 2, XYZ + ["property uchar red"]))
+    p = _write(tmp_path, "c.ply", head + b"0 0 0 7\n1 0 0 " + value + b"\n")
+    with pytest.raises(InvalidInputError, match=r"c.ply: line 10: vertex property 3 is declared uint8 but holds a "
+                                                 r"value outside its integers 0..255"):
+        read_points(p)
