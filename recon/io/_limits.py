@@ -3,12 +3,24 @@
 A reader that parses text holds each line, its tokens and their numbers at once: many bytes of
 memory per byte of file.  ``check_read_budget`` refuses, before reading, a file whose parse
 would pass the limit (:func:`recon.pipeline.default_memory_limit`, half the available memory),
-with the figures.
+with the figures; ``regular_file_size`` refuses devices and pipes, whose reads need not end.
 """
 
 from __future__ import annotations
 
-from recon.errors import ResourceLimitError
+import os
+import stat
+
+from recon.errors import ReconIOError, ResourceLimitError
+
+
+def regular_file_size(fh, path) -> int:
+    """The size of an open file, refusing what is not a regular file (a FIFO, /dev/zero, a
+    terminal: their reads need not end)."""
+    st = os.fstat(fh.fileno())
+    if not stat.S_ISREG(st.st_mode):
+        raise ReconIOError(f"{path}: not a regular file (a device, pipe or socket)")
+    return st.st_size
 
 
 def read_limit_bytes() -> float:

@@ -14,13 +14,12 @@ before anything is allocated, every record walked makes progress, and no message
 
 from __future__ import annotations
 
-import os
 from dataclasses import dataclass, field
 
 import numpy as np
 
 from recon.errors import InvalidInputError, ReconIOError
-from recon.io._limits import check_read_budget
+from recon.io._limits import check_read_budget, regular_file_size
 
 # PLY scalar type names (both spellings of the standard) -> numpy type code
 PLY_TYPES = {
@@ -180,14 +179,14 @@ def read_ply_file(path, *, what: str = "PLY") -> tuple[bytes, PlyHeader]:
     """The bytes of a PLY file and its header: magic and header checked on the first bytes, the
     whole file read only when its parse fits the memory limit."""
     with open(path, "rb") as fh:
-        size = os.fstat(fh.fileno()).st_size
+        size = regular_file_size(fh, path)
         head = fh.read(MAX_HEADER_BYTES)
         if not head:
             raise ReconIOError(f"{path}: empty file")
         header = parse_header(head, path)
         factor = ASCII_BYTES_PER_BYTE if header.format == "ascii" else BINARY_BYTES_PER_BYTE
         check_read_budget(path, size, factor, f"{header.format} {what}")
-        raw = head + fh.read()
+        raw = head + fh.read(max(0, size - len(head)))
     return raw, header
 
 

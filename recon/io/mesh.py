@@ -23,7 +23,7 @@ import numpy as np
 from recon.errors import InvalidInputError, ReconError, ReconIOError
 from recon.io import _ply
 from recon.io._atomic import atomic_write
-from recon.io._limits import check_read_budget
+from recon.io._limits import check_read_budget, regular_file_size
 from recon.mesh.halfedge import from_face_set
 from recon.mesh.mesh import Mesh
 from recon.mesh.topology import validate_mesh
@@ -122,13 +122,13 @@ def _read_bytes(path: Path, ext: str) -> bytes:
     """The file's bytes, once its first bytes look like ``ext`` and its parse fits the memory limit."""
     try:
         with open(path, "rb") as fh:
-            size = os.fstat(fh.fileno()).st_size
+            size = regular_file_size(fh, path)
             head = fh.read(_SNIFF_BYTES)
             if not head:
                 raise ReconIOError(f"{path}: empty file")
             factor = _sniff(head, size, path, ext)
             check_read_budget(path, size, factor, f"{ext[1:].upper()} mesh")
-            return head + fh.read()
+            return head + fh.read(max(0, size - len(head)))
     except ReconError:
         raise
     except OSError as exc:

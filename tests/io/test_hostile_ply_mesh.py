@@ -352,3 +352,19 @@ def test_regression_ply_ascii_integer_property_out_of_range(tmp_path, value):
     with pytest.raises(InvalidInputError, match=r"c.ply: line 10: vertex property 3 is declared uint8 but holds a "
                                                  r"value outside its integers 0..255"):
         read_points(p)
+
+
+def test_regression_device_or_pipe_named_like_a_mesh(tmp_path):
+    # a symlink named .ply to /dev/zero: its reads never end; refused before reading
+    import os
+
+    link = tmp_path / "zero.ply"
+    os.symlink("/dev/zero", link)
+    with pytest.raises(ReconIOError, match=r"zero.ply: not a regular file"):
+        read_mesh(link)
+    with pytest.raises(ReconError, match=r"zero.ply: "):  # read_points' own size check comes first
+        read_points(link)
+    obj = tmp_path / "zero.obj"
+    os.symlink("/dev/zero", obj)
+    with pytest.raises(ReconIOError, match=r"zero.obj: not a regular file"):
+        read_mesh(obj)
