@@ -94,7 +94,8 @@ def read_mesh_and_attributes(path: str | os.PathLike, *, polygons: str = "triang
     data = _read_bytes(path, ext)
     reader = {".ply": _read_ply, ".obj": _read_obj, ".stl": _read_stl, ".off": _read_off}[ext]
     try:
-        vertices, faces, attributes = reader(data, path, polygons)
+        with np.errstate(invalid="ignore"):  # float32 signalling NaNs warn when widened; _checked names them
+            vertices, faces, attributes = reader(data, path, polygons)
     except ReconError:
         raise
     except (ValueError, IndexError, OverflowError, UnicodeDecodeError) as exc:

@@ -144,8 +144,9 @@ def _read_ply(path: str) -> PointCloud:
     from recon.io._ply import read_ply_vertices
 
     cols, info = read_ply_vertices(path)
-    pts = np.stack([cols["x"], cols["y"], cols["z"]], axis=1)
-    return _finish(path, pts, normals=_normals_from_columns(cols), colors=_colors_from_columns(cols), info=info)
+    with np.errstate(invalid="ignore"):  # float32 signalling NaNs warn when widened; _finish drops them
+        pts = np.stack([cols["x"], cols["y"], cols["z"]], axis=1).astype(np.float64)
+        return _finish(path, pts, normals=_normals_from_columns(cols), colors=_colors_from_columns(cols), info=info)
 
 
 def _read_pcd(path: str) -> PointCloud:

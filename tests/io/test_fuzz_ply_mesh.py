@@ -64,6 +64,7 @@ SEEDS = {
 
 
 @pytest.mark.timeout(60)
+@pytest.mark.filterwarnings("error::RuntimeWarning")  # a stray warning on stderr counts as a failure too
 @pytest.mark.parametrize("name", list(SEEDS))
 def test_mutated_files_give_recon_errors_only(tmp_path, name):
     ext, read, make = SEEDS[name]
