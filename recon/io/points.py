@@ -10,7 +10,8 @@ Readers, and why each is what it is:
 - LAS/LAZ: laspy; coordinates as scaled by the header's scale and offset.
 - XYZ / XYZN / PTS / TXT / CSV: whitespace or comma separated columns (see `_read_text`).
 - NPY (N, 3|6|9) and NPZ (``points`` [, ``normals``, ``colors``]).
-- OBJ / OFF / STL: Open3D's mesh reader, vertices only; an empty result is raised, not returned.
+- OBJ / OFF / STL: our mesh reader (`recon.io.mesh`): vertices, and the normals and colours OFF and OBJ
+  carry; an empty result is raised, not returned.
 
 Every reader drops non-finite points (``info["non_finite_dropped"]``) and refuses to return an
 empty cloud.
@@ -143,8 +144,9 @@ def _read_ply(path: str) -> PointCloud:
     from recon.io._ply import read_ply_vertices
 
     cols, info = read_ply_vertices(path)
-    pts = np.stack([cols["x"], cols["y"], cols["z"]], axis=1)
-    return _finish(path, pts, normals=_normals_from_columns(cols), colors=_colors_from_columns(cols), info=info)
+    with np.errstate(invalid="ignore"):  # float32 signalling NaNs warn when widened; _finish drops them
+        pts = np.stack([cols["x"], cols["y"], cols["z"]], axis=1).astype(np.float64)
+        return _finish(path, pts, normals=_normals_from_columns(cols), colors=_colors_from_columns(cols), info=info)
 
 
 def _read_pcd(path: str) -> PointCloud:
@@ -306,18 +308,15 @@ def _read_npy(path: str, fmt: str) -> PointCloud:
 
 
 def _read_mesh_vertices(path: str) -> PointCloud:
-    import open3d as o3d
+    """A mesh file's vertices, normals and colours, read by our own reader (total on hostile input;
+    Open3D's follows an OBJ's ``mtllib`` to any path and returns an empty mesh on failure)."""
+    from recon.io.mesh import read_mesh_and_attributes
 
-    if os.path.getsize(path) == 0:
-        raise InvalidInputError(f"{path}: empty file")
-    mesh = o3d.io.read_triangle_mesh(path, enable_post_processing=False, print_progress=False)
-    v = np.asarray(mesh.vertices)
-    if v.shape[0] == 0:
-        raise InvalidInputError(f"{path}: no vertices read (Open3D's mesh reader found none: corrupt or empty)")
-    normals = np.asarray(mesh.vertex_normals) if mesh.has_vertex_normals() else None
-    colors = np.asarray(mesh.vertex_colors) if mesh.has_vertex_colors() else None
-    info = {"format": Path(path).suffix.lower().lstrip("."), "faces": len(mesh.triangles)}
-    return _finish(path, v, normals=normals, colors=colors, info=info)
+    mesh, attributes = read_mesh_and_attributes(path, require_faces=False)
+    if mesh.n_vertices == 0:
+        raise InvalidInputError(f"{path}: no vertices read (the file holds none)")
+    info = {"format": Path(path).suffix.lower().lstrip("."), "faces": mesh.n_faces}
+    return _finish(path, mesh.vertices, normals=attributes.get("normals"), colors=attributes.get("colors"), info=info)
 
 
 def read_points(path: str | os.PathLike, *, format: str | None = None) -> PointCloud:
