@@ -6,6 +6,7 @@ import argparse
 import re
 import sys
 
+from cli._options import add_input_options, input_overrides
 from recon.errors import InvalidInputError
 
 _SIZE = re.compile(r"^\s*([0-9]*\.?[0-9]+(?:[eE][-+]?[0-9]+)?)\s*([kKmMgGtT]?)(?:i?[bB])?\s*$")
@@ -73,6 +74,7 @@ def add_parser(sub) -> argparse.ArgumentParser:
                    help="surface samples per mesh for two-sided distances (default: %(default)s)")
     p.add_argument("--no-renders", action="store_true", help="skip the offscreen renders")
     p.add_argument("--config", metavar="FILE", help="YAML preset (default: configs/default.yaml)")
+    add_input_options(p)
     p.add_argument("-o", "--output", required=True, metavar="DIR", help="folder for the tables, plots and meshes")
     p.add_argument("--json", action="store_true", help="print the sweep as JSON on stdout")
     p.set_defaults(run=run)
@@ -86,6 +88,8 @@ def run(args: argparse.Namespace) -> int:
 
     resolutions = parse_resolutions(args.resolutions)
     cfg = load_config(args.config)
+    if input_overrides(args):
+        cfg = cfg.replace(source="command line", **input_overrides(args))
     if args.max_memory is not None:
         limit = parse_memory(args.max_memory)
     elif cfg.grid.max_memory_gb is not None:

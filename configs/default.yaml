@@ -1,6 +1,9 @@
 # recon default preset: a good mesh of a typical scan in seconds.
 # Every key is optional (missing keys keep the built-in defaults); an unknown key is an error.
 
+input:
+  allow_outside_conf: false   # let a .conf name scans outside its own folder (after links and '..')
+
 clean:
   merge_duplicates: true      # merge points with exactly equal coordinates
   voxel_size: null            # voxel downsampling cell size in world units (null = off)

@@ -21,6 +21,14 @@ from recon.errors import InvalidInputError, ReconIOError
 
 
 @dataclass(frozen=True)
+class InputConfig:
+    """How the input is read."""
+
+    allow_outside_conf: bool = False
+    """Let a scanalyze ``.conf`` name scans outside its own folder (after links and ``..``)."""
+
+
+@dataclass(frozen=True)
 class CleanConfig:
     """Cleaning of the loaded points (non-finite points are always dropped)."""
 
@@ -111,6 +119,7 @@ class OutputConfig:
 
 @dataclass(frozen=True)
 class PipelineConfig:
+    input: InputConfig = field(default_factory=InputConfig)
     clean: CleanConfig = field(default_factory=CleanConfig)
     normals: NormalsConfig = field(default_factory=NormalsConfig)
     grid: GridConfig = field(default_factory=GridConfig)

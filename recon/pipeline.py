@@ -311,7 +311,9 @@ def reconstruct(
     timer = _Timer()
 
     with timer.stage("read"):
-        cloud = source if isinstance(source, PointCloud) else read_points(source)
+        cloud = source if isinstance(source, PointCloud) else read_points(
+            source, allow_outside_conf=cfg.input.allow_outside_conf,
+            max_memory=None if cfg.grid.max_memory_gb is None else cfg.grid.max_memory_gb * 2**30)
     n_read = int(cloud.info.get("points_read", cloud.n_points))
     dropped_on_read = int(cloud.info.get("non_finite_dropped", 0))  # readers drop NaN holes themselves
     with timer.stage("clean"):

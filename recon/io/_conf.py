@@ -33,21 +33,42 @@ def quaternion_matrix(q) -> np.ndarray:
     ])
 
 
-def parse_conf(path: str) -> list[tuple[Path, np.ndarray, np.ndarray]]:
+MAX_LINE = 1 << 16  # a .conf line is a path and seven numbers
+
+
+def parse_conf(path: str, *, allow_outside_conf: bool = False, with_lines: bool = False) -> list[tuple]:
     """Scans of a ``.conf`` file as ``(scan path, rotation (3,3), translation (3,))``.
 
     The returned rotation already includes the transpose: aligned = points @ rotation.T + t.
-    Relative scan paths resolve against the ``.conf`` file's folder.
+    Relative scan paths resolve against the ``.conf`` file's folder (after its own links).
+
+    Confinement: a scan that resolves (symbolic links, ``..``, absolute paths) outside that
+    folder is refused (`InvalidInputError`, naming the ``.conf`` and the line, not the target)
+    unless ``allow_outside_conf``.  A scan named twice (same resolved file) is refused either way:
+    a ``.conf`` lists each scan once, and one repeated thousands of times would read it thousands
+    of times.  A scan that exists but is not a regular file (a device, FIFO) is refused too.
+    ``with_lines`` adds each scan's line number as a fourth item.  Errors never quote the file.
     """
+    import os
+    import stat
+
     folder = Path(path).resolve().parent
     scans = []
-    with open(path, "r", encoding="latin-1") as fh:
-        for lineno, line in enumerate(fh, start=1):
-            tok = line.split()
+    seen: dict[Path, int] = {}
+    with open(path, "rb") as fh:
+        lineno = 0
+        while True:
+            raw = fh.readline(MAX_LINE + 1)
+            if not raw:
+                break
+            lineno += 1
+            if len(raw) > MAX_LINE:
+                raise InvalidInputError(f"{path}: line {lineno} is longer than {MAX_LINE} bytes: not a .conf file")
+            tok = raw.decode("latin-1").split()
             if not tok or tok[0].startswith("#") or tok[0] == "camera":
                 continue
             if tok[0] != "bmesh":
-                raise InvalidInputError(f"{path}: line {lineno}: expected 'camera' or 'bmesh', got {tok[0]!r}")
+                raise InvalidInputError(f"{path}: line {lineno}: expected a 'camera' or 'bmesh' line")
             if len(tok) != 9:
                 raise InvalidInputError(
                     f"{path}: line {lineno}: expected 'bmesh FILE tx ty tz qx qy qz qw' (9 fields), got {len(tok)}"
@@ -56,13 +77,36 @@ def parse_conf(path: str) -> list[tuple[Path, np.ndarray, np.ndarray]]:
                 t = np.array(tok[2:5], dtype=np.float64)
                 q = np.array(tok[5:9], dtype=np.float64)
             except ValueError:
-                raise InvalidInputError(f"{path}: line {lineno}: non-numeric pose {tok[2:]}") from None
+                raise InvalidInputError(f"{path}: line {lineno}: expected 7 numbers after the scan name (tx ty tz qx qy qz qw)") from None
+            if not np.all(np.isfinite(t)):
+                raise InvalidInputError(f"{path}: line {lineno}: the translation is not finite")
             if not np.all(np.isfinite(q)) or np.linalg.norm(q) < 1e-12:
-                raise InvalidInputError(f"{path}: line {lineno}: quaternion {tok[5:9]} is zero or not finite")
+                raise InvalidInputError(f"{path}: line {lineno}: the quaternion is zero or not finite")
             scan = Path(tok[1])
             if not scan.is_absolute():
                 scan = folder / scan
-            scans.append((scan, quaternion_matrix(q).T, t))
+            try:
+                target = scan.resolve()
+            except (OSError, RuntimeError):  # a symbolic-link loop
+                raise InvalidInputError(f"{path}: line {lineno}: the scan's path does not resolve (a loop of links)") from None
+            if not allow_outside_conf and not target.is_relative_to(folder):
+                raise InvalidInputError(
+                    f"{path}: line {lineno}: the scan lies outside the .conf's folder {folder} (after links and "
+                    f"'..'); refused unless allowed (--allow-outside-conf, input.allow_outside_conf)"
+                )
+            if target in seen:
+                raise InvalidInputError(
+                    f"{path}: line {lineno}: names the same scan as line {seen[target]}; each scan may be listed once"
+                )
+            seen[target] = lineno
+            try:
+                mode = os.stat(target).st_mode
+            except OSError:
+                mode = None  # missing or unreadable: read_points says which
+            if mode is not None and not stat.S_ISREG(mode):
+                raise InvalidInputError(f"{path}: line {lineno}: the scan is not a regular file (a folder, device or FIFO)")
+            rot = quaternion_matrix(q).T
+            scans.append((scan, rot, t, lineno) if with_lines else (scan, rot, t))
     if not scans:
         raise InvalidInputError(f"{path}: no 'bmesh' lines: a .conf file needs at least one scan")
     return scans

@@ -19,6 +19,7 @@ empty cloud.
 from __future__ import annotations
 
 import os
+import re
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 
@@ -147,83 +148,128 @@ def _read_ply(path: str) -> PointCloud:
     return _finish(path, pts, normals=_normals_from_columns(cols), colors=_colors_from_columns(cols), info=info)
 
 
-def _read_pcd(path: str) -> PointCloud:
+def _read_pcd(path: str, limit: int) -> PointCloud:
     from recon.io._pcd import read_pcd, unpack_rgb
 
-    cols, info = read_pcd(path)
+    cols, info = read_pcd(path, limit=limit)
     pts = np.stack([cols["x"], cols["y"], cols["z"]], axis=1)
-    colors = _colors_from_columns(cols)
+    flat = {k: v for k, v in cols.items() if v.ndim == 1}  # a COUNT > 1 field is no normal or colour
+    colors = _colors_from_columns(flat)
     for packed in ("rgb", "rgba"):
-        if colors is None and packed in cols:
-            colors = unpack_rgb(cols[packed])
+        if colors is None and packed in flat:
+            colors = unpack_rgb(flat[packed])
     vp = np.broadcast_to(np.asarray(info["viewpoint"][:3], dtype=np.float64), pts.shape)
-    return _finish(path, pts, normals=_normals_from_columns(cols), colors=colors, viewpoints=vp, info=info)
+    return _finish(path, pts, normals=_normals_from_columns(flat), colors=colors, viewpoints=vp, info=info)
 
 
-def _read_conf(path: str) -> PointCloud:
+def _read_conf(path: str, limit: int, allow_outside_conf: bool) -> PointCloud:
+    """The scans of a ``.conf``, each read once and moved into the common frame.
+
+    Scans must lie in the ``.conf``'s folder unless ``allow_outside_conf`` (see `parse_conf`); a
+    scan's error is re-raised with the ``.conf`` and its line in front.  The scans together share
+    ``limit``.
+    """
+    from recon.errors import ReconError
     from recon.io._conf import parse_conf
+    from recon.io._limits import check_memory
 
-    scans = parse_conf(path)
+    scans = parse_conf(path, allow_outside_conf=allow_outside_conf, with_lines=True)
     parts, dirs, index, names = [], [], [], []
-    for i, (scan, rot, t) in enumerate(scans):
+    used = 0
+    per_point = 8 * 3 * 4  # aligned points, view directions, the concatenated copies
+    for i, (scan, rot, t, lineno) in enumerate(scans):
         if scan.suffix.lower() == ".conf":
-            raise InvalidInputError(f"{path}: scan {scan} is itself a .conf file")
-        sub = read_points(scan)
+            raise InvalidInputError(f"{path}: line {lineno}: the scan is itself a .conf file (nesting is not supported)")
+        try:
+            sub = read_points(scan, max_memory=limit - used)
+        except ReconError as exc:
+            raise type(exc)(f"{path}: line {lineno}: {exc}") from exc
+        used += sub.n_points * per_point + sub.points.nbytes
+        check_memory(path, used, limit, f"{sum(map(len, parts)) + sub.n_points:,} points of {i + 1} scans")
         parts.append(sub.points @ rot.T + t)
         dirs.append(np.broadcast_to(rot @ np.array([0.0, 0.0, 1.0]), sub.points.shape))
         index.append(np.full(sub.n_points, i, np.int32))
         names.append(str(scan))
+        del sub
     info = {"format": "conf", "scans": names, "scan_points": [len(p) for p in parts]}
     return _finish(path, np.concatenate(parts), view_directions=np.concatenate(dirs),
                    scan_index=np.concatenate(index), info=info)
 
 
-# text column layouts: number of columns -> (normals slice, colors slice) by format
-def _read_text(path: str, fmt: str) -> PointCloud:
+_NAME = re.compile(rb"[A-Za-z_][A-Za-z0-9_]*")
+
+
+def _read_text(path: str, fmt: str, limit: int) -> PointCloud:
+    """Text columns: ``#`` and ``//`` comment lines and blank lines skipped; an optional first
+    line naming the columns (``x y z nx ny nz red green blue ...``); PTS: an optional count line.
+
+    Read linearly in chunks (`recon.io._ascii`): the memory needed is estimated from the file's
+    size and the first lines before the rest is read, and checked again as the table grows.
+    Errors give the line number and what was expected, never the line's text.
+    """
+    from recon.io._ascii import data_lines, iter_line_chunks, read_table
+    from recon.io._limits import CLOUD_BYTES_PER_POINT, check_memory
+
+    size = os.path.getsize(path)
+    comments = (b"#", b"//")
     with open(path, "rb") as fh:
-        raw = fh.read()
-    lines = [ln for ln in raw.splitlines() if ln.strip() and not ln.lstrip().startswith((b"#", b"//"))]
-    if not lines:
-        raise InvalidInputError(f"{path}: empty file (no data lines)")
-    names = None
-    first = lines[0].replace(b",", b" ").split()
-    if fmt == "pts" and len(first) == 1:
-        lines = lines[1:]  # Leica PTS: the first line is the point count
-        if not lines:
-            raise InvalidInputError(f"{path}: PTS file has a count line but no points")
-    else:
-        try:
-            [float(t) for t in first]
-        except ValueError:
-            names = [t.decode("latin-1").strip().lower() for t in first]
-            lines = lines[1:]
-            if not lines:
-                raise InvalidInputError(f"{path}: header line only, no points") from None
-    tokens = b" ".join(lines).replace(b",", b" ").split()
-    m = len(lines[0].replace(b",", b" ").split())
-    if len(tokens) != m * len(lines):
-        for i, ln in enumerate(lines):
-            if len(ln.replace(b",", b" ").split()) != m:
-                raise InvalidInputError(f"{path}: data line {i + 1}: expected {m} columns like line 1, got "
-                                        f"{len(ln.replace(b',', b' ').split())}")
-    try:
-        table = np.array(tokens, dtype=np.float64).reshape(len(lines), m)
-    except ValueError as exc:
-        raise InvalidInputError(f"{path}: non-numeric value ({exc})") from None
+        chunks = iter_line_chunks(fh, path)
+        keep, nums = [], []
+        for lineno, lines in chunks:
+            keep, nums = data_lines(lines, lineno, comments)
+            if keep:
+                break
+        if not keep:
+            raise InvalidInputError(f"{path}: empty file (no data lines)")
+        first = keep[0].replace(b",", b" ").split()
+        names = None
+        head = nums[0]
+        if fmt == "pts" and len(first) == 1:
+            keep, nums = keep[1:], nums[1:]  # Leica PTS: the first line is the point count
+        else:
+            try:
+                [float(t) for t in first]
+            except ValueError:
+                if not all(_NAME.fullmatch(t) for t in first):
+                    raise InvalidInputError(
+                        f"{path}: line {head}: expected numbers (x y z ...) or a header line naming the columns"
+                    ) from None
+                names = [t.decode("ascii").lower() for t in first]
+                keep, nums = keep[1:], nums[1:]
+        while not keep:
+            nxt = next(chunks, None)
+            if nxt is None:
+                what = "count line" if names is None else "header line"
+                raise InvalidInputError(f"{path}: {what} (line {head}) only, no points")
+            keep, nums = data_lines(nxt[1], nxt[0], comments)
+        m = len(keep[0].replace(b",", b" ").split())
+        if names is not None and len(names) != m:
+            raise InvalidInputError(f"{path}: header line {head} names {len(names)} columns, line {nums[0]} has {m}")
+        if names is not None and not all(c in names for c in "xyz"):
+            raise InvalidInputError(f"{path}: header line {head} does not name x, y and z columns")
+        if names is None and m < 3:
+            raise InvalidInputError(f"{path}: line {nums[0]}: expected at least 3 columns (x y z), got {m}")
+        per_row = 2 * 8 * m + CLOUD_BYTES_PER_POINT
+        sample = sum(len(s) + 1 for s in keep)
+        est_rows = int(size / max(sample / len(keep), 1.0))
+        check_memory(path, est_rows * per_row, limit,
+                     f"about {est_rows:,} rows of {m} numbers, estimated from its {size:,} bytes")
+        table = read_table(chunks, path, ncol=m, limit=limit, comma=True, comments=comments,
+                           what="columns", pending=(keep, nums), bytes_per_row=CLOUD_BYTES_PER_POINT)
+    return _text_cloud(path, fmt, table, names)
+
+
+def _text_cloud(path: str, fmt: str, table: np.ndarray, names: list[str] | None) -> PointCloud:
+    """The cloud of a parsed text table: by the header's names, else by the column count."""
+    m = table.shape[1]
     info = {"format": fmt, "columns": m}
     if names is not None:
-        if len(names) != m:
-            raise InvalidInputError(f"{path}: header names {len(names)} columns, data has {m}")
         cols = {n: table[:, j] for j, n in enumerate(names)}
-        if not all(c in cols for c in "xyz"):
-            raise InvalidInputError(f"{path}: header {names} lacks x, y, z columns")
         colors = _colors_from_columns(cols)
         if colors is not None and colors.max(initial=0) > 1.0:
             colors = colors / 255.0
         return _finish(path, np.stack([cols["x"], cols["y"], cols["z"]], axis=1),
                        normals=_normals_from_columns(cols), colors=colors, info=info)
-    if m < 3:
-        raise InvalidInputError(f"{path}: expected at least 3 columns (x y z), got {m}")
     normals = colors = None
     if fmt == "xyzn":
         if m < 6:
@@ -233,7 +279,9 @@ def _read_text(path: str, fmt: str) -> PointCloud:
         colors = table[:, 4:7] / 255.0  # x y z intensity r g b
     elif m == 6 or m == 9:
         extra = table[:, 3:6]
-        if m == 9 or np.allclose(np.linalg.norm(extra, axis=1), 1.0, atol=1e-3):
+        with np.errstate(all="ignore"):
+            unit = np.allclose(np.linalg.norm(extra, axis=1), 1.0, atol=1e-3)
+        if m == 9 or unit:
             normals = extra  # x y z nx ny nz [r g b]
             if m == 9:
                 colors = table[:, 6:9]
@@ -249,13 +297,18 @@ def _read_text(path: str, fmt: str) -> PointCloud:
     return _finish(path, table[:, :3], normals=normals, colors=colors, info=info)
 
 
-def _read_las(path: str) -> PointCloud:
+def _read_las(path: str, limit: int) -> PointCloud:
+    """LAS/LAZ through laspy, after `recon.io._las.check_las_header` has checked the header,
+    the VLRs and the point records against the file's length and ``limit``."""
     import laspy
 
+    from recon.io._las import check_las_header
+
+    check_las_header(path, limit)
     try:
         las = laspy.read(path)
     except Exception as exc:  # laspy raises its own LaspyException and plain errors
-        raise ReconIOError(f"{path}: cannot read LAS/LAZ ({exc})") from exc
+        raise ReconIOError(f"{path}: cannot read LAS/LAZ (laspy: {type(exc).__name__})") from exc
     pts = np.stack([np.asarray(las.x), np.asarray(las.y), np.asarray(las.z)], axis=1)
     info = {"format": "las", "version": str(las.header.version),
             "point_format": las.header.point_format.id,
@@ -287,22 +340,85 @@ def _las_units(las) -> str | None:
     return None
 
 
-def _read_npy(path: str, fmt: str) -> PointCloud:
+_NPY_MAGIC = b"\x93NUMPY"
+
+
+def _read_npy_stream(fh, path: str, where: str, available: int, limit: int, widths: tuple[int, ...]) -> np.ndarray:
+    """One ``.npy`` array from ``fh``: header parsed without pickle, dtype numeric, shape (N, w)
+    with w in ``widths``, its bytes checked against ``available`` and ``limit`` before reading."""
+    from recon.io._limits import CLOUD_BYTES_PER_POINT, check_memory
+
+    fmt = np.lib.format
+    start = fh.tell()
+    if fh.read(6) != _NPY_MAGIC:
+        raise InvalidInputError(f"{path}: {where}: not an NPY array (expected the NPY signature at its byte 0)")
+    fh.seek(start)
     try:
-        data = np.load(path, allow_pickle=False)
-    except Exception as exc:
-        raise ReconIOError(f"{path}: cannot read {fmt.upper()} ({exc})") from exc
-    if fmt == "npz":
-        with data:
-            if "points" not in data:
-                raise InvalidInputError(f"{path}: NPZ needs a 'points' array, has {list(data.keys())}")
-            arrays = {k: data[k] for k in ("points", "normals", "colors") if k in data}
-        return _finish(path, arrays["points"], normals=arrays.get("normals"), colors=arrays.get("colors"),
-                       info={"format": "npz"})
-    if data.ndim != 2 or data.shape[1] not in (3, 6, 9):
-        raise InvalidInputError(f"{path}: NPY array must be (N, 3), (N, 6) or (N, 9), got {data.shape}")
-    return _finish(path, data[:, :3], normals=data[:, 3:6] if data.shape[1] >= 6 else None,
-                   colors=data[:, 6:9] if data.shape[1] == 9 else None, info={"format": "npy"})
+        version = fmt.read_magic(fh)
+        reader = fmt.read_array_header_1_0 if version == (1, 0) else fmt.read_array_header_2_0
+        shape, fortran, dtype = reader(fh, max_header_size=10000)
+    except Exception:  # numpy's messages quote the header: name the place instead
+        raise InvalidInputError(f"{path}: {where}: not a valid NPY header") from None
+    if dtype.kind not in "fiu" or dtype.fields is not None or dtype.subdtype is not None:
+        raise InvalidInputError(f"{path}: {where}: NPY array must hold numbers (float or integer), not {dtype.kind!r} data")
+    if len(shape) != 2 or shape[1] not in widths:
+        want = ", ".join(f"(N, {w})" for w in widths[:-1]) + (" or " if len(widths) > 1 else "") + f"(N, {widths[-1]})"
+        raise InvalidInputError(f"{path}: {where}: NPY array must be {want}, got {shape}")
+    nbytes = int(shape[0]) * int(shape[1]) * dtype.itemsize
+    header_len = fh.tell() - start
+    if nbytes > available - header_len:
+        raise ReconIOError(
+            f"{path}: {where}: truncated NPY: {shape} x {dtype.itemsize} bytes = {nbytes} bytes after the "
+            f"{header_len}-byte header, {available - header_len} there"
+        )
+    check_memory(path, 2 * nbytes + shape[0] * CLOUD_BYTES_PER_POINT, limit, f"{where}: a {shape} array")
+    data = fh.read(nbytes)
+    if len(data) != nbytes:
+        raise ReconIOError(f"{path}: {where}: truncated NPY: {nbytes} bytes declared, {len(data)} read")
+    arr = np.frombuffer(data, dtype)
+    return arr.reshape(shape[::-1]).T if fortran else arr.reshape(shape)
+
+
+def _read_npy(path: str, fmt: str, limit: int) -> PointCloud:
+    """NPY (N, 3|6|9) or NPZ with ``points`` (N, 3) [, ``normals``, ``colors`` (N, 3)].
+
+    Never unpickles; object, string and structured arrays are refused; every array's declared
+    size is checked against the file (or the zip member) and ``limit`` before it is read, so a
+    zip bomb is refused by the figure its members declare.
+    """
+    import zipfile
+    import zlib
+
+    size = os.path.getsize(path)
+    if fmt == "npy":
+        with open(path, "rb") as fh:
+            data = _read_npy_stream(fh, path, "array", size, limit, (3, 6, 9))
+        return _finish(path, data[:, :3], normals=data[:, 3:6] if data.shape[1] >= 6 else None,
+                       colors=data[:, 6:9] if data.shape[1] == 9 else None, info={"format": "npy"})
+    from recon.errors import ReconError
+    from recon.io._limits import check_memory
+
+    arrays = {}
+    try:
+        with zipfile.ZipFile(path) as zf:
+            members = {i.filename: i for i in zf.infolist()}
+            if "points.npy" not in members:
+                raise InvalidInputError(
+                    f"{path}: NPZ needs a 'points' array (a member points.npy); it has {len(members)} members, none named so"
+                )
+            wanted = [k for k in ("points", "normals", "colors") if f"{k}.npy" in members]
+            declared = sum(members[f"{k}.npy"].file_size for k in wanted)
+            check_memory(path, 2 * declared, limit, f"NPZ members declare {declared:,} bytes uncompressed")
+            for k in wanted:
+                info = members[f"{k}.npy"]
+                with zf.open(info) as fh:
+                    arrays[k] = _read_npy_stream(fh, path, f"member {k}.npy", info.file_size, limit, (3,))
+    except ReconError:
+        raise
+    except (zipfile.BadZipFile, zlib.error, EOFError, NotImplementedError, RuntimeError, ValueError, OSError) as exc:
+        raise ReconIOError(f"{path}: not a readable NPZ (zip) file ({type(exc).__name__})") from None
+    return _finish(path, arrays["points"], normals=arrays.get("normals"), colors=arrays.get("colors"),
+                   info={"format": "npz"})
 
 
 def _read_mesh_vertices(path: str) -> PointCloud:
@@ -320,16 +436,25 @@ def _read_mesh_vertices(path: str) -> PointCloud:
     return _finish(path, v, normals=normals, colors=colors, info=info)
 
 
-def read_points(path: str | os.PathLike, *, format: str | None = None) -> PointCloud:
+def read_points(path: str | os.PathLike, *, format: str | None = None, allow_outside_conf: bool = False,
+                max_memory: float | None = None) -> PointCloud:
     """Read a point cloud (or a mesh's vertices, or an aligned multi-scan ``.conf``).
 
     Parameters
     ----------
     path : str or PathLike
+        A regular file: directories, devices, FIFOs and sockets are refused before opening.
     format : str, optional
         One of the values of `FORMATS` (``"ply"``, ``"pcd"``, ``"conf"``, ``"xyz"``, ``"xyzn"``,
         ``"pts"``, ``"txt"``, ``"csv"``, ``"las"``, ``"npy"``, ``"npz"``, ``"mesh"``); default: from
         the extension, case-insensitive.
+    allow_outside_conf : bool, default: False
+        For a ``.conf``: read scans that resolve (after symbolic links, ``..`` and absolute paths)
+        outside the ``.conf``'s folder.  By default such a scan is refused, naming the ``.conf``
+        and the line.  A ``.conf`` naming the same scan twice is refused either way.
+    max_memory : float, optional
+        Bytes the read may allocate; a file whose header (or size) says it needs more is refused
+        with `ResourceLimitError` before the data is read.  Default: half the available memory.
 
     Returns
     -------
@@ -339,15 +464,29 @@ def read_points(path: str | os.PathLike, *, format: str | None = None) -> PointC
     Raises
     ------
     ReconIOError
-        Missing, unreadable, truncated file or unknown format.
+        Missing, unreadable, not a regular file, truncated file or unknown format.
     InvalidInputError
-        Content wrong: no points, wrong column count, bad header.
+        Content wrong: no points, wrong column count, bad header.  Messages say where (line,
+        byte offset, field) and what was expected, never the file's text.
+    ResourceLimitError
+        Reading would take more than ``max_memory``.
     """
+    import stat
+
+    from recon.errors import ReconError, ResourceLimitError
+    from recon.io._limits import memory_limit
+
     path = str(path)
-    if not os.path.exists(path):
-        raise ReconIOError(f"{path}: no such file")
-    if os.path.isdir(path):
+    try:
+        st = os.stat(path)
+    except FileNotFoundError:
+        raise ReconIOError(f"{path}: no such file") from None
+    except OSError as exc:
+        raise ReconIOError(f"{path}: cannot read ({exc.strerror or type(exc).__name__})") from None
+    if stat.S_ISDIR(st.st_mode):
         raise ReconIOError(f"{path}: is a directory, not a point-cloud file")
+    if not stat.S_ISREG(st.st_mode):
+        raise ReconIOError(f"{path}: not a regular file (a device, FIFO or socket): refused, its input may never end")
     if format is None:
         ext = Path(path).suffix.lower()
         if ext not in FORMATS:
@@ -355,24 +494,29 @@ def read_points(path: str | os.PathLike, *, format: str | None = None) -> PointC
         format = FORMATS[ext]
     elif format not in set(FORMATS.values()):
         raise ReconIOError(f"{path}: unknown format {format!r}; expected one of {sorted(set(FORMATS.values()))}")
+    limit = memory_limit(max_memory)
     try:
-        if os.path.getsize(path) == 0:
+        if st.st_size == 0:
             raise InvalidInputError(f"{path}: empty file")
         if format == "ply":
             return _read_ply(path)
         if format == "pcd":
-            return _read_pcd(path)
+            return _read_pcd(path, limit)
         if format == "conf":
-            return _read_conf(path)
+            return _read_conf(path, limit, allow_outside_conf)
         if format in ("xyz", "xyzn", "pts", "txt", "csv"):
-            return _read_text(path, format)
+            return _read_text(path, format, limit)
         if format == "las":
-            return _read_las(path)
+            return _read_las(path, limit)
         if format in ("npy", "npz"):
-            return _read_npy(path, format)
+            return _read_npy(path, format, limit)
         return _read_mesh_vertices(path)
-    except PermissionError as exc:
-        raise ReconIOError(f"{path}: cannot read ({exc.strerror})") from exc
+    except ReconError:
+        raise
+    except MemoryError as exc:  # a reader's estimate fell short: still the documented exit
+        raise ResourceLimitError(f"{path}: ran out of memory while reading it (limit {limit / 2**20:,.0f} MiB)") from exc
+    except OSError as exc:
+        raise ReconIOError(f"{path}: cannot read ({exc.strerror or type(exc).__name__})") from exc
 
 
 def clean_points(cloud: PointCloud, *, voxel_size: float | None = None, outlier_k: int | None = None,

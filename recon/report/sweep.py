@@ -600,7 +600,7 @@ def run_sweep(
     if limit <= 0:
         raise InvalidInputError(f"max_memory must be positive, got {limit} bytes")
 
-    cloud = read_points(source)
+    cloud = read_points(source, allow_outside_conf=cfg.input.allow_outside_conf, max_memory=limit)
     points = np.asarray(cloud.points, dtype=np.float64)
     lo, hi = points.min(axis=0), points.max(axis=0)
     diagonal = bounding_box_diagonal(points)

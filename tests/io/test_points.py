@@ -321,7 +321,7 @@ BAD = [
     ("t.pcd", _pcd_lzf_truncated, ReconIOError, "truncated binary_compressed PCD"),
     ("t.pcd", _pcd_all_nan, InvalidInputError, "all 2 points are NaN or infinite"),
     ("t.xyz", _xyz_two_columns, InvalidInputError, "expected at least 3 columns"),
-    ("t.xyz", _xyz_ragged, InvalidInputError, "data line 3: expected 3 columns"),
+    ("t.xyz", _xyz_ragged, InvalidInputError, "line 3: expected 3 columns, got 2"),
     ("t.xyz", _xyz_comment_only, InvalidInputError, "empty file \\(no data lines\\)"),
     ("t.npy", _npy_wrong_shape, InvalidInputError, "must be \\(N, 3\\), \\(N, 6\\) or \\(N, 9\\), got \\(5, 4\\)"),
     ("t.npz", _npz_no_points, InvalidInputError, "NPZ needs a 'points' array"),
