@@ -134,13 +134,130 @@ def check_las_header(path, limit: int) -> dict:
                     f"{path}: LAZ point count {count} (byte {count_field}) x {record_len} bytes cannot come from "
                     f"{room} compressed bytes (more than {_MAX_LAZ_RATIO}x)"
                 )
-            fh.seek(offset)
-            chunk_table = struct.unpack("<q", fh.read(8))[0]
-            if chunk_table != -1 and not (offset + 8 <= chunk_table <= size - 8):
-                raise InvalidInputError(
-                    f"{path}: LAZ chunk table offset {chunk_table} (byte {offset}) is outside the file's "
-                    f"{size} bytes"
-                )
+            _check_laz_chunk_table(path, fh, offset, size, count)
         check_memory(path, count * (2 * record_len + CLOUD_BYTES_PER_POINT), limit,
                      f"{count:,} points of {record_len} bytes")
     return {"version": (major, minor), "count": count, "compressed": compressed, "point_format": point_format}
+
+
+def _check_laz_chunk_table(path, fh, offset: int, size: int, count: int) -> None:
+    """The LAZ chunk table: where the point data's first 8 bytes say (or, when they hold -1, the
+    file's last 8 bytes), a version 0 and a number of chunks no larger than the points or the
+    compressed bytes.  The LAZ library allocates for that number before reading it: an absurd one
+    aborts the process."""
+    fh.seek(offset)
+    at = offset
+    table = struct.unpack("<q", fh.read(8))[0]
+    if table == -1:
+        at = size - 8
+        fh.seek(at)
+        table = struct.unpack("<q", fh.read(8))[0]
+    if not (offset + 8 <= table <= size - 8):
+        raise InvalidInputError(
+            f"{path}: LAZ chunk table offset {table} (byte {at}) is outside the file's compressed data "
+            f"(bytes {offset + 8}-{size - 8})"
+        )
+    fh.seek(table)
+    version, n_chunks = struct.unpack("<II", fh.read(8))
+    if version != 0:
+        raise InvalidInputError(f"{path}: LAZ chunk table version {version} (byte {table}) is not 0")
+    if n_chunks > max(count, 1) or n_chunks > table - offset:
+        raise InvalidInputError(
+            f"{path}: LAZ number of chunks {n_chunks} (byte {table + 4}) exceeds the {count} points "
+            f"or the {table - offset} compressed bytes"
+        )
+
+
+def las_arrays(path) -> tuple[dict, dict]:
+    """laspy's read of a checked file: ``{"points": (N, 3), "colors": (N, 3) or absent}`` and info."""
+    import laspy
+    import numpy as np
+
+    try:
+        las = laspy.read(path)
+    except Exception as exc:  # laspy raises its own LaspyException and plain errors
+        raise ReconIOError(f"{path}: cannot read LAS/LAZ (laspy: {type(exc).__name__})") from exc
+    except BaseException as exc:  # a Rust panic of the LAZ decoder (pyo3 PanicException)
+        if isinstance(exc, (KeyboardInterrupt, SystemExit)):
+            raise
+        raise ReconIOError(f"{path}: cannot read LAZ: the decoder failed on its compressed data") from None
+    arrays = {"points": np.stack([np.asarray(las.x), np.asarray(las.y), np.asarray(las.z)], axis=1)}
+    info = {"format": "las", "version": str(las.header.version),
+            "point_format": int(las.header.point_format.id),
+            "scale": las.header.scales.tolist(), "offset": las.header.offsets.tolist(),
+            "units": las_units(las)}
+    if "red" in set(las.point_format.dimension_names):
+        rgb = np.stack([las.red, las.green, las.blue], axis=1).astype(np.float64)
+        arrays["colors"] = rgb / (65535.0 if rgb.max(initial=0) > 255 else 255.0)
+    return arrays, info
+
+
+def las_units(las) -> str | None:
+    """Linear units the file states (GeoTIFF ProjLinearUnitsGeoKey), or None when it says nothing."""
+    try:
+        crs = las.header.parse_crs()
+    except Exception:
+        crs = None
+    if crs is not None:
+        try:
+            return crs.axis_info[0].unit_name
+        except Exception:
+            pass
+    for vlr in las.header.vlrs:
+        keys = getattr(vlr, "geo_keys", None)
+        for key in keys or ():
+            if getattr(key, "id", None) == 3076:
+                return {9001: "metre", 9002: "foot", 9003: "US survey foot"}.get(key.value_offset, str(key.value_offset))
+    return None
+
+
+_CHILD = """
+import json, resource, sys
+try:
+    resource.setrlimit(resource.RLIMIT_AS, (int(sys.argv[3]), int(sys.argv[3])))
+except (ValueError, OSError):
+    pass
+import numpy as np
+from recon.errors import ReconError
+from recon.io._las import las_arrays
+try:
+    arrays, info = las_arrays(sys.argv[1])
+except ReconError as exc:
+    sys.stderr.write(str(exc)); sys.exit(3)
+np.savez(sys.argv[2], **arrays)
+sys.stdout.write(json.dumps(info))
+"""
+
+
+def las_arrays_isolated(path, limit: int) -> tuple[dict, dict]:
+    """`las_arrays` in a child process: the LAZ decoder (Rust) aborts the whole process when a
+    corrupt chunk makes it allocate absurdly (our header checks cannot see inside the arithmetic-
+    coded chunk sizes).  The child's address space is capped near ``limit``; its death is a
+    `ReconIOError`, not ours."""
+    import json
+    import subprocess
+    import sys
+    import tempfile
+    from pathlib import Path
+
+    import numpy as np
+
+    import recon
+
+    root = str(Path(recon.__file__).resolve().parents[1])
+    cap = int(limit) + 3 * 2**30  # the interpreter, numpy, laspy and the decoder's threads
+
+    env = dict(os.environ, PYTHONPATH=os.pathsep.join([root, os.environ.get("PYTHONPATH", "")]).rstrip(os.pathsep),
+               RUST_BACKTRACE="0")
+    with tempfile.TemporaryDirectory(prefix="recon-laz-") as tmp:
+        out = Path(tmp) / "points.npz"
+        proc = subprocess.run([sys.executable, "-c", _CHILD, str(path), str(out), str(cap)], capture_output=True,
+                              text=True, env=env, stdin=subprocess.DEVNULL)
+        if proc.returncode == 3:
+            raise ReconIOError(proc.stderr.strip().splitlines()[-1] if proc.stderr.strip() else f"{path}: cannot read LAZ")
+        if proc.returncode != 0 or not out.exists():
+            how = f"signal {-proc.returncode}" if proc.returncode < 0 else f"exit {proc.returncode}"
+            raise ReconIOError(f"{path}: cannot read LAZ: the decoder died on its compressed data ({how})")
+        with np.load(out, allow_pickle=False) as z:
+            arrays = {k: z[k] for k in z.files}
+        return arrays, json.loads(proc.stdout)

@@ -298,46 +298,15 @@ def _text_cloud(path: str, fmt: str, table: np.ndarray, names: list[str] | None)
 
 
 def _read_las(path: str, limit: int) -> PointCloud:
-    """LAS/LAZ through laspy, after `recon.io._las.check_las_header` has checked the header,
-    the VLRs and the point records against the file's length and ``limit``."""
-    import laspy
+    """LAS/LAZ through laspy, after `recon.io._las.check_las_header` has checked the header, the
+    VLRs, the point records (LAZ: the chunk table) against the file's length and ``limit``.
+    LAZ is decoded in a child process (`recon.io._las.las_arrays_isolated`): a corrupt chunk can
+    make the LAZ library abort its process."""
+    from recon.io._las import check_las_header, las_arrays, las_arrays_isolated
 
-    from recon.io._las import check_las_header
-
-    check_las_header(path, limit)
-    try:
-        las = laspy.read(path)
-    except Exception as exc:  # laspy raises its own LaspyException and plain errors
-        raise ReconIOError(f"{path}: cannot read LAS/LAZ (laspy: {type(exc).__name__})") from exc
-    pts = np.stack([np.asarray(las.x), np.asarray(las.y), np.asarray(las.z)], axis=1)
-    info = {"format": "las", "version": str(las.header.version),
-            "point_format": las.header.point_format.id,
-            "scale": las.header.scales.tolist(), "offset": las.header.offsets.tolist(),
-            "units": _las_units(las)}
-    colors = None
-    if "red" in set(las.point_format.dimension_names):
-        rgb = np.stack([las.red, las.green, las.blue], axis=1).astype(np.float64)
-        colors = rgb / (65535.0 if rgb.max(initial=0) > 255 else 255.0)
-    return _finish(path, pts, colors=colors, info=info)
-
-
-def _las_units(las) -> str | None:
-    """Linear units the file states (GeoTIFF ProjLinearUnitsGeoKey), or None when it says nothing."""
-    try:
-        crs = las.header.parse_crs()
-    except Exception:
-        crs = None
-    if crs is not None:
-        try:
-            return crs.axis_info[0].unit_name
-        except Exception:
-            pass
-    for vlr in las.header.vlrs:
-        keys = getattr(vlr, "geo_keys", None)
-        for key in keys or ():
-            if getattr(key, "id", None) == 3076:
-                return {9001: "metre", 9002: "foot", 9003: "US survey foot"}.get(key.value_offset, str(key.value_offset))
-    return None
+    header = check_las_header(path, limit)
+    arrays, info = las_arrays_isolated(path, limit) if header["compressed"] else las_arrays(path)
+    return _finish(path, arrays["points"], colors=arrays.get("colors"), info=info)
 
 
 _NPY_MAGIC = b"\x93NUMPY"
@@ -361,7 +330,7 @@ def _read_npy_stream(fh, path: str, where: str, available: int, limit: int, widt
         raise InvalidInputError(f"{path}: {where}: not a valid NPY header") from None
     if dtype.kind not in "fiu" or dtype.fields is not None or dtype.subdtype is not None:
         raise InvalidInputError(f"{path}: {where}: NPY array must hold numbers (float or integer), not {dtype.kind!r} data")
-    if len(shape) != 2 or shape[1] not in widths:
+    if len(shape) != 2 or shape[1] not in widths or shape[0] < 0:
         want = ", ".join(f"(N, {w})" for w in widths[:-1]) + (" or " if len(widths) > 1 else "") + f"(N, {widths[-1]})"
         raise InvalidInputError(f"{path}: {where}: NPY array must be {want}, got {shape}")
     nbytes = int(shape[0]) * int(shape[1]) * dtype.itemsize

@@ -191,6 +191,34 @@ def test_regression_las_valid_files_still_read(tmp_path):
     _refused(f, InvalidInputError, match="not a LAS/LAZ file")
 
 
+@pytest.mark.timeout(30)
+def test_regression_laz_corrupt_chunk_table_aborts_process(tmp_path):
+    las = laspy.create(point_format=1, file_version="1.2")
+    las.x, las.y, las.z = P[:, 0], P[:, 1], P[:, 2]
+    f = tmp_path / "ok.laz"
+    las.write(str(f), laz_backend=laspy.LazBackend.Lazrs)
+    good = f.read_bytes()
+    offset = struct.unpack_from("<I", good, 96)[0]
+    table = struct.unpack_from("<q", good, offset)[0]
+    # a chunk count the decoder would allocate for (57 GB): it aborted our process
+    bad = bytearray(good)
+    struct.pack_into("<I", bad, table + 4, 0x7FFFFFFF)
+    f.write_bytes(bytes(bad))
+    _refused(f, InvalidInputError, match=rf"LAZ number of chunks 2147483647 \(byte {table + 4}\)")
+    bad = bytearray(good)
+    struct.pack_into("<q", bad, offset, 10**12)
+    f.write_bytes(bytes(bad))
+    _refused(f, InvalidInputError, match=rf"LAZ chunk table offset 1000000000000 \(byte {offset}\)")
+    # corrupt arithmetic-coded chunk sizes: the decoder panics or aborts, in a child process
+    bad = bytearray(good)
+    bad[table + 8] ^= 0x02
+    f.write_bytes(bytes(bad))
+    with pytest.raises((ReconIOError, InvalidInputError)):
+        read_points(f)
+    f.write_bytes(good)
+    assert read_points(f).n_points == len(P)
+
+
 # --- NPY / NPZ ----------------------------------------------------------------------------------
 
 
