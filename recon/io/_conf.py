@@ -82,12 +82,14 @@ def parse_conf(path: str, *, allow_outside_conf: bool = False, with_lines: bool 
                 raise InvalidInputError(f"{path}: line {lineno}: the translation is not finite")
             if not np.all(np.isfinite(q)) or np.linalg.norm(q) < 1e-12:
                 raise InvalidInputError(f"{path}: line {lineno}: the quaternion is zero or not finite")
+            if "\0" in tok[1]:
+                raise InvalidInputError(f"{path}: line {lineno}: the scan's name holds a NUL byte")
             scan = Path(tok[1])
             if not scan.is_absolute():
                 scan = folder / scan
             try:
                 target = scan.resolve()
-            except (OSError, RuntimeError):  # a symbolic-link loop
+            except (OSError, RuntimeError, ValueError):  # a symbolic-link loop
                 raise InvalidInputError(f"{path}: line {lineno}: the scan's path does not resolve (a loop of links)") from None
             if not allow_outside_conf and not target.is_relative_to(folder):
                 raise InvalidInputError(

@@ -9,9 +9,9 @@ from __future__ import annotations
 
 from recon.errors import ResourceLimitError
 
-# bytes per point of what read_points returns and copies on the way (points, normals, colours,
-# viewpoints as float64 (N, 3), plus the copy when non-finite points are dropped)
-CLOUD_BYTES_PER_POINT = 8 * 3 * 4 * 2
+# bytes per point of what read_points returns: points, normals, colours, viewpoints as float64 (N, 3)
+# (a copy when non-finite points are dropped comes while the reader's own buffers are gone)
+CLOUD_BYTES_PER_POINT = 8 * 3 * 4
 
 
 def memory_limit(max_memory: float | None = None) -> int:

@@ -452,6 +452,8 @@ def read_points(path: str | os.PathLike, *, format: str | None = None, allow_out
         raise ReconIOError(f"{path}: no such file") from None
     except OSError as exc:
         raise ReconIOError(f"{path}: cannot read ({exc.strerror or type(exc).__name__})") from None
+    except ValueError:  # a NUL byte in the path
+        raise ReconIOError(f"{path!r}: cannot read (the path holds a NUL byte)") from None
     if stat.S_ISDIR(st.st_mode):
         raise ReconIOError(f"{path}: is a directory, not a point-cloud file")
     if not stat.S_ISREG(st.st_mode):

@@ -353,6 +353,7 @@ def test_regression_conf_error_quotes_its_lines(tmp_path):
         (b"bmesh a.xyz 0 0 0 0 0 0 0\n", "line 1: the quaternion is zero or not finite"),
         (b"bmesh a.xyz 0 0 inf 0 0 0 1\n", "line 1: the translation is not finite"),
         (b"bmesh " + b"x" * 100_000 + b"\n", "line 1 is longer than 65536 bytes"),
+        (b"bmesh a\0b.xyz 0 0 0 0 0 0 1\n", "line 1: the scan's name holds a NUL byte"),
     ]:
         conf.write_bytes(text)
         _refused(conf, InvalidInputError, match=match)
