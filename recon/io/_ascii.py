@@ -49,15 +49,40 @@ def iter_line_chunks(fh, path, first_line: int = 1, chunk: int = CHUNK):
         lineno += len(lines)
 
 
+class _LineNumbers:
+    """File line numbers of a chunk's data lines, worked out only when asked (for an error)."""
+
+    def __init__(self, lines, lineno: int, comments: tuple[bytes, ...]):
+        self._args = (lines, lineno, comments)
+        self._nums = None
+
+    def _all(self):
+        if self._nums is None:
+            lines, lineno, comments = self._args
+            nums = [lineno + i for i, ln in enumerate(lines)
+                    if (s := ln.strip()) and not (comments and s.startswith(comments))]
+            self._nums = nums
+        return self._nums
+
+    def __getitem__(self, i):
+        if isinstance(i, slice):
+            out = _LineNumbers(*self._args)
+            out._nums = self._all()[i]
+            return out
+        return self._all()[i]
+
+    def __iter__(self):
+        return iter(self._all())
+
+
 def data_lines(lines, lineno: int, comments: tuple[bytes, ...]):
-    """The non-blank, non-comment lines (stripped) and their file line numbers."""
-    keep, nums = [], []
-    for i, ln in enumerate(lines):
-        s = ln.strip()
-        if s and not (comments and s.startswith(comments)):
-            keep.append(s)
-            nums.append(lineno + i)
-    return keep, nums
+    """The non-blank, non-comment lines (stripped) and their file line numbers (computed lazily)."""
+    stripped = (ln.strip() for ln in lines)
+    if comments:
+        keep = [s for s in stripped if s and not s.startswith(comments)]
+    else:
+        keep = [s for s in stripped if s]
+    return keep, _LineNumbers(lines, lineno, comments)
 
 
 def _locate(path, keep, nums, ncol, comma, what):
@@ -120,8 +145,9 @@ def read_table(chunks, path, *, ncol: int, limit: int, max_rows: int | None = No
             keep, nums = keep[:max_rows - rows], nums[:max_rows - rows]
         if not keep:
             return
-        check_memory(path, (rows + len(keep)) * per_row, limit,
-                     f"{rows + len(keep):,} rows of {ncol} numbers by line {nums[-1]}")
+        if (rows + len(keep)) * per_row > limit:
+            check_memory(path, (rows + len(keep)) * per_row, limit,
+                         f"{rows + len(keep):,} rows of {ncol} numbers by line {nums[-1]}")
         blocks.append(parse_lines(path, keep, nums, ncol, comma=comma, what=what))
         rows += len(keep)
 
