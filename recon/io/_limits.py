@@ -1,9 +1,11 @@
-"""The memory bound a reader checks before it reads a whole file.
+"""Memory bounds of the readers: what a read may allocate, checked before it allocates.
 
-A reader that parses text holds each line, its tokens and their numbers at once: many bytes of
-memory per byte of file.  ``check_read_budget`` refuses, before reading, a file whose parse
-would pass the limit (:func:`recon.pipeline.default_memory_limit`, half the available memory),
-with the figures; ``regular_file_size`` refuses devices and pipes, whose reads need not end.
+A reader works out from the header (or the file's size) how many bytes it is about to hold and
+calls :func:`check_memory` first (or :func:`check_read_budget` for a text parse, which holds many
+bytes of memory per byte of file); over the limit it raises `ResourceLimitError` (CLI exit 6) with
+the figures, so a decompression bomb or a header claiming billions of points never gets to
+allocate.  The limit is :func:`recon.pipeline.default_memory_limit` (half the available memory)
+unless the caller gives one.
 """
 
 from __future__ import annotations
@@ -12,6 +14,10 @@ import os
 import stat
 
 from recon.errors import ReconIOError, ResourceLimitError
+
+# bytes per point of what read_points returns: points, normals, colours, viewpoints as float64 (N, 3)
+# (a copy when non-finite points are dropped comes while the reader's own buffers are gone)
+CLOUD_BYTES_PER_POINT = 8 * 3 * 4
 
 
 def regular_file_size(fh, path) -> int:
@@ -23,10 +29,17 @@ def regular_file_size(fh, path) -> int:
     return st.st_size
 
 
-def read_limit_bytes() -> float:
+def memory_limit(max_memory: float | None = None) -> int:
+    """``max_memory`` in bytes, or the pipeline's default (half the available memory) when None."""
+    if max_memory is not None:
+        return int(max_memory)
     from recon.pipeline import default_memory_limit
 
-    return default_memory_limit()
+    return int(default_memory_limit())
+
+
+def read_limit_bytes() -> float:
+    return memory_limit()
 
 
 def _size(x: float) -> str:
@@ -35,6 +48,18 @@ def _size(x: float) -> str:
     if x >= 2**20:
         return f"{x / 2**20:.1f} MiB"
     return f"{x:.0f} bytes"
+
+
+def mib(nbytes: float) -> str:
+    return f"{nbytes / 2**20:,.1f} MiB"
+
+
+def check_memory(path, need: float, limit: int, what: str) -> None:
+    """Refuse (`ResourceLimitError`) when ``need`` bytes exceed ``limit``; ``what`` says what needs them."""
+    if need > limit:
+        raise ResourceLimitError(
+            f"{path}: reading it needs about {mib(need)} ({what}), over the memory limit of {mib(limit)}"
+        )
 
 
 def check_read_budget(path, nbytes: int, bytes_per_byte: float, what: str) -> None:
