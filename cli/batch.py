@@ -18,7 +18,7 @@ def add_parser(sub) -> argparse.ArgumentParser:
             "OUTDIR/summary.csv, summary.json and index.html. A crashed, killed or timed-out scan fails "
             "alone. A rerun skips scans whose outputs are complete and whose input and config are "
             "unchanged. Exit status 0 only when every scan succeeded (or was unchanged), 1 otherwise, "
-            "130 when interrupted."
+            "130 when interrupted (143 SIGTERM, 129 SIGHUP), 4 when another batch or sweep holds OUTDIR's lock."
         ),
     )
     p.add_argument("inputs", nargs="+", metavar="INPUT", help="point-cloud file, folder of them, or glob ('**' recurses)")
@@ -66,6 +66,9 @@ def run(args: argparse.Namespace) -> int:
         stage=args.stage,
         progress=None if args.quiet else make_progress(sys.stderr),
     )
+    if not args.quiet:
+        for path in result["totals"].get("ignored_inputs", []):
+            print(f"recon: batch: not reading {path}: an output an earlier batch wrote in {args.outdir}", file=sys.stderr)
     if args.json:
         sys.stdout.write(to_json(result))
     return batch_exit_code(result)

@@ -7,11 +7,13 @@ Exit codes (documented in the README):
        watertight; ``batch``: a scan failed)
     2  usage error (bad flags; argparse's own code)
     3  invalid input (a file's content or an argument value is refused)
-    4  I/O error (missing, unreadable or unwritable file, unknown format)
+    4  I/O error (missing, unreadable or unwritable file, unknown format; or the output folder of
+       a ``batch`` / ``sweep`` is locked by another run: ``OUTDIR/.recon.lock``)
     5  no surface found
     6  a resource limit would be exceeded (refused before starting)
     70 internal error (a bug in recon: please report it)
-    130 interrupted (Ctrl-C)
+    128+N interrupted by signal N, after removing its temporary files: 130 Ctrl-C (SIGINT),
+       143 SIGTERM, 129 SIGHUP; outputs are the previous set or the complete new one
     141 the output pipe was closed (e.g. ``recon check ... | head``); nothing is printed
 """
 
@@ -20,6 +22,7 @@ from __future__ import annotations
 import argparse
 import importlib
 import os
+import signal
 import sys
 
 from recon.errors import (
@@ -92,8 +95,19 @@ def exit_code_for(exc: BaseException) -> int:
 
 
 def main(argv: list[str] | None = None) -> int:
+    from recon.io._atomic import raise_on_signals, restore_signals
+
     parser = build_parser()
     args = parser.parse_args(argv)
+    # SIGTERM and SIGHUP unwind like Ctrl-C (every temporary file is removed on the way out)
+    previous = raise_on_signals((signal.SIGTERM, signal.SIGHUP))
+    try:
+        return _run(args)
+    finally:
+        restore_signals(previous)
+
+
+def _run(args) -> int:
     try:
         code = int(args.run(args) or 0)
         sys.stdout.flush()
@@ -102,9 +116,10 @@ def main(argv: list[str] | None = None) -> int:
         # the reader went away (| head): stop quietly, and keep Python from complaining at exit
         os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
         return EXIT_BROKEN_PIPE
-    except KeyboardInterrupt:
-        print("recon: interrupted", file=sys.stderr)
-        return EXIT_INTERRUPTED
+    except KeyboardInterrupt as exc:
+        signum = int(getattr(exc, "signum", signal.SIGINT))
+        print(f"recon: interrupted ({signal.Signals(signum).name})", file=sys.stderr)
+        return 128 + signum
     except (InvalidInputError, ReconIOError, NoSurfaceError, ResourceLimitError, OSError) as exc:
         print(error_line(exc), file=sys.stderr)
         return exit_code_for(exc)

@@ -96,6 +96,21 @@ def run(args: argparse.Namespace) -> int:
         raise InvalidInputError(f"--samples: must be at least 1, got {args.samples}")
     if args.timeout is not None and not args.timeout > 0:
         raise InvalidInputError(f"--timeout: must be positive, got {args.timeout}")
+    from recon.io._atomic import output_lock
+    from recon.report.sweep import check_sweep_outputs
+
+    check_sweep_outputs(args.input, resolutions, args.output, reference=args.reference)  # before the lock file
+    with output_lock(args.output):  # one lock for the runs and the tables: no other sweep or batch in between
+        result = _sweep(args, resolutions, cfg, limit, run_sweep, write_sweep_outputs)
+    if args.json:
+        sys.stdout.write(to_json({"runs": result.runs, "recommendation": result.recommendation, "info": result.info}))
+    else:
+        print(format_summary(result))
+        print(f"outputs: {args.output}/ (sweep.csv, sweep.json, summary.md, *.png, res_<N>.ply)")
+    return 0 if result.ok else 1
+
+
+def _sweep(args, resolutions, cfg, limit, run_sweep, write_sweep_outputs):
     result = run_sweep(
         args.input,
         resolutions,
@@ -111,9 +126,4 @@ def run(args: argparse.Namespace) -> int:
         progress=True,
     )
     write_sweep_outputs(result, args.output, renders=not args.no_renders)
-    if args.json:
-        sys.stdout.write(to_json({"runs": result.runs, "recommendation": result.recommendation, "info": result.info}))
-    else:
-        print(format_summary(result))
-        print(f"outputs: {args.output}/ (sweep.csv, sweep.json, summary.md, *.png, res_<N>.ply)")
-    return 0 if result.ok else 1
+    return result

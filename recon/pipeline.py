@@ -97,6 +97,19 @@ def report_path_for(mesh_path: str | Path) -> Path:
     return mesh_path.with_name(mesh_path.stem + ".report.json")
 
 
+def output_files(output: str | Path, cfg: PipelineConfig) -> list[Path]:
+    """The files :func:`reconstruct` writes for ``output``, as one set: the mesh, then its report."""
+    output = Path(output)
+    return [output] + ([report_path_for(output)] if cfg.output.write_report else [])
+
+
+def check_outputs_spare_inputs(source, output: str | Path, cfg: PipelineConfig) -> None:
+    """Refuse (InvalidInputError) when the mesh or its report would overwrite the input, or a scan its ``.conf`` names."""
+    from recon.io._atomic import input_files, refuse_overwriting_inputs
+
+    refuse_overwriting_inputs(output_files(output, cfg), input_files(getattr(source, "source", source)))
+
+
 def prepare_normals(cloud, cfg: PipelineConfig, *, return_neighbors: bool = False):
     """Estimate (or keep) and orient the normals of a cleaned cloud, per ``cfg.normals``.
 
@@ -308,6 +321,7 @@ def reconstruct(
     cfg = config or PipelineConfig()
     if output is not None:
         output = check_output_path(output)
+        check_outputs_spare_inputs(source, output, cfg)
     timer = _Timer()
 
     with timer.stage("read"):
@@ -438,20 +452,36 @@ def reconstruct(
         "config": cfg.to_dict(),
     }
 
-    if output is not None:
-        from recon.io._atomic import atomic_write_text
-        from recon.io.mesh import write_mesh
+    if output is None:
+        report["timings"] = {**timer.timings, "total": timer.total()}
+        report["peak_memory_mb"] = peak_memory_mb()
+    else:
+        _write_outputs(output, mesh, report, cfg, timer)
+    return ReconResult(mesh=mesh, grid=grid, report=report, normals=normals)
 
+
+def _write_outputs(output: Path, mesh: Mesh, report: dict[str, Any], cfg: PipelineConfig, timer: _Timer) -> None:
+    """Write the mesh and its report as one set (:func:`recon.io._atomic.atomic_file_set`): an
+    interrupt leaves the previous pair or the new one, never a mesh without its report."""
+    from recon.errors import ReconIOError
+    from recon.io._atomic import atomic_file_set, pause_for_tests
+    from recon.io.mesh import write_mesh
+
+    targets = output_files(output, cfg)
+    pause_for_tests("before-write")
+    with atomic_file_set(targets) as tmps:
         with timer.stage("write"):
-            write_mesh(output, mesh)
+            try:
+                write_mesh(tmps[0], mesh)
+            except ReconIOError as exc:  # name the file the user asked for, not our temporary
+                raise ReconIOError(str(exc).replace(str(tmps[0]), str(output))) from None
         report["mesh"]["path"] = str(output)
         if cfg.output.write_report:
-            report["report_path"] = str(report_path_for(output))
-    report["timings"] = {**timer.timings, "total": timer.total()}
-    report["peak_memory_mb"] = peak_memory_mb()
-    if output is not None and cfg.output.write_report:
-        atomic_write_text(report["report_path"], to_json(report))
-    return ReconResult(mesh=mesh, grid=grid, report=report, normals=normals)
+            report["report_path"] = str(targets[1])
+        report["timings"] = {**timer.timings, "total": timer.total()}
+        report["peak_memory_mb"] = peak_memory_mb()
+        if cfg.output.write_report:
+            tmps[1].write_text(to_json(report), encoding="utf-8")
 
 
 def _dropped(clean_info: dict[str, Any]) -> int:

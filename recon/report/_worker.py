@@ -202,9 +202,11 @@ def _child_main(scratch: str, parent_pid: int) -> int:
     import faulthandler
 
     _die_with_parent(parent_pid)
-    # SIGTERM (the parent cancelling us) unwinds like an exception, so atomic writes remove their
-    # temporary files; SIGINT already does (KeyboardInterrupt).
-    signal.signal(signal.SIGTERM, lambda signum, frame: sys.exit(128 + signum))
+    # SIGTERM (the parent cancelling us) and SIGHUP (the terminal closed: it reaches the whole
+    # process group) unwind like an exception, so atomic writes remove their temporary files;
+    # SIGINT already does (KeyboardInterrupt).
+    for signum in (signal.SIGTERM, signal.SIGHUP):
+        signal.signal(signum, lambda signum, frame: sys.exit(128 + signum))
     faulthandler.enable(file=sys.stderr)
     scratch_path = Path(scratch)
     spec: ScanSpec = pickle.loads((scratch_path / "spec.pkl").read_bytes())

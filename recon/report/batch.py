@@ -33,6 +33,7 @@ import os
 import re
 import threading
 import time
+import urllib.parse
 from collections import Counter, defaultdict
 from dataclasses import dataclass
 from pathlib import Path
@@ -41,7 +42,14 @@ from typing import Any, Iterable, Sequence
 from recon import __version__
 from recon.config import PipelineConfig
 from recon.errors import InvalidInputError, ReconIOError
-from recon.io._atomic import atomic_write_text
+from recon.io._atomic import (
+    LOCK_NAME,
+    atomic_write_text,
+    input_files,
+    output_lock,
+    refuse_overwriting_inputs,
+    remove_temporaries,
+)
 from recon.report._worker import (
     DEFAULT_RECONSTRUCT,
     ScanSpec,
@@ -65,8 +73,10 @@ class PlannedScan:
 
     input: Path
     name: str
-    input_sha256: str
-    key: str
+    input_sha256: str | None
+    key: str | None
+    error: str | None = None
+    """Why the scan cannot run (its input cannot be read): it becomes a failed row, the others run."""
 
 
 # ----------------------------------------------------------------------------------------------
@@ -224,20 +234,111 @@ def scan_key(input_digest: str, config: PipelineConfig, *, suffix: str = ".ply",
 
 
 def plan_scans(
-    inputs: Sequence[Path], config: PipelineConfig, *, suffix: str = ".ply", thumbnail_size: int = 256
+    inputs: Sequence[Path], config: PipelineConfig, *, suffix: str = ".ply", thumbnail_size: int = 256,
+    outdir: str | os.PathLike | None = None,
 ) -> list[PlannedScan]:
-    """Name, hash and key every input (reading each input once, in full)."""
+    """Name, hash and key every input (reading each input once, in full).
+
+    An input that cannot be read gets a plan with ``error`` set (a failed row; the others run).
+    With ``outdir``, names whose outputs would land on an input are changed
+    (:func:`spare_inputs`).
+    """
     names = output_names(inputs)
+    if outdir is not None:
+        names = spare_inputs(inputs, names, outdir, suffix)
     plans = []
     for path, name in zip(inputs, names):
-        digest = input_sha256(path)
+        try:
+            digest = input_sha256(path)
+        except ReconIOError as exc:
+            plans.append(PlannedScan(path, name, None, None, error=f"{type(exc).__name__}: {exc}"))
+            continue
         plans.append(PlannedScan(path, name, digest, scan_key(digest, config, suffix=suffix,
                                                                  thumbnail_size=thumbnail_size)))
     return plans
 
 
+def spare_inputs(inputs: Sequence[Path], names: Sequence[str], outdir: str | os.PathLike, suffix: str) -> list[str]:
+    """The output names, changed where a scan's outputs would overwrite an input.
+
+    ``recon batch d/scan.ply -o d`` would write its mesh onto its own input: such a scan's name gets
+    ``-out`` (``d/scan-out.ply``, ``d/scan-out.report.json``, ...; then 8 hex digits of its path's hash
+    if that clashes too).  The same inputs always give the same names, so a rerun finds its outputs.
+    The inputs include the scans every ``.conf`` names.
+
+    Raises
+    ------
+    InvalidInputError
+        An input is one of the folder-wide outputs (``summary.csv``, ``summary.json``, ``index.html``,
+        the lock ``.recon.lock``), which cannot be renamed.
+    """
+    outdir = Path(outdir)
+    every_input = [f for p in inputs for f in input_files(p)]
+    refuse_overwriting_inputs([outdir / n for n in (*SUMMARY_FILES, LOCK_NAME)], every_input,
+                              what="batch summary")
+    taken = {n.lower() for n in names}
+    out = list(names)
+
+    def collides(name: str) -> bool:
+        try:
+            refuse_overwriting_inputs(output_paths(outdir, name, suffix).values(), every_input)
+        except InvalidInputError:
+            return True
+        return False
+
+    for i, name in enumerate(names):
+        if not collides(name):
+            continue
+        for candidate in (f"{name}-out",
+                          f"{name}-out-{hashlib.sha256(str(inputs[i].resolve()).encode()).hexdigest()[:8]}"):
+            if candidate.lower() not in taken and not collides(candidate):
+                break
+        else:  # pragma: no cover - would need inputs named like both candidates' outputs
+            raise InvalidInputError(f"{inputs[i]}: no output name in {outdir} that spares the inputs")
+        taken.add(candidate.lower())
+        out[i] = candidate
+    return out
+
+
+def earlier_outputs(outdir: str | os.PathLike) -> dict[str, str]:
+    """Files an earlier batch wrote in ``outdir``, from its manifests: real path -> sha256."""
+    outdir = Path(outdir)
+    found: dict[str, str] = {}
+    if not outdir.is_dir():
+        return found
+    for manifest_path in outdir.glob("*.done.json"):
+        try:
+            manifest = json.loads(manifest_path.read_text(encoding="utf-8"))
+            files = manifest.get("files") or {}
+            for info in files.values():
+                name, digest = info.get("name"), info.get("sha256")
+                if isinstance(name, str) and isinstance(digest, str) and "/" not in name:
+                    found[os.path.realpath(outdir / name)] = digest
+        except (OSError, ValueError, AttributeError):
+            continue
+    return found
+
+
+def drop_earlier_outputs(paths: Sequence[Path], outdir: str | os.PathLike) -> tuple[list[Path], list[Path]]:
+    """``(inputs, dropped)``: the inputs without the meshes (and other files) an earlier batch wrote in
+    ``outdir`` (listed in its manifests, bytes unchanged), so ``recon batch d/* -o d`` does not re-mesh
+    its own meshes on every rerun."""
+    ours = earlier_outputs(outdir)
+    keep, dropped = [], []
+    for p in paths:
+        digest = ours.get(os.path.realpath(p))
+        try:
+            is_ours = digest is not None and file_sha256(p) == digest
+        except OSError:
+            is_ours = False
+        (dropped if is_ours else keep).append(p)
+    return keep, dropped
+
+
 def completed_row(outdir: str | os.PathLike, plan: PlannedScan, suffix: str) -> dict[str, Any] | None:
     """The stored summary row when the scan's outputs are complete and current, else ``None``."""
+    if plan.key is None:
+        return None
     paths = output_paths(outdir, plan.name, suffix)
     try:
         manifest = json.loads(paths["done"].read_text(encoding="utf-8"))
@@ -269,24 +370,10 @@ def completed_row(outdir: str | os.PathLike, plan: PlannedScan, suffix: str) -> 
 
 
 def remove_stale_temporaries(outdir: str | os.PathLike, names: Iterable[str]) -> int:
-    """Delete the temporary files (``.<file>.<random>.tmp``) a killed run left beside our outputs."""
-    outdir = Path(outdir)
-    removed = 0
-    for name in names:
-        for p in outdir.glob(f".{glob.escape(name)}.*.tmp"):
-            try:
-                p.unlink()
-                removed += 1
-            except OSError:
-                pass
-    for summary in SUMMARY_FILES:
-        for p in outdir.glob(f".{summary}.*.tmp"):
-            try:
-                p.unlink()
-                removed += 1
-            except OSError:
-                pass
-    return removed
+    """Delete the temporaries (``.<file>.<random>.tmp``, files or folders) a killed run left beside our
+    outputs.  Only under the folder's lock (:func:`recon.io._atomic.output_lock`): a second batch's
+    live temporaries look the same."""
+    return remove_temporaries(outdir, [*names, *SUMMARY_FILES])
 
 
 # ----------------------------------------------------------------------------------------------
@@ -545,13 +632,27 @@ def run_batch(
     if outdir.exists() and not outdir.is_dir():
         raise ReconIOError(f"{outdir}: output folder is a file")
     paths = expand_inputs(inputs, exclude=outdir)
-    plans = plan_scans(paths, config, suffix=suffix, thumbnail_size=thumbnail_size)
-    outdir.mkdir(parents=True, exist_ok=True)
-    remove_stale_temporaries(outdir, [p.name for p in plans])
+    refuse_overwriting_inputs([outdir / LOCK_NAME], [f for p in paths for f in input_files(p)], what="lock")
+    with output_lock(outdir):
+        paths, ignored = drop_earlier_outputs(paths, outdir)
+        if not paths:
+            raise InvalidInputError(f"batch: every input is an output an earlier batch wrote in {outdir}")
+        plans = plan_scans(paths, config, suffix=suffix, thumbnail_size=thumbnail_size, outdir=outdir)
+        remove_stale_temporaries(outdir, [p.name for p in plans])
+        return _run_locked(plans, outdir, config, ignored=ignored, t0=t0, jobs=jobs, scheduler=scheduler,
+                           timeout=timeout, retries=retries, suffix=suffix, thumbnail_size=thumbnail_size,
+                           force=force, stage=stage, progress=progress, reconstruct=reconstruct)
 
+
+def _run_locked(plans, outdir, config, *, ignored, t0, jobs, scheduler, timeout, retries, suffix, thumbnail_size,
+                force, stage, progress, reconstruct) -> dict[str, Any]:
     rows: list[dict[str, Any] | None] = [None] * len(plans)
     todo = []
     for i, plan in enumerate(plans):
+        if plan.error is not None:
+            rows[i] = {"name": plan.name, "input": str(plan.input), "status": "failed", "error": plan.error,
+                       "output": None, "attempts": 0}
+            continue
         row = None if force else completed_row(outdir, plan, suffix)
         if row is not None:
             rows[i] = {"name": plan.name, "input": str(plan.input), **row}
@@ -563,14 +664,18 @@ def run_batch(
                 thumbnail_size=thumbnail_size, reconstruct=reconstruct, stage=stage)
     events = _Events(progress)
     if progress is not None:
-        progress.begin([p.name for p in plans], [rows[i]["name"] for i in range(len(plans)) if rows[i]])
-    interrupted = False
+        progress.begin([p.name for p in plans],
+                       [r["name"] for r in rows if r is not None and r["status"] == "skipped"])
+        for plan, row in zip(plans, rows):
+            if plan.error is not None:
+                events.finish(plan.name, row)
+    interrupted = None
     try:
         if todo:
             runner = _run_local if scheduler is None else _run_dask
             runner(todo, outdir, config, opts, events, rows)
-    except KeyboardInterrupt:
-        interrupted = True
+    except KeyboardInterrupt as exc:  # Ctrl-C, or SIGTERM / SIGHUP under the CLI (recon.io._atomic.Interrupted)
+        interrupted = exc
     except BaseException:  # e.g. no Dask scheduler at that address: stop the live display, then report it
         if progress is not None:
             progress.end(_totals([r for r in rows if r], jobs=jobs, scheduler=scheduler,
@@ -581,13 +686,14 @@ def run_batch(
             rows[i] = {"name": plan.name, "input": str(plan.input), "status": "failed", "error": "interrupted",
                        "output": None, "attempts": None}
     totals = _totals(rows, jobs=jobs, scheduler=scheduler, seconds=time.perf_counter() - t0, outdir=outdir)
-    totals["interrupted"] = interrupted
+    totals["interrupted"] = interrupted is not None
+    totals["ignored_inputs"] = [str(p) for p in ignored]
     result = {"scans": rows, "totals": totals}
     write_summary(outdir, result)
     if progress is not None:
         progress.end(totals)
-    if interrupted:
-        raise KeyboardInterrupt
+    if interrupted is not None:
+        raise interrupted
     return result
 
 
@@ -625,12 +731,26 @@ def _rel(path: str | None, outdir: Path) -> str | None:
         return path
 
 
+_FORMULA_START = ("=", "+", "-", "@", "\t", "\r")
+
+
+def spreadsheet_cell(value) -> Any:
+    """A CSV cell a spreadsheet will not run: text starting with ``= + - @``, a tab or a carriage
+    return gets a leading apostrophe (OWASP, "CSV Injection"); numbers and None pass as they are
+    (None as the empty cell)."""
+    if value is None:
+        return ""
+    if isinstance(value, str) and value.startswith(_FORMULA_START):
+        return "'" + value
+    return value
+
+
 def summary_csv(result: dict[str, Any]) -> str:
     buf = io.StringIO()
     writer = csv.DictWriter(buf, fieldnames=CSV_COLUMNS, extrasaction="ignore", lineterminator="\n")
     writer.writeheader()
     for row in result["scans"]:
-        writer.writerow({k: ("" if row.get(k) is None else row.get(k)) for k in CSV_COLUMNS})
+        writer.writerow({k: spreadsheet_cell(row.get(k)) for k in CSV_COLUMNS})
     return buf.getvalue()
 
 
@@ -647,23 +767,27 @@ def summary_html(result: dict[str, Any], outdir: str | os.PathLike) -> str:
     outdir = Path(outdir)
     t = result["totals"]
     esc = html.escape
+
+    def href(path: str | None) -> str:  # a relative URL: percent-encoded, so no name reads as a scheme
+        return esc(urllib.parse.quote(path or "", safe="/"))
+
     rows_html = []
     for row in result["scans"]:
         thumb = _rel(row.get("thumbnail"), outdir)
         mesh = _rel(row.get("output"), outdir)
         report = _rel(row.get("report"), outdir)
-        img = (f'<a href="{esc(mesh or thumb)}"><img src="{esc(thumb)}" alt="{esc(row["name"])}" width="160"></a>'
+        img = (f'<a href="{href(mesh or thumb)}"><img src="{href(thumb)}" alt="{esc(row["name"])}" width="160"></a>'
                if thumb else "")
         wt = row.get("watertight")
         wt_cls = "" if wt is None else ("yes" if wt else "no")
         links = " ".join(
-            f'<a href="{esc(href)}">{label}</a>' for href, label in ((mesh, "mesh"), (report, "report")) if href
+            f'<a href="{href(target)}">{label}</a>' for target, label in ((mesh, "mesh"), (report, "report")) if target
         )
         rows_html.append(
             "<tr>"
             f"<td>{img}</td>"
-            f'<td><b>{esc(row["name"])}</b><br><small>{esc(row["input"])}</small><br>{links}</td>'
-            f'<td class="{esc(row["status"])}">{esc(row["status"])}</td>'
+            f'<td><b>{esc(str(row["name"]))}</b><br><small>{esc(str(row["input"]))}</small><br>{links}</td>'
+            f'<td class="{esc(str(row["status"]))}">{esc(str(row["status"]))}</td>'
             f'<td class="{wt_cls}">{_fmt(wt)}</td>'
             f'<td class="n">{_fmt(row.get("vertices"), ",")}</td>'
             f'<td class="n">{_fmt(row.get("faces"), ",")}</td>'
@@ -671,7 +795,7 @@ def summary_html(result: dict[str, Any], outdir: str | os.PathLike) -> str:
             f'<td class="n">{_fmt(row.get("components"))}</td>'
             f'<td class="n">{_fmt(row.get("seconds"), ".2f")}</td>'
             f'<td class="n">{_fmt(row.get("attempts"))}</td>'
-            f'<td class="err">{esc(row.get("error") or "")}</td>'
+            f'<td class="err">{esc(str(row.get("error") or ""))}</td>'
             "</tr>"
         )
     return f"""<!DOCTYPE html>

@@ -54,12 +54,22 @@ import numpy as np
 
 from recon.config import PipelineConfig
 from recon.errors import InvalidInputError, ResourceLimitError
+from recon.io._atomic import (
+    LOCK_NAME,
+    input_files,
+    output_lock,
+    raise_on_signals,
+    refuse_overwriting_inputs,
+    remove_temporaries,
+)
 from recon.mesh.mesh import Mesh
 
 METRICS = ("mean", "p99", "hausdorff")
 STATUSES = ("ok", "failed", "refused")
 DEFAULT_MEMORY_FRACTION = 0.5
 DEFAULT_SAMPLES = 100_000
+SWEEP_FILES = ("sweep.csv", "sweep.json", "summary.md", "error.png", "cost.png", "renders.png")
+_KILL_GRACE_S = 3.0  # between SIGTERM (the run removes its temporary files) and SIGKILL
 
 # Bytes per unit of the memory model (predict_memory), fitted on a 100k-point sphere at
 # resolutions 64-256 with the default pipeline (benchmarks/bench_sweep.py) and kept on the
@@ -383,6 +393,7 @@ def _run_in_worker(conn, reconstruct_fn, source, output, cfg) -> None:
     from recon.pipeline import peak_memory_mb
 
     try:
+        raise_on_signals()  # the parent's SIGTERM (interrupted, or a timeout) unwinds: no temporary file stays
         _warm_imports()
         baseline = _current_rss_mb()
         result = reconstruct_fn(source, output, config=cfg)
@@ -425,13 +436,11 @@ def _run_isolated(reconstruct_fn, source, output, cfg: PipelineConfig, timeout: 
                     continue
                 break
             if timeout is not None and time.monotonic() - t0 > timeout:
-                proc.kill()
-                proc.join()
+                _stop(proc)
                 return ("error", "TimeoutError", f"timed out after {timeout:g} s")
         proc.join()
     except BaseException:
-        proc.kill()
-        proc.join()
+        _stop(proc)
         raise
     finally:
         parent_conn.close()
@@ -449,6 +458,15 @@ def _run_isolated(reconstruct_fn, source, output, cfg: PipelineConfig, timeout: 
             why = f"the worker process exited with code {code} without a result"
         return ("error", "WorkerDied", why)
     return msg
+
+
+def _stop(proc) -> None:
+    """SIGTERM (the run unwinds and removes its temporary files), SIGKILL after a grace period."""
+    proc.terminate()
+    proc.join(_KILL_GRACE_S)
+    if proc.is_alive():
+        proc.kill()
+        proc.join()
 
 
 def _run_inline(reconstruct_fn, source, output, cfg: PipelineConfig):
@@ -575,7 +593,67 @@ def run_sweep(
     Returns
     -------
     SweepResult
+
+    Raises
+    ------
+    InvalidInputError
+        An output in ``out_dir`` (``res_<N>.ply``, its report, the tables and plots) would overwrite
+        the input, a scan its ``.conf`` names, or the reference: refused before any work.
+    recon.io._atomic.OutputLockedError
+        Another sweep or batch is writing ``out_dir`` (its ``.recon.lock`` is held).
     """
+    if out_dir is None:
+        return _run_sweep(
+            source, resolutions, config=config, reference=reference, target_error=target_error, metric=metric,
+            grid_kind=grid_kind, max_memory=max_memory, out_dir=out_dir, n_samples=n_samples, isolate=isolate,
+            timeout=timeout, progress=progress, reconstruct_fn=reconstruct_fn,
+        )
+    out = Path(out_dir)
+    res = sorted({int(r) for r in resolutions})
+    check_sweep_outputs(source, res, out, reference=reference)
+    with output_lock(out):
+        remove_temporaries(out, [f"res_{n}" for n in res] + list(SWEEP_FILES))
+        return _run_sweep(
+            source, resolutions, config=config, reference=reference, target_error=target_error, metric=metric,
+            grid_kind=grid_kind, max_memory=max_memory, out_dir=out_dir, n_samples=n_samples, isolate=isolate,
+            timeout=timeout, progress=progress, reconstruct_fn=reconstruct_fn,
+        )
+
+
+def check_sweep_outputs(source, resolutions: Sequence[int], out_dir: str | os.PathLike, *, reference=None) -> None:
+    """Refuse (InvalidInputError) a sweep whose outputs in ``out_dir`` would overwrite the input, a
+    scan its ``.conf`` names, or the reference mesh."""
+    inputs = input_files(source) + ([Path(reference)] if isinstance(reference, (str, os.PathLike)) else [])
+    refuse_overwriting_inputs(sweep_outputs(out_dir, resolutions), inputs, what="sweep output")
+
+
+def sweep_outputs(out_dir: str | os.PathLike, resolutions: Sequence[int]) -> list[Path]:
+    """Every file a sweep writes into ``out_dir`` (the meshes and their reports, the tables and plots, the lock)."""
+    out = Path(out_dir)
+    files = [out / name for name in (*SWEEP_FILES, LOCK_NAME)]
+    for n in resolutions:
+        files += [out / f"res_{int(n)}.ply", out / f"res_{int(n)}.report.json"]
+    return files
+
+
+def _run_sweep(
+    source,
+    resolutions: Sequence[int],
+    *,
+    config: PipelineConfig | None = None,
+    reference: Mesh | str | os.PathLike | None = None,
+    target_error: float | None = None,
+    metric: str = "mean",
+    grid_kind: str = "regular",
+    max_memory: int | None = None,
+    out_dir: str | os.PathLike | None = None,
+    n_samples: int = DEFAULT_SAMPLES,
+    isolate: bool = True,
+    timeout: float | None = None,
+    progress: bool | Any = False,
+    reconstruct_fn: Callable | None = None,
+) -> SweepResult:
+    """:func:`run_sweep` itself, once the outputs are checked and the folder locked."""
     from recon.io.points import read_points
     from recon.mesh.distance import bounding_box_diagonal
     from recon.sdf.grid import estimate_spacing
@@ -867,15 +945,20 @@ def write_sweep_outputs(result: SweepResult, out_dir: str | os.PathLike, *, rend
     dict of str to Path
         What was written, by kind (``csv``, ``json``, ``summary``, ``error_plot``, ...).
     """
+    out = Path(out_dir)
+    with output_lock(out):
+        return _write_sweep_outputs(result, out, renders=renders)
+
+
+def _write_sweep_outputs(result: SweepResult, out: Path, *, renders: bool) -> dict[str, Path]:
     import csv
     import io
 
     from recon.io._atomic import atomic_write_text
     from recon.pipeline import to_json
     from recon.report import plots
+    from recon.report.batch import spreadsheet_cell
 
-    out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
     written: dict[str, Path] = {}
 
     rows = [flat_row(r) for r in result.runs]
@@ -886,7 +969,7 @@ def write_sweep_outputs(result: SweepResult, out_dir: str | os.PathLike, *, rend
     writer = csv.DictWriter(buf, fieldnames=fieldnames, lineterminator="\n")
     writer.writeheader()
     for row in rows:
-        writer.writerow({k: ("" if v is None else v) for k, v in row.items()})
+        writer.writerow({k: spreadsheet_cell(v) for k, v in row.items()})
     atomic_write_text(out / "sweep.csv", buf.getvalue())
     written["csv"] = out / "sweep.csv"
     atomic_write_text(out / "sweep.json", to_json(result.to_dict()))
