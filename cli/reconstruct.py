@@ -16,7 +16,8 @@ def add_parser(sub) -> argparse.ArgumentParser:
             "Load a point cloud (PLY, PCD, XYZ/PTS/TXT/CSV, LAS/LAZ, NPY/NPZ, OBJ/OFF/STL vertices, or a "
             "scanalyze .conf of several scans), estimate and orient normals, sample a band-limited signed "
             "distance on a regular grid, extract it with recon's marching cubes, check the result, and write "
-            "the mesh (format by extension: .ply .obj .stl .off) with a JSON report beside it."
+            "the mesh (format by extension: .ply .obj .stl .off) with a JSON report beside it, as one set. "
+            "An OUTPUT (or its report) that is the INPUT, or a scan its .conf names, is refused (exit 3)."
         ),
     )
     p.add_argument("input", metavar="INPUT", help="point cloud file")

@@ -93,8 +93,7 @@ def deferred_signals(signums: Sequence[int] = HELD_SIGNALS) -> Iterator[list[int
     try:
         yield received
     finally:
-        for s, handler in previous.items():
-            signal.signal(s, handler)
+        restore_signals(previous)
         for s in dict.fromkeys(received):
             signal.raise_signal(s)  # the restored handler runs now: KeyboardInterrupt, Interrupted, ...
 

@@ -446,18 +446,25 @@ def _write_staged(outdir: Path, plan: PlannedScan, outcome: dict[str, Any], suff
     files = outcome.pop("files", None) or {}
     manifest = outcome.pop("manifest", None)
     paths = output_paths(outdir, plan.name, suffix)
-    from recon.io._atomic import atomic_write_bytes
+    from recon.io._atomic import atomic_file_set, atomic_write_bytes
 
+    files = dict(files)
+    if "report" in files:  # the report names the worker's scratch paths: point them at ours
+        report = json.loads(files["report"])
+        report.setdefault("input", {})["path"] = str(plan.input)
+        report.setdefault("mesh", {})["path"] = str(paths["mesh"])
+        report["report_path"] = str(paths["report"])
+        files["report"] = (json.dumps(report, indent=2) + "\n").encode()
+        if manifest is not None:
+            manifest["files"]["report"]["sha256"] = hashlib.sha256(files["report"]).hexdigest()
+    pair = [role for role in ("mesh", "report") if role in files]
+    if pair:  # the mesh and its report as one set, as the pipeline writes them
+        with atomic_file_set([paths[role] for role in pair]) as tmps:
+            for role, tmp in zip(pair, tmps):
+                tmp.write_bytes(files[role])
     for role, data in files.items():
-        if role == "report":  # the report names the worker's scratch paths: point them at ours
-            report = json.loads(data)
-            report.setdefault("input", {})["path"] = str(plan.input)
-            report.setdefault("mesh", {})["path"] = str(paths["mesh"])
-            report["report_path"] = str(paths["report"])
-            data = (json.dumps(report, indent=2) + "\n").encode()
-            if manifest is not None:
-                manifest["files"]["report"]["sha256"] = hashlib.sha256(data).hexdigest()
-        atomic_write_bytes(paths[role], data)
+        if role not in pair:
+            atomic_write_bytes(paths[role], data)
     for role in ("output", "report", "thumbnail"):
         key = "mesh" if role == "output" else role
         if outcome.get(role):
