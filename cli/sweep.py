@@ -53,7 +53,8 @@ def add_parser(sub) -> argparse.ArgumentParser:
             "the finest run, all relative to the bounding-box diagonal of the input. The convergence order "
             "between successive resolutions, log(error ratio) / log(resolution ratio), is about 2 where the "
             "grid limits accuracy. Writes DIR/sweep.csv, sweep.json, summary.md, error.png, cost.png, "
-            "renders.png and res_<N>.ply. Exit code 1 if any run failed or was refused."
+            "renders.png and res_<N>.ply. Exit code 1 if any run failed or was refused; 3 (before any work) "
+            "if an output would overwrite the input or the reference; 4 if another sweep or batch holds DIR's lock."
         ),
     )
     p.add_argument("input", metavar="INPUT", help="point cloud file")

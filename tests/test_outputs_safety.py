@@ -374,3 +374,15 @@ def test_regression_html_path_escaped(hostile_batch):
     page = summary_html({"scans": [row], "totals": result["totals"]}, out)
     assert "<img src=x" not in page and "<script>" not in page and 'href="a%22b.ply"' in page
     assert 'src="javascript%3Aalert%281%29.png"' in page and '="javascript:' not in page
+
+
+def test_stale_temporary_folders_of_a_killed_set_are_removed(tmp_path):
+    """A SIGKILLed run leaves its set's folder (.<mesh>.<random>.tmp/); the next batch, under the lock, removes it."""
+    from recon.report.batch import remove_stale_temporaries
+
+    stale = tmp_path / ".s.ply.k1ll3d.tmp"
+    stale.mkdir()
+    (stale / "s.ply").write_text("half")
+    (tmp_path / ".t.ply.x.tmp").mkdir()  # another scan's: kept
+    assert remove_stale_temporaries(tmp_path, ["s"]) == 1
+    assert not stale.exists() and (tmp_path / ".t.ply.x.tmp").exists()
