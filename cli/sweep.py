@@ -54,7 +54,8 @@ def add_parser(sub) -> argparse.ArgumentParser:
             "the finest run, all relative to the bounding-box diagonal of the input. The convergence order "
             "between successive resolutions, log(error ratio) / log(resolution ratio), is about 2 where the "
             "grid limits accuracy. Writes DIR/sweep.csv, sweep.json, summary.md, error.png, cost.png, "
-            "renders.png and res_<N>.ply. Exit code 1 if any run failed or was refused."
+            "renders.png and res_<N>.ply. Exit code 1 if any run failed or was refused; 3 (before any work) "
+            "if an output would overwrite the input or the reference; 4 if another sweep or batch holds DIR's lock."
         ),
     )
     p.add_argument("input", metavar="INPUT", help="point cloud file")
@@ -100,6 +101,21 @@ def run(args: argparse.Namespace) -> int:
         raise InvalidInputError(f"--samples: must be at least 1, got {args.samples}")
     if args.timeout is not None and not args.timeout > 0:
         raise InvalidInputError(f"--timeout: must be positive, got {args.timeout}")
+    from recon.io._atomic import output_lock
+    from recon.report.sweep import check_sweep_outputs
+
+    check_sweep_outputs(args.input, resolutions, args.output, reference=args.reference)  # before the lock file
+    with output_lock(args.output):  # one lock for the runs and the tables: no other sweep or batch in between
+        result = _sweep(args, resolutions, cfg, limit, run_sweep, write_sweep_outputs)
+    if args.json:
+        sys.stdout.write(to_json({"runs": result.runs, "recommendation": result.recommendation, "info": result.info}))
+    else:
+        print(format_summary(result))
+        print(f"outputs: {args.output}/ (sweep.csv, sweep.json, summary.md, *.png, res_<N>.ply)")
+    return 0 if result.ok else 1
+
+
+def _sweep(args, resolutions, cfg, limit, run_sweep, write_sweep_outputs):
     result = run_sweep(
         args.input,
         resolutions,
@@ -115,9 +131,4 @@ def run(args: argparse.Namespace) -> int:
         progress=True,
     )
     write_sweep_outputs(result, args.output, renders=not args.no_renders)
-    if args.json:
-        sys.stdout.write(to_json({"runs": result.runs, "recommendation": result.recommendation, "info": result.info}))
-    else:
-        print(format_summary(result))
-        print(f"outputs: {args.output}/ (sweep.csv, sweep.json, summary.md, *.png, res_<N>.ply)")
-    return 0 if result.ok else 1
+    return result
