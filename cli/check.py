@@ -1,9 +1,17 @@
 """``recon check MESH... [--json] [--cross-check] [--self-intersections]``: the watertightness report.
 
-Exit code 0 only if every mesh is watertight, 1 otherwise.  A file that cannot
-be read is reported (one stderr line naming it; an ``"error"`` entry with
-``--json``) and the other files are still checked; the exit code is then the
-one of the first failure (4 I/O, 3 invalid content).
+Exit code 0 only if every mesh is watertight, 1 otherwise.  Every file is
+checked on its own: one that cannot be read or checked is reported (one stderr
+line naming it; an ``"error"`` entry with ``--json``) and the others are still
+checked; the exit code is then the one of the first failure (4 I/O, 3 invalid
+content, e.g. an empty file or a mesh without faces, 70 a recon bug).  The text
+report of each file is printed as soon as it is done; ``--json`` prints the
+whole list at the end.
+
+``--cross-check`` runs the peers (Open3D, trimesh) in child processes within
+``--peer-timeout`` seconds (default: 10x recon's own check time, at least 30 s);
+a peer's crash or timeout is reported and changes neither the verdict nor the
+exit code.
 """
 
 from __future__ import annotations
@@ -11,7 +19,7 @@ from __future__ import annotations
 import json
 import sys
 
-from recon.errors import InvalidInputError, ReconIOError
+from recon.errors import InvalidInputError
 
 
 def add_parser(subparsers) -> None:
@@ -27,9 +35,27 @@ def add_parser(subparsers) -> None:
         "--cross-check", action="store_true", help="also run Open3D's and trimesh's checks and explain disagreements"
     )
     p.add_argument(
+        "--peer-timeout", type=_positive_seconds, default=None, metavar="SECONDS",
+        help="wall-clock limit of the --cross-check peers per mesh (default: 10x recon's own check, at least 30 s); "
+        "Open3D's all-pairs self-intersection test is skipped when it cannot finish within it",
+    )
+    p.add_argument(
         "--self-intersections", action="store_true", help="also look for self-intersecting faces (pymeshlab)"
     )
     p.set_defaults(run=run)
+
+
+def _positive_seconds(text: str) -> float:
+    import argparse
+    import math
+
+    try:
+        x = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number of seconds, got {text!r}") from None
+    if not (math.isfinite(x) and x > 0):
+        raise argparse.ArgumentTypeError(f"expected a positive number of seconds, got {text!r}")
+    return x
 
 
 def _summary(path: str, topo: dict, stats: dict) -> str:
@@ -63,40 +89,93 @@ def _summary(path: str, topo: dict, stats: dict) -> str:
     return "\n".join(lines)
 
 
-def run(args) -> int:
-    from cli.main import EXIT_INVALID_INPUT, EXIT_IO, EXIT_NEGATIVE, EXIT_OK, error_line
+def _cross_check_lines(cc: dict) -> list[str]:
+    lines = []
+    for p in cc["peers"]:
+        if p["status"] != "ok":
+            lines.append(f"  {p['peer']}: {p['status']}")
+    for sk in cc["skipped"]:
+        lines.append(f"  {sk['why']}")
+    if cc.get("open3d", {}).get("faces_left_out"):
+        lines.append(f"  open3d was given the mesh without its {cc['open3d']['faces_left_out']} faces that repeat "
+                     "a vertex (its vertex-manifold test crashes on them)")
+    if cc.get("open3d_pairs"):
+        lines.append(f"  {cc['open3d_pairs']['summary']}")
+    for c in cc["comparisons"]:
+        if not c["agree"]:
+            lines.append(f"  {c['peer']} disagrees on {c['quantity']} (recon {c['recon']}, {c['peer']} {c['theirs']}): {c['why']}")
+    compared = {c["peer"] for c in cc["comparisons"]}
+    if cc["comparisons"] and all(c["agree"] for c in cc["comparisons"]):
+        lines.append(f"  {' and '.join(sorted(compared))} agree on every shared quantity")
+    return lines
+
+
+def _where(exc: BaseException) -> str:
+    """``file:line`` of the innermost frame of ``exc``'s traceback inside recon (or the last one)."""
+    import os
+    import traceback
+
+    frames = traceback.extract_tb(exc.__traceback__)
+    ours = [f for f in frames if f"{os.sep}recon{os.sep}" in f.filename or f"{os.sep}cli{os.sep}" in f.filename]
+    f = (ours or frames or [None])[-1]
+    return "unknown place" if f is None else f"{os.path.basename(f.filename)}:{f.lineno}"
+
+
+def check_one(path: str, args) -> tuple[dict, int]:
+    """Read and check one file: ``(item, code)``, ``code`` 0 or 1 (verdict) or the failure's exit code."""
+    import time
+
+    from cli.main import EXIT_INVALID_INPUT, EXIT_NEGATIVE, EXIT_OK
     from recon.io.mesh import read_mesh
     from recon.mesh.stats import mesh_statistics
     from recon.mesh.topology import check_mesh, cross_check
 
+    mesh = read_mesh(path)
+    if mesh.n_faces == 0:
+        raise InvalidInputError(f"{path}: the file holds no faces ({mesh.n_vertices} vertices); expected a triangle mesh")
+    t0 = time.perf_counter()
+    report = check_mesh(mesh, self_intersections=args.self_intersections)
+    seconds = time.perf_counter() - t0
+    item = {"path": path, "topology": report.to_dict(), "statistics": mesh_statistics(mesh)}
+    if args.cross_check:
+        item["cross_check"] = cross_check(mesh, report, timeout=args.peer_timeout, recon_seconds=seconds)
+    return item, (EXIT_OK if report.watertight else EXIT_NEGATIVE)
+
+
+def run(args) -> int:
+    from cli.main import EXIT_INTERNAL, EXIT_NEGATIVE, EXIT_OK, error_line, exit_code_for
+
     results, code = [], EXIT_OK
     for path in args.meshes:
         try:
-            mesh = read_mesh(path)
-            report = check_mesh(mesh, self_intersections=args.self_intersections)
-        except (ReconIOError, InvalidInputError, OSError) as exc:
-            print(error_line(exc), file=sys.stderr)
-            results.append({"path": path, "error": " ".join(str(exc).split())})
+            item, verdict = check_one(path, args)
+        except (KeyboardInterrupt, BrokenPipeError):
+            raise
+        except Exception as exc:  # one file's failure, whatever it is, never loses the others
+            fail = exit_code_for(exc)
+            if fail == EXIT_INTERNAL:
+                # a bug: name the exception and where in recon, never its text (it may quote the file)
+                msg = f"internal error: {type(exc).__name__} at {_where(exc)} (a bug in recon: please report it)"
+                print(f"recon: {path}: {msg}", file=sys.stderr)
+            else:
+                msg = " ".join(str(exc).split()) or type(exc).__name__
+                print(error_line(exc), file=sys.stderr)
+            item = {"path": path, "error": msg}
             if code in (EXIT_OK, EXIT_NEGATIVE):
-                code = EXIT_INVALID_INPUT if isinstance(exc, InvalidInputError) else EXIT_IO
-            continue
-        item = {"path": path, "topology": report.to_dict(), "statistics": mesh_statistics(mesh)}
-        if args.cross_check:
-            item["cross_check"] = cross_check(mesh, report)
+                code = fail
+            verdict = None
         results.append(item)
-        if not report.watertight and code == EXIT_OK:
+        if verdict == EXIT_NEGATIVE and code == EXIT_OK:
             code = EXIT_NEGATIVE
-    if args.json:
-        print(json.dumps(results, indent=2))
-    else:
-        for item in results:
+        if not args.json:
             if "error" in item:
-                print(f"{item['path']}: error: {item['error']}")
+                print(f"{item['path']}: error: {item['error']}", flush=True)
                 continue
             print(_summary(item["path"], item["topology"], item["statistics"]))
-            for c in item.get("cross_check", {}).get("comparisons", []):
-                if not c["agree"]:
-                    print(f"  {c['peer']} disagrees on {c['quantity']} (recon {c['recon']}, {c['peer']} {c['theirs']}): {c['why']}")
-            if "cross_check" in item and all(c["agree"] for c in item["cross_check"]["comparisons"]):
-                print("  open3d and trimesh agree on every shared quantity")
+            if "cross_check" in item:
+                for line in _cross_check_lines(item["cross_check"]):
+                    print(line)
+            sys.stdout.flush()
+    if args.json:
+        print(json.dumps(results, indent=2))
     return code

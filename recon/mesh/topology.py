@@ -521,48 +521,136 @@ def _edge_keys(e: np.ndarray, n: int) -> np.ndarray:
     return e[:, 0].astype(np.int64) * max(n, 1) + e[:, 1]
 
 
-def cross_check(mesh: Mesh, report: TopologyReport | None = None) -> dict:
-    """Run Open3D's and trimesh's checks on ``mesh`` and explain every disagreement with ours.
+def _span(d: np.ndarray) -> str:
+    lo, hi = float(d.min()), float(d.max())
+    return f"{lo:.1g} apart" if lo == hi else f"{lo:.1g} to {hi:.1g} apart"
 
-    Open3D: ``is_edge_manifold(allow_boundary_edges=True)``,
+
+def verify_intersecting_pairs(mesh: Mesh, pairs: np.ndarray) -> dict:
+    """Test a peer's claim that the face ``pairs`` (k, 2) intersect, with recon's exact predicates.
+
+    Returns ``{"claimed", "tested", "intersect", "apart", "share_edge", "degenerate",
+    "example", "min_distance", "max_distance", "summary"}``: counts by verdict
+    (:func:`recon.mesh._tritri.triangle_pairs_intersect`), the first really
+    intersecting pair, the distance range of the pairs that are apart, and one
+    sentence saying whether the claim holds.
+    """
+    from recon.mesh import _tritri as tt
+
+    pairs = np.asarray(pairs, dtype=np.int64).reshape(-1, 2)
+    st = tt.triangle_pairs_intersect(mesh.vertices, mesh.faces, pairs)
+    apart = st == tt.APART
+    d = tt.triangle_pair_distance(mesh.vertices, mesh.faces, pairs[apart], st[apart])
+    n_hit = int((st == tt.INTERSECT).sum())
+    res = {
+        "tested": int(pairs.shape[0]),
+        "intersect": n_hit,
+        "apart": int(apart.sum()),
+        "share_edge": int((st == tt.SHARE_EDGE).sum()),
+        "degenerate": int((st == tt.DEGENERATE).sum()),
+        "example": pairs[st == tt.INTERSECT][0].tolist() if n_hit else None,
+        "min_distance": float(d.min()) if d.size else None,
+        "max_distance": float(d.max()) if d.size else None,
+    }
+    parts = []
+    if n_hit:
+        parts.append(f"{n_hit} intersect (e.g. faces {res['example'][0]} and {res['example'][1]})")
+    if d.size:
+        parts.append(("none intersects: all are " if not n_hit and d.size == pairs.shape[0] else
+                      f"{d.size} do not intersect: ") + _span(d))
+    if res["share_edge"]:
+        parts.append(f"{res['share_edge']} share an edge (not a self-intersection)")
+    if res["degenerate"]:
+        parts.append(f"{res['degenerate']} involve a zero-area face (not tested)")
+    res["summary"] = "; ".join(parts) if parts else "no pair to test"
+    return res
+
+
+def cross_check(mesh: Mesh, report: TopologyReport | None = None, *, timeout: float | None = None,
+                recon_seconds: float | None = None) -> dict:
+    """Run Open3D's and trimesh's checks on ``mesh`` in child processes and explain every disagreement.
+
+    Open3D: ``is_edge_manifold`` (with and without boundary edges),
     ``get_non_manifold_edges``, ``is_vertex_manifold``,
     ``get_non_manifold_vertices``, ``is_orientable``,
-    ``euler_poincare_characteristic``, ``is_watertight``.  trimesh (built with
-    ``process=False``, so nothing is merged): ``is_watertight``,
+    ``euler_poincare_characteristic``, ``get_self_intersecting_triangles`` and
+    ``is_watertight`` (its definition: closed edge manifold, vertex manifold and
+    no self-intersecting pair; taken from those calls, so the all-pairs test runs
+    once).  Faces that repeat a vertex are left out of what Open3D sees (its
+    vertex-manifold test crashes on them; recon leaves them out of its counts
+    too).  trimesh (``process=False``, nothing merged): ``is_watertight``,
     ``is_winding_consistent``, ``euler_number``.
+
+    Every peer runs in its own child process (:mod:`recon.mesh.peers`) within
+    ``timeout`` seconds (default :func:`recon.mesh.peers.default_peer_timeout` of
+    ``recon_seconds``, recon's own check time); a crash or a timeout is reported
+    in ``peers`` and changes nothing else.  Open3D's all-pairs self-intersection
+    test is skipped when it cannot finish in time (``skipped`` says so).  Pairs it
+    reports are tested by recon's exact predicates (``open3d_pairs``), and an
+    explanation that rests on them says what that test found.
 
     Returns
     -------
     dict
-        ``{"open3d": {...}, "trimesh": {...}, "comparisons": [...]}``; each
-        comparison has ``quantity``, ``peer``, ``recon``, ``theirs``, ``agree``
-        and, where they differ, ``why`` (derived from the located defects; the
-        word "unexplained" if no known difference in definitions accounts for it).
+        ``{"peers": [{"peer", "status", "seconds"}], "skipped": [...],
+        "open3d": {...}, "trimesh": {...}, "open3d_pairs": {...} or None,
+        "comparisons": [...]}``; each comparison has ``quantity``, ``peer``,
+        ``recon``, ``theirs``, ``agree`` and, where they differ, ``why``: reasons
+        backed by recon's located defects or its test of the peer's claim, or the
+        word "unexplained".  Quantities a peer did not deliver are not compared.
     """
-    import open3d as o3d
-    import trimesh
+    from recon.mesh import peers as _peers
 
-    r = report if report is not None else check_mesh(mesh)
+    t0 = None
+    if report is None:
+        import time
+
+        t0 = time.perf_counter()
+        report = check_mesh(mesh)
+        recon_seconds = time.perf_counter() - t0 if recon_seconds is None else recon_seconds
+    r = report
+    if timeout is None:
+        timeout = _peers.default_peer_timeout(recon_seconds or 0.0)
     nv = mesh.n_vertices
-    m = o3d.geometry.TriangleMesh(
-        o3d.utility.Vector3dVector(np.asarray(mesh.vertices, dtype=np.float64)),
-        o3d.utility.Vector3iVector(np.asarray(mesh.faces, dtype=np.int32)),
-    )
+    faces = np.asarray(mesh.faces, dtype=np.int64)
+    kept = np.flatnonzero(~collapsed_faces(faces)) if faces.size else np.zeros(0, np.int64)
+    tasks, skipped = _peers.peer_tasks(int(kept.shape[0]), float(timeout))
+    runs = _peers.run_peers(mesh.vertices, {"open3d": faces[kept], "trimesh": faces}, tasks, float(timeout))
+    peer_list = [{"peer": p, "status": x["status"], "seconds": x["seconds"]} for p, x in runs.items()]
+    for p, x in runs.items():
+        for task, err in x["errors"].items():
+            peer_list.append({"peer": p, "status": f"{task} failed: {err}", "seconds": x["seconds"]})
+    ov, tv = runs["open3d"]["values"], runs["trimesh"]["values"]
+    nmv = ov.get("non_manifold_vertices")
     o = {
-        "is_edge_manifold": bool(m.is_edge_manifold(allow_boundary_edges=True)),
-        "non_manifold_edges": int(len(np.asarray(m.get_non_manifold_edges(allow_boundary_edges=True)))),
-        "is_vertex_manifold": bool(m.is_vertex_manifold()),
-        "non_manifold_vertices": sorted(int(x) for x in np.asarray(m.get_non_manifold_vertices())),
-        "is_orientable": bool(m.is_orientable()),
-        "euler": int(m.euler_poincare_characteristic()),
-        "is_watertight": bool(m.is_watertight()),
+        "is_edge_manifold": ov.get("is_edge_manifold"),
+        "non_manifold_edges": ov.get("non_manifold_edges"),
+        "is_edge_manifold_closed": ov.get("is_edge_manifold_closed"),
+        "is_vertex_manifold": ov.get("is_vertex_manifold"),
+        "non_manifold_vertices": nmv["vertices"] if nmv else None,
+        "is_orientable": ov.get("is_orientable"),
+        "euler": ov.get("euler"),
+        "self_intersecting_pairs": ov["self_intersecting_pairs"]["count"] if "self_intersecting_pairs" in ov else None,
+        "is_watertight": ov.get("is_watertight"),
     }
-    t = trimesh.Trimesh(np.asarray(mesh.vertices), np.asarray(mesh.faces), process=False, validate=False)
+    if kept.shape[0] < faces.shape[0]:
+        o["faces_left_out"] = int(faces.shape[0] - kept.shape[0])
     tm = {
-        "is_watertight": bool(t.is_watertight),
-        "is_winding_consistent": bool(t.is_winding_consistent),
-        "euler_number": int(t.euler_number),
+        "is_watertight": tv.get("is_watertight"),
+        "is_winding_consistent": tv.get("is_winding_consistent"),
+        "euler_number": tv.get("euler_number"),
     }
+    verified = None
+    if o["self_intersecting_pairs"]:
+        claimed = kept[np.asarray(ov["self_intersecting_pairs"]["pairs"], dtype=np.int64).reshape(-1, 2)]
+        verified = verify_intersecting_pairs(mesh, claimed)
+        verified["claimed"] = int(o["self_intersecting_pairs"])
+        more = verified["claimed"] - verified["tested"]
+        verified["summary"] = (
+            f"Open3D reports {verified['claimed']} intersecting pairs"
+            + (f" ({verified['tested']} tested)" if more else "") + "; recon's exact test: " + verified["summary"]
+        )
+
     n_col = int(r.collapsed_faces.shape[0])
     col_note = (
         f"{n_col} faces repeat a vertex (e.g. face {int(r.collapsed_faces[0])}); recon leaves them out of the "
@@ -577,6 +665,8 @@ def cross_check(mesh: Mesh, report: TopologyReport | None = None) -> dict:
     comps = []
 
     def add(quantity, peer, ours, theirs, reasons):
+        if theirs is None:
+            return  # not delivered (crash, timeout, skipped): nothing to compare
         agree = ours == theirs
         item = {"quantity": quantity, "peer": peer, "recon": ours, "theirs": theirs, "agree": bool(agree)}
         if not agree:
@@ -584,10 +674,10 @@ def cross_check(mesh: Mesh, report: TopologyReport | None = None) -> dict:
             item["why"] = "; ".join(reasons) if reasons else "unexplained"
         comps.append(item)
 
-    add("edge manifold", "open3d", r.is_edge_manifold, o["is_edge_manifold"], [col_note])
-    add("non-manifold edges", "open3d", int(r.nonmanifold_edges.shape[0]), o["non_manifold_edges"], [col_note])
-    ours_v = sorted(r.nonmanifold_vertices.tolist())
-    extra = [v for v in o["non_manifold_vertices"] if v not in ours_v]
+    add("edge manifold", "open3d", r.is_edge_manifold, o["is_edge_manifold"], [])
+    add("non-manifold edges", "open3d", int(r.nonmanifold_edges.shape[0]), o["non_manifold_edges"], [])
+    ours_v = set(r.nonmanifold_vertices.tolist())
+    extra = [v for v in (o["non_manifold_vertices"] or []) if v not in ours_v]
     add(
         "vertex manifold",
         "open3d",
@@ -600,7 +690,6 @@ def cross_check(mesh: Mesh, report: TopologyReport | None = None) -> dict:
             )
             if extra and all(v in nm_endpoints for v in extra)
             else None,
-            col_note,
         ],
     )
     add(
@@ -615,10 +704,9 @@ def cross_check(mesh: Mesh, report: TopologyReport | None = None) -> dict:
             )
             if r.orientable is None
             else None,
-            col_note,
         ],
     )
-    n_unref = int(r.unreferenced_vertices.shape[0])
+    n_used = int(np.unique(faces[kept]).shape[0]) if kept.size else 0
     add(
         "euler characteristic",
         "open3d",
@@ -626,45 +714,61 @@ def cross_check(mesh: Mesh, report: TopologyReport | None = None) -> dict:
         o["euler"],
         [
             (
-                f"Open3D counts all {nv} vertices, recon only the referenced ones ({n_unref} unreferenced)"
-                if n_unref and o["euler"] - r.euler == n_unref
+                f"Open3D counts all {nv} vertices, recon only the {n_used} used by a face with three distinct "
+                f"corners ({int(r.unreferenced_vertices.shape[0])} unreferenced)"
+                if n_used < nv and o["euler"] is not None and o["euler"] - r.euler == nv - n_used
                 else None
             ),
-            col_note,
         ],
     )
+    # recon's own located defects that a peer's watertightness does not look at
     ours_defects = []
     if r.n_faces == 0:
         ours_defects.append("the mesh has no faces: recon calls it not watertight")
     if r.inconsistent_edges.shape[0]:
         ours_defects.append(
-            f"{int(r.inconsistent_edges.shape[0])} edges are used twice in one direction (orientation); "
-            "the peer's watertightness ignores orientation"
+            f"recon finds {int(r.inconsistent_edges.shape[0])} edges used twice in one direction "
+            "(orientation), which the peer's watertightness ignores"
         )
     if r.nonmanifold_vertices.shape[0]:
         ours_defects.append(
-            f"{int(r.nonmanifold_vertices.shape[0])} non-manifold vertices (e.g. vertex "
+            f"recon finds {int(r.nonmanifold_vertices.shape[0])} non-manifold vertices (e.g. vertex "
             f"{int(r.nonmanifold_vertices[0])})"
         )
     if r.degenerate_faces.shape[0]:
-        ours_defects.append(f"{int(r.degenerate_faces.shape[0])} degenerate faces (e.g. face {int(r.degenerate_faces[0])})")
+        ours_defects.append(
+            f"recon finds {int(r.degenerate_faces.shape[0])} degenerate faces (e.g. face {int(r.degenerate_faces[0])})"
+        )
     if r.duplicated_faces.shape[0]:
-        ours_defects.append(f"{int(r.duplicated_faces.shape[0])} duplicated faces")
-    add(
-        "watertight",
-        "open3d",
-        r.watertight,
-        o["is_watertight"],
-        ["Open3D's is_watertight = edge manifold + vertex manifold + no self-intersection"] + ours_defects
-        + ([col_note] if col_note else []),
-    )
+        ours_defects.append(f"recon finds {int(r.duplicated_faces.shape[0])} duplicated faces")
+    if r.self_intersecting_faces is not None and r.self_intersecting_faces.shape[0]:
+        ours_defects.append(f"recon finds {int(r.self_intersecting_faces.shape[0])} self-intersecting faces")
+    o3d_why = []
+    if r.watertight and o["is_watertight"] is False:
+        # the peer says no: which part of its definition failed, as far as recon can check it
+        if verified is not None and o["is_edge_manifold_closed"] and o["is_vertex_manifold"]:
+            if verified["intersect"]:
+                o3d_why.append(
+                    "Open3D's is_watertight also requires no self-intersection; " + verified["summary"]
+                    + "; recon's verdict looks for self-intersections only with --self-intersections"
+                )
+            elif verified["apart"] == verified["tested"]:
+                o3d_why.append(
+                    "Open3D's is_watertight also requires no self-intersection; " + verified["summary"]
+                    + " (Open3D's floating-point triangle test misjudges slivers and near-coplanar pairs)"
+                )
+            else:
+                o3d_why.append(verified["summary"])
+    elif not r.watertight and o["is_watertight"]:
+        o3d_why += ours_defects
+    add("watertight", "open3d", r.watertight, o["is_watertight"], o3d_why)
     add(
         "watertight",
         "trimesh",
         r.watertight,
         tm["is_watertight"],
-        ["trimesh's is_watertight = every edge shared by exactly two faces"] + ours_defects
-        + ([col_note] if col_note else []),
+        (["trimesh's is_watertight = every edge shared by exactly two faces"] + ours_defects + [col_note])
+        if not r.watertight and tm["is_watertight"] else [col_note],
     )
     add(
         "consistently oriented",
@@ -683,4 +787,5 @@ def cross_check(mesh: Mesh, report: TopologyReport | None = None) -> dict:
         ],
     )
     add("euler characteristic", "trimesh", r.euler, tm["euler_number"], [col_note])
-    return {"open3d": o, "trimesh": tm, "comparisons": comps}
+    return {"peers": peer_list, "skipped": skipped, "open3d": o, "trimesh": tm, "open3d_pairs": verified,
+            "timeout": float(timeout), "comparisons": comps}
