@@ -74,3 +74,77 @@ def test_console_script(meshes):
     r = subprocess.run([str(exe), "check", "--json", meshes["open_cone"]], capture_output=True, text=True, cwd=ROOT)
     assert r.returncode == 1, r.stderr
     assert json.loads(r.stdout)[0]["topology"]["boundary_loops"] == 1
+
+
+def test_regression_check_prints_nothing_after_bad_file(meshes, tmp_path, monkeypatch, capsys):
+    """A recon bug on one file: an error entry and exit 70, the other files still checked and printed."""
+    import recon.io.mesh as io_mesh
+
+    bad = tmp_path / "bad.ply"
+    bad.write_bytes(b"ply\n")
+    real = io_mesh.read_mesh
+    seen, seen_err = [], []
+
+    def buggy(path, *a, **k):
+        cap = capsys.readouterr()  # what was printed before this file was read
+        seen.append(cap.out)
+        seen_err.append(cap.err)
+        if str(path) == str(bad):
+            raise RuntimeError("secret-token-from-file")
+        return real(path, *a, **k)
+
+    monkeypatch.setattr(io_mesh, "read_mesh", buggy)
+    code = main(["check", meshes["torus"], str(bad), meshes["open_cone"]])
+    cap = capsys.readouterr()
+    assert code == 70
+    assert f"{meshes['torus']}: watertight" in seen[1]  # printed as soon as it was done
+    assert f"{bad}: error: internal error: RuntimeError" in seen[2]
+    assert f"{meshes['open_cone']}: NOT watertight" in cap.out
+    err = "".join(seen_err) + cap.err
+    assert "secret-token-from-file" not in cap.out + err + "".join(seen)
+    assert "bad.ply" in err and "internal error" in err
+    code = main(["check", "--json", meshes["torus"], str(bad), meshes["open_cone"]])
+    data = json.loads(capsys.readouterr().out)
+    assert code == 70 and [("error" in d) for d in data] == [False, True, False]
+
+
+def test_regression_check_empty_file_is_valid_mesh(meshes, tmp_path, capsys):
+    """An empty file, a non-mesh file, a mesh without faces: error entries (exit 3 or 4), never a valid empty mesh."""
+    empty_obj = tmp_path / "empty.obj"
+    empty_obj.write_text("")
+    verts_only = tmp_path / "points.obj"
+    verts_only.write_text("v 0 0 0\nv 1 0 0\nv 0 1 0\n")
+    code = main(["check", "--json", str(empty_obj), str(verts_only), meshes["torus"]])
+    data = json.loads(capsys.readouterr().out)
+    assert code in (3, 4)
+    assert "error" in data[0] and "error" in data[1]
+    assert data[2]["topology"]["watertight"] is True
+    assert main(["check", str(verts_only)]) == 3
+    assert "no faces" in capsys.readouterr().err
+
+
+def test_cross_check_peer_crash_keeps_verdict(meshes, monkeypatch, capsys):
+    monkeypatch.setenv("RECON_PEER_FAULT", "open3d:segv")
+    assert main(["check", "--cross-check", meshes["open_cone"]]) == 1
+    out = capsys.readouterr().out
+    assert f"{meshes['open_cone']}: NOT watertight" in out
+    assert "open3d: crashed (SIGSEGV)" in out
+    assert main(["check", "--json", "--cross-check", "--peer-timeout", "120", meshes["torus"]]) == 0
+    cc = json.loads(capsys.readouterr().out)[0]["cross_check"]
+    assert {"peer": "open3d", "status": cc["peers"][0]["status"]}["status"].startswith("crashed (SIGSEGV)")
+    assert cc["timeout"] == 120.0
+
+
+def test_cross_check_degenerate_face_obj_via_cli(tmp_path, capsys):
+    p = tmp_path / "deg.obj"
+    p.write_text("v 0 0 0\nv 1 0 0\nv 0 1 0\nf 1 1 2\n")
+    assert main(["check", "--cross-check", str(p)]) == 1
+    out = capsys.readouterr().out
+    assert f"{p}: NOT watertight" in out and "1 degenerate faces" in out
+    assert "crashed" not in out
+
+
+def test_peer_timeout_must_be_positive(meshes, capsys):
+    with pytest.raises(SystemExit) as e:
+        main(["check", "--cross-check", "--peer-timeout", "-1", meshes["torus"]])
+    assert e.value.code == 2

@@ -728,7 +728,7 @@ def cross_check(mesh: Mesh, report: TopologyReport | None = None, *, timeout: fl
     if r.inconsistent_edges.shape[0]:
         ours_defects.append(
             f"recon finds {int(r.inconsistent_edges.shape[0])} edges used twice in one direction "
-            "(orientation), which the peer's watertightness ignores"
+            "(orientation); the peer's watertightness ignores orientation"
         )
     if r.nonmanifold_vertices.shape[0]:
         ours_defects.append(
