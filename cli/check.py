@@ -106,7 +106,8 @@ def _cross_check_lines(cc: dict) -> list[str]:
             lines.append(f"  {c['peer']} disagrees on {c['quantity']} (recon {c['recon']}, {c['peer']} {c['theirs']}): {c['why']}")
     compared = {c["peer"] for c in cc["comparisons"]}
     if cc["comparisons"] and all(c["agree"] for c in cc["comparisons"]):
-        lines.append(f"  {' and '.join(sorted(compared))} agree on every shared quantity")
+        verb = "agree" if len(compared) > 1 else "agrees"
+        lines.append(f"  {' and '.join(sorted(compared))} {verb} on every shared quantity")
     return lines
 
 

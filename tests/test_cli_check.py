@@ -131,7 +131,8 @@ def test_cross_check_peer_crash_keeps_verdict(meshes, monkeypatch, capsys):
     assert "open3d: crashed (SIGSEGV)" in out
     assert main(["check", "--json", "--cross-check", "--peer-timeout", "120", meshes["torus"]]) == 0
     cc = json.loads(capsys.readouterr().out)[0]["cross_check"]
-    assert {"peer": "open3d", "status": cc["peers"][0]["status"]}["status"].startswith("crashed (SIGSEGV)")
+    status = {p["peer"]: p["status"] for p in cc["peers"]}
+    assert status["open3d"].startswith("crashed (SIGSEGV)") and status["trimesh"] == "ok"
     assert cc["timeout"] == 120.0
 
 

@@ -60,21 +60,42 @@ def _open3d_tasks(v, f):
     def watertight():
         # Open3D: is_watertight = is_edge_manifold(False) and is_vertex_manifold() and not is_self_intersecting();
         # it stops at the first False, so only a mesh that passes both manifold tests needs the all-pairs test
-        if not (m.is_edge_manifold(allow_boundary_edges=False) and m.is_vertex_manifold()):
-            return bool(m.is_watertight())
+        closed = state["closed"] if "closed" in state else closed_manifold()
+        vm = state["vm"] if "vm" in state else vertex_manifold()
+        if not (closed and vm):
+            return False
         if "n_pairs" in state:
             return state["n_pairs"] == 0
         return None
 
+    # Open3D's is_edge_manifold(b) is "get_non_manifold_edges(b) is empty" and is_vertex_manifold is
+    # "get_non_manifold_vertices() is empty" (same traversal): each is asked once, the flag derived
+    def nm_edges():
+        state["nme"] = int(len(np.asarray(m.get_non_manifold_edges(allow_boundary_edges=True))))
+        return state["nme"]
+
+    def edge_manifold():
+        return state["nme"] == 0 if "nme" in state else bool(m.is_edge_manifold(allow_boundary_edges=True))
+
+    def closed_manifold():
+        state["closed"] = len(np.asarray(m.get_non_manifold_edges(allow_boundary_edges=False))) == 0
+        return state["closed"]
+
     def nm_vertices():
         x = np.asarray(m.get_non_manifold_vertices())
+        state["vm"] = bool(x.shape[0] == 0)
         return {"count": int(x.shape[0]), "vertices": sorted(int(i) for i in x[:MAX_ITEMS])}
 
+    def vertex_manifold():
+        if "vm" not in state:
+            state["vm"] = bool(m.is_vertex_manifold())
+        return state["vm"]
+
     return {
-        "is_edge_manifold": lambda: bool(m.is_edge_manifold(allow_boundary_edges=True)),
-        "non_manifold_edges": lambda: int(len(np.asarray(m.get_non_manifold_edges(allow_boundary_edges=True)))),
-        "is_edge_manifold_closed": lambda: bool(m.is_edge_manifold(allow_boundary_edges=False)),
-        "is_vertex_manifold": lambda: bool(m.is_vertex_manifold()),
+        "is_edge_manifold": edge_manifold,
+        "non_manifold_edges": nm_edges,
+        "is_edge_manifold_closed": closed_manifold,
+        "is_vertex_manifold": vertex_manifold,
         "non_manifold_vertices": nm_vertices,
         "is_orientable": lambda: bool(m.is_orientable()),
         "euler": lambda: int(m.euler_poincare_characteristic()),

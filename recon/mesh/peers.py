@@ -37,8 +37,8 @@ PEER_TIMEOUT_FACTOR = 10.0
 PEER_TIMEOUT_MIN_S = 30.0
 
 CHEAP_TASKS = {
-    "open3d": ["is_edge_manifold", "non_manifold_edges", "is_edge_manifold_closed", "is_vertex_manifold",
-               "non_manifold_vertices", "is_orientable", "euler"],
+    "open3d": ["non_manifold_edges", "is_edge_manifold", "is_edge_manifold_closed", "non_manifold_vertices",
+               "is_vertex_manifold", "euler", "is_orientable"],
     "trimesh": ["is_watertight", "is_winding_consistent", "euler_number"],
 }
 
@@ -85,9 +85,9 @@ def _signal_name(rc: int) -> str:
         return f"signal {-rc}"
 
 
-def _parse(out: str) -> tuple[dict, dict, str | None]:
-    """Values, errors and the task running last (started, never finished) from the child's lines."""
-    values, errors, running = {}, {}, None
+def _parse(out: str) -> tuple[dict, dict, str | None, dict]:
+    """Values, errors, the task running last (started, never finished) and task seconds from the child's lines."""
+    values, errors, running, seconds = {}, {}, None, {}
     for line in out.splitlines():
         try:
             msg = json.loads(line)
@@ -99,8 +99,10 @@ def _parse(out: str) -> tuple[dict, dict, str | None]:
             running = msg["start"]
         elif "task" in msg:
             (errors if "error" in msg else values)[msg["task"]] = msg.get("error", msg.get("value"))
+            if "seconds" in msg:
+                seconds[msg["task"]] = round(float(msg["seconds"]), 3)
             running = None
-    return values, errors, running
+    return values, errors, running, seconds
 
 
 def run_peers(vertices: np.ndarray, faces: np.ndarray | dict, tasks: dict, timeout: float) -> dict:
@@ -113,7 +115,7 @@ def run_peers(vertices: np.ndarray, faces: np.ndarray | dict, tasks: dict, timeo
     -------
     dict
         ``{peer: {"status": ..., "values": {task: value}, "errors": {task: message},
-        "seconds": float}}``; ``status`` is ``"ok"``, ``"crashed (SIGSEGV) in TASK"``,
+        "task_seconds": {task: seconds}, "seconds": float}}``; ``status`` is ``"ok"``, ``"crashed (SIGSEGV) in TASK"``,
         ``"timed out after N s in TASK"``, ``"not installed"`` or ``"failed (exit N)"``.
     """
     out = {}
@@ -133,15 +135,15 @@ def run_peers(vertices: np.ndarray, faces: np.ndarray | dict, tasks: dict, timeo
             try:
                 text, _ = proc.communicate(timeout=max(0.0, timeout - (time.monotonic() - start)))
             except subprocess.TimeoutExpired:
+                timed_out = proc.poll() is None  # a child that already ended is read, not blamed
                 proc.kill()
                 text, _ = proc.communicate()
-                timed_out = True
-            values, errors, running = _parse(text or "")
+            values, errors, running, task_seconds = _parse(text or "")
             where = f" in {running}" if running and running != "import" else " while starting" if running else ""
             if "import" in errors:
                 status = "not installed"
             elif timed_out:
-                status = f"timed out after {timeout:g} s{where}"
+                status = f"timed out after {timeout:.3g} s{where}"
             elif proc.returncode < 0:
                 status = f"crashed ({_signal_name(proc.returncode)}){where}"
             elif proc.returncode:
@@ -150,6 +152,6 @@ def run_peers(vertices: np.ndarray, faces: np.ndarray | dict, tasks: dict, timeo
                 status = "ok"
             values.pop("import", None)
             errors.pop("import", None)
-            out[peer] = {"status": status, "values": values, "errors": errors,
+            out[peer] = {"status": status, "values": values, "errors": errors, "task_seconds": task_seconds,
                          "seconds": round(time.monotonic() - start, 3)}
     return out

@@ -616,10 +616,11 @@ def cross_check(mesh: Mesh, report: TopologyReport | None = None, *, timeout: fl
     kept = np.flatnonzero(~collapsed_faces(faces)) if faces.size else np.zeros(0, np.int64)
     tasks, skipped = _peers.peer_tasks(int(kept.shape[0]), float(timeout))
     runs = _peers.run_peers(mesh.vertices, {"open3d": faces[kept], "trimesh": faces}, tasks, float(timeout))
-    peer_list = [{"peer": p, "status": x["status"], "seconds": x["seconds"]} for p, x in runs.items()]
+    peer_list = [{"peer": p, "status": x["status"], "seconds": x["seconds"], "task_seconds": x["task_seconds"]}
+                 for p, x in runs.items()]
     for p, x in runs.items():
         for task, err in x["errors"].items():
-            peer_list.append({"peer": p, "status": f"{task} failed: {err}", "seconds": x["seconds"]})
+            peer_list.append({"peer": p, "status": f"{task} failed: {err}", "seconds": x["seconds"], "task_seconds": {}})
     ov, tv = runs["open3d"]["values"], runs["trimesh"]["values"]
     nmv = ov.get("non_manifold_vertices")
     o = {
@@ -788,4 +789,4 @@ def cross_check(mesh: Mesh, report: TopologyReport | None = None, *, timeout: fl
     )
     add("euler characteristic", "trimesh", r.euler, tm["euler_number"], [col_note])
     return {"peers": peer_list, "skipped": skipped, "open3d": o, "trimesh": tm, "open3d_pairs": verified,
-            "timeout": float(timeout), "comparisons": comps}
+            "timeout": float(timeout), "recon_seconds": recon_seconds, "comparisons": comps}

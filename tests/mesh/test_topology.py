@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from collections import Counter
+from functools import lru_cache
 
 import numpy as np
 import pytest
@@ -27,9 +28,14 @@ def test_fixture_counts_exact(name):
         assert got == want, f"{name}: {key} = {got}, expected {want}"
 
 
+@lru_cache(maxsize=None)
+def _cross_check(name):  # each call starts the peers' child processes: once per fixture
+    return cross_check(FIXTURES[name]())
+
+
 @pytest.mark.parametrize("name", sorted(FIXTURES))
 def test_cross_check_has_no_unexplained_disagreement(name):
-    c = cross_check(FIXTURES[name]())
+    c = _cross_check(name)
     for item in c["comparisons"]:
         if not item["agree"]:
             assert "unexplained" not in item["why"], item
@@ -37,7 +43,7 @@ def test_cross_check_has_no_unexplained_disagreement(name):
 
 @pytest.mark.parametrize("name", ["tetrahedron", "cube", "sphere", "torus", "double_torus", "open_cone", "mobius"])
 def test_agrees_with_open3d_and_trimesh_on_clean_fixtures(name):
-    c = cross_check(FIXTURES[name]())
+    c = _cross_check(name)
     bad = [x for x in c["comparisons"] if not x["agree"]]
     assert not bad, bad
 
