@@ -130,28 +130,39 @@ def run_peers(vertices: np.ndarray, faces: np.ndarray | dict, tasks: dict, timeo
                 [sys.executable, str(_CHILD), peer, path, ",".join(todo)],
                 stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, stdin=subprocess.DEVNULL, text=True,
             )
-        for peer, proc in procs.items():
-            timed_out = False
-            try:
-                text, _ = proc.communicate(timeout=max(0.0, timeout - (time.monotonic() - start)))
-            except subprocess.TimeoutExpired:
-                timed_out = proc.poll() is None  # a child that already ended is read, not blamed
-                proc.kill()
-                text, _ = proc.communicate()
-            values, errors, running, task_seconds = _parse(text or "")
-            where = f" in {running}" if running and running != "import" else " while starting" if running else ""
-            if "import" in errors:
-                status = "not installed"
-            elif timed_out:
-                status = f"timed out after {timeout:.3g} s{where}"
-            elif proc.returncode < 0:
-                status = f"crashed ({_signal_name(proc.returncode)}){where}"
-            elif proc.returncode:
-                status = f"failed (exit {proc.returncode}){where}"
-            else:
-                status = "ok"
-            values.pop("import", None)
-            errors.pop("import", None)
-            out[peer] = {"status": status, "values": values, "errors": errors, "task_seconds": task_seconds,
-                         "seconds": round(time.monotonic() - start, 3)}
+        try:
+            _collect(procs, start, timeout, out)
+        finally:  # an interrupt (or a bug) leaves no child behind
+            for proc in procs.values():
+                if proc.poll() is None:
+                    proc.kill()
+                    proc.wait()
     return out
+
+
+def _collect(procs: dict, start: float, timeout: float, out: dict) -> None:
+    """Wait for each child within the common deadline and read what it said into ``out[peer]``."""
+    for peer, proc in procs.items():
+        timed_out = False
+        try:
+            text, _ = proc.communicate(timeout=max(0.0, timeout - (time.monotonic() - start)))
+        except subprocess.TimeoutExpired:
+            timed_out = proc.poll() is None  # a child that already ended is read, not blamed
+            proc.kill()
+            text, _ = proc.communicate()
+        values, errors, running, task_seconds = _parse(text or "")
+        where = f" in {running}" if running and running != "import" else " while starting" if running else ""
+        if "import" in errors:
+            status = "not installed"
+        elif timed_out:
+            status = f"timed out after {timeout:.3g} s{where}"
+        elif proc.returncode < 0:
+            status = f"crashed ({_signal_name(proc.returncode)}){where}"
+        elif proc.returncode:
+            status = f"failed (exit {proc.returncode}){where}"
+        else:
+            status = "ok"
+        values.pop("import", None)
+        errors.pop("import", None)
+        out[peer] = {"status": status, "values": values, "errors": errors, "task_seconds": task_seconds,
+                     "seconds": round(time.monotonic() - start, 3)}

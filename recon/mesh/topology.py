@@ -601,7 +601,6 @@ def cross_check(mesh: Mesh, report: TopologyReport | None = None, *, timeout: fl
     """
     from recon.mesh import peers as _peers
 
-    t0 = None
     if report is None:
         import time
 
