@@ -99,8 +99,9 @@ def _cross_check_lines(cc: dict) -> list[str]:
     if cc.get("open3d", {}).get("faces_left_out"):
         lines.append(f"  open3d was given the mesh without its {cc['open3d']['faces_left_out']} faces that repeat "
                      "a vertex (its vertex-manifold test crashes on them)")
-    if cc.get("open3d_pairs"):
-        lines.append(f"  {cc['open3d_pairs']['summary']}")
+    pairs = (cc.get("open3d_pairs") or {}).get("summary")
+    if pairs and not any(pairs in c.get("why", "") for c in cc["comparisons"]):
+        lines.append(f"  {pairs}")
     for c in cc["comparisons"]:
         if not c["agree"]:
             lines.append(f"  {c['peer']} disagrees on {c['quantity']} (recon {c['recon']}, {c['peer']} {c['theirs']}): {c['why']}")
@@ -126,7 +127,7 @@ def check_one(path: str, args) -> tuple[dict, int]:
     """Read and check one file: ``(item, code)``, ``code`` 0 or 1 (verdict) or the failure's exit code."""
     import time
 
-    from cli.main import EXIT_INVALID_INPUT, EXIT_NEGATIVE, EXIT_OK
+    from cli.main import EXIT_NEGATIVE, EXIT_OK
     from recon.io.mesh import read_mesh
     from recon.mesh.stats import mesh_statistics
     from recon.mesh.topology import check_mesh, cross_check

@@ -131,7 +131,7 @@ def run_peers(vertices: np.ndarray, faces: np.ndarray | dict, tasks: dict, timeo
                 stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, stdin=subprocess.DEVNULL, text=True,
             )
         try:
-            _collect(procs, start, timeout, out)
+            _collect(procs, tasks, start, timeout, out)
         finally:  # an interrupt (or a bug) leaves no child behind
             for proc in procs.values():
                 if proc.poll() is None:
@@ -140,7 +140,7 @@ def run_peers(vertices: np.ndarray, faces: np.ndarray | dict, tasks: dict, timeo
     return out
 
 
-def _collect(procs: dict, start: float, timeout: float, out: dict) -> None:
+def _collect(procs: dict, tasks: dict, start: float, timeout: float, out: dict) -> None:
     """Wait for each child within the common deadline and read what it said into ``out[peer]``."""
     for peer, proc in procs.items():
         timed_out = False
@@ -152,6 +152,8 @@ def _collect(procs: dict, start: float, timeout: float, out: dict) -> None:
             text, _ = proc.communicate()
         values, errors, running, task_seconds = _parse(text or "")
         where = f" in {running}" if running and running != "import" else " while starting" if running else ""
+        if timed_out and set(tasks[peer]) <= set(values) | set(errors):
+            timed_out = False  # every answer arrived; the child was only slow to exit
         if "import" in errors:
             status = "not installed"
         elif timed_out:
