@@ -1,0 +1,65 @@
+"""Issue 16's "Done when": the hostile corpus and a bounded mutation fuzz give all zeros.
+
+The corpus (tests/hostile/corpus.py, 300+ cases over every reader, every command and the
+situations of the issue) runs in one fresh interpreter (``python -m tests.hostile.harness``), which
+forks a child per case: this pytest process has numba thread pools and other tests' state, which
+a fork must not inherit.  On failure the message lists each failing case with its class, exit
+code, what failed and the first stderr line; DIR/runs/<case>/ keeps what the run left.
+
+Select it with ``-m hostile``; it is part of the default suite.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+
+pytestmark = pytest.mark.hostile
+
+
+def _run_harness(out: Path, *extra: str, timeout: float = 1500) -> dict:
+    env = dict(os.environ, PYTHONPATH=str(ROOT) + os.pathsep + os.environ.get("PYTHONPATH", ""))
+    proc = subprocess.run([sys.executable, "-m", "tests.hostile.harness", "--out", str(out), "--quiet", *extra],
+                          cwd=ROOT, env=env, capture_output=True, text=True, timeout=timeout)
+    summary_path = out / "summary.json"
+    assert summary_path.exists(), f"the harness wrote no summary (exit {proc.returncode}):\n{proc.stderr[-3000:]}"
+    summary = json.loads(summary_path.read_text())
+    print(proc.stdout)
+    return summary
+
+
+def test_regression_hostile_corpus_all_zeros(tmp_path):
+    """Every case of the corpus: 0 tracebacks, 0 exit 70, 0 hangs, 0 crashes, 0 inputs modified,
+    0 partial outputs, 0 leaks, the documented exit code and message, memory within the limit."""
+    from tests.hostile.corpus import build_cases
+
+    cases = build_cases()
+    assert len(cases) >= 300
+    commands = {c.command for c in cases}
+    assert {"reconstruct", "check", "sweep", "batch"} <= commands
+    summary = _run_harness(tmp_path / "hostile")
+    from tests.hostile.harness import format_failures, format_table
+
+    assert summary["totals"]["cases"] == len(cases)
+    assert summary["totals"]["failed"] == 0, (
+        "hostile corpus failures (see %s/runs/):\n%s\n\n%s"
+        % (tmp_path / "hostile", format_table(summary), format_failures(summary))
+    )
+
+
+def test_regression_hostile_fuzz_bounded(tmp_path):
+    """A bounded mutation fuzz over every format (other seeds than the corpus's own mutants)."""
+    summary = _run_harness(tmp_path / "fuzz", "--only", "^fuzz_", "--fuzz-per-format", "6", "--seed", "1")
+    from tests.hostile.harness import format_failures, format_table
+
+    assert summary["totals"]["cases"] >= 6 * 15
+    assert summary["totals"]["failed"] == 0, (
+        "hostile fuzz failures:\n%s\n\n%s" % (format_table(summary), format_failures(summary))
+    )
