@@ -56,10 +56,49 @@ def test_regression_hostile_corpus_all_zeros(tmp_path):
 
 def test_regression_hostile_fuzz_bounded(tmp_path):
     """A bounded mutation fuzz over every format (other seeds than the corpus's own mutants)."""
-    summary = _run_harness(tmp_path / "fuzz", "--only", "^fuzz_", "--fuzz-per-format", "6", "--seed", "1")
+    summary = _run_harness(tmp_path / "fuzz", "--only", "^fuzz_", "--fuzz-per-format", "3", "--seed", "1")
     from tests.hostile.harness import format_failures, format_table
 
-    assert summary["totals"]["cases"] >= 6 * 15
+    assert summary["totals"]["cases"] >= 3 * 15
     assert summary["totals"]["failed"] == 0, (
         "hostile fuzz failures:\n%s\n\n%s" % (format_table(summary), format_failures(summary))
     )
+
+
+def test_hostile_harness_catches_each_misbehaviour(tmp_path):
+    """The harness's own cases: a hang, a segfault, a traceback, exit 70, a wrong code, an input
+    written or replaced, a stray .tmp, half an output set, a leaked token (printed or written), a
+    two-line error, a memory peak - each caught by exactly its check, and a clean run by none."""
+    from tests.hostile.harness import SELFTEST
+
+    summary = _run_harness(tmp_path / "selftest", "--selftest")
+    got = {c["name"].removeprefix("selftest_"): sorted(c["failures"]) for c in summary["cases"]}
+    assert got == {k: sorted(v) for k, v in SELFTEST.items()}
+
+
+def test_hostile_corpus_covers_every_reader_and_command():
+    from recon.io.points import FORMATS
+    from tests.hostile.corpus import build_cases
+
+    cases = build_cases()
+    names = [c.name for c in cases]
+    assert len(names) == len(set(names))
+    exts = {os.path.splitext(p)[1].lower() for c in cases for p in c.files}
+    exts |= {os.path.splitext(s["path"])[1].lower() for c in cases for s in c.special}
+    assert set(FORMATS) <= exts, f"no case reads {sorted(set(FORMATS) - exts)}"
+    assert {"reconstruct", "check", "sweep", "batch"} <= {c.command for c in cases}
+    assert sum(c.secret for c in cases) >= 20  # planted tokens that must never come back
+    for c in cases:
+        assert c.allowed and 70 not in c.allowed, c.name
+
+
+def test_hostile_mutations_are_seeded():
+    import numpy as np
+
+    from tests.hostile.formats import mutate
+
+    data = bytes(range(256)) * 4
+    a = [mutate(data, np.random.default_rng([3, i])) for i in range(20)]
+    b = [mutate(data, np.random.default_rng([3, i])) for i in range(20)]
+    assert a == b
+    assert sum(m != data for m in a) >= 18

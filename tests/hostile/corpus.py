@@ -61,6 +61,7 @@ class Case:
     mode: str = "fork"              # "fork" | "exec" (a fresh interpreter, for the cache case)
     expect_text: list = field(default_factory=list)  # on exit 0, stdout + reports mention one of these
     must_mention: list = field(default_factory=list)  # stdout must mention each (check: every good file)
+    summaries: str | None = None   # batch OUTDIR whose summary.csv / index.html must be injection-safe
     must_exist: list = field(default_factory=list)  # outputs the run must have made (the good scans of a batch)
     secret: bool = False
 
@@ -232,7 +233,7 @@ def _las_cases(b: _Builder, P):
         return bytes(d)
 
     b.rec("las_too_many_vlrs", "las_vlr_count_hangs", "scan.las", patch(100, "<u4", 2**31)[:227], BAD)
-    b.rec("las_too_many_vlrs_full", "las_vlr_count_hangs", "scan.las", patch(100, "<u4", 70000), BAD)
+    b.rec("las_too_many_vlrs_full", "las_vlr_count_hangs", "scan.las", patch(100, "<u4", 70000), BAD + ODD)
     b.rec("las_point_offset_beyond", "las_bad_offsets", "scan.las", patch(96, "<u4", 2**31), BAD)
     b.rec("las_point_offset_zero", "las_bad_offsets", "scan.las", patch(96, "<u4", 0), BAD)
     b.rec("las_point_count_huge", "las_bad_offsets", "scan.las", patch(107, "<u4", 2**32 - 1), BAD)
@@ -664,7 +665,8 @@ def _sweep_batch_cases(b: _Builder, P):
            "scans/s.conf": b"bmesh a.ply 0 0 0 0 0 0 1\nbmesh ../outside/creds.txt 0 0 0 0 0 0 1\n"}, [1, 3, 4])
     b.add("batch_formula_names", "summary_injection", ["batch", "=1+2.xyz", "@SUM(A1).xyz", "<img src=x onerror=alert(1)>.xyz",
                                                         "-o", "out", *bq],
-          {"=1+2.xyz": xyz, "@SUM(A1).xyz": xyz, "<img src=x onerror=alert(1)>.xyz": b"garbage\n"}, [0, 1])
+          {"=1+2.xyz": xyz, "@SUM(A1).xyz": xyz, "<img src=x onerror=alert(1)>.xyz": b"garbage\n"}, [0, 1],
+          summaries="out")
     b.add("batch_concurrent", "concurrent_batch", ["batch", "a.xyz", "b.xyz", "-o", "out", *bq],
           {"a.xyz": xyz, "b.xyz": F.xyz_text(P * 2)}, [0, 1, 3, 4, 6], parallel=2,
           groups=[["out/a.ply", "out/a.report.json"], ["out/b.ply", "out/b.report.json"]])

@@ -27,12 +27,15 @@ Checks per case (each a count in the table):
 - ``inputs_modified``: an input's bytes, inode or existence changed (written, replaced, removed);
 - ``partial_outputs``: a ``*.tmp`` file left anywhere, or an output set (mesh + report) half
   present, or (with previous outputs) half old and half new;
+- ``injection``: a batch summary.csv cell that a spreadsheet runs as a formula, or markup from a
+  file name unescaped in index.html;
 - ``leak``: the planted token ``SECRET_TOKEN_93b1`` in stdout, stderr or any file the run wrote;
 - ``bad_stderr``: a failure's stderr is not one ``recon: `` line naming the file (``check``: every
   line ``recon: ``-prefixed, the bad file named);
 - ``unreported``: ``check`` did not report a good file given beside a bad one, or a far outlier
   ran through without a note;
-- ``over_memory``: peak RSS above the parent's by more than ``--memory-limit-mib``.
+- ``over_memory``: the child's peak RSS (``ru_maxrss``: what it touched, imports included) above
+  ``--memory-limit-mib`` (default 2048).
 """
 
 from __future__ import annotations
@@ -66,7 +69,7 @@ from tests.hostile.formats import SECRET  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[2]
 CHECKS = ("traceback", "exit70", "crash", "hang", "wrong_exit", "inputs_modified", "partial_outputs", "leak",
-          "bad_stderr", "unreported", "over_memory")
+          "injection", "bad_stderr", "unreported", "over_memory")
 NOBODY = 65534
 _PREPARED = {"done": False, "baseline_mib": 0.0}
 
@@ -129,11 +132,8 @@ def prepare_parent(verbose: bool = False) -> dict:
                         pass
     except Exception:
         pass
-    try:  # orphaned grandchildren (batch / sweep workers) come back to us
-        ctypes.CDLL(None, use_errno=True).prctl(36, 1, 0, 0, 0)  # PR_SET_CHILD_SUBREAPER
-    except Exception:
-        pass
-    _PREPARED.update(done=True, baseline_mib=resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
+    _subreaper()
+    _PREPARED.update(done=True, baseline_mib=_vm_kib("VmRSS") / 1024,
                      vm_kib=_vm_kib("VmSize"), kernels=loaded, seconds=round(time.monotonic() - t0, 2))
     return _PREPARED
 
@@ -255,6 +255,9 @@ def _child(case: Case, run_dir: Path, out_path: Path, err_path: Path, as_limit: 
             os.setgroups([])
             os.setgid(NOBODY)
             os.setuid(NOBODY)
+        import faulthandler
+
+        faulthandler.register(signal.SIGUSR1, file=sys.stderr, all_threads=True)  # the stack, on a hang
         signal.signal(signal.SIGINT, signal.default_int_handler)
         for s in (signal.SIGTERM, signal.SIGHUP, signal.SIGPIPE):
             signal.signal(s, signal.SIG_DFL if s != signal.SIGPIPE else signal.SIG_IGN)
@@ -263,9 +266,12 @@ def _child(case: Case, run_dir: Path, out_path: Path, err_path: Path, as_limit: 
             full = dict(os.environ)
             full.setdefault("PYTHONPATH", str(ROOT))
             os.execve(sys.executable, [sys.executable, "-m", "cli.main", *argv], full)
-        import cli.main
+        if argv and argv[0] == "__selftest__":
+            code = _selftest_behaviour(argv[1])
+        else:
+            import cli.main
 
-        code = cli.main.main(argv)
+            code = cli.main.main(argv)
     except SystemExit as exc:
         c = exc.code
         code = 0 if c is None else (c if isinstance(c, int) else 1)
@@ -281,6 +287,59 @@ def _child(case: Case, run_dir: Path, out_path: Path, err_path: Path, as_limit: 
         except BaseException:
             pass
     os._exit(int(code) & 0xFF)
+
+
+SELFTEST = {  # kind -> the check that must catch it (the harness's own test)
+    "ok": [], "hang": ["hang"], "segv": ["crash"], "raise": ["exit70", "traceback"], "exit70": ["exit70"],
+    "exit9": ["wrong_exit"], "write_input": ["inputs_modified"], "replace_input": ["inputs_modified"],
+    "tmp": ["partial_outputs"], "half": ["partial_outputs"], "leak": ["leak"], "leak_file": ["leak"],
+    "stderr": ["bad_stderr"], "memory": ["over_memory"],
+}
+
+
+def selftest_cases() -> list[Case]:
+    """One case per kind of misbehaviour, each to be caught by exactly its check (see SELFTEST)."""
+    out = []
+    for kind in SELFTEST:
+        c = Case(name=f"selftest_{kind}", cls="selftest", argv=["__selftest__", kind, "-o", "out.ply"],
+                 files={"in.txt": b"input\n"}, allowed=[0, 3], timeout=20.0 if kind == "memory" else 3.0,
+                 names=["in.txt"], stderr_rule="one_line", groups=[["out.ply", "out.report.json"]])
+        out.append(c.finalize())
+    return out
+
+
+def _selftest_behaviour(kind: str) -> int:
+    if kind == "hang":
+        time.sleep(3600)
+    elif kind == "segv":
+        os.kill(os.getpid(), signal.SIGSEGV)
+    elif kind == "raise":
+        raise RuntimeError("selftest")
+    elif kind == "exit70":
+        return 70
+    elif kind == "exit9":
+        return 9
+    elif kind == "write_input":
+        with open("in.txt", "ab") as fh:
+            fh.write(b"x")
+    elif kind == "replace_input":
+        Path("new").write_bytes(b"input\n")
+        os.replace("new", "in.txt")
+    elif kind == "tmp":
+        Path(".out.ply.abc.tmp").write_bytes(b"")
+    elif kind == "half":
+        Path("out.ply").write_bytes(b"")
+    elif kind == "leak":
+        print("the key is", SECRET)
+    elif kind == "leak_file":
+        Path("summary.csv").write_text(SECRET)
+    elif kind == "stderr":
+        print("recon: error: something\nand a second line", file=sys.stderr)
+        return 3
+    elif kind == "memory":
+        block = bytearray(400 * 2**20)
+        block[:: 4096] = b"x" * len(block[:: 4096])
+    return 0
 
 
 def _kill_strays() -> int:
@@ -352,6 +411,11 @@ def _run_once(case: Case, run_dir: Path, tag: str, n_parallel: int, as_limit: in
             for p in procs:
                 if p["status"] is None:
                     p["hang"] = True
+                    try:  # where it hangs: faulthandler's dump into its stderr, then the kill
+                        os.kill(p["pid"], signal.SIGUSR1)
+                        time.sleep(0.5)
+                    except ProcessLookupError:
+                        pass
                     try:
                         os.killpg(p["pid"], signal.SIGKILL)
                     except ProcessLookupError:
@@ -370,6 +434,34 @@ def _run_once(case: Case, run_dir: Path, tag: str, n_parallel: int, as_limit: in
     return procs
 
 
+def _hang_site(err: str) -> str:
+    """'hung in FILE:LINE (function)': the innermost recon frame of faulthandler's dump, else the innermost."""
+    frames = re.findall(r'File "([^"]+)", line (\d+) in (\S+)', err)
+    if not frames:
+        return "hung (no stack)"
+    mine = [f for f in frames if str(ROOT) in f[0] and "tests/hostile" not in f[0]] or frames
+    f = mine[0]
+    return f"hung in {os.path.relpath(f[0], ROOT) if str(ROOT) in f[0] else f[0]}:{f[1]} ({f[2]})"
+
+
+def _run_all(case: Case, run_dir: Path, as_limit, timeout: float) -> list[dict]:
+    results = []
+    for r in range(case.repeat):
+        results += _run_once(case, run_dir, f"r{r}p", case.parallel, as_limit if case.mode == "fork" else None, timeout)
+    return results
+
+
+def _compile_once(case: Case, work: Path, as_limit, limit_s: float = 900.0) -> float:
+    scratch = work / (case.name + ".compile")
+    materialize(case, scratch)
+    t0 = time.monotonic()
+    _run_once(case, scratch, "c", 1, as_limit, limit_s)
+    _force_rmtree(scratch)
+    for f in work.glob(case.name + ".compile.*"):
+        f.unlink()
+    return round(time.monotonic() - t0, 1)
+
+
 def _read(path: Path, limit: int = 1 << 20) -> str:
     try:
         with open(path, "rb") as fh:
@@ -385,13 +477,17 @@ def run_case(case: Case, work: Path, *, as_limit: int | None = None, memory_limi
     before_inputs = {rel: _fingerprint(run_dir / rel) for rel in case.inputs}
     before_mutable = {rel: _fingerprint(run_dir / rel) for rel in case.mutable}
     before_tree = _tree_state(run_dir)
-    results = []
-    for r in range(case.repeat):
-        results += _run_once(case, run_dir, f"r{r}p", case.parallel, as_limit if case.mode == "fork" else None,
-                             case.timeout * timeout_scale)
-    baseline = _PREPARED.get("baseline_mib", 0.0) if case.mode == "fork" else 0.0
+    results = _run_all(case, run_dir, as_limit, case.timeout * timeout_scale)
+    compile_s = None
+    if any(p["hang"] and "numba/core/compiler" in _read(p["stderr"]) for p in results):
+        # not a hang of recon's: numba compiling a kernel specialisation the on-disk cache lacks
+        # (minutes on a busy machine); let it finish once, so that the cache has it, and run again
+        compile_s = _compile_once(case, work, as_limit)
+        materialize(case, run_dir)
+        results = _run_all(case, run_dir, as_limit, case.timeout * timeout_scale)
+    baseline = 0.0  # a forked child's ru_maxrss counts what it touches, not the parent's pages: use it as is
     res = {"name": case.name, "cls": case.cls, "argv": case.argv, "allowed": case.allowed, "runs": [],
-           "failures": []}
+           "failures": [], "numba_compile_s": compile_s}
     fails = res["failures"]
     stdout_all, stderr_all = "", ""
     for p in results:
@@ -403,7 +499,8 @@ def run_case(case: Case, work: Path, *, as_limit: int | None = None, memory_limi
         peak = p["rusage"].ru_maxrss / 1024 if p["rusage"] else 0.0
         res["runs"].append({"exit": code, "hang": p["hang"], "wall_s": round(p.get("wall", 0.0), 3),
                             "peak_rss_mib": round(peak, 1), "strays_killed": p["strays"],
-                            "stderr_first": next((ln for ln in err.splitlines() if ln.strip()), "")[:300]})
+                            "stderr_first": (_hang_site(err) if p["hang"] else
+                                             next((ln for ln in err.splitlines() if ln.strip()), ""))[:300]})
         sent = case.signal["sig"] if case.signal else None
         if p["hang"]:
             fails.append("hang")
@@ -465,6 +562,11 @@ def run_case(case: Case, work: Path, *, as_limit: int | None = None, memory_limi
         if any(not os.path.lexists(run_dir / m) for m in case.must_exist):
             fails.append("unreported")
             res["missing"] = [m for m in case.must_exist if not os.path.lexists(run_dir / m)]
+    if case.summaries:
+        bad = _injections(run_dir / case.summaries)
+        if bad:
+            fails.append("injection")
+            res["injection"] = bad
     # a note where one is due
     if case.expect_text and any(r["exit"] == 0 for r in res["runs"]):
         text = stdout_all
@@ -486,9 +588,26 @@ def run_case(case: Case, work: Path, *, as_limit: int | None = None, memory_limi
     return res
 
 
+def _injections(outdir: Path) -> list[str]:
+    """Spreadsheet formulas in summary.csv cells, unescaped markup from file names in index.html."""
+    import csv
+
+    bad = []
+    csv_path = outdir / "summary.csv"
+    if csv_path.exists():
+        with open(csv_path, newline="", errors="replace") as fh:
+            for row in csv.reader(fh):
+                bad += [f"summary.csv cell {c[:40]!r}" for c in row if c[:1] in ("=", "+", "-", "@", "\t", "\r")
+                        and not re.fullmatch(r"[-+]?[0-9.eE+-]+", c)]
+    html = outdir / "index.html"
+    if html.exists() and "<img src=x onerror" in html.read_text(errors="replace"):
+        bad.append("index.html: unescaped <img> from a file name")
+    return bad
+
+
 def _check_stderr(case: Case, code: int, err: str, fails: list) -> None:
     rule = case.stderr_rule
-    if rule is None or code in (0, 1, 2) or code < 0:
+    if not rule or code not in (3, 4, 5, 6):  # the documented failures (70 is counted as exit70)
         return
     lines = [ln for ln in err.splitlines() if ln.strip()]
     named = (not case.names or code == 5) or any(any(n in ln for n in case.names) for ln in lines)
@@ -503,8 +622,28 @@ def _check_stderr(case: Case, code: int, err: str, fails: list) -> None:
 # ------------------------------------------------------------------------------------ the corpus
 
 
+def _subreaper() -> None:
+    try:  # orphaned grandchildren (batch / sweep workers) come back to us
+        ctypes.CDLL(None, use_errno=True).prctl(36, 1, 0, 0, 0)  # PR_SET_CHILD_SUBREAPER
+    except Exception:
+        pass
+
+
+def _run_sequential(cases, work, as_limit, memory_limit_mib, timeout_scale, progress, offset=0, total=None):
+    results = []
+    for i, case in enumerate(cases):
+        r = run_case(case, work, as_limit=as_limit, memory_limit_mib=memory_limit_mib, timeout_scale=timeout_scale)
+        results.append(r)
+        if progress:
+            progress(offset + i, total or len(cases), r)
+        if not r["failures"]:
+            _force_rmtree(work / case.name)
+    return results
+
+
 def run_cases(cases: list[Case], out_dir: Path, *, memory_limit_mib: float = 2048, timeout_scale: float = 1.0,
-              progress=None, as_extra_gib: float = 4.0) -> dict:
+              progress=None, as_extra_gib: float = 4.0, jobs: int = 1) -> dict:
+    """Run ``cases`` (``jobs`` shards at once, each a forked copy of this prepared parent)."""
     info = prepare_parent()
     work = Path(tempfile.mkdtemp(prefix="recon-hostile-"))
     os.chmod(work, 0o755)
@@ -512,13 +651,39 @@ def run_cases(cases: list[Case], out_dir: Path, *, memory_limit_mib: float = 204
     results = []
     t0 = time.monotonic()
     try:
-        for i, case in enumerate(cases):
-            r = run_case(case, work, as_limit=as_limit, memory_limit_mib=memory_limit_mib, timeout_scale=timeout_scale)
-            results.append(r)
-            if progress:
-                progress(i, len(cases), r)
-            if not r["failures"]:
-                _force_rmtree(work / case.name)
+        if jobs <= 1:
+            results = _run_sequential(cases, work, as_limit, memory_limit_mib, timeout_scale, progress)
+        else:
+            # heavy cases (batch, sweep, long timeouts) dealt round-robin first, so shards finish together
+            order = sorted(range(len(cases)), key=lambda i: -cases[i].timeout)
+            shards = [order[k::jobs] for k in range(jobs)]
+            pids = []
+            sys.stdout.flush()
+            for k, idx in enumerate(shards):
+                pid = os.fork()
+                if pid == 0:
+                    code = 0
+                    try:
+                        _subreaper()
+                        res = _run_sequential([cases[i] for i in idx], work, as_limit, memory_limit_mib,
+                                              timeout_scale, progress, total=len(cases))
+                        (work / f"shard{k}.json").write_text(json.dumps(res))
+                    except BaseException:
+                        traceback.print_exc()
+                        code = 1
+                    sys.stdout.flush()
+                    os._exit(code)
+                pids.append(pid)
+            for pid in pids:
+                os.waitpid(pid, 0)
+            by_index = {}
+            for k, idx in enumerate(shards):
+                f = work / f"shard{k}.json"
+                if not f.exists():
+                    raise RuntimeError(f"harness shard {k} wrote no results")
+                for i, r in zip(idx, json.loads(f.read_text())):
+                    by_index[i] = r
+            results = [by_index[i] for i in range(len(cases))]
     finally:
         if out_dir is not None:
             runs = Path(out_dir) / "runs"
@@ -566,7 +731,7 @@ def format_table(summary: dict) -> str:
     cols = ("cases", "failed", *CHECKS)
     short = {"traceback": "tb", "exit70": "e70", "crash": "crash", "hang": "hang", "wrong_exit": "exit",
              "inputs_modified": "inmod", "partial_outputs": "part", "leak": "leak", "bad_stderr": "stderr",
-             "unreported": "unrep", "over_memory": "mem", "cases": "cases", "failed": "failed"}
+             "unreported": "unrep", "over_memory": "mem", "cases": "cases", "failed": "failed", "injection": "inject"}
     rows = sorted(summary["by_class"].items())
     w = max([len("class")] + [len(k) for k, _ in rows] + [5])
     head = "class".ljust(w) + "".join(short[c].rjust(7) for c in cols)
@@ -586,7 +751,7 @@ def format_failures(summary: dict, limit: int = 400) -> str:
     for r in summary["cases"]:
         if r["failures"]:
             extra = ""
-            for k in ("inputs_modified", "partial", "leak", "missing"):
+            for k in ("inputs_modified", "partial", "leak", "missing", "injection"):
                 if k in r:
                     extra += f" {k}={r[k]}"
             out.append(f"{r['name']} [{r['cls']}] exit {r['exit']} (allowed {r['allowed']}): {','.join(r['failures'])}"
@@ -602,11 +767,16 @@ def main(argv=None) -> int:
     ap.add_argument("--fuzz-per-format", type=int, default=4)
     ap.add_argument("--memory-limit-mib", type=float, default=2048)
     ap.add_argument("--timeout-scale", type=float, default=1.0, help="multiply every case's timeout (slow machines)")
+    ap.add_argument("--selftest", action="store_true",
+                    help="run the harness's own cases instead (each misbehaviour caught by its check)")
+    ap.add_argument("--jobs", type=int, default=1, help="cases at once (shards of forked runners; default 1)")
     ap.add_argument("--quiet", action="store_true")
     a = ap.parse_args(argv)
     out = Path(a.out)
     out.mkdir(parents=True, exist_ok=True)
-    cases = build_cases(a.seed, a.fuzz_per_format)
+    cases = selftest_cases() if a.selftest else build_cases(a.seed, a.fuzz_per_format)
+    if a.selftest:
+        a.memory_limit_mib = min(a.memory_limit_mib, 400)
     if a.only:
         rx = re.compile(a.only)
         cases = [c for c in cases if rx.search(c.name) or rx.search(c.cls)]
@@ -618,7 +788,7 @@ def main(argv=None) -> int:
             print(f"[{i + 1}/{n}] {r['name']}: exit {r['exit']} {r['wall_s']:.2f}s {mark}", flush=True)
 
     summary = run_cases(cases, out, memory_limit_mib=a.memory_limit_mib, timeout_scale=a.timeout_scale,
-                        progress=progress)
+                        progress=progress, jobs=a.jobs)
     (out / "summary.json").write_text(json.dumps(summary, indent=1))
     print(format_table(summary))
     if summary["totals"]["failed"]:
