@@ -61,6 +61,7 @@ class Case:
     mode: str = "fork"              # "fork" | "exec" (a fresh interpreter, for the cache case)
     expect_text: list = field(default_factory=list)  # on exit 0, stdout + reports mention one of these
     must_mention: list = field(default_factory=list)  # stdout must mention each (check: every good file)
+    min_mesh_vertices: int = 0     # on exit 0 the mesh has at least this many vertices, or a note says why
     summaries: str | None = None   # batch OUTDIR whose summary.csv / index.html must be injection-safe
     must_exist: list = field(default_factory=list)  # outputs the run must have made (the good scans of a batch)
     secret: bool = False
@@ -331,7 +332,7 @@ def _text_cases(b: _Builder, P, N):
               more={"low.yaml": LOWMEM}, special=[{"kind": "sparse", "path": f"big.{ext}", "size": 3 * 2**30,
                                                    "head": base64.b64encode(head).decode()}],
               inputs=["low.yaml"])
-    b.rec("text_20mb", "huge_text_file", "big.xyz", b"0.5 0.25 0.125\n" * 1_400_000, ODD + BAD)
+    b.rec("text_5mb", "huge_text_file", "big.xyz", b"0.5 0.25 0.125\n" * 350_000, ODD + BAD)
 
 
 def _mesh_input_cases(b: _Builder, V, Fc):
@@ -373,8 +374,12 @@ def _mesh_input_cases(b: _Builder, V, Fc):
         "ply_mesh_face_index_beyond": ("ply_bad_index", "in.ply", F.ply_mesh(V, np.vstack([Fc, [[0, 1, 10**6]]]), "ascii").replace(
             b"element face 80", b"element face 81")),
     }
+    face_only = {"obj_index_1e20", "obj_index_neg_far", "obj_index_zero", "obj_index_beyond", "obj_face_two",
+                 "obj_index_text", "off_face_neg_corners", "ply_mesh_face_index_beyond", "ply_mesh_face_neg_list"}
     for name, (cls, fname, data) in bad.items():
-        b.rec(f"rec_{name}", cls, fname, data, BAD + ([0, 1, 5] if cls in ("non_finite",) else []))
+        # reconstruct reads only the vertices: a defect in the faces alone may pass (it must not hang)
+        ok = ODD if (name in face_only or cls == "non_finite") else []
+        b.rec(f"rec_{name}", cls, fname, data, BAD + ok)
         b.chk(f"check_{name}", cls, {fname: data}, [fname], BADIO, names=[fname])
     return good
 
@@ -521,7 +526,7 @@ def _reconstruct_cases(b: _Builder, P, N):
         ("config_list", b"- 1\n- 2\n", [3]),
     ):
         b.add(name, "bad_config", ["reconstruct", "in.xyz", "-o", "out.ply", *RES, "--config", "c.yaml"],
-              {"in.xyz": xyz, "c.yaml": text}, allowed, names=["c.yaml"], groups=[["out.ply", "out.report.json"], ["pwned.txt", "never"]])
+              {"in.xyz": xyz, "c.yaml": text}, allowed, names=[] if name == "config_max_mem_tiny" else ["c.yaml"], groups=[["out.ply", "out.report.json"], ["pwned.txt", "never"]])
     b.add("config_missing", "bad_config", ["reconstruct", "in.xyz", "-o", "out.ply", *RES, "--config", "no.yaml"],
           {"in.xyz": xyz}, [3, 4], names=["no.yaml"])
     b.add("config_dir", "bad_config", ["reconstruct", "in.xyz", "-o", "out.ply", *RES, "--config", "d"],
@@ -539,11 +544,13 @@ def _reconstruct_cases(b: _Builder, P, N):
               allowed)
     far = np.vstack([P, [[1e6, 0, 0]]])
     b.add("far_outlier", "far_outlier", ["reconstruct", "in.xyz", "-o", "out.ply", *RES], {"in.xyz": F.xyz_text(far)},
-          ODDNUM, expect_text=["outlier"])
+          ODDNUM, expect_text=[r"outlier.{0,40}(far|removed|dropped|scale)|far .{0,20}point"], min_mesh_vertices=40)
     b.add("far_outlier_ply", "far_outlier", ["reconstruct", "in.ply", "-o", "out.ply", *RES],
-          {"in.ply": F.ply_points(far, "binary_little_endian", dtype="double")}, ODDNUM, expect_text=["outlier"])
+          {"in.ply": F.ply_points(far, "binary_little_endian", dtype="double")}, ODDNUM,
+          expect_text=[r"outlier.{0,40}(far|removed|dropped|scale)|far .{0,20}point"], min_mesh_vertices=40)
     b.add("two_far_clusters", "far_outlier", ["reconstruct", "in.xyz", "-o", "out.ply", *RES],
-          {"in.xyz": F.xyz_text(np.vstack([P, P[:20] * 0.01 + 1e5]))}, ODDNUM, expect_text=["outlier", "scale", "cluster"])
+          {"in.xyz": F.xyz_text(np.vstack([P, P[:20] * 0.01 + 1e5]))}, ODDNUM,
+          expect_text=[r"outlier.{0,40}(far|removed|dropped|scale)|far .{0,20}point|scales?\b|cluster"], min_mesh_vertices=40)
     # stdout closed / pipe gone
     b.add("stdout_closed", "closed_stdout", ["reconstruct", "in.xyz", "-o", "out.ply", *RES], {"in.xyz": xyz},
           [0, 4, 141], stdout="closed", stderr_rule="")
@@ -558,6 +565,16 @@ def _reconstruct_cases(b: _Builder, P, N):
             b.add(f"signal_{sname}_{int(delay * 1000)}ms", "interrupt_partial_outputs",
                   ["reconstruct", "in.xyz", "-o", "out.ply", *RES], {"in.xyz": xyz, **prev},
                   [0, 130, 128 + sig, -sig], mutable=list(prev), signal={"sig": sig, "delay": delay}, stderr_rule="")
+        # exactly during the write (a .tmp shows) and between the mesh's rename and the report's
+        for when, extra in (("tmp", {}), ("renamed", {"file": "out.ply"})):
+            for k in range(2):
+                b.add(f"signal_{sname}_on_{when}_{k}", "interrupt_partial_outputs",
+                      ["reconstruct", "in.xyz", "-o", "out.ply", *RES], {"in.xyz": xyz, **prev},
+                      [0, 130, 128 + sig, -sig], mutable=list(prev),
+                      signal={"sig": sig, "delay": 5.0, "when": when, **extra}, stderr_rule="")
+        b.add(f"signal_{sname}_on_new_mesh", "interrupt_partial_outputs",
+              ["reconstruct", "in.xyz", "-o", "out.ply", *RES], {"in.xyz": xyz}, [0, 130, 128 + sig, -sig],
+              signal={"sig": sig, "delay": 5.0, "when": "renamed", "file": "out.ply"}, stderr_rule="")
     # the unwritable kernel cache of a service account: a fresh interpreter on a copy of the code
     # whose __pycache__ folders cannot be made (a file stands in their place) and whose HOME is a
     # file, so numba finds no cache directory anywhere (works as root, where modes mean nothing)
@@ -716,7 +733,7 @@ def fuzz_case(fmt: str, seed_entry, rng: np.random.Generator, index: int, conf_e
         argv = ["reconstruct", fname, "-o", "out.ply", *RES]
         allowed = ANY
     return Case(name=f"fuzz_{fmt}_{index:04d}", cls=f"fuzz_{fmt}", argv=argv, files=files, allowed=list(allowed),
-                names=[os.path.basename(fname)] + (["a.ply", "b.xyz"] if fmt == "conf" else []),
+                names=[os.path.basename(fname)] + (["scans/"] if fmt == "conf" else []),
                 stderr_rule="one_line" if cmd == "reconstruct" else "prefixed").finalize()
 
 

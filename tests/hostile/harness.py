@@ -32,8 +32,9 @@ Checks per case (each a count in the table):
 - ``leak``: the planted token ``SECRET_TOKEN_93b1`` in stdout, stderr or any file the run wrote;
 - ``bad_stderr``: a failure's stderr is not one ``recon: `` line naming the file (``check``: every
   line ``recon: ``-prefixed, the bad file named);
-- ``unreported``: ``check`` did not report a good file given beside a bad one, or a far outlier
-  ran through without a note;
+- ``unreported``: ``check`` did not report a good file given beside a bad one, a good scan of a
+  batch has no mesh, or a far outlier gave a shrunken mesh (exit 0, under ``min_mesh_vertices``)
+  with no note naming it;
 - ``over_memory``: the child's peak RSS (``ru_maxrss``: what it touched, imports included) above
   ``--memory-limit-mib`` (default 2048).
 """
@@ -226,8 +227,11 @@ def _tree_state(run_dir: Path) -> dict:
     return out
 
 
-def _child(case: Case, run_dir: Path, out_path: Path, err_path: Path, as_limit: int | None) -> None:
+def _child(case: Case, run_dir: Path, out_path: Path, err_path: Path, as_limit: int | None, ready_fd=None) -> None:
     code = 70
+    # the case's signal may come early: hold it until recon's main runs, so that what it does to
+    # a traceback or an exit code is recon's, not the harness's set-up
+    signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT, signal.SIGTERM, signal.SIGHUP})
     try:
         os.setpgid(0, 0)
         resource.setrlimit(resource.RLIMIT_CORE, (0, 0))
@@ -263,9 +267,14 @@ def _child(case: Case, run_dir: Path, out_path: Path, err_path: Path, as_limit: 
             signal.signal(s, signal.SIG_DFL if s != signal.SIGPIPE else signal.SIG_IGN)
         argv = [_abs(a, run_dir) for a in case.argv]
         if case.mode == "exec":
+            signal.pthread_sigmask(signal.SIG_UNBLOCK, {signal.SIGINT, signal.SIGTERM, signal.SIGHUP})
             full = dict(os.environ)
             full.setdefault("PYTHONPATH", str(ROOT))
             os.execve(sys.executable, [sys.executable, "-m", "cli.main", *argv], full)
+        if ready_fd is not None:  # the parent's clock for the case's signal starts now
+            os.write(ready_fd, b"r")
+            os.close(ready_fd)
+        signal.pthread_sigmask(signal.SIG_UNBLOCK, {signal.SIGINT, signal.SIGTERM, signal.SIGHUP})
         if argv and argv[0] == "__selftest__":
             code = _selftest_behaviour(argv[1])
         else:
@@ -275,12 +284,19 @@ def _child(case: Case, run_dir: Path, out_path: Path, err_path: Path, as_limit: 
     except SystemExit as exc:
         c = exc.code
         code = 0 if c is None else (c if isinstance(c, int) else 1)
-    except BaseException:
+    except BaseException as exc:
         try:
             traceback.print_exc()
         except BaseException:
             pass
         code = 70
+        if isinstance(exc, KeyboardInterrupt):  # as Python itself ends: killed by SIGINT
+            try:
+                sys.stderr.flush()
+            except BaseException:
+                pass
+            signal.signal(signal.SIGINT, signal.SIG_DFL)
+            os.kill(os.getpid(), signal.SIGINT)
     for stream in (sys.stdout, sys.stderr):
         try:
             stream.flush()
@@ -385,21 +401,35 @@ def _run_once(case: Case, run_dir: Path, tag: str, n_parallel: int, as_limit: in
     for j in range(n_parallel):
         out_p = run_dir.parent / f"{run_dir.name}.{tag}{j}.stdout"
         err_p = run_dir.parent / f"{run_dir.name}.{tag}{j}.stderr"
+        ready_r, ready_w = os.pipe() if case.signal else (None, None)
         pid = os.fork()
         if pid == 0:
-            _child(case, run_dir, out_p, err_p, as_limit)
-        procs.append({"pid": pid, "stdout": out_p, "stderr": err_p, "status": None, "rusage": None, "hang": False})
+            if ready_r is not None:
+                os.close(ready_r)
+            _child(case, run_dir, out_p, err_p, as_limit, ready_w)
+        if ready_w is not None:
+            os.close(ready_w)
+            os.set_blocking(ready_r, False)
+        procs.append({"pid": pid, "stdout": out_p, "stderr": err_p, "status": None, "rusage": None, "hang": False,
+                      "ready": ready_r})
     start = time.monotonic()
     sent = False
+    ready_at = None
     while any(p["status"] is None for p in procs):
         now = time.monotonic() - start
+        if case.signal and ready_at is None:
+            try:
+                if os.read(procs[0]["ready"], 1):
+                    ready_at = now
+            except BlockingIOError:
+                pass
         for p in procs:
             if p["status"] is not None:
                 continue
             pid, status, ru = os.wait4(p["pid"], os.WNOHANG)
             if pid:
                 p["status"], p["rusage"], p["wall"] = status, ru, now
-        if case.signal and not sent and now >= case.signal["delay"]:
+        if case.signal and not sent and ready_at is not None and _signal_due(case.signal, run_dir, now - ready_at):
             sent = True
             for p in procs:
                 if p["status"] is None:
@@ -424,6 +454,8 @@ def _run_once(case: Case, run_dir: Path, tag: str, n_parallel: int, as_limit: in
                     p["wall"] = time.monotonic() - start
         time.sleep(0.005 if now < 1 else 0.02)
     for p in procs:
+        if p["ready"] is not None:
+            os.close(p["ready"])
         try:
             os.killpg(p["pid"], signal.SIGKILL)
         except (ProcessLookupError, PermissionError):
@@ -432,6 +464,26 @@ def _run_once(case: Case, run_dir: Path, tag: str, n_parallel: int, as_limit: in
     for p in procs:
         p["strays"] = strays
     return procs
+
+
+def _signal_due(spec: dict, run_dir: Path, since_ready: float) -> bool:
+    """When the case's signal goes: after ``delay`` s, or as soon as a ``*.tmp`` file shows in the
+    case folder (``"when": "tmp"``: during the write), or the mesh ``"file"`` has changed
+    (``"when": "renamed"``: between the mesh's rename and the report's), at the latest ``delay``."""
+    when = spec.get("when")
+    if when == "tmp":
+        try:
+            if any(e.name.endswith(".tmp") for e in os.scandir(run_dir)):
+                return True
+        except OSError:
+            pass
+    elif when == "renamed":
+        try:
+            if os.stat(run_dir / spec["file"]).st_ino != spec["_ino"]:
+                return True
+        except (OSError, KeyError):
+            pass
+    return since_ready >= spec["delay"]
 
 
 def _hang_site(err: str) -> str:
@@ -477,6 +529,9 @@ def run_case(case: Case, work: Path, *, as_limit: int | None = None, memory_limi
     before_inputs = {rel: _fingerprint(run_dir / rel) for rel in case.inputs}
     before_mutable = {rel: _fingerprint(run_dir / rel) for rel in case.mutable}
     before_tree = _tree_state(run_dir)
+    if case.signal and case.signal.get("when") == "renamed":
+        target = run_dir / case.signal["file"]
+        case.signal["_ino"] = os.stat(target).st_ino if target.exists() else None
     results = _run_all(case, run_dir, as_limit, case.timeout * timeout_scale)
     compile_s = None
     if any(p["hang"] and "numba/core/compiler" in _read(p["stderr"]) for p in results):
@@ -567,13 +622,15 @@ def run_case(case: Case, work: Path, *, as_limit: int | None = None, memory_limi
         if bad:
             fails.append("injection")
             res["injection"] = bad
+    if case.min_mesh_vertices and any(r["exit"] == 0 for r in res["runs"]):
+        nv = _ply_vertex_count(run_dir / case.groups[0][0]) if case.groups else None
+        if nv is not None and nv < case.min_mesh_vertices:
+            res["mesh_vertices"] = nv
+            if not case.expect_text or not _mentions(case, run_dir, stdout_all):
+                fails.append("unreported")
     # a note where one is due
-    if case.expect_text and any(r["exit"] == 0 for r in res["runs"]):
-        text = stdout_all
-        for rep in run_dir.rglob("*.report.json"):
-            text += rep.read_text(errors="replace")
-        if not any(t.lower() in text.lower() for t in case.expect_text):
-            fails.append("unreported")
+    elif case.expect_text and any(r["exit"] == 0 for r in res["runs"]) and not _mentions(case, run_dir, stdout_all):
+        fails.append("unreported")
     res["failures"] = sorted(set(fails))
     res["exit"] = res["runs"][-1]["exit"] if res["runs"] else None
     res["stderr_first"] = res["runs"][-1]["stderr_first"] if res["runs"] else ""
@@ -603,6 +660,28 @@ def _injections(outdir: Path) -> list[str]:
     if html.exists() and "<img src=x onerror" in html.read_text(errors="replace"):
         bad.append("index.html: unescaped <img> from a file name")
     return bad
+
+
+def _ply_vertex_count(path: Path) -> int | None:
+    try:
+        with open(path, "rb") as fh:
+            head = fh.read(4096)
+    except OSError:
+        return None
+    m = re.search(rb"element vertex (\d+)", head)
+    return int(m.group(1)) if m else None
+
+
+def _mentions(case: Case, run_dir: Path, stdout: str) -> bool:
+    """stdout or a report names one of ``expect_text`` as a note (a word of a warning, not a key)."""
+    text = stdout
+    for rep in run_dir.rglob("*.report.json"):
+        try:
+            notes = json.loads(rep.read_text(errors="replace")).get("notes", [])
+        except (OSError, ValueError, AttributeError):
+            notes = []
+        text += " ".join(map(str, notes)) if isinstance(notes, list) else str(notes)
+    return any(re.search(t, text, re.IGNORECASE) for t in case.expect_text)
 
 
 def _check_stderr(case: Case, code: int, err: str, fails: list) -> None:
