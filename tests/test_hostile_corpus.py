@@ -25,8 +25,15 @@ pytestmark = pytest.mark.hostile
 
 
 def _run_harness(out: Path, *extra: str, timeout: float = 1500) -> dict:
+    """``python -m tests.hostile.harness`` in a fresh interpreter; its summary.json.
+
+    ``RECON_HOSTILE_JOBS`` (default: 2 where there are 2 cores or more) and
+    ``RECON_HOSTILE_TIMEOUT_SCALE`` (default 1; e.g. 3 on a crowded machine) pass through."""
     env = dict(os.environ, PYTHONPATH=str(ROOT) + os.pathsep + os.environ.get("PYTHONPATH", ""))
-    proc = subprocess.run([sys.executable, "-m", "tests.hostile.harness", "--out", str(out), "--quiet", *extra],
+    jobs = os.environ.get("RECON_HOSTILE_JOBS", "2" if (os.cpu_count() or 1) >= 2 else "1")
+    scale = os.environ.get("RECON_HOSTILE_TIMEOUT_SCALE", "1")
+    proc = subprocess.run([sys.executable, "-m", "tests.hostile.harness", "--out", str(out), "--quiet",
+                           "--jobs", jobs, "--timeout-scale", scale, *extra],
                           cwd=ROOT, env=env, capture_output=True, text=True, timeout=timeout)
     summary_path = out / "summary.json"
     assert summary_path.exists(), f"the harness wrote no summary (exit {proc.returncode}):\n{proc.stderr[-3000:]}"

@@ -335,6 +335,15 @@ def _text_cases(b: _Builder, P, N):
     b.rec("text_5mb", "huge_text_file", "big.xyz", b"0.5 0.25 0.125\n" * 350_000, ODD + BAD)
 
 
+def neg_list_mesh(V, count_type: str, code: str, first: bool = False) -> bytes:
+    """A binary mesh PLY whose face element claims 2e9 faces: one good triangle, then a list count
+    of -1 (or the -1 first); a reader that adds the count without checking it stands still."""
+    head = (f"ply\nformat binary_little_endian 1.0\nelement vertex {len(V)}\nproperty float x\nproperty float y\n"
+            f"property float z\nelement face 2000000000\nproperty list {count_type} int vertex_indices\nend_header\n")
+    tri = b"" if first else np.array([3], code).tobytes() + np.array([0, 1, 2], "<i4").tobytes()
+    return head.encode() + np.asarray(V, "<f4").tobytes() + tri + np.array([-1], code).tobytes() + b"\0" * 12
+
+
 def _mesh_input_cases(b: _Builder, V, Fc):
     """OBJ / OFF / STL / mesh PLY as reconstruct inputs (vertices only) and as check inputs."""
     good = {"obj": F.obj_mesh(V, Fc), "off": F.off_mesh(V, Fc), "stl": F.stl_binary(V, Fc),
@@ -366,16 +375,15 @@ def _mesh_input_cases(b: _Builder, V, Fc):
         "stl_header_only": ("stl_truncated", "in.stl", good["stl"][:84]),
         "stl_ascii_four_vertices": ("stl_truncated", "in.stl", b"solid x\nvertex 0 0 0\nvertex 1 0 0\nvertex 0 1 0\nvertex 0 0 1\nendsolid\n"),
         "stl_solid_garbage": ("stl_truncated", "in.stl", b"solid " + bytes(range(256)) * 3),
-        "ply_mesh_face_neg_list": ("ply_negative_list_count_hangs", "in.ply",
-                                   F.ply_mesh(V, Fc, "binary_little_endian").split(b"end_header\n")[0].replace(
-                                       b"element face 80", b"element face 2000000000").replace(
-                                       b"list uchar int", b"list int int") + b"end_header\n"
-                                   + np.asarray(V, "<f4").tobytes() + np.array([-1, 0, 0, 0], "<i4").tobytes()),
+        "ply_mesh_face_neg_list": ("ply_negative_list_count_hangs", "in.ply", neg_list_mesh(V, "int", "<i4")),
+        "ply_mesh_face_neg_list_char": ("ply_negative_list_count_hangs", "in.ply", neg_list_mesh(V, "char", "i1")),
+        "ply_mesh_face_neg_list_first": ("ply_negative_list_count_hangs", "in.ply", neg_list_mesh(V, "int", "<i4", True)),
         "ply_mesh_face_index_beyond": ("ply_bad_index", "in.ply", F.ply_mesh(V, np.vstack([Fc, [[0, 1, 10**6]]]), "ascii").replace(
             b"element face 80", b"element face 81")),
     }
     face_only = {"obj_index_1e20", "obj_index_neg_far", "obj_index_zero", "obj_index_beyond", "obj_face_two",
-                 "obj_index_text", "off_face_neg_corners", "ply_mesh_face_index_beyond", "ply_mesh_face_neg_list"}
+                 "obj_index_text", "off_face_neg_corners", "ply_mesh_face_index_beyond", "ply_mesh_face_neg_list",
+                 "ply_mesh_face_neg_list_char", "ply_mesh_face_neg_list_first"}
     for name, (cls, fname, data) in bad.items():
         # reconstruct reads only the vertices: a defect in the faces alone may pass (it must not hang)
         ok = ODD if (name in face_only or cls == "non_finite") else []
@@ -601,9 +609,7 @@ def _check_cases(b: _Builder, V, Fc, good):
         "unknown_ext": ("unknown_format", tri, "bad.xyz"),
     }.items():
         if name == "neg_list":
-            data = (F.ply_mesh(V, Fc, "binary_little_endian").split(b"end_header\n")[0]
-                    .replace(b"element face 80", b"element face 2000000000").replace(b"list uchar int", b"list int int")
-                    + b"end_header\n" + np.asarray(V, "<f4").tobytes() + np.array([-1, 0, 0, 0], "<i4").tobytes())
+            data = neg_list_mesh(V, "int", "<i4")
         b.chk(f"check_mixed_{name}", cls, {**files, fname: data}, ["a.obj", fname, "c.off"], BADIO,
               names=[fname], must_mention=["a.obj", "c.off"])
     b.chk("check_mixed_missing", "missing_input", files, ["a.obj", "nope.ply", "c.off"], [4], names=["nope.ply"],

@@ -62,10 +62,9 @@ import sys  # noqa: E402
 import tempfile  # noqa: E402
 import time  # noqa: E402
 import traceback  # noqa: E402
-from dataclasses import asdict  # noqa: E402
 from pathlib import Path  # noqa: E402
 
-from tests.hostile.corpus import Case, build_cases, case_to_json, write_corpus  # noqa: E402
+from tests.hostile.corpus import Case, build_cases, write_corpus  # noqa: E402
 from tests.hostile.formats import SECRET  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -745,7 +744,7 @@ def run_cases(cases: list[Case], out_dir: Path, *, memory_limit_mib: float = 204
                     try:
                         _subreaper()
                         res = _run_sequential([cases[i] for i in idx], work, as_limit, memory_limit_mib,
-                                              timeout_scale, progress, total=len(cases))
+                                              timeout_scale, progress, offset=k * 10**6, total=len(cases))
                         (work / f"shard{k}.json").write_text(json.dumps(res))
                     except BaseException:
                         traceback.print_exc()
@@ -864,7 +863,9 @@ def main(argv=None) -> int:
     def progress(i, n, r):
         if not a.quiet:
             mark = "FAIL " + ",".join(r["failures"]) if r["failures"] else "ok"
-            print(f"[{i + 1}/{n}] {r['name']}: exit {r['exit']} {r['wall_s']:.2f}s {mark}", flush=True)
+            shard, j = divmod(i, 10**6)
+            where = f"{j + 1}/{n}" if not shard and a.jobs <= 1 else f"shard {shard} #{j + 1} of {n}"
+            print(f"[{where}] {r['name']}: exit {r['exit']} {r['wall_s']:.2f}s {mark}", flush=True)
 
     summary = run_cases(cases, out, memory_limit_mib=a.memory_limit_mib, timeout_scale=a.timeout_scale,
                         progress=progress, jobs=a.jobs)
