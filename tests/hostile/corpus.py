@@ -84,8 +84,8 @@ class Case:
             self.names = [os.path.basename(self.argv[1])] if cmd in ("reconstruct", "sweep") and len(self.argv) > 1 else []
         if self.stderr_rule == "auto":
             self.stderr_rule = {"reconstruct": "one_line", "check": "prefixed"}.get(cmd, "")
-        if cmd in ("batch", "sweep"):
-            self.timeout = max(self.timeout, 90.0)
+        if cmd in ("batch", "sweep"):  # a fresh interpreter per scan / resolution, thumbnails: slower
+            self.timeout = max(self.timeout, 150.0)
         self.secret = self.secret or any(SECRET.encode() in d for d in self.files.values())
         return self
 
