@@ -9,6 +9,12 @@ A case is a folder of files, a ``recon`` command line run inside it, and what ma
 - ``names``: on failure, the one ``recon: `` stderr line must name one of these files;
 - ``special``: things made at run time (FIFOs, symlinks, hard links, sparse files, modes).
 
+About 500 cases in some 75 classes (the class is the defect a case probes, e.g.
+``ply_negative_list_count_hangs``, ``output_overwrites_input``, ``leak_file_contents``,
+``interrupt_partial_outputs``, ``peer_crash_degenerate_face``; ``valid_baseline`` cases show
+that good files of every format still work; ``fuzz_<format>`` are seeded mutants of a valid file).
+Files that must never come back in any output carry the token ``SECRET_TOKEN_93b1``.
+
 ``python -m tests.hostile.corpus --out DIR`` writes DIR/manifest.json and DIR/cases/<name>/...;
 :func:`build_cases` returns the same in memory.  Everything is seeded and deterministic.
 """

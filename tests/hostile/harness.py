@@ -3,7 +3,8 @@
 Usage::
 
     PYTHONPATH=$PWD python -m tests.hostile.harness --out DIR [--only REGEX] [--fuzz-per-format N]
-                                                    [--seed S] [--corpus DIR] [--timeout S]
+                                                    [--seed S] [--jobs N] [--timeout-scale X]
+                                                    [--memory-limit-mib M] [--selftest] [--quiet]
 
 writes DIR/corpus/ (the generated cases), DIR/runs/<case>/ (what each run left) and
 DIR/summary.json (every case's result, the totals and the counts per class), prints the counts
@@ -688,7 +689,10 @@ def _check_stderr(case: Case, code: int, err: str, fails: list) -> None:
     if not rule or code not in (3, 4, 5, 6):  # the documented failures (70 is counted as exit70)
         return
     lines = [ln for ln in err.splitlines() if ln.strip()]
-    named = (not case.names or code == 5) or any(any(n in ln for n in case.names) for ln in lines)
+    # the file, or (a refusal about an argument) the option it is about
+    named = (not case.names or code == 5) or any(any(n in ln for n in case.names) or
+                                                 re.search(r"--[a-z]|\bresolution\b|voxel.size|max_memory", ln)
+                                                 for ln in lines)
     if rule == "one_line":
         ok = len(lines) == 1 and lines[0].startswith("recon: ") and named
     else:
