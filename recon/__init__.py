@@ -18,6 +18,98 @@ import os
 # prints a warning at the first parallel kernel.  Prefer OpenMP (libgomp), which the setup installs.
 os.environ.setdefault("NUMBA_THREADING_LAYER_PRIORITY", "omp tbb workqueue")
 
+# Folders of recon's modules with cached (``@njit(cache=True)``) kernels.
+_KERNEL_PACKAGES = ("", "extract", "io", "mesh", "normals", "sdf")
+
+
+def _usable_dir(path: str) -> bool:
+    """Whether numba could keep its cache in ``path``: its own test (create the folder, write a file)."""
+    import tempfile
+
+    try:
+        os.makedirs(path, exist_ok=True)
+        tempfile.TemporaryFile(dir=path).close()
+    except (OSError, ValueError):
+        return False
+    return True
+
+
+def _kernel_cache_candidates():
+    """Where the kernel cache may go when the package's own ``__pycache__`` cannot be written."""
+    import tempfile
+
+    xdg = os.environ.get("XDG_CACHE_HOME")
+    if xdg:
+        yield os.path.join(xdg, "recon", "numba")
+    home = os.path.expanduser("~")
+    if home and home != "~":
+        yield os.path.join(home, ".cache", "recon", "numba")
+    uid = os.getuid() if hasattr(os, "getuid") else "user"
+    yield os.path.join(tempfile.gettempdir(), f"recon-numba-{uid}")
+
+
+def _setup_kernel_cache() -> str:
+    """Make sure numba can cache recon's kernels, or compile them uncached: never fail an import.
+
+    numba keeps compiled kernels in ``NUMBA_CACHE_DIR`` when that is set and writable, else beside
+    the sources (``__pycache__``), else in the user's cache folder; and when none of these can be
+    written (a read-only install run by a service account whose HOME is not writable) every
+    ``cache=True`` kernel raises RuntimeError as it is defined.  So, before numba loads: keep a
+    usable ``NUMBA_CACHE_DIR`` or a writable ``__pycache__``; otherwise point ``NUMBA_CACHE_DIR``
+    at the first writable of ``$XDG_CACHE_HOME/recon/numba``, ``~/.cache/recon/numba`` and
+    ``<tempdir>/recon-numba-<uid>``; and when there is none, kernels are compiled on every run
+    (numba's "no locator" error is turned into "no cache").  Returns what was decided:
+    ``"env"``, ``"in-tree"``, the folder chosen, or ``"uncached"``.
+    """
+    given = os.environ.get("NUMBA_CACHE_DIR")
+    if given and _usable_dir(given):
+        return "env"
+    here = os.path.dirname(os.path.abspath(__file__))
+    if all(_usable_dir(os.path.join(here, sub, "__pycache__")) for sub in _KERNEL_PACKAGES):
+        return "in-tree"
+    for path in _kernel_cache_candidates():
+        if _usable_dir(path):
+            _set_numba_cache_dir(path)
+            return path
+    _set_numba_cache_dir("")
+    _allow_uncached_kernels()
+    return "uncached"
+
+
+def _set_numba_cache_dir(path: str) -> None:
+    if path:
+        os.environ["NUMBA_CACHE_DIR"] = path
+    else:
+        os.environ.pop("NUMBA_CACHE_DIR", None)
+    import sys
+
+    config = sys.modules.get("numba.core.config")  # numba read the variable already: tell it too
+    if config is not None:
+        config.CACHE_DIR = path
+
+
+def _allow_uncached_kernels() -> None:
+    """No writable cache anywhere: let ``cache=True`` kernels compile without one."""
+    from numba.core import dispatcher
+
+    enable = dispatcher.Dispatcher.enable_caching
+    if getattr(enable, "_recon_uncached", False):
+        return
+
+    def enable_caching(self):
+        try:
+            enable(self)
+        except RuntimeError as exc:  # "cannot cache function ...: no locator available"
+            if "no locator available" not in str(exc):
+                raise
+
+    enable_caching._recon_uncached = True
+    dispatcher.Dispatcher.enable_caching = enable_caching
+
+
+KERNEL_CACHE = _setup_kernel_cache()
+"""Where numba caches recon's kernels (see :func:`_setup_kernel_cache`)."""
+
 __version__ = "0.1.0"
 
 # public name -> module that defines it
