@@ -18,6 +18,7 @@ Exit codes (documented in the README):
 from __future__ import annotations
 
 import argparse
+import errno
 import importlib
 import os
 import sys
@@ -91,10 +92,31 @@ def exit_code_for(exc: BaseException) -> int:
     return EXIT_INTERNAL
 
 
+class _ClosedStdout:
+    """Stands in for ``sys.stdout`` when the process started with file descriptor 1 closed (``>&-``).
+
+    Python then sets ``sys.stdout`` to None and output would vanish or fail as an AttributeError
+    (exit 70); this makes writing to it the I/O error it is (exit 4), after the work is done.
+    """
+
+    def write(self, text):
+        raise OSError(errno.EBADF, "standard output is closed: the output cannot be written")
+
+    def flush(self):  # nothing is ever buffered
+        pass
+
+    def isatty(self):
+        return False
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
     try:
+        if sys.stdout is None:
+            sys.stdout = _ClosedStdout()
+        if sys.stderr is None:  # (print(file=None) would write to stdout)
+            sys.stderr = open(os.devnull, "w")
         code = int(args.run(args) or 0)
         sys.stdout.flush()
         return code

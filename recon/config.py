@@ -11,6 +11,7 @@ or a value of the wrong type is refused with its dotted path, e.g.
 from __future__ import annotations
 
 import dataclasses
+import math
 import types
 import typing
 from dataclasses import dataclass, field
@@ -32,6 +33,9 @@ class CleanConfig:
     """Neighbours for statistical outlier removal; null = off."""
     outlier_std_ratio: float = 2.0
     """A point is an outlier when its mean neighbour distance exceeds mean + ratio * std."""
+    far_outlier_factor: float | None = 20.0
+    """Drop stray points farther from the cloud's core (1-99 % box) than this many core diagonals,
+    when they are at most 1 % of it (else: a mixture of scales, kept with a note); null = off."""
 
 
 @dataclass(frozen=True)
@@ -180,7 +184,7 @@ def _check_value(value: Any, annotation: Any, path: str, source: str) -> Any:
 
 
 _POSITIVE = {
-    "clean.voxel_size", "clean.outlier_k", "clean.outlier_std_ratio", "normals.k", "grid.resolution",
+    "clean.voxel_size", "clean.outlier_k", "clean.outlier_std_ratio", "clean.far_outlier_factor", "normals.k", "grid.resolution",
     "grid.voxel_size", "grid.max_memory_gb", "grid.depth", "sdf.k", "sdf.band", "trim.radius",
 }
 
@@ -204,6 +208,8 @@ def _build(cls, data: Any, prefix: str, source: str):
             kwargs[key] = _build(hint, value, f"{path}.", source)
             continue
         value = _check_value(value, hint, path, source)
+        if isinstance(value, float) and not math.isfinite(value):
+            raise InvalidInputError(f"{source}: {path}: must be a finite number, got {value!r}")
         if path in _POSITIVE and value is not None and value <= 0:
             raise InvalidInputError(f"{source}: {path}: must be positive, got {value!r}")
         if path in _NON_NEGATIVE and value is not None and value < 0:

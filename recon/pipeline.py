@@ -23,7 +23,7 @@ import numpy as np
 
 from recon import __version__
 from recon.config import PipelineConfig
-from recon.errors import InvalidInputError
+from recon.errors import InvalidInputError, NoSurfaceError
 from recon.mesh.mesh import Mesh
 
 MESH_SUFFIXES = (".ply", ".obj", ".stl", ".off")
@@ -303,7 +303,7 @@ def reconstruct(
     """
     from recon.extract.marching_cubes import marching_cubes
     from recon.io.points import PointCloud, clean_points, read_points
-    from recon.sdf.grid import sample_sdf
+    from recon.sdf.grid import check_scale, sample_sdf
 
     cfg = config or PipelineConfig()
     if output is not None:
@@ -322,9 +322,17 @@ def reconstruct(
             outlier_k=cc.outlier_k,
             outlier_std_ratio=cc.outlier_std_ratio,
             merge_duplicates=cc.merge_duplicates,
+            far_outlier_factor=cc.far_outlier_factor,
         )
-    if cloud.n_points < 4:
-        raise InvalidInputError(f"{cloud.source}: only {cloud.n_points} usable points after cleaning; need at least 4")
+    need = max(4, cfg.normals.k + 1)
+    if cloud.n_points < need:
+        merged = f" (voxel downsampling merged {clean_info['voxel_merged']})" if clean_info["voxel_merged"] else ""
+        raise InvalidInputError(
+            f"{cloud.source}: only {cloud.n_points} usable points after cleaning{merged}; need at least {need} "
+            f"(4, and normals.k + 1)"
+        )
+    # a cloud the samplers cannot represent is refused here, with its figures, before any stage
+    check_scale(cloud.points, cloud.source or "points")
 
     with timer.stage("normals"):
         normals, normals_info, neighbors = prepare_normals(cloud, cfg, return_neighbors=True)
@@ -337,6 +345,8 @@ def reconstruct(
         raise InvalidInputError("sdf.close_holes is not available with grid.kind 'octree' yet; use the regular grid")
     if octree and g.voxel_size is not None:
         raise InvalidInputError("grid.voxel_size cannot be used with grid.kind 'octree'; give grid.depth")
+    if neighbors is not None and neighbors.shape[1] <= s.k:
+        neighbors = None  # normals.k < sdf.k: too few for the spacing, which then searches its own
     with timer.stage("sdf"):
         if octree:
             from recon.sdf.octree import sample_sdf_octree
@@ -360,14 +370,21 @@ def reconstruct(
                 max_memory=max_memory,
             )
 
+    h = float(grid.voxel_size)
+    notes: list[str] = _scale_notes(clean_info, cfg, cloud.points, neighbors, h)
     with timer.stage("extract"):
-        h = float(grid.voxel_size)
-        if octree:
-            from recon.extract.octree import marching_cubes_octree
+        try:
+            if octree:
+                from recon.extract.octree import marching_cubes_octree
 
-            mesh = marching_cubes_octree(grid)
-        else:
-            mesh = marching_cubes(grid.values, 0.0, spacing=(h, h, h), origin=grid.origin)
+                mesh = marching_cubes_octree(grid)
+            else:
+                mesh = marching_cubes(grid.values, 0.0, spacing=(h, h, h), origin=grid.origin)
+        except (InvalidInputError, NoSurfaceError) as exc:
+            mixture = [n for n in notes if n.startswith("mixture of scales")]
+            if not mixture:
+                raise
+            raise type(exc)(f"{cloud.source or 'points'}: no surface was extracted ({exc}); {mixture[0]}") from exc
 
     validation: dict[str, Any] = {}
     with timer.stage("validate"):
@@ -396,7 +413,6 @@ def reconstruct(
 
             topology = analyze_mesh(mesh)
 
-    notes: list[str] = []
     if not grid.info.get("seal_faithful", True):
         notes.append(
             f"close_holes: the holes are wider than the seal can follow (a morphological closing of "
@@ -455,7 +471,74 @@ def reconstruct(
 
 
 def _dropped(clean_info: dict[str, Any]) -> int:
-    return int(sum(int(clean_info.get(k, 0)) for k in ("non_finite", "duplicates", "voxel_merged", "outliers")))
+    return int(sum(int(clean_info.get(k, 0))
+                   for k in ("non_finite", "duplicates", "far_outliers", "voxel_merged", "outliers")))
+
+
+MIXTURE_MIN_VOXELS = 8
+"""A part of the cloud smaller than this many voxels across is noted as lost in a mixture of scales."""
+
+
+def _scale_notes(clean_info: dict[str, Any], cfg: PipelineConfig, points: np.ndarray, neighbors,
+                 h: float) -> list[str]:
+    """Notes on far outliers dropped and on parts of the cloud too small for the grid.
+
+    The cloud's parts are the connected components of its kNN graph (the normals' neighbours)
+    holding at least 1 % of the points (and 20); one whose bounding box spans fewer than
+    ``MIXTURE_MIN_VOXELS`` voxels beside a larger part is a mixture of scales: the grid, sized
+    for the whole, cannot resolve it.
+    """
+    notes = []
+    far = clean_info.get("far_outlier_info") or {}
+    factor = cfg.clean.far_outlier_factor
+    if clean_info.get("far_outliers"):
+        notes.append(
+            f"cleaning dropped {clean_info['far_outliers']} far outlier point(s): farther than {factor:g} times "
+            f"the diagonal ({far['core_diagonal']:.3g}) of the cloud's 1-99% box from that box (the farthest at "
+            f"{far['farthest']:.3g}); set clean.far_outlier_factor: null to keep them"
+        )
+    elif far.get("mixture"):
+        notes.append(
+            f"mixture of scales: {far['far']} points lie farther than {factor:g} times the diagonal "
+            f"({far['core_diagonal']:.3g}) of the cloud's 1-99% box from that box (up to {far['farthest']:.3g}); too "
+            "many to be stray outliers, so they were kept, and the grid spans them all"
+        )
+    n = len(points)
+    if n < 40:
+        return notes
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+
+    from recon.normals.estimate import knn
+
+    nb = np.asarray(neighbors) if neighbors is not None else knn(points, min(8, n - 1))
+    rows = np.repeat(np.arange(n), nb.shape[1])
+    graph = coo_matrix((np.ones(rows.size, dtype=np.int8), (rows, nb.reshape(-1).astype(np.int64))), shape=(n, n))
+    n_parts, label = connected_components(graph, directed=True, connection="weak")
+    if n_parts < 2:
+        return notes
+    sizes = np.bincount(label, minlength=n_parts)
+    big = np.flatnonzero(sizes >= max(20, 0.01 * n))
+    if len(big) < 2:
+        return notes
+    order = np.argsort(label, kind="stable")
+    bounds = np.concatenate([[0], np.cumsum(sizes)])
+    spans = []
+    for c in big:
+        sel = points[order[bounds[c]:bounds[c + 1]]]
+        spans.append(float(np.linalg.norm(sel.max(axis=0) - sel.min(axis=0))))
+    spans = np.array(spans)
+    small = spans < MIXTURE_MIN_VOXELS * h
+    if small.any():
+        i = int(np.argmin(spans))
+        whole = float(np.linalg.norm(points.max(axis=0) - points.min(axis=0)))
+        notes.append(
+            f"mixture of scales: the cloud has {len(big)} separate parts and {int(small.sum())} of them span fewer "
+            f"than {MIXTURE_MIN_VOXELS} voxels (the smallest: {int(sizes[big[i]])} points across {spans[i]:.3g}, "
+            f"with voxels of {h:.3g} sized for the whole cloud, {whole:.3g} across), so the mesh loses them or "
+            "keeps a blob of them; reconstruct the parts separately or use a finer grid"
+        )
+    return notes
 
 
 def _jsonable(obj):

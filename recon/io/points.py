@@ -375,9 +375,63 @@ def read_points(path: str | os.PathLike, *, format: str | None = None) -> PointC
         raise ReconIOError(f"{path}: cannot read ({exc.strerror})") from exc
 
 
+FAR_OUTLIER_FACTOR = 20.0
+"""Default of ``clean_points(far_outlier_factor=)``: how many core diagonals away a point is far."""
+FAR_OUTLIER_TRIM = 0.01
+"""Share of the points cut from each end of each axis for the core box, and the most removed as far."""
+_FAR_OUTLIER_MIN_POINTS = 20
+
+
+def far_outliers(points: np.ndarray, factor: float = FAR_OUTLIER_FACTOR) -> tuple[np.ndarray, dict]:
+    """Points far from the bulk of the cloud: ``(mask, info)``.
+
+    The *core box* spans, per axis, the points between the ``FAR_OUTLIER_TRIM`` (1 %) lowest and
+    highest coordinates (order statistics: a few stray points cannot move it).  A point is far
+    when its distance to the core box exceeds ``factor`` times the box's diagonal: it would
+    stretch the grid to more than ``2 * factor + 1`` times the data's size, leaving the data a
+    few cells.  Such points are reported as far only while they are at most ``FAR_OUTLIER_TRIM``
+    of the cloud (stray points, not a part of the data); more of them is a mixture of scales:
+    the mask is then all false and ``info["mixture"]`` true.  Clouds of fewer than 20 points are
+    never split.
+
+    Returns
+    -------
+    mask : (N,) bool
+    info : dict
+        ``far`` (points beyond), ``removed`` (= far unless a mixture), ``mixture``,
+        ``core_diagonal``, ``farthest`` (largest distance to the core box).
+    """
+    pts = np.asarray(points, dtype=np.float64)
+    n = len(pts)
+    info = {"far": 0, "removed": 0, "mixture": False, "core_diagonal": None, "farthest": 0.0}
+    mask = np.zeros(n, dtype=bool)
+    if n < _FAR_OUTLIER_MIN_POINTS:
+        return mask, info
+    m = max(1, int(np.ceil(FAR_OUTLIER_TRIM * n)))
+    part = np.partition(pts, (m, n - 1 - m), axis=0)
+    lo, hi = part[m], part[n - 1 - m]
+    diagonal = float(np.linalg.norm(hi - lo))
+    info["core_diagonal"] = diagonal
+    with np.errstate(over="ignore", invalid="ignore"):
+        dist = np.linalg.norm(np.maximum(lo - pts, 0.0) + np.maximum(pts - hi, 0.0), axis=1)
+    info["farthest"] = float(dist.max())
+    if diagonal == 0.0:  # the core is one point: anything elsewhere is far
+        far = dist > 0.0
+    else:
+        far = dist > float(factor) * diagonal
+    info["far"] = int(far.sum())
+    if info["far"] > m:
+        info["mixture"] = True
+        return mask, info
+    info["removed"] = info["far"]
+    return far, info
+
+
 def clean_points(cloud: PointCloud, *, voxel_size: float | None = None, outlier_k: int | None = None,
-                 outlier_std_ratio: float = 2.0, merge_duplicates: bool = True) -> tuple[PointCloud, dict]:
-    """Drop non-finite points, merge exact duplicates, optionally voxel-downsample and remove outliers.
+                 outlier_std_ratio: float = 2.0, merge_duplicates: bool = True,
+                 far_outlier_factor: float | None = FAR_OUTLIER_FACTOR) -> tuple[PointCloud, dict]:
+    """Drop non-finite points, merge exact duplicates, drop far outliers, optionally voxel-downsample
+    and remove statistical outliers.
 
     Parameters
     ----------
@@ -393,14 +447,20 @@ def clean_points(cloud: PointCloud, *, voxel_size: float | None = None, outlier_
     outlier_std_ratio : float, default: 2.0
     merge_duplicates : bool, default: True
         Keep the first of each set of exactly equal points (with its attributes).
+    far_outlier_factor : float or None, default: 20
+        Drop the points farther from the cloud's core box than this many times its diagonal
+        (:func:`far_outliers`: a stray point at 1e6 beside a unit object), when they are at most
+        1 % of the cloud; more such points are a mixture of scales, kept, and flagged in
+        ``far_outlier_info["mixture"]``.  None: off.
 
     Returns
     -------
     cloud : PointCloud
     info : dict
-        ``non_finite``, ``duplicates``, ``voxel_merged``, ``outliers`` (counts removed), ``n_points``.
+        ``non_finite``, ``duplicates``, ``far_outliers``, ``voxel_merged``, ``outliers`` (counts
+        removed), ``n_points``, and ``far_outlier_info`` (:func:`far_outliers`' figures; None when off).
     """
-    info = {"non_finite": 0, "duplicates": 0, "voxel_merged": 0, "outliers": 0}
+    info = {"non_finite": 0, "duplicates": 0, "far_outliers": 0, "voxel_merged": 0, "outliers": 0}
     pts = np.asarray(cloud.points, dtype=np.float64)
     if pts.ndim != 2 or pts.shape[1] != 3:
         raise InvalidInputError(f"clean_points: points must be (N, 3), got {pts.shape}")
@@ -415,9 +475,26 @@ def clean_points(cloud: PointCloud, *, voxel_size: float | None = None, outlier_
         info["duplicates"] = out.n_points - len(first)
         if info["duplicates"]:
             out = _take(out, first)
+    info["far_outlier_info"] = None
+    if far_outlier_factor is not None:
+        if not (far_outlier_factor > 0 and np.isfinite(far_outlier_factor)):
+            raise InvalidInputError(
+                f"clean_points: far_outlier_factor must be a positive finite number, got {far_outlier_factor}"
+            )
+        far, far_info = far_outliers(out.points, far_outlier_factor)
+        info["far_outlier_info"] = far_info
+        info["far_outliers"] = int(far_info["removed"])
+        if info["far_outliers"]:
+            out = _take(out, ~far)
     if voxel_size is not None:
         if not (voxel_size > 0 and np.isfinite(voxel_size)):
             raise InvalidInputError(f"clean_points: voxel_size must be a positive finite number, got {voxel_size}")
+        reach = float(np.abs(out.points).max()) / float(voxel_size)
+        if not reach < 2.0**62:
+            raise InvalidInputError(
+                f"clean_points: voxel_size {voxel_size:g} is too small for coordinates up to "
+                f"{float(np.abs(out.points).max()):g} ({reach:.3g} voxels from the origin, at most 2**62)"
+            )
         out, merged = _voxel_downsample(out, float(voxel_size))
         info["voxel_merged"] = merged
     if outlier_k is not None:

@@ -72,6 +72,15 @@ _BYTES_PER_POINT_CLOSE_HOLES = 4  # on top of _BYTES_PER_POINT
 _BYTES_PER_PADDED_POINT = 6  # the seal's maps on its padded grid (seal_open_regions)
 _BYTES_PER_SAMPLE = 400
 _BYTES_FIXED = 4 * 2**20
+# The scale the samplers accept (check_scale).  The kernels keep squared distances in float32
+# (evaluate_window's d2 and band**2): at an extent of 1e20 they overflow to inf, at 1e-25 they
+# underflow to 0 and a weight divides by zero.  Within these bounds a band (at least a cell
+# diagonal, a cell at least extent / MAX_RESOLUTION) squares to a normal float32 and the
+# grid's squared diagonal stays far below float32's largest.
+MIN_EXTENT = 1e-12
+MAX_EXTENT = 1e12
+MIN_RELATIVE_EXTENT = 1e-9
+"""Smallest extent / largest |coordinate|: float64 positions then resolve 1e-7 of the extent."""
 
 
 @dataclass(frozen=True, eq=False)
@@ -127,6 +136,48 @@ def _as_points(points, name: str) -> np.ndarray:
     return np.ascontiguousarray(arr)
 
 
+def check_scale(points, name="points"):
+    """Refuse a cloud whose size or position the samplers cannot represent; return its extent.
+
+    The longest side of the bounding box must lie in ``[MIN_EXTENT, MAX_EXTENT]`` (world units),
+    and be at least ``MIN_RELATIVE_EXTENT`` of the largest coordinate's magnitude (a 1 m object
+    1e12 m from the origin: float64 positions there cannot place a grid point).  ``name`` starts
+    the message (e.g. the file's path).
+
+    Raises
+    ------
+    InvalidInputError
+        With the figures.
+    """
+    pts = np.asarray(points, dtype=np.float64)
+    if len(pts) == 0:
+        return 0.0
+    lo = pts.min(axis=0)
+    hi = pts.max(axis=0)
+    with np.errstate(over="ignore", invalid="ignore"):
+        longest = float((hi - lo).max())
+    magnitude = float(max(np.abs(lo).max(), np.abs(hi).max()))
+    if not math.isfinite(longest) or longest > MAX_EXTENT:
+        raise InvalidInputError(
+            f"{name}: the bounding box is {longest:.3g} units across (coordinates up to {magnitude:.3g}); "
+            f"at most {MAX_EXTENT:g} is supported: rescale the coordinates (e.g. to metres)"
+        )
+    if longest == 0.0:
+        raise InvalidInputError(f"{name}: all {len(pts)} points coincide (duplicates): no surface to sample")
+    if longest < MIN_EXTENT:
+        raise InvalidInputError(
+            f"{name}: the bounding box is only {longest:.3g} units across; "
+            f"at least {MIN_EXTENT:g} is needed: rescale the coordinates"
+        )
+    if longest < MIN_RELATIVE_EXTENT * magnitude:
+        raise InvalidInputError(
+            f"{name}: the bounding box is {longest:.3g} units across but lies {magnitude:.3g} from the origin "
+            f"(ratio {longest / magnitude:.2g}, at least {MIN_RELATIVE_EXTENT:g} needed): positions cannot be "
+            "resolved at that offset; subtract an offset from the coordinates"
+        )
+    return longest
+
+
 def grid_geometry(points, *, resolution=None, voxel_size=None, padding=4):
     """Place a regular grid around ``points``.
 
@@ -169,6 +220,18 @@ def grid_geometry(points, *, resolution=None, voxel_size=None, padding=4):
         h = float(voxel_size)
         if not (math.isfinite(h) and h > 0):
             raise InvalidInputError(f"voxel_size must be a positive number, got {voxel_size!r}")
+        if h > longest:
+            raise InvalidInputError(
+                f"voxel_size {h:g} is larger than the points' extent {longest:g}: the surface would fit "
+                "inside one cell"
+            )
+        with np.errstate(over="ignore"):
+            cells_needed = longest / h
+        if not cells_needed <= MAX_RESOLUTION:
+            raise InvalidInputError(
+                f"voxel_size {h:g} gives {cells_needed:.3g} cells along the points' extent {longest:g}; "
+                f"at most {MAX_RESOLUTION} are allowed"
+            )
     else:
         n = _check_resolution(resolution)
         if n <= 2 * padding:
@@ -295,6 +358,7 @@ def check_sampler_inputs(points, normals, *, method, k, band, band_factor, band_
     both refuse the same inputs with the same messages.
     """
     pts = _as_points(points, "points")
+    check_scale(pts)
     nrm = _as_points(normals, "normals")
     if nrm.shape != pts.shape:
         raise InvalidInputError(f"normals must match points' shape {pts.shape}, got {nrm.shape}")
@@ -334,9 +398,21 @@ def fit_band(pts, spacing, *, resolution, voxel_size, band, band_factor, band_vo
     for _ in range(8):
         origin, h, shape = grid_geometry(pts, resolution=resolution, voxel_size=voxel_size, padding=padding)
         bw = float(band) if band is not None else band_factor * spacing + band_voxels * h
-        need = int(math.ceil(bw * room / h)) + 2
+        reach = bw * room / h
+        if not reach < MAX_RESOLUTION:  # also keeps the padding's integer small
+            raise InvalidInputError(
+                f"band {bw:g} is {reach:.3g} voxels of {h:g} wide: the grid's padding would exceed "
+                f"{MAX_RESOLUTION} cells; give a narrower band (the points' extent is "
+                f"{float((pts.max(axis=0) - pts.min(axis=0)).max()):g})"
+            )
+        need = int(math.ceil(reach)) + 2
         if need <= padding:
             break
+        if resolution is not None and 2 * need >= int(resolution):
+            raise InvalidInputError(
+                f"band {bw:g} needs a padding of {need} voxels on each side, which resolution {resolution} "
+                f"cannot hold; give a narrower band or a higher resolution"
+            )
         padding = need
     else:  # pragma: no cover - the iteration converges in two or three steps
         raise InvalidInputError(f"could not fit a band of {bw:g} into the grid")
