@@ -6,6 +6,7 @@ clean:
   voxel_size: null            # voxel downsampling cell size in world units (null = off)
   outlier_k: null             # neighbours for statistical outlier removal (null = off)
   outlier_std_ratio: 2.0      # outlier if mean neighbour distance > mean + ratio * std
+  far_outlier_factor: 20.0    # drop stray points (<= 1%) farther than this many 1-99% box diagonals (null = off)
 
 normals:
   k: 16                       # neighbours for PCA normals and for the orientation graph
