@@ -263,3 +263,41 @@ def test_regression_closed_stdout(sphere_file, tmp_path):
     assert out.exists()  # the work was done; only its printing failed
     r = subprocess.run(["bash", "-c", cmd.replace("exec 1>&-;", "exec 1>&- 2>&-;")], timeout=300)
     assert r.returncode == 4
+
+
+# ---------------------------------------------------------------- the memory model
+
+
+_MEASURE = (
+    "import json, sys\n"
+    "from recon.config import PipelineConfig\n"
+    "from recon.pipeline import reconstruct\n"
+    "cfg = PipelineConfig().replace(grid={'resolution': int(sys.argv[2])}, sdf={'close_holes': sys.argv[3] == '1'})\n"
+    "r = reconstruct(sys.argv[1], config=cfg).report\n"
+    "print(json.dumps([r['peak_memory_mb'], r['grid']['predicted_memory_mb']]))\n"
+)
+
+
+@pytest.fixture(scope="module")
+def torus_file(tmp_path_factory):
+    from recon.synthetic import Torus, sample_surface
+
+    p, n = sample_surface(Torus(), 20000, seed=1)
+    path = tmp_path_factory.mktemp("torus") / "torus.npy"
+    np.save(path, np.hstack([p, n]))
+    return path
+
+
+@pytest.mark.parametrize("resolution, close_holes", [(64, False), (128, False), (192, False), (256, False),
+                                                     (128, True)])
+def test_regression_memory_prediction_below_peak(torus_file, resolution, close_holes):
+    """The whole process's peak RSS (each run in a fresh process) is at most the prediction."""
+    env = dict(os.environ, PYTHONPATH=str(ROOT))
+    r = subprocess.run([PYTHON, "-c", _MEASURE, str(torus_file), str(resolution), "1" if close_holes else "0"],
+                       env=env, capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr
+    import json
+
+    peak, predicted = json.loads(r.stdout.strip().splitlines()[-1])
+    assert peak <= predicted, (peak, predicted)
+    assert predicted <= 3 * peak, (peak, predicted)

@@ -61,12 +61,9 @@ STATUSES = ("ok", "failed", "refused")
 DEFAULT_MEMORY_FRACTION = 0.5
 DEFAULT_SAMPLES = 100_000
 
-# Bytes per unit of the memory model (predict_memory), fitted on a 100k-point sphere at
-# resolutions 64-256 with the default pipeline (benchmarks/bench_sweep.py) and kept on the
-# safe side: predicted / measured was 1.3-2.6 there.
-BYTES_PER_NODE = 24  # sdf: float32 values, float32 d2, int32 nearest/labels, masks; the cross-check's copies
-BYTES_PER_FACE = 250  # the mesh, its halfedge table for the topology checks, the scikit-image cross-check
-BYTES_PER_BAND_POINT = 60  # per grid point the sdf evaluates: index, accumulators, value
+# The memory model is the sampler's (recon.sdf.grid.predict_memory: grid points, samples, band
+# points, faces); a run adds, before sampling starts, the modules and kernels it loads and the
+# cloud with its normals and neighbours:
 BYTES_PER_POINT = 400  # points, normals, neighbour indices and the k-d trees
 RUNTIME_OVERHEAD = 150 * 2**20  # what a run adds at any size: numba kernels loaded, first-call allocations
 
@@ -116,12 +113,12 @@ def predict_geometry(bbox_min, bbox_max, resolution: int, *, spacing: float, ban
 def predict_memory(
     shape: Sequence[int], n_points: int, n_faces: float, *, band_cells: float = 5.0
 ) -> int:
-    """Predicted peak extra memory of one pipeline run, in bytes.
+    """Predicted peak extra memory of one pipeline run (above the worker's baseline), in bytes.
 
-    ``RUNTIME_OVERHEAD + BYTES_PER_NODE * nodes + (BYTES_PER_FACE + BYTES_PER_BAND_POINT * band_cells)
-    * faces + BYTES_PER_POINT * points``: the grid is dense; the grid points the signed distance
-    evaluates fill a shell ``2 * band`` thick around a surface of about ``faces / 2`` cell
-    areas, i.e. ``faces * band_cells`` of them.
+    ``RUNTIME_OVERHEAD + BYTES_PER_POINT * points`` (loading, the cloud and its normals) plus
+    :func:`recon.sdf.grid.predict_memory` (sampling and every later stage), whose band points
+    fill a shell ``2 * band`` thick around a surface of about ``faces / 2`` cell areas, i.e.
+    ``faces * band_cells`` of them: the model of the pipeline's own refusal.
 
     Parameters
     ----------
@@ -137,11 +134,10 @@ def predict_memory(
     -------
     int
     """
-    nx, ny, nz = (int(s) for s in shape)
-    per_face = BYTES_PER_FACE + BYTES_PER_BAND_POINT * float(band_cells)
-    return int(
-        RUNTIME_OVERHEAD + BYTES_PER_NODE * nx * ny * nz + per_face * float(n_faces) + BYTES_PER_POINT * int(n_points)
-    )
+    from recon.sdf.grid import predict_memory as sampler_memory
+
+    return int(RUNTIME_OVERHEAD + BYTES_PER_POINT * int(n_points)
+               + sampler_memory(shape, int(n_points), float(n_faces), n_band=float(n_faces) * float(band_cells)))
 
 
 def expected_faces(voxel_size: float, *, n_points: int, spacing: float, measured: tuple[int, int] | None = None,

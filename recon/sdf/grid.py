@@ -65,13 +65,18 @@ MAX_RESOLUTION = 2048
 _SPACING_SUBSET = 20000  # samples used to estimate the spacing (a median needs few)
 _BRICK = 32  # grid points per side of an evaluation window: its scratch (~0.5 MB) stays in cache
 _METHOD_CODE = {"hoppe": 0, "imls": 1, "simls": 2}
-# Memory :func:`sample_sdf` predicts (``max_memory``), bytes: per grid point, per sample, once;
-# plus 8 B per band point once the band is known.  Upper bounds of measured peaks (see there).
-_BYTES_PER_POINT = 6
-_BYTES_PER_POINT_CLOSE_HOLES = 4  # on top of _BYTES_PER_POINT
+# The memory model (predict_memory), bytes: one copy, used by sample_sdf's refusals and by
+# recon.report.sweep's predictions.  Fitted on the whole process's peak (VmHWM) of pipeline runs
+# (tests/test_numerics_hostile.py measures it at several resolutions) and rounded up, so the
+# prediction bounds the peak.
+_BYTES_PER_POINT = 12  # values (4 B), the sign runs, marching cubes' sign bits, allocator slack
+_BYTES_PER_POINT_CLOSE_HOLES = 4  # on top of _BYTES_PER_POINT: the masks
 _BYTES_PER_PADDED_POINT = 6  # the seal's maps on its padded grid (seal_open_regions)
-_BYTES_PER_SAMPLE = 400
-_BYTES_FIXED = 4 * 2**20
+_BYTES_PER_SAMPLE = 400  # sorted copies, widths, brick pairs
+_BYTES_PER_BAND_POINT = 8  # the band's flat indices
+_BYTES_PER_FACE = 600  # the mesh, scikit-image's for the cross-check, trim's and the topology's tables
+_FACES_PER_CELL_AREA = 4.0  # marching cubes makes ~2.9 faces per h**2 of surface (measured); rounded up
+_BYTES_FIXED = 64 * 2**20  # thread scratch, modules the later stages import, first-call allocations
 # The scale the samplers accept (check_scale).  The kernels keep squared distances in float32
 # (evaluate_window's d2 and band**2): at an extent of 1e20 they overflow to inf, at 1e-25 they
 # underflow to 0 and a weight divides by zero.  Within these bounds a band (at least a cell
@@ -176,6 +181,58 @@ def check_scale(points, name="points"):
             "resolved at that offset; subtract an offset from the coordinates"
         )
     return longest
+
+
+def expected_faces(n_samples: int, spacing: float, h: float) -> float:
+    """Faces marching cubes will make, at most about: ``n_samples`` at ``spacing`` cover about
+    ``n_samples * spacing**2`` of surface, and each ``h**2`` of it gets ~2.9 faces (4 assumed)."""
+    return _FACES_PER_CELL_AREA * float(n_samples) * (float(spacing) / float(h)) ** 2
+
+
+def predict_memory(shape, n_samples: int, n_faces: float, *, n_band: float = 0, close_holes: bool = False) -> int:
+    """Bytes a pipeline run adds, from the start of sampling to its end, above what is resident then.
+
+    ``_BYTES_FIXED + 12 B * grid points (+ 4 B and 6 B per point of the seal's padded grid with
+    close_holes) + 400 B * samples + 8 B * band points + 600 B * faces``: the dense values and
+    their per-point companions, the samples' sorted copies, the band's indices, and every stage
+    after sampling (extraction, the scikit-image cross-check, trim, topology), which keeps the
+    values alive.  A sum over stages, hence an upper bound of their peak; measured on synthetic
+    scans at resolutions 64-256 (with and without close_holes) the whole process's peak RSS is
+    0.5-0.9 of ``resident + prediction``.
+
+    Parameters
+    ----------
+    shape : (3,) int
+        Grid points per axis.
+    n_samples : int
+    n_faces : float
+        Expected faces (:func:`expected_faces`).
+    n_band : float, default: 0
+        Grid points in the band, once known.
+    close_holes : bool, default: False
+    """
+    n_grid = float(np.prod([float(n) for n in shape]))
+    need = _BYTES_FIXED + _BYTES_PER_POINT * n_grid + _BYTES_PER_SAMPLE * float(n_samples) \
+        + _BYTES_PER_BAND_POINT * float(n_band) + _BYTES_PER_FACE * float(n_faces)
+    if close_holes:
+        pad = 2 * (max(1, min(int(n) for n in shape) // 4) + 1)  # seal_open_regions' padding, both sides
+        n_padded = float(np.prod([float(n + pad) for n in shape]))
+        need += _BYTES_PER_POINT_CLOSE_HOLES * n_grid + _BYTES_PER_PADDED_POINT * n_padded
+    return int(need)
+
+
+def resident_memory() -> int:
+    """Resident memory of this process now, bytes (Linux ``VmRSS``; psutil elsewhere)."""
+    try:
+        with open("/proc/self/status", encoding="ascii") as fh:
+            for line in fh:
+                if line.startswith("VmRSS:"):
+                    return int(line.split()[1]) * 1024
+    except OSError:
+        pass
+    import psutil
+
+    return int(psutil.Process().memory_info().rss)
 
 
 def grid_geometry(points, *, resolution=None, voxel_size=None, padding=4):
@@ -542,21 +599,15 @@ def sample_sdf(
             f"voxel_size {voxel_size:g} gives {max(shape) - 1} cells along the longest side; "
             f"at most {MAX_RESOLUTION} are allowed"
         )
-    # Measured peaks (VmHWM over the call, 2 threads, torus and bunny): 4.5-5.9 B a grid point
-    # at resolution 512 (values, 4 B, and the band's indices), ~260 B a sample on small grids
-    # (their sorted copies, the brick pairs); with close_holes 17.3 B a grid point on the bunny
-    # at 256 (the masks, and the seal's two uint16 distance maps and mask on the grid padded by
-    # its largest radius, 3x the grid's points there).  The constants are rounded up from those,
-    # so the prediction bounds the peak.
-    dense_bytes = _BYTES_PER_POINT * n_grid + _BYTES_PER_SAMPLE * len(pts) + _BYTES_FIXED
-    if close_holes:
-        pad = 2 * (max(1, min(shape) // 4) + 1)  # seal_open_regions' padding, both sides
-        n_padded = int(np.prod([n + pad for n in shape], dtype=np.int64))
-        dense_bytes += _BYTES_PER_POINT_CLOSE_HOLES * n_grid + _BYTES_PER_PADDED_POINT * n_padded
-    if max_memory is not None and dense_bytes > max_memory:
+    # The whole run's peak from here on: what is resident now plus the model (predict_memory).
+    resident = resident_memory()
+    faces = expected_faces(len(pts), spacing, h)
+    need = resident + predict_memory(shape, len(pts), faces, close_holes=close_holes)
+    if max_memory is not None and need > max_memory:
         raise ResourceLimitError(
-            f"a {shape[0]}x{shape[1]}x{shape[2]} grid needs about {dense_bytes / 2**20:.0f} MiB, "
-            f"over max_memory={max_memory / 2**20:.0f} MiB; lower the resolution"
+            f"a {shape[0]}x{shape[1]}x{shape[2]} grid needs about {need / 2**20:.0f} MiB (this process holds "
+            f"{resident / 2**20:.0f} MiB of it already), over max_memory={max_memory / 2**20:.0f} MiB; "
+            "lower the resolution"
         )
 
     pts, nrm, widths = order_samples(pts, nrm, origin, h, bw, shape, spacing, sigma_factor, local)
@@ -579,8 +630,9 @@ def sample_sdf(
     flat = _kernels.defined_indices(vflat)
     _check_band(flat, n_band)
     info["points_evaluated"] = n_band
+    need = resident + predict_memory(shape, len(pts), faces, n_band=len(flat), close_holes=close_holes)
+    info["predicted_memory_mb"] = round(need / 2**20, 1)
     if max_memory is not None:
-        need = dense_bytes + 8 * len(flat)
         if need > max_memory:
             raise ResourceLimitError(
                 f"the band holds {len(flat)} grid points; the field needs about {need / 2**20:.0f} MiB, "
