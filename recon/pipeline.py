@@ -345,6 +345,7 @@ def reconstruct(
         raise InvalidInputError("sdf.close_holes is not available with grid.kind 'octree' yet; use the regular grid")
     if octree and g.voxel_size is not None:
         raise InvalidInputError("grid.voxel_size cannot be used with grid.kind 'octree'; give grid.depth")
+    parts = cloud_parts(cloud.points, neighbors)  # before sampling: its memory is then resident, not extra
     if neighbors is not None and neighbors.shape[1] <= s.k:
         neighbors = None  # normals.k < sdf.k: too few for the spacing, which then searches its own
     with timer.stage("sdf"):
@@ -371,7 +372,7 @@ def reconstruct(
             )
 
     h = float(grid.voxel_size)
-    notes: list[str] = _scale_notes(clean_info, cfg, cloud.points, neighbors, h)
+    notes: list[str] = _scale_notes(clean_info, cfg, cloud.points, parts, h)
     with timer.stage("extract"):
         try:
             if octree:
@@ -479,12 +480,11 @@ MIXTURE_MIN_VOXELS = 8
 """A part of the cloud smaller than this many voxels across is noted as lost in a mixture of scales."""
 
 
-def _scale_notes(clean_info: dict[str, Any], cfg: PipelineConfig, points: np.ndarray, neighbors,
+def _scale_notes(clean_info: dict[str, Any], cfg: PipelineConfig, points: np.ndarray, parts,
                  h: float) -> list[str]:
     """Notes on far outliers dropped and on parts of the cloud too small for the grid.
 
-    The cloud's parts are the connected components of its kNN graph (the normals' neighbours)
-    holding at least 1 % of the points (and 20); one whose bounding box spans fewer than
+    The cloud's parts (:func:`cloud_parts`): one whose bounding box spans fewer than
     ``MIXTURE_MIN_VOXELS`` voxels beside a larger part is a mixture of scales: the grid, sized
     for the whole, cannot resolve it.
     """
@@ -503,42 +503,51 @@ def _scale_notes(clean_info: dict[str, Any], cfg: PipelineConfig, points: np.nda
             f"({far['core_diagonal']:.3g}) of the cloud's 1-99% box from that box (up to {far['farthest']:.3g}); too "
             "many to be stray outliers, so they were kept, and the grid spans them all"
         )
+    sizes, spans = parts
+    if len(spans) < 2:
+        return notes
+    small = spans < MIXTURE_MIN_VOXELS * h
+    if small.any():
+        i = int(np.argmin(spans))
+        whole = float(np.linalg.norm(points.max(axis=0) - points.min(axis=0)))
+        notes.append(
+            f"mixture of scales: the cloud has {len(spans)} separate parts and {int(small.sum())} of them span fewer "
+            f"than {MIXTURE_MIN_VOXELS} voxels (the smallest: {int(sizes[i])} points across {spans[i]:.3g}, "
+            f"with voxels of {h:.3g} sized for the whole cloud, {whole:.3g} across), so the mesh loses them or "
+            "keeps a blob of them; reconstruct the parts separately or use a finer grid"
+        )
+    return notes
+
+
+def cloud_parts(points: np.ndarray, neighbors=None) -> tuple[np.ndarray, np.ndarray]:
+    """The cloud's separate parts: ``(sizes, spans)`` of the connected components of its kNN graph
+    (``neighbors``, e.g. the normals' own; else an 8-NN search) that hold at least 1 % of the
+    points and 20; spans are their bounding-box diagonals.  Fewer than 40 points: no parts."""
     n = len(points)
     if n < 40:
-        return notes
-    from scipy.sparse import coo_matrix
+        return np.zeros(0, np.int64), np.zeros(0)
+    from scipy.sparse import csr_matrix
     from scipy.sparse.csgraph import connected_components
 
     from recon.normals.estimate import knn
 
     nb = np.asarray(neighbors) if neighbors is not None else knn(points, min(8, n - 1))
-    rows = np.repeat(np.arange(n), nb.shape[1])
-    graph = coo_matrix((np.ones(rows.size, dtype=np.int8), (rows, nb.reshape(-1).astype(np.int64))), shape=(n, n))
+    m = nb.shape[1]
+    graph = csr_matrix((np.ones(n * m, dtype=np.int8), np.ascontiguousarray(nb, dtype=np.int32).reshape(-1),
+                        np.arange(0, n * m + 1, m, dtype=np.int64)), shape=(n, n))
     n_parts, label = connected_components(graph, directed=True, connection="weak")
-    if n_parts < 2:
-        return notes
+    del graph
     sizes = np.bincount(label, minlength=n_parts)
     big = np.flatnonzero(sizes >= max(20, 0.01 * n))
-    if len(big) < 2:
-        return notes
+    if n_parts < 2 or len(big) < 2:
+        return sizes[big], np.zeros(len(big))
     order = np.argsort(label, kind="stable")
     bounds = np.concatenate([[0], np.cumsum(sizes)])
     spans = []
     for c in big:
         sel = points[order[bounds[c]:bounds[c + 1]]]
         spans.append(float(np.linalg.norm(sel.max(axis=0) - sel.min(axis=0))))
-    spans = np.array(spans)
-    small = spans < MIXTURE_MIN_VOXELS * h
-    if small.any():
-        i = int(np.argmin(spans))
-        whole = float(np.linalg.norm(points.max(axis=0) - points.min(axis=0)))
-        notes.append(
-            f"mixture of scales: the cloud has {len(big)} separate parts and {int(small.sum())} of them span fewer "
-            f"than {MIXTURE_MIN_VOXELS} voxels (the smallest: {int(sizes[big[i]])} points across {spans[i]:.3g}, "
-            f"with voxels of {h:.3g} sized for the whole cloud, {whole:.3g} across), so the mesh loses them or "
-            "keeps a blob of them; reconstruct the parts separately or use a finer grid"
-        )
-    return notes
+    return sizes[big], np.array(spans)
 
 
 def _jsonable(obj):
