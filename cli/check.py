@@ -19,7 +19,7 @@ from __future__ import annotations
 import json
 import sys
 
-from recon.errors import InvalidInputError
+from recon.errors import InvalidInputError, describe_bug
 
 
 def add_parser(subparsers) -> None:
@@ -112,17 +112,6 @@ def _cross_check_lines(cc: dict) -> list[str]:
     return lines
 
 
-def _where(exc: BaseException) -> str:
-    """``file:line`` of the innermost frame of ``exc``'s traceback inside recon (or the last one)."""
-    import os
-    import traceback
-
-    frames = traceback.extract_tb(exc.__traceback__)
-    ours = [f for f in frames if f"{os.sep}recon{os.sep}" in f.filename or f"{os.sep}cli{os.sep}" in f.filename]
-    f = (ours or frames or [None])[-1]
-    return "unknown place" if f is None else f"{os.path.basename(f.filename)}:{f.lineno}"
-
-
 def check_one(path: str, args) -> tuple[dict, int]:
     """Read and check one file: ``(item, code)``, ``code`` 0 or 1 (verdict) or the failure's exit code."""
     import time
@@ -157,7 +146,7 @@ def run(args) -> int:
             fail = exit_code_for(exc)
             if fail == EXIT_INTERNAL:
                 # a bug: name the exception and where in recon, never its text (it may quote the file)
-                msg = f"internal error: {type(exc).__name__} at {_where(exc)} (a bug in recon: please report it)"
+                msg = describe_bug(exc)
                 print(f"recon: {path}: {msg}", file=sys.stderr)
             else:
                 msg = " ".join(str(exc).split()) or type(exc).__name__

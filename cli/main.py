@@ -20,6 +20,7 @@ Exit codes (documented in the README):
 from __future__ import annotations
 
 import argparse
+import errno
 import importlib
 import os
 import signal
@@ -30,6 +31,7 @@ from recon.errors import (
     NoSurfaceError,
     ReconIOError,
     ResourceLimitError,
+    describe_bug,
 )
 
 EXIT_OK = 0
@@ -97,11 +99,32 @@ def exit_code_for(exc: BaseException) -> int:
     return EXIT_INTERNAL
 
 
+class _ClosedStdout:
+    """Stands in for ``sys.stdout`` when the process started with file descriptor 1 closed (``>&-``).
+
+    Python then sets ``sys.stdout`` to None and output would vanish or fail as an AttributeError
+    (exit 70); this makes writing to it the I/O error it is (exit 4), after the work is done.
+    """
+
+    def write(self, text):
+        raise OSError(errno.EBADF, "standard output is closed: the output cannot be written")
+
+    def flush(self):  # nothing is ever buffered
+        pass
+
+    def isatty(self):
+        return False
+
+
 def main(argv: list[str] | None = None) -> int:
     from recon.io._atomic import raise_on_signals, restore_signals
 
-    parser = build_parser()
-    args = parser.parse_args(argv)
+    try:
+        parser = build_parser()
+        args = parser.parse_args(argv)
+    except KeyboardInterrupt:  # Ctrl-C while the command line loads
+        print("recon: interrupted (SIGINT)", file=sys.stderr)
+        return 128 + signal.SIGINT
     # SIGTERM and SIGHUP unwind like Ctrl-C (every temporary file is removed on the way out)
     previous = raise_on_signals((signal.SIGTERM, signal.SIGHUP))
     try:
@@ -112,6 +135,10 @@ def main(argv: list[str] | None = None) -> int:
 
 def _run(args) -> int:
     try:
+        if sys.stdout is None:
+            sys.stdout = _ClosedStdout()
+        if sys.stderr is None:  # (print(file=None) would write to stdout)
+            sys.stderr = open(os.devnull, "w")
         if args.command in COMPILING_COMMANDS:
             from recon.warmup import ensure_compiled
 
@@ -131,7 +158,7 @@ def _run(args) -> int:
         print(error_line(exc), file=sys.stderr)
         return exit_code_for(exc)
     except Exception as exc:  # a bug: still one line, and a distinct code
-        print(f"recon: internal error: {type(exc).__name__}: {' '.join(str(exc).split())}", file=sys.stderr)
+        print(f"recon: {describe_bug(exc)}", file=sys.stderr)
         return EXIT_INTERNAL
 
 

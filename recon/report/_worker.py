@@ -210,7 +210,7 @@ def _child_main(scratch: str, parent_pid: int) -> int:
     faulthandler.enable(file=sys.stderr)
     scratch_path = Path(scratch)
     spec: ScanSpec = pickle.loads((scratch_path / "spec.pkl").read_bytes())
-    from recon.errors import ReconError
+    from recon.errors import ReconError, describe_bug
 
     try:
         outcome = execute_scan(spec, scratch_path / "work")
@@ -219,7 +219,7 @@ def _child_main(scratch: str, parent_pid: int) -> int:
     except (ReconError, ValueError, OSError) as exc:  # the scan's own fault: the same again next time
         outcome = _failure(f"{type(exc).__name__}: {' '.join(str(exc).split())}", retryable=False)
     except Exception as exc:  # a bug in recon
-        outcome = _failure(f"internal error: {type(exc).__name__}: {' '.join(str(exc).split())}", retryable=False)
+        outcome = _failure(describe_bug(exc), retryable=False)
     if spec.staged_input is not None and outcome.get("error"):  # name the input as the user knows it
         outcome["error"] = outcome["error"].replace(str(staged_input_path(scratch_path / "work", spec)), spec.input)
     from recon.io._atomic import atomic_write_bytes
