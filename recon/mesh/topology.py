@@ -305,8 +305,8 @@ def check_mesh(mesh: Mesh, *, self_intersections: bool = False) -> TopologyRepor
     mesh : Mesh
         ``vertices (V, 3) float``, ``faces (F, 3) int64``.
     self_intersections : bool, default: False
-        Also look for pairs of faces that intersect away from shared vertices
-        (through pymeshlab); a self-intersecting mesh is then not watertight.
+        Also look for pairs of faces that intersect beyond what they share
+        (:mod:`recon.mesh.intersect`); a self-intersecting mesh is then not watertight.
 
     Returns
     -------
@@ -494,24 +494,13 @@ def is_watertight(mesh: Mesh) -> bool:
 def find_self_intersections(mesh: Mesh) -> np.ndarray:
     """Indices of faces that intersect another face of ``mesh``, (k,) int64, sorted.
 
-    Uses pymeshlab's ``compute_selection_by_self_intersections_per_face`` (faces
-    sharing a vertex or an edge are not counted as intersecting there).
+    :func:`recon.mesh.intersect.self_intersections` (our own test, float64 predicates with the
+    tolerance documented there): faces sharing an edge count only when folded flat over it, faces
+    sharing a vertex only when they cross beyond it.
     """
-    import pymeshlab
+    from recon.mesh.intersect import intersecting_faces, self_intersections
 
-    validate_mesh(mesh)
-    if mesh.n_faces == 0:
-        return np.zeros(0, dtype=np.int64)
-    ms = pymeshlab.MeshSet()
-    ms.add_mesh(
-        pymeshlab.Mesh(
-            vertex_matrix=np.ascontiguousarray(mesh.vertices, dtype=np.float64),
-            face_matrix=np.ascontiguousarray(mesh.faces, dtype=np.int32),
-        )
-    )
-    ms.compute_selection_by_self_intersections_per_face()
-    sel = ms.current_mesh().face_selection_array()
-    return np.flatnonzero(sel).astype(np.int64)
+    return intersecting_faces(self_intersections(mesh.vertices, mesh.faces))
 
 
 # --------------------------------------------------------------------------- peers
