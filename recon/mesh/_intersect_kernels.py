@@ -1,9 +1,11 @@
 """Numba kernels of the self-intersection test (orchestration and the documented rules: intersect.py).
 
-``tri_tri(A, B, tol)`` decides one pair of triangles given as (3, 3) float64 corner rows;
+``tri_tri(W, tol)`` decides one pair of triangles given as a (2, 3, 3) float64 array;
 ``bin_faces`` / ``grid_pairs`` are the broad phase: every face is put in the cells of a uniform grid
-that its bounding box overlaps, the cells are bucketed by a hash (a counting sort), and each pair of
-faces sharing a cell is decided once, in the cell holding the low corner of their boxes' overlap.
+that its bounding box overlaps, the cells are bucketed by a hash of their 4x4x4 block (a counting
+sort), and each pair of faces sharing a cell is decided once, in the cell holding the low corner of
+their boxes' overlap.  The faces come in spatial (Morton) order, so a bucket's faces sit together
+in memory.
 """
 
 from __future__ import annotations
@@ -19,13 +21,18 @@ def _cross(ux, uy, uz, wx, wy, wz):
     return uy * wz - uz * wy, uz * wx - ux * wz, ux * wy - uy * wx
 
 
+# The pair kernels read the two triangles from one (2, 3, 3) work array ``W``: ``W[t, k]`` is corner
+# ``k`` of triangle ``t`` (0: A, 1: B).  Indexing it, rather than slicing views, keeps the inner loop
+# free of reference counting (atomic, and contended when the threads share an array).
+
+
 @njit(cache=True, inline="always")
-def _side(nx, ny, nz, T, i, j, P, k):
-    """Signed distance of ``P[k]`` from the line ``T[i] T[j]``, within the plane of unit normal ``n``."""
-    ux = T[j, 0] - T[i, 0]
-    uy = T[j, 1] - T[i, 1]
-    uz = T[j, 2] - T[i, 2]
-    cx, cy, cz = _cross(ux, uy, uz, P[k, 0] - T[i, 0], P[k, 1] - T[i, 1], P[k, 2] - T[i, 2])
+def _side(nx, ny, nz, W, t, i, j, px, py, pz):
+    """Signed distance of point ``p`` from the line ``W[t, i] W[t, j]``, within the plane of unit normal ``n``."""
+    ux = W[t, j, 0] - W[t, i, 0]
+    uy = W[t, j, 1] - W[t, i, 1]
+    uz = W[t, j, 2] - W[t, i, 2]
+    cx, cy, cz = _cross(ux, uy, uz, px - W[t, i, 0], py - W[t, i, 1], pz - W[t, i, 2])
     length = math.sqrt(ux * ux + uy * uy + uz * uz)
     if length == 0.0:
         return 0.0
@@ -38,63 +45,68 @@ def _snap(d, tol):
 
 
 @njit(cache=True)
-def _strictly_inside(nx, ny, nz, T, P, k, tol):
-    """``P[k]`` inside triangle ``T`` (coplanar, unit normal ``n`` of ``T``'s winding) by more than ``tol``."""
+def _strictly_inside(nx, ny, nz, W, t, px, py, pz, tol):
+    """Point ``p`` inside triangle ``W[t]`` (coplanar; ``n`` its unit normal by winding) by more than ``tol``."""
     for e in range(3):
-        if _side(nx, ny, nz, T, e, (e + 1) % 3, P, k) <= tol:
+        if _side(nx, ny, nz, W, t, e, (e + 1) % 3, px, py, pz) <= tol:
             return False
     return True
 
 
 @njit(cache=True)
-def _coplanar_overlap(nx, ny, nz, A, B, tol):
-    """Interiors of coplanar ``A`` and ``B`` overlap by more than ``tol``; ``n`` is ``A``'s unit normal.
+def _coplanar_overlap(nx, ny, nz, W, ta, tol):
+    """Interiors of the coplanar triangles ``W[ta]`` and ``W[1 - ta]`` overlap by more than ``tol``.
 
-    True on a proper crossing of two edges (each endpoint farther than ``tol`` from the other's line),
-    on a corner of one strictly inside the other, or on a centroid strictly inside the other (which
-    catches coincident triangles and one inscribed in the other, corners on its edges).
+    ``n`` is ``W[ta]``'s unit normal.  True on a proper crossing of two edges (each endpoint farther
+    than ``tol`` from the other's line), on a corner of one strictly inside the other, or on a
+    centroid strictly inside the other (which catches coincident triangles and one inscribed in the
+    other, corners on its edges).
     """
-    # B's winding relative to A's normal: flip n for the tests inside B
-    bx, by, bz = _cross(B[1, 0] - B[0, 0], B[1, 1] - B[0, 1], B[1, 2] - B[0, 2],
-                        B[2, 0] - B[0, 0], B[2, 1] - B[0, 1], B[2, 2] - B[0, 2])
-    sb = 1.0 if nx * bx + ny * by + nz * bz >= 0.0 else -1.0
+    tb = 1 - ta
+    bx, by, bz = _cross(W[tb, 1, 0] - W[tb, 0, 0], W[tb, 1, 1] - W[tb, 0, 1], W[tb, 1, 2] - W[tb, 0, 2],
+                        W[tb, 2, 0] - W[tb, 0, 0], W[tb, 2, 1] - W[tb, 0, 1], W[tb, 2, 2] - W[tb, 0, 2])
+    sb = 1.0 if nx * bx + ny * by + nz * bz >= 0.0 else -1.0  # B's winding against n
+    mx = sb * nx
+    my = sb * ny
+    mz = sb * nz
     for i in range(3):
         i2 = (i + 1) % 3
         for k in range(3):
             k2 = (k + 1) % 3
-            o1 = _side(nx, ny, nz, A, i, i2, B, k)
-            o2 = _side(nx, ny, nz, A, i, i2, B, k2)
+            o1 = _side(nx, ny, nz, W, ta, i, i2, W[tb, k, 0], W[tb, k, 1], W[tb, k, 2])
+            o2 = _side(nx, ny, nz, W, ta, i, i2, W[tb, k2, 0], W[tb, k2, 1], W[tb, k2, 2])
             if not ((o1 > tol and o2 < -tol) or (o1 < -tol and o2 > tol)):
                 continue
-            o3 = _side(nx, ny, nz, B, k, k2, A, i)
-            o4 = _side(nx, ny, nz, B, k, k2, A, i2)
+            o3 = _side(nx, ny, nz, W, tb, k, k2, W[ta, i, 0], W[ta, i, 1], W[ta, i, 2])
+            o4 = _side(nx, ny, nz, W, tb, k, k2, W[ta, i2, 0], W[ta, i2, 1], W[ta, i2, 2])
             if (o3 > tol and o4 < -tol) or (o3 < -tol and o4 > tol):
                 return True
     for k in range(3):
-        if _strictly_inside(nx, ny, nz, A, B, k, tol):
+        if _strictly_inside(nx, ny, nz, W, ta, W[tb, k, 0], W[tb, k, 1], W[tb, k, 2], tol):
             return True
-        if _strictly_inside(sb * nx, sb * ny, sb * nz, B, A, k, tol):
+        if _strictly_inside(mx, my, mz, W, tb, W[ta, k, 0], W[ta, k, 1], W[ta, k, 2], tol):
             return True
-    C = np.empty((1, 3))
-    for c in range(3):
-        C[0, c] = (B[0, c] + B[1, c] + B[2, c]) / 3.0
-    if _strictly_inside(nx, ny, nz, A, C, 0, tol):
+    cx = (W[tb, 0, 0] + W[tb, 1, 0] + W[tb, 2, 0]) / 3.0
+    cy = (W[tb, 0, 1] + W[tb, 1, 1] + W[tb, 2, 1]) / 3.0
+    cz = (W[tb, 0, 2] + W[tb, 1, 2] + W[tb, 2, 2]) / 3.0
+    if _strictly_inside(nx, ny, nz, W, ta, cx, cy, cz, tol):
         return True
-    for c in range(3):
-        C[0, c] = (A[0, c] + A[1, c] + A[2, c]) / 3.0
-    return _strictly_inside(sb * nx, sb * ny, sb * nz, B, C, 0, tol)
+    cx = (W[ta, 0, 0] + W[ta, 1, 0] + W[ta, 2, 0]) / 3.0
+    cy = (W[ta, 0, 1] + W[ta, 1, 1] + W[ta, 2, 1]) / 3.0
+    cz = (W[ta, 0, 2] + W[ta, 1, 2] + W[ta, 2, 2]) / 3.0
+    return _strictly_inside(mx, my, mz, W, tb, cx, cy, cz, tol)
 
 
 @njit(cache=True, inline="always")
-def _lerp(T, i, j, di, dj):
+def _lerp(W, t, i, j, di, dj):
     s = di / (di - dj)
-    return (T[i, 0] + (T[j, 0] - T[i, 0]) * s, T[i, 1] + (T[j, 1] - T[i, 1]) * s,
-            T[i, 2] + (T[j, 2] - T[i, 2]) * s)
+    return (W[t, i, 0] + (W[t, j, 0] - W[t, i, 0]) * s, W[t, i, 1] + (W[t, j, 1] - W[t, i, 1]) * s,
+            W[t, i, 2] + (W[t, j, 2] - W[t, i, 2]) * s)
 
 
 @njit(cache=True)
-def _plane_section(T, d0, d1, d2):
-    """The segment where triangle ``T`` meets the plane its signed distances ``d`` refer to (6 floats).
+def _plane_section(W, t, d0, d1, d2):
+    """The segment where triangle ``W[t]`` meets the plane its signed distances ``d`` refer to (6 floats).
 
     Its ends are corners with ``d == 0`` (snapped) and crossings of edges whose ends lie on opposite
     sides: at most 2 unless every ``d`` is 0 (the coplanar case, handled before); one point is
@@ -107,9 +119,9 @@ def _plane_section(T, d0, d1, d2):
         j = (i + 1) % 3
         dj = d0 if j == 0 else (d1 if j == 1 else d2)
         if di == 0.0:
-            x, y, z = T[i, 0], T[i, 1], T[i, 2]
+            x, y, z = W[t, i, 0], W[t, i, 1], W[t, i, 2]
         elif (di > 0.0 and dj < 0.0) or (di < 0.0 and dj > 0.0):
-            x, y, z = _lerp(T, i, j, di, dj)
+            x, y, z = _lerp(W, t, i, j, di, dj)
         else:
             continue
         if m == 0:
@@ -124,9 +136,16 @@ def _plane_section(T, d0, d1, d2):
     return px, py, pz, qx, qy, qz
 
 
+@njit(cache=True, inline="always")
+def _dist(nx, ny, nz, W, t, k, o):
+    """Signed distance of corner ``W[t, k]`` from the plane of unit normal ``n`` through ``W[o, 0]``."""
+    return (nx * (W[t, k, 0] - W[o, 0, 0]) + ny * (W[t, k, 1] - W[o, 0, 1])
+            + nz * (W[t, k, 2] - W[o, 0, 2]))
+
+
 @njit(cache=True)
-def tri_tri(A, B, tol):
-    """Whether triangles ``A`` and ``B`` ((3, 3) float64 corner rows) intersect beyond what they share.
+def tri_tri(W, tol):
+    """Whether triangles ``W[0]`` and ``W[1]`` ((2, 3, 3) float64) intersect beyond what they share.
 
     Corners are shared when their coordinates are equal.  Rules (intersect.py documents them):
     3 shared corners: False (a duplicated face).  A triangle thinner than ``tol`` (degenerate): False.
@@ -141,73 +160,75 @@ def tri_tri(A, B, tol):
     ns = 0
     for i in range(3):
         for j in range(3):
-            if ((sb >> j) & 1) == 0 and A[i, 0] == B[j, 0] and A[i, 1] == B[j, 1] and A[i, 2] == B[j, 2]:
+            if ((sb >> j) & 1) == 0 and W[0, i, 0] == W[1, j, 0] and W[0, i, 1] == W[1, j, 1] \
+                    and W[0, i, 2] == W[1, j, 2]:
                 sa |= 1 << i
                 sb |= 1 << j
                 ns += 1
                 break
     if ns == 3:
         return False
-    ax, ay, az = _cross(A[1, 0] - A[0, 0], A[1, 1] - A[0, 1], A[1, 2] - A[0, 2],
-                        A[2, 0] - A[0, 0], A[2, 1] - A[0, 1], A[2, 2] - A[0, 2])
-    bx, by, bz = _cross(B[1, 0] - B[0, 0], B[1, 1] - B[0, 1], B[1, 2] - B[0, 2],
-                        B[2, 0] - B[0, 0], B[2, 1] - B[0, 1], B[2, 2] - B[0, 2])
+    ax, ay, az = _cross(W[0, 1, 0] - W[0, 0, 0], W[0, 1, 1] - W[0, 0, 1], W[0, 1, 2] - W[0, 0, 2],
+                        W[0, 2, 0] - W[0, 0, 0], W[0, 2, 1] - W[0, 0, 1], W[0, 2, 2] - W[0, 0, 2])
     la = math.sqrt(ax * ax + ay * ay + az * az)
-    lb = math.sqrt(bx * bx + by * by + bz * bz)
     ea = 0.0
-    eb = 0.0
     for i in range(3):
         j = (i + 1) % 3
-        ea = max(ea, (A[j, 0] - A[i, 0]) ** 2 + (A[j, 1] - A[i, 1]) ** 2 + (A[j, 2] - A[i, 2]) ** 2)
-        eb = max(eb, (B[j, 0] - B[i, 0]) ** 2 + (B[j, 1] - B[i, 1]) ** 2 + (B[j, 2] - B[i, 2]) ** 2)
-    # height = 2 area / longest edge
-    if la <= tol * math.sqrt(ea) or lb <= tol * math.sqrt(eb):
+        ea = max(ea, (W[0, j, 0] - W[0, i, 0]) ** 2 + (W[0, j, 1] - W[0, i, 1]) ** 2
+                 + (W[0, j, 2] - W[0, i, 2]) ** 2)
+    if la <= tol * math.sqrt(ea):  # thinner than tol (height = 2 area / longest edge)
         return False
     ax /= la
     ay /= la
     az /= la
-    bx /= lb
-    by /= lb
-    bz /= lb
-    # signed distances of B's corners from A's plane (shared corners: 0), snapped to 0 within tol
-    b0 = 0.0 if sb & 1 else _snap(ax * (B[0, 0] - A[0, 0]) + ay * (B[0, 1] - A[0, 1]) + az * (B[0, 2] - A[0, 2]), tol)
-    b1 = 0.0 if sb & 2 else _snap(ax * (B[1, 0] - A[0, 0]) + ay * (B[1, 1] - A[0, 1]) + az * (B[1, 2] - A[0, 2]), tol)
-    b2 = 0.0 if sb & 4 else _snap(ax * (B[2, 0] - A[0, 0]) + ay * (B[2, 1] - A[0, 1]) + az * (B[2, 2] - A[0, 2]), tol)
-    if (b0 > 0.0 and b1 > 0.0 and b2 > 0.0) or (b0 < 0.0 and b1 < 0.0 and b2 < 0.0):
-        return False
-    a0 = 0.0 if sa & 1 else _snap(bx * (A[0, 0] - B[0, 0]) + by * (A[0, 1] - B[0, 1]) + bz * (A[0, 2] - B[0, 2]), tol)
-    a1 = 0.0 if sa & 2 else _snap(bx * (A[1, 0] - B[0, 0]) + by * (A[1, 1] - B[0, 1]) + bz * (A[1, 2] - B[0, 2]), tol)
-    a2 = 0.0 if sa & 4 else _snap(bx * (A[2, 0] - B[0, 0]) + by * (A[2, 1] - B[0, 1]) + bz * (A[2, 2] - B[0, 2]), tol)
-    if (a0 > 0.0 and a1 > 0.0 and a2 > 0.0) or (a0 < 0.0 and a1 < 0.0 and a2 < 0.0):
-        return False
-    copl_a = b0 == 0.0 and b1 == 0.0 and b2 == 0.0  # B in A's plane
-    copl_b = a0 == 0.0 and a1 == 0.0 and a2 == 0.0
-    coplanar = copl_a or copl_b
-
     if ns == 2:
-        if not coplanar:
-            return False  # two planes through one edge meet only along it
+        # two planes through one edge meet only along it, unless coplanar and folded over: B's third
+        # corner in A's plane and on A's side of the edge
         r = 0
         while (sa >> r) & 1:
             r += 1
         s = 0
         while (sb >> s) & 1:
             s += 1
+        if abs(_dist(ax, ay, az, W, 1, s, 0)) > tol:
+            return False
         p = (r + 1) % 3
         q = (r + 2) % 3
-        hr = _side(ax, ay, az, A, p, q, A, r)  # > 0: A's own winding
-        hs = _side(ax, ay, az, A, p, q, B, s)
-        return hr > tol and hs > tol  # folded over: B's third corner on A's side of the edge
-
-    if coplanar:
-        if copl_a:
-            return _coplanar_overlap(ax, ay, az, A, B, tol)
-        return _coplanar_overlap(bx, by, bz, B, A, tol)
-
+        hr = _side(ax, ay, az, W, 0, p, q, W[0, r, 0], W[0, r, 1], W[0, r, 2])  # > 0: A's own winding
+        hs = _side(ax, ay, az, W, 0, p, q, W[1, s, 0], W[1, s, 1], W[1, s, 2])
+        return hr > tol and hs > tol
+    # signed distances of B's corners from A's plane (shared corners: 0), snapped to 0 within tol
+    b0 = 0.0 if sb & 1 else _snap(_dist(ax, ay, az, W, 1, 0, 0), tol)
+    b1 = 0.0 if sb & 2 else _snap(_dist(ax, ay, az, W, 1, 1, 0), tol)
+    b2 = 0.0 if sb & 4 else _snap(_dist(ax, ay, az, W, 1, 2, 0), tol)
+    if (b0 > 0.0 and b1 > 0.0 and b2 > 0.0) or (b0 < 0.0 and b1 < 0.0 and b2 < 0.0):
+        return False
+    bx, by, bz = _cross(W[1, 1, 0] - W[1, 0, 0], W[1, 1, 1] - W[1, 0, 1], W[1, 1, 2] - W[1, 0, 2],
+                        W[1, 2, 0] - W[1, 0, 0], W[1, 2, 1] - W[1, 0, 1], W[1, 2, 2] - W[1, 0, 2])
+    lb = math.sqrt(bx * bx + by * by + bz * bz)
+    eb = 0.0
+    for i in range(3):
+        j = (i + 1) % 3
+        eb = max(eb, (W[1, j, 0] - W[1, i, 0]) ** 2 + (W[1, j, 1] - W[1, i, 1]) ** 2
+                 + (W[1, j, 2] - W[1, i, 2]) ** 2)
+    if lb <= tol * math.sqrt(eb):
+        return False
+    bx /= lb
+    by /= lb
+    bz /= lb
+    a0 = 0.0 if sa & 1 else _snap(_dist(bx, by, bz, W, 0, 0, 1), tol)
+    a1 = 0.0 if sa & 2 else _snap(_dist(bx, by, bz, W, 0, 1, 1), tol)
+    a2 = 0.0 if sa & 4 else _snap(_dist(bx, by, bz, W, 0, 2, 1), tol)
+    if (a0 > 0.0 and a1 > 0.0 and a2 > 0.0) or (a0 < 0.0 and a1 < 0.0 and a2 < 0.0):
+        return False
+    if b0 == 0.0 and b1 == 0.0 and b2 == 0.0:  # B in A's plane
+        return _coplanar_overlap(ax, ay, az, W, 0, tol)
+    if a0 == 0.0 and a1 == 0.0 and a2 == 0.0:
+        return _coplanar_overlap(bx, by, bz, W, 1, tol)
     if (a0 == 0.0) + (a1 == 0.0) + (a2 == 0.0) == 2 and (b0 == 0.0) + (b1 == 0.0) + (b2 == 0.0) == 2:
         return False  # each meets the other's plane along one of its edges: boundary on boundary
-    pax, pay, paz, qax, qay, qaz = _plane_section(A, a0, a1, a2)
-    pbx, pby, pbz, qbx, qby, qbz = _plane_section(B, b0, b1, b2)
+    pax, pay, paz, qax, qay, qaz = _plane_section(W, 0, a0, a1, a2)
+    pbx, pby, pbz, qbx, qby, qbz = _plane_section(W, 1, b0, b1, b2)
     # both sections lie on the planes' common line: its direction from the longer one (no cross
     # product of nearly parallel normals)
     ux = qax - pax
@@ -226,30 +247,63 @@ def tri_tri(A, B, tol):
     ux /= lu
     uy /= lu
     uz /= lu
-    t0 = 0.0
     t1 = ux * (qax - pax) + uy * (qay - pay) + uz * (qaz - paz)
     s0 = ux * (pbx - pax) + uy * (pby - pay) + uz * (pbz - paz)
     s1 = ux * (qbx - pax) + uy * (qby - pay) + uz * (qbz - paz)
-    lo = max(min(t0, t1), min(s0, s1))
-    hi = min(max(t0, t1), max(s0, s1))
+    lo = max(min(0.0, t1), min(s0, s1))
+    hi = min(max(0.0, t1), max(s0, s1))
     return hi - lo > tol
 
 
+@njit(cache=True, parallel=True)
+def face_boxes(tri):
+    """Bounding boxes ``lo``, ``hi`` (F, 3) of triangles ``tri`` (F, 3, 3)."""
+    F = tri.shape[0]
+    lo = np.empty((F, 3))
+    hi = np.empty((F, 3))
+    for t in prange(F):
+        for c in range(3):
+            x0 = tri[t, 0, c]
+            x1 = tri[t, 1, c]
+            x2 = tri[t, 2, c]
+            lo[t, c] = min(x0, min(x1, x2))
+            hi[t, c] = max(x0, max(x1, x2))
+    return lo, hi
+
+
+@njit(cache=True)
+def count_cells(lo, hi, origin, h):
+    """Total (face, cell) entries of a grid of cell ``h`` from ``origin``."""
+    n = 0
+    for t in range(lo.shape[0]):
+        m = 1
+        for c in range(3):
+            m *= int(math.floor((hi[t, c] - origin[c]) / h)) - int(math.floor((lo[t, c] - origin[c]) / h)) + 1
+        n += m
+    return n
+
+
 @njit(cache=True, inline="always")
-def _hash(key, shift):
-    """Fibonacci hashing: the top ``64 - shift`` bits of ``key * 2**64 / golden ratio``."""
-    return np.int64((np.uint64(key) * np.uint64(0x9E3779B97F4A7C15)) >> np.uint64(shift))
+def _bucket_of(i, j, k, shift):
+    """Bucket of cell ``(i, j, k)``: a hash of its 4x4x4 block (Fibonacci hashing: the top bits of
+    ``key * 2**64 / golden ratio``), then its place in the block, so that the cells of a block, and
+    the (spatially sorted) faces in them, are consecutive in memory."""
+    blk = ((i >> 2) * np.int64(0x1F1F1F1F) + (j >> 2)) * np.int64(0x3B9ACA07) + (k >> 2)
+    hb = np.int64((np.uint64(blk) * np.uint64(0x9E3779B97F4A7C15)) >> np.uint64(shift))
+    loc = (i & 1) | ((j & 1) << 1) | ((k & 1) << 2) | ((i & 2) << 2) | ((j & 2) << 3) | ((k & 2) << 4)
+    return (hb << 6) | loc
 
 
 @njit(cache=True)
 def bin_faces(lo, hi, origin, h, dims, nbits):
-    """Bucket (face, cell) entries by a hash of the cell: ``(start, cell_key, face)``.
+    """Bucket (face, cell) entries by their cell: ``(start, cell_key, face)``.
 
     ``lo``, ``hi`` (F, 3) are the faces' boxes; a cell is ``floor((x - origin) / h)`` per axis,
-    keyed ``(ix * dims[1] + iy) * dims[2] + iz``; ``2**nbits`` buckets, ``start`` (nb + 1,) their
-    offsets into ``cell_key`` / ``face``, faces in increasing order within a bucket.
+    keyed ``(ix * dims[1] + iy) * dims[2] + iz``; ``2**(nbits + 6)`` buckets (``2**nbits`` hashed
+    blocks of 64 cells), ``start`` (nb + 1,) their offsets into ``cell_key`` / ``face``, faces in
+    increasing order within a bucket.
     """
-    nb = 1 << nbits
+    nb = 1 << (nbits + 6)
     shift = 64 - nbits
     F = lo.shape[0]
     count = np.zeros(nb + 1, dtype=np.int64)
@@ -263,7 +317,7 @@ def bin_faces(lo, hi, origin, h, dims, nbits):
         for i in range(i0, i1 + 1):
             for j in range(j0, j1 + 1):
                 for k in range(k0, k1 + 1):
-                    count[_hash((i * dims[1] + j) * dims[2] + k, shift) + 1] += 1
+                    count[_bucket_of(i, j, k, shift) + 1] += 1
     for b in range(nb):
         count[b + 1] += count[b]
     start = count.copy()
@@ -280,16 +334,15 @@ def bin_faces(lo, hi, origin, h, dims, nbits):
         for i in range(i0, i1 + 1):
             for j in range(j0, j1 + 1):
                 for k in range(k0, k1 + 1):
-                    key = (i * dims[1] + j) * dims[2] + k
-                    b = _hash(key, shift)
-                    cell_key[count[b]] = key
+                    b = _bucket_of(i, j, k, shift)
+                    cell_key[count[b]] = (i * dims[1] + j) * dims[2] + k
                     face[count[b]] = t
                     count[b] += 1
     return start, cell_key, face
 
 
 @njit(cache=True)
-def _bucket(b, start, cell_key, face, tri, lo, hi, origin, h, dims, tol, out, n_out):
+def _bucket(b, start, cell_key, face, tri, lo, hi, origin, h, dims, tol, W, out, n_out):
     """Decide the pairs of bucket ``b``; write the first ``n_out`` hits into ``out``; return the hit count."""
     hits = 0
     for x in range(start[b], start[b + 1]):
@@ -301,12 +354,8 @@ def _bucket(b, start, cell_key, face, tri, lo, hi, origin, h, dims, tol, out, n_
             j = face[y]
             if i == j:
                 continue
-            overlap = True
-            for c in range(3):
-                if lo[i, c] > hi[j, c] or lo[j, c] > hi[i, c]:
-                    overlap = False
-                    break
-            if not overlap:
+            if (lo[i, 0] > hi[j, 0] or lo[j, 0] > hi[i, 0] or lo[i, 1] > hi[j, 1] or lo[j, 1] > hi[i, 1]
+                    or lo[i, 2] > hi[j, 2] or lo[j, 2] > hi[i, 2]):
                 continue
             # decide the pair once: in the cell of the low corner of the boxes' overlap
             ci = int(math.floor((max(lo[i, 0], lo[j, 0]) - origin[0]) / h))
@@ -314,12 +363,19 @@ def _bucket(b, start, cell_key, face, tri, lo, hi, origin, h, dims, tol, out, n_
             ck = int(math.floor((max(lo[i, 2], lo[j, 2]) - origin[2]) / h))
             if (ci * dims[1] + cj) * dims[2] + ck != key:
                 continue
-            if tri_tri(tri[i], tri[j], tol):
+            for k in range(3):
+                for c in range(3):
+                    W[0, k, c] = tri[i, k, c]
+                    W[1, k, c] = tri[j, k, c]
+            if tri_tri(W, tol):
                 if hits < n_out:
                     out[hits, 0] = min(i, j)
                     out[hits, 1] = max(i, j)
                 hits += 1
     return hits
+
+
+_CHUNK = 4096  # buckets per parallel task (one work array each)
 
 
 @njit(cache=True, parallel=True)
@@ -328,8 +384,11 @@ def grid_pairs(start, cell_key, face, tri, lo, hi, origin, h, dims, tol):
     nb = start.shape[0] - 1
     counts = np.zeros(nb, dtype=np.int64)
     dummy = np.empty((0, 2), dtype=np.int64)
-    for b in prange(nb):
-        counts[b] = _bucket(b, start, cell_key, face, tri, lo, hi, origin, h, dims, tol, dummy, 0)
+    n_chunks = (nb + _CHUNK - 1) // _CHUNK
+    for c in prange(n_chunks):
+        W = np.empty((2, 3, 3))
+        for b in range(c * _CHUNK, min(nb, (c + 1) * _CHUNK)):
+            counts[b] = _bucket(b, start, cell_key, face, tri, lo, hi, origin, h, dims, tol, W, dummy, 0)
     offs = np.zeros(nb + 1, dtype=np.int64)
     for b in range(nb):
         offs[b + 1] = offs[b] + counts[b]
@@ -337,5 +396,7 @@ def grid_pairs(start, cell_key, face, tri, lo, hi, origin, h, dims, tol):
     hit = np.flatnonzero(counts)
     for q in prange(hit.shape[0]):
         b = hit[q]
-        _bucket(b, start, cell_key, face, tri, lo, hi, origin, h, dims, tol, pairs[offs[b]:offs[b + 1]], counts[b])
+        W = np.empty((2, 3, 3))
+        _bucket(b, start, cell_key, face, tri, lo, hi, origin, h, dims, tol, W, pairs[offs[b]:offs[b + 1]],
+                counts[b])
     return pairs

@@ -43,6 +43,7 @@ import numpy as np
 from recon.errors import InvalidInputError
 from recon.mesh import _intersect_kernels as _k
 from recon.mesh.mesh import Mesh
+from recon.normals.estimate import spatial_order
 
 #: default ``tol`` as a fraction of the mesh's bounding-box diagonal
 DEFAULT_RELATIVE_TOL = 1e-9
@@ -80,7 +81,7 @@ def triangles_intersect(a, b, *, tol: float | None = None) -> bool:
         tol = default_tol(np.vstack([A, B]))
     if not (tol >= 0.0 and math.isfinite(tol)):
         raise InvalidInputError(f"triangles_intersect: tol must be a finite length >= 0, got {tol}")
-    return bool(_k.tri_tri(A, B, float(tol)))
+    return bool(_k.tri_tri(np.stack([A, B]), float(tol)))
 
 
 def self_intersections(vertices, faces, *, tol: float | None = None) -> np.ndarray:
@@ -104,7 +105,7 @@ def self_intersections(vertices, faces, *, tol: float | None = None) -> np.ndarr
     mesh = Mesh(vertices, faces)
     validate_mesh(mesh)
     v = np.ascontiguousarray(mesh.vertices, dtype=np.float64)
-    f = mesh.faces
+    f = np.ascontiguousarray(mesh.faces, dtype=np.int64)
     if tol is None:
         tol = default_tol(v)
     if not (tol >= 0.0 and math.isfinite(tol)):
@@ -113,24 +114,21 @@ def self_intersections(vertices, faces, *, tol: float | None = None) -> np.ndarr
         return np.zeros((0, 2), dtype=np.int64)
     if len(f) >= 2**31:
         raise InvalidInputError(f"self_intersections: {len(f)} faces, at most 2**31 - 1 supported")
-    tri = np.ascontiguousarray(v[f])  # (F, 3, 3)
-    lo = tri.min(axis=1)
-    hi = tri.max(axis=1)
+    order = spatial_order(v[f[:, 0]])  # faces in Morton order: a cell's faces sit together in memory
+    tri = np.ascontiguousarray(v[f[order]])  # (F, 3, 3)
+    lo, hi = _k.face_boxes(tri)
     origin = lo.min(axis=0)
     extent = float((hi.max(axis=0) - origin).max())
     if extent == 0.0:
         return np.zeros((0, 2), dtype=np.int64)  # every corner at one point: all faces degenerate
     h = max(float((hi - lo).max(axis=1).mean()), extent * 2.0**-20)
-    while True:
-        first = np.floor((lo - origin) / h)
-        n_cells = float(np.prod(np.floor((hi - origin) / h) - first + 1, axis=1).sum())
-        if n_cells <= _MAX_CELLS_PER_FACE * len(f):
-            break
+    while (n_cells := _k.count_cells(lo, hi, origin, h)) > _MAX_CELLS_PER_FACE * len(f):
         h *= 2.0
     dims = (np.floor((hi.max(axis=0) - origin) / h) + 1).astype(np.int64)
-    nbits = max(1, int(math.ceil(math.log2(n_cells))))
+    nbits = max(1, int(math.ceil(math.log2(max(n_cells / 32, 2)))))  # 64-cell blocks: ~2 buckets per entry
     start, cell_key, face = _k.bin_faces(lo, hi, origin, h, dims, nbits)
     pairs = _k.grid_pairs(start, cell_key, face, tri, lo, hi, origin, h, dims, float(tol))
+    pairs = np.sort(order[pairs], axis=1)
     if len(pairs):
         pairs = pairs[np.lexsort((pairs[:, 1], pairs[:, 0]))]
     return pairs
