@@ -104,7 +104,7 @@ def prepare_normals(cloud, cfg: PipelineConfig, *, return_neighbors: bool = Fals
     (``knn(points, normals.k)``) when the estimation computed it, else None.
     """
     from recon.normals.estimate import complete_normals, estimate_normals
-    from recon.normals.orient import orient_normals
+    from recon.normals.orient import check_outward, orient_normals
 
     ncfg = cfg.normals
     points = cloud.points
@@ -130,6 +130,15 @@ def prepare_normals(cloud, cfg: PipelineConfig, *, return_neighbors: bool = Fals
         )
     if mode == "keep":
         info.update(method="keep", components=None, flips=0, conflicting_edges=None)
+        if given:  # the file's orientation is checked by the outward test, not trusted blindly
+            if neighbors is None:
+                from recon.normals.estimate import knn
+
+                neighbors = knn(points, ncfg.k)  # the SDF stage reuses it
+            normals, cinfo = check_outward(points, normals, k=ncfg.k, neighbors=neighbors)
+            info.update(cinfo)
+            if cinfo["file_normals_flipped"]:
+                info["flips"] = cinfo["file_normals_flipped_points"]
         return (normals, info, neighbors) if return_neighbors else (normals, info)
     if mode == "viewpoint":
         normals, oinfo = orient_normals(
@@ -397,6 +406,17 @@ def reconstruct(
             topology = analyze_mesh(mesh)
 
     notes: list[str] = []
+    if normals_info.get("file_normals_flipped"):
+        notes.append(
+            f"the file's normals pointed inward ({normals_info['file_normals_flipped_points']} of "
+            f"{cloud.n_points} points, {normals_info['file_normals_components_flipped']} part(s)): they were "
+            "flipped so that the mesh faces outward"
+        )
+    if normals_info.get("file_normals_reoriented"):
+        notes.append(
+            f"the file's normals are not consistently oriented ({normals_info['file_normals_conflicting_share']:.0%} "
+            "of neighbour pairs disagree): they were oriented anew by propagation"
+        )
     if not grid.info.get("seal_faithful", True):
         notes.append(
             f"close_holes: the holes are wider than the seal can follow (a morphological closing of "

@@ -169,3 +169,65 @@ def orient_normals(points, normals, *, k: int = 16, viewpoints=None, view_direct
     result = np.empty_like(out)
     result[order] = out
     return result, info
+
+
+#: share of the kNN edges whose normals disagree above which given normals count as inconsistent
+#: (not oriented at all) and are oriented anew; a clean oriented scan has well under 1%
+INCONSISTENT_SHARE = 0.1
+
+
+def check_outward(points, normals, *, k: int = 16, neighbors=None):
+    """Check normals that came oriented (from a file): flip the parts that point inward.
+
+    The same outward test as :func:`orient_normals` applies to each connected part of the kNN
+    graph (the extreme points along 26 directions vote): a part whose normals point into the
+    volume it encloses is flipped whole.  Normals that disagree on more than
+    ``INCONSISTENT_SHARE`` of the kNN edges are not an orientation to keep: they are oriented
+    anew by propagation (``orient_normals``, "mst").
+
+    Parameters
+    ----------
+    points : (N, 3) float64
+    normals : (N, 3) float
+        Nonzero and finite (normalised here).
+    k : int, default: 16
+    neighbors : (N, k + 1) int, optional
+        ``knn(points, k)`` when the caller has it.
+
+    Returns
+    -------
+    normals : (N, 3) float64
+        Unit length.
+    info : dict
+        ``file_normals_flipped`` (bool: some part pointed inward and was flipped),
+        ``file_normals_flipped_points``, ``file_normals_components`` (parts of the kNN graph)
+        and ``file_normals_components_flipped``, ``file_normals_conflicting_share`` (kNN edges
+        disagreeing as given, counted once each, over ``N * k``), ``file_normals_reoriented`` (bool: inconsistent, oriented anew;
+        then ``orient_normals``' info keys too).
+    """
+    from scipy.sparse import csr_matrix
+    from scipy.sparse.csgraph import connected_components
+
+    pts = _as_points(points, k, "check_outward")
+    n = len(pts)
+    nrm = _unit_normals(normals, n, "check_outward")
+    nbr = knn(pts, k) if neighbors is None else check_neighbors(neighbors, n, k + 1, name="check_outward: neighbors")
+    n_edges = max(1, n * k)
+    share = _conflicts(nrm, nbr) / n_edges
+    info: dict = {"file_normals_conflicting_share": float(share)}
+    if share > INCONSISTENT_SHARE:
+        out, oinfo = orient_normals(pts, nrm, k=k, neighbors=nbr)
+        info.update(oinfo)
+        info.update(file_normals_reoriented=True, file_normals_flipped=False, file_normals_flipped_points=0)
+        return out, info
+    rows = np.repeat(np.arange(n, dtype=np.int32), nbr.shape[1])
+    graph = csr_matrix((np.ones(rows.size, dtype=np.int8), (rows, nbr.ravel())), shape=(n, n))
+    ncomp, label = connected_components(graph, directed=False)
+    votes = _kernels.extreme_votes(pts, nrm, label.astype(np.int64), int(ncomp), _DIRS)
+    comp_flip = votes < 0
+    flip = comp_flip[label]
+    out = np.where(flip[:, None], -nrm, nrm)
+    info.update(file_normals_reoriented=False, file_normals_flipped=bool(flip.any()),
+                file_normals_flipped_points=int(flip.sum()), file_normals_components=int(ncomp),
+                file_normals_components_flipped=int(comp_flip.sum()))
+    return out, info
