@@ -10,6 +10,13 @@ adds a self-intersection test; it is compared only against recon with
 Usage::
 
     .venv/bin/python benchmarks/bench_topology.py [--level 8] [--repeats 3] [--self-intersections]
+    .venv/bin/python benchmarks/bench_topology.py --compare-self-intersections [--faces 300000 1500000]
+
+``--compare-self-intersections``: recon's own test (:mod:`recon.mesh.intersect`) against pymeshlab's
+``compute_selection_by_self_intersections_per_face`` and Open3D's ``is_self_intersecting`` on a
+marching-cubes torus (no real crossing) of about each ``--faces`` count, rotated; Open3D's test
+compares all pairs of triangles, so it is skipped above ``--o3d-max-faces`` (said so).  Printed:
+times, ratios, and the faces / pairs each reports (every one a false positive here).
 
 The mesh is an icosphere, ``20 * 4**level`` faces (level 8: 1,310,720), vertices
 and faces shuffled so that neither side profits from a cache-friendly order.
@@ -43,12 +50,71 @@ def timed(fn, repeats):
     return statistics.median(ts), out
 
 
+def mc_torus(n_faces: int, seed: int = 1) -> Mesh:
+    """A marching-cubes torus (R = 0.6, r = 0.25) of about ``n_faces`` faces, rotated at random."""
+    from recon.extract.marching_cubes import marching_cubes
+
+    n = int(round(np.sqrt(n_faces / 4.2)))  # faces ~ 4.2 n**2 for this torus in [-1, 1]^3
+    x = np.linspace(-1, 1, n)
+    X, Y, Z = np.meshgrid(x, x, x, indexing="ij", sparse=True)
+    field = np.sqrt((np.sqrt(X**2 + Y**2) - 0.6) ** 2 + Z**2) - 0.25
+    m = marching_cubes(field, 0.0, spacing=(x[1] - x[0],) * 3, origin=(-1.0, -1.0, -1.0))
+    q, r = np.linalg.qr(np.random.default_rng(seed).normal(size=(3, 3)))
+    return Mesh(m.vertices @ (q * np.sign(np.diag(r))).T, m.faces)
+
+
+def compare_self_intersections(face_counts, o3d_max_faces):
+    import open3d as o3d
+    import pymeshlab
+
+    from recon.mesh.intersect import intersecting_faces, self_intersections
+
+    self_intersections(np.eye(4)[:, :3], np.array([[0, 1, 2], [1, 2, 3]]))  # compile outside the timing
+    for target in face_counts:
+        mesh = mc_torus(target)
+        rep = check_mesh(mesh)
+        print(f"\nmarching-cubes torus, rotated: V {mesh.n_vertices:,}  F {mesh.n_faces:,}  "
+              f"watertight={rep.watertight} genus={rep.genus}")
+        t_check, _ = timed(lambda: check_mesh(mesh), 1)
+        t_ours, pairs = timed(lambda: self_intersections(mesh.vertices, mesh.faces), 1)
+        ours_f = intersecting_faces(pairs)
+        print(f"recon check_mesh (without self-intersections)          {t_check:8.3f} s")
+        print(f"recon self_intersections                               {t_ours:8.3f} s  "
+              f"{len(pairs)} pairs, {len(ours_f)} faces  ({mesh.n_faces / t_ours:,.0f} faces/s, "
+              f"{t_ours / t_check:.2f}x check_mesh)")
+
+        def meshlab():
+            ms = pymeshlab.MeshSet()
+            ms.add_mesh(pymeshlab.Mesh(vertex_matrix=mesh.vertices, face_matrix=mesh.faces.astype(np.int32)))
+            ms.compute_selection_by_self_intersections_per_face()
+            return np.flatnonzero(ms.current_mesh().face_selection_array())
+
+        t_ml, ml_f = timed(meshlab, 1)
+        print(f"pymeshlab self_intersections_per_face                  {t_ml:8.3f} s  {len(ml_f)} faces  "
+              f"(ratio recon / pymeshlab {t_ours / t_ml:.2f})")
+        if mesh.n_faces > o3d_max_faces:
+            print(f"open3d is_self_intersecting                            skipped: all pairs of "
+                  f"{mesh.n_faces:,} faces (above --o3d-max-faces {o3d_max_faces:,}) would take hours")
+            continue
+        om = o3d.geometry.TriangleMesh(o3d.utility.Vector3dVector(mesh.vertices),
+                                       o3d.utility.Vector3iVector(mesh.faces.astype(np.int32)))
+        t_o3d, o3d_pairs = timed(lambda: np.asarray(om.get_self_intersecting_triangles()), 1)
+        print(f"open3d get_self_intersecting_triangles                 {t_o3d:8.3f} s  {len(o3d_pairs)} pairs  "
+              f"(ratio recon / open3d {t_ours / t_o3d:.3f})")
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser()
     ap.add_argument("--level", type=int, default=8)
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--self-intersections", action="store_true")
+    ap.add_argument("--compare-self-intersections", action="store_true")
+    ap.add_argument("--faces", type=int, nargs="+", default=[50_000, 300_000, 1_500_000])
+    ap.add_argument("--o3d-max-faces", type=int, default=100_000)
     a = ap.parse_args(argv)
+    if a.compare_self_intersections:
+        compare_self_intersections(a.faces, a.o3d_max_faces)
+        return
     import open3d as o3d
 
     s = icosphere(a.level)

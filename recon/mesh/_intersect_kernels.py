@@ -342,7 +342,7 @@ def bin_faces(lo, hi, origin, h, dims, nbits):
 
 
 @njit(cache=True)
-def _bucket(b, start, cell_key, face, tri, lo, hi, origin, h, dims, tol, W, out, n_out):
+def _bucket(b, start, cell_key, face, tri, lo, hi, cell0, dims, tol, W, out, n_out):
     """Decide the pairs of bucket ``b``; write the first ``n_out`` hits into ``out``; return the hit count."""
     hits = 0
     for x in range(start[b], start[b + 1]):
@@ -358,9 +358,9 @@ def _bucket(b, start, cell_key, face, tri, lo, hi, origin, h, dims, tol, W, out,
                     or lo[i, 2] > hi[j, 2] or lo[j, 2] > hi[i, 2]):
                 continue
             # decide the pair once: in the cell of the low corner of the boxes' overlap
-            ci = int(math.floor((max(lo[i, 0], lo[j, 0]) - origin[0]) / h))
-            cj = int(math.floor((max(lo[i, 1], lo[j, 1]) - origin[1]) / h))
-            ck = int(math.floor((max(lo[i, 2], lo[j, 2]) - origin[2]) / h))
+            ci = max(cell0[i, 0], cell0[j, 0])
+            cj = max(cell0[i, 1], cell0[j, 1])
+            ck = max(cell0[i, 2], cell0[j, 2])
             if (ci * dims[1] + cj) * dims[2] + ck != key:
                 continue
             for k in range(3):
@@ -382,13 +382,18 @@ _CHUNK = 4096  # buckets per parallel task (one work array each)
 def grid_pairs(start, cell_key, face, tri, lo, hi, origin, h, dims, tol):
     """The intersecting face pairs ``(P, 2)`` int64 (``i < j``), in bucket order (the caller sorts)."""
     nb = start.shape[0] - 1
+    F = lo.shape[0]
+    cell0 = np.empty((F, 3), dtype=np.int64)  # each box's low cell
+    for t in prange(F):
+        for c in range(3):
+            cell0[t, c] = int(math.floor((lo[t, c] - origin[c]) / h))
     counts = np.zeros(nb, dtype=np.int64)
     dummy = np.empty((0, 2), dtype=np.int64)
     n_chunks = (nb + _CHUNK - 1) // _CHUNK
     for c in prange(n_chunks):
         W = np.empty((2, 3, 3))
         for b in range(c * _CHUNK, min(nb, (c + 1) * _CHUNK)):
-            counts[b] = _bucket(b, start, cell_key, face, tri, lo, hi, origin, h, dims, tol, W, dummy, 0)
+            counts[b] = _bucket(b, start, cell_key, face, tri, lo, hi, cell0, dims, tol, W, dummy, 0)
     offs = np.zeros(nb + 1, dtype=np.int64)
     for b in range(nb):
         offs[b + 1] = offs[b] + counts[b]
@@ -397,6 +402,6 @@ def grid_pairs(start, cell_key, face, tri, lo, hi, origin, h, dims, tol):
     for q in prange(hit.shape[0]):
         b = hit[q]
         W = np.empty((2, 3, 3))
-        _bucket(b, start, cell_key, face, tri, lo, hi, origin, h, dims, tol, W, pairs[offs[b]:offs[b + 1]],
+        _bucket(b, start, cell_key, face, tri, lo, hi, cell0, dims, tol, W, pairs[offs[b]:offs[b + 1]],
                 counts[b])
     return pairs

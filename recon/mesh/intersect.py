@@ -102,7 +102,10 @@ def self_intersections(vertices, faces, *, tol: float | None = None) -> np.ndarr
     """
     from recon.mesh.topology import validate_mesh
 
-    mesh = Mesh(vertices, faces)
+    try:
+        mesh = Mesh(np.asarray(vertices), np.asarray(faces))
+    except ValueError as exc:
+        raise InvalidInputError(f"self_intersections: {exc}") from None
     validate_mesh(mesh)
     v = np.ascontiguousarray(mesh.vertices, dtype=np.float64)
     f = np.ascontiguousarray(mesh.faces, dtype=np.int64)

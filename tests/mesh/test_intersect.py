@@ -160,4 +160,6 @@ def test_bad_input_is_refused():
         self_intersections(np.array([[0, 0, np.nan], [1, 0, 0], [0, 1, 0]]), np.array([[0, 1, 2]]))
     with pytest.raises(InvalidInputError):
         self_intersections(T, np.array([[0, 1, 3]]))
+    with pytest.raises(InvalidInputError):
+        self_intersections(np.zeros((3, 2)), np.array([[0, 1, 2]]))
     assert self_intersections(np.zeros((0, 3)), np.zeros((0, 3), dtype=np.int64)).shape == (0, 2)
