@@ -14,7 +14,8 @@ Usage::
 
 ``--compare-self-intersections``: recon's own test (:mod:`recon.mesh.intersect`) against pymeshlab's
 ``compute_selection_by_self_intersections_per_face`` and Open3D's ``is_self_intersecting`` on a
-marching-cubes torus (no real crossing) of about each ``--faces`` count, rotated; Open3D's test
+marching-cubes torus and on an icosphere subdivided twice by flat midpoints (coplanar neighbours),
+both rotated and without any real crossing, of about each ``--faces`` count; Open3D's test
 compares all pairs of triangles, so it is skipped above ``--o3d-max-faces`` (said so).  Printed:
 times, ratios, and the faces / pairs each reports (every one a false positive here).
 
@@ -63,6 +64,15 @@ def mc_torus(n_faces: int, seed: int = 1) -> Mesh:
     return Mesh(m.vertices @ (q * np.sign(np.diag(r))).T, m.faces)
 
 
+def subdivided_icosphere(n_faces: int, seed: int = 1) -> Mesh:
+    """An icosphere twice subdivided by flat midpoints (coplanar neighbours), rotated: ~``n_faces``."""
+    from tests.mesh.test_intersect import midpoint_subdivide, rotation
+
+    level = max(0, int(round(np.log(n_faces / 320) / np.log(4))))
+    s = icosphere(level)
+    return midpoint_subdivide(Mesh(s.vertices @ rotation(seed).T, s.faces), 2)
+
+
 def compare_self_intersections(face_counts, o3d_max_faces):
     import open3d as o3d
     import pymeshlab
@@ -70,10 +80,12 @@ def compare_self_intersections(face_counts, o3d_max_faces):
     from recon.mesh.intersect import intersecting_faces, self_intersections
 
     self_intersections(np.eye(4)[:, :3], np.array([[0, 1, 2], [1, 2, 3]]))  # compile outside the timing
-    for target in face_counts:
-        mesh = mc_torus(target)
+    for target, (shape, make) in ((t, s) for t in face_counts for s in (
+            ("marching-cubes torus, rotated", mc_torus),
+            ("icosphere subdivided twice by midpoints, rotated", subdivided_icosphere))):
+        mesh = make(target)
         rep = check_mesh(mesh)
-        print(f"\nmarching-cubes torus, rotated: V {mesh.n_vertices:,}  F {mesh.n_faces:,}  "
+        print(f"\n{shape}: V {mesh.n_vertices:,}  F {mesh.n_faces:,}  "
               f"watertight={rep.watertight} genus={rep.genus}")
         t_check, _ = timed(lambda: check_mesh(mesh), 1)
         t_ours, pairs = timed(lambda: self_intersections(mesh.vertices, mesh.faces), 1)
