@@ -22,9 +22,12 @@ within ``tol``; if one face lies within ``tol`` of the other's plane the pair is
 decided in that plane (proper edge crossings, a corner or the centroid strictly inside the other,
 each by more than ``tol``); otherwise the two segments where each face meets the other's plane
 (both on the planes' common line) must overlap by more than ``tol``.  The default ``tol`` is
-``DEFAULT_RELATIVE_TOL`` (1e-9) times the diagonal of the mesh's bounding box: far above float64
-rounding (1e-16 relative), which is what makes exactly coplanar neighbours read as coplanar after
-a rotation, and far below any crossing that matters.
+``DEFAULT_RELATIVE_TOL`` (1e-12) times the diagonal of the mesh's bounding box: above float64
+rounding (1e-16 relative, amplified up to ~1e3 by sliver normals), which is what makes exactly
+coplanar neighbours read as coplanar after a rotation, and small because snapping is not free: a
+corner snapped onto a plane it misses by more than rounding can turn a near-coplanar sliver that
+only touches its neighbour at a shared corner into a reported crossing (1e-9 did so on 16 pairs of
+a 1.5M-face marching-cubes sphere; 1e-12 gives none).
 
 Broad phase: a uniform grid whose cell is about the mean face box (doubled until the faces cover
 at most 16 cells each on average); each face is put in every cell its box overlaps, cells are
@@ -46,7 +49,7 @@ from recon.mesh.mesh import Mesh
 from recon.normals.estimate import spatial_order
 
 #: default ``tol`` as a fraction of the mesh's bounding-box diagonal
-DEFAULT_RELATIVE_TOL = 1e-9
+DEFAULT_RELATIVE_TOL = 1e-12
 
 _MAX_CELLS_PER_FACE = 16  # average cells per face box the grid allows before it coarsens
 

@@ -163,3 +163,31 @@ def test_bad_input_is_refused():
     with pytest.raises(InvalidInputError):
         self_intersections(np.zeros((3, 2)), np.array([[0, 1, 2]]))
     assert self_intersections(np.zeros((0, 3)), np.zeros((0, 3), dtype=np.int64)).shape == (0, 2)
+
+
+def test_regression_false_self_intersection_snapped_sliver():
+    # two pairs of neighbours from a 1.5M-face marching-cubes sphere (grid 505^3, r = 0.8), each a
+    # near-coplanar sliver sharing one corner with its neighbour; exactly, one of each pair lies on
+    # one side of the other's plane (its corners 1.5e-9 and 2.3e-9 off it), so they meet only at the
+    # shared corner.  Snapping those corners onto the plane (the old 1e-9 relative tolerance) made
+    # them cross.
+    pairs = [
+        ([[-0.47619047619047805, -0.46061692285702216, -0.4484126984127004],
+          [-0.47619047619047805, -0.4642857142857162, -0.4446132743037783],
+          [-0.480158730158732, -0.46031746031746223, -0.44447199543525673]],
+         [[-0.4763481128793601, -0.4642857142857162, -0.4444444444444464],
+          [-0.480158730158732, -0.46034406665530203, -0.4444444444444464],
+          [-0.480158730158732, -0.46031746031746223, -0.44447199543525673]]),
+        ([[-0.45634159249104733, -0.5436507936507953, -0.3690476190476213],
+          [-0.4523809523809543, -0.5469498609537623, -0.3690476190476213],
+          [-0.4563492063492083, -0.5436507936507953, -0.36903819176497]],
+         [[-0.4523809523809543, -0.5476190476190492, -0.36805232955149325],
+          [-0.45478334209679316, -0.5476190476190492, -0.36507936507936734],
+          [-0.4563492063492083, -0.5436507936507953, -0.36903819176497]]),
+    ]
+    tol = 1e-12 * 2 * 3**0.5  # the default on that mesh (its box is [-0.8, 0.8]^3, about)
+    for a, b in pairs:
+        assert not triangles_intersect(a, b, tol=tol)
+        assert not triangles_intersect(b, a, tol=tol)
+        v = np.array(a + b)
+        assert self_intersections(v, np.array([[0, 1, 2], [3, 4, 5]])).shape == (0, 2)
