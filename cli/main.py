@@ -25,6 +25,7 @@ import importlib
 import os
 import signal
 import sys
+import warnings
 
 from recon.errors import (
     InvalidInputError,
@@ -53,7 +54,7 @@ COMMANDS = {
     "batch": "cli.batch",
 }
 
-# the commands that run numba kernels: a cold cache is compiled first, with one line on stderr
+# the commands that run numba kernels: on a cold cache, one line on stderr says that they compile
 COMPILING_COMMANDS = frozenset({"reconstruct", "check", "sweep", "batch"})
 
 
@@ -119,6 +120,10 @@ class _ClosedStdout:
 def main(argv: list[str] | None = None) -> int:
     from recon.io._atomic import raise_on_signals, restore_signals
 
+    # numpy's floating-point warnings (overflow in a product on 1e300 coordinates...) are not for the
+    # user's screen: every stage checks its inputs and results and says what is wrong in one line
+    warnings.simplefilter("ignore", RuntimeWarning)
+
     try:
         parser = build_parser()
         args = parser.parse_args(argv)
@@ -140,9 +145,9 @@ def _run(args) -> int:
         if sys.stderr is None:  # (print(file=None) would write to stdout)
             sys.stderr = open(os.devnull, "w")
         if args.command in COMPILING_COMMANDS:
-            from recon.warmup import ensure_compiled
+            from recon.warmup import announce_compilation
 
-            ensure_compiled()
+            announce_compilation()
         code = int(args.run(args) or 0)
         sys.stdout.flush()
         return code

@@ -13,6 +13,7 @@ the README, section "The run report").
 from __future__ import annotations
 
 import math
+import os
 import resource
 import time
 from dataclasses import dataclass, field
@@ -23,7 +24,7 @@ import numpy as np
 
 from recon import __version__
 from recon.config import PipelineConfig
-from recon.errors import InvalidInputError, NoSurfaceError
+from recon.errors import InvalidInputError, NoSurfaceError, ReconError, ReconIOError
 from recon.mesh.mesh import Mesh
 
 MESH_SUFFIXES = (".ply", ".obj", ".stl", ".off")
@@ -88,6 +89,15 @@ def check_output_path(output: str | Path) -> Path:
         )
     if output.is_dir():
         raise InvalidInputError(f"{output}: is a directory, expected a mesh file path")
+    # the folder must be writable now, not after minutes of work: the nearest existing ancestor
+    # (the write creates the missing folders below it)
+    folder = output.absolute().parent
+    while not folder.exists() and folder != folder.parent:
+        folder = folder.parent
+    if not folder.is_dir():
+        raise ReconIOError(f"{output}: cannot be written: {folder} is not a folder")
+    if not os.access(folder, os.W_OK | os.X_OK):
+        raise ReconIOError(f"{output}: cannot be written: no permission to write in {folder}")
     return output
 
 
@@ -323,6 +333,24 @@ def reconstruct(
     ReconResult
         ``.mesh``, ``.grid`` (the sampled :class:`~recon.sdf.grid.SDFGrid`) and ``.report``.
     """
+    try:
+        return _reconstruct(source, output, config)
+    except ReconError as exc:
+        raise _naming(exc, getattr(source, "source", None) or source) from exc.__cause__
+
+
+def _naming(exc: ReconError, source) -> ReconError:
+    """``exc`` with its message led by the input's name, when a stage's message does not already say it."""
+    name = str(source) if source not in (None, "") else ""
+    text = str(exc)
+    if not name or text.startswith(name) or not isinstance(source, (str, os.PathLike)):
+        return exc
+    named = type(exc)(f"{name}: {text}")
+    named.__traceback__ = exc.__traceback__
+    return named
+
+
+def _reconstruct(source, output, config) -> ReconResult:
     from recon.extract.marching_cubes import marching_cubes
     from recon.io.points import PointCloud, clean_points, read_points
     from recon.sdf.grid import check_scale, sample_sdf
@@ -407,10 +435,10 @@ def reconstruct(
             else:
                 mesh = marching_cubes(grid.values, 0.0, spacing=(h, h, h), origin=grid.origin)
         except (InvalidInputError, NoSurfaceError) as exc:
+            # level 0 outside the field's range: the distance never changes sign, i.e. no surface
             mixture = [n for n in notes if n.startswith("mixture of scales")]
-            if not mixture:
-                raise
-            raise type(exc)(f"{cloud.source or 'points'}: no surface was extracted ({exc}); {mixture[0]}") from exc
+            why = f"no surface was extracted: the signed distance never crosses zero ({exc})"
+            raise NoSurfaceError(f"{why}; {mixture[0]}" if mixture else why) from exc
 
     validation: dict[str, Any] = {}
     with timer.stage("validate"):

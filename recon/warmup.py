@@ -8,17 +8,17 @@ here:
 * :func:`compile_kernels` runs every stage on tiny inputs (a regular grid, the
   octree, hole closing, the trim and the checks), so that the setup script
   (``scripts/setup.sh``) and ``python -m recon.warmup`` fill the cache once;
-* :func:`ensure_compiled` is called by the command line before a run: when the
-  cache has not been filled for these kernel sources, it prints one line on
-  stderr ("compiling kernels, once, about N s") and compiles them all, instead
-  of a silent wait (and of compiling again later for a stage not yet used).
+* :func:`announce_compilation` is called by the command line before a run: it
+  listens to numba's compile events and prints one line on stderr ("compiling
+  kernels, once, about N s") when the first of recon's kernels starts
+  compiling, instead of a silent wait.  A warm run prints nothing.
 
-The cache is judged warm by a marker file written after a full
-:func:`compile_kernels`: it is keyed by the
-recon version, the numba and Python versions and a digest of every kernel
-source file, so an upgraded or edited recon is judged cold again.  The marker
-lives where numba keeps its cache: ``$NUMBA_CACHE_DIR`` when set, otherwise
-the ``__pycache__`` folder of the ``recon`` package (numba's default place).
+The setup script skips the warm-up when a marker file written by a full
+:func:`compile_kernels` is there: it is keyed by the recon version, the numba
+and Python versions and a digest of every kernel source file, so an upgraded
+or edited recon is warmed again.  The marker lives where numba keeps its
+cache: ``$NUMBA_CACHE_DIR`` when set, otherwise the ``__pycache__`` folder of
+the ``recon`` package (numba's default place).
 """
 
 from __future__ import annotations
@@ -91,35 +91,58 @@ def mark_warm() -> None:
         pass
 
 
-def _writable(folder: Path) -> bool:
-    probe = folder
-    while not probe.exists() and probe != probe.parent:
-        probe = probe.parent
-    return os.access(probe, os.W_OK)
+class _CompileNotice:
+    """numba event listener: one line on stderr when the first of recon's kernels starts compiling."""
+
+    def __init__(self, stream):
+        self.stream = stream
+        self.said = False
+
+    def on_start(self, event) -> None:
+        if self.said:
+            return
+        data = event.data if isinstance(event.data, dict) else {}
+        func = getattr(data.get("dispatcher"), "py_func", None)
+        if not str(getattr(func, "__module__", "")).startswith("recon"):
+            return
+        self.said = True
+        import recon
+
+        if getattr(recon, "KERNEL_CACHE", "") == "uncached":
+            text = (f"recon: compiling kernels (about {COMPILE_SECONDS} s): no folder for their cache can be "
+                    "written, so every run compiles them; set NUMBA_CACHE_DIR to a writable folder")
+        else:
+            text = f"recon: compiling kernels, once, about {COMPILE_SECONDS} s (later runs start at once)"
+        try:
+            print(text, file=self.stream if self.stream is not None else sys.stderr, flush=True)
+        except (OSError, ValueError):
+            pass
+
+    def on_end(self, event) -> None:
+        pass
 
 
-def ensure_compiled(stream=None) -> bool:
-    """Before a command: compile every kernel now, saying so in one line, when the cache is cold.
+def announce_compilation(stream=None) -> _CompileNotice:
+    """Say so, once, when a run is about to wait for numba to compile one of recon's kernels.
 
-    Returns whether it compiled.  Where the cache folder cannot be written (numba then compiles on every
-    run), it only says so, once per run, and leaves compilation to first use.
+    A kernel loaded from the cache starts no compilation, so a warm run prints nothing; a cold one
+    prints the line at the moment compiling starts (after the inputs were read and checked: a bad
+    file is refused at once, without waiting for kernels it would never use).
     """
-    stream = stream if stream is not None else sys.stderr
-    try:
-        if is_warm():
-            return False
-        folder = _marker_dir()
-        if not _writable(folder):
-            print(f"recon: compiling kernels on use (about {COMPILE_SECONDS} s): their cache folder {folder} "
-                  "cannot be written, so every run compiles; set NUMBA_CACHE_DIR to a writable folder",
-                  file=stream, flush=True)
-            return False
-    except Exception:  # the notice must never be what fails a run
-        return False
-    print(f"recon: compiling kernels, once, about {COMPILE_SECONDS} s (later runs start at once)",
-          file=stream, flush=True)
-    compile_kernels()
-    return True
+    global _LISTENER
+    if _LISTENER is None:
+        from numba.core import event
+
+        class Listener(_CompileNotice, event.Listener):
+            pass
+
+        _LISTENER = Listener(stream)
+        event.register("numba:compile", _LISTENER)
+    _LISTENER.stream, _LISTENER.said = stream, False
+    return _LISTENER
+
+
+_LISTENER = None  # one listener per process, however many commands run in it (the tests call main())
 
 
 def compile_kernels(*, verbose: bool = False) -> float:

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import io
+import types
 
 import numba  # noqa: F401  (imported first: numba reads NUMBA_CACHE_DIR once, at import)
 import pytest
@@ -36,30 +37,49 @@ def test_cache_key_follows_the_kernel_sources(tmp_path, monkeypatch):
     assert warmup.cache_key() != before
 
 
-def test_ensure_compiled_compiles_once_and_says_so(marker_dir, monkeypatch):
-    calls = []
-    monkeypatch.setattr(warmup, "compile_kernels", lambda: (calls.append(1), warmup.mark_warm()))
+def _fresh_kernel(module: str):
+    """A new numba function whose module is ``module`` (never compiled, never cached)."""
+    namespace: dict = {"__name__": module}
+    exec("def probe(x):\n    return x + 1\n", namespace)
+    return numba.njit(namespace["probe"])
+
+
+def test_compiling_a_recon_kernel_is_said_once():
     err = io.StringIO()
-    assert warmup.ensure_compiled(err) is True
-    assert err.getvalue().count("\n") == 1 and "compiling kernels, once" in err.getvalue()
-    assert warmup.marker_path().parent == marker_dir and warmup.is_warm()
+    warmup.announce_compilation(err)
+    assert _fresh_kernel("recon._probe_a")(1) == 2
+    assert _fresh_kernel("recon._probe_b")(2) == 3
+    assert err.getvalue().count("\n") == 1
+    assert err.getvalue().startswith("recon: compiling kernels, once, about")
+
+
+def test_other_compilations_and_warm_runs_say_nothing():
+    err = io.StringIO()
+    warmup.announce_compilation(err)
+    assert _fresh_kernel("somebody_else")(1) == 2  # not recon's
+    kernel = _fresh_kernel("recon._probe_c")
+    kernel(1)
     err2 = io.StringIO()
-    assert warmup.ensure_compiled(err2) is False
-    assert err2.getvalue() == "" and calls == [1]
+    warmup.announce_compilation(err2)  # the next command in this process
+    assert kernel(5) == 6  # already compiled: no compile event
+    assert "somebody" not in err.getvalue() and err2.getvalue() == ""
 
 
-def test_unwritable_cache_folder_is_said_not_compiled_twice(tmp_path, monkeypatch):
-    blocker = tmp_path / "a-file"
-    blocker.write_text("")
-    monkeypatch.setenv("NUMBA_CACHE_DIR", str(blocker / "cache"))  # under a file: can never be created
-    monkeypatch.setattr(warmup, "_writable", lambda folder: False)
-    monkeypatch.setattr(warmup, "compile_kernels", lambda: pytest.fail("must not precompile without a cache"))
+def test_uncached_kernels_are_said_to_compile_every_run(monkeypatch):
+    import recon
+
+    monkeypatch.setattr(recon, "KERNEL_CACHE", "uncached", raising=False)
     err = io.StringIO()
-    assert warmup.ensure_compiled(err) is False
-    assert "cannot be written" in err.getvalue() and "NUMBA_CACHE_DIR" in err.getvalue()
+    notice = warmup._CompileNotice(err)
+    event = types.SimpleNamespace(data={"dispatcher": types.SimpleNamespace(
+        py_func=types.SimpleNamespace(__module__="recon.sdf._kernels"))})
+    notice.on_start(event)
+    notice.on_start(event)
+    assert err.getvalue().count("\n") == 1 and "every run compiles" in err.getvalue()
 
 
 def test_compile_kernels_runs_every_stage_and_marks_warm(marker_dir):
+    assert not warmup.is_warm()
     seconds = warmup.compile_kernels()
     assert seconds > 0
-    assert warmup.is_warm()
+    assert warmup.is_warm() and warmup.marker_path().parent == marker_dir

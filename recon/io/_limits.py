@@ -20,6 +20,23 @@ from recon.errors import ReconIOError, ResourceLimitError
 CLOUD_BYTES_PER_POINT = 8 * 3 * 4
 
 
+def open_regular(path):
+    """Open ``path`` for binary reading without blocking on a FIFO, refusing what is not a regular file.
+
+    ``open()`` on a named pipe waits for a writer, forever; opening with ``O_NONBLOCK`` returns at once
+    (the flag does nothing to a regular file's reads), and the type is then checked on the open file.
+    """
+    fd = os.open(path, os.O_RDONLY | os.O_NONBLOCK | getattr(os, "O_CLOEXEC", 0))
+    try:
+        if not stat.S_ISREG(os.fstat(fd).st_mode):
+            raise ReconIOError(f"{path}: not a regular file (a device, pipe, socket or folder)")
+        os.set_blocking(fd, True)
+        return os.fdopen(fd, "rb")
+    except BaseException:
+        os.close(fd)
+        raise
+
+
 def regular_file_size(fh, path) -> int:
     """The size of an open file, refusing what is not a regular file (a FIFO, /dev/zero, a
     terminal: their reads need not end)."""

@@ -259,6 +259,8 @@ def _uniform_lists(raw, offset, el, endian, path, want_list):
             pos += np.dtype(p[1]).itemsize
         else:
             k = _read_count(raw, pos, p[1], endian, el, 0, path)
+            if pos + np.dtype(p[1]).itemsize + k * np.dtype(p[2]).itemsize > len(raw):
+                return None  # the first record alone overruns the file: the record walk says where
             fields.append((f"n{j}", endian + p[1]))
             fields.append((f"l{j}", endian + p[2], (k,)))
             pos += np.dtype(p[1]).itemsize + k * np.dtype(p[2]).itemsize

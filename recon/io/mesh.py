@@ -23,7 +23,7 @@ import numpy as np
 from recon.errors import InvalidInputError, ReconError, ReconIOError
 from recon.io import _ply
 from recon.io._atomic import atomic_write
-from recon.io._limits import check_read_budget, regular_file_size
+from recon.io._limits import check_read_budget, open_regular, regular_file_size
 from recon.mesh.halfedge import from_face_set
 from recon.mesh.mesh import Mesh
 from recon.mesh.topology import validate_mesh
@@ -122,7 +122,7 @@ _SNIFF_BYTES = _ply.MAX_HEADER_BYTES
 def _read_bytes(path: Path, ext: str) -> bytes:
     """The file's bytes, once its first bytes look like ``ext`` and its parse fits the memory limit."""
     try:
-        with open(path, "rb") as fh:
+        with open_regular(path) as fh:
             size = regular_file_size(fh, path)
             head = fh.read(_SNIFF_BYTES)
             if not head:
