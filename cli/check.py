@@ -134,7 +134,7 @@ def check_one(path: str, args) -> tuple[dict, int]:
 
 
 def run(args) -> int:
-    from cli.main import EXIT_INTERNAL, EXIT_NEGATIVE, EXIT_OK, error_line, exit_code_for
+    from cli.main import EXIT_INTERNAL, EXIT_NEGATIVE, EXIT_OK, exit_code_for
 
     results, code = [], EXIT_OK
     for path in args.meshes:
@@ -150,7 +150,9 @@ def run(args) -> int:
                 print(f"recon: {path}: {msg}", file=sys.stderr)
             else:
                 msg = " ".join(str(exc).split()) or type(exc).__name__
-                print(error_line(exc), file=sys.stderr)
+                if not msg.startswith(str(path)):  # a stage's message: say which file it is about
+                    msg = f"{path}: {msg}"
+                print(f"recon: error: {msg}", file=sys.stderr)
             item = {"path": path, "error": msg}
             if code in (EXIT_OK, EXIT_NEGATIVE):
                 code = fail

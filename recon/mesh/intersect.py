@@ -59,7 +59,15 @@ def default_tol(vertices) -> float:
     v = np.asarray(vertices, dtype=np.float64).reshape(-1, 3)
     if len(v) == 0:
         return 0.0
-    return DEFAULT_RELATIVE_TOL * float(np.linalg.norm(v.max(axis=0) - v.min(axis=0)))
+    with np.errstate(over="ignore", invalid="ignore"):
+        extent = v.max(axis=0) - v.min(axis=0)
+        diagonal = float(np.linalg.norm(extent))
+    if not np.isfinite(diagonal):
+        raise InvalidInputError(
+            "self_intersections: the mesh's extent is not finite in float64 (coordinates beyond about 1e150, or not "
+            "finite): its triangles cannot be tested"
+        )
+    return DEFAULT_RELATIVE_TOL * diagonal
 
 
 def _triangle(t, name) -> np.ndarray:

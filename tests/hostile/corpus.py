@@ -92,6 +92,8 @@ class Case:
             self.stderr_rule = {"reconstruct": "one_line", "check": "prefixed"}.get(cmd, "")
         if cmd in ("batch", "sweep"):  # a fresh interpreter per scan / resolution, thumbnails: slower
             self.timeout = max(self.timeout, 150.0)
+        if cmd == "check" and "--cross-check" in self.argv:  # each peer runs in a fresh interpreter
+            self.timeout = max(self.timeout, 45.0)
         self.secret = self.secret or any(SECRET.encode() in d for d in self.files.values())
         return self
 
