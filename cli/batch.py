@@ -17,8 +17,10 @@ def add_parser(sub) -> argparse.ArgumentParser:
             "OUTDIR/<name>.ply with <name>.report.json and a <name>.png thumbnail; then write "
             "OUTDIR/summary.csv, summary.json and index.html. A crashed, killed or timed-out scan fails "
             "alone. A rerun skips scans whose outputs are complete and whose input and config are "
-            "unchanged. Exit status 0 only when every scan succeeded (or was unchanged), 1 otherwise, "
-            "130 when interrupted (143 SIGTERM, 129 SIGHUP), 4 when another batch or sweep holds OUTDIR's lock."
+            "unchanged. A named input that yields no scan (missing, a dangling link, a folder without point "
+            "clouds, a FIFO or device, unreadable) is a failed row and the others run. Exit status 0 only when every "
+            "scan succeeded (or was unchanged), 1 otherwise, 130 when interrupted (143 SIGTERM, 129 SIGHUP), 4 when "
+            "no input yields a scan, OUTDIR is unusable, or another batch or sweep holds OUTDIR's lock."
         ),
     )
     p.add_argument("inputs", nargs="+", metavar="INPUT", help="point-cloud file, folder of them, or glob ('**' recurses)")
@@ -66,7 +68,12 @@ def run(args: argparse.Namespace) -> int:
         stage=args.stage,
         progress=None if args.quiet else make_progress(sys.stderr),
     )
-    if not args.quiet:
+    if args.quiet:  # no progress display, whose FAILED line would name it: one line per unusable input
+        for row in result["scans"]:
+            if row["status"] == "failed" and row.get("attempts") == 0:
+                print(f"recon: batch: {row['error'].partition(': ')[2] or row['error']} (failed, the others ran)",
+                      file=sys.stderr)
+    else:
         for path in result["totals"].get("ignored_inputs", []):
             print(f"recon: batch: not reading {path}: an output an earlier batch wrote in {args.outdir}", file=sys.stderr)
     if args.json:

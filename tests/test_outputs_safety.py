@@ -328,6 +328,53 @@ def test_regression_unreadable_input_aborts_batch(tmp_path, monkeypatch):
     assert "Permission denied" in rows["bad"]["error"] and rows["bad"]["attempts"] == 0
 
 
+@pytest.mark.skipif(not hasattr(os, "mkfifo"), reason="needs FIFOs and /dev/zero")
+def test_regression_batch_named_input_missing_or_special(tmp_path):
+    """A named input that yields no scan (dangling link, a name matching nothing, a folder without
+    point clouds, a FIFO, a link to /dev/zero) is a failed row, never opened; the others run (exit 1).
+    Nothing usable at all is still exit 4, before any work."""
+    cloud(tmp_path / "a.xyzn")
+    cloud(tmp_path / "b.xyzn", seed=1)
+    os.symlink("gone.xyzn", tmp_path / "dangling.xyzn")
+    (tmp_path / "nodata").mkdir()
+    (tmp_path / "nodata" / "notes.md").write_text("no scans here\n")
+    os.mkfifo(tmp_path / "pipe.xyzn")  # opening it for reading would wait for a writer forever
+    os.symlink("/dev/zero", tmp_path / "zero.xyzn")  # reading it never ends
+    bad = ["dangling.xyzn", "nomatch*.xyzn", "nodata", "pipe.xyzn", "zero.xyzn"]
+    cmd = [sys.executable, "-m", "cli.main", "batch"]
+
+    def batch(*args):
+        return subprocess.run([*cmd, *args, "-q", *FAST], cwd=tmp_path, capture_output=True, text=True, timeout=300)
+
+    r = batch("a.xyzn", *bad, "b.xyzn", "-o", "out")
+    assert r.returncode == 1, r.stderr
+    out = tmp_path / "out"
+    assert read_mesh(out / "a.ply").faces.shape[0] > 0 and read_mesh(out / "b.ply").faces.shape[0] > 0
+    rows = json.loads((out / "summary.json").read_text())["scans"]
+    assert [r_["input"] for r_ in rows] == ["a.xyzn", *bad, "b.xyzn"]  # argument order
+    assert [r_["status"] for r_ in rows] == ["ok", *["failed"] * len(bad), "ok"]
+    for row, name in zip(rows[1:-1], bad):
+        assert name in row["error"] and row["attempts"] == 0 and row["output"] is None
+    reasons = [row["error"] for row in rows[1:-1]]
+    assert "symbolic link to a file that does not exist" in reasons[0]
+    assert "no file matches it as a glob" in reasons[1]
+    assert "folder holds no point-cloud file" in reasons[2]
+    assert "a FIFO" in reasons[3] and "a character device" in reasons[4]
+    csv_inputs = [row["input"] for row in csv.DictReader(io.StringIO((out / "summary.csv").read_text()))]
+    assert csv_inputs == ["a.xyzn", *bad, "b.xyzn"]
+    page = (out / "index.html").read_text()
+    assert all(name in page for name in bad)
+    lines = r.stderr.splitlines()
+    assert len(lines) == len(bad) and all(ln.startswith("recon: batch: ") for ln in lines)
+    assert all(name in ln for name, ln in zip(bad, lines))
+    assert sorted(p.name for p in tmp_path.iterdir() if not p.is_symlink()) == \
+        ["a.xyzn", "b.xyzn", "nodata", "out", "pipe.xyzn"]  # nothing written beside the inputs
+
+    r = batch(*bad, "-o", "none")  # no input yields a scan: refused before any work
+    assert r.returncode == 4 and not (tmp_path / "none").exists()
+    assert r.stderr.startswith("recon: error: dangling.xyzn: ") and "and 4 more inputs yield no scan" in r.stderr
+
+
 # ---------------------------------------------------------------------------------------------- escaping
 
 

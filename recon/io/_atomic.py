@@ -241,6 +241,8 @@ def input_files(source) -> list[Path]:
     """The files a command reads for ``source``: the file itself and, for a ``.conf``, every scan it names.
 
     A ``.conf`` that cannot be parsed lists only itself (its reader reports what is wrong with it).
+    Its scans outside its folder are listed too (whether or not the reader may read them): this
+    list is what must not be written over.
     """
     if not isinstance(source, (str, os.PathLike)):
         return []
@@ -250,7 +252,7 @@ def input_files(source) -> list[Path]:
         from recon.io._conf import parse_conf
 
         with contextlib.suppress(OSError, ValueError, UnicodeError):
-            files += [Path(scan) for scan, _, _ in parse_conf(str(path))]
+            files += [Path(scan) for scan, _, _ in parse_conf(str(path), allow_outside_conf=True)]
     return files
 
 

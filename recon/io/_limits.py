@@ -20,6 +20,16 @@ from recon.errors import ReconIOError, ResourceLimitError
 CLOUD_BYTES_PER_POINT = 8 * 3 * 4
 
 
+def file_kind(mode: int) -> str:
+    """What a file of this ``st_mode`` is, for messages: "a regular file", "a folder", "a FIFO", ..."""
+    for test, kind in ((stat.S_ISREG, "a regular file"), (stat.S_ISDIR, "a folder"), (stat.S_ISFIFO, "a FIFO"),
+                       (stat.S_ISCHR, "a character device"), (stat.S_ISBLK, "a block device"),
+                       (stat.S_ISSOCK, "a socket")):
+        if test(mode):
+            return kind
+    return "not a regular file"
+
+
 def regular_file_size(fh, path) -> int:
     """The size of an open file, refusing what is not a regular file (a FIFO, /dev/zero, a
     terminal: their reads need not end)."""

@@ -19,6 +19,7 @@ whole when one of its workers dies.
 from __future__ import annotations
 
 import contextlib
+import errno
 import hashlib
 import importlib
 import json
@@ -26,6 +27,7 @@ import os
 import pickle
 import shutil
 import signal
+import stat
 import subprocess
 import sys
 import tempfile
@@ -80,8 +82,17 @@ def output_paths(outdir: str | Path, name: str, suffix: str) -> dict[str, Path]:
 
 
 def file_sha256(path: str | Path, chunk: int = 1 << 20) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as fh:
+    """sha256 of a regular file's bytes.  Anything else (a FIFO, ``/dev/zero``, a folder) raises
+    `OSError` without a read: it is opened non-blocking (a FIFO's open would wait for a writer)
+    and judged by ``fstat`` of what was opened, so a swap after an earlier ``stat`` cannot fool it."""
+    from recon.io._limits import file_kind
+
+    fd = os.open(path, os.O_RDONLY | getattr(os, "O_NONBLOCK", 0))
+    with open(fd, "rb", closefd=True) as fh:
+        mode = os.fstat(fd).st_mode
+        if not stat.S_ISREG(mode):
+            raise OSError(errno.EINVAL, f"not a regular file ({file_kind(mode)})", str(path))
+        h = hashlib.sha256()
         while block := fh.read(chunk):
             h.update(block)
     return h.hexdigest()

@@ -31,6 +31,7 @@ import json
 import logging
 import os
 import re
+import stat
 import threading
 import time
 import urllib.parse
@@ -99,64 +100,101 @@ def _inside(path: Path, folder: Path | None) -> bool:
         return False
 
 
-def expand_inputs(inputs: Iterable[str | os.PathLike], *, exclude: str | os.PathLike | None = None) -> list[Path]:
-    """Files named, point-cloud files directly inside folders named, and files matching globs.
+def gather_inputs(inputs: Iterable[str | os.PathLike], *,
+                  exclude: str | os.PathLike | None = None) -> list[tuple[Path, str | None]]:
+    """Every input the arguments name, each with ``None`` or why that argument yields no scan.
 
-    Parameters
-    ----------
-    inputs : iterable of str or path
-        A file is taken as given (whatever its extension: the reader judges it); a folder gives its
-        files whose extension a reader knows (not recursing: ``'dir/**/*.ply'`` does); anything else
-        is a glob (``**`` recursive).
-    exclude : str or path, optional
-        A folder whose contents folders and globs never yield (the batch's output folder, so a rerun
-        does not take last run's meshes for scans).
+    An argument is judged by ``os.stat`` (which follows symbolic links) before anything is opened:
+    a regular file is taken as given (whatever its extension: the reader judges it); a folder gives
+    its regular files whose extension a reader knows (not recursing: ``'dir/**/*.ply'`` does); a
+    name that does not exist is a glob (``**`` recursive) and gives the regular files it matches.
+    An argument that yields nothing comes back once as ``(Path(argument), reason)``: a dangling
+    symbolic link, a name that matches nothing, a folder with no point-cloud file, a FIFO, a
+    device or a socket (never opened: reading a FIFO or ``/dev/zero`` need not end), one that
+    cannot be looked up.  Folders and globs skip what is not a regular file, and never yield what
+    lies in ``exclude`` (the batch's output folder, so a rerun does not take last run's meshes for
+    scans).
 
     Returns
     -------
-    list of Path
+    list of (Path, str or None)
         Sorted within each argument, in argument order, each file once.
 
     Raises
     ------
-    ReconIOError
-        An argument that is no file, no folder, and matches nothing.
     InvalidInputError
-        No inputs at all.
+        No arguments at all.
     """
+    from recon.io._limits import file_kind
+
     exclude_dir = Path(exclude) if exclude is not None else None
     suffixes = _point_suffixes()
-    seen: set[Path] = set()
-    out: list[Path] = []
+    seen: set = set()
+    out: list[tuple[Path, str | None]] = []
 
-    def add(p: Path) -> None:
-        key = p.resolve()
+    def add(p: Path, why: str | None = None) -> None:
+        key = p.resolve() if why is None else ("unusable", os.fspath(p))
         if key not in seen:
             seen.add(key)
-            out.append(p)
+            out.append((p, why))
 
     args = [os.fspath(a) for a in inputs]
     if not args:
         raise InvalidInputError("batch: no inputs given; expected files, folders or globs")
     for arg in args:
         p = Path(arg)
-        if p.is_file():
+        try:
+            mode = os.stat(p).st_mode
+        except (FileNotFoundError, NotADirectoryError):
+            mode = None
+        except OSError as exc:  # a parent folder that cannot be searched, a symbolic-link loop
+            add(p, f"{arg}: cannot look it up ({exc.strerror or type(exc).__name__})")
+            continue
+        except ValueError:  # a NUL byte in the path
+            add(p, f"{arg!r}: cannot look it up (the path holds a NUL byte)")
+            continue
+        if mode is not None and stat.S_ISREG(mode):
             add(p)
-        elif p.is_dir():
-            found = sorted(c for c in p.iterdir() if c.is_file() and c.suffix.lower() in suffixes
-                           and not c.name.startswith(".") and not _inside(c, exclude_dir))
+        elif mode is not None and stat.S_ISDIR(mode):
+            try:
+                found = sorted(c for c in p.iterdir() if c.is_file() and c.suffix.lower() in suffixes
+                               and not c.name.startswith(".") and not _inside(c, exclude_dir))
+            except OSError as exc:
+                add(p, f"{arg}: cannot list the folder ({exc.strerror or type(exc).__name__})")
+                continue
             if not found:
-                raise ReconIOError(f"{arg}: folder holds no point-cloud file (extensions: {', '.join(sorted(suffixes))})")
+                add(p, f"{arg}: folder holds no point-cloud file (extensions: {', '.join(sorted(suffixes))})")
             for c in found:
                 add(c)
+        elif mode is not None:
+            add(p, f"{arg}: {file_kind(mode)}, not a point-cloud file: not opened (its input may never end)")
+        elif os.path.lexists(p):
+            add(p, f"{arg}: a symbolic link to a file that does not exist")
         else:
             found = sorted(Path(m) for m in glob.glob(arg, recursive=True))
             found = [m for m in found if m.is_file() and not _inside(m, exclude_dir)]
             if not found:
-                raise ReconIOError(f"{arg}: no such file or folder, and no file matches it as a glob")
+                add(p, f"{arg}: no such file or folder, and no file matches it as a glob")
             for m in found:
                 add(m)
     return out
+
+
+def expand_inputs(inputs: Iterable[str | os.PathLike], *, exclude: str | os.PathLike | None = None) -> list[Path]:
+    """The files :func:`gather_inputs` finds, refusing any argument that yields none.
+
+    Raises
+    ------
+    ReconIOError
+        An argument that yields no file (see :func:`gather_inputs`), the first such.
+    InvalidInputError
+        No inputs at all.
+    """
+    found = gather_inputs(inputs, exclude=exclude)
+    for _, why in found:
+        if why is not None:
+            raise ReconIOError(why)
+    return [p for p, _ in found]
 
 
 _UNSAFE = re.compile(r"[^A-Za-z0-9._+-]+")
@@ -198,8 +236,10 @@ def output_names(paths: Sequence[Path]) -> list[str]:
     return names
 
 
-def input_sha256(path: str | os.PathLike) -> str:
-    """sha256 of a scan's bytes; for a scanalyze ``.conf``, of it and of every scan file it names."""
+def input_sha256(path: str | os.PathLike, *, allow_outside_conf: bool = False) -> str:
+    """sha256 of a scan's bytes; for a scanalyze ``.conf``, of it and of every scan file it names
+    (those outside its folder too with ``allow_outside_conf``, as the reader will read them).
+    Refuses (`ReconIOError`) what is not a regular file, without reading it."""
     path = Path(path)
     try:
         digest = file_sha256(path)
@@ -211,7 +251,7 @@ def input_sha256(path: str | os.PathLike) -> str:
     try:
         from recon.io._conf import parse_conf
 
-        for scan, _, _ in parse_conf(str(path)):
+        for scan, _, _ in parse_conf(str(path), allow_outside_conf=allow_outside_conf):
             h.update(file_sha256(scan).encode())
     except (OSError, ValueError):
         pass  # the worker's reader reports what is wrong with it; the key covers the .conf bytes
@@ -235,21 +275,26 @@ def scan_key(input_digest: str, config: PipelineConfig, *, suffix: str = ".ply",
 
 def plan_scans(
     inputs: Sequence[Path], config: PipelineConfig, *, suffix: str = ".ply", thumbnail_size: int = 256,
-    outdir: str | os.PathLike | None = None,
+    outdir: str | os.PathLike | None = None, unusable: Sequence[str | None] | None = None,
 ) -> list[PlannedScan]:
     """Name, hash and key every input (reading each input once, in full).
 
-    An input that cannot be read gets a plan with ``error`` set (a failed row; the others run).
+    An input that cannot be read, or whose ``unusable`` entry gives a reason (from
+    :func:`gather_inputs`), gets a plan with ``error`` set (a failed row; the others run).
     With ``outdir``, names whose outputs would land on an input are changed
     (:func:`spare_inputs`).
     """
     names = output_names(inputs)
     if outdir is not None:
         names = spare_inputs(inputs, names, outdir, suffix)
+    reasons = list(unusable) if unusable is not None else [None] * len(inputs)
     plans = []
-    for path, name in zip(inputs, names):
+    for path, name, why in zip(inputs, names, reasons):
+        if why is not None:
+            plans.append(PlannedScan(path, name, None, None, error=f"{ReconIOError.__name__}: {why}"))
+            continue
         try:
-            digest = input_sha256(path)
+            digest = input_sha256(path, allow_outside_conf=config.input.allow_outside_conf)
         except ReconIOError as exc:
             plans.append(PlannedScan(path, name, None, None, error=f"{type(exc).__name__}: {exc}"))
             continue
@@ -638,13 +683,21 @@ def run_batch(
     outdir = Path(outdir)
     if outdir.exists() and not outdir.is_dir():
         raise ReconIOError(f"{outdir}: output folder is a file")
-    paths = expand_inputs(inputs, exclude=outdir)
-    refuse_overwriting_inputs([outdir / LOCK_NAME], [f for p in paths for f in input_files(p)], what="lock")
+    found = gather_inputs(inputs, exclude=outdir)
+    unusable = [why for _, why in found if why is not None]
+    if len(unusable) == len(found):  # nothing to run at all: a usage error, before any work
+        more = len(unusable) - 1
+        raise ReconIOError(unusable[0] + (f" (and {more} more input{'s' if more > 1 else ''} yield no scan)"
+                                          if more else ""))
+    refuse_overwriting_inputs([outdir / LOCK_NAME], [f for p, _ in found for f in input_files(p)], what="lock")
     with output_lock(outdir):
-        paths, ignored = drop_earlier_outputs(paths, outdir)
-        if not paths:
+        kept, ignored = drop_earlier_outputs([p for p, why in found if why is None], outdir)
+        if not kept:
             raise InvalidInputError(f"batch: every input is an output an earlier batch wrote in {outdir}")
-        plans = plan_scans(paths, config, suffix=suffix, thumbnail_size=thumbnail_size, outdir=outdir)
+        keep = set(kept)
+        found = [(p, why) for p, why in found if why is not None or p in keep]
+        plans = plan_scans([p for p, _ in found], config, suffix=suffix, thumbnail_size=thumbnail_size,
+                           outdir=outdir, unusable=[why for _, why in found])
         remove_stale_temporaries(outdir, [p.name for p in plans])
         return _run_locked(plans, outdir, config, ignored=ignored, t0=t0, jobs=jobs, scheduler=scheduler,
                            timeout=timeout, retries=retries, suffix=suffix, thumbnail_size=thumbnail_size,
