@@ -125,6 +125,30 @@ def test_conf_key_covers_the_scans_it_names(tmp_path):
     assert input_sha256(conf) != before
 
 
+def test_regression_conf_key_misses_outside_scans_with_allow_flag(tmp_path):
+    """With --allow-outside-conf the reader reads a .conf's scans outside its folder: the batch key
+    must follow their bytes too (it covered only the .conf's)."""
+    scan = touch(tmp_path / "elsewhere" / "one.ply", "ply v1")
+    conf = touch(tmp_path / "confs" / "all.conf", "bmesh ../elsewhere/one.ply 0 0 0 0 0 0 1\n")
+    cfg = PipelineConfig().replace(input={"allow_outside_conf": True})
+    (before,) = plan_scans([conf], cfg)
+    confined = input_sha256(conf)
+    scan.write_text("ply v2")
+    (after,) = plan_scans([conf], cfg)
+    assert before.key != after.key
+    assert input_sha256(conf) == confined  # without the flag the scan is refused, not read
+
+
+def test_regression_conf_outside_scan_in_outdir_overwritten(tmp_path):
+    """A scan outside the .conf's folder (read under --allow-outside-conf) is an input too: an output
+    name that would land on it is changed (it was missing from the inputs, so it was overwritten)."""
+    from recon.report.batch import spare_inputs
+
+    touch(tmp_path / "out" / "s.ply", "ply")
+    conf = touch(tmp_path / "confs" / "s.conf", "bmesh ../out/s.ply 0 0 0 0 0 0 1\n")
+    assert spare_inputs([conf], ["s"], tmp_path / "out", ".ply") == ["s-out"]
+
+
 def _fake_outputs(tmp_path, plan: PlannedScan, suffix=".ply"):
     """Files as a worker leaves them, manifest last (its format is the worker's)."""
     paths = output_paths(tmp_path, plan.name, suffix)
