@@ -149,6 +149,19 @@ def test_regression_conf_outside_scan_in_outdir_overwritten(tmp_path):
     assert spare_inputs([conf], ["s"], tmp_path / "out", ".ply") == ["s-out"]
 
 
+@pytest.mark.skipif(not hasattr(os, "mkfifo"), reason="needs FIFOs and /dev/zero")
+def test_regression_file_sha256_blocks_on_fifo(tmp_path):
+    """Hashing an input swapped for a FIFO after its stat would wait for a writer forever, and
+    /dev/zero would be read forever: both are refused by fstat of what was opened, unread."""
+    os.mkfifo(tmp_path / "pipe.xyz")
+    os.symlink("/dev/zero", tmp_path / "zero.xyz")
+    for name, kind in (("pipe.xyz", "a FIFO"), ("zero.xyz", "a character device")):
+        with pytest.raises(OSError, match=f"not a regular file \\({kind}\\)"):
+            file_sha256(tmp_path / name)
+        with pytest.raises(ReconIOError, match=f"{name}: cannot read input: not a regular file"):
+            input_sha256(tmp_path / name)
+
+
 def _fake_outputs(tmp_path, plan: PlannedScan, suffix=".ply"):
     """Files as a worker leaves them, manifest last (its format is the worker's)."""
     paths = output_paths(tmp_path, plan.name, suffix)
