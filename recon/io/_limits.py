@@ -28,13 +28,24 @@ def open_regular(path):
     """
     fd = os.open(path, os.O_RDONLY | os.O_NONBLOCK | getattr(os, "O_CLOEXEC", 0))
     try:
-        if not stat.S_ISREG(os.fstat(fd).st_mode):
-            raise ReconIOError(f"{path}: not a regular file (a device, pipe, socket or folder)")
+        mode = os.fstat(fd).st_mode
+        if not stat.S_ISREG(mode):
+            raise ReconIOError(f"{path}: not a regular file ({file_kind(mode)}): not opened for reading")
         os.set_blocking(fd, True)
         return os.fdopen(fd, "rb")
     except BaseException:
         os.close(fd)
         raise
+
+
+def file_kind(mode: int) -> str:
+    """What a file of this ``st_mode`` is, for messages: "a regular file", "a folder", "a FIFO", ..."""
+    for test, kind in ((stat.S_ISREG, "a regular file"), (stat.S_ISDIR, "a folder"), (stat.S_ISFIFO, "a FIFO"),
+                       (stat.S_ISCHR, "a character device"), (stat.S_ISBLK, "a block device"),
+                       (stat.S_ISSOCK, "a socket")):
+        if test(mode):
+            return kind
+    return "not a regular file"
 
 
 def regular_file_size(fh, path) -> int:

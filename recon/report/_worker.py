@@ -26,6 +26,7 @@ import os
 import pickle
 import shutil
 import signal
+import stat
 import subprocess
 import sys
 import tempfile
@@ -80,8 +81,13 @@ def output_paths(outdir: str | Path, name: str, suffix: str) -> dict[str, Path]:
 
 
 def file_sha256(path: str | Path, chunk: int = 1 << 20) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as fh:
+    """sha256 of a regular file's bytes.  Anything else (a FIFO, ``/dev/zero``, a folder) raises
+    `OSError` without a read: it is opened non-blocking (a FIFO's open would wait for a writer)
+    and judged by ``fstat`` of what was opened, so a swap after an earlier ``stat`` cannot fool it."""
+    from recon.io._limits import open_regular
+
+    with open_regular(path) as fh:
+        h = hashlib.sha256()
         while block := fh.read(chunk):
             h.update(block)
     return h.hexdigest()
