@@ -78,7 +78,8 @@ def test_bad_config_key_is_named(sphere_xyz, tmp_path, capsys):
     cfg = tmp_path / "c.yaml"
     cfg.write_text("grid:\n  resolutoin: 32\n")
     code, _, err = run_cli(capsys, "reconstruct", str(sphere_xyz), "-o", str(tmp_path / "m.ply"), "--config", str(cfg))
-    assert code == 3 and "grid.resolutoin" in err
+    # where and what was expected, not the misspelt key itself (a config's text is never echoed)
+    assert code == 3 and "line 2, column 3: unknown key in section 'grid'" in err and "resolutoin" not in err
 
 
 def _write(p: Path, data: bytes) -> Path:
