@@ -522,9 +522,8 @@ def _read(path: Path, limit: int = 1 << 20) -> str:
         return ""
 
 
-def run_case(case: Case, work: Path, *, as_limit: int | None = None, memory_limit_mib: float = 2048,
-             timeout_scale: float = 1.0) -> dict:
-    run_dir = work / case.name
+def _materialize_and_fingerprint(case: Case, run_dir: Path) -> tuple[dict, dict, dict]:
+    """Write the case's files, and note what the run must not change (inputs) or change wholly (groups)."""
     materialize(case, run_dir)
     before_inputs = {rel: _fingerprint(run_dir / rel) for rel in case.inputs}
     before_mutable = {rel: _fingerprint(run_dir / rel) for rel in case.mutable}
@@ -532,13 +531,21 @@ def run_case(case: Case, work: Path, *, as_limit: int | None = None, memory_limi
     if case.signal and case.signal.get("when") == "renamed":
         target = run_dir / case.signal["file"]
         case.signal["_ino"] = os.stat(target).st_ino if target.exists() else None
+    return before_inputs, before_mutable, before_tree
+
+
+def run_case(case: Case, work: Path, *, as_limit: int | None = None, memory_limit_mib: float = 2048,
+             timeout_scale: float = 1.0) -> dict:
+    run_dir = work / case.name
+    before_inputs, before_mutable, before_tree = _materialize_and_fingerprint(case, run_dir)
     results = _run_all(case, run_dir, as_limit, case.timeout * timeout_scale)
     compile_s = None
     if any(p["hang"] and "numba/core/compiler" in _read(p["stderr"]) for p in results):
         # not a hang of recon's: numba compiling a kernel specialisation the on-disk cache lacks
         # (minutes on a busy machine); let it finish once, so that the cache has it, and run again
         compile_s = _compile_once(case, work, as_limit)
-        materialize(case, run_dir)
+        # fresh files have fresh inodes: fingerprint them again (else every input reads as replaced)
+        before_inputs, before_mutable, before_tree = _materialize_and_fingerprint(case, run_dir)
         results = _run_all(case, run_dir, as_limit, case.timeout * timeout_scale)
     baseline = 0.0  # a forked child's ru_maxrss counts what it touches, not the parent's pages: use it as is
     res = {"name": case.name, "cls": case.cls, "argv": case.argv, "allowed": case.allowed, "runs": [],
