@@ -164,8 +164,8 @@ def _merge(base: dict, over: Mapping) -> dict:
 
 MAX_CONFIG_BYTES = 64 << 10
 """A config file larger than this is refused before it is read: the fullest preset (default.yaml,
-every key documented) is under 3 KiB, and YAML parsing runs at some 100 KiB/s (libyaml with the
-Python constructor), so 1 MiB of keys took 10 s."""
+every key documented) is under 3 KiB, and safe_load runs at some 100 KiB/s (libyaml with PyYAML's
+Python constructor, on a busy 2-core machine): 1 MiB of keys took 10 s, 64 KiB under 1 s."""
 
 _FLOAT_TEXT = re.compile(r"[-+]?(?:[0-9]+\.?[0-9]*|\.[0-9]+)(?:[eE][-+]?[0-9]+)?")
 """A string a float field accepts as a number: YAML 1.1 reads ``1e-3`` (no dot) as a string."""
@@ -441,9 +441,11 @@ def _parse_yaml(text: str, source: str) -> tuple[Any, dict]:
 
 
 def _is_libyaml(loader) -> bool:
-    import yaml
-
-    return hasattr(yaml, "CParser") and isinstance(loader, yaml.CParser)
+    try:
+        from yaml.cyaml import CParser
+    except ImportError:  # PyYAML built without libyaml
+        return False
+    return isinstance(loader, CParser)
 
 
 def _marks(loader, node) -> dict:

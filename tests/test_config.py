@@ -106,6 +106,7 @@ def _refused(tmp_path, data: bytes | str, err=InvalidInputError) -> str:
     (bytes(range(256)), r"line 2, byte offset 128: not UTF-8 text"),
     (b"grid:\n  kind: \xff\xfe\n", r"line 2, byte offset 14: not UTF-8 text"),
     ("grid:\n  kind: a\x00b\n", r"line 2, column 10: not valid YAML \(a control character"),
+    ("grid:\n  kind: \u00e9\u00e9\x00b\n", r"line 2, column 11: not valid YAML \(a control character"),
     ("[" * 60_000, r"not valid YAML \(exceeded maximum nesting depth\)|nested more than 32 deep"),
     ("grid:\n" + "".join(" " * i + "b:\n" for i in range(1, 300)), r"line 2, column 2: unknown key in section 'grid'"),
     ("grid: {resolution: [\n", r"line 2, column 1: not valid YAML"),
