@@ -150,7 +150,8 @@ def compile_kernels(*, verbose: bool = False) -> float:
 
     Covers what the commands call: reading a PLY, cleaning, normal estimation and both orientations
     (propagation and viewpoint), the regular grid with and without hole closing, the octree, marching
-    cubes (dense and octree), the scikit-image self-check, the trim, and the topology check.
+    cubes (dense and octree), the scikit-image self-check, the trim, the topology check, the
+    self-intersection test and the compressed-PCD decoder.
     """
     import tempfile
 
@@ -196,6 +197,14 @@ def compile_kernels(*, verbose: bool = False) -> float:
                                                      source="warmup"))
         say("octree")
         write_mesh(Path(tmp) / "mesh.obj", result.mesh)
+        from recon.mesh.intersect import self_intersections
+
+        self_intersections(mesh.vertices, mesh.faces)
+        say("self-intersections")
+        from recon.io._pcd import lzf_decompress
+
+        lzf_decompress(b"\x02abc", 3)  # one literal run: the LZF decoder of compressed PCD
+        say("compressed PCD")
     mark_warm()
     return time.perf_counter() - t0
 

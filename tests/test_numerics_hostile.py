@@ -178,7 +178,7 @@ def test_regression_extreme_voxel_size(sphere_file, tmp_path, capsys, value, mat
     ("clean:\n  voxel_size: 1.0e-30\n", 3, "too small for coordinates"),
     ("clean:\n  voxel_size: 1.0e+30\n", 3, "only 8 usable points"),
     ("clean:\n  far_outlier_factor: .nan\n", 3, "finite"),
-    ("grid:\n  max_memory_gb: 1.0e-300\n", 6, "over max_memory"),
+    ("grid:\n  max_memory_gb: 1.0e-300\n", 6, "over the memory limit"),  # the reader's bound refuses first
     ("grid:\n  resolution: 9\n", 3, "cannot hold"),
 ])
 def test_regression_extreme_config_values(sphere_file, tmp_path, capsys, yaml_text, code_expected, match):
