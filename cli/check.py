@@ -1,4 +1,4 @@
-"""``recon check MESH... [--json] [--cross-check] [--self-intersections]``: the watertightness report.
+"""``recon check MESH... [--json] [--cross-check] [--no-self-intersections]``: the watertightness report.
 
 Exit code 0 only if every mesh is watertight, 1 otherwise.  Every file is
 checked on its own: one that cannot be read or checked is reported (one stderr
@@ -9,13 +9,14 @@ report of each file is printed as soon as it is done; ``--json`` prints the
 whole list at the end.
 
 ``--cross-check`` runs the peers (Open3D, trimesh) in child processes within
-``--peer-timeout`` seconds (default: 10x recon's own check time, at least 30 s);
+``--peer-timeout`` seconds (default: 9x recon's own check time, at least 30 s);
 a peer's crash or timeout is reported and changes neither the verdict nor the
 exit code.
 """
 
 from __future__ import annotations
 
+import argparse
 import json
 import sys
 
@@ -36,17 +37,18 @@ def add_parser(subparsers) -> None:
     )
     p.add_argument(
         "--peer-timeout", type=_positive_seconds, default=None, metavar="SECONDS",
-        help="wall-clock limit of the --cross-check peers per mesh (default: 10x recon's own check, at least 30 s); "
+        help="wall-clock limit of the --cross-check peers per mesh (default: 9x recon's own check, at least 30 s, so that the whole run stays within 10x it); "
         "Open3D's all-pairs self-intersection test is skipped when it cannot finish within it",
     )
     p.add_argument(
-        "--self-intersections", action="store_true", help="also look for self-intersecting faces (pymeshlab)"
+        "--self-intersections", action=argparse.BooleanOptionalAction, default=True,
+        help="look for faces that cross each other, with recon's exact test (default: on; it costs about 3x the "
+        "rest of the check, some 60k faces a second per core; --no-self-intersections skips it)",
     )
     p.set_defaults(run=run)
 
 
 def _positive_seconds(text: str) -> float:
-    import argparse
     import math
 
     try:

@@ -149,3 +149,29 @@ def test_peer_timeout_must_be_positive(meshes, capsys):
     with pytest.raises(SystemExit) as e:
         main(["check", "--cross-check", "--peer-timeout", "-1", meshes["torus"]])
     assert e.value.code == 2
+
+
+def test_self_intersections_are_checked_by_default(tmp_path, capsys):
+    """Two interpenetrating tetrahedra: each closed and manifold, but crossing; the rotated,
+    twice-subdivided cube (coplanar neighbours) stays watertight, with no false crossing."""
+    import numpy as np
+
+    from recon.mesh.mesh import Mesh
+    from tests.mesh.test_intersect import midpoint_subdivide, rotation
+    from tests.mesh_fixtures import cube, tetrahedron
+
+    a = tetrahedron()
+    crossing = tmp_path / "crossing.ply"
+    write_mesh(crossing, Mesh(np.concatenate([a.vertices, a.vertices + 0.2]), np.concatenate([a.faces, a.faces + 4])))
+    c = cube()
+    flat = tmp_path / "cube.ply"
+    write_mesh(flat, midpoint_subdivide(Mesh((c.vertices - 0.5) @ rotation().T * 3.7 + 11.0, c.faces), 2))
+
+    assert main(["check", str(crossing), "--json"]) == 1
+    (item,) = json.loads(capsys.readouterr().out)
+    assert item["topology"]["self_intersecting_faces"] == 4 and not item["topology"]["watertight"]
+    assert main(["check", str(crossing), "--no-self-intersections", "--json"]) == 0
+    (item,) = json.loads(capsys.readouterr().out)
+    assert item["topology"]["watertight"] and item["topology"].get("self_intersecting_faces") in (None, 0)
+    assert main(["check", str(flat)]) == 0
+    assert "watertight" in capsys.readouterr().out

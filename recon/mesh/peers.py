@@ -32,7 +32,7 @@ _CHILD = Path(__file__).with_name("_peer_child.py")
 ALL_PAIRS_SECONDS_PER_PAIR = 4e-9
 
 #: the default limit is this multiple of recon's own check time ...
-PEER_TIMEOUT_FACTOR = 10.0
+PEER_TIMEOUT_FACTOR = 9.0  # with recon's own check, the whole cross-checked run stays within 10x it
 #: ... but at least this many seconds (starting Python and importing Open3D takes 2-6 s)
 PEER_TIMEOUT_MIN_S = 30.0
 
@@ -44,7 +44,7 @@ CHEAP_TASKS = {
 
 
 def default_peer_timeout(recon_seconds: float) -> float:
-    """The limit for the peers when the user gives none: ``max(30 s, 10 x recon's own check time)``."""
+    """The limit for the peers when the user gives none: ``max(30 s, 9 x recon's own check time)``."""
     return max(PEER_TIMEOUT_MIN_S, PEER_TIMEOUT_FACTOR * float(recon_seconds))
 
 
