@@ -37,32 +37,41 @@ def test_cache_key_follows_the_kernel_sources(tmp_path, monkeypatch):
     assert warmup.cache_key() != before
 
 
-def _fresh_kernel(module: str):
-    """A new numba function whose module is ``module`` (never compiled, never cached)."""
-    namespace: dict = {"__name__": module}
-    exec("def probe(x):\n    return x + 1\n", namespace)
+_PROBE = """
+import io, sys
+import numba
+from recon import warmup
+
+def fresh(module):
+    namespace = {"__name__": module}
+    exec("def probe(x):\\n    return x + 1\\n", namespace)
     return numba.njit(namespace["probe"])
 
+err = io.StringIO()
+warmup.announce_compilation(err)
+assert fresh("somebody_else")(1) == 2            # not recon's: nothing said
+assert err.getvalue() == "", err.getvalue()
+a = fresh("recon._probe_a")
+assert a(1) == 2 and fresh("recon._probe_b")(2) == 3   # two recon kernels compile: said once
+first = err.getvalue()
+err2 = io.StringIO()
+warmup.announce_compilation(err2)                  # the next command in the same process
+assert a(5) == 6                                   # compiled already: no compile event, nothing said
+sys.stdout.write(first + "|" + err2.getvalue())
+"""
 
-def test_compiling_a_recon_kernel_is_said_once():
-    err = io.StringIO()
-    warmup.announce_compilation(err)
-    assert _fresh_kernel("recon._probe_a")(1) == 2
-    assert _fresh_kernel("recon._probe_b")(2) == 3
-    assert err.getvalue().count("\n") == 1
-    assert err.getvalue().startswith("recon: compiling kernels, once, about")
 
+def test_compiling_a_recon_kernel_is_said_once_and_warm_runs_say_nothing():
+    # in a fresh interpreter: numba's compile events, not a stand-in (and no thread pool of the suite's)
+    import subprocess
+    import sys
 
-def test_other_compilations_and_warm_runs_say_nothing():
-    err = io.StringIO()
-    warmup.announce_compilation(err)
-    assert _fresh_kernel("somebody_else")(1) == 2  # not recon's
-    kernel = _fresh_kernel("recon._probe_c")
-    kernel(1)
-    err2 = io.StringIO()
-    warmup.announce_compilation(err2)  # the next command in this process
-    assert kernel(5) == 6  # already compiled: no compile event
-    assert "somebody" not in err.getvalue() and err2.getvalue() == ""
+    out = subprocess.run([sys.executable, "-c", _PROBE], capture_output=True, text=True, timeout=120,
+                         cwd=str(warmup.PACKAGE.parent))
+    assert out.returncode == 0, out.stderr
+    first, second = out.stdout.split("|")
+    assert first.count("\n") == 1 and first.startswith("recon: compiling kernels, once, about")
+    assert second == ""
 
 
 def test_uncached_kernels_are_said_to_compile_every_run(monkeypatch):
