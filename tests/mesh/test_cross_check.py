@@ -154,5 +154,5 @@ def test_regression_cross_check_unbounded_time():
     tasks, skipped = peers.peer_tasks(2_000, 30.0)
     assert "self_intersecting_pairs" in tasks["open3d"] and not skipped
     assert peers.default_peer_timeout(0.01) == peers.PEER_TIMEOUT_MIN_S
-    assert peers.default_peer_timeout(10.0) == 100.0
+    assert peers.default_peer_timeout(10.0) == 90.0  # with recon's own 10 s, the run stays within 10x it
     assert peers.all_pairs_seconds(570_000) > 600
