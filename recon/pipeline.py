@@ -421,6 +421,8 @@ def _reconstruct(source, output, config) -> ReconResult:
                 adaptive_sigma=s.adaptive_sigma,
                 neighbors=neighbors,
                 close_holes=s.close_holes,
+                view_directions=cloud.view_directions,
+                viewpoints=cloud.viewpoints,
                 max_memory=max_memory,
             )
 

@@ -122,6 +122,16 @@ class SDFGrid:
     voxel_size: float
     resolution: int
     info: dict = field(default_factory=dict)
+    evaluated_bits: np.ndarray | None = field(default=None, repr=False)
+    """With hole closing, ``np.packbits`` of the points where the distance was evaluated (the
+    data's band); the rest was filled.  None without."""
+
+    def evaluated_at(self, flat_index) -> np.ndarray:
+        """Whether the points ``flat_index`` (C order) hold evaluated values, not filled ones."""
+        idx = np.asarray(flat_index, dtype=np.int64)
+        if self.evaluated_bits is None:
+            return np.isfinite(self.values.reshape(-1)[idx])
+        return ((self.evaluated_bits[idx >> 3] >> (7 - (idx & 7))) & 1).astype(bool)
 
     @property
     def shape(self) -> tuple[int, int, int]:
@@ -508,7 +518,8 @@ def sample_sdf(
     adaptive_sigma=True,
     neighbors=None,
     close_holes=False,
-    close_holes_steps=3,
+    view_directions=None,
+    viewpoints=None,
     sign_tolerance=0.05,
     max_memory=None,
 ):
@@ -557,8 +568,10 @@ def sample_sdf(
     close_holes : bool, default: False
         Seal holes in the data wider than the band by growing the band inside
         the regions where inside and outside meet (module docstring, step 6).
-    close_holes_steps : int, default: 3
-        At most this many doublings of the band when closing holes.
+    view_directions, viewpoints : (N, 3) float64, optional
+        Each sample's line of sight (unit, toward the sensor) or sensor position: with
+        ``close_holes`` the space between sensor and sample is known empty
+        (:func:`recon.sdf.fill.lines_of_sight`).
     sign_tolerance : float, default: 0.05
         An undefined region takes a sign when at most this fraction of its
         defined neighbours has the other sign (stray samples); beyond it the
@@ -588,10 +601,10 @@ def sample_sdf(
     spacing, local = sampler_spacing(pts, k, adaptive_sigma and method != "hoppe", neighbors)
     sigma = float(sigma_factor) * spacing
 
-    # close_holes grows the band once (step 6): leave room for it inside the padding.
+    # the same lattice with and without close_holes, so the data's part of the mesh is the same
     origin, h, shape, bw, padding = fit_band(
         pts, spacing, resolution=None if voxel_size else resolution, voxel_size=voxel_size, band=band,
-        band_factor=band_factor, band_voxels=band_voxels, room=2.0 if close_holes else 1.0,
+        band_factor=band_factor, band_voxels=band_voxels,
     )
     n_grid = int(np.prod(shape, dtype=np.int64))
     if voxel_size is not None and max(shape) - 1 > MAX_RESOLUTION:
@@ -610,6 +623,9 @@ def sample_sdf(
             "lower the resolution"
         )
 
+    src_pts, src_nrm, src_local = pts, nrm, local  # the caller's order: the fill's sums take it
+    if close_holes:
+        view_directions, viewpoints = _check_views(view_directions, viewpoints, len(pts))
     pts, nrm, widths = order_samples(pts, nrm, origin, h, bw, shape, spacing, sigma_factor, local)
 
     info = {
@@ -639,54 +655,38 @@ def sample_sdf(
                 f"over max_memory={max_memory / 2**20:.0f} MiB; lower the resolution or the band"
             )
 
-    # hole closing starts each step over from the evaluated values (float32, as stored)
-    evaluated = vflat[flat] if close_holes else None
-    sign, runs, is_open = _resolve_sign(values, bw, flat, sign_tolerance)
-    band_now = bw
-    steps = 0
-    # The grown band must stay a layer short of the grid border, or a patch could run into it.
-    band_cap = (padding - 1) * h
-    while close_holes and sign["open_regions"] and steps < int(close_holes_steps):
-        if min(bw * 2.0 ** (steps + 1), band_cap) <= band_now:
-            break
-        steps += 1
-        band_now = min(bw * 2.0**steps, band_cap)
-        open_mask = np.zeros(values.size, dtype=bool)
-        _kernels.runs_mask(*runs, is_open, shape[2], open_mask)
+    if close_holes:
+        from recon.sdf.fill import fill_undefined
+
+        # each sample stands for its local spacing squared of surface (overlapping scans: less each)
+        areas = (np.full(len(src_pts), spacing) if src_local is None else np.maximum(src_local, 1e-3 * spacing)) ** 2
+        evaluated_bits = np.packbits(np.isfinite(vflat))
+        info.update(fill_undefined(values, origin, h, bw, src_pts, src_nrm, areas, flat=flat,
+                                   view_directions=view_directions, viewpoints=viewpoints))
+        info["holes_closed"] = True
+    else:
+        evaluated_bits = None
+        sign, runs, is_open = _resolve_sign(values, bw, flat, sign_tolerance)
         del runs
-        # Start over from the evaluated values (the earlier fill is re-derived) plus the grown band
-        # inside the open regions (disjoint from the evaluated points, which were defined).
-        vflat[:] = np.nan
-        vflat[flat] = evaluated
-        n_grow = _evaluate(pts, nrm, origin, h, shape, band_now, method, widths, values, mask=open_mask)
-        info["points_evaluated"] += n_grow
-        del open_mask
-        n_flat = len(flat) + n_grow
-        flat = _kernels.defined_indices(vflat)
-        _check_band(flat, n_flat)
-        evaluated = vflat[flat]
-        sign, runs, is_open = _resolve_sign(values, band_now, flat, sign_tolerance)
-    del runs, evaluated
-    sealed_radius, contradiction = 0, 0.0
-    # Also mop up fills dropped for contradicting the data: close_holes promises a field defined
-    # everywhere, hence a closed zero set.  (The field is never infinite: NaN or finite.)
-    if close_holes and (sign["open_regions"] or sign["fill_dropped"]) and _kernels.count_finite(vflat) < vflat.size:
-        evaluated = np.zeros(values.size, dtype=bool)
-        evaluated[flat] = True
-        sealed_radius, contradiction = seal_open_regions(values, evaluated.reshape(shape), band_now,
-                                                         tolerance=sign_tolerance, return_contradiction=True)
-        del evaluated
-        sign["open_regions"] = 0
-        sign["open_region_points"] = 0
+        info.update(sign)
+        info["holes_closed"] = False
     del flat
-    info.update(sign)
-    info["holes_closed"] = bool(close_holes and sign["open_regions"] == 0 and (steps > 0 or sealed_radius > 0))
-    info["band_final"] = band_now
-    info["seal_radius_voxels"] = int(sealed_radius)
-    info["seal_contradiction"] = float(contradiction)
-    info["seal_faithful"] = bool(contradiction <= sign_tolerance)
     info["defined"] = int(_kernels.count_finite(vflat))
-    return SDFGrid(values=values, origin=origin, voxel_size=float(h), resolution=int(max(shape) - 1), info=info)
+    return SDFGrid(values=values, origin=origin, voxel_size=float(h), resolution=int(max(shape) - 1), info=info,
+                   evaluated_bits=evaluated_bits)
+
+
+def _check_views(view_directions, viewpoints, n):
+    out = []
+    for name, arr in (("view_directions", view_directions), ("viewpoints", viewpoints)):
+        if arr is not None:
+            arr = _as_points(arr, name)
+            if len(arr) != n:
+                raise InvalidInputError(f"{name} must have one row per point ({n}), got {len(arr)}")
+        out.append(arr)
+    if out[0] is not None and out[1] is not None:
+        out[1] = None  # a direction per sample is the finer statement
+    return out
 
 
 def brick_pairs(pts, origin, h, band, bsize, shape, *, closed):
