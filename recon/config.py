@@ -99,7 +99,11 @@ class SDFConfig:
     adaptive_sigma: bool = True
     """Widen the imls/simls Gaussian where the samples are sparser than the global spacing (never narrower)."""
     close_holes: bool = False
-    """Seal holes in the data wider than the band so the mesh is watertight (less faithful there)."""
+    """Close the holes in the data by diffusing the distance through the space no scanner saw
+    (recon.sdf.fill): a watertight mesh; every vertex says whether it was observed or filled."""
+    min_part_share: float = 0.005
+    """With close_holes, drop the connected pieces below this share of the mesh's area (the closed
+    blobs around stray samples)."""
 
 
 @dataclass(frozen=True)
@@ -284,7 +288,7 @@ _POSITIVE = {
 }
 
 
-_NON_NEGATIVE = {"trim.min_fragment_area"}
+_NON_NEGATIVE = {"trim.min_fragment_area", "sdf.min_part_share"}
 
 
 _AT_LEAST = {"grid.resolution": 8}

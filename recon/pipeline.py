@@ -451,6 +451,14 @@ def _reconstruct(source, output, config) -> ReconResult:
             validation = {"skipped": "the octree has no dense volume for scikit-image; its mesh equals the "
                                      "regular grid's at resolution 2**depth (tests/sdf/test_octree.py)"}
 
+    parts_info: dict[str, Any] = {}
+    if s.close_holes:
+        from recon.mesh.trim import drop_small_parts
+
+        with timer.stage("trim"):
+            mesh, n_parts, n_faces = drop_small_parts(mesh, s.min_part_share)
+        parts_info = {"parts_removed": n_parts, "part_faces_removed": n_faces}
+
     trim_info: dict[str, Any] = {"enabled": cfg.trim.enabled, "faces_removed": 0, "faces_clipped": 0,
                                  "vertices_split": 0, "fragments_removed": 0, "fragment_faces_removed": 0}
     if cfg.trim.enabled:
@@ -461,6 +469,24 @@ def _reconstruct(source, output, config) -> ReconResult:
             mesh, info = trim_unsupported(mesh, cloud.points, cfg.trim.radius * spacing,
                                           min_fragment_area=cfg.trim.min_fragment_area * spacing**2)
             trim_info.update(info)
+    trim_info.update(parts_info)
+
+    lids: dict[str, Any] | None = None
+    if s.close_holes:
+        from recon.mesh.lids import lid_report, vertex_observed
+
+        with timer.stage("validate"):
+            observed = vertex_observed(mesh.vertices, grid)
+            lids = lid_report(mesh, observed)
+        if lids["filled_area_share"] > 0:
+            notes.append(
+                f"close_holes: {lids['filled_area_share']:.1%} of the surface is lid where no scan saw it "
+                f"({lids['lids']} lid(s), the largest {lids['largest_lid_diameter']:.4g} across); the PLY's vertex "
+                "property 'observed' marks them (0)"
+            )
+        if n_parts:
+            notes.append(f"close_holes: {n_parts} piece(s) under {s.min_part_share:.1%} of the area were dropped "
+                         "(closed blobs around stray samples)")
 
     topology: dict[str, Any] | None = None
     with timer.stage("validate"):
@@ -479,13 +505,6 @@ def _reconstruct(source, output, config) -> ReconResult:
         notes.append(
             f"the file's normals are not consistently oriented ({normals_info['file_normals_conflicting_share']:.0%} "
             "of neighbour pairs disagree): they were oriented anew by propagation"
-        )
-    if not grid.info.get("seal_faithful", True):
-        notes.append(
-            f"close_holes: the holes are wider than the seal can follow (a morphological closing of "
-            f"{grid.info['seal_radius_voxels']} voxels leaves {grid.info['seal_contradiction']:.1%} of the data's rim on "
-            "the other side of its lid): the mesh is closed, but the lid is a guess there and may add spurious "
-            "pieces along the data (see topology.components and genus)"
         )
     if topology is not None and topology.get("boundary_edges", 0) > 0:
         notes.append(
@@ -516,6 +535,7 @@ def _reconstruct(source, output, config) -> ReconResult:
         },
         "mesh": {"vertices": mesh.n_vertices, "faces": mesh.n_faces, "path": None, "trim": trim_info},
         "topology": topology,
+        "lids": lids,
         "validation": validation,
         "notes": notes,
         "config": cfg.to_dict(),

@@ -134,11 +134,16 @@ def _drop_open_pieces(mesh: Mesh, min_area: float, pairs) -> tuple[Mesh, int, in
     drop = small[face_label]
     if not drop.any():
         return mesh, 0, 0
+    return _without_faces(v, faces, drop), int(small.sum()), int(drop.sum())  # (only pieces with faces are open)
+
+
+def _without_faces(vertices, faces, drop) -> Mesh:
+    """The mesh without the faces ``drop`` (bool) and the vertices only they used."""
     kept = faces[~drop]
-    used = np.zeros(n_v, dtype=bool)
+    used = np.zeros(len(vertices), dtype=bool)
     used[kept.reshape(-1)] = True
     remap = np.cumsum(used) - 1
-    return Mesh(v[used], remap[kept]), int(small.sum()), int(drop.sum())  # (only pieces with faces are open)
+    return Mesh(np.asarray(vertices)[used], remap[kept])
 
 
 def trim_unsupported(mesh: Mesh, points: np.ndarray, radius: float, *,
@@ -259,3 +264,25 @@ def _drop_fragments_into(mesh: Mesh, min_area: float, info: dict, pairs) -> tupl
     mesh, n_pieces, n_faces = _drop_open_pieces(mesh, min_area, pairs)
     info.update(fragments_removed=n_pieces, fragment_faces_removed=n_faces)
     return mesh, info
+
+
+def drop_small_parts(mesh: Mesh, min_share: float) -> tuple[Mesh, int, int]:
+    """Remove the connected pieces whose area is below ``min_share`` of the whole mesh's, open or closed.
+
+    For closed reconstructions (hole closing), where the pieces a few stray samples make are
+    closed too and :func:`drop_fragments` keeps them.  Returns ``(mesh, pieces removed, faces
+    removed)``; the input itself when none goes.
+    """
+    faces = np.asarray(mesh.faces, dtype=np.int64)
+    if len(faces) == 0 or not min_share > 0:
+        return mesh, 0, 0
+    n_v = mesh.n_vertices
+    a, b = _halfedges(faces)
+    _, label = label_components(n_v, a, b, np.ones(n_v, dtype=bool))
+    face_label = label[faces[:, 0]]
+    area = np.bincount(face_label, weights=face_areas(np.asarray(mesh.vertices, dtype=np.float64), faces))
+    small = area < float(min_share) * float(area.sum())
+    drop = small[face_label]
+    if not drop.any():
+        return mesh, 0, 0
+    return _without_faces(mesh.vertices, faces, drop), int(small.sum()), int(drop.sum())
