@@ -477,7 +477,7 @@ def _reconstruct(source, output, config) -> ReconResult:
 
         with timer.stage("validate"):
             observed = vertex_observed(mesh.vertices, grid)
-            lids = lid_report(mesh, observed)
+            lids = lid_report(mesh, observed, h)
         if lids["filled_area_share"] > 0:
             notes.append(
                 f"close_holes: {lids['filled_area_share']:.1%} of the surface is lid where no scan saw it "

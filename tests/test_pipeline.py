@@ -189,21 +189,18 @@ def test_same_mesh_whatever_the_thread_count():
 
 
 @pytest.mark.parametrize("cap", [0.5, 0.0])
-def test_close_holes_seals_a_wide_opening(cap):
-    """A sphere cut open at z = cap: the opening is far wider than the band, so the seal's morphological
-    closing decides the lid, at a radius beyond the gap between the data's band and the grid border:
-    the closing must see the space beyond the grid as free, or the outside is walled off (before that
-    fix: not watertight, ~350 components)."""
+def test_close_holes_closes_a_wide_opening(cap):
+    """A sphere cut open at z = cap, far wider than the band: one closed genus-0 piece, the lid
+    reported, nothing trimmed, nothing far outside the data's box."""
     cloud = sphere_cloud(n=8000, cap=cap)
     res = reconstruct(cloud, config=config(grid={"resolution": 64}, sdf={"close_holes": True}))
-    g, t = res.report["grid"], res.report["topology"]
-    assert g["holes_closed"] and g["seal_radius_voxels"] > 0
+    g, t, lids = res.report["grid"], res.report["topology"], res.report["lids"]
+    assert g["holes_closed"] and g["filled_points"] > 0
     assert t["watertight"] and t["components"] == 1 and t["genus"] == 0
     assert res.report["mesh"]["trim"]["faces_removed"] == 0  # closed: nothing to trim
-    # how much of the rim the lid contradicts is measured; past the tolerance the report says so
-    assert g["seal_faithful"] == (g["seal_contradiction"] <= 0.05)
-    assert any("close_holes" in n for n in res.report["notes"]) == (not g["seal_faithful"])
-    # the lid stays near the opening: nothing far outside the data's box
+    assert lids["lids"] == 1 and 0 < lids["filled_area_share"] < 0.5
+    assert any("lid" in n for n in res.report["notes"])
     lo, hi = cloud.points.min(axis=0), cloud.points.max(axis=0)
-    reach = g["band_final"] + 2 * g["voxel_size"]
+    # (the band carries the sphere on past the rim by up to its width; the lid spans from there)
+    reach = 2 * g["band"] + 2 * g["voxel_size"]
     assert (res.mesh.vertices > lo - reach).all() and (res.mesh.vertices < hi + reach).all()

@@ -7,10 +7,12 @@ with a vertex that is not observed belongs to a lid; the lids are the edge-conne
 such faces.
 
 Smoothness of a lid is measured by the angles between the normals of adjacent faces (the
-discrete curvature times the edge length): :func:`lid_report` gives their 95th percentile on the
-lids and on the observed surface.  A membrane over a hole bends no more sharply than the data
-around it, so the first should not exceed the second; the stair steps and slabs of a
-morphological seal show as right angles.
+discrete curvature times the edge length): :func:`lid_report` gives their 95th percentile and
+maximum inside the lids (farther than ``RIM_VOXELS`` from an observed vertex), at their rims,
+and on the observed surface.  A membrane over a hole bends no more sharply than the data
+around it, so inside a lid the angles should be those of the data; where it meets the data it
+may crease (a membrane across a bowl's mouth meets the wall at an angle), which the diffusion
+rounds over a few voxels; the stair steps and slabs of a morphological seal show as right angles.
 """
 
 from __future__ import annotations
@@ -18,6 +20,9 @@ from __future__ import annotations
 import numpy as np
 
 from recon.mesh.mesh import Mesh
+
+RIM_VOXELS = 4.0
+"""Lid edges within this many voxels of an observed vertex count as the rim."""
 
 
 def vertex_observed(vertices, grid) -> np.ndarray:
@@ -52,7 +57,7 @@ def _face_normals(v, f):
     return n / np.where(length > 0, length, 1.0)[:, None], 0.5 * length
 
 
-def lid_report(mesh: Mesh, observed) -> dict:
+def lid_report(mesh: Mesh, observed, voxel_size: float) -> dict:
     """Figures of the lids of ``mesh`` given its vertices' ``observed`` flags.
 
     Returns
@@ -61,8 +66,10 @@ def lid_report(mesh: Mesh, observed) -> dict:
         ``filled_area_share`` (lid area / total area), ``lids`` (edge-connected pieces of lid
         faces), ``largest_lid_diameter`` (world units: the bounding-box diagonal of the largest
         lid by area), ``largest_lid_area``, ``observed_vertices``, ``filled_vertices``,
-        ``lid_bend_p95_deg`` and ``data_bend_p95_deg`` (95th percentile of the angle between
-        adjacent faces' normals, on lid edges and on observed edges; None where there are none).
+        ``lid_bend_p95_deg`` / ``lid_bend_max_deg`` (the angle between adjacent faces' normals
+        inside the lids, farther than ``RIM_VOXELS`` voxels from an observed vertex),
+        ``rim_bend_p95_deg`` (lid edges nearer) and ``data_bend_p95_deg`` (observed edges);
+        None where there are none.
     """
     from recon._unionfind import label_components
     from recon.mesh.trim import _interior_pairs
@@ -74,7 +81,8 @@ def lid_report(mesh: Mesh, observed) -> dict:
         raise ValueError(f"observed must have one entry per vertex ({len(v)}), got shape {observed.shape}")
     out = {"observed_vertices": int(observed.sum()), "filled_vertices": int((~observed).sum()),
            "filled_area_share": 0.0, "lids": 0, "largest_lid_diameter": 0.0, "largest_lid_area": 0.0,
-           "lid_bend_p95_deg": None, "data_bend_p95_deg": None}
+           "lid_bend_p95_deg": None, "lid_bend_max_deg": None, "rim_bend_p95_deg": None,
+           "data_bend_p95_deg": None}
     if len(f) == 0:
         return out
     normals, area = _face_normals(v, f)
@@ -88,7 +96,19 @@ def lid_report(mesh: Mesh, observed) -> dict:
     both_lid = lid[fa] & lid[fb]
     both_data = ~lid[fa] & ~lid[fb]
     if both_lid.any():
-        out["lid_bend_p95_deg"] = float(np.percentile(angle[both_lid], 95))
+        from scipy.spatial import cKDTree
+
+        if observed.any():
+            reach = cKDTree(v[observed]).query(v[f[fa[both_lid], 0]])[0] / float(voxel_size)
+        else:
+            reach = np.full(int(both_lid.sum()), np.inf)
+        inner = angle[both_lid][reach > RIM_VOXELS]
+        rim = angle[both_lid][reach <= RIM_VOXELS]
+        if len(inner):
+            out["lid_bend_p95_deg"] = float(np.percentile(inner, 95))
+            out["lid_bend_max_deg"] = float(inner.max())
+        if len(rim):
+            out["rim_bend_p95_deg"] = float(np.percentile(rim, 95))
     if both_data.any():
         out["data_bend_p95_deg"] = float(np.percentile(angle[both_data], 95))
     if lid.any():

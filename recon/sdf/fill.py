@@ -51,7 +51,7 @@ CARVE_MARGIN = 2
 """Coarse nodes nearer than this to the band are not carved by lines of sight."""
 ZONE = 4
 """Nodes (of each lattice) within this taxicab distance of a sign change are relaxed."""
-SWEEPS = 40
+SWEEPS = 12
 OMEGA = 1.6
 
 
@@ -212,7 +212,7 @@ def fill_undefined(values, origin, h, band, points, normals, areas, *, view_dire
     flat = _kernels.defined_indices(vflat) if flat is None else np.ascontiguousarray(flat, dtype=np.int64)
     F = coarsest_factor(shape, coarse_cells)
     info = {"filled_points": int(vflat.size - len(flat)), "fill_fixed_inside": 0, "fill_fixed_outside": 0,
-            "fill_carved": 0, "fill_relaxed": 0,
+            "fill_carved": 0, "fill_relaxed": 0, "fill_nudged": 0,
             "lines_of_sight": "directions" if view_directions is not None else
             ("viewpoints" if viewpoints is not None else "none")}
     if info["filled_points"] == 0:
@@ -264,6 +264,15 @@ def fill_undefined(values, origin, h, band, points, normals, areas, *, view_dire
             _fk.prolong(u2, *s2, 2, vflat, nx, ny, nz)
             _fk.relax(vflat, red, black, nx, ny, nz, int(sweeps), OMEGA)
             info["fill_relaxed"] += len(red) + len(black)
+            # A filled value exactly at the level (symmetric shapes make them: the mean of +B and
+            # -B) would put marching cubes' vertices on grid points, i.e. zero-area faces: nudge
+            # it outward by far less than a voxel.  Evaluated values are the data's and stay.
+            zero = np.flatnonzero(vflat == 0)
+            if len(zero):
+                at = np.minimum(np.searchsorted(flat, zero), len(flat) - 1)
+                nudge = zero[flat[at] != zero] if len(flat) else zero
+                vflat[nudge] = np.float32(1e-4 * h)
+                info["fill_nudged"] = int(len(nudge))
             break
         u, lshape = lattices[f]
         free = np.isnan(u)

@@ -31,15 +31,11 @@ Steps of :func:`sample_sdf`:
    ``+band``.  A component bordered by both signs is where inside and outside
    meet through a hole in the data wider than the band: it stays NaN, so the
    mesh stays open there, and ``info['open_regions']`` counts it.
-6. *Holes* (``close_holes=True``): the band is doubled (up to
-   ``close_holes_steps`` times, as far as the padding, which is sized for one
-   doubling, allows) and the field re-evaluated inside the open regions only,
-   until inside and outside separate.  Holes wider still are sealed by a
-   morphological closing of the data's band (:func:`seal_open_regions`), which
-   puts a lid near the hole's mouth and leaves the field defined everywhere.  The patch across a hole is
-   then the zero set of the tangent planes of the hole's rim (Hoppe's
-   extrapolation): plausible for holes a few samples wide, a guess for larger
-   ones, and each doubling costs about 8x the evaluation time.
+6. *Holes* (``close_holes=True``): instead of step 5, every undefined point gets a value by
+   diffusion from the band (:mod:`recon.sdf.fill`): the zero set then continues the data's
+   surface across every hole as a membrane, and the far field is signed by lines of sight and
+   the samples' inside/outside indicator.  The lattice is the same with and without, so where
+   data exists the mesh is the open run's to the bit.
 
 Sign convention: positive outside (the side the normals point to), negative
 inside.
@@ -70,8 +66,8 @@ _METHOD_CODE = {"hoppe": 0, "imls": 1, "simls": 2}
 # (tests/test_numerics_hostile.py measures it at several resolutions) and rounded up, so the
 # prediction bounds the peak.
 _BYTES_PER_POINT = 12  # values (4 B), the sign runs, marching cubes' sign bits, allocator slack
-_BYTES_PER_POINT_CLOSE_HOLES = 4  # on top of _BYTES_PER_POINT: the masks
-_BYTES_PER_PADDED_POINT = 6  # the seal's maps on its padded grid (seal_open_regions)
+_BYTES_PER_POINT_CLOSE_HOLES = 4  # on top of _BYTES_PER_POINT: the fill's lattices and masks, the evaluated bits
+_LID_FACES = 1.0  # with close_holes, lids may add as many faces again as the data (bounded: a closed hull)
 _BYTES_PER_SAMPLE = 400  # sorted copies, widths, brick pairs
 _BYTES_PER_BAND_POINT = 8  # the band's flat indices
 _BYTES_PER_FACE = 600  # the mesh, scikit-image's for the cross-check, trim's and the topology's tables
@@ -111,10 +107,8 @@ class SDFGrid:
         ``sign_resolved`` (points outside the band given a sign), ``components``,
         ``inside_regions``, ``outside_regions``, ``open_regions`` (undefined
         regions bordered by both signs: holes in the data wider than the band),
-        ``open_region_points``, ``fill_dropped``, ``close_holes``,
-        ``holes_closed``, ``band_final``, ``seal_radius_voxels``, ``seal_contradiction`` and
-        ``seal_faithful`` (see :func:`seal_open_regions`; false when even its largest closing
-        left more than ``sign_tolerance`` of the rim on the wrong side).
+        ``open_region_points``, ``fill_dropped``, ``close_holes``, ``holes_closed``
+        and, with hole closing, the ``fill_*`` figures of :func:`recon.sdf.fill.fill_undefined`.
     """
 
     values: np.ndarray
@@ -202,7 +196,7 @@ def expected_faces(n_samples: int, spacing: float, h: float) -> float:
 def predict_memory(shape, n_samples: int, n_faces: float, *, n_band: float = 0, close_holes: bool = False) -> int:
     """Bytes a pipeline run adds, from the start of sampling to its end, above what is resident then.
 
-    ``_BYTES_FIXED + 12 B * grid points (+ 4 B and 6 B per point of the seal's padded grid with
+    ``_BYTES_FIXED + 12 B * grid points (+ 4 B a point and as many faces again for the lids with
     close_holes) + 400 B * samples + 8 B * band points + 600 B * faces``: the dense values and
     their per-point companions, the samples' sorted copies, the band's indices, and every stage
     after sampling (extraction, the scikit-image cross-check, trim, topology), which keeps the
@@ -225,9 +219,7 @@ def predict_memory(shape, n_samples: int, n_faces: float, *, n_band: float = 0, 
     need = _BYTES_FIXED + _BYTES_PER_POINT * n_grid + _BYTES_PER_SAMPLE * float(n_samples) \
         + _BYTES_PER_BAND_POINT * float(n_band) + _BYTES_PER_FACE * float(n_faces)
     if close_holes:
-        pad = 2 * (max(1, min(int(n) for n in shape) // 4) + 1)  # seal_open_regions' padding, both sides
-        n_padded = float(np.prod([float(n + pad) for n in shape]))
-        need += _BYTES_PER_POINT_CLOSE_HOLES * n_grid + _BYTES_PER_PADDED_POINT * n_padded
+        need += _BYTES_PER_POINT_CLOSE_HOLES * n_grid + _LID_FACES * _BYTES_PER_FACE * float(n_faces)
     return int(need)
 
 
@@ -566,8 +558,8 @@ def sample_sdf(
         The points' kNN when the caller has it (e.g. from the normal estimation); saves the
         spacing's own search, same result (see :func:`estimate_spacing`).
     close_holes : bool, default: False
-        Seal holes in the data wider than the band by growing the band inside
-        the regions where inside and outside meet (module docstring, step 6).
+        Fill every undefined point by diffusion from the band, so the zero set is closed
+        (module docstring, step 6).
     view_directions, viewpoints : (N, 3) float64, optional
         Each sample's line of sight (unit, toward the sensor) or sensor position: with
         ``close_holes`` the space between sensor and sample is known empty
@@ -792,101 +784,6 @@ def _evaluate(pts, nrm, origin, h, shape, band, method, sigma, values, mask=None
 def _check_band(flat, expected):
     if len(flat) != expected:  # pragma: no cover - would mean a NaN field value inside the band
         raise RuntimeError(f"{expected} band points were evaluated but {len(flat)} hold a value")
-
-
-def seal_open_regions(values, evaluated, band, *, tolerance=0.05, max_radius=None, return_contradiction=False):
-    """Give every still-undefined point a sign by closing the data morphologically; in place.
-
-    Hole closing's last resort, for holes wider than the grown band.  Free space
-    is the grid farther than ``r`` voxels (taxicab) from an evaluated point, and
-    the space beyond the grid (worked as a padding of ``max_radius + 1`` points on
-    every side: the grid's own margin is only the band's, so without it the data's
-    band could wall the outside off); the part of it connected to the padded
-    border is outside, and so is every point within ``r`` of that part (the
-    closing's erosion step).  The smallest
-    ``r = 1, 2, 4, ...`` is taken at which the undefined points next to negative
-    (positive) evaluated values come out inside (outside), all but a fraction
-    ``tolerance``: then the inside is sealed off.  Undefined points are filled
-    with ``-band`` inside and ``+band`` outside, so the field is defined
-    everywhere and its zero set closed; across a hole it is a lid near the mouth.
-
-    Parameters
-    ----------
-    values : (nx, ny, nz) float32
-        NaN where still undefined; modified in place.
-    evaluated : (nx, ny, nz) bool
-        The points where the distance was evaluated (the data's band).
-    band : float
-        Magnitude of the fill.
-    tolerance : float, default: 0.05
-    max_radius : int, optional
-        Largest ``r`` tried, default a quarter of the shortest grid side.
-    return_contradiction : bool, default: False
-        Also return the fraction of the undefined points next to the data whose side the seal
-        got against their evaluated neighbours' sign (above ``tolerance``: even the largest
-        closing did not separate inside from outside; the zero set then has spurious pieces
-        along the band's edge).
-
-    Returns
-    -------
-    r : int
-        The radius used (voxels).
-    contradiction : float, only if ``return_contradiction``
-    """
-    if not (isinstance(values, np.ndarray) and values.dtype == np.float32 and values.ndim == 3
-            and values.flags.c_contiguous):
-        raise InvalidInputError(
-            f"values must be a C-contiguous (nx, ny, nz) float32 array (filled in place), got "
-            f"{getattr(values, 'dtype', type(values).__name__)} of shape {np.shape(values)}"
-        )
-    evaluated = np.asarray(evaluated)
-    if evaluated.shape != values.shape:
-        raise InvalidInputError(f"evaluated must have values' shape {values.shape}, got {evaluated.shape}")
-    nx, ny, nz = values.shape
-    vflat = values.reshape(-1)
-    if _kernels.count_finite(vflat) == vflat.size:
-        return (0, 0.0) if return_contradiction else 0
-    ev = np.ascontiguousarray(evaluated, dtype=bool)
-    # undefined points beside evaluated ones, by the sign of their evaluated neighbours
-    points, next_neg, next_pos = _kernels.undefined_beside_evaluated(vflat, ev.reshape(-1), nx, ny, nz)
-    total = int(next_neg.sum()) + int(next_pos.sum())
-    max_radius = int(max_radius or max(1, min(values.shape) // 4))
-    # The closing works on the grid padded by the largest radius on every side: space beyond the
-    # grid is free space too, so the data's band near the border does not wall the outside off
-    # (the grid's own padding is only the band's width, far less than a closing radius).
-    pad = max_radius + 1
-    shape_p = (nx + 2 * pad, ny + 2 * pad, nz + 2 * pad)
-    ev_p = np.zeros(shape_p, dtype=bool)
-    ev_p[pad:pad + nx, pad:pad + ny, pad:pad + nz] = ev
-    del ev
-    dist = np.where(ev_p.reshape(-1), np.uint16(0), np.uint16(_kernels._FAR))  # taxicab distance to the band
-    del ev_p
-    _kernels.taxicab_distance(dist, *shape_p)
-    pi, pj, pk = np.unravel_index(points, values.shape)
-    points_p = np.ravel_multi_index((pi + pad, pj + pad, pk + pad), shape_p)
-    del pi, pj, pk
-    reach_dist = np.empty_like(dist)
-    r = 1
-    while True:
-        # free space: farther than r from the data; outside: within r of its part that meets the border
-        row_start, run_k0, run_k1 = _kernels.runs_above(dist, r, *shape_p)
-        run_label, n_free = _kernels.label_runs(row_start, run_k0, run_k1, shape_p[0], shape_p[1])
-        _, border = _kernels.component_sizes(row_start, run_k0, run_k1, run_label, *shape_p, n_free)
-        border[0] = False
-        # (the padded border is farther than r from the data, so some free space always meets it)
-        _kernels.seeds_of_runs(row_start, run_k0, run_k1, run_label, border, shape_p[2], reach_dist)
-        _kernels.taxicab_distance(reach_dist, *shape_p)
-        del row_start, run_k0, run_k1, run_label
-        outside_at = reach_dist[points_p] <= r
-        wrong = int((next_neg & outside_at).sum()) + int((next_pos & ~outside_at).sum())
-        if wrong <= tolerance * max(total, 1) or 2 * r > max_radius:
-            break
-        r *= 2
-    del dist
-    reach = np.ascontiguousarray(reach_dist.reshape(shape_p)[pad:pad + nx, pad:pad + ny, pad:pad + nz]).reshape(-1)
-    del reach_dist
-    _kernels.fill_undefined(vflat, reach, r, float(band))
-    return (r, wrong / max(total, 1)) if return_contradiction else r
 
 
 def resolve_sign(values, band, flat, *, tolerance=0.05):

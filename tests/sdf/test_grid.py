@@ -121,9 +121,7 @@ def test_hole_stays_open_and_close_holes_seals_it():
     # The boundary sits at the hole, not elsewhere.
     m = mesh_of(g)
     sealed = sample_sdf(p, n, resolution=64, close_holes=True)
-    assert sealed.info["holes_closed"] and sealed.info["open_regions"] == 0
-    # some closing step acted: the band grew, or the morphological seal filled what was left
-    assert sealed.info["band_final"] > sealed.info["band"] or sealed.info["seal_radius_voxels"] > 0
+    assert sealed.info["holes_closed"] and np.isfinite(sealed.values).all() and sealed.info["filled_points"] > 0
     ms = mesh_of(sealed)
     rs = analyze_mesh(ms)
     assert rs["watertight"] and rs["genus"] == 1
@@ -131,8 +129,8 @@ def test_hole_stays_open_and_close_holes_seals_it():
     far = np.linalg.norm(m.vertices - [1.4, 0, 0], axis=1) > 0.25 + 2 * g.info["band"]
     assert np.abs(torus.sdf(m.vertices[far])).max() < 0.1 * g.voxel_size
     patch = np.linalg.norm(ms.vertices - [1.4, 0, 0], axis=1) < 0.25
-    # The cap is a guess: closer to the tube than a flat lid over the hole would be (sagitta
-    # 0.4 - sqrt(0.4**2 - 0.25**2) = 0.088), far from exact.
+    # The lid is a membrane over the hole: closer to the tube than a flat lid over it would be
+    # (sagitta 0.4 - sqrt(0.4**2 - 0.25**2) = 0.088).
     assert patch.any() and np.abs(torus.sdf(ms.vertices[patch])).max() < 0.08
 
 
@@ -349,89 +347,20 @@ def test_resolve_sign_equals_a_plain_labels_reference(seed):
     assert np.isnan(got[info["open_mask"]]).all()
 
 
-def _seal_by_ndimage(values, evaluated, band, tolerance, max_radius):
-    """seal_open_regions written plainly with scipy.ndimage: the reference for its kernels."""
+def test_taxicab_distance_equals_ndimage():
     from scipy import ndimage
 
-    undefined = np.isnan(values)
-    next_to_neg = undefined & ndimage.binary_dilation(evaluated & (values < 0))
-    next_to_pos = undefined & ndimage.binary_dilation(evaluated & (values > 0))
-    # the closing sees the space beyond the grid as free: work on the grid padded by max_radius + 1
-    pad = max_radius + 1
-    crop = tuple(slice(pad, pad + n) for n in values.shape)
-    dist = ndimage.distance_transform_cdt(~np.pad(evaluated, pad), metric="taxicab")
-    faces = np.zeros(dist.shape, dtype=bool)
-    faces[[0, -1]] = faces[:, [0, -1]] = faces[:, :, [0, -1]] = True
-    r = 1
-    while True:
-        labels, _ = ndimage.label(dist > r)
-        border = np.unique(labels[faces])
-        reach = np.isin(labels, border[border > 0])
-        outside = (ndimage.distance_transform_cdt(~reach, metric="taxicab") <= r)[crop]
-        wrong = (next_to_neg & outside).sum() + (next_to_pos & ~outside).sum()
-        if wrong <= tolerance * max(next_to_neg.sum() + next_to_pos.sum(), 1) or 2 * r > max_radius:
-            break
-        r *= 2
-    out = values.copy()
-    out[undefined & outside] = band
-    out[undefined & ~outside] = -band
-    return out, r
-
-
-@pytest.mark.parametrize("seed", range(5))
-def test_seal_open_regions_equals_ndimage_closing(seed):
-    # A shell of data around a cavity with a gap in it (a hole), at random sizes; the
-    # seal must pick the same radius and fill the same points as the ndimage formulation.
     from recon.sdf._kernels import taxicab_distance
-    from recon.sdf.grid import seal_open_regions
-    from scipy import ndimage
 
-    rng = np.random.default_rng(seed)
-    shape = tuple(int(s) for s in rng.integers(14, 30, size=3))
-    x = np.indices(shape).transpose(1, 2, 3, 0).astype(float)
-    c = np.array(shape) / 2 + rng.uniform(-1, 1, 3)
-    d = np.linalg.norm(x - c, axis=-1) - rng.uniform(3, min(shape) / 2 - 3)
-    evaluated = np.abs(d) < rng.uniform(1.0, 2.5)
-    gap = np.linalg.norm(x - (c + [0, 0, min(shape) / 2]), axis=-1) < rng.uniform(2, 6)
-    evaluated &= ~gap
-    values = np.where(evaluated, d, np.nan).astype(np.float32)
-    if seed == 4:  # a grid full of data but one cavity: sealed inside (the outside lies beyond the grid)
-        evaluated = np.abs(d) >= 0
-        evaluated[tuple(np.array(shape) // 2)] = False
-        values = np.where(evaluated, d, np.nan).astype(np.float32)
-    max_radius = max(1, min(shape) // 4)
-    expected, r_expected = _seal_by_ndimage(values, evaluated, 1.5, 0.05, max_radius)
-    got = values.copy()
-    r = seal_open_regions(got, evaluated, 1.5, tolerance=0.05)
-    assert r == r_expected
-    assert np.array_equal(got, expected, equal_nan=True) and np.isfinite(got).all()
-    if seed == 4:
-        assert got[tuple(np.array(shape) // 2)] < 0  # the enclosed cavity is inside
-    # the distance kernel alone, against scipy's
-    dist = np.where(evaluated, 0, 65535).astype(np.uint16).reshape(-1)
-    taxicab_distance(dist, *shape)
-    ref = ndimage.distance_transform_cdt(~evaluated, metric="taxicab")
-    assert np.array_equal(dist.reshape(shape).astype(np.int64), ref)
-
-
-def test_hole_closing_is_the_same_whatever_the_thread_count():
-    # sign resolution, contradicting-fill drops and the seal run in parallel over rows and slabs
-    import numba
-
-    torus = synthetic.Torus(1.0, 0.4)
-    p, n, _ = synthetic.scan(torus, synthetic.viewpoints(torus, 14, seed=1), rays=64, hole=((1.4, 0, 0), 0.25))
-    before = numba.get_num_threads()
-    try:
-        grids = []
-        for threads in (1, before):
-            numba.set_num_threads(threads)
-            grids.append(sample_sdf(p, n, resolution=64, close_holes=True))
-    finally:
-        numba.set_num_threads(before)
-    a, b = grids
-    assert a.info["fill_dropped"] > 0 and a.info["seal_radius_voxels"] > 0  # every stage ran
-    assert np.array_equal(a.values, b.values, equal_nan=True)
-    assert a.info == b.info
+    rng = np.random.default_rng(3)
+    for _ in range(3):
+        shape = tuple(int(s) for s in rng.integers(5, 25, size=3))
+        sources = rng.random(shape) < 0.02
+        sources[tuple(rng.integers(0, s) for s in shape)] = True
+        dist = np.where(sources, 0, 65535).astype(np.uint16).reshape(-1)
+        taxicab_distance(dist, *shape)
+        ref = ndimage.distance_transform_cdt(~sources, metric="taxicab")
+        assert np.array_equal(dist.reshape(shape).astype(np.int64), ref)
 
 
 def _two_density_plane(seed=0, noise=0.004):
