@@ -211,53 +211,10 @@ def las_units(las) -> str | None:
     return None
 
 
-_CHILD = """
-import json, resource, sys
-try:
-    resource.setrlimit(resource.RLIMIT_AS, (int(sys.argv[3]), int(sys.argv[3])))
-except (ValueError, OSError):
-    pass
-import numpy as np
-from recon.errors import ReconError
-from recon.io._las import las_arrays
-try:
-    arrays, info = las_arrays(sys.argv[1])
-except ReconError as exc:
-    sys.stderr.write(str(exc)); sys.exit(3)
-np.savez(sys.argv[2], **arrays)
-sys.stdout.write(json.dumps(info))
-"""
-
-
 def las_arrays_isolated(path, limit: int) -> tuple[dict, dict]:
-    """`las_arrays` in a child process: the LAZ decoder (Rust) aborts the whole process when a
-    corrupt chunk makes it allocate absurdly (our header checks cannot see inside the arithmetic-
-    coded chunk sizes).  The child's address space is capped near ``limit``; its death is a
-    `ReconIOError`, not ours."""
-    import json
-    import subprocess
-    import sys
-    import tempfile
-    from pathlib import Path
+    """`las_arrays` in a child process (`recon.io._isolated.decode_isolated`): the LAZ decoder
+    (Rust) aborts the whole process when a corrupt chunk makes it allocate absurdly (our header
+    checks cannot see inside the arithmetic-coded chunk sizes)."""
+    from recon.io._isolated import decode_isolated
 
-    import numpy as np
-
-    import recon
-
-    root = str(Path(recon.__file__).resolve().parents[1])
-    cap = int(limit) + 3 * 2**30  # the interpreter, numpy, laspy and the decoder's threads
-
-    env = dict(os.environ, PYTHONPATH=os.pathsep.join([root, os.environ.get("PYTHONPATH", "")]).rstrip(os.pathsep),
-               RUST_BACKTRACE="0")
-    with tempfile.TemporaryDirectory(prefix="recon-laz-") as tmp:
-        out = Path(tmp) / "points.npz"
-        proc = subprocess.run([sys.executable, "-c", _CHILD, str(path), str(out), str(cap)], capture_output=True,
-                              text=True, env=env, stdin=subprocess.DEVNULL)
-        if proc.returncode == 3:
-            raise ReconIOError(proc.stderr.strip().splitlines()[-1] if proc.stderr.strip() else f"{path}: cannot read LAZ")
-        if proc.returncode != 0 or not out.exists():
-            how = f"signal {-proc.returncode}" if proc.returncode < 0 else f"exit {proc.returncode}"
-            raise ReconIOError(f"{path}: cannot read LAZ: the decoder died on its compressed data ({how})")
-        with np.load(out, allow_pickle=False) as z:
-            arrays = {k: z[k] for k in z.files}
-        return arrays, json.loads(proc.stdout)
+    return decode_isolated("recon.io._las:las_arrays", path, limit, "the LAZ decoder")
