@@ -34,6 +34,7 @@ FORMATS = {
     ".xyz": "xyz", ".xyzn": "xyzn", ".pts": "pts", ".txt": "txt", ".csv": "csv",
     ".las": "las", ".laz": "las", ".npy": "npy", ".npz": "npz",
     ".obj": "mesh", ".off": "mesh", ".stl": "mesh",
+    ".e57": "e57",
 }
 
 
@@ -311,6 +312,24 @@ def _read_las(path: str, limit: int) -> PointCloud:
     return _finish(path, arrays["points"], colors=arrays.get("colors"), info=info)
 
 
+def _read_e57(path: str, limit: int) -> PointCloud:
+    """Every scan of an E57 file in its world frame (`recon.io._e57`), decoded in a child process
+    (`recon.io._isolated`): libE57Format dies on SIGSEGV on some malformed files.  Each point's
+    viewpoint is its scan's sensor position (the pose's translation); ``info["intensity"]`` holds
+    the intensities, row for row with the returned points, when every scan has them."""
+    from recon.io._e57 import check_e57_header
+    from recon.io._isolated import decode_isolated
+
+    check_e57_header(path)
+    arrays, info = decode_isolated("recon.io._e57:e57_arrays", path, limit, "the E57 library", (limit,))
+    pts, index = arrays["points"], arrays["scan_index"]
+    viewpoints = arrays["positions"][index]
+    cloud = _finish(path, pts, colors=arrays.get("colors"), viewpoints=viewpoints, scan_index=index, info=info)
+    if "intensity" in arrays:
+        cloud.info["intensity"] = arrays["intensity"][np.isfinite(pts).all(axis=1)]
+    return cloud
+
+
 _NPY_MAGIC = b"\x93NUMPY"
 
 
@@ -480,6 +499,8 @@ def read_points(path: str | os.PathLike, *, format: str | None = None, allow_out
             return _read_las(path, limit)
         if format in ("npy", "npz"):
             return _read_npy(path, format, limit)
+        if format == "e57":
+            return _read_e57(path, limit)
         return _read_mesh_vertices(path)
     except ReconError:
         raise

@@ -203,6 +203,97 @@ def stl_ascii(v, f) -> bytes:
     return "\n".join(out).encode()
 
 
+def e57_scans(scans, spherical: bool = False) -> bytes:
+    """An E57 file (pye57) of ``scans``: dicts with ``points`` (N, 3) in the scan's own frame and
+    optionally ``rotation`` (w, x, y, z), ``translation``, ``intensity``, ``colors`` (N, 3) uint8,
+    ``invalid`` (N,) int8 (cartesianInvalidState).  ``spherical``: each scan's ``points`` are
+    (range, azimuth, elevation); the file names its fields sphericalRange/Azimuth/Elevation
+    (pye57 writes Cartesian fields only, so their names are changed in the XML)."""
+    import tempfile
+
+    import pye57
+
+    with tempfile.TemporaryDirectory() as tmp:
+        path = f"{tmp}/scan.e57"
+        with pye57.E57(path, "w") as e57:
+            for s in scans:
+                p = np.asarray(s["points"], dtype=np.float64)
+                data = {"cartesianX": p[:, 0], "cartesianY": p[:, 1], "cartesianZ": p[:, 2]}
+                if "intensity" in s:
+                    data["intensity"] = np.asarray(s["intensity"], np.float32)
+                if "colors" in s:
+                    c = np.asarray(s["colors"], np.uint8)
+                    data.update(colorRed=c[:, 0], colorGreen=c[:, 1], colorBlue=c[:, 2])
+                if "invalid" in s:
+                    data["cartesianInvalidState"] = np.asarray(s["invalid"], np.int8)
+                e57.write_scan_raw(data, rotation=s.get("rotation"), translation=s.get("translation"))
+        with open(path, "rb") as fh:
+            data = fh.read()
+    if spherical:
+        xml = e57_xml(data)
+        for a, b in (("cartesianX", "sphericalRange"), ("cartesianY", "sphericalAzimuth"),
+                     ("cartesianZ", "sphericalElevation"), ("cartesianInvalidState", "sphericalInvalidState")):
+            xml = xml.replace(f"<{a} ".encode(), f"<{b} ".encode()).replace(f"</{a}>".encode(), f"</{b}>".encode())
+        data = e57_with_xml(data, xml)
+    return data
+
+
+def _crc32c(data: bytes) -> int:
+    table = _crc32c_table()
+    c = 0xFFFFFFFF
+    for x in data:
+        c = table[(c ^ x) & 0xFF] ^ (c >> 8)
+    return c ^ 0xFFFFFFFF
+
+
+_CRC32C: list = []
+
+
+def _crc32c_table() -> list:
+    if not _CRC32C:
+        for i in range(256):
+            c = i
+            for _ in range(8):
+                c = (c >> 1) ^ 0x82F63B78 if c & 1 else c >> 1
+            _CRC32C.append(c)
+    return _CRC32C
+
+
+def e57_xml(data: bytes) -> bytes:
+    """The XML section of an E57 file (its logical bytes: 1020 of every 1024-byte page)."""
+    import struct
+
+    _, _, _, _, off, length, _ = struct.unpack("<8sIIQQQQ", data[:48])
+    xml, pos = b"", off
+    while len(xml) < length:
+        page = pos // 1024 * 1024
+        xml += data[pos:page + 1020]
+        pos = page + 1024
+    return xml[:length]
+
+
+def e57_with_xml(data: bytes, xml: bytes) -> bytes:
+    """``data`` with its XML section replaced by ``xml`` (the section is the file's tail), the
+    header's lengths and every page's CRC-32C updated: a file libE57Format accepts as intact."""
+    import struct
+
+    sig, major, minor, _, off, _, page = struct.unpack("<8sIIQQQQ", data[:48])
+    out = bytearray(data[:off])
+    rest = bytes(xml)
+    while rest:
+        room = len(out) // 1024 * 1024 + 1020 - len(out)
+        out += rest[:room]
+        rest = rest[room:]
+        if len(out) % 1024 == 1020:
+            out += b"\0" * 4
+    if len(out) % 1024:
+        out += b"\0" * (1020 - len(out) % 1024) + b"\0" * 4
+    out[:48] = struct.pack("<8sIIQQQQ", sig, major, minor, len(out), off, len(xml), page)
+    for p in range(0, len(out), 1024):
+        out[p + 1020:p + 1024] = struct.pack(">I", _crc32c(bytes(out[p:p + 1020])))
+    return bytes(out)
+
+
 # ------------------------------------------------------------------------------------------ mutators
 
 _INTERESTING_BYTES = (0x00, 0xFF, 0x7F, 0x80, 0x01, 0x20, 0x0A, 0x2D)
