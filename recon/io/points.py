@@ -34,7 +34,7 @@ FORMATS = {
     ".xyz": "xyz", ".xyzn": "xyzn", ".pts": "pts", ".txt": "txt", ".csv": "csv",
     ".las": "las", ".laz": "las", ".npy": "npy", ".npz": "npz",
     ".obj": "mesh", ".off": "mesh", ".stl": "mesh",
-    ".e57": "e57",
+    ".e57": "e57", ".gz": "gzip",
 }
 
 
@@ -312,6 +312,33 @@ def _read_las(path: str, limit: int) -> PointCloud:
     return _finish(path, arrays["points"], colors=arrays.get("colors"), info=info)
 
 
+def _read_gzip(path: str, limit: int) -> PointCloud:
+    """``NAME.EXT.gz``: inflated into a temporary file with a cap (`recon.io._gzip`), then read as
+    ``EXT``; messages name the ``.gz`` file ("(decompressed)": offsets and lines are of the
+    decompressed data)."""
+    import tempfile
+
+    from recon.errors import ReconError
+    from recon.io._gzip import inflate_capped
+
+    name = Path(path).name
+    inner = Path(name[:-3]).suffix.lower() if name.lower().endswith(".gz") else ""
+    if inner not in FORMATS or FORMATS[inner] in ("gzip", "conf"):
+        usable = sorted(e for e, f in FORMATS.items() if f not in ("gzip", "conf"))
+        raise ReconIOError(f"{path}: a gzip file is read by the extension before .gz: expected NAME.EXT.gz with "
+                           f"EXT one of {usable}")
+    with tempfile.TemporaryDirectory(prefix="recon-gz-") as tmp:
+        inflated = os.path.join(tmp, name[:-3])
+        size = inflate_capped(path, inflated, limit)
+        try:
+            cloud = read_points(inflated, max_memory=limit)
+        except ReconError as exc:
+            raise type(exc)(str(exc).replace(inflated, f"{path} (decompressed)")) from None
+    cloud.source = path
+    cloud.info.update(compression="gzip", decompressed_bytes=size)
+    return cloud
+
+
 def _read_e57(path: str, limit: int) -> PointCloud:
     """Every scan of an E57 file in its world frame (`recon.io._e57`), decoded in a child process
     (`recon.io._isolated`): libE57Format dies on SIGSEGV on some malformed files.  Each point's
@@ -501,6 +528,8 @@ def read_points(path: str | os.PathLike, *, format: str | None = None, allow_out
             return _read_npy(path, format, limit)
         if format == "e57":
             return _read_e57(path, limit)
+        if format == "gzip":
+            return _read_gzip(path, limit)
         return _read_mesh_vertices(path)
     except ReconError:
         raise

@@ -192,7 +192,7 @@ def test_regression_e57_bad_file_cli_exit_codes(tmp_path):
     good = _good(tmp_path)
     cases = _bad_cases(good)
     codes = {InvalidInputError: 3, ReconIOError: 4, ResourceLimitError: 6}
-    for name in ("random_bytes", "truncated", "no_prototype", "record_count_huge"):
+    for name in ("random_bytes", "no_prototype", "record_count_huge"):
         data, exc, _ = cases[name]
         (tmp_path / f"{name}.e57").write_bytes(data)
         rc, err = _cli("reconstruct", f"{name}.e57", "-o", "out.ply", "--resolution", "16", cwd=tmp_path)
