@@ -40,12 +40,15 @@ module, name = sys.argv[4].rsplit(":", 1)
 decode = getattr(importlib.import_module(module), name)
 try:
     arrays, info = decode(sys.argv[1], *json.loads(sys.argv[5]))
-except ReconError as exc:
-    sys.stderr.write(type(exc).__name__ + "\\n" + str(exc).splitlines()[0]); sys.exit(3)
+except ReconError as exc:  # to a file: the library may have written anything to stdout and stderr
+    with open(sys.argv[2] + "/error.txt", "w") as fh:
+        fh.write(type(exc).__name__ + "\\n" + str(exc).splitlines()[0])
+    sys.exit(3)
 except MemoryError:
     sys.exit(4)
-np.savez(sys.argv[2], **arrays)
-sys.stdout.write(json.dumps(info))
+np.savez(sys.argv[2] + "/arrays.npz", **arrays)
+with open(sys.argv[2] + "/info.json", "w") as fh:
+    json.dump(info, fh)
 """
 
 # the recon error types a child may report (by name; anything else becomes a ReconIOError)
@@ -77,11 +80,12 @@ def decode_isolated(decoder: str, path, limit: int, what: str, args: tuple = ())
                RUST_BACKTRACE="0")
     with tempfile.TemporaryDirectory(prefix="recon-decode-") as tmp:
         out = Path(tmp) / "arrays.npz"
-        proc = subprocess.run([sys.executable, "-c", _CHILD, str(path), str(out), str(cap), decoder,
-                               json.dumps(list(args))], capture_output=True, text=True, env=env,
-                              stdin=subprocess.DEVNULL)
-        if proc.returncode == _EXIT_RECON_ERROR:
-            kind, _, line = proc.stderr.strip().partition("\n")
+        proc = subprocess.run([sys.executable, "-c", _CHILD, str(path), tmp, str(cap), decoder,
+                               json.dumps(list(args))], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+                              env=env, stdin=subprocess.DEVNULL)
+        error = Path(tmp) / "error.txt"
+        if proc.returncode == _EXIT_RECON_ERROR and error.exists():
+            kind, _, line = error.read_text().partition("\n")
             raise _TYPES.get(kind, ReconIOError)(line.strip() or f"{path}: cannot read it ({what} failed)")
         if proc.returncode == _EXIT_MEMORY:
             raise ResourceLimitError(
@@ -92,4 +96,4 @@ def decode_isolated(decoder: str, path, limit: int, what: str, args: tuple = ())
             raise ReconIOError(f"{path}: cannot read it: {what} died on its content ({how})")
         with np.load(out, allow_pickle=False) as z:
             arrays = {k: z[k] for k in z.files}
-        return arrays, json.loads(proc.stdout)
+        return arrays, json.loads((Path(tmp) / "info.json").read_text())
