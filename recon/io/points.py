@@ -34,7 +34,7 @@ FORMATS = {
     ".xyz": "xyz", ".xyzn": "xyzn", ".pts": "pts", ".txt": "txt", ".csv": "csv",
     ".las": "las", ".laz": "las", ".npy": "npy", ".npz": "npz",
     ".obj": "mesh", ".off": "mesh", ".stl": "mesh",
-    ".e57": "e57", ".gz": "gzip",
+    ".e57": "e57", ".vtk": "vtk", ".vtp": "vtk", ".vtu": "vtk", ".gz": "gzip",
 }
 
 
@@ -339,6 +339,17 @@ def _read_gzip(path: str, limit: int) -> PointCloud:
     return cloud
 
 
+def _read_vtk(path: str, limit: int) -> PointCloud:
+    """A VTK point set (legacy ``.vtk``, XML ``.vtp``/``.vtu``) through pyvista, in a child process
+    (`recon.io._vtk`, `recon.io._isolated`); a surface's cells are not used (``info["note"]``)."""
+    from recon.io._isolated import decode_isolated
+    from recon.io._vtk import check_vtk_header
+
+    reader = check_vtk_header(path, Path(path).suffix.lower())
+    arrays, info = decode_isolated("recon.io._vtk:vtk_arrays", path, limit, f"the VTK reader ({reader})", (reader,))
+    return _finish(path, arrays["points"], normals=arrays.get("normals"), colors=arrays.get("colors"), info=info)
+
+
 def _read_e57(path: str, limit: int) -> PointCloud:
     """Every scan of an E57 file in its world frame (`recon.io._e57`), decoded in a child process
     (`recon.io._isolated`): libE57Format dies on SIGSEGV on some malformed files.  Each point's
@@ -528,6 +539,8 @@ def read_points(path: str | os.PathLike, *, format: str | None = None, allow_out
             return _read_npy(path, format, limit)
         if format == "e57":
             return _read_e57(path, limit)
+        if format == "vtk":
+            return _read_vtk(path, limit)
         if format == "gzip":
             return _read_gzip(path, limit)
         return _read_mesh_vertices(path)

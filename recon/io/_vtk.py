@@ -1,0 +1,123 @@
+"""VTK point sets: legacy ``.vtk`` and XML ``.vtp`` (PolyData) / ``.vtu`` (UnstructuredGrid).
+
+Read through meshio (``.vtk``, ``.vtu``) and pyvista (``.vtp``, which meshio does not read), in a
+child process (`recon.io._isolated`) whose address space is capped near the memory limit: both
+allocate what the file declares, and VTK's readers are C++ that report a failure as a log line
+and an empty or partial data set (caught here with pyvista's `VtkErrorCatcher`).  `check_vtk_header` checks
+the first bytes before the child starts.
+
+What is kept: the points, and per-point ``Normals``/``normals`` (N, 3) and colours
+``RGB``/``RGBA``/``Colors``/``colors`` (integers scaled from 0..255, floats above 1 likewise).
+A file that holds a surface (polygons, triangle strips, volume cells) is read as its points; its
+cells are counted in ``info["cells"]`` and ``info["note"]`` says they were not used.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from recon.errors import InvalidInputError, ReconIOError
+
+LEGACY_MAGIC = b"# vtk DataFile Version"
+_NORMALS = ("Normals", "normals")
+_COLOURS = ("RGB", "RGBA", "Colors", "colors")
+_LEGACY_DATASETS = frozenset({b"POLYDATA", b"UNSTRUCTURED_GRID", b"STRUCTURED_GRID", b"STRUCTURED_POINTS",
+                              b"RECTILINEAR_GRID"})
+
+
+def check_vtk_header(path, ext: str) -> str:
+    """Check the first bytes of a ``.vtk`` (legacy) or ``.vtp``/``.vtu`` (XML) file; the reader
+    that can read it: ``"pyvista"`` for PolyData (``.vtp``, legacy ``DATASET POLYDATA``, which
+    meshio does not read), else ``"meshio"``."""
+    with open(path, "rb") as fh:
+        head = fh.read(1024)
+    if ext == ".vtk":
+        if not head.startswith(LEGACY_MAGIC):
+            raise InvalidInputError(f"{path}: not a legacy VTK file (expected '# vtk DataFile Version' on line 1)")
+        lines = head.split(b"\n", 4)
+        if len(lines) < 4 or lines[2].strip().upper() not in (b"ASCII", b"BINARY"):
+            raise InvalidInputError(f"{path}: legacy VTK line 3 should be ASCII or BINARY")
+        kind = lines[3].split()
+        if len(kind) != 2 or kind[0].upper() != b"DATASET":
+            raise InvalidInputError(f"{path}: legacy VTK line 4 should be 'DATASET <type>'")
+        if kind[1].upper() not in _LEGACY_DATASETS:
+            raise InvalidInputError(
+                f"{path}: legacy VTK data set type on line 4 is not one of {', '.join(sorted(_LEGACY_DATASETS))}"
+            )
+        return "pyvista" if kind[1].upper() == b"POLYDATA" else "meshio"
+    start = head.lstrip(b"\xef\xbb\xbf \t\r\n")
+    if not (start.startswith(b"<?xml") or start.startswith(b"<VTKFile")):
+        raise InvalidInputError(f"{path}: not a VTK XML file (expected '<?xml' or '<VTKFile' at its start)")
+    return "pyvista" if ext == ".vtp" else "meshio"
+
+
+def _colours(a: np.ndarray, n: int) -> np.ndarray | None:
+    if a.ndim != 2 or a.shape[0] != n or a.shape[1] not in (3, 4):
+        return None
+    c = a[:, :3]
+    if c.dtype.kind in "ui":
+        return c.astype(np.float64) / 255.0
+    c = c.astype(np.float64)
+    return c / 255.0 if c.max(initial=0.0) > 1.0 else c
+
+
+def _read_meshio(path):
+    """(points, point_data, number of cells, number of cells that are not points) by meshio."""
+    import meshio
+
+    try:
+        m = meshio.read(str(path), file_format="vtk" if str(path).lower().endswith(".vtk") else "vtu")
+    except (Exception, SystemExit) as exc:  # ReadError, a malformed body's numpy errors; meshio exits on some
+        raise ReconIOError(f"{path}: cannot read VTK: meshio refused the file ({type(exc).__name__})") from None
+    cells = sum(len(c.data) for c in m.cells)
+    surface = sum(len(c.data) for c in m.cells if c.type not in ("vertex", "polyvertex"))
+    return np.asarray(m.points), dict(m.point_data), cells, surface
+
+
+def _read_pyvista(path):
+    """The same by pyvista (VTK's XML PolyData reader; any VTK error is an error here)."""
+    import pyvista as pv
+
+    try:
+        with pv.VtkErrorCatcher() as caught:  # VTK's errors and warnings ("Error reading binary data!")
+            data = pv.read(str(path))
+    except Exception as exc:
+        raise ReconIOError(f"{path}: cannot read VTK: its reader refused the file ({type(exc).__name__})") from None
+    if caught.events:
+        raise ReconIOError(f"{path}: cannot read VTK: its reader reported {len(caught.events)} error(s) or warning(s) "
+                           f"(truncated or malformed data)")
+    if not isinstance(data, pv.PolyData):
+        raise InvalidInputError(f"{path}: expected VTK PolyData, the file holds a {type(data).__name__}")
+    pd = {k: np.asarray(data.point_data[k]) for k in data.point_data.keys()}
+    return np.asarray(data.points), pd, int(data.n_cells), int(data.n_cells - data.n_verts)
+
+
+def vtk_arrays(path, reader: str) -> tuple[dict, dict]:
+    """Decode a VTK file (run in a child process by the point reader): ``points`` and, when the
+    file has them, ``normals`` and ``colors``; info ``format`` "vtk", ``cells`` (and ``note``).
+
+    ``reader`` (from `check_vtk_header`): ``"meshio"`` for legacy grids and ``.vtu`` (pure Python;
+    it also reads the legacy 5.1 files meshio writes, whose ``vtktypeuint8`` arrays VTK's own
+    legacy reader refuses), ``"pyvista"`` for PolyData, which meshio does not read."""
+    read = _read_pyvista if reader == "pyvista" else _read_meshio
+    pts, pd, cells, surface = read(path)
+    n = int(pts.shape[0]) if pts.ndim == 2 else 0
+    if n == 0:
+        raise InvalidInputError(f"{path}: VTK file holds no points")
+    if pts.shape[1] != 3:
+        raise InvalidInputError(f"{path}: VTK points have {pts.shape[1]} coordinates, expected 3")
+    arrays = {"points": pts.astype(np.float64)}
+    for name in _NORMALS:
+        a = pd.get(name)
+        if a is not None and a.shape == (n, 3):
+            arrays["normals"] = a.astype(np.float64)
+            break
+    for name in _COLOURS:
+        c = _colours(pd[name], n) if name in pd else None
+        if c is not None:
+            arrays["colors"] = c
+            break
+    info = {"format": "vtk", "cells": cells}
+    if surface:
+        info["note"] = f"the file's {surface} surface or volume cells were not used: read as its {n} points"
+    return arrays, info
