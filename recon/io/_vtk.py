@@ -42,7 +42,7 @@ def check_vtk_header(path, ext: str) -> str:
             raise InvalidInputError(f"{path}: legacy VTK line 4 should be 'DATASET <type>'")
         if kind[1].upper() not in _LEGACY_DATASETS:
             raise InvalidInputError(
-                f"{path}: legacy VTK data set type on line 4 is not one of {', '.join(sorted(_LEGACY_DATASETS))}"
+                f"{path}: legacy VTK data set type on line 4 is not one of {', '.join(sorted(d.decode() for d in _LEGACY_DATASETS))}"
             )
         return "pyvista" if kind[1].upper() == b"POLYDATA" else "meshio"
     start = head.lstrip(b"\xef\xbb\xbf \t\r\n")

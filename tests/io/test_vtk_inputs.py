@@ -1,0 +1,126 @@
+"""VTK point sets as inputs (issue 14): legacy ``.vtk`` and XML ``.vtp``/``.vtu``, written here
+with meshio and pyvista, read back like the same points in PLY; bad ones refused with one line."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+from pathlib import Path
+
+import meshio
+import numpy as np
+import pytest
+import pyvista as pv
+
+from recon.config import PipelineConfig
+from recon.errors import InvalidInputError, ReconIOError
+from recon.io.points import read_points
+from recon.pipeline import reconstruct
+from tests.hostile import formats as F
+
+ROOT = Path(__file__).resolve().parents[2]
+CFG = PipelineConfig().replace(grid={"resolution": 32})
+P, N = F.sphere_points(2000, seed=6, center=(0.3, -0.2, 0.1))
+RGB = (np.abs(N) * 255).astype(np.uint8)
+
+
+def _meshio(path, binary=True, cells=None):
+    cells = cells if cells is not None else [("vertex", np.arange(len(P))[:, None])]
+    meshio.write(path, meshio.Mesh(P, cells, point_data={"Normals": N, "RGB": RGB}), binary=binary)
+
+
+def _pyvista(path, binary=True):
+    cloud = pv.PolyData(P)
+    cloud.point_data["normals"] = N
+    cloud.point_data["Colors"] = RGB
+    cloud.save(path, binary=binary)
+
+
+WRITERS = {
+    "legacy_binary.vtk": lambda p: _meshio(p, True),
+    "legacy_ascii.vtk": lambda p: _meshio(p, False),
+    "grid.vtu": lambda p: _meshio(p, True),
+    "cloud.vtp": lambda p: _pyvista(p, True),
+    "polydata.vtk": lambda p: _pyvista(p, True),
+}
+
+
+@pytest.mark.parametrize("name", sorted(WRITERS))
+def test_vtk_point_sets_read_with_normals_and_colours(tmp_path, name):
+    f = tmp_path / name
+    WRITERS[name](str(f))
+    cloud = read_points(f)
+    np.testing.assert_allclose(cloud.points, P, rtol=0, atol=1e-15 if "ascii" not in name else 1e-9)
+    np.testing.assert_allclose(cloud.normals, N, atol=1e-9)
+    np.testing.assert_allclose(cloud.colors, RGB / 255.0)
+    assert cloud.info["format"] == "vtk" and "note" not in cloud.info
+
+
+@pytest.mark.parametrize("name", ["cloud.vtp", "legacy_binary.vtk"])
+def test_vtk_reconstructs_like_the_same_points_in_ply(tmp_path, name):
+    f = tmp_path / name
+    WRITERS[name](str(f))
+    ply = tmp_path / "same.ply"
+    ply.write_bytes(F.ply_points(P, normals=N, dtype="double"))
+    a, b = reconstruct(f, config=CFG), reconstruct(ply, config=CFG)
+    np.testing.assert_array_equal(a.mesh.vertices, b.mesh.vertices)
+    np.testing.assert_array_equal(a.mesh.faces, b.mesh.faces)
+    assert a.mesh.n_faces > 500
+
+
+def test_vtk_surface_mesh_read_as_its_points(tmp_path):
+    sphere = pv.Sphere(theta_resolution=24, phi_resolution=24)
+    for name in ("sphere.vtp", "sphere.vtk"):
+        sphere.save(tmp_path / name)
+    meshio.write(tmp_path / "sphere.vtu", meshio.Mesh(sphere.points, [("triangle", sphere.regular_faces)]))
+    for name in ("sphere.vtp", "sphere.vtk", "sphere.vtu"):
+        cloud = read_points(tmp_path / name)
+        np.testing.assert_allclose(cloud.points, sphere.points, rtol=0, atol=1e-6)
+        assert cloud.info["cells"] == sphere.n_cells
+        assert f"{sphere.n_cells} surface or volume cells were not used" in cloud.info["note"]
+
+
+def _bad(tmp_path) -> dict:
+    _meshio(str(tmp_path / "ok.vtk"), True)
+    _meshio(str(tmp_path / "ok.vtu"), True)
+    _pyvista(str(tmp_path / "ok.vtp"), True)
+    legacy, vtu, vtp = ((tmp_path / f"ok.{e}").read_bytes() for e in ("vtk", "vtu", "vtp"))
+    rng = np.random.default_rng(3)
+    return {
+        "random.vtk": (rng.integers(0, 256, 3000, dtype=np.uint8).tobytes(), InvalidInputError, "not a legacy VTK"),
+        "random.vtp": (rng.integers(0, 256, 3000, dtype=np.uint8).tobytes(), InvalidInputError, "not a VTK XML"),
+        "wrong_magic.vtk": (b"# vtk DataFile Versoin" + legacy[22:], InvalidInputError, "not a legacy VTK"),
+        "bad_dataset.vtk": (legacy.replace(b"UNSTRUCTURED_GRID", b"SECRET_GRID", 1), InvalidInputError, "line 4"),
+        "truncated.vtk": (legacy[: len(legacy) // 3], ReconIOError, "meshio refused"),
+        "truncated.vtu": (vtu[: len(vtu) // 2], ReconIOError, "meshio refused"),
+        "truncated.vtp": (vtp[: len(vtp) // 2], ReconIOError, "cannot read VTK"),
+        "garbage_xml.vtp": (b'<?xml version="1.0"?>\n<VTKFile type="PolyData">SECRET' + b"\x00" * 50, ReconIOError,
+                            "cannot read VTK"),
+        "no_points.vtp": (b'<?xml version="1.0"?>\n<VTKFile type="PolyData" version="0.1"><PolyData>'
+                          b'<Piece NumberOfPoints="0" NumberOfVerts="0"></Piece></PolyData></VTKFile>\n',
+                          InvalidInputError, "holds no points"),
+    }
+
+
+@pytest.mark.timeout(120)
+def test_regression_vtk_bad_files_refused_with_one_line(tmp_path):
+    for name, (data, exc, match) in _bad(tmp_path).items():
+        f = tmp_path / name
+        f.write_bytes(data)
+        with pytest.raises(exc, match=match) as info:
+            read_points(f)
+        msg = str(info.value)
+        assert "\n" not in msg and msg.startswith(str(f)) and "SECRET" not in msg, (name, msg)
+
+
+@pytest.mark.timeout(120)
+def test_regression_vtk_bad_files_cli_exit_codes(tmp_path):
+    bad = _bad(tmp_path)
+    for name, code in (("random.vtk", 3), ("truncated.vtp", 4)):
+        (tmp_path / name).write_bytes(bad[name][0])
+        proc = subprocess.run([sys.executable, "-m", "cli.main", "reconstruct", name, "-o", "out.ply"], cwd=tmp_path,
+                              capture_output=True, text=True, env={"PYTHONPATH": str(ROOT), "PATH": "/usr/bin:/bin"},
+                              timeout=120)
+        lines = proc.stderr.strip().splitlines()
+        assert proc.returncode == code, (name, proc.returncode, proc.stderr)
+        assert len(lines) == 1 and name in lines[0], (name, proc.stderr)
