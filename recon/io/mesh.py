@@ -199,7 +199,50 @@ def _ply_face_prop(el, path):
                 return p[0]
     if len(lists) == 1:
         return lists[0][0]
-    raise ReconIOError(f"{path}: PLY face element has no 'vertex_indices' list")
+    raise ReconIOError(f"{path}: PLY {el.label} has no 'vertex_indices' list")
+
+
+def strip_triangles(counts: np.ndarray, flat: np.ndarray, n_vertices: int, path, what: str = "element 'tristrips'"):
+    """Triangles of triangle strips, consistently oriented; degenerate ones dropped.
+
+    Each list (``counts`` per record, ``flat`` concatenated) holds strips separated by -1 (the
+    Stanford / Cyberware ``tristrips`` element).  Triangle ``t`` of a strip ``s`` is
+    ``(s[t], s[t+1], s[t+2])`` for even ``t`` and ``(s[t+1], s[t], s[t+2])`` for odd ``t``, so that
+    neighbours share their edge in opposite directions; triangles with a repeated vertex (the
+    padding strips use to turn) are dropped.
+
+    Returns
+    -------
+    (M, 3) int64
+
+    Raises
+    ------
+    InvalidInputError
+        An index below -1, or one not below ``n_vertices`` (its position in the list named).
+    """
+    counts = np.asarray(counts, dtype=np.int64)
+    flat = np.asarray(flat, dtype=np.int64)
+    if not flat.size:
+        return np.zeros((0, 3), np.int64)
+    bad = (flat < -1) | (flat >= n_vertices)
+    if bad.any():
+        k = int(np.flatnonzero(bad)[0])
+        raise InvalidInputError(
+            f"{path}: {what}: index {int(flat[k])} (item {k} of its lists) is not a vertex of the "
+            f"{n_vertices} (nor -1, a strip restart)"
+        )
+    idx = np.arange(flat.size)
+    start = np.zeros(flat.size, dtype=bool)
+    first = np.concatenate([[0], np.cumsum(counts)[:-1]])[counts > 0]
+    start[first] = True  # each record's list begins a strip, and so does the item after each -1
+    start[1:] |= flat[:-1] == -1
+    pos = idx - np.maximum.accumulate(np.where(start, idx, 0))  # position within the strip
+    end = np.flatnonzero((pos >= 2) & (flat != -1))  # last corner of each triangle
+    a, b, c = flat[end - 2], flat[end - 1], flat[end]
+    odd = (pos[end] - 2) % 2 == 1
+    tri = np.stack([np.where(odd, b, a), np.where(odd, a, b), c], axis=1)
+    keep = (tri[:, 0] != tri[:, 1]) & (tri[:, 1] != tri[:, 2]) & (tri[:, 0] != tri[:, 2])
+    return tri[keep]
 
 
 def _read_ply(data: bytes, path: Path, polygons: str):
@@ -212,25 +255,27 @@ def _read_ply(data: bytes, path: Path, polygons: str):
     names = [p[0] for p in vert.properties]
     if not all(c in names for c in "xyz"):
         raise ReconIOError(f"{path}: PLY vertex element lacks x, y, z properties")
-    face = header.element("face")
-    face_prop = _ply_face_prop(face, path) if face is not None else None
-    counts = flat = np.zeros(0, np.int64)
+    face, strips = header.element("face"), header.element("tristrips")
+    lists = {el.name: _ply_face_prop(el, path) for el in (face, strips) if el is not None}
+    got = {name: (np.zeros(0, np.int64), np.zeros(0, np.int64)) for name in ("face", "tristrips")}
     if header.format == "ascii":
         per = _ply.ascii_lines(data, header, path)
         rows, first_line = per["vertex"]
         table = _ply.ascii_table(rows, len(names), path, first_line, "vertex")
         vertices = table[:, [names.index(c) for c in "xyz"]]
-        if face is not None:
-            rows, first_line = per["face"]
-            counts, flat = _ply.ascii_lists(rows, face, path, first_line, face_prop)
+        for name, prop in lists.items():
+            rows, first_line = per[name]
+            got[name] = _ply.ascii_lists(rows, header.element(name), path, first_line, prop)
     else:
-        want = {"vertex": None, "face": face_prop} if face is not None else {"vertex": None}
-        got = _ply.binary_walk(data, header, path, want)
-        rec = got["vertex"][0]
+        walked = _ply.binary_walk(data, header, path, {"vertex": None, **lists})
+        rec = walked["vertex"][0]
         vertices = np.stack([rec["x"], rec["y"], rec["z"]], axis=1).astype(np.float64)
-        if face is not None:
-            counts, flat = got["face"][1]
-    return vertices, _fan(counts, flat, path, polygons), {}
+        for name in lists:
+            got[name] = walked[name][1]
+    faces = _fan(*got["face"], path, polygons)
+    if strips is not None:
+        faces = np.concatenate([faces, strip_triangles(*got["tristrips"], len(vertices), path, strips.label)])
+    return vertices, faces, {}
 
 
 # --------------------------------------------------------------------------- OFF, OBJ
