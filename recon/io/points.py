@@ -12,6 +12,12 @@ Readers, and why each is what it is:
 - NPY (N, 3|6|9) and NPZ (``points`` [, ``normals``, ``colors``]).
 - OBJ / OFF / STL: our mesh reader (`recon.io.mesh`): vertices, and the normals and colours OFF and OBJ
   carry; an empty result is raised, not returned.
+- E57: pye57 (libE57Format) in a child process (`_e57`, `_isolated`): every scan moved by its pose
+  into the world frame, the scan's position as each point's viewpoint, ``scan_index``, colours,
+  intensity in ``info["intensity"]``.
+- VTK ``.vtk`` / ``.vtp`` / ``.vtu``: meshio or pyvista in a child process (`_vtk`): points,
+  ``Normals`` and ``RGB``/``Colors``; a surface is read as its points.
+- ``NAME.EXT.gz``: inflated with a cap on the decompressed size (`_gzip`), then read as ``EXT``.
 
 Every reader drops non-finite points (``info["non_finite_dropped"]``) and refuses to return an
 empty cloud.
@@ -471,8 +477,9 @@ def read_points(path: str | os.PathLike, *, format: str | None = None, allow_out
         A regular file: directories, devices, FIFOs and sockets are refused before opening.
     format : str, optional
         One of the values of `FORMATS` (``"ply"``, ``"pcd"``, ``"conf"``, ``"xyz"``, ``"xyzn"``,
-        ``"pts"``, ``"txt"``, ``"csv"``, ``"las"``, ``"npy"``, ``"npz"``, ``"mesh"``); default: from
-        the extension, case-insensitive.
+        ``"pts"``, ``"txt"``, ``"csv"``, ``"las"``, ``"npy"``, ``"npz"``, ``"mesh"``, ``"e57"``,
+        ``"vtk"``, ``"gzip"``); default: from the extension, case-insensitive (``.gz``: the
+        extension before it says what the decompressed file is).
     allow_outside_conf : bool, default: False
         For a ``.conf``: read scans that resolve (after symbolic links, ``..`` and absolute paths)
         outside the ``.conf``'s folder.  By default such a scan is refused, naming the ``.conf``
