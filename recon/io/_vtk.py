@@ -14,21 +14,28 @@ cells are counted in ``info["cells"]`` and ``info["note"]`` says they were not u
 
 from __future__ import annotations
 
+import re
+
 import numpy as np
 
 from recon.errors import InvalidInputError, ReconIOError
+from recon.io._limits import check_memory
 
 LEGACY_MAGIC = b"# vtk DataFile Version"
+_ASCII_BYTES_PER_BYTE = 12  # the file, its tokens, a float64 per token
 _NORMALS = ("Normals", "normals")
 _COLOURS = ("RGB", "RGBA", "Colors", "colors")
 _LEGACY_DATASETS = frozenset({b"POLYDATA", b"UNSTRUCTURED_GRID", b"STRUCTURED_GRID", b"STRUCTURED_POINTS",
                               b"RECTILINEAR_GRID"})
 
 
-def check_vtk_header(path, ext: str) -> str:
+def check_vtk_header(path, ext: str, limit: int) -> str:
     """Check the first bytes of a ``.vtk`` (legacy) or ``.vtp``/``.vtu`` (XML) file; the reader
     that can read it: ``"pyvista"`` for PolyData (``.vtp``, legacy ``DATASET POLYDATA``, which
-    meshio does not read), else ``"meshio"``."""
+    meshio does not read), else ``"meshio"``.
+
+    VTK's legacy PolyData reader fills a ``POINTS`` section that ends early without a word, so
+    for those files `_check_legacy_points` counts what the section holds first."""
     with open(path, "rb") as fh:
         head = fh.read(1024)
     if ext == ".vtk":
@@ -44,11 +51,62 @@ def check_vtk_header(path, ext: str) -> str:
             raise InvalidInputError(
                 f"{path}: legacy VTK data set type on line 4 is not one of {', '.join(sorted(d.decode() for d in _LEGACY_DATASETS))}"
             )
-        return "pyvista" if kind[1].upper() == b"POLYDATA" else "meshio"
+        if kind[1].upper() == b"POLYDATA":
+            _check_legacy_points(path, lines[2].strip().upper() == b"ASCII", limit)
+            return "pyvista"
+        return "meshio"
     start = head.lstrip(b"\xef\xbb\xbf \t\r\n")
     if not (start.startswith(b"<?xml") or start.startswith(b"<VTKFile")):
         raise InvalidInputError(f"{path}: not a VTK XML file (expected '<?xml' or '<VTKFile' at its start)")
     return "pyvista" if ext == ".vtp" else "meshio"
+
+
+_POINTS_LINE = re.compile(rb"^POINTS[ \t]+(\d{1,19})[ \t]+([A-Za-z_]{1,20})[ \t]*\r?$", re.MULTILINE)
+_VTK_SIZES = {b"float": 4, b"double": 8, b"int": 4, b"unsigned_int": 4, b"short": 2, b"unsigned_short": 2,
+              b"char": 1, b"unsigned_char": 1, b"long": 8, b"unsigned_long": 8, b"vtktypeint64": 8,
+              b"vtktypeuint64": 8, b"vtktypeint32": 4, b"vtktypeuint32": 4}
+
+
+def _check_legacy_points(path, ascii: bool, limit: int) -> None:
+    """A legacy file's ``POINTS n type`` section holds its ``3 n`` numbers (ascii) or bytes (binary)."""
+    import os
+
+    size = os.path.getsize(path)
+    if ascii:
+        check_memory(path, size * _ASCII_BYTES_PER_BYTE, limit, f"a {size:,}-byte legacy VTK file checked as text")
+    with open(path, "rb") as fh:
+        raw = fh.read() if ascii else fh.read(1 << 16)  # binary: the POINTS line is in the header lines
+    m = _POINTS_LINE.search(raw)
+    if m is None:
+        raise InvalidInputError(f"{path}: legacy VTK PolyData has no 'POINTS n type' line")
+    n, kind = int(m.group(1)), m.group(2).lower()
+    if kind not in _VTK_SIZES:
+        raise InvalidInputError(f"{path}: legacy VTK POINTS type (byte {m.start(2)}) is not a VTK numeric type")
+    line = raw.count(b"\n", 0, m.start()) + 1
+    body = m.end() + 1
+    if not ascii:
+        need = 3 * n * _VTK_SIZES[kind]
+        if body + need > size:
+            raise ReconIOError(f"{path}: truncated legacy VTK: POINTS {n} (line {line}) needs {need:,} bytes from "
+                               f"byte {body}, the file has {max(0, size - body):,}")
+        return
+    tokens = raw[body:].split(maxsplit=3 * n)[: 3 * n]
+    try:
+        np.array(tokens, dtype=np.float64)
+        numbers = len(tokens)
+    except ValueError:
+        numbers = next(i for i, t in enumerate(tokens) if not _is_number(t))
+    if numbers < 3 * n:
+        raise ReconIOError(f"{path}: truncated legacy VTK: POINTS {n} (line {line}) needs {3 * n} numbers, "
+                           f"{numbers} follow before the data ends")
+
+
+def _is_number(t: bytes) -> bool:
+    try:
+        float(t)
+    except ValueError:
+        return False
+    return True
 
 
 def _colours(a: np.ndarray, n: int) -> np.ndarray | None:

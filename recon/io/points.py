@@ -351,7 +351,7 @@ def _read_vtk(path: str, limit: int) -> PointCloud:
     from recon.io._isolated import decode_isolated
     from recon.io._vtk import check_vtk_header
 
-    reader = check_vtk_header(path, Path(path).suffix.lower())
+    reader = check_vtk_header(path, Path(path).suffix.lower(), limit)
     arrays, info = decode_isolated("recon.io._vtk:vtk_arrays", path, limit, f"the VTK reader ({reader})", (reader,))
     return _finish(path, arrays["points"], normals=arrays.get("normals"), colors=arrays.get("colors"), info=info)
 

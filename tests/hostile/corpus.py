@@ -400,6 +400,52 @@ def _mesh_input_cases(b: _Builder, V, Fc):
     return good
 
 
+def tristrips_cube(extra: int | None = None) -> bytes:
+    """A unit cube whose faces are one ``tristrips`` list (six 2-triangle strips, -1 between);
+    ``extra`` replaces the sixth index (an out-of-range one makes a bad file)."""
+    v = [(0, 0, 0), (1, 0, 0), (1, 1, 0), (0, 1, 0), (0, 0, 1), (1, 0, 1), (1, 1, 1), (0, 1, 1)]
+    quads = [(0, 3, 2, 1), (4, 5, 6, 7), (0, 1, 5, 4), (1, 2, 6, 5), (2, 3, 7, 6), (3, 0, 4, 7)]
+    strip = sum(([a, b, d, c, -1] for a, b, c, d in quads), [])[:-1]
+    if extra is not None:
+        strip[5] = extra
+    head = ("ply\nformat ascii 1.0\nelement vertex 8\nproperty float x\nproperty float y\nproperty float z\n"
+            "element tristrips 1\nproperty list int int vertex_indices\nend_header\n")
+    body = "".join(f"{x} {y} {z}\n" for x, y, z in v) + f"{len(strip)} " + " ".join(map(str, strip)) + "\n"
+    return (head + body).encode()
+
+
+def _new_input_cases(b: _Builder, P, N):
+    """Issue 14's inputs: E57 (libE57Format dies on a missing prototype: decoded in a child),
+    legacy VTK, gzip (a bomb under a low memory limit), PLY tristrips."""
+    import gzip
+    import re
+
+    e57 = F.e57_scans([{"points": P, "translation": np.array([0.0, 0.0, 4.0])}])
+    xml = F.e57_xml(e57)
+    proto = re.search(rb"<prototype .*?</prototype>", xml, re.S)
+    b.rec("e57_valid", "valid_baseline", "scan.e57", e57, ODD)
+    b.rec("e57_random_bytes", "e57_header", "scan.e57", bytes(np.random.default_rng(7).integers(0, 256, 4096, np.uint8)))
+    b.rec("e57_truncated", "e57_truncated", "scan.e57", e57[: len(e57) // 2])
+    b.rec("e57_no_prototype", "native_reader_crash", "scan.e57", F.e57_with_xml(e57, xml[:proto.start()] + xml[proto.end():]))
+    b.rec("e57_record_count_huge", "e57_huge_count", "scan.e57",
+          F.e57_with_xml(e57, re.sub(rb'recordCount="\d+"', b'recordCount="9000000000000"', xml)))
+    vtk = (f"# vtk DataFile Version 3.0\nhostile corpus\nASCII\nDATASET POLYDATA\nPOINTS {len(P)} double\n".encode()
+           + F.xyz_text(P, fmt="{:.17g}") + f"POINT_DATA {len(P)}\nNORMALS Normals double\n".encode() + F.xyz_text(N))
+    b.rec("vtk_valid_polydata", "valid_baseline", "scan.vtk", vtk, ODD)
+    b.rec("vtk_truncated", "vtk_truncated", "scan.vtk", vtk[: len(vtk) // 2])
+    b.rec("vtp_garbage_xml", "vtk_header", "scan.vtp", b'<?xml version="1.0"?>\n<VTKFile ' + SECRET.encode() + b"\x00" * 64)
+    ply = F.ply_points(P, "binary_little_endian", N)
+    b.rec("gzip_valid_ply", "valid_baseline", "scan.ply.gz", gzip.compress(ply), ODD)
+    b.rec("gzip_truncated", "gzip_truncated", "scan.ply.gz", gzip.compress(ply)[:-20])
+    b.rec("gzip_not_gzip", "gzip_truncated", "scan.xyz.gz", F.xyz_text(P))
+    bomb = gzip.compress(b"0" * (1 << 20), compresslevel=9) * 512  # 512 MiB of zeros in 0.5 MB
+    b.rec("gzip_bomb_low_memory", "decompression_bomb", "scan.ply.gz", bomb, [6], extra=["--config", "low.yaml"],
+          more={"low.yaml": LOWMEM})
+    b.chk("check_tristrips_cube", "valid_baseline", {"cube.ply": tristrips_cube()}, ["cube.ply"], [0], names=[])
+    b.chk("check_tristrips_index_beyond", "ply_bad_index", {"cube.ply": tristrips_cube(99)}, ["cube.ply"], BADIO,
+          names=["cube.ply"])
+
+
 def _conf_cases(b: _Builder, P):
     scan = F.ply_points(P, "binary_little_endian")
     pose = "0 0 0 0 0 0 1"
@@ -778,6 +824,7 @@ def build_cases(seed: int = 0, fuzz_per_format: int = 4) -> list[Case]:
     _text_cases(b, P, N)
     good = _mesh_input_cases(b, *F.icosphere(2))
     _conf_cases(b, P)
+    _new_input_cases(b, P, N)
     _reconstruct_cases(b, P, N)
     _check_cases(b, V, Fc, good)
     _sweep_batch_cases(b, P)
