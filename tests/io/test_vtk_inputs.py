@@ -85,6 +85,9 @@ def _bad(tmp_path) -> dict:
     _meshio(str(tmp_path / "ok.vtu"), True)
     _pyvista(str(tmp_path / "ok.vtp"), True)
     legacy, vtu, vtp = ((tmp_path / f"ok.{e}").read_bytes() for e in ("vtk", "vtu", "vtp"))
+    _pyvista(str(tmp_path / "poly_ascii.vtk"), False)
+    _pyvista(str(tmp_path / "poly_binary.vtk"), True)
+    poly_ascii, poly_binary = ((tmp_path / f"poly_{e}.vtk").read_bytes() for e in ("ascii", "binary"))
     rng = np.random.default_rng(3)
     return {
         "random.vtk": (rng.integers(0, 256, 3000, dtype=np.uint8).tobytes(), InvalidInputError, "not a legacy VTK"),
@@ -93,6 +96,12 @@ def _bad(tmp_path) -> dict:
         "bad_dataset.vtk": (legacy.replace(b"UNSTRUCTURED_GRID", b"SECRET_GRID", 1), InvalidInputError, "line 4"),
         "truncated.vtk": (legacy[: len(legacy) // 3], ReconIOError, "meshio refused"),
         "truncated.vtu": (vtu[: len(vtu) // 2], ReconIOError, "meshio refused"),
+        # VTK's legacy PolyData reader fills a short POINTS section without a word: counted first
+        "truncated_polydata_ascii.vtk": (poly_ascii[: len(poly_ascii) // 4], ReconIOError,
+                                         r"POINTS 2000 \(line 5\) needs 6000 numbers"),
+        "truncated_polydata_binary.vtk": (poly_binary[: len(poly_binary) // 4], ReconIOError,
+                                          r"POINTS 2000 \(line 5\) needs 48,000 bytes"),
+        "truncated_polydata_later.vtk": (poly_binary[: len(poly_binary) // 2], ReconIOError, "cannot read VTK"),
         "truncated.vtp": (vtp[: len(vtp) // 2], ReconIOError, "cannot read VTK"),
         "garbage_xml.vtp": (b'<?xml version="1.0"?>\n<VTKFile type="PolyData">SECRET' + b"\x00" * 50, ReconIOError,
                             "cannot read VTK"),
@@ -104,6 +113,8 @@ def _bad(tmp_path) -> dict:
 
 @pytest.mark.timeout(120)
 def test_regression_vtk_bad_files_refused_with_one_line(tmp_path):
+    """Each bad VTK file gives its error (a short POINTS section too:
+    ``vtk_legacy_polydata_truncated_read_silently``), one line, nothing of the file quoted."""
     for name, (data, exc, match) in _bad(tmp_path).items():
         f = tmp_path / name
         f.write_bytes(data)
