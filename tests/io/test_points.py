@@ -341,8 +341,8 @@ def test_bad_input(tmp_path, name, make, exc, match):
 
 def test_unknown_format_argument(tmp_path):
     np.savetxt(tmp_path / "a.xyz", P)
-    with pytest.raises(ReconIOError, match="unknown format 'e57'"):
-        read_points(tmp_path / "a.xyz", format="e57")
+    with pytest.raises(ReconIOError, match="unknown format 'rcp'"):
+        read_points(tmp_path / "a.xyz", format="rcp")
 
 
 def _cloud(points, **kw):
