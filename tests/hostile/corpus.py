@@ -436,6 +436,20 @@ def _new_input_cases(b: _Builder, P, N):
     b.rec("vtk_truncated", "vtk_truncated", "scan.vtk", vtk[: len(vtk) // 2], **slow)
     b.rec("vtp_garbage_xml", "vtk_header", "scan.vtp", b'<?xml version="1.0"?>\n<VTKFile ' + SECRET.encode() + b"\x00" * 64,
           **slow)
+    n = len(P)  # an XML UnstructuredGrid of one VTK_VERTEX cell per point
+
+    def ints(a):
+        return " ".join(map(str, a))
+
+    vtu = (f'<?xml version="1.0"?>\n<VTKFile type="UnstructuredGrid" version="0.1" byte_order="LittleEndian">\n'
+           f'<UnstructuredGrid><Piece NumberOfPoints="{n}" NumberOfCells="{n}">\n<Points>'
+           f'<DataArray type="Float64" NumberOfComponents="3" format="ascii">\n').encode() + F.xyz_text(P) + (
+        f'</DataArray></Points>\n<Cells><DataArray type="Int64" Name="connectivity" format="ascii">{ints(range(n))}'
+        f'</DataArray>\n<DataArray type="Int64" Name="offsets" format="ascii">{ints(range(1, n + 1))}</DataArray>\n'
+        f'<DataArray type="UInt8" Name="types" format="ascii">{ints([1] * n)}</DataArray></Cells>\n'
+        f"</Piece></UnstructuredGrid></VTKFile>\n").encode()
+    b.rec("vtu_valid_ascii", "valid_baseline", "scan.vtu", vtu, ODD)
+    b.rec("vtu_truncated", "vtk_truncated", "scan.vtu", vtu[: len(vtu) // 2])
     ply = F.ply_points(P, "binary_little_endian", N)
     b.rec("gzip_valid_ply", "valid_baseline", "scan.ply.gz", gzip.compress(ply), ODD)
     b.rec("gzip_truncated", "gzip_truncated", "scan.ply.gz", gzip.compress(ply)[:-20])
