@@ -19,7 +19,7 @@ import re
 import numpy as np
 
 from recon.errors import InvalidInputError, ReconIOError
-from recon.io._limits import check_memory
+from recon.io._limits import CLOUD_BYTES_PER_POINT, check_memory
 
 LEGACY_MAGIC = b"# vtk DataFile Version"
 _ASCII_BYTES_PER_BYTE = 12  # the file, its tokens, a float64 per token
@@ -125,6 +125,8 @@ def _read_meshio(path):
 
     try:
         m = meshio.read(str(path), file_format="vtk" if str(path).lower().endswith(".vtk") else "vtu")
+    except MemoryError:
+        raise  # the child's address-space cap: a ResourceLimitError in the parent
     except (Exception, SystemExit) as exc:  # ReadError, a malformed body's numpy errors; meshio exits on some
         raise ReconIOError(f"{path}: cannot read VTK: meshio refused the file ({type(exc).__name__})") from None
     cells = sum(len(c.data) for c in m.cells)
@@ -139,6 +141,8 @@ def _read_pyvista(path):
     try:
         with pv.VtkErrorCatcher() as caught:  # VTK's errors and warnings ("Error reading binary data!")
             data = pv.read(str(path))
+    except MemoryError:
+        raise
     except Exception as exc:
         raise ReconIOError(f"{path}: cannot read VTK: its reader refused the file ({type(exc).__name__})") from None
     if caught.events:
@@ -150,13 +154,15 @@ def _read_pyvista(path):
     return np.asarray(data.points), pd, int(data.n_cells), int(data.n_cells - data.n_verts)
 
 
-def vtk_arrays(path, reader: str) -> tuple[dict, dict]:
+def vtk_arrays(path, reader: str, limit: int) -> tuple[dict, dict]:
     """Decode a VTK file (run in a child process by the point reader): ``points`` and, when the
     file has them, ``normals`` and ``colors``; info ``format`` "vtk", ``cells`` (and ``note``).
 
     ``reader`` (from `check_vtk_header`): ``"meshio"`` for legacy grids and ``.vtu`` (pure Python;
     it also reads the legacy 5.1 files meshio writes, whose ``vtktypeuint8`` arrays VTK's own
-    legacy reader refuses), ``"pyvista"`` for PolyData, which meshio does not read."""
+    legacy reader refuses), ``"pyvista"`` for PolyData, which meshio does not read.  More points
+    than ``limit`` bytes hold as a cloud are refused before they go back to the parent (meshio and
+    VTK allocate what the file declares: the child's address-space cap bounds that)."""
     read = _read_pyvista if reader == "pyvista" else _read_meshio
     pts, pd, cells, surface = read(path)
     n = int(pts.shape[0]) if pts.ndim == 2 else 0
@@ -164,6 +170,8 @@ def vtk_arrays(path, reader: str) -> tuple[dict, dict]:
         raise InvalidInputError(f"{path}: VTK file holds no points")
     if pts.shape[1] != 3:
         raise InvalidInputError(f"{path}: VTK points have {pts.shape[1]} coordinates, expected 3")
+    # the child held them within its cap (limit + the interpreter's); the parent is spared them
+    check_memory(path, n * CLOUD_BYTES_PER_POINT, limit, f"{n:,} points")
     arrays = {"points": pts.astype(np.float64)}
     for name in _NORMALS:
         a = pd.get(name)

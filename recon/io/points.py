@@ -352,7 +352,8 @@ def _read_vtk(path: str, limit: int) -> PointCloud:
     from recon.io._vtk import check_vtk_header
 
     reader = check_vtk_header(path, Path(path).suffix.lower(), limit)
-    arrays, info = decode_isolated("recon.io._vtk:vtk_arrays", path, limit, f"the VTK reader ({reader})", (reader,))
+    arrays, info = decode_isolated("recon.io._vtk:vtk_arrays", path, limit, f"the VTK reader ({reader})",
+                                   (reader, limit))
     return _finish(path, arrays["points"], normals=arrays.get("normals"), colors=arrays.get("colors"), info=info)
 
 

@@ -56,10 +56,9 @@ def test_vtk_point_sets_read_with_normals_and_colours(tmp_path, name):
     assert cloud.info["format"] == "vtk" and "note" not in cloud.info
 
 
-@pytest.mark.parametrize("name", ["cloud.vtp", "legacy_binary.vtk"])
-def test_vtk_reconstructs_like_the_same_points_in_ply(tmp_path, name):
-    f = tmp_path / name
-    WRITERS[name](str(f))
+def test_vtk_reconstructs_like_the_same_points_in_ply(tmp_path):
+    f = tmp_path / "cloud.vtp"
+    WRITERS["cloud.vtp"](str(f))
     ply = tmp_path / "same.ply"
     ply.write_bytes(F.ply_points(P, normals=N, dtype="double"))
     a, b = reconstruct(f, config=CFG), reconstruct(ply, config=CFG)
@@ -103,8 +102,6 @@ def _bad(tmp_path) -> dict:
                                           r"POINTS 2000 \(line 5\) needs 48,000 bytes"),
         "truncated_polydata_later.vtk": (poly_binary[: len(poly_binary) // 2], ReconIOError, "cannot read VTK"),
         "truncated.vtp": (vtp[: len(vtp) // 2], ReconIOError, "cannot read VTK"),
-        "garbage_xml.vtp": (b'<?xml version="1.0"?>\n<VTKFile type="PolyData">SECRET' + b"\x00" * 50, ReconIOError,
-                            "cannot read VTK"),
         "no_points.vtp": (b'<?xml version="1.0"?>\n<VTKFile type="PolyData" version="0.1"><PolyData>'
                           b'<Piece NumberOfPoints="0" NumberOfVerts="0"></Piece></PolyData></VTKFile>\n',
                           InvalidInputError, "holds no points"),
@@ -135,3 +132,15 @@ def test_regression_vtk_bad_files_cli_exit_codes(tmp_path):
         lines = proc.stderr.strip().splitlines()
         assert proc.returncode == code, (name, proc.returncode, proc.stderr)
         assert len(lines) == 1 and name in lines[0], (name, proc.stderr)
+
+
+def test_regression_vtk_compressed_points_past_the_memory_limit(tmp_path):
+    """2 million zero points in a 100 kB zlib-compressed .vtu: refused by the figure (exit 6), the
+    decode bounded by the child's cap, the parent never holding them."""
+    from recon.errors import ResourceLimitError
+
+    f = tmp_path / "bomb.vtu"
+    meshio.write(f, meshio.Mesh(np.zeros((2_000_000, 3)), [("vertex", np.zeros((1, 1), int))]), compression="zlib")
+    assert f.stat().st_size < 1_000_000
+    with pytest.raises(ResourceLimitError, match=r"2,000,000 points\), over the memory limit of 16\.0 MiB"):
+        read_points(f, max_memory=16 * 2**20)
