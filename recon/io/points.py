@@ -346,7 +346,7 @@ def _read_gzip(path: str, limit: int) -> PointCloud:
 
 
 def _read_vtk(path: str, limit: int) -> PointCloud:
-    """A VTK point set (legacy ``.vtk``, XML ``.vtp``/``.vtu``) through pyvista, in a child process
+    """A VTK point set (legacy ``.vtk``, XML ``.vtp``/``.vtu``) through meshio or pyvista, in a child process
     (`recon.io._vtk`, `recon.io._isolated`); a surface's cells are not used (``info["note"]``)."""
     from recon.io._isolated import decode_isolated
     from recon.io._vtk import check_vtk_header
