@@ -1,10 +1,11 @@
 """VTK point sets: legacy ``.vtk`` and XML ``.vtp`` (PolyData) / ``.vtu`` (UnstructuredGrid).
 
-Read through meshio (``.vtk``, ``.vtu``) and pyvista (``.vtp``, which meshio does not read), in a
-child process (`recon.io._isolated`) whose address space is capped near the memory limit: both
-allocate what the file declares, and VTK's readers are C++ that report a failure as a log line
-and an empty or partial data set (caught here with pyvista's `VtkErrorCatcher`).  `check_vtk_header` checks
-the first bytes before the child starts.
+Read through meshio (``.vtu`` and legacy grids) and pyvista (PolyData: ``.vtp`` and legacy
+``DATASET POLYDATA``, which meshio does not read), in a child process (`recon.io._isolated`) whose
+address space is capped near the memory limit: both allocate what the file declares, and VTK's
+readers are C++ that report a failure as a log line and an empty or partial data set (caught
+here with pyvista's `VtkErrorCatcher`).  `check_vtk_header` checks the first bytes (and a legacy
+PolyData's ``POINTS`` section) before the child starts.
 
 What is kept: the points, and per-point ``Normals``/``normals`` (N, 3) and colours
 ``RGB``/``RGBA``/``Colors``/``colors`` (integers scaled from 0..255, floats above 1 likewise).
