@@ -120,25 +120,17 @@ def _colours(a: np.ndarray, n: int) -> np.ndarray | None:
     return c / 255.0 if c.max(initial=0.0) > 1.0 else c
 
 
-def _read_meshio(path):
-    """(points, point_data, number of cells, number of cells that are not points) by meshio."""
-    import meshio
-
+def _meshio_mesh(path, meshio):
     try:
-        m = meshio.read(str(path), file_format="vtk" if str(path).lower().endswith(".vtk") else "vtu")
+        return meshio.read(str(path), file_format="vtk" if str(path).lower().endswith(".vtk") else "vtu")
     except MemoryError:
         raise  # the child's address-space cap: a ResourceLimitError in the parent
     except (Exception, SystemExit) as exc:  # ReadError, a malformed body's numpy errors; meshio exits on some
         raise ReconIOError(f"{path}: cannot read VTK: meshio refused the file ({type(exc).__name__})") from None
-    cells = sum(len(c.data) for c in m.cells)
-    surface = sum(len(c.data) for c in m.cells if c.type not in ("vertex", "polyvertex"))
-    return np.asarray(m.points), dict(m.point_data), cells, surface
 
 
-def _read_pyvista(path):
-    """The same by pyvista (VTK's XML PolyData reader; any VTK error is an error here)."""
-    import pyvista as pv
-
+def _pyvista_data(path, pv):
+    """The file's PolyData by VTK's reader; any error or warning VTK logs is an error here."""
     try:
         with pv.VtkErrorCatcher() as caught:  # VTK's errors and warnings ("Error reading binary data!")
             data = pv.read(str(path))
@@ -151,6 +143,24 @@ def _read_pyvista(path):
                            f"(truncated or malformed data)")
     if not isinstance(data, pv.PolyData):
         raise InvalidInputError(f"{path}: expected VTK PolyData, the file holds a {type(data).__name__}")
+    return data
+
+
+def _read_meshio(path):
+    """(points, point_data, number of cells, number of cells that are not points) by meshio."""
+    import meshio
+
+    m = _meshio_mesh(path, meshio)
+    cells = sum(len(c.data) for c in m.cells)
+    surface = sum(len(c.data) for c in m.cells if c.type not in ("vertex", "polyvertex"))
+    return np.asarray(m.points), dict(m.point_data), cells, surface
+
+
+def _read_pyvista(path):
+    """The same by pyvista (VTK's XML PolyData reader; any VTK error is an error here)."""
+    import pyvista as pv
+
+    data = _pyvista_data(path, pv)
     pd = {k: np.asarray(data.point_data[k]) for k in data.point_data.keys()}
     return np.asarray(data.points), pd, int(data.n_cells), int(data.n_cells - data.n_verts)
 
@@ -187,4 +197,45 @@ def vtk_arrays(path, reader: str, limit: int) -> tuple[dict, dict]:
     info = {"format": "vtk", "cells": cells}
     if surface:
         info["note"] = f"the file's {surface} surface or volume cells were not used: read as its {n} points"
+    return arrays, info
+
+
+def _cell_lists(cells, pv) -> tuple[np.ndarray, np.ndarray]:
+    """(counts, concatenated indices) of a vtkCellArray."""
+    offsets = np.asarray(pv.convert_array(cells.GetOffsetsArray()), dtype=np.int64)
+    flat = np.asarray(pv.convert_array(cells.GetConnectivityArray()), dtype=np.int64)
+    return np.diff(offsets) if offsets.size else np.zeros(0, np.int64), flat
+
+
+def vtk_mesh_arrays(path, reader: str, limit: int) -> tuple[dict, dict]:
+    """A VTK surface for the mesh reader (run in a child process): ``points``, the polygons as
+    ``poly_counts``/``poly_flat`` and the triangle strips as ``strip_counts``/``strip_flat``
+    (triangulated by `recon.io.mesh`, so the fan and strip rules are recon's)."""
+    arrays, info = {}, {"format": "vtk"}
+    if reader == "pyvista":
+        import pyvista as pv
+
+        data = _pyvista_data(path, pv)
+        pts = np.asarray(data.points)
+        arrays["poly_counts"], arrays["poly_flat"] = _cell_lists(data.GetPolys(), pv)
+        arrays["strip_counts"], arrays["strip_flat"] = _cell_lists(data.GetStrips(), pv)
+    else:
+        import meshio
+
+        m = _meshio_mesh(path, meshio)
+        pts = np.asarray(m.points)
+        surface = [c for c in m.cells if c.type in ("triangle", "quad", "polygon")]
+        other = sum(len(c.data) for c in m.cells if c.type not in ("triangle", "quad", "polygon", "vertex"))
+        if other:
+            info["note"] = f"{other} cells that are not polygons (lines, volume cells) were not used"
+        counts = [np.full(len(c.data), np.asarray(c.data).shape[1], np.int64) for c in surface]
+        arrays["poly_counts"] = np.concatenate(counts) if counts else np.zeros(0, np.int64)
+        flats = [np.asarray(c.data, dtype=np.int64).ravel() for c in surface]
+        arrays["poly_flat"] = np.concatenate(flats) if flats else np.zeros(0, np.int64)
+        arrays["strip_counts"] = arrays["strip_flat"] = np.zeros(0, np.int64)
+    n = int(pts.shape[0]) if pts.ndim == 2 else 0
+    if n and pts.shape[1] != 3:
+        raise InvalidInputError(f"{path}: VTK points have {pts.shape[1]} coordinates, expected 3")
+    check_memory(path, n * CLOUD_BYTES_PER_POINT, limit, f"{n:,} points")
+    arrays["points"] = pts.astype(np.float64).reshape(n, 3)
     return arrays, info

@@ -29,6 +29,7 @@ from recon.mesh.mesh import Mesh
 from recon.mesh.topology import validate_mesh
 
 FORMATS = (".ply", ".obj", ".stl", ".off")
+VTK_FORMATS = (".vtk", ".vtp", ".vtu")  # read only (recon.io._vtk, in a child process)
 
 
 def _format_of(path: Path) -> str:
@@ -44,7 +45,8 @@ def _format_of(path: Path) -> str:
 
 
 def read_mesh(path: str | os.PathLike, *, polygons: str = "triangulate", require_faces: bool = True) -> Mesh:
-    """Read a triangle mesh from PLY (ascii / binary), OBJ, STL (ascii / binary) or OFF.
+    """Read a triangle mesh from PLY (ascii / binary), OBJ, STL (ascii / binary), OFF, or VTK
+    (``.vtk``, ``.vtp``, ``.vtu``: polygons and triangle strips).
 
     Parameters
     ----------
@@ -88,9 +90,14 @@ def read_mesh_and_attributes(path: str | os.PathLike, *, polygons: str = "triang
         ``vn`` normals when there is one per vertex (taken in order).  PLY and STL: none.
     """
     path = Path(path)
-    ext = _format_of(path)
     if polygons not in ("triangulate", "refuse"):
         raise InvalidInputError(f"polygons must be 'triangulate' or 'refuse', got {polygons!r}")
+    if path.suffix.lower() in VTK_FORMATS:
+        mesh = _read_vtk_mesh(path, polygons)
+        if require_faces and mesh.n_faces == 0:
+            raise InvalidInputError(f"{path}: no faces ({mesh.n_vertices} vertices): not a surface mesh")
+        return mesh, {}
+    ext = _format_of(path)
     data = _read_bytes(path, ext)
     reader = {".ply": _read_ply, ".obj": _read_obj, ".stl": _read_stl, ".off": _read_off}[ext]
     try:
@@ -276,6 +283,29 @@ def _read_ply(data: bytes, path: Path, polygons: str):
     if strips is not None:
         faces = np.concatenate([faces, strip_triangles(*got["tristrips"], len(vertices), path, strips.label)])
     return vertices, faces, {}
+
+
+def _read_vtk_mesh(path: Path, polygons: str) -> Mesh:
+    """A VTK surface: its polygons fanned and its triangle strips turned by `strip_triangles`,
+    decoded in a memory-capped child process (`recon.io._vtk.vtk_mesh_arrays`)."""
+    from recon.errors import ReconError
+    from recon.io._isolated import decode_isolated
+    from recon.io._limits import memory_limit
+    from recon.io._vtk import check_vtk_header
+
+    limit = memory_limit()
+    try:
+        reader = check_vtk_header(path, path.suffix.lower(), limit)
+        a, _ = decode_isolated("recon.io._vtk:vtk_mesh_arrays", path, limit, f"the VTK reader ({reader})",
+                               (reader, limit))
+    except ReconError:
+        raise
+    except OSError as exc:
+        raise ReconIOError(f"{path}: cannot read mesh: {exc.strerror or exc}") from exc
+    n = len(a["points"])
+    faces = np.concatenate([_fan(a["poly_counts"], a["poly_flat"], path, polygons, "polygon"),
+                            strip_triangles(a["strip_counts"], a["strip_flat"], n, path, "triangle strips")])
+    return _checked(a["points"], faces, path)
 
 
 # --------------------------------------------------------------------------- OFF, OBJ

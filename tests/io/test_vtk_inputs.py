@@ -144,3 +144,31 @@ def test_regression_vtk_compressed_points_past_the_memory_limit(tmp_path):
     assert f.stat().st_size < 1_000_000
     with pytest.raises(ResourceLimitError, match=r"2,000,000 points\), over the memory limit of 16\.0 MiB"):
         read_points(f, max_memory=16 * 2**20)
+
+
+def test_vtk_surface_meshes_for_recon_check(tmp_path):
+    """read_mesh (and `recon check`) read VTK surfaces: polygons, and triangle strips turned with
+    recon's strip rule (VTK's own stripper's output comes back closed and consistently oriented)."""
+    from recon.io.mesh import read_mesh
+    from recon.mesh.topology import analyze_mesh
+
+    sphere = pv.Sphere(theta_resolution=16, phi_resolution=16)
+    sphere.save(tmp_path / "sphere.vtp")
+    sphere.save(tmp_path / "sphere.vtk")
+    sphere.strip().save(tmp_path / "strips.vtp")
+    meshio.write(tmp_path / "sphere.vtu", meshio.Mesh(sphere.points, [("triangle", sphere.regular_faces)]))
+    expect = {tuple(np.roll(t, -int(np.argmin(t)))) for t in sphere.regular_faces.tolist()}
+    for name in ("sphere.vtp", "sphere.vtk", "strips.vtp", "sphere.vtu"):
+        mesh = read_mesh(tmp_path / name)
+        rep = analyze_mesh(mesh)
+        assert rep["watertight"] and rep["oriented"] and rep["volume_sign"] > 0, name
+        assert mesh.n_faces == sphere.n_cells
+        if name != "strips.vtp":
+            assert {tuple(np.roll(t, -int(np.argmin(t)))) for t in mesh.faces.tolist()} == expect, name
+    _pyvista(str(tmp_path / "cloud.vtp"))
+    with pytest.raises(InvalidInputError, match="no faces"):
+        read_mesh(tmp_path / "cloud.vtp")
+    proc = subprocess.run([sys.executable, "-m", "cli.main", "check", "strips.vtp"], cwd=tmp_path,
+                          capture_output=True, text=True, env={"PYTHONPATH": str(ROOT), "PATH": "/usr/bin:/bin"},
+                          timeout=120)
+    assert proc.returncode == 0 and "watertight" in proc.stdout, (proc.returncode, proc.stdout, proc.stderr)
