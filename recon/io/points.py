@@ -12,6 +12,12 @@ Readers, and why each is what it is:
 - NPY (N, 3|6|9) and NPZ (``points`` [, ``normals``, ``colors``]).
 - OBJ / OFF / STL: our mesh reader (`recon.io.mesh`): vertices, and the normals and colours OFF and OBJ
   carry; an empty result is raised, not returned.
+- E57: pye57 (libE57Format) in a child process (`_e57`, `_isolated`): every scan moved by its pose
+  into the world frame, the scan's position as each point's viewpoint, ``scan_index``, colours,
+  intensity in ``info["intensity"]``.
+- VTK ``.vtk`` / ``.vtp`` / ``.vtu``: meshio or pyvista in a child process (`_vtk`): points,
+  ``Normals`` and ``RGB``/``Colors``; a surface is read as its points.
+- ``NAME.EXT.gz``: inflated with a cap on the decompressed size (`_gzip`), then read as ``EXT``.
 
 Every reader drops non-finite points (``info["non_finite_dropped"]``) and refuses to return an
 empty cloud.
@@ -34,6 +40,7 @@ FORMATS = {
     ".xyz": "xyz", ".xyzn": "xyzn", ".pts": "pts", ".txt": "txt", ".csv": "csv",
     ".las": "las", ".laz": "las", ".npy": "npy", ".npz": "npz",
     ".obj": "mesh", ".off": "mesh", ".stl": "mesh",
+    ".e57": "e57", ".vtk": "vtk", ".vtp": "vtk", ".vtu": "vtk", ".gz": "gzip",
 }
 
 
@@ -311,6 +318,63 @@ def _read_las(path: str, limit: int) -> PointCloud:
     return _finish(path, arrays["points"], colors=arrays.get("colors"), info=info)
 
 
+def _read_gzip(path: str, limit: int) -> PointCloud:
+    """``NAME.EXT.gz``: inflated into a temporary file with a cap (`recon.io._gzip`), then read as
+    ``EXT``; messages name the ``.gz`` file ("(decompressed)": offsets and lines are of the
+    decompressed data)."""
+    import tempfile
+
+    from recon.errors import ReconError
+    from recon.io._gzip import inflate_capped
+
+    name = Path(path).name
+    inner = Path(name[:-3]).suffix.lower() if name.lower().endswith(".gz") else ""
+    if inner not in FORMATS or FORMATS[inner] in ("gzip", "conf"):
+        usable = sorted(e for e, f in FORMATS.items() if f not in ("gzip", "conf"))
+        raise ReconIOError(f"{path}: a gzip file is read by the extension before .gz: expected NAME.EXT.gz with "
+                           f"EXT one of {usable}")
+    with tempfile.TemporaryDirectory(prefix="recon-gz-") as tmp:
+        inflated = os.path.join(tmp, name[:-3])
+        size = inflate_capped(path, inflated, limit)
+        try:
+            cloud = read_points(inflated, max_memory=limit)
+        except ReconError as exc:
+            raise type(exc)(str(exc).replace(inflated, f"{path} (decompressed)")) from None
+    cloud.source = path
+    cloud.info.update(compression="gzip", decompressed_bytes=size)
+    return cloud
+
+
+def _read_vtk(path: str, limit: int) -> PointCloud:
+    """A VTK point set (legacy ``.vtk``, XML ``.vtp``/``.vtu``) through meshio or pyvista, in a child process
+    (`recon.io._vtk`, `recon.io._isolated`); a surface's cells are not used (``info["note"]``)."""
+    from recon.io._isolated import decode_isolated
+    from recon.io._vtk import check_vtk_header
+
+    reader = check_vtk_header(path, Path(path).suffix.lower(), limit)
+    arrays, info = decode_isolated("recon.io._vtk:vtk_arrays", path, limit, f"the VTK reader ({reader})",
+                                   (reader, limit))
+    return _finish(path, arrays["points"], normals=arrays.get("normals"), colors=arrays.get("colors"), info=info)
+
+
+def _read_e57(path: str, limit: int) -> PointCloud:
+    """Every scan of an E57 file in its world frame (`recon.io._e57`), decoded in a child process
+    (`recon.io._isolated`): libE57Format dies on SIGSEGV on some malformed files.  Each point's
+    viewpoint is its scan's sensor position (the pose's translation); ``info["intensity"]`` holds
+    the intensities, row for row with the returned points, when every scan has them."""
+    from recon.io._e57 import check_e57_header
+    from recon.io._isolated import decode_isolated
+
+    check_e57_header(path)
+    arrays, info = decode_isolated("recon.io._e57:e57_arrays", path, limit, "the E57 library", (limit,))
+    pts, index = arrays["points"], arrays["scan_index"]
+    viewpoints = arrays["positions"][index]
+    cloud = _finish(path, pts, colors=arrays.get("colors"), viewpoints=viewpoints, scan_index=index, info=info)
+    if "intensity" in arrays:
+        cloud.info["intensity"] = arrays["intensity"][np.isfinite(pts).all(axis=1)]
+    return cloud
+
+
 _NPY_MAGIC = b"\x93NUMPY"
 
 
@@ -414,8 +478,9 @@ def read_points(path: str | os.PathLike, *, format: str | None = None, allow_out
         A regular file: directories, devices, FIFOs and sockets are refused before opening.
     format : str, optional
         One of the values of `FORMATS` (``"ply"``, ``"pcd"``, ``"conf"``, ``"xyz"``, ``"xyzn"``,
-        ``"pts"``, ``"txt"``, ``"csv"``, ``"las"``, ``"npy"``, ``"npz"``, ``"mesh"``); default: from
-        the extension, case-insensitive.
+        ``"pts"``, ``"txt"``, ``"csv"``, ``"las"``, ``"npy"``, ``"npz"``, ``"mesh"``, ``"e57"``,
+        ``"vtk"``, ``"gzip"``); default: from the extension, case-insensitive (``.gz``: the
+        extension before it says what the decompressed file is).
     allow_outside_conf : bool, default: False
         For a ``.conf``: read scans that resolve (after symbolic links, ``..`` and absolute paths)
         outside the ``.conf``'s folder.  By default such a scan is refused, naming the ``.conf``
@@ -480,6 +545,12 @@ def read_points(path: str | os.PathLike, *, format: str | None = None, allow_out
             return _read_las(path, limit)
         if format in ("npy", "npz"):
             return _read_npy(path, format, limit)
+        if format == "e57":
+            return _read_e57(path, limit)
+        if format == "vtk":
+            return _read_vtk(path, limit)
+        if format == "gzip":
+            return _read_gzip(path, limit)
         return _read_mesh_vertices(path)
     except ReconError:
         raise
