@@ -155,7 +155,8 @@ def knn(points: np.ndarray, k: int) -> np.ndarray:
     return _unsort_neighbors(_knn_sorted(np.ascontiguousarray(pts[order]), codes[order], scale, lo, k), order)
 
 
-def estimate_normals(points, *, k: int = 16, return_planarity: bool = False, return_neighbors: bool = False):
+def estimate_normals(points, *, k: int = 16, return_planarity: bool = False, return_neighbors: bool = False,
+                     frame=None):
     """Unit normals (unoriented) by PCA over each point's k nearest neighbours.
 
     Parameters
@@ -168,6 +169,10 @@ def estimate_normals(points, *, k: int = 16, return_planarity: bool = False, ret
     return_neighbors : bool, default: False
         Also return the kNN it used (what :func:`knn` gives), for
         :func:`recon.normals.orient.orient_normals` to reuse.
+    frame : (lo, hi), optional
+        Bounds of a larger cloud these points are part of (``recon.tiles``: the whole scan): the
+        Morton order, which breaks the ties between equally near neighbours, is then that cloud's,
+        so each point gets the neighbours and the normal it gets in the whole cloud, bit for bit.
 
     Returns
     -------
@@ -185,7 +190,7 @@ def estimate_normals(points, *, k: int = 16, return_planarity: bool = False, ret
     """
     pts = _as_points(points, k, "estimate_normals")
     _check_not_degenerate(pts, "estimate_normals")
-    lo, scale = _morton_frame(pts)
+    lo, scale = _morton_frame(pts if frame is None else np.asarray(frame, dtype=np.float64))
     codes = _kernels.morton_codes(pts, lo, scale)
     order = np.argsort(codes, kind="stable")
     sorted_pts = np.ascontiguousarray(pts[order])

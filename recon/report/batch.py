@@ -22,6 +22,7 @@ version) matches and every file it lists still has its recorded sha256.
 from __future__ import annotations
 
 import concurrent.futures as cf
+import contextlib
 import csv
 import glob
 import hashlib
@@ -521,26 +522,47 @@ def _write_staged(outdir: Path, plan: PlannedScan, outcome: dict[str, Any], suff
         atomic_write_text(paths["done"], json.dumps(manifest, indent=2) + "\n")
 
 
-def _run_dask(todo, outdir, config, opts, events, rows) -> None:
+@contextlib.contextmanager
+def dask_client(scheduler: str, jobs: int, retries: int, *, connect_timeout: float = 30):
+    """``(client, threads)`` for ``scheduler`` ("local": a ``LocalCluster`` of ``jobs`` one-thread
+    worker processes; else the address of a running scheduler), closed on exit.  ``threads``: the
+    cores each task may use (an int locally, per host otherwise).  Shared by ``recon batch`` and
+    the tiled runs (:mod:`recon.tiles`)."""
     import dask
-    from distributed import Client, LocalCluster, as_completed
+    from distributed import Client, LocalCluster
 
-    scheduler = opts["scheduler"]
-    stage = opts["stage"]
     cluster = None
-    # A worker that dies mid-scan makes the scheduler rerun the scan elsewhere; a scan that kills
+    # A worker that dies mid-task makes the scheduler rerun the task elsewhere; a task that kills
     # every worker it lands on is given up after this many deaths (its own retries come on top).
-    with dask.config.set({"distributed.scheduler.allowed-failures": max(3, opts["retries"] + 2)}):
+    with dask.config.set({"distributed.scheduler.allowed-failures": max(3, retries + 2)}):
         if scheduler == "local":
             cluster = LocalCluster(
-                n_workers=opts["jobs"], threads_per_worker=1, processes=True, dashboard_address=None,
+                n_workers=jobs, threads_per_worker=1, processes=True, dashboard_address=None,
                 silence_logs=logging.WARNING,  # not a line per worker start on the user's terminal
             )
             client = Client(cluster)
-            threads = max(1, (os.cpu_count() or 1) // opts["jobs"])
+            threads = max(1, (os.cpu_count() or 1) // jobs)
         else:
-            client = Client(scheduler, timeout=opts.get("connect_timeout", 30))
+            client = Client(scheduler, timeout=connect_timeout)
             threads = _threads_by_host(client)
+    try:
+        yield client, threads
+    finally:
+        client.close()
+        if cluster is not None:
+            cluster.close()
+
+
+def _run_dask(todo, outdir, config, opts, events, rows) -> None:
+    from distributed import as_completed
+
+    with dask_client(opts["scheduler"], opts["jobs"], opts["retries"],
+                     connect_timeout=opts.get("connect_timeout", 30)) as (client, threads):
+        _run_dask_on(client, threads, todo, outdir, config, opts, events, rows, as_completed)
+
+
+def _run_dask_on(client, threads, todo, outdir, config, opts, events, rows, as_completed) -> None:
+    stage = opts["stage"]
     futures = {}
 
     def submit(i, plan):
@@ -575,10 +597,6 @@ def _run_dask(todo, outdir, config, opts, events, rows) -> None:
     except BaseException:
         client.cancel(list(futures))
         raise
-    finally:
-        client.close()
-        if cluster is not None:
-            cluster.close()
 
 
 def _threads_by_host(client) -> dict[str, int]:

@@ -297,6 +297,45 @@ def evaluate_grid(points, normals, origin, h, nx, ny, nz, band, sigma, method, b
         n_written[b] = count
 
 
+@njit(cache=True, parallel=True)
+def evaluate_grid_box(points, normals, origin, h, box_lo, mx, my, mz, band, sigma, method, bsize,
+                      brick_lo, pair_start, pair_sample, values, n_written):
+    """:func:`evaluate_grid` on the box of ``mx * my * mz`` grid points from global ``box_lo``.
+
+    The bricks are the whole grid's (``brick_lo`` global), each cut to the box; ``values`` is the
+    box's own ``(mx * my * mz,)`` float32 array.  A point's value is what :func:`evaluate_grid`
+    writes there, bit for bit (:func:`evaluate_window` works in global coordinates), so boxes
+    evaluated apart (the tiles of ``recon.tiles``) agree with the whole grid and with each other.
+    """
+    nb = brick_lo.shape[0]
+    for b in prange(nb):
+        n_written[b] = 0
+        x0 = max(brick_lo[b, 0], box_lo[0])
+        y0 = max(brick_lo[b, 1], box_lo[1])
+        z0 = max(brick_lo[b, 2], box_lo[2])
+        lx = min(brick_lo[b, 0] + bsize, box_lo[0] + mx) - x0
+        ly = min(brick_lo[b, 1] + bsize, box_lo[1] + my) - y0
+        lz = min(brick_lo[b, 2] + bsize, box_lo[2] + mz) - z0
+        if lx <= 0 or ly <= 0 or lz <= 0:
+            continue
+        n_loc = lx * ly * lz
+        d2 = np.empty(n_loc, np.float32)
+        nearest = np.empty(n_loc, np.int32)
+        slot = np.empty(n_loc, np.int32)
+        val = np.empty(n_loc, np.float32)
+        samples = pair_sample[pair_start[b]:pair_start[b + 1]]
+        m = evaluate_window(points, normals, origin, h, band, sigma, method, x0, y0, z0, lx, ly, lz,
+                            samples, d2, nearest, slot, val)
+        if m == 0:
+            continue
+        for t in range(n_loc):
+            if slot[t] >= 0:
+                g = ((x0 - box_lo[0] + t // (ly * lz)) * my + (y0 - box_lo[1] + (t // lz) % ly)) * mz \
+                    + (z0 - box_lo[2] + t % lz)
+                values[g] = val[t]
+        n_written[b] = m
+
+
 @njit(cache=True)
 def weighted_values(acc, symmetric, fallback):
     """Field values from the weighted sums of :func:`evaluate_window` (its ``acc``).

@@ -789,6 +789,37 @@ def _evaluate(pts, nrm, origin, h, shape, band, method, sigma, values, mask=None
     return int(n_written.sum())
 
 
+def evaluate_box(pts, nrm, origin, h, shape, band, method, sigma, lo, hi):
+    """The field on the box of grid points ``[lo, hi)`` (per axis) of the grid ``(origin, h, shape)``.
+
+    ``pts``, ``nrm``, ``sigma`` as :func:`_evaluate` sees them (unit normals, :func:`order_samples`'
+    order); every sample whose band ball meets the box must be among them.  Each value is the
+    one :func:`sample_sdf` computes at that grid point, bit for bit (the tiles of ``recon.tiles``
+    rely on it); NaN outside the band.
+
+    Returns
+    -------
+    values : (hi - lo) float32, C order
+    n_band : int
+        Points of the box within the band.
+    """
+    lo = np.asarray(lo, dtype=np.int64)
+    box = tuple(int(b - a) for a, b in zip(lo, hi))
+    values = np.full(box, np.nan, dtype=np.float32)
+    if len(pts) == 0 or min(box) <= 0:
+        return values, 0
+    _, brick_lo, start, samples, _ = brick_pairs(pts, origin, h, band, _BRICK, shape, closed=False)
+    n_written = np.zeros(len(brick_lo), dtype=np.int64)
+    old_chunk = numba.set_parallel_chunksize(1)
+    try:
+        _kernels.evaluate_grid_box(pts, nrm, np.asarray(origin, dtype=np.float64), float(h), lo, *box, float(band),
+                                   sigma, _METHOD_CODE[method], _BRICK, brick_lo, start, samples, values.reshape(-1),
+                                   n_written)
+    finally:
+        numba.set_parallel_chunksize(old_chunk)
+    return values, int(n_written.sum())
+
+
 def _check_band(flat, expected):
     if len(flat) != expected:  # pragma: no cover - would mean a NaN field value inside the band
         raise RuntimeError(f"{expected} band points were evaluated but {len(flat)} hold a value")

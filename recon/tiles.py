@@ -1,0 +1,1326 @@
+"""One scan bigger than one process: tiled reconstruction, seamless, the same mesh as the untiled run.
+
+:func:`reconstruct_tiled` cuts space into tiles, runs every tile as its own task (on Dask, or in
+this process with ``scheduler=None``) and stitches the pieces by global grid edge, with no welding
+tolerance.  The mesh equals :func:`recon.pipeline.reconstruct`'s, bit for bit (the same vertex
+array and the same faces, in the same order), whatever the number of tiles or workers, because
+every tile works on the *global* lattice and every figure a value depends on is made global:
+
+1. *Scan* (this process, streaming): LAS/LAZ chunk by chunk (laspy's chunk iterator), other
+   formats read once; point count and bounds, then each point written to the core file of its tile
+   (a box of world space), with its input index and its view direction or viewpoint.
+2. *Clean* (a task per tile): exact duplicates merged (a duplicate lies in the tile of its first
+   copy: the same coordinates); the far-outlier core box from exact order statistics (per-tile
+   histograms, then the values in the bins that hold the ranks); far points dropped only when the
+   whole cloud's count allows it, as :func:`recon.io.points.far_outliers` decides.
+3. *Spacing* (a task per tile): kNN of the tile's points in a halo wide enough to be exact (a
+   point's k-th neighbour among the tile's own points bounds its true one), the k-th neighbour
+   distance of the samples :func:`recon.sdf.grid.estimate_spacing` picks (by their rank in the
+   cleaned cloud); the median of those is the global spacing, hence the grid (``fit_band`` on the
+   global bounds) and the band.  Without viewpoints the unoriented normals and their kNN come
+   back too: Hoppe's propagation is a global decision, made on the whole graph in this process.
+4. *Field* (a task per tile): the tile owns a half-open range of cells (and of grid points);
+   it evaluates the grid points of that range plus a margin of two layers below and three above
+   from every sample whose band ball can reach them, with those samples' normals and widths
+   exact (their kNN verified complete in the loaded region, up to the orientation's dependency
+   depth), in the global sample order, on the global lattice (:func:`recon.sdf.grid.evaluate_box`).
+   The undefined points are labelled per tile; labels of the points two tiles both hold are
+   united here, and the votes, sizes and border contacts summed per global region, so every
+   region gets the sign :func:`recon.sdf.grid.resolve_sign` would give it.
+5. *Extract* (a task per tile): the regions' fills, the contradiction marks (all 26 neighbours
+   of an owned point are in the margin), marching cubes over the owned cells; every vertex is
+   named by its global grid edge and placed by the global formula.
+6. *Stitch* (this process): vertices by edge in marching cubes' own order, faces by cell; then
+   trim and the topology report on the stitched mesh, and the mesh and report written as one set.
+
+Memory: each task holds its tile's points, margin and field; this process holds the stitched
+mesh (about 100 B per face with trim and topology), the cleaned points for trim (24 B each) and,
+without viewpoints, the normals and kNN graph of the whole cloud for the propagation (~140 B per
+point): that is where the limit lies (a few 10^7 points on a 24 GiB machine).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import math
+import os
+import shutil
+import time
+from contextlib import contextmanager
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Callable
+
+import numpy as np
+
+from recon import __version__
+from recon.config import PipelineConfig
+from recon.errors import InvalidInputError, NoSurfaceError, ReconError, ReconIOError
+
+TILE_POINTS = 1_000_000
+"""``tiles="auto"``: about this many points per tile."""
+CHUNK_POINTS = 1 << 20
+"""Points per chunk of the streaming passes."""
+_HIST_BINS = 4096
+_LAS_SUFFIXES = (".las", ".laz")
+
+
+# ----------------------------------------------------------------------------- the plan
+
+
+def parse_tiles(spec) -> str | tuple[int, int, int] | int:
+    """``"auto"``, ``N`` (a count, split along the longest sides) or ``"AxBxC"``; refuses anything else."""
+    if isinstance(spec, (tuple, list)) and len(spec) == 3:
+        dims = tuple(int(d) for d in spec)
+    elif isinstance(spec, (int, np.integer)) and not isinstance(spec, bool):
+        if spec < 1:
+            raise InvalidInputError(f"tiles must be at least 1, got {spec}")
+        return int(spec)
+    elif isinstance(spec, str) and spec.strip().lower() == "auto":
+        return "auto"
+    elif isinstance(spec, str) and spec.strip().isdigit():
+        return parse_tiles(int(spec))
+    elif isinstance(spec, str) and len(spec.lower().split("x")) == 3 and all(
+            p.strip().isdigit() for p in spec.lower().split("x")):
+        dims = tuple(int(p) for p in spec.lower().split("x"))
+    else:
+        raise InvalidInputError(f"tiles: expected 'auto', a count N or AxBxC (e.g. 2x2x1), got {spec!r}")
+    if min(dims) < 1 or math.prod(dims) > 4096:
+        raise InvalidInputError(f"tiles: each of AxBxC must be at least 1 and their product at most 4096, got {spec!r}")
+    return dims
+
+
+def tile_dims(spec, n_points: int, extent) -> tuple[int, int, int]:
+    """Tiles per axis: ``spec`` as :func:`parse_tiles` gives it; a count is split along the longest sides."""
+    if isinstance(spec, tuple):
+        return spec
+    count = max(1, math.ceil(n_points / TILE_POINTS)) if spec == "auto" else int(spec)
+    dims = [1, 1, 1]
+    ext = np.maximum(np.asarray(extent, dtype=np.float64), 1e-300)
+    while math.prod(dims) < count:
+        a = int(np.argmax(ext / np.array(dims)))  # halve the tiles' longest side
+        dims[a] += 1
+    return tuple(dims)
+
+
+def _axis_tile(x: np.ndarray, splits: np.ndarray) -> np.ndarray:
+    return np.searchsorted(splits, x, side="right")
+
+
+def tile_of(points: np.ndarray, splits) -> np.ndarray:
+    """Flat tile id of each point (C order over the tiles per axis); ``splits[a]`` the inner boundaries."""
+    dims = [len(s) + 1 for s in splits]
+    ta = [_axis_tile(points[:, a], np.asarray(splits[a])) for a in range(3)]
+    return (ta[0] * dims[1] + ta[1]) * dims[2] + ta[2]
+
+
+def _tile_index(t: int, dims) -> tuple[int, int, int]:
+    return t // (dims[1] * dims[2]), (t // dims[2]) % dims[1], t % dims[2]
+
+
+def _core_box(t: int, dims, splits) -> tuple[np.ndarray, np.ndarray]:
+    """World box of tile ``t``'s core (open ends at the outer tiles)."""
+    idx = _tile_index(t, dims)
+    lo = np.array([-np.inf if i == 0 else splits[a][i - 1] for a, i in enumerate(idx)])
+    hi = np.array([np.inf if i == dims[a] - 1 else splits[a][i] for a, i in enumerate(idx)])
+    return lo, hi
+
+
+# ----------------------------------------------------------------------------- streaming input
+
+
+@dataclass
+class Chunk:
+    points: np.ndarray
+    view: np.ndarray | None  # view directions or viewpoints (Stage.view_kind says which)
+    start: int  # input index of the first point
+    where: str  # "points a-b" for messages
+
+
+def iter_chunks(path: str, cfg: PipelineConfig, chunk_points: int = CHUNK_POINTS):
+    """Yield the input's points in chunks, in the order :func:`recon.io.points.read_points` gives them.
+
+    LAS/LAZ: laspy's chunk iterator (the header checked first); a chunk laspy cannot decode is a
+    :class:`~recon.errors.ReconIOError` naming the file and the chunk's points.  Other formats
+    are read once (:func:`read_points`) and handed out in slices.  The first item is the
+    ``(format, n_points, view_kind, has_normals, info)`` header.
+    """
+    from recon.io.points import read_points
+
+    suffix = Path(path).suffix.lower()
+    if suffix in _LAS_SUFFIXES:
+        import laspy
+
+        from recon.io._las import check_las_header
+
+        header = check_las_header(path, 2**62)
+        n = int(header.get("count", header.get("points", 0)) or 0)
+        try:
+            fh = laspy.open(path)
+        except Exception as exc:
+            raise ReconIOError(f"{path}: cannot read LAS/LAZ (laspy: {type(exc).__name__})") from None
+        with fh:
+            n = int(fh.header.point_count)
+            yield ("las", n, None, False, {"format": "las"})
+            start = 0
+            it = fh.chunk_iterator(chunk_points)
+            while start < n:
+                where = f"points {start}-{min(start + chunk_points, n) - 1}"
+                try:
+                    rec = next(it)
+                    pts = np.stack([np.asarray(rec.x), np.asarray(rec.y), np.asarray(rec.z)], axis=1)
+                except StopIteration:
+                    raise ReconIOError(f"{path}: cannot read LAS/LAZ: truncated at {where} of {n}") from None
+                except Exception as exc:  # laspy's own errors, a LAZ decoder panic
+                    raise ReconIOError(
+                        f"{path}: cannot read LAS/LAZ chunk at {where} (laspy: {type(exc).__name__})") from None
+                if len(pts) == 0:
+                    raise ReconIOError(f"{path}: cannot read LAS/LAZ: no points at {where} of {n}")
+                if not np.isfinite(pts).all():  # scaled integers are finite; a corrupt scale is not
+                    raise InvalidInputError(f"{path}: LAS chunk at {where} has non-finite coordinates")
+                yield Chunk(pts, None, start, where)
+                start += len(pts)
+        return
+    cloud = read_points(path, allow_outside_conf=cfg.input.allow_outside_conf)
+    view, kind = None, None
+    if cloud.viewpoints is not None:
+        view, kind = cloud.viewpoints, "viewpoints"
+    elif cloud.view_directions is not None:
+        view, kind = cloud.view_directions, "view_directions"
+    n = cloud.n_points
+    yield (cloud.info.get("format"), n, kind, cloud.normals is not None,
+           {"format": cloud.info.get("format"), "points_read": int(cloud.info.get("points_read", n)),
+            "non_finite_dropped": int(cloud.info.get("non_finite_dropped", 0))})
+    for s in range(0, n, chunk_points):
+        e = min(n, s + chunk_points)
+        yield Chunk(cloud.points[s:e], None if view is None else view[s:e], s, f"points {s}-{e - 1}")
+
+
+# ----------------------------------------------------------------------------- the stage folder
+
+
+class Stage:
+    """The staging folder: each tile's core points, every task's result, written atomically.
+
+    ``<out folder>/.<stem>.tiles/``; removed when the run has written its mesh.  A task whose result
+    file exists returns it without work: an interrupted run resumes, a retried task is idempotent.
+    """
+
+    def __init__(self, root: Path, meta: dict[str, Any]):
+        self.root = Path(root)
+        self.meta = meta
+
+    @property
+    def dims(self):
+        return tuple(self.meta["dims"])
+
+    @property
+    def splits(self):
+        return [np.asarray(s, dtype=np.float64) for s in self.meta["splits"]]
+
+    @property
+    def n_tiles(self) -> int:
+        return math.prod(self.dims)
+
+    def path(self, name: str) -> Path:
+        return self.root / name
+
+    def save(self, name: str, **arrays) -> None:
+        from recon.io._atomic import atomic_write
+
+        with atomic_write(self.path(name + ".npz")) as fh:
+            np.savez(fh, **arrays)
+
+    def load(self, name: str) -> dict[str, np.ndarray]:
+        with np.load(self.path(name + ".npz"), allow_pickle=False) as z:
+            return {k: z[k] for k in z.files}
+
+    def has(self, name: str) -> bool:
+        return self.path(name + ".npz").exists()
+
+    def core(self, t: int) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
+        """Tile ``t``'s raw core: points, input indices, view (or None)."""
+        pts = np.fromfile(self.path(f"core{t}.xyz"), dtype=np.float64).reshape(-1, 3)
+        idx = np.fromfile(self.path(f"core{t}.idx"), dtype=np.int64)
+        view = None
+        if self.meta["view_kind"]:
+            view = np.fromfile(self.path(f"core{t}.view"), dtype=np.float64).reshape(-1, 3)
+        return pts, idx, view
+
+
+def _cached(stage: Stage, name: str, compute: Callable[[], dict]) -> dict:
+    if stage.has(name):
+        return stage.load(name)
+    out = compute()
+    stage.save(name, **out)
+    return out
+
+
+def _write_cores(path: str, cfg: PipelineConfig, root: Path, tiles_spec, progress) -> dict:
+    """Passes 1 and 2 over the input: counts and bounds, then every point into its tile's core files."""
+    it = iter_chunks(path, cfg)
+    fmt, n, view_kind, has_normals, info = next(it)
+    if has_normals and not cfg.normals.reestimate:
+        raise InvalidInputError(
+            f"{path}: the file carries normals; tiled runs estimate them (set normals.reestimate: true), "
+            "file normals are not supported with --tiles yet")
+    lo = np.full(3, np.inf)
+    hi = np.full(3, -np.inf)
+    count = 0
+    for ch in it:
+        lo = np.minimum(lo, ch.points.min(axis=0))
+        hi = np.maximum(hi, ch.points.max(axis=0))
+        count += len(ch.points)
+    progress("scan", f"{count} points, bounds {lo.tolist()} .. {hi.tolist()}")
+    if count == 0:
+        raise InvalidInputError(f"{path}: the file holds no points")
+    dims = tile_dims(tiles_spec, count, hi - lo)
+    splits = [[float(lo[a] + (hi[a] - lo[a]) * i / dims[a]) for i in range(1, dims[a])] for a in range(3)]
+    root.mkdir(parents=True, exist_ok=True)
+    n_tiles = math.prod(dims)
+    files = {}
+    try:
+        for t in range(n_tiles):
+            files[t] = [open(root / f"core{t}.xyz", "wb"), open(root / f"core{t}.idx", "wb")]
+            if view_kind:
+                files[t].append(open(root / f"core{t}.view", "wb"))
+        it = iter_chunks(path, cfg)
+        next(it)
+        for ch in it:
+            tid = tile_of(ch.points, splits)
+            order = np.argsort(tid, kind="stable")
+            bounds = np.searchsorted(tid[order], np.arange(n_tiles + 1))
+            gidx = ch.start + order
+            for t in np.flatnonzero(np.diff(bounds)):
+                sel = order[bounds[t]:bounds[t + 1]]
+                files[t][0].write(np.ascontiguousarray(ch.points[sel]).tobytes())
+                files[t][1].write(np.ascontiguousarray(gidx[bounds[t]:bounds[t + 1]], dtype=np.int64).tobytes())
+                if view_kind:
+                    files[t][2].write(np.ascontiguousarray(ch.view[sel], dtype=np.float64).tobytes())
+    finally:
+        for fs in files.values():
+            for f in fs:
+                f.close()
+    info.update(points_read=int(info.get("points_read", count)))
+    return {"dims": list(dims), "splits": splits, "n": count, "raw_lo": lo.tolist(), "raw_hi": hi.tolist(),
+            "view_kind": view_kind, "format": fmt, "read_info": info}
+
+
+# ----------------------------------------------------------------------------- tasks (run on the workers)
+
+
+def _hist_bin(x: np.ndarray, lo: float, hi: float) -> np.ndarray:
+    """Monotone bin of each value in [lo, hi] (the same function in every task)."""
+    w = hi - lo
+    if not w > 0:
+        return np.zeros(len(x), dtype=np.int64)
+    return np.clip(np.floor((x - lo) / w * _HIST_BINS), 0, _HIST_BINS - 1).astype(np.int64)
+
+
+def task_clean(stage: Stage, t: int) -> dict:
+    """Merge exact duplicates (keep the first by input index); per-axis histograms for the core box."""
+    def compute():
+        pts, idx, view = stage.core(t)
+        dup = np.zeros(0, np.int64)
+        if len(pts):
+            _, first = np.unique(pts, axis=0, return_index=True)
+            first.sort()
+            keep = np.zeros(len(pts), dtype=bool)
+            keep[first] = True
+            dup = idx[~keep]
+            pts, idx = pts[keep], idx[keep]
+            view = None if view is None else view[keep]
+        stage.save(f"clean{t}", points=pts, idx=idx, **({} if view is None else {"view": view}))
+        lo, hi = stage.meta["raw_lo"], stage.meta["raw_hi"]
+        hist = np.stack([np.bincount(_hist_bin(pts[:, a], lo[a], hi[a]), minlength=_HIST_BINS) for a in range(3)])
+        return {"n": np.int64(len(pts)), "dup": dup, "hist": hist}
+
+    return _cached(stage, f"r_clean{t}", compute)
+
+
+def task_bin_values(stage: Stage, t: int, want: np.ndarray) -> dict:
+    """Values of tile ``t``'s cleaned points in the bins ``want[axis, :]`` (the order statistics' bins)."""
+    pts = stage.load(f"clean{t}")["points"]
+    lo, hi = stage.meta["raw_lo"], stage.meta["raw_hi"]
+    out = {}
+    for a in range(3):
+        b = _hist_bin(pts[:, a], lo[a], hi[a])
+        for r, wb in enumerate(want[a]):
+            out[f"v{a}{r}"] = pts[b == wb, a]
+    return out
+
+
+def _kept(stage: Stage, t: int) -> dict:
+    """Tile ``t``'s points after cleaning (duplicates merged, far outliers dropped when decided)."""
+    d = stage.load(f"clean{t}")
+    far = stage.meta.get("far")
+    if far and far["remove"] and len(d["points"]):
+        dist = _far_distance(d["points"], np.asarray(far["lo"]), np.asarray(far["hi"]))
+        keep = ~(dist > far["threshold"]) if far["threshold"] > 0 else ~(dist > 0.0)
+        d = {k: v[keep] for k, v in d.items()}
+    return d
+
+
+def _far_distance(pts, lo, hi):
+    """Distance to the core box, as :func:`recon.io.points.far_outliers` computes it."""
+    with np.errstate(over="ignore", invalid="ignore"):
+        return np.linalg.norm(np.maximum(lo - pts, 0.0) + np.maximum(pts - hi, 0.0), axis=1)
+
+
+def task_far(stage: Stage, t: int) -> dict:
+    """Far-outlier figures of tile ``t`` against the core box; bounds with and without them."""
+    far = stage.meta["far"]
+    d = stage.load(f"clean{t}")
+    pts = d["points"]
+    out = {"far_idx": np.zeros(0, np.int64), "farthest": np.float64(0.0),
+           "lo_all": np.full(3, np.inf), "hi_all": np.full(3, -np.inf),
+           "lo_kept": np.full(3, np.inf), "hi_kept": np.full(3, -np.inf)}
+    if len(pts) == 0:
+        return out
+    out["lo_all"], out["hi_all"] = pts.min(axis=0), pts.max(axis=0)
+    if far["check"]:
+        dist = _far_distance(pts, np.asarray(far["lo"]), np.asarray(far["hi"]))
+        out["farthest"] = np.float64(dist.max())
+        is_far = dist > far["threshold"] if far["threshold"] > 0 else dist > 0.0
+        out["far_idx"] = d["idx"][is_far]
+        if (~is_far).any():
+            out["lo_kept"], out["hi_kept"] = pts[~is_far].min(axis=0), pts[~is_far].max(axis=0)
+    else:
+        out["lo_kept"], out["hi_kept"] = out["lo_all"], out["hi_all"]
+    return out
+
+
+def _region(stage: Stage, lo: np.ndarray, hi: np.ndarray) -> dict:
+    """The cleaned points inside the world box [lo, hi], from every tile whose core meets it, in input order."""
+    dims, splits = _input_tiling(stage)
+    parts = []
+    for t in range(math.prod(dims)):
+        clo, chi = _core_box(t, dims, splits)
+        if np.any(chi < lo) or np.any(clo > hi):
+            continue
+        d = _kept(stage, t)
+        if not len(d["points"]):
+            continue
+        inside = np.all((d["points"] >= lo) & (d["points"] <= hi), axis=1)
+        parts.append({k: v[inside] for k, v in d.items()})
+    if not parts:
+        return {"points": np.zeros((0, 3)), "idx": np.zeros(0, np.int64)}
+    out = {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
+    order = np.argsort(out["idx"], kind="stable")
+    return {k: np.ascontiguousarray(v[order]) for k, v in out.items()}
+
+
+def _input_tiling(stage: Stage):
+    """Tiles per axis and world splits of the input's core files (the field's tiles may differ)."""
+    return tuple(stage.meta["dims"]), [np.asarray(x, dtype=np.float64) for x in stage.meta["splits"]]
+
+
+def _boundary_distance(pts, lo, hi, glo, ghi):
+    """Distance from each point to the faces of the box [lo, hi] that lie inside the data's bounds."""
+    d = np.full(len(pts), np.inf)
+    for a in range(3):
+        if lo[a] > glo[a]:
+            d = np.minimum(d, pts[:, a] - lo[a])
+        if hi[a] < ghi[a]:
+            d = np.minimum(d, hi[a] - pts[:, a])
+    return d
+
+
+def _neighbors(stage: Stage, pts: np.ndarray):
+    """Normals, the normals' kNN, and the k-th distance deciding exactness, with the whole cloud's Morton frame."""
+    from recon.normals.estimate import estimate_normals
+
+    g = stage.meta["global"]
+    cfg = _config(stage)
+    nk, sk = cfg.normals.k, cfg.sdf.k
+    normals, nbr = estimate_normals(pts, k=nk, return_neighbors=True, frame=np.array([g["lo"], g["hi"]]))
+    kk = max(nk, sk)
+    if nk >= sk:
+        dk = np.linalg.norm(pts[nbr[:, nk]] - pts, axis=1)
+    else:
+        from scipy.spatial import cKDTree
+
+        dk = cKDTree(pts).query(pts, k=kk + 1, workers=-1)[0][:, kk]
+    return normals, nbr, dk
+
+
+def _config(stage: Stage) -> PipelineConfig:
+    from recon.config import config_from_dict
+
+    return config_from_dict(stage.meta["config"], source="tiled run")
+
+
+def _owned_world(stage: Stage, t: int):
+    """Tile ``t``'s core box clipped to the data's bounds (finite)."""
+    g = stage.meta["global"]
+    lo, hi = _core_box(t, stage.dims, stage.splits)
+    return np.maximum(lo, g["lo"]), np.minimum(hi, g["hi"])
+
+
+def task_spacing(stage: Stage, t: int) -> dict:
+    """k-th neighbour distances of tile ``t``'s picked samples (exact: see the module docstring, step 3)."""
+    def compute():
+        g = stage.meta["global"]
+        cfg = _config(stage)
+        own = _kept(stage, t)
+        out = {"pick_idx": np.zeros(0, np.int64), "pick_kth": np.zeros(0), "r_max": np.float64(0.0)}
+        if len(own["points"]) == 0:
+            return out
+        pick = np.asarray(g["pick"], dtype=np.int64) if g["pick"] is not None else None
+        mine = np.isin(own["idx"], pick) if pick is not None else np.ones(len(own["idx"]), bool)
+        need_all = stage.meta["orientation"] == "mst"
+        # the k-th distance among the tile's own points bounds the true one: a halo that wide is exact
+        kk = max(cfg.normals.k, cfg.sdf.k)
+        from scipy.spatial import cKDTree
+
+        m = min(kk + 1, len(own["points"]))
+        r_own = float(cKDTree(own["points"]).query(own["points"], k=m)[0][:, -1].max()) if m > 1 else 0.0
+        lo, hi = _owned_world(stage, t)
+        w = r_own * (1 + 1e-6) + 1e-12 * max(1.0, float(np.abs(np.asarray(g["hi"])).max()))
+        if m < kk + 1:  # fewer points than neighbours: the halo must find them elsewhere
+            w = float(np.max(np.asarray(g["hi"]) - np.asarray(g["lo"])))
+        while True:
+            reg = _region(stage, lo - w, hi + w)
+            pts = reg["points"]
+            normals, nbr, dk = _neighbors(stage, pts)
+            inner = np.isin(reg["idx"], own["idx"])
+            bd = _boundary_distance(pts, lo - w, hi + w, g["lo"], g["hi"])
+            if np.all(dk[inner] * (1 + 1e-9) < bd[inner]):
+                break
+            w *= 2.0  # pragma: no cover - the bound above holds; kept as a guard
+        sk = cfg.sdf.k
+        if cfg.normals.k > sk:
+            kth = np.linalg.norm(pts[nbr[:, sk]] - pts, axis=1)
+        else:
+            from scipy.spatial import cKDTree
+
+            kth = cKDTree(pts).query(pts, k=sk + 1, workers=-1)[0][:, sk]
+        sel = inner & np.isin(reg["idx"], own["idx"][mine])
+        out.update(pick_idx=reg["idx"][sel], pick_kth=kth[sel], r_max=np.float64(dk[inner].max()))
+        if need_all:
+            out.update(idx=reg["idx"][inner], normals=normals[inner], nbr=reg["idx"][nbr[inner]])
+        return out
+
+    return _cached(stage, f"r_spacing{t}", compute)
+
+
+def _closure_exact(nbr: np.ndarray, start: np.ndarray, exact: np.ndarray, hops: int) -> bool:
+    """Whether the points within ``hops`` kNN hops of ``start`` all have exact kNN rows."""
+    reach = start.copy()
+    for h in range(hops + 1):
+        if not exact[reach].all():
+            return False
+        if h < hops:
+            nxt = np.zeros_like(reach)
+            nxt[nbr[reach].ravel()] = True
+            reach |= nxt
+    return True
+
+
+def _point_ranges(stage: Stage, t: int):
+    """Owned grid points ``[p0, p1)`` and the evaluated box ``[b0, b1)`` of tile ``t``, per axis: two
+    layers of margin each side, so that every point of ``[p0 - 1, p1 + 1]`` has all its 26 neighbours
+    in the box (the contradiction marks, and the keep flags of the cells around the owned ones)."""
+    g = stage.meta["global"]
+    shape = g["shape"]
+    idx = _tile_index(t, stage.dims)
+    p0, p1, b0, b1 = [], [], [], []
+    for a in range(3):
+        cs = g["cell_splits"][a]
+        lo_c = 0 if idx[a] == 0 else cs[idx[a] - 1]
+        hi_c = shape[a] if idx[a] == stage.dims[a] - 1 else cs[idx[a]]
+        p0.append(lo_c)
+        p1.append(hi_c)
+        b0.append(max(0, lo_c - 2))
+        b1.append(min(shape[a], hi_c + 3))
+    return np.array(p0), np.array(p1), np.array(b0), np.array(b1)
+
+
+def task_field(stage: Stage, t: int) -> dict:
+    """Evaluate tile ``t``'s box and label its undefined points (step 4 of the module docstring)."""
+    def compute():
+        from recon.normals.orient import orient_normals
+        from recon.sdf import _kernels
+        from recon.sdf.grid import estimate_spacing, evaluate_box, order_samples
+
+        g = stage.meta["global"]
+        cfg = _config(stage)
+        s = cfg.sdf
+        origin = np.asarray(g["origin"], dtype=np.float64)
+        h, bw, shape = float(g["h"]), float(g["band"]), tuple(g["shape"])
+        p0, p1, b0, b1 = _point_ranges(stage, t)
+        # samples that can reach the box: within band (+ a cell of rounding) of it
+        s_lo = origin + h * b0 - bw - 2 * h
+        s_hi = origin + h * (b1 - 1) + bw + 2 * h
+        mode = stage.meta["orientation"]
+        hops = 8 if mode == "viewpoint" else 1  # the grazing re-sign reaches 8 layers
+        margin = (hops + 2) * float(g["r_max"]) * (1 + 1e-6) + h
+        n_eval, values = 0, None
+        while True:
+            reg = _region(stage, s_lo - margin, s_hi + margin)
+            pts = reg["points"]
+            in_s = np.all((pts >= s_lo) & (pts <= s_hi), axis=1) if len(pts) else np.zeros(0, bool)
+            if not in_s.any():
+                values = np.full(tuple(b1 - b0), np.nan, dtype=np.float32)
+                break
+            normals, nbr, dk = _neighbors(stage, pts)
+            bd = _boundary_distance(pts, s_lo - margin, s_hi + margin, g["lo"], g["hi"])
+            exact = dk * (1 + 1e-9) < bd
+            if not _closure_exact(nbr, in_s, exact, hops):
+                margin *= 2.0
+                continue
+            if mode == "viewpoint":
+                kind = stage.meta["view_kind"]
+                normals, _ = orient_normals(pts, normals, k=cfg.normals.k, neighbors=nbr,
+                                            **{kind: reg["view"]})
+            else:  # the global propagation's result, by rank in the cleaned cloud
+                oriented = np.load(stage.path("oriented.npy"), mmap_mode="r")
+                normals = np.asarray(oriented[_ranks(stage, reg["idx"][in_s])])
+            use_nbr = nbr if nbr.shape[1] > s.k else None
+            adaptive = s.adaptive_sigma and s.method != "hoppe"
+            local = None
+            if adaptive:
+                _, local = estimate_spacing(pts, k=int(s.k), local=True, neighbors=use_nbr)
+                local = local[in_s]
+            nrm_s = normals[in_s] if mode == "viewpoint" else normals
+            # unit normals as check_sampler_inputs makes them (its scale check is the whole cloud's)
+            pts_s = np.ascontiguousarray(pts[in_s])
+            nrm_s = np.ascontiguousarray(nrm_s / np.linalg.norm(nrm_s, axis=1)[:, None])
+            spts, snrm, widths = order_samples(pts_s, nrm_s, origin, h, bw, shape, float(g["spacing"]), 1.0, local)
+            values, n_eval = evaluate_box(spts, snrm, origin, h, shape, bw, s.method, widths, b0, b1)
+            break
+        owned = _owned_slices(p0, p1, b0)
+        n_band_owned = int(np.isfinite(values[owned]).sum())
+        stage.save(f"values{t}", values=values)
+        info = _label_box(values, p0, p1, b0, b1, shape)
+        info["n_band"] = np.int64(n_band_owned)
+        info["n_samples"] = np.int64(int(in_s.sum()) if len(pts) else 0)
+        return info
+
+    return _cached(stage, f"r_field{t}", compute)
+
+
+def _owned_slices(p0, p1, b0):
+    return tuple(slice(int(a - o), int(b - o)) for a, b, o in zip(p0, p1, b0))
+
+
+def _runs_labels(values):
+    """The undefined points' runs, their components, and a dense label array of the box (0: defined)."""
+    from recon.sdf import _kernels
+
+    nx, ny, nz = values.shape
+    vflat = values.reshape(-1)
+    row_start, run_k0, run_k1 = _kernels.nan_runs(vflat, nx, ny, nz)
+    run_label, n_comp = _kernels.label_runs(row_start, run_k0, run_k1, nx, ny)
+    lengths = run_k1 - run_k0
+    rows = np.repeat(np.arange(nx * ny, dtype=np.int64), np.diff(row_start))
+    dense = np.zeros(values.size, dtype=np.int32)
+    if len(lengths):
+        starts = rows * nz + run_k0
+        offs = np.repeat(starts - np.concatenate([[0], np.cumsum(lengths)[:-1]]), lengths)
+        dense[offs + np.arange(int(lengths.sum()))] = np.repeat(run_label, lengths).astype(np.int32)
+    return (row_start, run_k0, run_k1, run_label), int(n_comp), dense.reshape(values.shape)
+
+
+def _label_box(values, p0, p1, b0, b1, shape) -> dict:
+    """Per local region: votes, sizes, border contact of the owned points; the shared points' labels."""
+    from recon.sdf import _kernels
+
+    runs, n_comp, dense = _runs_labels(values)
+    bx = values.shape
+    own = np.zeros(bx, dtype=bool)
+    own[_owned_slices(p0, p1, b0)] = True
+    vflat = values.reshape(-1)
+    flat_owned = np.flatnonzero(own.reshape(-1) & np.isfinite(vflat)).astype(np.int64)
+    votes = _kernels.count_votes(vflat, flat_owned, runs[0], runs[1], runs[3], *bx, n_comp)
+    lab_own = dense[own]
+    sizes = np.bincount(lab_own, minlength=n_comp + 1).astype(np.int64)
+    sizes[0] = 0
+    # border: owned undefined points on the global grid's faces
+    gi = [np.arange(b0[a], b1[a]) for a in range(3)]
+    on_face = np.zeros(bx, dtype=bool)
+    for a in range(3):
+        sl = [slice(None)] * 3
+        for edge in (0, shape[a] - 1):
+            if b0[a] <= edge < b1[a]:
+                sl[a] = edge - b0[a]
+                on_face[tuple(sl)] = True
+    border = np.zeros(n_comp + 1, dtype=bool)
+    border[np.unique(dense[on_face & own])] = True
+    border[0] = False
+    # labels at the points other tiles also hold: the box minus the owned range's inner core
+    inner = np.zeros(bx, dtype=bool)
+    sl = tuple(slice(int(p0[a] - b0[a] + 3), int(p1[a] - b0[a] - 3)) for a in range(3))
+    inner[sl] = True
+    share = (~inner) & (dense > 0)
+    ii, jj, kk = np.nonzero(share)
+    gflat = ((ii + b0[0]) * shape[1] + (jj + b0[1])) * shape[2] + (kk + b0[2])
+    del gi
+    return {"n_comp": np.int64(n_comp), "votes": votes, "sizes": sizes, "border": border,
+            "share_flat": gflat.astype(np.int64), "share_label": dense[share].astype(np.int32),
+            "share_owned": own[share]}
+
+
+def task_extract(stage: Stage, t: int, fill: np.ndarray) -> dict:
+    """Fill, mark contradictions, extract the owned cells; vertices named by global edge (step 5)."""
+    def compute():
+        from recon.extract.marching_cubes import marching_cubes
+        from recon.sdf import _kernels
+
+        g = stage.meta["global"]
+        shape = tuple(g["shape"])
+        origin = np.asarray(g["origin"], dtype=np.float64)
+        h = float(g["h"])
+        p0, p1, b0, b1 = _point_ranges(stage, t)
+        values = stage.load(f"values{t}")["values"]
+        runs, n_comp, _ = _runs_labels(values)
+        nx, ny, nz = values.shape
+        vflat = values.reshape(-1)
+        was_nan = np.isnan(values)
+        fl = np.asarray(fill, dtype=np.float32)
+        _kernels.drop_contradicting_fill(vflat, *runs, fl, nx, ny, nz)
+        own = _owned_slices(p0, p1, b0)
+        dropped = int((was_nan & ~np.isnan(values))[own].sum())
+        _kernels.fill_runs(vflat, *runs, fl, nz)
+        defined = int(np.isfinite(values[own]).sum())
+        # owned cells [p0, p1) (the last tile along an axis: up to the last cell), their corner points
+        c1 = np.minimum(p1, np.asarray(shape) - 1)
+        sub = np.ascontiguousarray(values[tuple(slice(int(a - o), int(b - o) + 1) for a, b, o in zip(p0, c1, b0))])
+        empty = {"keys": np.zeros(0, np.int64), "verts": np.zeros((0, 3)), "faces": np.zeros((0, 3), np.int64),
+                 "cells": np.zeros(0, np.int64), "dropped": np.int64(dropped), "defined": np.int64(defined)}
+        if min(sub.shape) < 2:
+            return empty
+        try:
+            mesh = marching_cubes(sub, 0.0)
+        except (NoSurfaceError, InvalidInputError):
+            return empty  # no crossing in this tile's cells
+        keys, verts, cells = _global_vertices(values, b0, p0, c1, shape, origin, h, mesh)
+        return {"keys": keys, "verts": verts, "faces": np.asarray(mesh.faces, dtype=np.int64), "cells": cells,
+                "dropped": np.int64(dropped), "defined": np.int64(defined)}
+
+    return _cached(stage, f"r_extract{t}", compute)
+
+
+def _nv(mm, pm, mp, pp):
+    """Vertices marching cubes puts on a crossing edge from its four cells' keep flags (two at a pinch)."""
+    n = mm.astype(np.int8) + pm + mp + pp
+    return np.where((n == 2) & ((mm & pp) | (pm & mp)), 2, (n > 0).astype(np.int8))
+
+
+def _around(kp, axis, n):
+    """The keep flags of the four cells around every edge along ``axis`` of an ``n`` point volume:
+    ``(mm, pm, mp, pp)`` as ``recon.extract._kernels._nv_masked`` names them; ``kp[i + 1, j + 1, k + 1]``
+    is cell ``(i, j, k)``'s flag (cells -1 .. n - 1 per axis)."""
+    o = [a for a in range(3) if a != axis]
+    ext = list(n)
+    ext[axis] = n[axis] - 1
+
+    def cell(d0, d1):
+        sl = [slice(1, 1 + ext[a]) for a in range(3)]
+        sl[o[0]] = slice(1 + d0, 1 + d0 + ext[o[0]])
+        sl[o[1]] = slice(1 + d1, 1 + d1 + ext[o[1]])
+        return kp[tuple(sl)]
+
+    return cell(-1, -1), cell(0, -1), cell(-1, 0), cell(0, 0)
+
+
+def _global_vertices(vb, b0, p0, c1, shape, origin, h, mesh):
+    """Global names and positions of a tile's marching-cubes vertices, and each face's global cell.
+
+    ``vb`` is the tile's filled box (from grid point ``b0``); the tile extracted the cells
+    ``[p0, c1)``.  Marching cubes emits the vertices of point row ``(i, j)`` axis by axis, ``k``
+    increasing, on the edges that cross the level beside a kept cell (all 8 corners finite), two
+    at a pinch (two diagonally opposite kept cells only; the second to the cell on the edge's
+    ``+`` side); the same rules here list them in that order, so vertex ``v`` is the ``v``-th
+    listed.  A vertex is named ``(((i * ny + j) * 3 + axis) * nz + k) * 2 + copy`` in global
+    indices, with the pinch decided from the cells around the edge in the whole grid (the margin
+    holds them), which is the order the whole grid's extraction emits them in; it is placed by the
+    extraction's own formula in global indices, so a vertex two tiles share is the same in both,
+    bit for bit.
+    """
+    from recon.extract.tables import case_table
+
+    p0 = np.asarray(p0)
+    c1 = np.asarray(c1)
+    sub = vb[tuple(slice(int(a - o), int(b - o) + 1) for a, b, o in zip(p0, c1, b0))]
+    n = sub.shape
+    n0, n1, n2 = n
+    inside = sub < 0.0
+    # keep flags of cells -1 .. n - 1 (sub-volume indices): local ones (the tile's own cells) and
+    # global ones (the margin's cells too, where the grid has them)
+    fb = np.isfinite(vb)
+    kb = fb[:-1, :-1, :-1].copy()
+    for a, b, c in ((1, 0, 0), (0, 1, 0), (0, 0, 1), (1, 1, 0), (1, 0, 1), (0, 1, 1), (1, 1, 1)):
+        kb &= fb[a:fb.shape[0] - 1 + a, b:fb.shape[1] - 1 + b, c:fb.shape[2] - 1 + c]
+    kg = np.zeros(tuple(x + 1 for x in n), dtype=bool)  # cells p0 - 1 .. c1 - 1 + 1
+    lo_c = p0 - 1
+    for_sl_g, for_sl_b = [], []
+    for a in range(3):
+        g_lo = max(int(lo_c[a]), int(b0[a]), 0)
+        g_hi = min(int(c1[a]) + 1, int(b0[a]) + kb.shape[a], int(shape[a]) - 1)  # cells [g_lo, g_hi)
+        for_sl_g.append(slice(g_lo - int(lo_c[a]), g_hi - int(lo_c[a])))
+        for_sl_b.append(slice(g_lo - int(b0[a]), g_hi - int(b0[a])))
+    kg[tuple(for_sl_g)] = kb[tuple(for_sl_b)]
+    kl = np.zeros_like(kg)
+    kl[1:-1, 1:-1, 1:-1] = kg[1:-1, 1:-1, 1:-1]
+    lists = []
+    for axis in range(3):
+        e = [slice(None)] * 3
+        e[axis] = slice(0, n[axis] - 1)
+        f = [slice(None)] * 3
+        f[axis] = slice(1, None)
+        cross = inside[tuple(e)] ^ inside[tuple(f)]
+        mm, pm, mp, pp = _around(kl, axis, n)
+        nv_l = np.where(cross, _nv(mm, pm, mp, pp), 0)
+        gm = _around(kg, axis, n)
+        nv_g = np.where(cross, _nv(*gm), 0)
+        ii, jj, kk = np.nonzero(nv_l)
+        nl = nv_l[ii, jj, kk]
+        ng = nv_g[ii, jj, kk]
+        plus = (pp | mp)[ii, jj, kk]  # the single local cell (when nl == 1) is on the + side
+        rep = np.repeat(np.arange(len(ii)), nl)
+        first = np.concatenate([[0], np.cumsum(nl)[:-1]]) if len(nl) else np.zeros(0, np.int64)
+        c_l = np.arange(len(rep)) - first[rep]
+        copy = np.where(ng[rep] == 2, np.where(nl[rep] == 2, c_l, plus[rep].astype(np.int64)), 0)
+        lists.append((ii[rep], jj[rep], kk[rep], np.full(len(rep), axis), c_l, copy))
+    ii, jj, kk, ax, cl, copy = (np.concatenate([l[c] for l in lists]) for c in range(6))
+    order = np.lexsort((cl, kk, ax, jj, ii))
+    ii, jj, kk, ax, copy = ii[order], jj[order], kk[order], ax[order], copy[order]
+    if len(ii) != mesh.n_vertices:  # pragma: no cover - would mean the rule above is not marching cubes'
+        raise RuntimeError(f"tile vertex rule found {len(ii)} vertices, marching cubes made {mesh.n_vertices}")
+    a = sub[ii, jj, kk].astype(np.float64)
+    step = np.eye(3, dtype=np.int64)[ax]
+    b = sub[ii + step[:, 0], jj + step[:, 1], kk + step[:, 2]].astype(np.float64)
+    with np.errstate(over="ignore", invalid="ignore", divide="ignore"):
+        d = b - a
+        t = np.where(np.isfinite(d), (0.0 - a) / d, (0.5 * 0.0 - 0.5 * a) / (0.5 * b - 0.5 * a))
+    t = np.minimum(np.maximum(t, 0.0), 1.0)
+    gi, gj, gk = ii + p0[0], jj + p0[1], kk + p0[2]
+    idx = np.stack([gi, gj, gk], axis=1).astype(np.float64)
+    pos = origin[None, :] + idx * h
+    for axis in range(3):
+        sel = ax == axis
+        pos[sel, axis] = origin[axis] + (idx[sel, axis] + t[sel]) * h
+    local = np.asarray(mesh.vertices)
+    check = np.stack([ii, jj, kk], axis=1).astype(np.float64)
+    check[np.arange(len(ax)), ax] += t
+    if len(local) and not np.allclose(local, check, atol=1e-6, rtol=0):  # pragma: no cover
+        raise RuntimeError("tile vertices do not follow marching cubes' edge order")
+    ny, nz = shape[1], shape[2]
+    keys = (((gi * ny + gj) * 3 + ax) * nz + gk) * 2 + copy
+    # each face's cell: marching cubes emits cell rows (i, j), k increasing, case_ntri triangles per cell
+    case_ntri, _ = case_table()
+    ins = inside.astype(np.int64)
+    case = (ins[:-1, :-1, :-1] | (ins[1:, :-1, :-1] << 1) | (ins[:-1, 1:, :-1] << 2) | (ins[1:, 1:, :-1] << 3)
+            | (ins[:-1, :-1, 1:] << 4) | (ins[1:, :-1, 1:] << 5) | (ins[:-1, 1:, 1:] << 6) | (ins[1:, 1:, 1:] << 7))
+    ntri = np.where(kl[1:-1, 1:-1, 1:-1], case_ntri[case], 0)
+    ci, cj, ck = np.nonzero(ntri)
+    reps = ntri[ci, cj, ck]
+    cells = ((ci + p0[0]) * (shape[1] - 1) + (cj + p0[1])) * (shape[2] - 1) + (ck + p0[2])
+    cells = np.repeat(cells, reps)
+    if len(cells) != mesh.n_faces:  # pragma: no cover
+        raise RuntimeError(f"tile face rule found {len(cells)} faces, marching cubes made {mesh.n_faces}")
+    return keys.astype(np.int64), pos, cells.astype(np.int64)
+
+
+def _ranks(stage: Stage, idx: np.ndarray) -> np.ndarray:
+    """Rank in the cleaned cloud of the points with input indices ``idx``."""
+    removed = np.load(stage.path("removed.npy"), mmap_mode="r")
+    return idx - np.searchsorted(removed, idx)
+
+
+# ----------------------------------------------------------------------------- executors
+
+
+class _Runner:
+    """Maps a task over the tiles: in this process (``scheduler=None``) or on Dask."""
+
+    def __init__(self, scheduler, jobs, retries, progress):
+        self.scheduler = scheduler
+        self.jobs = jobs
+        self.retries = retries
+        self.progress = progress
+        self.client = None
+        self.workers = 1
+
+    @contextmanager
+    def open(self):
+        if self.scheduler is None:
+            yield self
+            return
+        from recon.report.batch import dask_client
+
+        with dask_client(self.scheduler, self.jobs, self.retries) as (client, _threads):
+            self.client = client
+            self.workers = max(1, len(client.scheduler_info().get("workers", {})))
+            yield self
+
+    def map(self, name: str, fn, stage: Stage, tiles, *args_per_tile) -> list:
+        tiles = list(tiles)
+        t0 = time.monotonic()
+        out: list = [None] * len(tiles)
+        if self.client is None:
+            for n, t in enumerate(tiles):
+                out[n] = fn(stage, t, *[a[n] for a in args_per_tile])
+                self._tick(name, n + 1, len(tiles), t0)
+            return out
+        from distributed import as_completed
+
+        futs = {}
+        for n, t in enumerate(tiles):
+            f = self.client.submit(fn, stage, t, *[a[n] for a in args_per_tile], retries=self.retries,
+                                   pure=False, key=f"recon-tile-{name}-{t}-{os.urandom(4).hex()}")
+            futs[f] = n
+        done = 0
+        try:
+            for f in as_completed(list(futs)):
+                n = futs[f]
+                try:
+                    out[n] = f.result()
+                except ReconError as exc:
+                    raise type(exc)(f"tile {tiles[n]} ({name}): {exc}") from None
+                except Exception as exc:
+                    if type(exc).__name__ == "KilledWorker":
+                        raise ReconIOError(f"tile {tiles[n]} ({name}): Dask gave up after its workers died: "
+                                           f"{' '.join(str(exc).split())}") from None
+                    raise
+                done += 1
+                self._tick(name, done, len(tiles), t0)
+                f.release()
+        except BaseException:
+            self.client.cancel(list(futs))
+            raise
+        return out
+
+    def _tick(self, name, done, total, t0):
+        el = time.monotonic() - t0
+        eta = el / done * (total - done) if done else None
+        from recon.report.progress import format_duration
+
+        self.progress(name, f"{done}/{total} tiles, elapsed {format_duration(el)}, ETA {format_duration(eta)}")
+
+
+def _named(fn, stage: Stage, t: int, *args):
+    """A task with errors naming the tile and the input (the message the user sees)."""
+    try:
+        return fn(stage, t, *args)
+    except ReconError as exc:
+        raise type(exc)(f"{stage.meta['input']}: tile {t} {list(_tile_index(t, stage.dims))}: {exc}") from None
+
+
+# module-level wrappers so Dask can pickle them by name
+def t_clean(stage, t):
+    return _named(task_clean, stage, t)
+
+
+def t_bin_values(stage, t, want):
+    return _named(task_bin_values, stage, t, want)
+
+
+def t_far(stage, t):
+    return _named(task_far, stage, t)
+
+
+def t_spacing(stage, t):
+    return _named(task_spacing, stage, t)
+
+
+def t_field(stage, t):
+    return _named(task_field, stage, t)
+
+
+def t_extract(stage, t, fill):
+    return _named(task_extract, stage, t, fill)
+
+
+# ----------------------------------------------------------------------------- the run
+
+
+def run_key(path: str, cfg: PipelineConfig) -> str:
+    """What a tiled run's mesh depends on: the input's bytes, the config, recon's version (not the tiling)."""
+    from recon.report.batch import config_sha256, input_sha256
+
+    text = json.dumps({"input": input_sha256(path, allow_outside_conf=cfg.input.allow_outside_conf),
+                       "config": config_sha256(cfg), "recon": __version__, "mode": "tiled"}, sort_keys=True)
+    return hashlib.sha256(text.encode()).hexdigest()
+
+
+def stage_folder(output: Path) -> Path:
+    return output.absolute().parent / f".{output.name}.tiles"
+
+
+def reconstruct_tiled(source, output, *, config: PipelineConfig | None = None, tiles="auto",
+                      scheduler: str | None = "local", jobs: int = 2, retries: int = 2,
+                      progress: Callable[[str, str], None] | None = None, keep_stage: bool = False):
+    """Reconstruct ``source`` tile by tile; the mesh is :func:`recon.pipeline.reconstruct`'s.
+
+    Parameters
+    ----------
+    source : str or Path
+        A point-cloud file.
+    output : str or Path, optional
+        Mesh path; written with its report as one set.  A second run with the same input and
+        config finds its report's key and does nothing (``report["tiled"]["unchanged"]``).
+    tiles : "auto", int or (A, B, C) or "AxBxC"
+    scheduler : None, "local" or "tcp://host:port"
+        None: the tasks run in this process; "local": a Dask ``LocalCluster`` of ``jobs`` workers.
+    retries : int
+        Task retries on Dask (a killed worker's task reruns elsewhere: its result files are atomic).
+    progress : callable(stage, text), optional
+
+    Returns
+    -------
+    recon.pipeline.ReconResult
+        ``grid`` is None (the field is never whole in one place).
+    """
+    from recon.pipeline import ReconResult, check_output_path, check_outputs_spare_inputs, report_path_for
+
+    cfg = config or PipelineConfig()
+    spec = parse_tiles(tiles)
+    if scheduler is not None and scheduler != "local" and "://" not in str(scheduler):
+        raise InvalidInputError(f"scheduler: expected 'local' or an address like tcp://host:8786, got {scheduler!r}")
+    if cfg.grid.kind != "regular":
+        raise InvalidInputError("tiled runs use the regular grid (grid.kind 'octree' is not tiled yet)")
+    if cfg.sdf.close_holes:
+        raise InvalidInputError("sdf.close_holes is not available with --tiles yet (hole closing is a global "
+                                "re-evaluation); run without --tiles or without --close-holes")
+    if cfg.clean.voxel_size is not None or cfg.clean.outlier_k is not None:
+        raise InvalidInputError("clean.voxel_size and clean.outlier_k are not available with --tiles yet")
+    if cfg.normals.orientation == "keep":
+        raise InvalidInputError("normals.orientation 'keep' is not available with --tiles (normals are estimated)")
+    path = str(source)
+    if not os.path.isfile(path):
+        raise ReconIOError(f"{path}: cannot read input: not a regular file")
+    say = progress or (lambda stage, text: None)
+    out = None
+    if output is not None:
+        out = check_output_path(output)
+        check_outputs_spare_inputs(path, out, cfg)
+        key = run_key(path, cfg)
+        rep = report_path_for(out)
+        if out.exists() and rep.exists():
+            try:
+                old = json.loads(rep.read_text(encoding="utf-8"))
+            except (OSError, ValueError):
+                old = {}
+            if (old.get("tiled") or {}).get("key") == key:
+                from recon.io.mesh import read_mesh
+
+                old["tiled"]["unchanged"] = True
+                say("done", "unchanged: the mesh and report are up to date")
+                return ReconResult(mesh=read_mesh(out), grid=None, report=old)
+    else:
+        key = None
+    t0 = time.perf_counter()
+    root = stage_folder(out) if out is not None else Path(os.path.abspath(path + ".tiles"))
+    try:
+        result = _run(path, out, cfg, spec, scheduler, jobs, retries, say, root, key, t0)
+    except BaseException:
+        if not keep_stage:
+            shutil.rmtree(root, ignore_errors=True)  # nothing half-written is left behind
+        raise
+    if not keep_stage:
+        shutil.rmtree(root, ignore_errors=True)
+    return result
+
+
+def _run(path, out, cfg, spec, scheduler, jobs, retries, say, root, key, t0):
+    from recon.io.points import FAR_OUTLIER_TRIM, _FAR_OUTLIER_MIN_POINTS
+    from recon.pipeline import ReconResult, _Timer, _write_outputs, peak_memory_mb
+    from recon.sdf.grid import check_scale, fit_band, _SPACING_SUBSET
+
+    timer = _Timer()
+    manifest = root / "manifest.json"
+    meta = None
+    if manifest.exists() and key is not None:
+        try:
+            meta = json.loads(manifest.read_text(encoding="utf-8"))
+        except (OSError, ValueError):
+            meta = None
+        if meta is None or meta.get("key") != key or meta.get("tiles") != str(spec):
+            meta = None
+    if meta is None:
+        shutil.rmtree(root, ignore_errors=True)
+        with timer.stage("read"):
+            meta = _write_cores(path, cfg, root, spec, say)
+        meta.update(key=key, tiles=str(spec), input=path, config=cfg.to_dict())
+        from recon.io._atomic import atomic_write_text
+
+        atomic_write_text(manifest, json.dumps(meta))
+    stage = Stage(root, meta)
+    n_tiles = stage.n_tiles
+    tiles = range(n_tiles)
+    runner = _Runner(scheduler, jobs, retries, say)
+    with runner.open():
+        with timer.stage("clean"):
+            cl = runner.map("clean", t_clean, stage, tiles)
+            n_dedup = int(sum(int(c["n"]) for c in cl))
+            dups = np.sort(np.concatenate([c["dup"] for c in cl]))
+            factor = cfg.clean.far_outlier_factor
+            far_info = None
+            far = {"check": False, "remove": False, "lo": [0, 0, 0], "hi": [0, 0, 0], "threshold": 0.0}
+            if factor is not None and n_dedup >= _FAR_OUTLIER_MIN_POINTS:
+                m = max(1, int(np.ceil(FAR_OUTLIER_TRIM * n_dedup)))
+                ranks = (m, n_dedup - 1 - m)
+                hist = np.sum([c["hist"] for c in cl], axis=0)
+                cum = np.cumsum(hist, axis=1)
+                want = np.array([[int(np.searchsorted(cum[a], r, side="right")) for r in ranks] for a in range(3)])
+                vals = runner.map("order statistics", t_bin_values, stage, tiles, [want] * n_tiles)
+                lo, hi = np.zeros(3), np.zeros(3)
+                for a in range(3):
+                    for r_i, r in enumerate(ranks):
+                        v = np.sort(np.concatenate([d[f"v{a}{r_i}"] for d in vals]))
+                        below = int(cum[a][want[a][r_i] - 1]) if want[a][r_i] > 0 else 0
+                        (lo if r_i == 0 else hi)[a] = v[r - below]
+                diagonal = float(np.linalg.norm(hi - lo))
+                far = {"check": True, "remove": False, "lo": lo.tolist(), "hi": hi.tolist(),
+                       "threshold": float(factor) * diagonal if diagonal > 0 else 0.0, "m": m}
+                far_info = {"far": 0, "removed": 0, "mixture": False, "core_diagonal": diagonal, "farthest": 0.0}
+            elif factor is not None:
+                far_info = {"far": 0, "removed": 0, "mixture": False, "core_diagonal": None, "farthest": 0.0}
+            stage.meta["far"] = far
+            fr = runner.map("far outliers", t_far, stage, tiles)
+            far_idx = np.sort(np.concatenate([f["far_idx"] for f in fr]))
+            if far["check"]:
+                far_info["far"] = int(len(far_idx))
+                far_info["farthest"] = float(max(float(f["farthest"]) for f in fr))
+                if len(far_idx) > far["m"]:
+                    far_info["mixture"] = True
+                else:
+                    far_info["removed"] = int(len(far_idx))
+                    far["remove"] = bool(len(far_idx))
+            kept_far = far["remove"]
+            glo = np.min([f["lo_kept" if kept_far else "lo_all"] for f in fr], axis=0)
+            ghi = np.max([f["hi_kept" if kept_far else "hi_all"] for f in fr], axis=0)
+            removed = np.sort(np.concatenate([dups, far_idx if kept_far else np.zeros(0, np.int64)]))
+            np.save(root / "removed.npy", removed)
+            n = n_dedup - (len(far_idx) if kept_far else 0)
+        need = max(4, cfg.normals.k + 1)
+        if n < need:
+            raise InvalidInputError(f"{path}: only {n} usable points after cleaning; need at least {need} "
+                                    "(4, and normals.k + 1)")
+        check_scale(np.array([glo, ghi]), path)
+        # the samples estimate_spacing picks, by rank in the cleaned cloud, as input indices
+        pick = None
+        if n > _SPACING_SUBSET:
+            ranks = np.linspace(0, n - 1, _SPACING_SUBSET).astype(np.int64)
+            pick = ranks.copy()
+            while True:
+                nxt = ranks + np.searchsorted(removed, pick, side="right")
+                if np.array_equal(nxt, pick):
+                    break
+                pick = nxt
+        mode = cfg.normals.orientation
+        if mode == "auto":
+            mode = "viewpoint" if meta["view_kind"] else "mst"
+        if mode == "viewpoint" and not meta["view_kind"]:
+            raise InvalidInputError(f"{path}: normals.orientation is 'viewpoint' but the input carries no scan viewpoint")
+        stage.meta["orientation"] = mode
+        stage.meta["global"] = {"lo": glo.tolist(), "hi": ghi.tolist(),
+                                "pick": None if pick is None else pick.tolist()}
+        with timer.stage("normals"):
+            sp = runner.map("spacing", t_spacing, stage, tiles)
+            kth = np.concatenate([s["pick_kth"] for s in sp])
+            rk = float(np.median(kth))
+            if rk <= 0:
+                raise InvalidInputError(f"{path}: points are mostly duplicates: the median distance to the "
+                                        f"{cfg.sdf.k}-th neighbour is 0")
+            spacing = rk * math.sqrt(math.pi / cfg.sdf.k)
+            normals_info: dict[str, Any] = {"k": cfg.normals.k, "source": "estimated", "reestimated": n,
+                                            "method": mode}
+            if mode == "mst":
+                _orient_globally(stage, sp, n, glo, ghi, cfg, normals_info)
+        g = cfg.grid
+        s = cfg.sdf
+        origin, h, shape, bw, padding = fit_band(
+            np.array([glo, ghi]), spacing, resolution=None if g.voxel_size else g.resolution,
+            voxel_size=g.voxel_size, band=s.band, band_factor=2.5, band_voxels=2.0)
+        cell_splits = []
+        for a in range(3):
+            cs = sorted({int(np.clip(np.rint((x - origin[a]) / h), 1, shape[a] - 2)) for x in stage.splits[a]})
+            cell_splits.append(cs)
+        stage.meta["global"].update(origin=origin.tolist(), h=float(h), shape=[int(x) for x in shape],
+                                    band=float(bw), spacing=float(spacing), cell_splits=cell_splits,
+                                    r_max=float(max(float(s_["r_max"]) for s_ in sp)))
+        # tiles of the field: the cell splits (a world split that rounds onto another merges them)
+        fdims = tuple(len(c) + 1 for c in cell_splits)
+        field_tiles = _FieldTiles(stage, fdims)
+        with timer.stage("sdf"):
+            fi = runner.map("field", t_field, field_tiles, range(field_tiles.n_tiles))
+            fills, sign = _global_sign(fi, shape, bw, 0.05)
+        with timer.stage("extract"):
+            ex = runner.map("extract", t_extract, field_tiles, range(field_tiles.n_tiles), fills)
+    with timer.stage("extract"):
+        mesh = _stitch(ex)
+    sign["fill_dropped"] = int(sum(int(e["dropped"]) for e in ex))
+    sign["sign_resolved"] -= sign["fill_dropped"]
+    if mesh.n_faces == 0:
+        raise NoSurfaceError("no surface was extracted: the signed distance never crosses zero")
+    clean_info = {"non_finite": 0, "duplicates": int(len(dups)),
+                  "far_outliers": int(far_info["removed"]) if far_info else 0, "voxel_merged": 0, "outliers": 0,
+                  "far_outlier_info": far_info, "n_points": int(n)}
+    trim_info: dict[str, Any] = {"enabled": cfg.trim.enabled, "faces_removed": 0, "faces_clipped": 0,
+                                 "vertices_split": 0, "fragments_removed": 0, "fragment_faces_removed": 0}
+    if cfg.trim.enabled:
+        from recon.mesh.trim import trim_unsupported
+
+        with timer.stage("trim"):
+            pts_all = _all_points(stage)
+            mesh, info = trim_unsupported(mesh, pts_all, cfg.trim.radius * spacing,
+                                          min_fragment_area=cfg.trim.min_fragment_area * spacing**2)
+            del pts_all
+            trim_info.update(info)
+    topology = None
+    with timer.stage("validate"):
+        if cfg.validation.topology:
+            from recon.mesh.topology import analyze_mesh
+
+            topology = analyze_mesh(mesh)
+    notes = []
+    if topology is not None and topology.get("boundary_edges", 0) > 0:
+        notes.append(f"the mesh is open: {topology['boundary_loops']} boundary loop(s) where the data has holes "
+                     "wider than the data-proximity band")
+    read_info = meta["read_info"]
+    report: dict[str, Any] = {
+        "recon_version": __version__,
+        "input": {"path": path, "format": meta["format"], "points_read": int(read_info.get("points_read", meta["n"])),
+                  "points_used": int(n), "dropped": int(read_info.get("non_finite_dropped", 0)) + len(dups)
+                  + clean_info["far_outliers"], "non_finite_on_read": int(read_info.get("non_finite_dropped", 0)),
+                  "clean": clean_info},
+        "normals": normals_info,
+        "grid": {"kind": "regular", "resolution": int(max(shape) - 1), "shape": [int(x) for x in shape],
+                 "voxel_size": float(h), "origin": [float(x) for x in origin],
+                 "points_evaluated": int(sum(int(f["n_band"]) for f in fi)), "method": s.method,
+                 "spacing": float(spacing), "band": float(bw), "padding": int(padding), "k": int(s.k),
+                 "close_holes": False, **sign},
+        "mesh": {"vertices": mesh.n_vertices, "faces": mesh.n_faces, "path": None, "trim": trim_info},
+        "topology": topology,
+        "validation": {"skipped": "tiled run: the field is never whole in one place for scikit-image; the mesh "
+                                  "equals the untiled run's (tests/test_tiles.py)"},
+        "notes": notes,
+        "config": cfg.to_dict(),
+        "tiled": {"key": key, "tiles": list(field_tiles.dims), "input_tiles": list(stage.dims),
+                  "scheduler": scheduler or "in-process", "workers": runner.workers,
+                  "samples_per_tile_max": int(max(int(f["n_samples"]) for f in fi)), "unchanged": False},
+    }
+    if out is None:
+        report["timings"] = {**timer.timings, "total": timer.total()}
+        report["peak_memory_mb"] = peak_memory_mb()
+    else:
+        _write_outputs(out, mesh, report, cfg, timer)
+    say("done", f"{mesh.n_faces} faces in {time.perf_counter() - t0:.1f} s")
+    return ReconResult(mesh=mesh, grid=None, report=report)
+
+
+class _FieldTiles(Stage):
+    """The stage seen by the field and extraction tasks: tiles are the cell ranges."""
+
+    def __init__(self, stage: Stage, dims):
+        super().__init__(stage.root, stage.meta)
+        self._dims = tuple(dims)
+
+    @property
+    def dims(self):
+        return self._dims
+
+    @property
+    def n_tiles(self) -> int:
+        return math.prod(self._dims)
+
+
+def _orient_globally(stage: Stage, sp: list, n: int, glo, ghi, cfg: PipelineConfig, info: dict) -> None:
+    """Hoppe's propagation on the whole cloud's graph (a global decision), from the tiles' exact rows."""
+    from recon.normals.orient import orient_normals
+
+    idx = np.concatenate([s["idx"] for s in sp])
+    order = np.argsort(idx, kind="stable")
+    idx = idx[order]
+    normals = np.concatenate([s["normals"] for s in sp])[order]
+    nbr = _ranks(stage, np.concatenate([s["nbr"] for s in sp])[order]).astype(np.int32)
+    pts = _all_points(stage)
+    oriented, oinfo = orient_normals(pts, normals, k=cfg.normals.k, neighbors=nbr)
+    info.update(oinfo)
+    np.save(stage.path("oriented.npy"), oriented)
+
+
+def _all_points(stage: Stage) -> np.ndarray:
+    """The cleaned cloud, in its order (what the untiled run trims against)."""
+    parts = [_kept(stage, t) for t in range(math.prod(_input_tiling(stage)[0]))]
+    idx = np.concatenate([p["idx"] for p in parts])
+    pts = np.concatenate([p["points"] for p in parts])
+    return np.ascontiguousarray(pts[np.argsort(idx, kind="stable")])
+
+
+def _global_sign(fi: list, shape, band: float, tolerance: float):
+    """Unite the tiles' undefined regions across their shared points and decide each region's sign,
+    as :func:`recon.sdf.grid._resolve_sign` does on the whole grid; per tile the fill of its labels."""
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+
+    offs = np.concatenate([[0], np.cumsum([int(f["n_comp"]) for f in fi])]).astype(np.int64)
+    total = int(offs[-1])
+    flat = np.concatenate([f["share_flat"] for f in fi])
+    lab = np.concatenate([f["share_label"].astype(np.int64) + offs[i] for i, f in enumerate(fi)])
+    order = np.lexsort((lab, flat))
+    flat, lab = flat[order], lab[order]
+    same = flat[1:] == flat[:-1]
+    a, b = lab[:-1][same], lab[1:][same]
+    # nodes 1..total (0 per tile is "defined"): shift by -1 per tile's offset
+    nodes = total
+    graph = coo_matrix((np.ones(len(a), np.int8), (a - 1, b - 1)), shape=(max(nodes, 1), max(nodes, 1)))
+    _, comp = connected_components(graph, directed=False) if nodes else (0, np.zeros(0, np.int64))
+    # labels that have owned points or votes define components; fold per-tile arrays onto them
+    local_global = []
+    votes = np.zeros((nodes, 2), np.int64)
+    sizes = np.zeros(nodes, np.int64)
+    border = np.zeros(nodes, bool)
+    for i, f in enumerate(fi):
+        nc = int(f["n_comp"])
+        sl = slice(int(offs[i]) - 0, int(offs[i]) + nc)
+        votes[sl] = f["votes"][1:]
+        sizes[sl] = f["sizes"][1:]
+        border[sl] = f["border"][1:]
+    n_comp_g = int(comp.max()) + 1 if nodes else 0
+    gv = np.zeros((n_comp_g, 2), np.int64)
+    np.add.at(gv, comp, votes)
+    gs = np.bincount(comp, weights=sizes, minlength=n_comp_g).astype(np.int64)
+    gb = np.zeros(n_comp_g, bool)
+    np.logical_or.at(gb, comp, border)
+    real = gs > 0  # every region has owned points (each point has one owner)
+    pos, neg = gv[:, 0].astype(np.float64), gv[:, 1].astype(np.float64)
+    tot = np.maximum(pos + neg, 1.0)
+    neg_frac = neg / tot
+    inside = (~gb) & (neg_frac >= 1.0 - tolerance) & (neg > 0)
+    outside = (gb & (neg_frac <= tolerance)) | ((~gb) & (neg_frac <= tolerance))
+    gfill = np.full(n_comp_g, np.nan, dtype=np.float32)
+    gfill[outside] = band
+    gfill[inside] = -band
+    is_open = ~(inside | outside)
+    for i, f in enumerate(fi):
+        nc = int(f["n_comp"])
+        fl = np.full(nc + 1, np.nan, dtype=np.float32)
+        fl[1:] = gfill[comp[int(offs[i]):int(offs[i]) + nc]]
+        local_global.append(fl)
+    sign = {"components": int(real.sum()), "inside_regions": int((inside & real).sum()),
+            "outside_regions": int((outside & real).sum()), "open_regions": int((is_open & real).sum()),
+            "open_region_points": int(gs[is_open].sum()), "sign_resolved": int(gs[inside | outside].sum()),
+            "fill_dropped": 0}
+    return local_global, sign
+
+
+def _stitch(ex: list):
+    """The tiles' pieces as one mesh: vertices by global edge (marching cubes' order), faces by cell."""
+    from recon.mesh.mesh import Mesh
+
+    keys = np.concatenate([e["keys"] for e in ex])
+    verts = np.concatenate([e["verts"] for e in ex])
+    uk, first, inv = np.unique(keys, return_index=True, return_inverse=True)
+    v = verts[first]
+    if len(keys) and not np.array_equal(verts.view(np.uint64), v[inv].view(np.uint64)):  # pragma: no cover
+        raise RuntimeError("tiles disagree on a shared vertex: the field is not the same on both sides")
+    base = np.concatenate([[0], np.cumsum([len(e["keys"]) for e in ex])])
+    faces = np.concatenate([inv[e["faces"] + base[i]] for i, e in enumerate(ex)]) if ex else np.zeros((0, 3), np.int64)
+    cells = np.concatenate([e["cells"] for e in ex])
+    order = np.argsort(cells, kind="stable")
+    return Mesh(np.ascontiguousarray(v), np.ascontiguousarray(faces[order].astype(np.int64)))
