@@ -465,11 +465,14 @@ def task_spacing(stage: Stage, t: int) -> dict:
         cfg = _config(stage)
         own = _kept(stage, t)
         out = {"pick_idx": np.zeros(0, np.int64), "pick_kth": np.zeros(0), "r_max": np.float64(0.0)}
+        need_all = stage.meta["orientation"] == "mst"
+        if need_all:
+            out.update(idx=np.zeros(0, np.int64), normals=np.zeros((0, 3)),
+                       nbr=np.zeros((0, cfg.normals.k + 1), np.int64))
         if len(own["points"]) == 0:
             return out
         pick = np.asarray(g["pick"], dtype=np.int64) if g["pick"] is not None else None
         mine = np.isin(own["idx"], pick) if pick is not None else np.ones(len(own["idx"]), bool)
-        need_all = stage.meta["orientation"] == "mst"
         # the k-th distance among the tile's own points bounds the true one: a halo that wide is exact
         kk = max(cfg.normals.k, cfg.sdf.k)
         from scipy.spatial import cKDTree
