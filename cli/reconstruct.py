@@ -23,6 +23,12 @@ def add_parser(sub) -> argparse.ArgumentParser:
     p.add_argument("input", metavar="INPUT", help="point cloud file")
     p.add_argument("-o", "--output", required=True, metavar="OUTPUT", help="mesh file to write (.ply .obj .stl .off)")
     add_pipeline_options(p)
+    p.add_argument("--tiles", metavar="auto|N|AxBxC",
+                   help="reconstruct tile by tile (one scan bigger than one process); the mesh is the untiled one, "
+                        "exactly. auto: about a million points a tile")
+    p.add_argument("--scheduler", metavar="local|tcp://HOST:PORT", default=None,
+                   help="with --tiles: Dask scheduler (default: local, a LocalCluster of --jobs workers)")
+    p.add_argument("--jobs", type=int, default=None, metavar="N", help="with --tiles: LocalCluster workers (default 2)")
     p.add_argument("--json", action="store_true", help="print the report as JSON on stdout")
     p.set_defaults(run=run)
     return p
@@ -33,7 +39,23 @@ def run(args: argparse.Namespace) -> int:
     from recon.report.summary import format_reconstruct_summary
 
     cfg = config_from_args(args)
-    result = reconstruct(args.input, args.output, config=cfg)
+    if args.tiles is None:
+        if args.scheduler is not None or args.jobs is not None:
+            from recon.errors import InvalidInputError
+
+            raise InvalidInputError("--scheduler and --jobs go with --tiles")
+        result = reconstruct(args.input, args.output, config=cfg)
+    else:
+        from recon.tiles import reconstruct_tiled
+
+        jobs = 2 if args.jobs is None else args.jobs
+        if jobs < 1:
+            from recon.errors import InvalidInputError
+
+            raise InvalidInputError(f"--jobs must be at least 1, got {jobs}")
+        result = reconstruct_tiled(args.input, args.output, config=cfg, tiles=args.tiles,
+                                   scheduler=args.scheduler or "local", jobs=jobs,
+                                   progress=lambda stage, text: print(f"[tiles] {stage}: {text}", file=sys.stderr))
     if args.json:
         sys.stdout.write(to_json(result.report))
     else:

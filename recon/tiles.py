@@ -544,7 +544,7 @@ def task_field(stage: Stage, t: int) -> dict:
     """Evaluate tile ``t``'s box and label its undefined points (step 4 of the module docstring)."""
     def compute():
         from recon.normals.orient import orient_normals
-        from recon.sdf import _kernels
+        from recon.pipeline import peak_memory_mb
         from recon.sdf.grid import estimate_spacing, evaluate_box, order_samples
 
         g = stage.meta["global"]
@@ -599,6 +599,7 @@ def task_field(stage: Stage, t: int) -> dict:
         info = _label_box(values, p0, p1, b0, b1, shape)
         info["n_band"] = np.int64(n_band_owned)
         info["n_samples"] = np.int64(int(in_s.sum()) if len(pts) else 0)
+        info["peak_mb"] = np.float64(peak_memory_mb())
         return info
 
     return _cached(stage, f"r_field{t}", compute)
@@ -1205,7 +1206,9 @@ def _run(path, out, cfg, spec, scheduler, jobs, retries, say, root, key, t0):
         "config": cfg.to_dict(),
         "tiled": {"key": key, "tiles": list(field_tiles.dims), "input_tiles": list(stage.dims),
                   "scheduler": scheduler or "in-process", "workers": runner.workers,
-                  "samples_per_tile_max": int(max(int(f["n_samples"]) for f in fi)), "unchanged": False},
+                  "samples_per_tile_max": int(max(int(f["n_samples"]) for f in fi)),
+                  "worker_peak_mb": float(max(float(f["peak_mb"]) for f in fi)),
+                  "client_peak_mb": peak_memory_mb(), "unchanged": False},
     }
     if out is None:
         report["timings"] = {**timer.timings, "total": timer.total()}

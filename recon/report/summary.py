@@ -53,6 +53,11 @@ def format_reconstruct_summary(report: dict[str, Any]) -> str:
             f"  vs scikit-image: Hausdorff {v['hausdorff_voxels']:.3g} voxel, area difference "
             + (f"{100 * rel:.3g}%" if rel is not None else "n/a")
         )
+    tl = report.get("tiled")
+    if tl:
+        lines.append(f"  tiles: {'x'.join(map(str, tl['tiles']))} on {tl['scheduler']} ({tl['workers']} worker(s)), "
+                     f"peak memory per worker {tl.get('worker_peak_mb', 0):.0f} MiB"
+                     + (" - unchanged, nothing to do" if tl.get("unchanged") else ""))
     for note in report.get("notes", []):
         lines.append(f"  note: {note}")
     if mesh.get("path"):
