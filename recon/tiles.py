@@ -172,7 +172,9 @@ def iter_chunks(path: str, cfg: PipelineConfig, chunk_points: int = CHUNK_POINTS
                     pts = np.stack([np.asarray(rec.x), np.asarray(rec.y), np.asarray(rec.z)], axis=1)
                 except StopIteration:
                     raise ReconIOError(f"{path}: cannot read LAS/LAZ: truncated at {where} of {n}") from None
-                except Exception as exc:  # laspy's own errors, a LAZ decoder panic
+                except BaseException as exc:  # laspy's own errors, a LAZ decoder panic (pyo3 PanicException)
+                    if isinstance(exc, (KeyboardInterrupt, SystemExit)):
+                        raise
                     raise ReconIOError(
                         f"{path}: cannot read LAS/LAZ chunk at {where} (laspy: {type(exc).__name__})") from None
                 if len(pts) == 0:
@@ -540,9 +542,27 @@ def _point_ranges(stage: Stage, t: int):
     return np.array(p0), np.array(p1), np.array(b0), np.array(b1)
 
 
+def _kill_once_for_tests(t: int) -> None:
+    """``RECON_TILES_KILL_ONCE=<marker path>``: the first field task to run SIGKILLs its own worker
+    (the marker records it), so tests can check that a dead worker costs only its tile's retry."""
+    marker = os.environ.get("RECON_TILES_KILL_ONCE")
+    if not marker:
+        return
+    try:
+        fd = os.open(marker, os.O_CREAT | os.O_EXCL | os.O_WRONLY)
+    except FileExistsError:
+        return
+    os.write(fd, str(t).encode())
+    os.close(fd)
+    import signal
+
+    os.kill(os.getpid(), signal.SIGKILL)
+
+
 def task_field(stage: Stage, t: int) -> dict:
     """Evaluate tile ``t``'s box and label its undefined points (step 4 of the module docstring)."""
     def compute():
+        _kill_once_for_tests(t)
         from recon.normals.orient import orient_normals
         from recon.pipeline import peak_memory_mb
         from recon.sdf.grid import estimate_spacing, evaluate_box, order_samples

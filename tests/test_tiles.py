@@ -1,0 +1,121 @@
+"""Tiled reconstruction (recon.tiles): the mesh is the untiled one, bit for bit, whatever the tiling,
+the scheduler or a worker's death; bad input fails whole, naming the file; a rerun does nothing."""
+
+from __future__ import annotations
+
+import json
+import os
+
+import numpy as np
+import pytest
+
+from recon.config import PipelineConfig
+from recon.errors import InvalidInputError, ReconIOError
+from recon.pipeline import reconstruct
+from recon.synthetic import Sphere, Torus, sample_surface, scan
+from recon.tiles import parse_tiles, reconstruct_tiled, stage_folder
+
+CFG = PipelineConfig().replace(source="test", validation={"compare_skimage": False}, grid={"resolution": 48})
+
+
+def _same_mesh(a, b):
+    va, vb = np.asarray(a.vertices), np.asarray(b.vertices)
+    assert va.shape == vb.shape
+    assert np.array_equal(va.view(np.uint64), vb.view(np.uint64)), "vertex positions differ in some bit"
+    assert np.array_equal(np.asarray(a.faces), np.asarray(b.faces))
+
+
+@pytest.fixture(scope="module")
+def xyz_torus(tmp_path_factory):
+    """A torus sampled with noise, no viewpoint (normals oriented by propagation)."""
+    pts, _ = sample_surface(Torus(1.0, 0.4), 6000, seed=3)
+    pts = pts + np.random.default_rng(1).normal(scale=0.004, size=pts.shape)
+    path = tmp_path_factory.mktemp("tiles") / "torus.xyz"
+    np.savetxt(path, pts, fmt="%.17g")
+    return path
+
+
+@pytest.fixture(scope="module")
+def pcd_scan(tmp_path_factory):
+    """A range scan of a sphere from one sensor, as PCD with its VIEWPOINT (viewpoint orientation)."""
+    sensor = np.array([2.5, 1.0, 0.5])
+    pts, _, _ = scan(Sphere(1.0), sensor[None, :], rays=90, noise=0.002, seed=2)
+    path = tmp_path_factory.mktemp("tiles") / "sphere.pcd"
+    head = (f"# .PCD v0.7\nVERSION 0.7\nFIELDS x y z\nSIZE 8 8 8\nTYPE F F F\nCOUNT 1 1 1\nWIDTH {len(pts)}\n"
+            f"HEIGHT 1\nVIEWPOINT {sensor[0]} {sensor[1]} {sensor[2]} 1 0 0 0\nPOINTS {len(pts)}\nDATA ascii\n")
+    path.write_text(head + "\n".join(" ".join(repr(float(x)) for x in p) for p in pts) + "\n")
+    return path
+
+
+@pytest.fixture(scope="module")
+def untiled(xyz_torus, pcd_scan):
+    return {"mst": reconstruct(xyz_torus, None, config=CFG), "viewpoint": reconstruct(pcd_scan, None, config=CFG)}
+
+
+@pytest.mark.parametrize("tiles", ["2x2x1", "3x2x2"])
+def test_tiled_equals_untiled_without_viewpoints(xyz_torus, untiled, tiles):
+    res = reconstruct_tiled(xyz_torus, None, config=CFG, tiles=tiles, scheduler=None)
+    assert untiled["mst"].report["normals"]["method"] == "mst"
+    _same_mesh(untiled["mst"].mesh, res.mesh)
+    for key in ("origin", "voxel_size", "shape", "spacing", "band", "components", "inside_regions",
+                "outside_regions", "open_regions", "sign_resolved", "fill_dropped", "points_evaluated"):
+        assert res.report["grid"][key] == untiled["mst"].report["grid"][key], key
+    assert res.report["topology"] == untiled["mst"].report["topology"]
+
+
+@pytest.mark.parametrize("tiles", ["2x1x1", "2x2x2"])
+def test_tiled_equals_untiled_with_viewpoints(pcd_scan, untiled, tiles):
+    res = reconstruct_tiled(pcd_scan, None, config=CFG, tiles=tiles, scheduler=None)
+    assert res.report["normals"]["method"] == "viewpoint"
+    _same_mesh(untiled["viewpoint"].mesh, res.mesh)
+    assert res.report["mesh"]["trim"] == untiled["viewpoint"].report["mesh"]["trim"]
+
+
+def test_tiled_dask_worker_killed_same_mesh_then_rerun_does_nothing(xyz_torus, untiled, tmp_path, monkeypatch):
+    """test_regression_tiled_worker_killed_mid_run: a SIGKILLed worker costs its tile's retry only."""
+    marker = tmp_path / "killed"
+    monkeypatch.setenv("RECON_TILES_KILL_ONCE", str(marker))
+    out = tmp_path / "out" / "torus.ply"
+    res = reconstruct_tiled(xyz_torus, out, config=CFG, tiles="2x2x1", scheduler="local", jobs=2)
+    assert marker.exists(), "no worker was killed: the test did not test anything"
+    _same_mesh(untiled["mst"].mesh, res.mesh)
+    assert res.report["tiled"]["workers"] == 2 and not res.report["tiled"]["unchanged"]
+    assert not stage_folder(out).exists()
+    before = out.stat().st_mtime_ns
+    again = reconstruct_tiled(xyz_torus, out, config=CFG, tiles="2x2x1", scheduler="local", jobs=2)
+    assert again.report["tiled"]["unchanged"] and out.stat().st_mtime_ns == before
+    assert json.loads(out.with_name("torus.report.json").read_text())["mesh"]["faces"] == res.mesh.n_faces
+
+
+def test_regression_tiled_corrupt_laz_chunk_names_file_writes_nothing(tmp_path):
+    laspy = pytest.importorskip("laspy")
+    pts, _ = sample_surface(Torus(100.0, 40.0), 120_000, seed=5)
+    header = laspy.LasHeader(point_format=0, version="1.2")
+    header.scales = np.array([0.001, 0.001, 0.001])
+    header.offsets = np.zeros(3)
+    las = laspy.LasData(header)
+    las.x, las.y, las.z = pts[:, 0], pts[:, 1], pts[:, 2]
+    path = tmp_path / "scan.laz"
+    las.write(str(path))
+    raw = bytearray(path.read_bytes())
+    mid = len(raw) // 2
+    raw[mid:mid + 4096] = os.urandom(4096)  # garbage inside a compressed chunk
+    path.write_bytes(bytes(raw))
+    out = tmp_path / "out" / "scan.ply"
+    with pytest.raises((ReconIOError, InvalidInputError)) as err:
+        reconstruct_tiled(path, out, config=CFG, tiles="2x2x1", scheduler=None)
+    msg = str(err.value)
+    assert str(path) in msg and "\n" not in msg
+    assert not out.exists() and not out.with_name("scan.report.json").exists()
+    assert not stage_folder(out).exists()
+
+
+def test_tiled_refuses_what_it_cannot_do_exactly(xyz_torus, tmp_path):
+    with pytest.raises(InvalidInputError, match="close_holes"):
+        reconstruct_tiled(xyz_torus, None, config=CFG.replace(sdf={"close_holes": True}), scheduler=None)
+    with pytest.raises(InvalidInputError, match="octree"):
+        reconstruct_tiled(xyz_torus, None, config=CFG.replace(grid={"kind": "octree"}), scheduler=None)
+    for bad in ("0", "2x2", "axbxc", "-1", "2x2x0"):
+        with pytest.raises(InvalidInputError):
+            parse_tiles(bad)
+    assert parse_tiles("auto") == "auto" and parse_tiles("2x3x1") == (2, 3, 1) and parse_tiles("4") == 4
