@@ -241,6 +241,30 @@ class Stage:
     def has(self, name: str) -> bool:
         return self.path(name + ".npz").exists()
 
+    def save_cloud(self, name: str, points, idx, view) -> None:
+        """Points, input indices and view as raw files ``name.xyz/.idx/.view`` (read back in blocks)."""
+        from recon.io._atomic import atomic_write
+
+        for ext, arr in (("xyz", points), ("idx", idx), ("view", view)):
+            if arr is not None:
+                with atomic_write(self.path(f"{name}.{ext}")) as fh:
+                    fh.write(np.ascontiguousarray(arr).tobytes())
+
+    def iter_cloud(self, name: str, block: int = CHUNK_POINTS):
+        """Blocks ``{"points", "idx"[, "view"]}`` of a cloud :meth:`save_cloud` wrote: the memory
+        a reader holds is a block, not the file."""
+        n = self.path(f"{name}.idx").stat().st_size // 8
+        has_view = self.path(f"{name}.view").exists()
+        for s in range(0, n, block):
+            m = min(block, n - s)
+            d = {"points": np.fromfile(self.path(f"{name}.xyz"), dtype=np.float64, count=3 * m,
+                                       offset=24 * s).reshape(-1, 3),
+                 "idx": np.fromfile(self.path(f"{name}.idx"), dtype=np.int64, count=m, offset=8 * s)}
+            if has_view:
+                d["view"] = np.fromfile(self.path(f"{name}.view"), dtype=np.float64, count=3 * m,
+                                        offset=24 * s).reshape(-1, 3)
+            yield d
+
     def core(self, t: int) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
         """Tile ``t``'s raw core: points, input indices, view (or None)."""
         pts = np.fromfile(self.path(f"core{t}.xyz"), dtype=np.float64).reshape(-1, 3)
@@ -267,10 +291,11 @@ def _write_cores(path: str, cfg: PipelineConfig, root: Path, tiles_spec, progres
         raise InvalidInputError(
             f"{path}: the file carries normals; tiled runs estimate them (set normals.reestimate: true), "
             "file normals are not supported with --tiles yet")
+    held = None if Path(path).suffix.lower() in _LAS_SUFFIXES else list(it)  # read once: views of one cloud
     lo = np.full(3, np.inf)
     hi = np.full(3, -np.inf)
     count = 0
-    for ch in it:
+    for ch in (it if held is None else held):
         lo = np.minimum(lo, ch.points.min(axis=0))
         hi = np.maximum(hi, ch.points.max(axis=0))
         count += len(ch.points)
@@ -287,9 +312,10 @@ def _write_cores(path: str, cfg: PipelineConfig, root: Path, tiles_spec, progres
             files[t] = [open(root / f"core{t}.xyz", "wb"), open(root / f"core{t}.idx", "wb")]
             if view_kind:
                 files[t].append(open(root / f"core{t}.view", "wb"))
-        it = iter_chunks(path, cfg)
-        next(it)
-        for ch in it:
+        if held is None:
+            it = iter_chunks(path, cfg)
+            next(it)
+        for ch in (it if held is None else held):
             tid = tile_of(ch.points, splits)
             order = np.argsort(tid, kind="stable")
             bounds = np.searchsorted(tid[order], np.arange(n_tiles + 1))
@@ -333,7 +359,7 @@ def task_clean(stage: Stage, t: int) -> dict:
             dup = idx[~keep]
             pts, idx = pts[keep], idx[keep]
             view = None if view is None else view[keep]
-        stage.save(f"clean{t}", points=pts, idx=idx, **({} if view is None else {"view": view}))
+        stage.save_cloud(f"clean{t}", pts, idx, view)
         lo, hi = stage.meta["raw_lo"], stage.meta["raw_hi"]
         hist = np.stack([np.bincount(_hist_bin(pts[:, a], lo[a], hi[a]), minlength=_HIST_BINS) for a in range(3)])
         return {"n": np.int64(len(pts)), "dup": dup, "hist": hist}
@@ -343,25 +369,34 @@ def task_clean(stage: Stage, t: int) -> dict:
 
 def task_bin_values(stage: Stage, t: int, want: np.ndarray) -> dict:
     """Values of tile ``t``'s cleaned points in the bins ``want[axis, :]`` (the order statistics' bins)."""
-    pts = stage.load(f"clean{t}")["points"]
     lo, hi = stage.meta["raw_lo"], stage.meta["raw_hi"]
-    out = {}
-    for a in range(3):
-        b = _hist_bin(pts[:, a], lo[a], hi[a])
-        for r, wb in enumerate(want[a]):
-            out[f"v{a}{r}"] = pts[b == wb, a]
-    return out
+    out = {f"v{a}{r}": [] for a in range(3) for r in range(len(want[a]))}
+    for d in stage.iter_cloud(f"clean{t}"):
+        pts = d["points"]
+        for a in range(3):
+            b = _hist_bin(pts[:, a], lo[a], hi[a])
+            for r, wb in enumerate(want[a]):
+                out[f"v{a}{r}"].append(pts[b == wb, a])
+    return {k: np.concatenate(v) if v else np.zeros(0) for k, v in out.items()}
 
 
-def _kept(stage: Stage, t: int) -> dict:
-    """Tile ``t``'s points after cleaning (duplicates merged, far outliers dropped when decided)."""
-    d = stage.load(f"clean{t}")
+def _kept(stage: Stage, t: int, box=None) -> dict:
+    """Tile ``t``'s points after cleaning (duplicates merged, far outliers dropped when decided),
+    those inside the world box ``(lo, hi)`` only when given; read block by block."""
     far = stage.meta.get("far")
-    if far and far["remove"] and len(d["points"]):
-        dist = _far_distance(d["points"], np.asarray(far["lo"]), np.asarray(far["hi"]))
-        keep = ~(dist > far["threshold"]) if far["threshold"] > 0 else ~(dist > 0.0)
-        d = {k: v[keep] for k, v in d.items()}
-    return d
+    parts = []
+    for d in stage.iter_cloud(f"clean{t}"):
+        keep = np.ones(len(d["idx"]), dtype=bool)
+        if far and far["remove"] and len(keep):
+            dist = _far_distance(d["points"], np.asarray(far["lo"]), np.asarray(far["hi"]))
+            keep &= ~(dist > far["threshold"]) if far["threshold"] > 0 else ~(dist > 0.0)
+        if box is not None:
+            keep &= np.all((d["points"] >= box[0]) & (d["points"] <= box[1]), axis=1)
+        parts.append({k: v[keep] for k, v in d.items()})
+    if not parts:
+        view = {"view": np.zeros((0, 3))} if stage.meta["view_kind"] else {}
+        return {"points": np.zeros((0, 3)), "idx": np.zeros(0, np.int64), **view}
+    return {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
 
 
 def _far_distance(pts, lo, hi):
@@ -373,7 +408,7 @@ def _far_distance(pts, lo, hi):
 def task_far(stage: Stage, t: int) -> dict:
     """Far-outlier figures of tile ``t`` against the core box; bounds with and without them."""
     far = stage.meta["far"]
-    d = stage.load(f"clean{t}")
+    d = _kept(stage, t)
     pts = d["points"]
     out = {"far_idx": np.zeros(0, np.int64), "farthest": np.float64(0.0),
            "lo_all": np.full(3, np.inf), "hi_all": np.full(3, -np.inf),
@@ -401,11 +436,9 @@ def _region(stage: Stage, lo: np.ndarray, hi: np.ndarray) -> dict:
         clo, chi = _core_box(t, dims, splits)
         if np.any(chi < lo) or np.any(clo > hi):
             continue
-        d = _kept(stage, t)
-        if not len(d["points"]):
-            continue
-        inside = np.all((d["points"] >= lo) & (d["points"] <= hi), axis=1)
-        parts.append({k: v[inside] for k, v in d.items()})
+        d = _kept(stage, t, (lo, hi))
+        if len(d["points"]):
+            parts.append(d)
     if not parts:
         return {"points": np.zeros((0, 3)), "idx": np.zeros(0, np.int64)}
     out = {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
