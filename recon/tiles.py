@@ -543,16 +543,34 @@ def task_spacing(stage: Stage, t: int) -> dict:
     return _cached(stage, f"r_spacing{t}", compute)
 
 
-def _closure_exact(nbr: np.ndarray, start: np.ndarray, exact: np.ndarray, hops: int) -> bool:
-    """Whether the points within ``hops`` kNN hops of ``start`` all have exact kNN rows."""
+def _dependencies_exact(nbr: np.ndarray, start: np.ndarray, exact: np.ndarray, grazing, layers: int) -> bool:
+    """Whether everything the samples ``start`` depend on has exact kNN rows (``exact``).
+
+    A sample's normal needs its own row; its width (the mean local spacing of its neighbours)
+    their rows; with viewpoints, a grazing sample's sign follows its neighbours', layer by layer
+    up to ``layers`` (``recon.normals.orient``), so the grazing points reached spread the need
+    further (a confident point's sign is its own).
+    """
+    if not exact[start].all():
+        return False
     reach = start.copy()
-    for h in range(hops + 1):
-        if not exact[reach].all():
+    reach[nbr[start].ravel()] = True
+    if not exact[reach].all():
+        return False
+    if grazing is None:
+        return True
+    front = start & grazing
+    reach = start.copy()
+    for _ in range(layers):
+        if not front.any():
+            break
+        nb = np.zeros_like(reach)
+        nb[nbr[front].ravel()] = True
+        new = nb & ~reach
+        if not exact[new].all():
             return False
-        if h < hops:
-            nxt = np.zeros_like(reach)
-            nxt[nbr[reach].ravel()] = True
-            reach |= nxt
+        reach |= new
+        front = new & grazing
     return True
 
 
@@ -596,7 +614,7 @@ def task_field(stage: Stage, t: int) -> dict:
     """Evaluate tile ``t``'s box and label its undefined points (step 4 of the module docstring)."""
     def compute():
         _kill_once_for_tests(t)
-        from recon.normals.orient import orient_normals
+        from recon.normals.orient import _GRAZING_LAYERS, GRAZING_COS, _unit_normals, orient_normals
         from recon.pipeline import peak_memory_mb
         from recon.sdf.grid import estimate_spacing, evaluate_box, order_samples
 
@@ -610,8 +628,12 @@ def task_field(stage: Stage, t: int) -> dict:
         s_lo = origin + h * b0 - bw - 2 * h
         s_hi = origin + h * (b1 - 1) + bw + 2 * h
         mode = stage.meta["orientation"]
-        hops = 8 if mode == "viewpoint" else 1  # the grazing re-sign reaches 8 layers
-        margin = (hops + 2) * float(g["r_max"]) * (1 + 1e-6) + h
+        # a first margin from the k-th neighbour distances of the input tiles near the box (grown if short)
+        dims_in, splits_in = _input_tiling(stage)
+        r_near = [r for ti, r in enumerate(g["r_tiles"])
+                  if not (np.any(_core_box(ti, dims_in, splits_in)[1] < s_lo)
+                          or np.any(_core_box(ti, dims_in, splits_in)[0] > s_hi))]
+        margin = 3.0 * max(r_near + [0.0]) * (1 + 1e-6) + h
         n_eval, values = 0, None
         while True:
             reg = _region(stage, s_lo - margin, s_hi + margin)
@@ -623,7 +645,12 @@ def task_field(stage: Stage, t: int) -> dict:
             normals, nbr, dk = _neighbors(stage, pts)
             bd = _boundary_distance(pts, s_lo - margin, s_hi + margin, g["lo"], g["hi"])
             exact = dk * (1 + 1e-9) < bd
-            if not _closure_exact(nbr, in_s, exact, hops):
+            grazing = None
+            if mode == "viewpoint":
+                toward = reg["view"] - pts if stage.meta["view_kind"] == "viewpoints" else reg["view"]
+                cos = np.abs(np.einsum("ij,ij->i", _unit_normals(normals, len(pts), "tiles"), toward)) / np.maximum(np.linalg.norm(toward, axis=1), 1e-300)
+                grazing = ~(cos >= GRAZING_COS)
+            if not _dependencies_exact(nbr, in_s, exact, grazing, _GRAZING_LAYERS):
                 margin *= 2.0
                 continue
             if mode == "viewpoint":
@@ -765,19 +792,18 @@ def _nv(mm, pm, mp, pp):
     return np.where((n == 2) & ((mm & pp) | (pm & mp)), 2, (n > 0).astype(np.int8))
 
 
-def _around(kp, axis, n):
-    """The keep flags of the four cells around every edge along ``axis`` of an ``n`` point volume:
+def _around(kp, axis, ii, jj, kk):
+    """The keep flags of the four cells around the edges ``(ii, jj, kk)`` along ``axis``:
     ``(mm, pm, mp, pp)`` as ``recon.extract._kernels._nv_masked`` names them; ``kp[i + 1, j + 1, k + 1]``
-    is cell ``(i, j, k)``'s flag (cells -1 .. n - 1 per axis)."""
+    is cell ``(i, j, k)``'s flag (cells -1 .. n - 1 per axis, False where there is none)."""
     o = [a for a in range(3) if a != axis]
-    ext = list(n)
-    ext[axis] = n[axis] - 1
+    base = [ii + 1, jj + 1, kk + 1]
 
     def cell(d0, d1):
-        sl = [slice(1, 1 + ext[a]) for a in range(3)]
-        sl[o[0]] = slice(1 + d0, 1 + d0 + ext[o[0]])
-        sl[o[1]] = slice(1 + d1, 1 + d1 + ext[o[1]])
-        return kp[tuple(sl)]
+        c = list(base)
+        c[o[0]] = c[o[0]] + d0
+        c[o[1]] = c[o[1]] + d1
+        return kp[c[0], c[1], c[2]]
 
     return cell(-1, -1), cell(0, -1), cell(-1, 0), cell(0, 0)
 
@@ -827,15 +853,13 @@ def _global_vertices(vb, b0, p0, c1, shape, origin, h, mesh):
         e[axis] = slice(0, n[axis] - 1)
         f = [slice(None)] * 3
         f[axis] = slice(1, None)
-        cross = inside[tuple(e)] ^ inside[tuple(f)]
-        mm, pm, mp, pp = _around(kl, axis, n)
-        nv_l = np.where(cross, _nv(mm, pm, mp, pp), 0)
-        gm = _around(kg, axis, n)
-        nv_g = np.where(cross, _nv(*gm), 0)
-        ii, jj, kk = np.nonzero(nv_l)
-        nl = nv_l[ii, jj, kk]
-        ng = nv_g[ii, jj, kk]
-        plus = (pp | mp)[ii, jj, kk]  # the single local cell (when nl == 1) is on the + side
+        ii, jj, kk = np.nonzero(inside[tuple(e)] ^ inside[tuple(f)])
+        mm, pm, mp, pp = _around(kl, axis, ii, jj, kk)
+        nl = _nv(mm, pm, mp, pp)
+        ng = _nv(*_around(kg, axis, ii, jj, kk))
+        plus = pp | mp  # the single local cell (when nl == 1) is on the + side
+        on = nl > 0
+        ii, jj, kk, nl, ng, plus = ii[on], jj[on], kk[on], nl[on], ng[on], plus[on]
         rep = np.repeat(np.arange(len(ii)), nl)
         first = np.concatenate([[0], np.cumsum(nl)[:-1]]) if len(nl) else np.zeros(0, np.int64)
         c_l = np.arange(len(rep)) - first[rep]
@@ -868,12 +892,11 @@ def _global_vertices(vb, b0, p0, c1, shape, origin, h, mesh):
     keys = (((gi * ny + gj) * 3 + ax) * nz + gk) * 2 + copy
     # each face's cell: marching cubes emits cell rows (i, j), k increasing, case_ntri triangles per cell
     case_ntri, _ = case_table()
-    ins = inside.astype(np.int64)
+    ins = inside.view(np.uint8)
     case = (ins[:-1, :-1, :-1] | (ins[1:, :-1, :-1] << 1) | (ins[:-1, 1:, :-1] << 2) | (ins[1:, 1:, :-1] << 3)
             | (ins[:-1, :-1, 1:] << 4) | (ins[1:, :-1, 1:] << 5) | (ins[:-1, 1:, 1:] << 6) | (ins[1:, 1:, 1:] << 7))
-    ntri = np.where(kl[1:-1, 1:-1, 1:-1], case_ntri[case], 0)
-    ci, cj, ck = np.nonzero(ntri)
-    reps = ntri[ci, cj, ck]
+    ci, cj, ck = np.nonzero((case != 0) & (case != 255) & kl[1:-1, 1:-1, 1:-1])
+    reps = case_ntri[case[ci, cj, ck]]
     cells = ((ci + p0[0]) * (shape[1] - 1) + (cj + p0[1])) * (shape[2] - 1) + (ck + p0[2])
     cells = np.repeat(cells, reps)
     if len(cells) != mesh.n_faces:  # pragma: no cover
@@ -1070,7 +1093,12 @@ def reconstruct_tiled(source, output, *, config: PipelineConfig | None = None, t
     else:
         key = None
     t0 = time.perf_counter()
-    root = stage_folder(out) if out is not None else Path(os.path.abspath(path + ".tiles"))
+    if out is not None:
+        root = stage_folder(out)
+    else:  # nothing is written beside the input (it may be read-only, or shared)
+        import tempfile
+
+        root = Path(tempfile.mkdtemp(prefix="recon-tiles-"))
     try:
         result = _run(path, out, cfg, spec, scheduler, jobs, retries, say, root, key, t0)
     except BaseException:
@@ -1199,7 +1227,7 @@ def _run(path, out, cfg, spec, scheduler, jobs, retries, say, root, key, t0):
             cell_splits.append(cs)
         stage.meta["global"].update(origin=origin.tolist(), h=float(h), shape=[int(x) for x in shape],
                                     band=float(bw), spacing=float(spacing), cell_splits=cell_splits,
-                                    r_max=float(max(float(s_["r_max"]) for s_ in sp)))
+                                    r_tiles=[float(s_["r_max"]) for s_ in sp])
         # tiles of the field: the cell splits (a world split that rounds onto another merges them)
         fdims = tuple(len(c) + 1 for c in cell_splits)
         field_tiles = _FieldTiles(stage, fdims)
