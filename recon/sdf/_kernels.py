@@ -235,6 +235,19 @@ def _any_in_box(mask, ny, nz, bx, by, bz, lx, ly, lz):
     return False
 
 
+@njit(cache=True)
+def _evaluate_brick(points, normals, origin, h, band, sigma, method, bx, by, bz, lx, ly, lz, samples):
+    """:func:`evaluate_window` with its scratch allocated here: ``(m, slot, val)``."""
+    n_loc = lx * ly * lz
+    d2 = np.empty(n_loc, np.float32)
+    nearest = np.empty(n_loc, np.int32)
+    slot = np.empty(n_loc, np.int32)
+    val = np.empty(n_loc, np.float32)
+    m = evaluate_window(points, normals, origin, h, band, sigma, method, bx, by, bz, lx, ly, lz,
+                        samples, d2, nearest, slot, val)
+    return m, slot, val
+
+
 @njit(cache=True, parallel=True)
 def evaluate_grid(points, normals, origin, h, nx, ny, nz, band, sigma, method, bsize,
                   brick_lo, pair_start, pair_sample, mask, values, n_written):
@@ -278,13 +291,8 @@ def evaluate_grid(points, normals, origin, h, nx, ny, nz, band, sigma, method, b
         if masked and not _any_in_box(mask, ny, nz, bx, by, bz, lx, ly, lz):
             continue
         n_loc = lx * ly * lz
-        d2 = np.empty(n_loc, np.float32)
-        nearest = np.empty(n_loc, np.int32)
-        slot = np.empty(n_loc, np.int32)
-        val = np.empty(n_loc, np.float32)
-        samples = pair_sample[pair_start[b]:pair_start[b + 1]]
-        m = evaluate_window(points, normals, origin, h, band, sigma, method, bx, by, bz, lx, ly, lz,
-                            samples, d2, nearest, slot, val)
+        m, slot, val = _evaluate_brick(points, normals, origin, h, band, sigma, method, bx, by, bz, lx, ly, lz,
+                                       pair_sample[pair_start[b]:pair_start[b + 1]])
         if m == 0:
             continue
         count = 0
@@ -318,22 +326,14 @@ def evaluate_grid_box(points, normals, origin, h, box_lo, mx, my, mz, band, sigm
         lz = min(brick_lo[b, 2] + bsize, box_lo[2] + mz) - z0
         if lx <= 0 or ly <= 0 or lz <= 0:
             continue
-        n_loc = lx * ly * lz
-        d2 = np.empty(n_loc, np.float32)
-        nearest = np.empty(n_loc, np.int32)
-        slot = np.empty(n_loc, np.int32)
-        val = np.empty(n_loc, np.float32)
-        samples = pair_sample[pair_start[b]:pair_start[b + 1]]
-        m = evaluate_window(points, normals, origin, h, band, sigma, method, x0, y0, z0, lx, ly, lz,
-                            samples, d2, nearest, slot, val)
-        if m == 0:
-            continue
-        for t in range(n_loc):
+        m, slot, val = _evaluate_brick(points, normals, origin, h, band, sigma, method, x0, y0, z0, lx, ly, lz,
+                                       pair_sample[pair_start[b]:pair_start[b + 1]])
+        n_written[b] = m
+        for t in range(slot.shape[0] if m else 0):  # box-local flat index of each band point
             if slot[t] >= 0:
                 g = ((x0 - box_lo[0] + t // (ly * lz)) * my + (y0 - box_lo[1] + (t // lz) % ly)) * mz \
                     + (z0 - box_lo[2] + t % lz)
                 values[g] = val[t]
-        n_written[b] = m
 
 
 @njit(cache=True)
