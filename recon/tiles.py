@@ -41,6 +41,7 @@ point): that is where the limit lies (a few 10^7 points on a 24 GiB machine).
 
 from __future__ import annotations
 
+import functools
 import hashlib
 import json
 import math
@@ -228,11 +229,21 @@ class Stage:
     def path(self, name: str) -> Path:
         return self.root / name
 
-    def save(self, name: str, **arrays) -> None:
-        from recon.io._atomic import atomic_write
+    def _write(self, name: str, write) -> None:
+        """Write ``name`` by a temporary file and a rename: a killed task leaves the old state or the
+        new one (no fsync: the staging folder is scratch, rebuilt if the machine itself goes down)."""
+        path = self.path(name)
+        tmp = path.with_name(f".{path.name}.{os.getpid()}.{os.urandom(4).hex()}.tmp")
+        try:
+            with open(tmp, "wb") as fh:
+                write(fh)
+            os.replace(tmp, path)
+        except BaseException:
+            tmp.unlink(missing_ok=True)
+            raise
 
-        with atomic_write(self.path(name + ".npz")) as fh:
-            np.savez(fh, **arrays)
+    def save(self, name: str, **arrays) -> None:
+        self._write(name + ".npz", lambda fh: np.savez(fh, **arrays))
 
     def load(self, name: str) -> dict[str, np.ndarray]:
         with np.load(self.path(name + ".npz"), allow_pickle=False) as z:
@@ -243,12 +254,9 @@ class Stage:
 
     def save_cloud(self, name: str, points, idx, view) -> None:
         """Points, input indices and view as raw files ``name.xyz/.idx/.view`` (read back in blocks)."""
-        from recon.io._atomic import atomic_write
-
         for ext, arr in (("xyz", points), ("idx", idx), ("view", view)):
             if arr is not None:
-                with atomic_write(self.path(f"{name}.{ext}")) as fh:
-                    fh.write(np.ascontiguousarray(arr).tobytes())
+                self._write(f"{name}.{ext}", lambda fh, a=arr: fh.write(np.ascontiguousarray(a).tobytes()))
 
     def iter_cloud(self, name: str, block: int = CHUNK_POINTS):
         """Blocks ``{"points", "idx"[, "view"]}`` of a cloud :meth:`save_cloud` wrote: the memory
@@ -481,9 +489,14 @@ def _neighbors(stage: Stage, pts: np.ndarray):
 
 
 def _config(stage: Stage) -> PipelineConfig:
+    return _config_of(json.dumps(stage.meta["config"], sort_keys=True))
+
+
+@functools.lru_cache(maxsize=4)
+def _config_of(text: str) -> PipelineConfig:
     from recon.config import config_from_dict
 
-    return config_from_dict(stage.meta["config"], source="tiled run")
+    return config_from_dict(json.loads(text), source="tiled run")
 
 
 def _owned_world(stage: Stage, t: int):
