@@ -529,11 +529,14 @@ def task_spacing(stage: Stage, t: int) -> dict:
         r_own = float(cKDTree(own["points"]).query(own["points"], k=m)[0][:, -1].max()) if m > 1 else 0.0
         lo, hi = _owned_world(stage, t)
         w = r_own * (1 + 1e-6) + 1e-12 * max(1.0, float(np.abs(np.asarray(g["hi"])).max()))
-        if m < kk + 1:  # fewer points than neighbours: the halo must find them elsewhere
-            w = float(np.max(np.asarray(g["hi"]) - np.asarray(g["lo"])))
+        if m < kk + 1:  # fewer points than neighbours: the halo must find them elsewhere (grown below)
+            w = float(np.max(np.asarray(g["hi"]) - np.asarray(g["lo"]))) / 64.0
         while True:
             reg = _region(stage, lo - w, hi + w)
             pts = reg["points"]
+            if len(pts) < kk + 1:
+                w *= 2.0
+                continue
             normals, nbr, dk = _neighbors(stage, pts)
             inner = np.isin(reg["idx"], own["idx"])
             bd = _boundary_distance(pts, lo - w, hi + w, g["lo"], g["hi"])
@@ -655,6 +658,9 @@ def task_field(stage: Stage, t: int) -> dict:
             if not in_s.any():
                 values = np.full(tuple(b1 - b0), np.nan, dtype=np.float32)
                 break
+            if len(pts) < max(cfg.normals.k, s.k) + 1:  # too few for a neighbourhood: widen the halo
+                margin *= 2.0
+                continue
             normals, nbr, dk = _neighbors(stage, pts)
             bd = _boundary_distance(pts, s_lo - margin, s_hi + margin, g["lo"], g["hi"])
             exact = dk * (1 + 1e-9) < bd
