@@ -942,6 +942,7 @@ class _Runner:
         self.progress = progress
         self.client = None
         self.workers = 1
+        self.threads = None
 
     @contextmanager
     def open(self):
@@ -950,9 +951,11 @@ class _Runner:
             return
         from recon.report.batch import dask_client
 
-        with dask_client(self.scheduler, self.jobs, self.retries) as (client, _threads):
+        with dask_client(self.scheduler, self.jobs, self.retries) as (client, threads):
             self.client = client
             self.workers = max(1, len(client.scheduler_info().get("workers", {})))
+            # cores per task: one figure locally; on a cluster the smallest share of any host
+            self.threads = threads if isinstance(threads, int) else min(threads.values(), default=None)
             yield self
 
     def map(self, name: str, fn, stage: Stage, tiles, *args_per_tile) -> list:
@@ -1001,7 +1004,14 @@ class _Runner:
 
 
 def _named(fn, stage: Stage, t: int, *args):
-    """A task with errors naming the tile and the input (the message the user sees)."""
+    """A task with errors naming the tile and the input (the message the user sees); on a worker,
+    its numba kernels take the worker's share of the cores (several workers on one machine must not
+    each take every core)."""
+    threads = stage.meta.get("threads")
+    if threads:
+        import numba
+
+        numba.set_num_threads(max(1, min(int(threads), numba.config.NUMBA_NUM_THREADS)))
     try:
         return fn(stage, t, *args)
     except ReconError as exc:
@@ -1157,6 +1167,7 @@ def _run(path, out, cfg, spec, scheduler, jobs, retries, say, root, key, t0):
     tiles = range(n_tiles)
     runner = _Runner(scheduler, jobs, retries, say)
     with runner.open():
+        stage.meta["threads"] = runner.threads
         with timer.stage("clean"):
             cl = runner.map("clean", t_clean, stage, tiles)
             n_dedup = int(sum(int(c["n"]) for c in cl))
