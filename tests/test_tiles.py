@@ -119,3 +119,14 @@ def test_tiled_refuses_what_it_cannot_do_exactly(xyz_torus, tmp_path):
         with pytest.raises(InvalidInputError):
             parse_tiles(bad)
     assert parse_tiles("auto") == "auto" and parse_tiles("2x3x1") == (2, 3, 1) and parse_tiles("4") == 4
+
+
+@pytest.mark.parametrize("extra", [["--tiles", "2x2"], ["--scheduler", "local"], ["--tiles", "2", "--jobs", "0"],
+                                   ["--tiles", "2", "--close-holes"]])
+def test_cli_tiles_options_refused_before_work(xyz_torus, tmp_path, capsys, extra):
+    from cli.main import main
+
+    out = tmp_path / "m.ply"
+    assert main(["reconstruct", str(xyz_torus), "-o", str(out), *extra]) == 3
+    err = capsys.readouterr().err.strip()
+    assert err and "\n" not in err and not out.exists()
