@@ -236,7 +236,7 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--case", choices=("bunny", "merged", "holey", "virtual", "all"), default="all")
     ap.add_argument("--repeat", type=int, default=3)
-    ap.add_argument("--resolution", type=int, default=128, help="recon's grid on the virtual scans")
+    ap.add_argument("--resolution", type=int, default=256, help="recon's grid on the virtual scans (Poisson depth 8 is 256 cells)")
     ap.add_argument("--json", metavar="FILE")
     args = ap.parse_args(argv)
     rows: list[dict] = []

@@ -99,7 +99,9 @@ def lid_report(mesh: Mesh, observed, voxel_size: float) -> dict:
         from scipy.spatial import cKDTree
 
         if observed.any():
-            reach = cKDTree(v[observed]).query(v[f[fa[both_lid], 0]])[0] / float(voxel_size)
+            # only whether it is within the rim's reach matters: bounded queries stay cheap far out
+            reach = cKDTree(v[observed]).query(v[f[fa[both_lid], 0]], distance_upper_bound=1.01 * RIM_VOXELS
+                                               * float(voxel_size))[0] / float(voxel_size)
         else:
             reach = np.full(int(both_lid.sum()), np.inf)
         inner = angle[both_lid][reach > RIM_VOXELS]
