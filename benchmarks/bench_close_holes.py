@@ -77,10 +77,11 @@ def _worker_virtual(npz: str, out: str, resolution: int) -> dict:
 def _poisson(npz: str, out: str, given_normals: bool) -> dict:
     cmd = [PY, str(ROOT / "benchmarks" / "bench_reconstruct.py"), "--worker", "poisson", npz, out, "0",
            str(int(given_normals))]
-    r = subprocess.run(cmd, capture_output=True, text=True)
-    if r.returncode != 0:
-        return {"error": (r.stderr.strip().splitlines() or ["failed"])[-1]}
-    return json.loads(r.stdout.strip().splitlines()[-1])
+    for _ in range(2):  # Open3D's tangent-plane orientation now and then dies (a signal): once more
+        r = subprocess.run(cmd, capture_output=True, text=True)
+        if r.returncode == 0:
+            return json.loads(r.stdout.strip().splitlines()[-1])
+    return {"error": (r.stderr.strip().splitlines() or [f"failed, exit {r.returncode}"])[-1]}
 
 
 def _quality(path: str) -> tuple:
@@ -208,6 +209,31 @@ def case_virtual(args, tmp: Path) -> list[dict]:
     return rows
 
 
+def render(mesh_path: str, png: str) -> None:
+    """Front, back and underside of a closed mesh, the lids (vertex property ``observed`` 0) tinted."""
+    os.environ.setdefault("PYVISTA_OFF_SCREEN", "true")
+    import pyvista as pv
+
+    from recon.io.mesh import read_mesh_and_attributes
+
+    mesh, attrs = read_mesh_and_attributes(mesh_path)
+    faces = np.hstack([np.full((mesh.n_faces, 1), 3), mesh.faces]).ravel()
+    poly = pv.PolyData(np.asarray(mesh.vertices, dtype=np.float64), faces)
+    observed = np.asarray(attrs.get("observed", np.ones(mesh.n_vertices)), dtype=float)
+    poly.point_data["observed"] = observed
+    views = [((0.2, 0.3, 1.0), "front (scanned)"), ((-0.2, 0.3, -1.0), "back (lid)"), ((0.1, -1.0, 0.15), "base (lid)")]
+    p = pv.Plotter(off_screen=True, shape=(1, len(views)), window_size=(1500, 520))
+    for i, (d, title) in enumerate(views):
+        p.subplot(0, i)
+        p.add_mesh(poly, scalars="observed", cmap=["#8fb8de", "#d9d9d9"], clim=(0, 1), show_scalar_bar=False)
+        p.add_text(title, font_size=10)
+        c = np.array(poly.center)
+        p.camera.focal_point = c
+        p.camera.position = c + np.array(d) / np.linalg.norm(d) * poly.length * 1.4
+        p.camera.up = (0, 1, 0)
+    p.screenshot(png)
+
+
 def _print(rows: list[dict]) -> None:
     print(f"machine load (1, 5, 15 min): {os.getloadavg()}")
     for case in dict.fromkeys(r["case"] for r in rows):
@@ -238,6 +264,7 @@ def main(argv=None) -> int:
     ap.add_argument("--repeat", type=int, default=3)
     ap.add_argument("--resolution", type=int, default=256, help="recon's grid on the virtual scans (Poisson depth 8 is 256 cells)")
     ap.add_argument("--json", metavar="FILE")
+    ap.add_argument("--render", metavar="PNG", help="also render recon's closed bunny (lids tinted blue)")
     args = ap.parse_args(argv)
     rows: list[dict] = []
     with tempfile.TemporaryDirectory() as d:
@@ -250,6 +277,8 @@ def main(argv=None) -> int:
             rows += case_holey(args, tmp)
         if args.case in ("virtual", "all"):
             rows += case_virtual(args, tmp)
+        if args.render and (tmp / "bunny_recon.ply").is_file():
+            render(str(tmp / "bunny_recon.ply"), args.render)
     _print(rows)
     if args.json:
         Path(args.json).write_text(json.dumps(rows, indent=2, default=str))
