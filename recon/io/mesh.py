@@ -84,8 +84,11 @@ def read_mesh_and_attributes(path: str | os.PathLike, *, polygons: str = "triang
     mesh : Mesh
     attributes : dict
         ``normals`` and ``colors`` ((V, 3) float64, colours in 0..1) where the file has them:
-        OFF's ``NOFF`` / ``COFF`` / ``CNOFF`` columns, OBJ's ``v x y z r g b`` colours and its
-        ``vn`` normals when there is one per vertex (taken in order).  PLY and STL: none.
+        PLY's ``nx ny nz`` and ``red green blue`` vertex properties, OFF's ``NOFF`` / ``COFF`` /
+        ``CNOFF`` columns (colour ``r g b`` or ``r g b a``), OBJ's ``v x y z r g b`` colours and its
+        ``vn`` normals when there is one per vertex (taken in order).  PLY also gives every other
+        scalar vertex property (``alpha`` aside) under its name at its declared type (e.g. recon's
+        ``sample_distance``).  STL: none.
     """
     path = Path(path)
     ext = _format_of(path)
@@ -220,6 +223,7 @@ def _read_ply(data: bytes, path: Path, polygons: str):
         rows, first_line = per["vertex"]
         table = _ply.ascii_table(rows, len(names), path, first_line, "vertex")
         vertices = table[:, [names.index(c) for c in "xyz"]]
+        columns = {p[0]: table[:, j] for j, p in enumerate(vert.properties)}
         if face is not None:
             rows, first_line = per["face"]
             counts, flat = _ply.ascii_lists(rows, face, path, first_line, face_prop)
@@ -228,9 +232,31 @@ def _read_ply(data: bytes, path: Path, polygons: str):
         got = _ply.binary_walk(data, header, path, want)
         rec = got["vertex"][0]
         vertices = np.stack([rec["x"], rec["y"], rec["z"]], axis=1).astype(np.float64)
+        columns = {p[0]: rec[p[0]] for p in vert.properties}
         if face is not None:
             counts, flat = got["face"][1]
-    return vertices, _fan(counts, flat, path, polygons), {}
+    return vertices, _fan(counts, flat, path, polygons), _ply_attributes(columns, vert.properties)
+
+
+_PLY_NORMALS = ("nx", "ny", "nz")
+_PLY_COLORS = ("red", "green", "blue")
+_PLY_SKIP = frozenset(("x", "y", "z", "alpha", *_PLY_NORMALS, *_PLY_COLORS))
+
+
+def _ply_attributes(columns: dict, properties: list) -> dict:
+    """``normals``, ``colors`` (0..1; integer channels divided by their type's maximum) and every other
+    scalar vertex property at its declared type, from the vertex columns of a PLY file."""
+    out = {}
+    if all(c in columns for c in _PLY_NORMALS):
+        out["normals"] = np.stack([columns[c] for c in _PLY_NORMALS], axis=1).astype(np.float64)
+    if all(c in columns for c in _PLY_COLORS):
+        kind = {p[0]: p[1] for p in properties}["red"]
+        c = np.stack([columns[k] for k in _PLY_COLORS], axis=1).astype(np.float64)
+        out["colors"] = c / float(np.iinfo(kind).max) if np.dtype(kind).kind in "ui" else c
+    for name, code in properties:
+        if name not in _PLY_SKIP and name not in out:
+            out[name] = np.asarray(columns[name]).astype(np.dtype(code).newbyteorder("="))
+    return out
 
 
 # --------------------------------------------------------------------------- OFF, OBJ
@@ -307,6 +333,8 @@ def _read_off(data: bytes, path: Path, polygons: str):
             f"{nf} faces the OFF counts declare"
         )
     width = 3 + 3 * has_n + 3 * has_c
+    if has_c and nv and len(rest[0][1].split()) == width + 1:
+        width += 1  # colour as r g b a (MeshLab, recon): the alpha is read and dropped
     table = _bulk([line for _, line in rest[:nv]], width, np.float64)
     if table is None:  # ragged or not numbers: find the line
         vt = []
@@ -320,7 +348,7 @@ def _read_off(data: bytes, path: Path, polygons: str):
     if has_n:
         attributes["normals"] = table[:, 3:6]
     if has_c:
-        attributes["colors"] = _unit_colors(table[:, 3 + 3 * has_n:width])
+        attributes["colors"] = _unit_colors(table[:, 3 + 3 * has_n:6 + 3 * has_n])
     tri = _bulk([line for _, line in rest[nv:]], 4, np.int64)
     if tri is not None and (tri[:, 0] == 3).all() and np.abs(tri).max(initial=0) < _ply._INT64_BOUND:
         return table[:, :3], _fan(tri[:, 0], tri[:, 1:].ravel(), path, polygons), attributes
@@ -495,18 +523,50 @@ def _all_floats(tokens) -> bool:
 # --------------------------------------------------------------------------- writing
 
 
-def write_mesh(path: str | os.PathLike, mesh: Mesh, *, binary: bool = True) -> Path:
-    """Write ``mesh`` atomically; the format follows the extension.
+PRECISIONS = ("float32", "float64")
+
+# numpy dtype name -> PLY scalar type name (the inverse of _ply.PLY_TYPES' standard spellings)
+_PLY_TYPE_OF = {"int8": "char", "uint8": "uchar", "int16": "short", "uint16": "ushort",
+                "int32": "int", "uint32": "uint", "float32": "float", "float64": "double"}
+
+
+def unwritable_attributes(path: str | os.PathLike, mesh: Mesh) -> list[str]:
+    """The vertex attributes of ``mesh`` that :func:`write_mesh` cannot store in ``path``'s format.
+
+    PLY holds them all; OBJ and OFF hold ``colors`` and ``normals`` but no scalar; STL none.
+    """
+    ext = _format_of(Path(path))
+    names = list(mesh.vertex_attributes)
+    if ext == ".ply":
+        return []
+    if ext == ".stl":
+        return names
+    return [n for n in names if n not in ("colors", "normals")]
+
+
+def write_mesh(path: str | os.PathLike, mesh: Mesh, *, binary: bool = True, precision: str | None = None) -> Path:
+    """Write ``mesh`` atomically, with its vertex attributes where the format holds them; the format
+    follows the extension.
 
     Parameters
     ----------
     path : str or PathLike
-        ``.ply`` (binary little-endian, or ascii with ``binary=False``; float64
-        coordinates stay float64, so a round trip is exact), ``.obj``, ``.stl``
+        ``.ply`` (binary little-endian, or ascii with ``binary=False``), ``.obj``, ``.stl``
         (binary, float32 corners, a face set), ``.off``.
     mesh : Mesh
+        Its ``vertex_attributes`` are written as follows.  PLY: vertex properties ``x y z``, then
+        ``nx ny nz`` (float), ``red green blue`` (uchar, 0..255), then every scalar attribute under
+        its name and type (uint8 -> uchar, int32 -> int, float32 -> float, float64 -> double, ...).
+        OBJ: ``v x y z r g b`` (colours in 0..1) and ``vn`` lines, faces ``f a//a b//b c//c`` when
+        normals are written.  OFF: ``COFF`` / ``NOFF`` / ``CNOFF`` (colour ``r g b a``, 0..255).
+        STL, and the scalar attributes in OBJ and OFF: not written (:func:`unwritable_attributes`).
+        Colours are stored as 8-bit in every format.
     binary : bool, default: True
         PLY only: ``False`` writes ascii PLY.
+    precision : {"float32", "float64"}, optional
+        Type of the positions (PLY: ``float`` / ``double``; text formats: 9 / 17 significant
+        digits, each enough to read the same number back).  Default: the vertices' own
+        (float64 stays float64, so a round trip is exact; float32 stays float32).
 
     Returns
     -------
@@ -518,27 +578,33 @@ def write_mesh(path: str | os.PathLike, mesh: Mesh, *, binary: bool = True) -> P
     ReconIOError
         Unknown extension (named), or the file cannot be written.
     InvalidInputError
-        Non-finite vertices or out-of-range faces.
+        Non-finite vertices or out-of-range faces, an unknown precision.
     """
     path = Path(path)
     ext = _format_of(path)
     validate_mesh(mesh)
+    if precision is not None and precision not in PRECISIONS:
+        raise InvalidInputError(f"precision must be one of {', '.join(PRECISIONS)}, got {precision!r}")
     v = np.asarray(mesh.vertices)
+    if precision is None:
+        precision = "float32" if v.dtype == np.float32 else "float64"
+    v = v.astype(precision, copy=False)
     f = np.asarray(mesh.faces, dtype=np.int64)
     if f.size and f.max() >= 2**31:
         raise InvalidInputError(f"{path}: vertex index {int(f.max())} does not fit the files' 32-bit indices")
+    attrs = mesh.vertex_attributes
+    normals = _unit_rows(attrs["normals"]) if "normals" in attrs else None
+    colors = _color_bytes(attrs["colors"]) if "colors" in attrs else None
+    scalars = {k: a for k, a in attrs.items() if k not in ("colors", "normals")}
+    vfmt = "%.9g" if precision == "float32" else "%.17g"
     try:
         with atomic_write(path, "wb") as fh:
             if ext == ".ply":
-                _write_ply(fh, v, f, binary)
+                _write_ply(fh, v, f, binary, normals, colors, scalars)
             elif ext == ".obj":
-                fh.write(b"# written by recon\n")
-                _write_rows(fh, "v", v, "%.17g")
-                _write_rows(fh, "f", f + 1, "%d")
+                _write_obj(fh, v, f, vfmt, normals, colors)
             elif ext == ".off":
-                fh.write(f"OFF\n{v.shape[0]} {f.shape[0]} 0\n".encode())
-                _write_rows(fh, None, v, "%.17g")
-                _write_rows(fh, "3", f, "%d")
+                _write_off(fh, v, f, vfmt, normals, colors)
             else:
                 _write_stl(fh, v, f)
     except OSError as exc:
@@ -548,6 +614,17 @@ def write_mesh(path: str | os.PathLike, mesh: Mesh, *, binary: bool = True) -> P
     return path
 
 
+def _unit_rows(n: np.ndarray) -> np.ndarray:
+    """float32 normals, non-finite components as 0 (a reader must not meet NaN)."""
+    return np.nan_to_num(np.asarray(n, dtype=np.float32), nan=0.0, posinf=0.0, neginf=0.0)
+
+
+def _color_bytes(c: np.ndarray) -> np.ndarray:
+    """(V, 3) uint8 from colours in 0..1 (clipped; NaN as 0)."""
+    c = np.nan_to_num(np.asarray(c, dtype=np.float64), nan=0.0)
+    return np.rint(np.clip(c, 0.0, 1.0) * 255.0).astype(np.uint8)
+
+
 def _write_rows(fh, prefix, a, fmt):
     if a.shape[0] == 0:
         return
@@ -555,24 +632,99 @@ def _write_rows(fh, prefix, a, fmt):
     fh.write((line * a.shape[0] % tuple(a.ravel().tolist())).encode())
 
 
-def _write_ply(fh, v, f, binary):
-    vt = "double" if v.dtype == np.float64 else "float"
+def _write_columns(fh, columns: list[tuple[np.ndarray, str]], prefix: str | None = None):
+    """One line per row of the (n,) or (n, k) arrays in ``columns``, each with its printf format."""
+    n = columns[0][0].shape[0]
+    if n == 0:
+        return
+    blocks = [a.reshape(n, -1) for a, _ in columns]
+    fmts = [" ".join([fmt] * b.shape[1]) for b, (_, fmt) in zip(blocks, columns)]
+    line = ((prefix + " ") if prefix else "") + " ".join(fmts) + "\n"
+    rows = zip(*[b.tolist() for b in blocks])
+    fh.write("".join(line % tuple(x for part in row for x in part) for row in rows).encode())
+
+
+def _write_obj(fh, v, f, vfmt, normals, colors):
+    fh.write(b"# written by recon\n")
+    if colors is not None:  # 8-bit steps, printed so that each reads back to the same byte
+        _write_columns(fh, [(v, vfmt), (colors / 255.0, "%.6g")], "v")
+    else:
+        _write_rows(fh, "v", v, vfmt)
+    if normals is not None:
+        _write_rows(fh, "vn", normals, "%.9g")
+        if len(f):
+            fh.write(("f %d//%d %d//%d %d//%d\n" * len(f) % tuple(np.repeat(f + 1, 2, axis=1).ravel().tolist())).encode())
+    else:
+        _write_rows(fh, "f", f + 1, "%d")
+
+
+def _write_off(fh, v, f, vfmt, normals, colors):
+    keyword = ("C" if colors is not None else "") + ("N" if normals is not None else "") + "OFF"
+    fh.write(f"{keyword}\n{v.shape[0]} {f.shape[0]} 0\n".encode())
+    columns = [(v, vfmt)]
+    if normals is not None:
+        columns.append((normals, "%.9g"))
+    if colors is not None:  # geomview order: x y z [nx ny nz] [r g b a]; MeshLab's 0..255 integers
+        columns.append((np.column_stack([colors, np.full(len(colors), 255, np.uint8)]), "%d"))
+    if len(columns) == 1:
+        _write_rows(fh, None, v, vfmt)
+    else:
+        _write_columns(fh, columns)
+    _write_rows(fh, "3", f, "%d")
+
+
+def _ply_vertex_dtype(v, normals, colors, scalars) -> np.dtype:
+    fields = [(c, "<f8" if v.dtype == np.float64 else "<f4") for c in "xyz"]
+    if normals is not None:
+        fields += [(c, "<f4") for c in ("nx", "ny", "nz")]
+    if colors is not None:
+        fields += [(c, "u1") for c in ("red", "green", "blue")]
+    fields += [(k, np.dtype(a.dtype.name).newbyteorder("<")) for k, a in scalars.items()]
+    return np.dtype(fields)
+
+
+def _write_ply(fh, v, f, binary, normals=None, colors=None, scalars=None):
+    scalars = scalars or {}
+    dt = _ply_vertex_dtype(v, normals, colors, scalars)
     fmt = "binary_little_endian" if binary else "ascii"
+    props = "".join(f"property {_PLY_TYPE_OF[dt[name].name]} {name}\n" for name in dt.names)
     header = (
         f"ply\nformat {fmt} 1.0\ncomment written by recon\nelement vertex {v.shape[0]}\n"
-        f"property {vt} x\nproperty {vt} y\nproperty {vt} z\nelement face {f.shape[0]}\n"
+        f"{props}element face {f.shape[0]}\n"
         "property list uchar int vertex_indices\nend_header\n"
     )
     fh.write(header.encode("ascii"))
+    vfmt = "%.17g" if v.dtype == np.float64 else "%.9g"
     if not binary:
-        _write_rows(fh, None, v, "%.17g" if vt == "double" else "%.9g")
+        columns = [(v, vfmt)]
+        if normals is not None:
+            columns.append((normals, "%.9g"))
+        if colors is not None:
+            columns.append((colors, "%d"))
+        columns += [(a, "%d" if a.dtype.kind in "iu" else ("%.17g" if a.dtype == np.float64 else "%.9g"))
+                    for a in scalars.values()]
+        if len(columns) == 1:
+            _write_rows(fh, None, v, vfmt)
+        else:
+            _write_columns(fh, columns)
         _write_rows(fh, "3", f, "%d")
         return
-    fh.write(np.ascontiguousarray(v, dtype="<f8" if vt == "double" else "<f4").tobytes())
-    rec = np.zeros(f.shape[0], dtype=np.dtype([("n", "u1"), ("i", "<i4", (3,))]))
-    rec["n"] = 3
-    rec["i"] = f
+    rec = np.empty(v.shape[0], dtype=dt)
+    for j, c in enumerate("xyz"):
+        rec[c] = v[:, j]
+    if normals is not None:
+        for j, c in enumerate(("nx", "ny", "nz")):
+            rec[c] = normals[:, j]
+    if colors is not None:
+        for j, c in enumerate(("red", "green", "blue")):
+            rec[c] = colors[:, j]
+    for k, a in scalars.items():
+        rec[k] = a
     fh.write(rec.tobytes())
+    frec = np.zeros(f.shape[0], dtype=np.dtype([("n", "u1"), ("i", "<i4", (3,))]))
+    frec["n"] = 3
+    frec["i"] = f
+    fh.write(frec.tobytes())
 
 
 def _write_stl(fh, v, f):

@@ -130,7 +130,9 @@ def _colors_from_columns(cols: dict) -> np.ndarray | None:
             kind = cols[names[0]].dtype.kind
             if kind in "ui":
                 return c.astype(np.float64) / float(np.iinfo(cols[names[0]].dtype).max)
-            return c.astype(np.float64)
+            c = c.astype(np.float64)
+            # float channels are 0..1 by convention; some writers store 0..255 in them
+            return c / 255.0 if np.nanmax(c, initial=0.0) > 1.0 else c
     return None
 
 
@@ -268,8 +270,6 @@ def _text_cloud(path: str, fmt: str, table: np.ndarray, names: list[str] | None)
     if names is not None:
         cols = {n: table[:, j] for j, n in enumerate(names)}
         colors = _colors_from_columns(cols)
-        if colors is not None and colors.max(initial=0) > 1.0:
-            colors = colors / 255.0
         return _finish(path, np.stack([cols["x"], cols["y"], cols["z"]], axis=1),
                        normals=_normals_from_columns(cols), colors=colors, info=info)
     normals = colors = None
