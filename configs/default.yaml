@@ -41,3 +41,7 @@ validation:
 
 output:
   write_report: true          # write <mesh stem>.report.json beside the mesh
+  colors: true                # vertex colours from the input's (when it has them), with the field's weights
+  normals: true               # vertex normals from the field's gradient, outward, unit
+  quality: true               # per-vertex sample_distance and sample_density (PLY properties)
+  precision: float32          # written positions: float32 | float64

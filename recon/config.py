@@ -126,8 +126,18 @@ class ValidationConfig:
 
 @dataclass(frozen=True)
 class OutputConfig:
+    """What the written mesh carries (``recon.mesh.attributes``) and how its positions are stored."""
+
     write_report: bool = True
     """Write ``<mesh stem>.report.json`` beside the mesh."""
+    colors: bool = True
+    """Vertex colours from the input's colours (when it has them), averaged with the field's weights."""
+    normals: bool = True
+    """Vertex normals: the field's gradient (the octree: the samples' normals averaged), outward, unit."""
+    quality: bool = True
+    """Per-vertex sample_distance (to the nearest sample) and sample_density (samples per unit area)."""
+    precision: Literal["float32", "float64"] = "float32"
+    """Type of the written positions (PLY float / double; 9 / 17 digits in OBJ and OFF)."""
 
 
 @dataclass(frozen=True)

@@ -4,7 +4,7 @@
 
     read_points -> clean_points -> estimate_normals -> orient_normals
       -> sample_sdf -> marching_cubes (+ scikit-image cross-check) -> trim_unsupported
-      -> analyze_mesh -> write_mesh
+      -> compute_attributes (colours, normals, quality) -> analyze_mesh -> write_mesh
 
 and assembles the run report (a JSON-ready dict whose keys are documented in
 the README, section "The run report").
@@ -399,6 +399,7 @@ def _reconstruct(source, output, config) -> ReconResult:
     if octree and g.voxel_size is not None:
         raise InvalidInputError("grid.voxel_size cannot be used with grid.kind 'octree'; give grid.depth")
     parts = cloud_parts(cloud.points, neighbors)  # before sampling: its memory is then resident, not extra
+    knn = neighbors  # the attributes' Gaussian widths come from it, whatever the sampler takes
     if neighbors is not None and neighbors.shape[1] <= s.k:
         neighbors = None  # normals.k < sdf.k: too few for the spacing, which then searches its own
     with timer.stage("sdf"):
@@ -451,14 +452,29 @@ def _reconstruct(source, output, config) -> ReconResult:
 
     trim_info: dict[str, Any] = {"enabled": cfg.trim.enabled, "faces_removed": 0, "faces_clipped": 0,
                                  "vertices_split": 0, "fragments_removed": 0, "fragment_faces_removed": 0}
+    oc = cfg.output
+    want_colors = oc.colors and cloud.colors is not None
+    tree = None  # one tree of the samples serves the trim and the attributes
     if cfg.trim.enabled:
+        from scipy.spatial import cKDTree
+
         from recon.mesh.trim import trim_unsupported
 
         with timer.stage("trim"):
             spacing = float(grid.info.get("spacing", h))
+            tree = cKDTree(cloud.points)
             mesh, info = trim_unsupported(mesh, cloud.points, cfg.trim.radius * spacing,
-                                          min_fragment_area=cfg.trim.min_fragment_area * spacing**2)
+                                          min_fragment_area=cfg.trim.min_fragment_area * spacing**2, tree=tree)
             trim_info.update(info)
+
+    attributes_info: dict[str, Any] = {"computed": []}
+    if want_colors or oc.normals or oc.quality:
+        from recon.mesh.attributes import compute_attributes
+
+        with timer.stage("attributes"):
+            mesh, attributes_info = compute_attributes(
+                mesh, cloud.points, grid, colors=cloud.colors if want_colors else None, sample_normals=normals,
+                normals=oc.normals, quality=oc.quality, neighbors=knn, tree=tree)
 
     topology: dict[str, Any] | None = None
     with timer.stage("validate"):
@@ -485,6 +501,8 @@ def _reconstruct(source, output, config) -> ReconResult:
             "the other side of its lid): the mesh is closed, but the lid is a guess there and may add spurious "
             "pieces along the data (see topology.components and genus)"
         )
+    if output is not None:
+        notes.extend(_unwritten_note(output, mesh))
     if topology is not None and topology.get("boundary_edges", 0) > 0:
         notes.append(
             f"the mesh is open: {topology['boundary_loops']} boundary loop(s) where the data has holes wider "
@@ -512,7 +530,8 @@ def _reconstruct(source, output, config) -> ReconResult:
             "points_evaluated": int(grid.info.get("points_evaluated", -1)),
             **{k: v for k, v in grid.info.items() if k != "points_evaluated"},
         },
-        "mesh": {"vertices": mesh.n_vertices, "faces": mesh.n_faces, "path": None, "trim": trim_info},
+        "mesh": {"vertices": mesh.n_vertices, "faces": mesh.n_faces, "path": None, "trim": trim_info,
+                 "attributes": attributes_info},
         "topology": topology,
         "validation": validation,
         "notes": notes,
@@ -539,7 +558,7 @@ def _write_outputs(output: Path, mesh: Mesh, report: dict[str, Any], cfg: Pipeli
     with atomic_file_set(targets) as tmps:
         with timer.stage("write"):
             try:
-                write_mesh(tmps[0], mesh)
+                write_mesh(tmps[0], mesh, precision=cfg.output.precision)
             except ReconIOError as exc:  # name the file the user asked for, not our temporary
                 raise ReconIOError(str(exc).replace(str(tmps[0]), str(output))) from None
         report["mesh"]["path"] = str(output)
@@ -549,6 +568,18 @@ def _write_outputs(output: Path, mesh: Mesh, report: dict[str, Any], cfg: Pipeli
         report["peak_memory_mb"] = peak_memory_mb()
         if cfg.output.write_report:
             tmps[1].write_text(to_json(report), encoding="utf-8")
+
+
+def _unwritten_note(output: Path, mesh: Mesh) -> list[str]:
+    """The note (or none) that the output's format cannot hold some of the mesh's vertex attributes."""
+    from recon.io.mesh import unwritable_attributes
+
+    lost = unwritable_attributes(output, mesh)
+    if not lost:
+        return []
+    kind = output.suffix.lower()[1:].upper()
+    what = {"STL": "vertex attributes", "OBJ": "per-vertex scalars", "OFF": "per-vertex scalars"}[kind]
+    return [f"{', '.join(lost)} not written: {kind} cannot hold {what}; write .ply to keep them"]
 
 
 def _dropped(clean_info: dict[str, Any]) -> int:

@@ -142,7 +142,7 @@ def _drop_open_pieces(mesh: Mesh, min_area: float, pairs) -> tuple[Mesh, int, in
 
 
 def trim_unsupported(mesh: Mesh, points: np.ndarray, radius: float, *,
-                     min_fragment_area: float = 0.0) -> tuple[Mesh, dict]:
+                     min_fragment_area: float = 0.0, tree=None) -> tuple[Mesh, dict]:
     """Cut away the flaps that extend open boundaries beyond the data, at ``radius`` from it.
 
     A vertex is *unsupported* when no sample lies within ``radius`` of it; the flap is
@@ -167,6 +167,8 @@ def trim_unsupported(mesh: Mesh, points: np.ndarray, radius: float, *,
     min_fragment_area : float, default: 0
         Then drop the open pieces smaller than this (world units squared; see
         :func:`drop_fragments`).
+    tree : scipy.spatial.cKDTree, optional
+        A tree of ``points`` the caller already has (the pipeline shares one with the attributes).
 
     Returns
     -------
@@ -192,7 +194,7 @@ def trim_unsupported(mesh: Mesh, points: np.ndarray, radius: float, *,
         return mesh, info  # closed: nothing to trim
     vertices = np.asarray(mesh.vertices, dtype=np.float64)
     n_v = len(vertices)
-    excess = cKDTree(points).query(vertices, workers=-1)[0] - float(radius)  # > 0: unsupported
+    excess = (tree if tree is not None else cKDTree(points)).query(vertices, workers=-1)[0] - float(radius)  # > 0: unsupported
     out = excess > 0
     boundary = np.zeros(n_v, dtype=bool)
     boundary[a[~paired]] = True

@@ -1,0 +1,276 @@
+"""Numba kernels of the per-vertex attributes (``recon.mesh.attributes`` validates and orchestrates).
+
+Contiguous typed arrays in, arrays out: no validation, no configuration, no I/O.  Every vertex is
+computed alone from its own inputs, in a fixed order, so the results do not depend on the thread
+count.
+
+Samples are binned in *classes* of Gaussian width (class ``c`` holds the samples with
+``sigma_i <= sigma_max[c]``, the classes' widths doubling), each class in its own dense grid of
+cubic cells (flat cell ``(i * ny + j) * nz + k``; ``start[off + cell] .. start[off + cell + 1]``
+are the cell's samples in the *binned order*: the samples sorted by class and cell, in increasing
+id within a cell, and the kernels take the samples' arrays in that order, so that a cell's samples
+lie together in memory).  Its cells are as wide as the
+reach of its widest Gaussian, so a vertex visits 2-3 cells a side per class, and wide samples
+(sparse rims, where ``adaptive_sigma`` widens them) do not make every vertex search far.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from numba import njit, prange
+
+from recon.sdf._kernels import _WEIGHT_CUTOFF
+
+
+@njit(cache=True, inline="always")
+def _cell_range(x, r, o, c, n):
+    a = int(math.floor((x - r - o) / c))
+    b = int(math.floor((x + r - o) / c))
+    if a < 0:
+        a = 0
+    if b > n - 1:
+        b = n - 1
+    return a, b
+
+
+@njit(cache=True, parallel=True)
+def nearest_and_count(vertices, points, band, rho, cls_origin, cls_cell, cls_dims, cls_offset, start,
+                      nearest, nearest_d2, count):
+    """Each vertex's nearest sample within ``band`` (-1 when none) and the samples within ``rho``.
+
+    Each class is searched over the cells within ``max(cell, rho)`` of the vertex; a nearest
+    sample farther than the smallest such radius may have a nearer one beyond the cells searched,
+    so then the cells within that distance (at most ``band``) are searched again.  Ties keep the
+    sample first in the binned order.
+
+    Parameters
+    ----------
+    vertices : (V, 3) float64
+    points : (N, 3) float64, in the binned order
+    band, rho : float
+    cls_origin, cls_cell, cls_dims, cls_offset, start
+        The classes' cell grids (module docstring).
+    nearest : (V,) int64, out
+        Place in the binned order, -1 where no sample lies within ``band``.
+    nearest_d2 : (V,) float64, out
+        Squared distance to it (inf where none).
+    count : (V,) int64, out
+    """
+    rho2 = rho * rho
+    band2 = band * band
+    sure = band
+    for c in range(cls_cell.shape[0]):
+        sure = min(sure, max(cls_cell[c], rho))
+    for v in prange(vertices.shape[0]):
+        x = vertices[v, 0]
+        y = vertices[v, 1]
+        z = vertices[v, 2]
+        best = np.inf
+        arg_best = -1
+        n_near = 0
+        for k in range(cls_cell.shape[0]):
+            r = min(max(cls_cell[k], rho), band)
+            cw = cls_cell[k]
+            ny = cls_dims[k, 1]
+            nz = cls_dims[k, 2]
+            i0, i1 = _cell_range(x, r, cls_origin[k, 0], cw, cls_dims[k, 0])
+            j0, j1 = _cell_range(y, r, cls_origin[k, 1], cw, ny)
+            k0, k1 = _cell_range(z, r, cls_origin[k, 2], cw, nz)
+            for i in range(i0, i1 + 1):
+                for j in range(j0, j1 + 1):
+                    base = cls_offset[k] + (i * ny + j) * nz
+                    for kk in range(k0, k1 + 1):
+                        for s in range(start[base + kk], start[base + kk + 1]):
+                            dx = x - points[s, 0]
+                            dy = y - points[s, 1]
+                            dz = z - points[s, 2]
+                            d2 = dx * dx + dy * dy + dz * dz
+                            if d2 <= rho2:
+                                n_near += 1
+                            if d2 < best or (d2 == best and s < arg_best):
+                                best = d2
+                                arg_best = s
+        if not best <= sure * sure:  # the nearest may lie beyond the cells searched: search to it
+            r = min(math.sqrt(best), band)
+            for k in range(cls_cell.shape[0]):
+                cw = cls_cell[k]
+                ny = cls_dims[k, 1]
+                nz = cls_dims[k, 2]
+                i0, i1 = _cell_range(x, r, cls_origin[k, 0], cw, cls_dims[k, 0])
+                j0, j1 = _cell_range(y, r, cls_origin[k, 1], cw, ny)
+                k0, k1 = _cell_range(z, r, cls_origin[k, 2], cw, nz)
+                for i in range(i0, i1 + 1):
+                    for j in range(j0, j1 + 1):
+                        base = cls_offset[k] + (i * ny + j) * nz
+                        for kk in range(k0, k1 + 1):
+                            for s in range(start[base + kk], start[base + kk + 1]):
+                                dx = x - points[s, 0]
+                                dy = y - points[s, 1]
+                                dz = z - points[s, 2]
+                                d2 = dx * dx + dy * dy + dz * dz
+                                if d2 < best or (d2 == best and s < arg_best):
+                                    best = d2
+                                    arg_best = s
+        if best > band2:
+            best = np.inf
+            arg_best = -1
+        nearest[v] = arg_best
+        nearest_d2[v] = best
+        count[v] = n_near
+
+
+@njit(cache=True, parallel=True)
+def gaussian_blend(vertices, points, inv_sigma2, values, nearest, nearest_d2, band,
+                   cls_origin, cls_cell, cls_dims, cls_offset, cls_sigma, start, out):
+    """Gaussian-weighted mean of ``values`` over the samples around each vertex.
+
+    The weights are the distance field's (``recon.sdf._kernels.evaluate_window``): sample ``i``
+    at distance ``d`` weighs ``exp(-(d**2 / sigma_i**2 - ref))``, ``ref`` starting at the nearest
+    sample's ``d**2 / sigma**2`` and lowered (the sums rescaled) when a wider sample outweighs it;
+    samples farther than ``band`` or with ``arg > 12`` are left out.  A vertex farther than
+    ``band`` from every sample (``nearest`` -1) is left as it is in ``out``.
+
+    Parameters
+    ----------
+    vertices : (V, 3) float64
+    points : (N, 3) float64
+    inv_sigma2 : (N,) float64
+        ``1 / sigma_i**2`` of each sample's Gaussian width.
+    values : (N, C) float64
+        All three in the binned order.
+    nearest : (V,) int64, nearest_d2 : (V,) float64
+        :func:`nearest_and_count`'s.
+    band : float
+    cls_origin : (K, 3) float64, cls_cell : (K,) float64, cls_dims : (K, 3) int64,
+    cls_offset : (K,) int64, cls_sigma : (K,) float64
+        Per class: the cell grid's origin, cell width, cells per axis, offset of its cells in
+        ``start``, and its widest sample's width.
+    start : (sum of cells + 1,) int64
+    out : (V, C) float64, out
+    """
+    n_c = values.shape[1]
+    band2 = band * band
+    for v in prange(vertices.shape[0]):
+        s0 = nearest[v]
+        if s0 < 0:
+            continue
+        x = vertices[v, 0]
+        y = vertices[v, 1]
+        z = vertices[v, 2]
+        ref = nearest_d2[v] * inv_sigma2[s0]
+        acc = np.zeros(n_c + 1, np.float64)
+        for k in range(cls_cell.shape[0]):
+            r = min(math.sqrt(_WEIGHT_CUTOFF + ref) * cls_sigma[k], band)
+            cw = cls_cell[k]
+            ny = cls_dims[k, 1]
+            nz = cls_dims[k, 2]
+            i0, i1 = _cell_range(x, r, cls_origin[k, 0], cw, cls_dims[k, 0])
+            j0, j1 = _cell_range(y, r, cls_origin[k, 1], cw, ny)
+            k0, k1 = _cell_range(z, r, cls_origin[k, 2], cw, nz)
+            for i in range(i0, i1 + 1):
+                for j in range(j0, j1 + 1):
+                    base = cls_offset[k] + (i * ny + j) * nz
+                    for kk in range(k0, k1 + 1):
+                        for s in range(start[base + kk], start[base + kk + 1]):
+                            dx = x - points[s, 0]
+                            dy = y - points[s, 1]
+                            dz = z - points[s, 2]
+                            d2 = dx * dx + dy * dy + dz * dz
+                            arg = d2 * inv_sigma2[s] - ref
+                            if arg > _WEIGHT_CUTOFF or d2 > band2:
+                                continue
+                            if arg < 0.0:  # a wider sample outweighs the nearest: rescale to it
+                                scale = math.exp(arg)
+                                for c in range(n_c + 1):
+                                    acc[c] *= scale
+                                ref += arg
+                                arg = 0.0
+                            w = math.exp(-arg)
+                            acc[n_c] += w
+                            for c in range(n_c):
+                                acc[c] += w * values[s, c]
+        for c in range(n_c):
+            out[v, c] = acc[c] / acc[n_c]
+
+
+@njit(cache=True, inline="always")
+def _gradient_at(values, i, j, k, h, g):
+    """Central-difference gradient at grid point (i, j, k) into ``g``; one-sided where a neighbour is
+    undefined (NaN) or outside; False when the point itself or both neighbours of an axis are."""
+    f0 = values[i, j, k]
+    if not math.isfinite(f0):
+        return False
+    n = values.shape
+    for a in range(3):
+        lo = hi = np.nan
+        if a == 0:
+            if i > 0:
+                lo = values[i - 1, j, k]
+            if i < n[0] - 1:
+                hi = values[i + 1, j, k]
+        elif a == 1:
+            if j > 0:
+                lo = values[i, j - 1, k]
+            if j < n[1] - 1:
+                hi = values[i, j + 1, k]
+        else:
+            if k > 0:
+                lo = values[i, j, k - 1]
+            if k < n[2] - 1:
+                hi = values[i, j, k + 1]
+        if math.isfinite(lo) and math.isfinite(hi):
+            g[a] = (hi - lo) / (2.0 * h)
+        elif math.isfinite(hi):
+            g[a] = (hi - f0) / h
+        elif math.isfinite(lo):
+            g[a] = (f0 - lo) / h
+        else:
+            return False
+    return True
+
+
+@njit(cache=True, parallel=True)
+def grid_gradients(values, origin, h, vertices, out):
+    """Gradient of the field at each vertex: the grid points' central differences, interpolated
+    trilinearly over the vertex's cell (on a marching-cubes vertex: linearly along its edge).
+
+    ``out[v]`` is NaN where a corner of non-zero weight has no gradient (an undefined corner).
+
+    Parameters
+    ----------
+    values : (nx, ny, nz) float32
+    origin : (3,) float64
+    h : float
+    vertices : (V, 3) float64
+    out : (V, 3) float64, out
+    """
+    nx, ny, nz = values.shape
+    for v in prange(vertices.shape[0]):
+        gx = (vertices[v, 0] - origin[0]) / h
+        gy = (vertices[v, 1] - origin[1]) / h
+        gz = (vertices[v, 2] - origin[2]) / h
+        i = min(max(int(math.floor(gx)), 0), nx - 2)
+        j = min(max(int(math.floor(gy)), 0), ny - 2)
+        k = min(max(int(math.floor(gz)), 0), nz - 2)
+        tx = min(max(gx - i, 0.0), 1.0)
+        ty = min(max(gy - j, 0.0), 1.0)
+        tz = min(max(gz - k, 0.0), 1.0)
+        g = np.zeros(3, np.float64)
+        s = np.zeros(3, np.float64)
+        ok = True
+        for corner in range(8):
+            a = corner & 1
+            b = (corner >> 1) & 1
+            c = (corner >> 2) & 1
+            w = (tx if a else 1.0 - tx) * (ty if b else 1.0 - ty) * (tz if c else 1.0 - tz)
+            if w == 0.0:
+                continue  # not needed: an undefined corner there does not matter
+            if not _gradient_at(values, i + a, j + b, k + c, h, g):
+                ok = False
+                break
+            for d in range(3):
+                s[d] += w * g[d]
+        for d in range(3):
+            out[v, d] = s[d] if ok else np.nan

@@ -1,0 +1,360 @@
+"""Per-vertex attributes of a reconstruction: colours, normals and how well the data supports it.
+
+Each is computed on the final mesh (after the trim) from the samples and the sampled field:
+
+* **colours** (:func:`vertex_colors`): the samples' colours averaged with the distance field's
+  own neighbourhood weights (:class:`SampleWeights`: Gaussian ``exp(-d**2 / sigma_i**2)`` with
+  each sample's width, over the samples within the band, as ``recon.sdf._kernels.evaluate_window``
+  weighs their tangent planes), not the nearest sample's colour, which leaves speckles;
+* **normals** (:func:`vertex_normals`): the regular grid's field gradient (central differences
+  at the grid points, interpolated along the vertex's edge), outward and unit; the octree keeps no
+  dense field, so there the samples' own (oriented) normals averaged with the same weights; where
+  neither is defined (an undefined grid corner, no sample within the band), the area-weighted
+  normal of the faces around the vertex;
+* **quality** (:func:`sample_quality`): ``sample_distance``, the distance to the nearest sample,
+  and ``sample_density``, the samples per unit area around the vertex (those within ``rho`` of it,
+  divided by ``pi rho**2``; ``rho = 2.5`` sampling spacings, at most the band).
+
+:func:`compute_attributes` runs them as the pipeline's ``attributes`` stage (one nearest-sample
+query, one weighted pass) and returns the mesh with ``vertex_attributes`` set.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from recon.errors import InvalidInputError
+from recon.mesh import _attribute_kernels as _k
+from recon.mesh.mesh import Mesh
+
+DENSITY_RADIUS = 2.5
+"""``sample_density`` counts the samples within this many sampling spacings (at most the band)."""
+
+MAX_CLASSES = 8
+"""Width classes of :func:`sample_weights` (each doubles the last; wider samples join the last)."""
+
+_CELLS_PER_SAMPLE = 8
+"""A class's cell grid has at most this many cells per sample (plus 2**16): coarser cells beyond."""
+
+
+@dataclass(frozen=True, eq=False)
+class SampleWeights:
+    """The samples with the Gaussian widths the distance field gave them, binned for neighbour search.
+
+    Attributes
+    ----------
+    points : (N, 3) float64
+    sigma : (N,) float64
+        Gaussian width of each sample, world units.
+    order : (N,) int64
+        The binned order (``recon.mesh._attribute_kernels``): sample ``order[t]`` is the t-th.
+    rank : (N,) int64
+        Its inverse: sample ``i`` is the ``rank[i]``-th.
+    binned_points, binned_inv_sigma2
+        ``points[order]``, ``1 / sigma[order]**2``.
+    band : float
+        Samples farther than this from a point take no part in its average.
+    rho : float
+        Radius of the density count.
+    tree : scipy.spatial.cKDTree or None
+        Of ``points``, when the caller has one (for the vertices farther than ``band`` from every sample).
+    cls_origin, cls_cell, cls_dims, cls_offset, cls_sigma, start
+        The width classes and their cell grids (``recon.mesh._attribute_kernels``).
+    """
+
+    points: np.ndarray
+    sigma: np.ndarray
+    order: np.ndarray
+    rank: np.ndarray
+    binned_points: np.ndarray
+    binned_inv_sigma2: np.ndarray
+    band: float
+    rho: float
+    tree: Any
+    cls_origin: np.ndarray
+    cls_cell: np.ndarray
+    cls_dims: np.ndarray
+    cls_offset: np.ndarray
+    cls_sigma: np.ndarray
+    start: np.ndarray
+
+
+def sample_weights(points, sigma, band: float, *, rho: float | None = None, tree=None) -> SampleWeights:
+    """Bin ``points`` by their Gaussian width ``sigma`` for :func:`blend_samples`.
+
+    Parameters
+    ----------
+    points : (N, 3) float64
+    sigma : (N,) float64, positive
+    band : float
+        Samples farther than ``band`` from a vertex are not averaged there.
+    rho : float, default: ``min(DENSITY_RADIUS * min(sigma), band)``
+        Radius of the density count.
+    tree : scipy.spatial.cKDTree, optional
+        A tree of ``points`` the caller already has.
+    """
+    pts = np.ascontiguousarray(points, dtype=np.float64)
+    sig = np.ascontiguousarray(sigma, dtype=np.float64)
+    if pts.ndim != 2 or pts.shape[1] != 3 or len(pts) == 0:
+        raise InvalidInputError(f"sample_weights: points must be (N, 3) with N > 0, got {pts.shape}")
+    if sig.shape != (len(pts),) or not (np.isfinite(sig).all() and (sig > 0).all()):
+        raise InvalidInputError(f"sample_weights: sigma must be ({len(pts)},) positive and finite")
+    band = float(band)
+    if not (band > 0 and math.isfinite(band)):
+        raise InvalidInputError(f"sample_weights: band must be positive and finite, got {band!r}")
+    s_min = float(sig.min())
+    rho = min(DENSITY_RADIUS * s_min, band) if rho is None else min(float(rho), band)
+    cls = np.minimum(np.ceil(np.log2(sig / s_min) - 1e-9), MAX_CLASSES - 1).clip(0).astype(np.int64)
+    origins, cells, dims, offsets, widths, starts, orders = [], [], [], [], [], [], []
+    n_before = cells_before = 0
+    reach = math.sqrt(_k._WEIGHT_CUTOFF)
+    for c in np.unique(cls):
+        members = np.flatnonzero(cls == c)
+        sub = pts[members]
+        w = float(sig[members].max())
+        lo, hi = sub.min(axis=0), sub.max(axis=0)
+        cell = max(min(reach * w, band), 1e-300)  # halving it visits fewer samples, no faster (measured)
+        limit = _CELLS_PER_SAMPLE * len(members) + 2**16
+        while np.prod(np.floor((hi - lo) / cell) + 1) > limit:  # a sparse spread: coarser cells
+            cell *= 2.0
+        n = (np.floor((hi - lo) / cell) + 1).astype(np.int64)
+        ijk = np.minimum(np.floor((sub - lo) / cell).astype(np.int64), n - 1)
+        key = (ijk[:, 0] * n[1] + ijk[:, 1]) * n[2] + ijk[:, 2]
+        counts = np.bincount(key, minlength=int(np.prod(n)))
+        starts.append(n_before + np.concatenate([[0], np.cumsum(counts)[:-1]]))
+        orders.append(members[np.argsort(key, kind="stable")])  # within a cell, increasing sample id
+        origins.append(lo)
+        cells.append(cell)
+        dims.append(n)
+        widths.append(w)
+        offsets.append(cells_before)
+        n_before += len(members)
+        cells_before += len(counts)
+    start = np.concatenate(starts + [np.array([n_before])]).astype(np.int64)
+    order = np.ascontiguousarray(np.concatenate(orders), dtype=np.int64)
+    rank = np.empty_like(order)
+    rank[order] = np.arange(len(order))
+    return SampleWeights(
+        points=pts, sigma=sig, order=order, rank=rank, binned_points=np.ascontiguousarray(pts[order]),
+        binned_inv_sigma2=np.ascontiguousarray(1.0 / sig[order] ** 2), band=band, rho=float(rho), tree=tree,
+        cls_origin=np.ascontiguousarray(origins, dtype=np.float64), cls_cell=np.asarray(cells, dtype=np.float64),
+        cls_dims=np.ascontiguousarray(dims, dtype=np.int64), cls_offset=np.asarray(offsets, dtype=np.int64),
+        cls_sigma=np.asarray(widths, dtype=np.float64), start=start,
+    )
+
+
+def field_weights(points, grid, *, neighbors=None, tree=None) -> SampleWeights:
+    """:func:`sample_weights` with the widths and band the sampler of ``grid`` used for ``points``.
+
+    ``grid`` is an :class:`~recon.sdf.grid.SDFGrid` or :class:`~recon.sdf.octree.Octree` sampled from
+    ``points`` (its ``info``: ``spacing``, ``sigma``, ``sigma_adaptive``, ``k``, ``band``); the
+    per-sample widths are recomputed as the sampler did (``recon.sdf.grid.sample_widths``), from
+    ``neighbors`` when given (the points' kNN, e.g. the normals' own: the same figures, no search).
+    """
+    from recon.sdf.grid import estimate_spacing, sample_widths
+
+    info = grid.info
+    spacing = float(info["spacing"])
+    factor = float(info["sigma"]) / spacing
+    pts = np.ascontiguousarray(points, dtype=np.float64)
+    if info.get("sigma_adaptive"):
+        k = int(info["k"])
+        if neighbors is not None and np.asarray(neighbors).shape[1] <= k:
+            neighbors = None
+        _, local = estimate_spacing(pts, k=k, local=True, neighbors=neighbors)
+        sigma = sample_widths(spacing, factor, local)
+    else:
+        sigma = np.full(len(pts), factor * spacing)
+    return sample_weights(pts, sigma, float(info["band"]), rho=DENSITY_RADIUS * spacing, tree=tree)
+
+
+def nearest_samples(vertices, weights: SampleWeights) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``(index, distance, count)``: each vertex's nearest sample, the distance to it, and the samples
+    within ``weights.rho`` of it.  Searched in the weights' cells (a vertex farther than the band
+    from every sample: in a tree of the samples)."""
+    from scipy.spatial import cKDTree
+
+    v = np.ascontiguousarray(vertices, dtype=np.float64)
+    near = np.empty(len(v), np.int64)
+    d2 = np.empty(len(v), np.float64)
+    count = np.zeros(len(v), np.int64)
+    if len(v):
+        _k.nearest_and_count(v, weights.binned_points, weights.band, weights.rho, weights.cls_origin,
+                             weights.cls_cell, weights.cls_dims, weights.cls_offset, weights.start, near, d2, count)
+    far = near < 0
+    index = weights.order[np.maximum(near, 0)]
+    dist = np.sqrt(d2)
+    if far.any():
+        tree = weights.tree if weights.tree is not None else cKDTree(weights.points)
+        dist[far], index[far] = tree.query(v[far], workers=-1)
+    return index, dist, count
+
+
+def blend_samples(vertices, weights: SampleWeights, values, nearest=None) -> np.ndarray:
+    """(V, C) float64: the weighted mean of per-sample ``values`` (N, C) at each vertex; a vertex
+    farther than the band from every sample takes its nearest sample's values.  ``nearest`` is
+    :func:`nearest_samples`' result when the caller has it."""
+    v = np.ascontiguousarray(vertices, dtype=np.float64)
+    vals = np.ascontiguousarray(values, dtype=np.float64)
+    if vals.ndim != 2 or vals.shape[0] != len(weights.points):
+        raise InvalidInputError(f"blend_samples: values must be ({len(weights.points)}, C), got {vals.shape}")
+    index, dist, _ = nearest if nearest is not None else nearest_samples(v, weights)
+    out = vals[index]  # kept where no sample lies within the band
+    if len(v):
+        far = dist > weights.band
+        _k.gaussian_blend(v, weights.binned_points, weights.binned_inv_sigma2, np.ascontiguousarray(vals[weights.order]),
+                          np.where(far, -1, weights.rank[index]), np.ascontiguousarray(dist * dist), weights.band,
+                          weights.cls_origin, weights.cls_cell, weights.cls_dims, weights.cls_offset,
+                          weights.cls_sigma, weights.start, out)
+    return out
+
+
+def vertex_colors(vertices, colors, weights: SampleWeights, nearest=None) -> np.ndarray:
+    """(V, 3) float32 colours in 0..1: the samples' ``colors`` (N, 3) with the field's weights."""
+    mean = blend_samples(vertices, weights, colors, nearest)
+    return np.clip(mean, 0.0, 1.0).astype(np.float32)
+
+
+def face_normals_at_vertices(mesh: Mesh) -> np.ndarray:
+    """(V, 3) float64 area-weighted mean of the normals of each vertex's faces, unit (zero where none)."""
+    v = np.asarray(mesh.vertices, dtype=np.float64)
+    f = np.asarray(mesh.faces, dtype=np.int64)
+    out = np.zeros((len(v), 3))
+    if len(f):
+        n = np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]])  # |n| = 2 x area: area-weighted
+        for d in range(3):
+            out[:, d] = np.bincount(f.ravel(), np.repeat(n[:, d], 3), minlength=len(v))
+    return _unit(out)
+
+
+def _unit(n: np.ndarray) -> np.ndarray:
+    ln = np.linalg.norm(n, axis=1, keepdims=True)
+    return np.divide(n, ln, out=np.zeros_like(n), where=ln > 0)
+
+
+def gradient_normals(mesh: Mesh, grid) -> np.ndarray:
+    """(V, 3) float64 unit field gradients of a regular ``grid`` at the vertices; NaN rows where undefined."""
+    v = np.ascontiguousarray(mesh.vertices, dtype=np.float64)
+    out = np.empty((len(v), 3))
+    if len(v):
+        _k.grid_gradients(np.ascontiguousarray(grid.values), np.asarray(grid.origin, dtype=np.float64),
+                          float(grid.voxel_size), v, out)
+    ln = np.linalg.norm(out, axis=1, keepdims=True)
+    with np.errstate(invalid="ignore"):
+        return np.where(ln > 0, out / np.where(ln > 0, ln, 1.0), np.nan)
+
+
+def vertex_normals(mesh: Mesh, grid=None, *, weights: SampleWeights | None = None, sample_normals=None,
+                   nearest=None) -> tuple[np.ndarray, dict]:
+    """Outward unit normals (V, 3) float32 and ``{"source": ..., "fallback": n}``.
+
+    With a regular ``grid`` (it has ``values``): the field gradient (:func:`gradient_normals`).
+    Otherwise (the octree) the oriented ``sample_normals`` (N, 3) averaged with ``weights``.
+    ``fallback`` vertices where that is undefined take :func:`face_normals_at_vertices`.
+    """
+    if grid is not None and hasattr(grid, "values"):
+        n = gradient_normals(mesh, grid)
+        source = "field gradient"
+    elif weights is not None and sample_normals is not None:
+        mean = blend_samples(mesh.vertices, weights, sample_normals, nearest)
+        n = _unit(mean)
+        n[~(np.linalg.norm(n, axis=1) > 0)] = np.nan
+        source = "weighted sample normals"
+    else:
+        raise InvalidInputError("vertex_normals: give a regular grid, or the sample weights and normals")
+    bad = ~np.isfinite(n).all(axis=1)
+    if bad.any():
+        n[bad] = face_normals_at_vertices(mesh)[bad]
+    return n.astype(np.float32), {"source": source, "fallback": int(bad.sum())}
+
+
+def sample_quality(distance, count, rho: float) -> dict[str, np.ndarray]:
+    """``sample_distance`` (the nearest sample's distance) and ``sample_density`` (``count`` samples
+    within ``rho``, per unit area: ``count / (pi rho**2)``), (V,) float32 each."""
+    return {"sample_distance": np.asarray(distance, dtype=np.float32),
+            "sample_density": (np.asarray(count, dtype=np.float64) / (math.pi * rho * rho)).astype(np.float32)}
+
+
+def quantiles(a: np.ndarray) -> dict[str, float | None]:
+    """``p5``, ``p50``, ``p95`` and ``max`` of ``a`` (None for an empty array), for the report."""
+    a = np.asarray(a, dtype=np.float64)
+    if a.size == 0:
+        return {"p5": None, "p50": None, "p95": None, "max": None}
+    p = np.percentile(a, [5, 50, 95])
+    return {"p5": float(p[0]), "p50": float(p[1]), "p95": float(p[2]), "max": float(a.max())}
+
+
+def compute_attributes(mesh: Mesh, points, grid, *, colors=None, sample_normals=None, normals: bool = True,
+                       quality: bool = True, neighbors=None, tree=None) -> tuple[Mesh, dict]:
+    """The mesh with its vertex attributes, and what the report says of them.
+
+    Parameters
+    ----------
+    mesh : Mesh
+        The final mesh (after any trim).
+    points : (N, 3) float64
+        The samples ``grid`` was sampled from.
+    grid : SDFGrid or Octree
+    colors : (N, 3) float in 0..1, optional
+        The samples' colours; ``None``: no ``colors`` attribute.
+    sample_normals : (N, 3) float64, optional
+        The samples' oriented normals (the octree's normals come from them).
+    normals, quality : bool, default: True
+        Compute ``normals``; ``sample_distance`` and ``sample_density``.
+    neighbors : (N, m) int, optional
+        The points' kNN (the widths of the adaptive Gaussians come from it without a search).
+    tree : scipy.spatial.cKDTree, optional
+        Of ``points``, when the caller has one.
+
+    Returns
+    -------
+    mesh : Mesh
+    info : dict
+        ``computed`` (the names), ``normals`` (source, fallback count), and the quantiles
+        (``p5``, ``p50``, ``p95``, ``max``) of each quality, world units (density: per unit area).
+    """
+    info: dict[str, Any] = {"computed": []}
+    want_colors = colors is not None
+    octree_normals = normals and not hasattr(grid, "values")
+    if octree_normals and sample_normals is None:
+        raise InvalidInputError("compute_attributes: the octree's normals need the samples' normals")
+    if not (want_colors or normals or quality) or mesh.n_vertices == 0:
+        return mesh, info
+    attrs: dict[str, np.ndarray] = {}
+    blend = want_colors or octree_normals
+    if blend or quality:
+        if blend:  # the field's own widths
+            weights = field_weights(points, grid, neighbors=neighbors, tree=tree)
+        else:  # nearest and count only: the widths do not matter, one class
+            spacing = float(grid.info["spacing"])
+            weights = sample_weights(points, np.full(len(points), float(grid.info["sigma"])), float(grid.info["band"]),
+                                     rho=DENSITY_RADIUS * spacing, tree=tree)
+        nearest = nearest_samples(mesh.vertices, weights)
+    if blend:
+        columns = ([np.asarray(colors, dtype=np.float64)] if want_colors else []) + \
+                  ([np.asarray(sample_normals, dtype=np.float64)] if octree_normals else [])
+        mean = blend_samples(mesh.vertices, weights, np.hstack(columns), nearest)
+        if want_colors:
+            attrs["colors"] = np.clip(mean[:, :3], 0.0, 1.0).astype(np.float32)
+    if normals:
+        if octree_normals:
+            n = _unit(mean[:, 3 * want_colors:3 * want_colors + 3])
+            bad = ~(np.linalg.norm(n, axis=1) > 0)
+            if bad.any():
+                n[bad] = face_normals_at_vertices(mesh)[bad]
+            attrs["normals"], info["normals"] = n.astype(np.float32), {"source": "weighted sample normals",
+                                                                       "fallback": int(bad.sum())}
+        else:
+            attrs["normals"], info["normals"] = vertex_normals(mesh, grid)
+    if quality:
+        q = sample_quality(nearest[1], nearest[2], weights.rho)
+        attrs.update(q)
+        info["density_radius"] = weights.rho
+        for name, a in q.items():
+            info[name] = quantiles(a)
+    info["computed"] = list(attrs)
+    return mesh.with_attributes(**attrs), info
