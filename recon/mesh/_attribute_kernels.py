@@ -36,20 +36,20 @@ def _cell_range(x, r, o, c, n):
 
 
 @njit(cache=True, parallel=True)
-def nearest_and_count(vertices, points, band, rho, cls_origin, cls_cell, cls_dims, cls_offset, start,
+def nearest_and_count(vertices, points, band, reach, rho, cls_origin, cls_cell, cls_dims, cls_offset, start,
                       nearest, nearest_d2, count):
     """Each vertex's nearest sample within ``band`` (-1 when none) and the samples within ``rho``.
 
-    Each class is searched over the cells within ``max(cell, rho)`` of the vertex; a nearest
-    sample farther than the smallest such radius may have a nearer one beyond the cells searched,
-    so then the cells within that distance (at most ``band``) are searched again.  Ties keep the
-    sample first in the binned order.
+    First the cells within ``max(reach, rho)`` of the vertex are searched; a nearest sample
+    farther than that may have a nearer one beyond them, so then the cells within its distance (at
+    most ``band``) are searched again.  Ties keep the sample first in the binned order.
 
     Parameters
     ----------
     vertices : (V, 3) float64
     points : (N, 3) float64, in the binned order
-    band, rho : float
+    band, reach, rho : float
+        ``rho`` 0: no count.
     cls_origin, cls_cell, cls_dims, cls_offset, start
         The classes' cell grids (module docstring).
     nearest : (V,) int64, out
@@ -60,9 +60,7 @@ def nearest_and_count(vertices, points, band, rho, cls_origin, cls_cell, cls_dim
     """
     rho2 = rho * rho
     band2 = band * band
-    sure = band
-    for c in range(cls_cell.shape[0]):
-        sure = min(sure, max(cls_cell[c], rho))
+    sure = min(max(reach, rho), band)
     for v in prange(vertices.shape[0]):
         x = vertices[v, 0]
         y = vertices[v, 1]
@@ -70,8 +68,8 @@ def nearest_and_count(vertices, points, band, rho, cls_origin, cls_cell, cls_dim
         best = np.inf
         arg_best = -1
         n_near = 0
+        r = sure
         for k in range(cls_cell.shape[0]):
-            r = min(max(cls_cell[k], rho), band)
             cw = cls_cell[k]
             ny = cls_dims[k, 1]
             nz = cls_dims[k, 2]
@@ -122,15 +120,15 @@ def nearest_and_count(vertices, points, band, rho, cls_origin, cls_cell, cls_dim
 
 
 @njit(cache=True, parallel=True)
-def gaussian_blend(vertices, points, inv_sigma2, values, nearest, nearest_d2, band,
-                   cls_origin, cls_cell, cls_dims, cls_offset, cls_sigma, start, out):
+def gaussian_blend(vertices, points, inv_sigma2, values, nearest, nearest_d2, band, rho,
+                   cls_origin, cls_cell, cls_dims, cls_offset, cls_sigma, start, out, count):
     """Gaussian-weighted mean of ``values`` over the samples around each vertex.
 
     The weights are the distance field's (``recon.sdf._kernels.evaluate_window``): sample ``i``
     at distance ``d`` weighs ``exp(-(d**2 / sigma_i**2 - ref))``, ``ref`` starting at the nearest
     sample's ``d**2 / sigma**2`` and lowered (the sums rescaled) when a wider sample outweighs it;
     samples farther than ``band`` or with ``arg > 12`` are left out.  A vertex farther than
-    ``band`` from every sample (``nearest`` -1) is left as it is in ``out``.
+    ``band`` from every sample (``nearest`` -1) is left as it is in ``out`` and ``count``.
 
     Parameters
     ----------
@@ -142,16 +140,19 @@ def gaussian_blend(vertices, points, inv_sigma2, values, nearest, nearest_d2, ba
         All three in the binned order.
     nearest : (V,) int64, nearest_d2 : (V,) float64
         :func:`nearest_and_count`'s.
-    band : float
+    band, rho : float
+        ``count`` gets the samples within ``rho`` (at most ``band``).
     cls_origin : (K, 3) float64, cls_cell : (K,) float64, cls_dims : (K, 3) int64,
     cls_offset : (K,) int64, cls_sigma : (K,) float64
         Per class: the cell grid's origin, cell width, cells per axis, offset of its cells in
         ``start``, and its widest sample's width.
     start : (sum of cells + 1,) int64
     out : (V, C) float64, out
+    count : (V,) int64, out
     """
     n_c = values.shape[1]
     band2 = band * band
+    rho2 = rho * rho
     for v in prange(vertices.shape[0]):
         s0 = nearest[v]
         if s0 < 0:
@@ -161,8 +162,9 @@ def gaussian_blend(vertices, points, inv_sigma2, values, nearest, nearest_d2, ba
         z = vertices[v, 2]
         ref = nearest_d2[v] * inv_sigma2[s0]
         acc = np.zeros(n_c + 1, np.float64)
+        n_near = 0
         for k in range(cls_cell.shape[0]):
-            r = min(math.sqrt(_WEIGHT_CUTOFF + ref) * cls_sigma[k], band)
+            r = min(max(math.sqrt(_WEIGHT_CUTOFF + ref) * cls_sigma[k], rho), band)
             cw = cls_cell[k]
             ny = cls_dims[k, 1]
             nz = cls_dims[k, 2]
@@ -178,6 +180,8 @@ def gaussian_blend(vertices, points, inv_sigma2, values, nearest, nearest_d2, ba
                             dy = y - points[s, 1]
                             dz = z - points[s, 2]
                             d2 = dx * dx + dy * dy + dz * dz
+                            if d2 <= rho2:
+                                n_near += 1
                             arg = d2 * inv_sigma2[s] - ref
                             if arg > _WEIGHT_CUTOFF or d2 > band2:
                                 continue
@@ -191,8 +195,36 @@ def gaussian_blend(vertices, points, inv_sigma2, values, nearest, nearest_d2, ba
                             acc[n_c] += w
                             for c in range(n_c):
                                 acc[c] += w * values[s, c]
+        count[v] = n_near
         for c in range(n_c):
             out[v, c] = acc[c] / acc[n_c]
+
+
+@njit(cache=True)
+def bin_samples(points, cls, cls_origin, cls_cell, cls_dims, cls_offset, start, order):
+    """Counting sort of the samples by class and cell: ``start`` (cells + 1,) and ``order`` (N,), out.
+
+    Sample ``s`` of class ``cls[s]`` lies in that class's cell ``floor((p - origin) / cell)``
+    (clipped to the grid); a cell's samples come out in increasing id.
+    """
+    n = points.shape[0]
+    key = np.empty(n, np.int64)
+    start[:] = 0
+    for s in range(n):
+        k = cls[s]
+        lin = 0
+        for a in range(3):
+            q = int(math.floor((points[s, a] - cls_origin[k, a]) / cls_cell[k]))
+            q = min(max(q, 0), cls_dims[k, a] - 1)
+            lin = lin * cls_dims[k, a] + q
+        key[s] = cls_offset[k] + lin
+        start[key[s] + 1] += 1
+    for c in range(1, start.shape[0]):
+        start[c] += start[c - 1]
+    fill = start[:-1].copy()
+    for s in range(n):
+        order[fill[key[s]]] = s
+        fill[key[s]] += 1
 
 
 @njit(cache=True, inline="always")

@@ -109,40 +109,38 @@ def sample_weights(points, sigma, band: float, *, rho: float | None = None, tree
     s_min = float(sig.min())
     rho = min(DENSITY_RADIUS * s_min, band) if rho is None else min(float(rho), band)
     cls = np.minimum(np.ceil(np.log2(sig / s_min) - 1e-9), MAX_CLASSES - 1).clip(0).astype(np.int64)
-    origins, cells, dims, offsets, widths, starts, orders = [], [], [], [], [], [], []
-    n_before = cells_before = 0
+    present = np.flatnonzero(np.bincount(cls, minlength=MAX_CLASSES))
+    cls = np.searchsorted(present, cls)  # classes numbered 0.. without gaps
     reach = math.sqrt(_k._WEIGHT_CUTOFF)
-    for c in np.unique(cls):
-        members = np.flatnonzero(cls == c)
-        sub = pts[members]
-        w = float(sig[members].max())
+    origins, cells, dims, widths = [], [], [], []
+    for c in range(len(present)):
+        sel = cls == c
+        sub = pts[sel]
+        w = float(sig[sel].max())
         lo, hi = sub.min(axis=0), sub.max(axis=0)
-        cell = max(min(reach * w, band), 1e-300)  # halving it visits fewer samples, no faster (measured)
-        limit = _CELLS_PER_SAMPLE * len(members) + 2**16
+        # as wide as the widest Gaussian's reach (a third of it visits fewer samples, no faster: measured)
+        cell = max(min(reach * w, band), 1e-300)
+        limit = _CELLS_PER_SAMPLE * len(sub) + 2**16
         while np.prod(np.floor((hi - lo) / cell) + 1) > limit:  # a sparse spread: coarser cells
             cell *= 2.0
-        n = (np.floor((hi - lo) / cell) + 1).astype(np.int64)
-        ijk = np.minimum(np.floor((sub - lo) / cell).astype(np.int64), n - 1)
-        key = (ijk[:, 0] * n[1] + ijk[:, 1]) * n[2] + ijk[:, 2]
-        counts = np.bincount(key, minlength=int(np.prod(n)))
-        starts.append(n_before + np.concatenate([[0], np.cumsum(counts)[:-1]]))
-        orders.append(members[np.argsort(key, kind="stable")])  # within a cell, increasing sample id
         origins.append(lo)
         cells.append(cell)
-        dims.append(n)
+        dims.append((np.floor((hi - lo) / cell) + 1).astype(np.int64))
         widths.append(w)
-        offsets.append(cells_before)
-        n_before += len(members)
-        cells_before += len(counts)
-    start = np.concatenate(starts + [np.array([n_before])]).astype(np.int64)
-    order = np.ascontiguousarray(np.concatenate(orders), dtype=np.int64)
+    dims = np.ascontiguousarray(dims, dtype=np.int64)
+    n_cells = np.prod(dims, axis=1)
+    offsets = np.concatenate([[0], np.cumsum(n_cells)[:-1]]).astype(np.int64)
+    origins = np.ascontiguousarray(origins, dtype=np.float64)
+    cells = np.asarray(cells, dtype=np.float64)
+    start = np.empty(int(n_cells.sum()) + 1, np.int64)
+    order = np.empty(len(pts), np.int64)
+    _k.bin_samples(pts, cls, origins, cells, dims, offsets, start, order)
     rank = np.empty_like(order)
     rank[order] = np.arange(len(order))
     return SampleWeights(
         points=pts, sigma=sig, order=order, rank=rank, binned_points=np.ascontiguousarray(pts[order]),
         binned_inv_sigma2=np.ascontiguousarray(1.0 / sig[order] ** 2), band=band, rho=float(rho), tree=tree,
-        cls_origin=np.ascontiguousarray(origins, dtype=np.float64), cls_cell=np.asarray(cells, dtype=np.float64),
-        cls_dims=np.ascontiguousarray(dims, dtype=np.int64), cls_offset=np.asarray(offsets, dtype=np.int64),
+        cls_origin=origins, cls_cell=cells, cls_dims=dims, cls_offset=offsets,
         cls_sigma=np.asarray(widths, dtype=np.float64), start=start,
     )
 
@@ -172,50 +170,55 @@ def field_weights(points, grid, *, neighbors=None, tree=None) -> SampleWeights:
     return sample_weights(pts, sigma, float(info["band"]), rho=DENSITY_RADIUS * spacing, tree=tree)
 
 
-def nearest_samples(vertices, weights: SampleWeights) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """``(index, distance, count)``: each vertex's nearest sample, the distance to it, and the samples
-    within ``weights.rho`` of it.  Searched in the weights' cells (a vertex farther than the band
-    from every sample: in a tree of the samples)."""
+def nearest_samples(vertices, weights: SampleWeights, *, count: bool = True
+                    ) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
+    """``(index, distance, count)``: each vertex's nearest sample, the distance to it, and (with
+    ``count``) the samples within ``weights.rho`` of it.  Searched in the weights' cells (a vertex
+    farther than the band from every sample: in a tree of the samples)."""
     from scipy.spatial import cKDTree
 
     v = np.ascontiguousarray(vertices, dtype=np.float64)
     near = np.empty(len(v), np.int64)
     d2 = np.empty(len(v), np.float64)
-    count = np.zeros(len(v), np.int64)
+    n_near = np.zeros(len(v), np.int64)
     if len(v):
-        _k.nearest_and_count(v, weights.binned_points, weights.band, weights.rho, weights.cls_origin,
-                             weights.cls_cell, weights.cls_dims, weights.cls_offset, weights.start, near, d2, count)
+        # most vertices lie within a sampling spacing of a sample: search that far first
+        _k.nearest_and_count(v, weights.binned_points, weights.band, float(weights.sigma.min()),
+                             weights.rho if count else 0.0, weights.cls_origin, weights.cls_cell,
+                             weights.cls_dims, weights.cls_offset, weights.start, near, d2, n_near)
     far = near < 0
     index = weights.order[np.maximum(near, 0)]
     dist = np.sqrt(d2)
     if far.any():
         tree = weights.tree if weights.tree is not None else cKDTree(weights.points)
         dist[far], index[far] = tree.query(v[far], workers=-1)
-    return index, dist, count
+    return index, dist, (n_near if count else None)
 
 
-def blend_samples(vertices, weights: SampleWeights, values, nearest=None) -> np.ndarray:
-    """(V, C) float64: the weighted mean of per-sample ``values`` (N, C) at each vertex; a vertex
-    farther than the band from every sample takes its nearest sample's values.  ``nearest`` is
-    :func:`nearest_samples`' result when the caller has it."""
+def blend_samples(vertices, weights: SampleWeights, values, nearest=None) -> tuple[np.ndarray, np.ndarray]:
+    """``(mean, count)``: the weighted mean (V, C) float64 of per-sample ``values`` (N, C) at each
+    vertex (a vertex farther than the band from every sample takes its nearest sample's values),
+    and the samples within ``weights.rho`` (V,) int64.  ``nearest``: :func:`nearest_samples`'
+    ``(index, distance)`` when the caller has them."""
     v = np.ascontiguousarray(vertices, dtype=np.float64)
     vals = np.ascontiguousarray(values, dtype=np.float64)
     if vals.ndim != 2 or vals.shape[0] != len(weights.points):
         raise InvalidInputError(f"blend_samples: values must be ({len(weights.points)}, C), got {vals.shape}")
-    index, dist, _ = nearest if nearest is not None else nearest_samples(v, weights)
+    index, dist = (nearest if nearest is not None else nearest_samples(v, weights, count=False))[:2]
     out = vals[index]  # kept where no sample lies within the band
+    count = np.zeros(len(v), np.int64)
     if len(v):
         far = dist > weights.band
         _k.gaussian_blend(v, weights.binned_points, weights.binned_inv_sigma2, np.ascontiguousarray(vals[weights.order]),
                           np.where(far, -1, weights.rank[index]), np.ascontiguousarray(dist * dist), weights.band,
-                          weights.cls_origin, weights.cls_cell, weights.cls_dims, weights.cls_offset,
-                          weights.cls_sigma, weights.start, out)
-    return out
+                          weights.rho, weights.cls_origin, weights.cls_cell, weights.cls_dims, weights.cls_offset,
+                          weights.cls_sigma, weights.start, out, count)
+    return out, count
 
 
 def vertex_colors(vertices, colors, weights: SampleWeights, nearest=None) -> np.ndarray:
     """(V, 3) float32 colours in 0..1: the samples' ``colors`` (N, 3) with the field's weights."""
-    mean = blend_samples(vertices, weights, colors, nearest)
+    mean, _ = blend_samples(vertices, weights, colors, nearest)
     return np.clip(mean, 0.0, 1.0).astype(np.float32)
 
 
@@ -260,7 +263,7 @@ def vertex_normals(mesh: Mesh, grid=None, *, weights: SampleWeights | None = Non
         n = gradient_normals(mesh, grid)
         source = "field gradient"
     elif weights is not None and sample_normals is not None:
-        mean = blend_samples(mesh.vertices, weights, sample_normals, nearest)
+        mean, _ = blend_samples(mesh.vertices, weights, sample_normals, nearest)
         n = _unit(mean)
         n[~(np.linalg.norm(n, axis=1) > 0)] = np.nan
         source = "weighted sample normals"
@@ -333,11 +336,12 @@ def compute_attributes(mesh: Mesh, points, grid, *, colors=None, sample_normals=
             spacing = float(grid.info["spacing"])
             weights = sample_weights(points, np.full(len(points), float(grid.info["sigma"])), float(grid.info["band"]),
                                      rho=DENSITY_RADIUS * spacing, tree=tree)
-        nearest = nearest_samples(mesh.vertices, weights)
+        nearest = nearest_samples(mesh.vertices, weights, count=not blend)  # the blend counts on its way
+        count = nearest[2]
     if blend:
         columns = ([np.asarray(colors, dtype=np.float64)] if want_colors else []) + \
                   ([np.asarray(sample_normals, dtype=np.float64)] if octree_normals else [])
-        mean = blend_samples(mesh.vertices, weights, np.hstack(columns), nearest)
+        mean, count = blend_samples(mesh.vertices, weights, np.hstack(columns), nearest)
         if want_colors:
             attrs["colors"] = np.clip(mean[:, :3], 0.0, 1.0).astype(np.float32)
     if normals:
@@ -351,7 +355,7 @@ def compute_attributes(mesh: Mesh, points, grid, *, colors=None, sample_normals=
         else:
             attrs["normals"], info["normals"] = vertex_normals(mesh, grid)
     if quality:
-        q = sample_quality(nearest[1], nearest[2], weights.rho)
+        q = sample_quality(nearest[1], count, weights.rho)
         attrs.update(q)
         info["density_radius"] = weights.rho
         for name, a in q.items():
