@@ -6,7 +6,7 @@ import argparse
 
 
 def add_pipeline_options(p: argparse.ArgumentParser) -> None:
-    """--config, --resolution | --voxel-size, --grid, --depth, --close-holes, --allow-outside-conf."""
+    """--config, --resolution | --voxel-size, --grid, --depth, --close-holes, --precision, --allow-outside-conf."""
     p.add_argument("--config", metavar="FILE", help="YAML preset (default: configs/default.yaml)")
     add_input_options(p)
     size = p.add_mutually_exclusive_group()
@@ -15,6 +15,8 @@ def add_pipeline_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--grid", choices=("regular", "octree"), help="sampling grid (default from the config: regular)")
     p.add_argument("--depth", type=int, metavar="D", help="octree depth: 2**D cells along the longest side")
     p.add_argument("--close-holes", action="store_true", help="seal data holes wider than the band (watertight mesh)")
+    p.add_argument("--precision", choices=("float32", "float64"),
+                   help="type of the written vertex positions (default from the config: float32)")
 
 
 def add_input_options(p: argparse.ArgumentParser) -> None:
@@ -46,4 +48,6 @@ def config_from_args(args: argparse.Namespace):
     overrides.update(input_overrides(args))
     if args.close_holes:
         overrides["sdf"] = {"close_holes": True}
+    if getattr(args, "precision", None) is not None:
+        overrides["output"] = {"precision": args.precision}
     return cfg.replace(source="command line", **overrides) if overrides else cfg
