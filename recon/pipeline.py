@@ -331,7 +331,9 @@ def reconstruct(
     Returns
     -------
     ReconResult
-        ``.mesh``, ``.grid`` (the sampled :class:`~recon.sdf.grid.SDFGrid`) and ``.report``.
+        ``.mesh`` (with its ``vertex_attributes``: colours, normals, qualities, as ``config.output``
+        asks; :mod:`recon.mesh.attributes`), ``.grid`` (the sampled :class:`~recon.sdf.grid.SDFGrid`)
+        and ``.report``.
     """
     try:
         return _reconstruct(source, output, config)

@@ -53,6 +53,13 @@ def format_reconstruct_summary(report: dict[str, Any]) -> str:
             f"  vs scikit-image: Hausdorff {v['hausdorff_voxels']:.3g} voxel, area difference "
             + (f"{100 * rel:.3g}%" if rel is not None else "n/a")
         )
+    a = mesh.get("attributes") or {}
+    if a.get("computed"):
+        line = f"  vertex attributes: {', '.join(a['computed'])}"
+        d = a.get("sample_distance")
+        if d and d.get("p95") is not None:
+            line += f"; sample distance p50 {d['p50']:.3g}, p95 {d['p95']:.3g}, max {d['max']:.3g}"
+        lines.append(line)
     for note in report.get("notes", []):
         lines.append(f"  note: {note}")
     if mesh.get("path"):
