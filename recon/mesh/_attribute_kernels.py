@@ -35,6 +35,42 @@ def _cell_range(x, r, o, c, n):
     return a, b
 
 
+@njit(cache=True, inline="always")
+def _class_cells(x, y, z, r, k, cls_origin, cls_cell, cls_dims):
+    """Cell index ranges ``i0, i1, j0, j1, k0, k1`` of class ``k`` meeting the box of radius ``r`` about (x, y, z)."""
+    cw = cls_cell[k]
+    i0, i1 = _cell_range(x, r, cls_origin[k, 0], cw, cls_dims[k, 0])
+    j0, j1 = _cell_range(y, r, cls_origin[k, 1], cw, cls_dims[k, 1])
+    k0, k1 = _cell_range(z, r, cls_origin[k, 2], cw, cls_dims[k, 2])
+    return i0, i1, j0, j1, k0, k1
+
+
+@njit(cache=True, inline="always")
+def _search(x, y, z, r, points, rho2, cls_origin, cls_cell, cls_dims, cls_offset, start, best, arg_best):
+    """The nearest sample in every class's cells within ``r`` (if nearer than ``best``), and how many lie
+    within ``sqrt(rho2)``: ``(best, arg_best, count)``."""
+    n_near = 0
+    for k in range(cls_cell.shape[0]):
+        ny = cls_dims[k, 1]
+        nz = cls_dims[k, 2]
+        i0, i1, j0, j1, k0, k1 = _class_cells(x, y, z, r, k, cls_origin, cls_cell, cls_dims)
+        for i in range(i0, i1 + 1):
+            for j in range(j0, j1 + 1):
+                base = cls_offset[k] + (i * ny + j) * nz
+                for kk in range(k0, k1 + 1):
+                    for s in range(start[base + kk], start[base + kk + 1]):
+                        dx = x - points[s, 0]
+                        dy = y - points[s, 1]
+                        dz = z - points[s, 2]
+                        d2 = dx * dx + dy * dy + dz * dz
+                        if d2 <= rho2:
+                            n_near += 1
+                        if d2 < best or (d2 == best and s < arg_best):
+                            best = d2
+                            arg_best = s
+    return best, arg_best, n_near
+
+
 @njit(cache=True, parallel=True)
 def nearest_and_count(vertices, points, band, reach, rho, cls_origin, cls_cell, cls_dims, cls_offset, start,
                       nearest, nearest_d2, count):
@@ -58,59 +94,17 @@ def nearest_and_count(vertices, points, band, reach, rho, cls_origin, cls_cell, 
         Squared distance to it (inf where none).
     count : (V,) int64, out
     """
-    rho2 = rho * rho
     band2 = band * band
     sure = min(max(reach, rho), band)
     for v in prange(vertices.shape[0]):
         x = vertices[v, 0]
         y = vertices[v, 1]
         z = vertices[v, 2]
-        best = np.inf
-        arg_best = -1
-        n_near = 0
-        r = sure
-        for k in range(cls_cell.shape[0]):
-            cw = cls_cell[k]
-            ny = cls_dims[k, 1]
-            nz = cls_dims[k, 2]
-            i0, i1 = _cell_range(x, r, cls_origin[k, 0], cw, cls_dims[k, 0])
-            j0, j1 = _cell_range(y, r, cls_origin[k, 1], cw, ny)
-            k0, k1 = _cell_range(z, r, cls_origin[k, 2], cw, nz)
-            for i in range(i0, i1 + 1):
-                for j in range(j0, j1 + 1):
-                    base = cls_offset[k] + (i * ny + j) * nz
-                    for kk in range(k0, k1 + 1):
-                        for s in range(start[base + kk], start[base + kk + 1]):
-                            dx = x - points[s, 0]
-                            dy = y - points[s, 1]
-                            dz = z - points[s, 2]
-                            d2 = dx * dx + dy * dy + dz * dz
-                            if d2 <= rho2:
-                                n_near += 1
-                            if d2 < best or (d2 == best and s < arg_best):
-                                best = d2
-                                arg_best = s
+        best, arg_best, n_near = _search(x, y, z, sure, points, rho * rho, cls_origin, cls_cell, cls_dims,
+                                         cls_offset, start, np.inf, -1)
         if not best <= sure * sure:  # the nearest may lie beyond the cells searched: search to it
-            r = min(math.sqrt(best), band)
-            for k in range(cls_cell.shape[0]):
-                cw = cls_cell[k]
-                ny = cls_dims[k, 1]
-                nz = cls_dims[k, 2]
-                i0, i1 = _cell_range(x, r, cls_origin[k, 0], cw, cls_dims[k, 0])
-                j0, j1 = _cell_range(y, r, cls_origin[k, 1], cw, ny)
-                k0, k1 = _cell_range(z, r, cls_origin[k, 2], cw, nz)
-                for i in range(i0, i1 + 1):
-                    for j in range(j0, j1 + 1):
-                        base = cls_offset[k] + (i * ny + j) * nz
-                        for kk in range(k0, k1 + 1):
-                            for s in range(start[base + kk], start[base + kk + 1]):
-                                dx = x - points[s, 0]
-                                dy = y - points[s, 1]
-                                dz = z - points[s, 2]
-                                d2 = dx * dx + dy * dy + dz * dz
-                                if d2 < best or (d2 == best and s < arg_best):
-                                    best = d2
-                                    arg_best = s
+            best, arg_best, _ = _search(x, y, z, min(math.sqrt(best), band), points, -1.0, cls_origin, cls_cell,
+                                        cls_dims, cls_offset, start, best, arg_best)
         if best > band2:
             best = np.inf
             arg_best = -1
@@ -165,12 +159,9 @@ def gaussian_blend(vertices, points, inv_sigma2, values, nearest, nearest_d2, ba
         n_near = 0
         for k in range(cls_cell.shape[0]):
             r = min(max(math.sqrt(_WEIGHT_CUTOFF + ref) * cls_sigma[k], rho), band)
-            cw = cls_cell[k]
             ny = cls_dims[k, 1]
             nz = cls_dims[k, 2]
-            i0, i1 = _cell_range(x, r, cls_origin[k, 0], cw, cls_dims[k, 0])
-            j0, j1 = _cell_range(y, r, cls_origin[k, 1], cw, ny)
-            k0, k1 = _cell_range(z, r, cls_origin[k, 2], cw, nz)
+            i0, i1, j0, j1, k0, k1 = _class_cells(x, y, z, r, k, cls_origin, cls_cell, cls_dims)
             for i in range(i0, i1 + 1):
                 for j in range(j0, j1 + 1):
                     base = cls_offset[k] + (i * ny + j) * nz
