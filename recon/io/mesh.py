@@ -255,7 +255,12 @@ def _ply_attributes(columns: dict, properties: list) -> dict:
         out["colors"] = c / float(np.iinfo(kind).max) if np.dtype(kind).kind in "ui" else c
     for name, code in properties:
         if name not in _PLY_SKIP and name not in out:
-            out[name] = np.asarray(columns[name]).astype(np.dtype(code).newbyteorder("="))
+            col = np.asarray(columns[name])
+            with np.errstate(invalid="ignore", over="ignore"):
+                a = col.astype(np.dtype(code).newbyteorder("="))
+            if a.dtype.kind in "iu" and col.dtype.kind == "f" and not np.array_equal(a, col):
+                continue  # an ascii value its declared integer type cannot hold: not an attribute we can give
+            out[name] = a
     return out
 
 

@@ -280,3 +280,13 @@ def test_cli_precision_option(tmp_path):
     bad = subprocess.run(cmd[:-3] + ["--precision", "half"], cwd=ROOT, capture_output=True, text=True,
                          timeout=300, env={"PYTHONPATH": str(ROOT), "PATH": "/usr/bin:/bin"})
     assert bad.returncode == 2 and "precision" in bad.stderr
+
+
+def test_regression_ascii_ply_attribute_out_of_its_type_is_left_out(tmp_path):
+    p = tmp_path / "q.ply"
+    p.write_text("ply\nformat ascii 1.0\nelement vertex 3\nproperty float x\nproperty float y\nproperty float z\n"
+                 "property uchar q\nproperty int s\nelement face 1\nproperty list uchar int vertex_indices\n"
+                 "end_header\n0 0 0 300 1\n1 0 0 2 2\n0 1 0 3 3\n3 0 1 2\n")
+    mesh, attrs = read_mesh_and_attributes(p)  # 300 is no uchar: that property is not returned, wrapped
+    assert mesh.n_faces == 1 and "q" not in attrs
+    np.testing.assert_array_equal(attrs["s"], [1, 2, 3])
