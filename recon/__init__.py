@@ -3,7 +3,8 @@
 The pipeline, one function per stage::
 
     read_points -> clean_points -> estimate_normals -> orient_normals
-      -> sample_sdf -> marching_cubes -> analyze_mesh -> write_mesh
+      -> sample_sdf -> marching_cubes -> trim_unsupported -> compute_attributes
+      -> analyze_mesh -> write_mesh
 
 Public names are imported lazily so that ``import recon`` stays cheap (open3d,
 numba kernels and friends load only when a stage that needs them is used).
@@ -131,6 +132,7 @@ _EXPORTS = {
     "sample_sdf_octree": "recon.sdf.octree",
     "marching_cubes_octree": "recon.extract.octree",
     "trim_unsupported": "recon.mesh.trim",
+    "compute_attributes": "recon.mesh.attributes",
     "reconstruct": "recon.pipeline",
     "InvalidInputError": "recon.errors",
     "ReconIOError": "recon.errors",
