@@ -55,12 +55,17 @@ def _render_vtk(mesh: Mesh, size: tuple[int, int]) -> np.ndarray:
     faces = np.asarray(mesh.faces, dtype=np.int64)
     cells = np.hstack([np.full((len(faces), 1), 3, dtype=np.int64), faces]).ravel()
     poly = pv.PolyData(np.asarray(mesh.vertices, dtype=np.float64), cells)
+    colours = _vertex_colours(mesh)
+    paint = {"color": _SURFACE}
+    if colours is not None:  # the scan's colours
+        poly.point_data["RGB"] = colours
+        paint = {"scalars": "RGB", "rgb": True}
     plotter = pv.Plotter(off_screen=True, window_size=list(size))
     try:
         plotter.set_background(_BACKGROUND)
         plotter.add_mesh(
             poly,
-            color=_SURFACE,
+            **paint,
             show_edges=mesh.n_faces <= _MAX_EDGE_FACES,
             edge_color=_EDGES,
             line_width=0.5,
@@ -79,6 +84,14 @@ def _render_vtk(mesh: Mesh, size: tuple[int, int]) -> np.ndarray:
         plotter.close()
 
 
+def _vertex_colours(mesh: Mesh) -> np.ndarray | None:
+    """(V, 3) uint8 of the mesh's ``colors`` vertex attribute, or None."""
+    c = mesh.vertex_attributes.get("colors")
+    if c is None:
+        return None
+    return np.rint(np.clip(np.nan_to_num(np.asarray(c, dtype=np.float64)), 0.0, 1.0) * 255).astype(np.uint8)
+
+
 def _render_matplotlib(mesh: Mesh, size: tuple[int, int]) -> np.ndarray:
     import matplotlib
 
@@ -91,8 +104,11 @@ def _render_matplotlib(mesh: Mesh, size: tuple[int, int]) -> np.ndarray:
     canvas = FigureCanvasAgg(fig)
     ax = fig.add_axes((0, 0, 1, 1), projection="3d")
     v = np.asarray(mesh.vertices, dtype=np.float64)
-    ax.plot_trisurf(v[:, 0], v[:, 1], np.asarray(mesh.faces), v[:, 2], color=_SURFACE, linewidth=0.1,
-                    edgecolor=_EDGES if mesh.n_faces <= _MAX_EDGE_FACES else None, shade=True)
+    surf = ax.plot_trisurf(v[:, 0], v[:, 1], np.asarray(mesh.faces), v[:, 2], color=_SURFACE, linewidth=0.1,
+                           edgecolor=_EDGES if mesh.n_faces <= _MAX_EDGE_FACES else None, shade=True)
+    colours = _vertex_colours(mesh)
+    if colours is not None:  # each face the mean of its corners' colours
+        surf.set_facecolor(colours[np.asarray(mesh.faces)].mean(axis=1) / 255.0)
     lo, hi = v.min(axis=0), v.max(axis=0)
     half = max(float(np.max(hi - lo)) / 2.0, 1e-12)
     mid = (lo + hi) / 2.0
@@ -112,7 +128,8 @@ def render_mesh_png(mesh: Mesh, path: str | Path, size: int | tuple[int, int] = 
     Parameters
     ----------
     mesh : Mesh
-        ``vertices`` (V, 3) float, ``faces`` (F, 3) int; F must be at least 1.
+        ``vertices`` (V, 3) float, ``faces`` (F, 3) int; F must be at least 1.  Painted with its
+        ``colors`` vertex attribute when it has one, else in a fixed blue-grey.
     path : str or Path
         The PNG to write (its folder is created).
     size : int or (int, int), default: (256, 256)
