@@ -199,3 +199,21 @@ def test_attributes_off_and_colourless_inputs():
     res = reconstruct(PointCloud(points=p, normals=n, colors=_half_coloured(p)), None, config=off)
     assert res.mesh.vertex_attributes == {} and res.report["mesh"]["attributes"] == {"computed": []}
     assert "attributes" not in res.report["timings"]
+
+
+def test_thumbnail_is_painted_with_the_vertex_colours(tmp_path):
+    from PIL import Image
+
+    from recon.report.render import render_mesh_png
+    from tests.mesh_fixtures import FIXTURES
+
+    m = FIXTURES["sphere"]()
+    red = m.with_attributes(colors=np.tile([0.9, 0.1, 0.1], (m.n_vertices, 1)))
+    def red_share(mesh, name):
+        render_mesh_png(mesh, tmp_path / name, size=96)
+        rgb = np.asarray(Image.open(tmp_path / name).convert("RGB")).reshape(-1, 3).astype(int)
+        painted = rgb[np.abs(rgb - 255).sum(axis=1) > 30]  # not the white background (edges are grey)
+        return (painted[:, 0] > painted[:, 2] + 40).mean()
+
+    assert red_share(red, "red.png") > 0.3
+    assert red_share(m, "plain.png") < 0.05
