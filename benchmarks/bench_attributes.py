@@ -10,7 +10,8 @@ process, alternated, after one warm-up run each; the figures are medians over ``
 
 * ``attributes``: the pipeline's own timing of the attributes stage (colours, normals, quality);
 * ``write``: the mesh writing (the attributes add 23 bytes per vertex to the PLY);
-* the whole run's time with attributes on over off.
+* the whole run's time with attributes on over off, wall-clock and CPU time of the process (all
+  threads: steadier than the wall-clock on a loaded machine).
 
 The issue's budget: the attribute steps add at most 10 % to the run (``attributes`` plus the extra
 ``write`` time over the run without them).  Times are wall-clock on a shared, noisy machine:
@@ -67,11 +68,11 @@ def main(argv=None) -> int:
         for i in range(args.repeat + 1):  # the first round warms the kernels and caches
             for name, cfg in settings.items():
                 out = Path(tmp) / f"{name}.ply"
-                t0 = time.perf_counter()
+                t0, c0 = time.perf_counter(), time.process_time()
                 report = reconstruct(cloud, out, config=cfg).report
-                wall = time.perf_counter() - t0
+                wall, cpu = time.perf_counter() - t0, time.process_time() - c0
                 if i:
-                    runs[name].append({"wall": wall, "size": out.stat().st_size, **report["timings"]})
+                    runs[name].append({"wall": wall, "cpu": cpu, "size": out.stat().st_size, **report["timings"]})
     med = {name: {k: statistics.median(r.get(k, 0.0) for r in rs) for k in rs[0]} for name, rs in runs.items()}
     on, off = med["on"], med["off"]
     added = on.get("attributes", 0.0) + max(0.0, on["write"] - off["write"])
@@ -83,7 +84,8 @@ def main(argv=None) -> int:
                                                        "attributes", "write") if k in m)
         print(f"  attributes {name:3s}: {m['wall']:.2f} s ({stages}); PLY {m['size'] / 2**20:.1f} MiB")
     print(f"  attribute steps: {added:.3f} s = {added / off['wall']:.1%} of the run without them "
-          f"(budget 10%); whole run on/off: {on['wall'] / off['wall']:.3f}x")
+          f"(budget 10%); whole run on/off: {on['wall'] / off['wall']:.3f}x wall-clock, "
+          f"{on['cpu'] / off['cpu']:.3f}x CPU time ({off['cpu']:.1f} s / {on['cpu']:.1f} s)")
     return 0
 
 
