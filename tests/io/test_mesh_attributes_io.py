@@ -242,12 +242,12 @@ def test_coloured_inputs_give_coloured_meshes(tmp_path, name, write):
     np.testing.assert_allclose(attrs["colors"], np.rint(res.mesh.vertex_attributes["colors"] * 255) / 255, atol=1e-9)
 
 
-def test_float_ply_colours_in_0_255_are_scaled(tmp_path):
+def test_regression_float_ply_colours_in_0_255_are_scaled(tmp_path):
     p, _, c8 = _coloured_sphere(500)
-    _write_ply(tmp_path / "f.ply", p, c8.astype(np.float64) * 255.0 / 255.0 * 1.0, "float")  # 0..1 floats
+    _write_ply(tmp_path / "f.ply", p, c8, "float")  # float channels in 0..1 (the writer divides by 255)
     np.testing.assert_allclose(read_points(tmp_path / "f.ply").colors, c8 / 255.0, atol=1e-6)
     rec_path = tmp_path / "g.ply"
-    _write_ply(rec_path, p, c8.astype(np.float64) * 255.0, "float")  # 0..255 stored as floats
+    _write_ply(rec_path, p, c8.astype(np.float64) * 255.0, "float")  # float channels in 0..255
     np.testing.assert_allclose(read_points(rec_path).colors, c8 / 255.0, atol=1e-6)
 
 
