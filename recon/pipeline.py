@@ -503,8 +503,13 @@ def _reconstruct(source, output, config) -> ReconResult:
             "the other side of its lid): the mesh is closed, but the lid is a guess there and may add spurious "
             "pieces along the data (see topology.components and genus)"
         )
+    precision = _written_precision(cfg.output.precision, mesh, h)
     if output is not None:
         notes.extend(_unwritten_note(output, mesh))
+        if precision != cfg.output.precision:
+            notes.append(
+                f"positions written as float64: float32 steps at coordinates up to {np.abs(mesh.vertices).max():.6g} "
+                f"exceed {FLOAT32_VOXEL_SHARE:g} of the voxel ({h:.3g}); output.precision: float64 asks for it outright")
     if topology is not None and topology.get("boundary_edges", 0) > 0:
         notes.append(
             f"the mesh is open: {topology['boundary_loops']} boundary loop(s) where the data has holes wider "
@@ -544,11 +549,12 @@ def _reconstruct(source, output, config) -> ReconResult:
         report["timings"] = {**timer.timings, "total": timer.total()}
         report["peak_memory_mb"] = peak_memory_mb()
     else:
-        _write_outputs(output, mesh, report, cfg, timer)
+        _write_outputs(output, mesh, report, cfg, timer, precision)
     return ReconResult(mesh=mesh, grid=grid, report=report, normals=normals)
 
 
-def _write_outputs(output: Path, mesh: Mesh, report: dict[str, Any], cfg: PipelineConfig, timer: _Timer) -> None:
+def _write_outputs(output: Path, mesh: Mesh, report: dict[str, Any], cfg: PipelineConfig, timer: _Timer,
+                   precision: str) -> None:
     """Write the mesh and its report as one set (:func:`recon.io._atomic.atomic_file_set`): an
     interrupt leaves the previous pair or the new one, never a mesh without its report."""
     from recon.errors import ReconIOError
@@ -560,7 +566,7 @@ def _write_outputs(output: Path, mesh: Mesh, report: dict[str, Any], cfg: Pipeli
     with atomic_file_set(targets) as tmps:
         with timer.stage("write"):
             try:
-                write_mesh(tmps[0], mesh, precision=cfg.output.precision)
+                write_mesh(tmps[0], mesh, precision=precision)
             except ReconIOError as exc:  # name the file the user asked for, not our temporary
                 raise ReconIOError(str(exc).replace(str(tmps[0]), str(output))) from None
         report["mesh"]["path"] = str(output)
@@ -570,6 +576,19 @@ def _write_outputs(output: Path, mesh: Mesh, report: dict[str, Any], cfg: Pipeli
         report["peak_memory_mb"] = peak_memory_mb()
         if cfg.output.write_report:
             tmps[1].write_text(to_json(report), encoding="utf-8")
+
+
+FLOAT32_VOXEL_SHARE = 1e-3
+"""float32 positions are written only while their rounding step stays below this share of the voxel."""
+
+
+def _written_precision(asked: str, mesh: Mesh, h: float) -> str:
+    """``asked``, or float64 where float32 would round the positions by more than a thousandth of a
+    voxel (georeferenced coordinates: at 5e6, float32 steps are 0.5)."""
+    if asked != "float32" or mesh.n_vertices == 0:
+        return asked
+    step = float(np.spacing(np.float32(np.abs(mesh.vertices).max())))
+    return "float64" if step > FLOAT32_VOXEL_SHARE * h else asked
 
 
 def _unwritten_note(output: Path, mesh: Mesh) -> list[str]:

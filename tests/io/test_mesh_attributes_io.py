@@ -290,3 +290,16 @@ def test_regression_ascii_ply_attribute_out_of_its_type_is_left_out(tmp_path):
     mesh, attrs = read_mesh_and_attributes(p)  # 300 is no uchar: that property is not returned, wrapped
     assert mesh.n_faces == 1 and "q" not in attrs
     np.testing.assert_array_equal(attrs["s"], [1, 2, 3])
+
+
+def test_regression_float32_would_round_georeferenced_positions(tmp_path):
+    """A mesh far from the origin (UTM-like coordinates) is written in float64 whatever output.precision
+    asks, with a note, where float32 would round its positions by more than a thousandth of a voxel."""
+    p, n = synthetic.sample_surface(synthetic.Sphere(), 6000, seed=10)
+    far = p + [500000.0, 5000000.0, 100.0]
+    res = reconstruct(PointCloud(points=far, normals=n), tmp_path / "utm.ply", config=FAST)
+    assert b"property double x" in (tmp_path / "utm.ply").read_bytes()[:300]
+    assert any(x.startswith("positions written as float64") for x in res.report["notes"])
+    res = reconstruct(PointCloud(points=p, normals=n), tmp_path / "near.ply", config=FAST)
+    assert b"property float x" in (tmp_path / "near.ply").read_bytes()[:300]
+    assert not any(x.startswith("positions written as float64") for x in res.report["notes"])
