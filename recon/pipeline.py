@@ -4,7 +4,7 @@
 
     read_points -> clean_points -> estimate_normals -> orient_normals
       -> sample_sdf -> marching_cubes (+ scikit-image cross-check) -> trim_unsupported
-      -> analyze_mesh -> write_mesh
+      -> compute_attributes (colours, normals, quality) -> analyze_mesh -> write_mesh
 
 and assembles the run report (a JSON-ready dict whose keys are documented in
 the README, section "The run report").
@@ -331,7 +331,9 @@ def reconstruct(
     Returns
     -------
     ReconResult
-        ``.mesh``, ``.grid`` (the sampled :class:`~recon.sdf.grid.SDFGrid`) and ``.report``.
+        ``.mesh`` (with its ``vertex_attributes``: colours, normals, qualities, as ``config.output``
+        asks; :mod:`recon.mesh.attributes`), ``.grid`` (the sampled :class:`~recon.sdf.grid.SDFGrid`)
+        and ``.report``.
     """
     try:
         return _reconstruct(source, output, config)
@@ -399,6 +401,7 @@ def _reconstruct(source, output, config) -> ReconResult:
     if octree and g.voxel_size is not None:
         raise InvalidInputError("grid.voxel_size cannot be used with grid.kind 'octree'; give grid.depth")
     parts = cloud_parts(cloud.points, neighbors)  # before sampling: its memory is then resident, not extra
+    knn = neighbors  # the attributes' Gaussian widths come from it, whatever the sampler takes
     if neighbors is not None and neighbors.shape[1] <= s.k:
         neighbors = None  # normals.k < sdf.k: too few for the spacing, which then searches its own
     with timer.stage("sdf"):
@@ -461,13 +464,19 @@ def _reconstruct(source, output, config) -> ReconResult:
 
     trim_info: dict[str, Any] = {"enabled": cfg.trim.enabled, "faces_removed": 0, "faces_clipped": 0,
                                  "vertices_split": 0, "fragments_removed": 0, "fragment_faces_removed": 0}
+    oc = cfg.output
+    want_colors = oc.colors and cloud.colors is not None
+    tree = None  # one tree of the samples serves the trim and the attributes
     if cfg.trim.enabled:
+        from scipy.spatial import cKDTree
+
         from recon.mesh.trim import trim_unsupported
 
         with timer.stage("trim"):
             spacing = float(grid.info.get("spacing", h))
+            tree = cKDTree(cloud.points)
             mesh, info = trim_unsupported(mesh, cloud.points, cfg.trim.radius * spacing,
-                                          min_fragment_area=cfg.trim.min_fragment_area * spacing**2)
+                                          min_fragment_area=cfg.trim.min_fragment_area * spacing**2, tree=tree)
             trim_info.update(info)
     trim_info.update(parts_info)
 
@@ -478,6 +487,7 @@ def _reconstruct(source, output, config) -> ReconResult:
         with timer.stage("validate"):
             observed = vertex_observed(mesh.vertices, grid)
             lids = lid_report(mesh, observed, h)
+        mesh = mesh.with_attributes(observed=observed.astype(np.uint8))
         if lids["filled_area_share"] > 0:
             notes.append(
                 f"close_holes: {lids['filled_area_share']:.1%} of the surface is lid where no scan saw it "
@@ -487,6 +497,15 @@ def _reconstruct(source, output, config) -> ReconResult:
         if n_parts:
             notes.append(f"close_holes: {n_parts} piece(s) under {s.min_part_share:.1%} of the area were dropped "
                          "(closed blobs around stray samples)")
+
+    attributes_info: dict[str, Any] = {"computed": []}
+    if want_colors or oc.normals or oc.quality:
+        from recon.mesh.attributes import compute_attributes
+
+        with timer.stage("attributes"):
+            mesh, attributes_info = compute_attributes(
+                mesh, cloud.points, grid, colors=cloud.colors if want_colors else None, sample_normals=normals,
+                normals=oc.normals, quality=oc.quality, neighbors=knn, tree=tree)
 
     topology: dict[str, Any] | None = None
     with timer.stage("validate"):
@@ -506,6 +525,13 @@ def _reconstruct(source, output, config) -> ReconResult:
             f"the file's normals are not consistently oriented ({normals_info['file_normals_conflicting_share']:.0%} "
             "of neighbour pairs disagree): they were oriented anew by propagation"
         )
+    precision = _written_precision(cfg.output.precision, mesh, h)
+    if output is not None:
+        notes.extend(_unwritten_note(output, mesh))
+        if precision != cfg.output.precision:
+            notes.append(
+                f"positions written as float64: float32 steps at coordinates up to {np.abs(mesh.vertices).max():.6g} "
+                f"exceed {FLOAT32_VOXEL_SHARE:g} of the voxel ({h:.3g}); output.precision: float64 asks for it outright")
     if topology is not None and topology.get("boundary_edges", 0) > 0:
         notes.append(
             f"the mesh is open: {topology['boundary_loops']} boundary loop(s) where the data has holes wider "
@@ -533,7 +559,8 @@ def _reconstruct(source, output, config) -> ReconResult:
             "points_evaluated": int(grid.info.get("points_evaluated", -1)),
             **{k: v for k, v in grid.info.items() if k != "points_evaluated"},
         },
-        "mesh": {"vertices": mesh.n_vertices, "faces": mesh.n_faces, "path": None, "trim": trim_info},
+        "mesh": {"vertices": mesh.n_vertices, "faces": mesh.n_faces, "path": None, "trim": trim_info,
+                 "attributes": attributes_info},
         "topology": topology,
         "lids": lids,
         "validation": validation,
@@ -545,11 +572,12 @@ def _reconstruct(source, output, config) -> ReconResult:
         report["timings"] = {**timer.timings, "total": timer.total()}
         report["peak_memory_mb"] = peak_memory_mb()
     else:
-        _write_outputs(output, mesh, report, cfg, timer)
+        _write_outputs(output, mesh, report, cfg, timer, precision)
     return ReconResult(mesh=mesh, grid=grid, report=report, normals=normals)
 
 
-def _write_outputs(output: Path, mesh: Mesh, report: dict[str, Any], cfg: PipelineConfig, timer: _Timer) -> None:
+def _write_outputs(output: Path, mesh: Mesh, report: dict[str, Any], cfg: PipelineConfig, timer: _Timer,
+                   precision: str) -> None:
     """Write the mesh and its report as one set (:func:`recon.io._atomic.atomic_file_set`): an
     interrupt leaves the previous pair or the new one, never a mesh without its report."""
     from recon.errors import ReconIOError
@@ -561,7 +589,7 @@ def _write_outputs(output: Path, mesh: Mesh, report: dict[str, Any], cfg: Pipeli
     with atomic_file_set(targets) as tmps:
         with timer.stage("write"):
             try:
-                write_mesh(tmps[0], mesh)
+                write_mesh(tmps[0], mesh, precision=precision)
             except ReconIOError as exc:  # name the file the user asked for, not our temporary
                 raise ReconIOError(str(exc).replace(str(tmps[0]), str(output))) from None
         report["mesh"]["path"] = str(output)
@@ -571,6 +599,31 @@ def _write_outputs(output: Path, mesh: Mesh, report: dict[str, Any], cfg: Pipeli
         report["peak_memory_mb"] = peak_memory_mb()
         if cfg.output.write_report:
             tmps[1].write_text(to_json(report), encoding="utf-8")
+
+
+FLOAT32_VOXEL_SHARE = 1e-3
+"""float32 positions are written only while their rounding step stays below this share of the voxel."""
+
+
+def _written_precision(asked: str, mesh: Mesh, h: float) -> str:
+    """``asked``, or float64 where float32 would round the positions by more than a thousandth of a
+    voxel (georeferenced coordinates: at 5e6, float32 steps are 0.5)."""
+    if asked != "float32" or mesh.n_vertices == 0:
+        return asked
+    step = float(np.spacing(np.float32(np.abs(mesh.vertices).max())))
+    return "float64" if step > FLOAT32_VOXEL_SHARE * h else asked
+
+
+def _unwritten_note(output: Path, mesh: Mesh) -> list[str]:
+    """The note (or none) that the output's format cannot hold some of the mesh's vertex attributes."""
+    from recon.io.mesh import unwritable_attributes
+
+    lost = unwritable_attributes(output, mesh)
+    if not lost:
+        return []
+    kind = output.suffix.lower()[1:].upper()
+    what = {"STL": "vertex attributes", "OBJ": "per-vertex scalars", "OFF": "per-vertex scalars"}[kind]
+    return [f"{', '.join(lost)} not written: {kind} cannot hold {what}; write .ply to keep them"]
 
 
 def _dropped(clean_info: dict[str, Any]) -> int:

@@ -58,6 +58,13 @@ def format_reconstruct_summary(report: dict[str, Any]) -> str:
         lines.append(f"  tiles: {'x'.join(map(str, tl['tiles']))} on {tl['scheduler']} ({tl['workers']} worker(s)), "
                      f"peak memory per worker {tl.get('worker_peak_mb', 0):.0f} MiB"
                      + (" - unchanged, nothing to do" if tl.get("unchanged") else ""))
+    a = mesh.get("attributes") or {}
+    if a.get("computed"):
+        line = f"  vertex attributes: {', '.join(a['computed'])}"
+        d = a.get("sample_distance")
+        if d and d.get("p95") is not None:
+            line += f"; sample distance p50 {d['p50']:.3g}, p95 {d['p95']:.3g}, max {d['max']:.3g}"
+        lines.append(line)
     for note in report.get("notes", []):
         lines.append(f"  note: {note}")
     if mesh.get("path"):
