@@ -195,3 +195,19 @@ def test_bad_values_array_is_refused():
 
     with pytest.raises(InvalidInputError, match="float32"):
         fill.fill_undefined(np.zeros((4, 4, 4)), np.zeros(3), 1.0, 1.0, np.zeros((1, 3)), np.zeros((1, 3)), np.ones(1))
+
+
+def test_closed_ply_says_which_vertices_were_observed(tmp_path):
+    from recon.io.mesh import read_mesh_and_attributes
+
+    p, n = _sphere_with(CASES["small cap"], n=6000)
+    out = tmp_path / "closed.ply"
+    res = reconstruct(PointCloud(points=p, normals=n, source="<test>"), out,
+                      config=PipelineConfig().replace(grid={"resolution": 40}, sdf={"close_holes": True}))
+    mesh, attrs = read_mesh_and_attributes(out)
+    obs = attrs["observed"]
+    assert obs.dtype == np.uint8 and set(np.unique(obs)) == {0, 1}
+    assert np.array_equal(obs.astype(bool), vertex_observed(res.mesh.vertices, res.grid))
+    # the filled vertices are the lid: over the missing cap (z > 0.6), not elsewhere
+    assert (mesh.vertices[obs == 0, 2] > 0.5).all()
+    assert int((obs == 0).sum()) == res.report["lids"]["filled_vertices"]
