@@ -22,7 +22,7 @@ import numpy as np
 from recon.mesh.mesh import Mesh
 
 RIM_VOXELS = 4.0
-"""Lid edges within this many voxels of an observed vertex count as the rim."""
+"""Lid edges within this many voxels of an observed vertex (along the mesh) count as the rim."""
 
 
 def vertex_observed(vertices, grid) -> np.ndarray:
@@ -49,6 +49,22 @@ def vertex_observed(vertices, grid) -> np.ndarray:
         g = np.clip(g, 0, np.array(shape) - 1)
         out[off] = grid.evaluated_at((g[:, 0] * ny + g[:, 1]) * nz + g[:, 2])
     return out
+
+
+def _near_observed(f, observed, h1, h2, v, voxel_size) -> np.ndarray:
+    """(V,) bool: vertices within ``RIM_VOXELS`` voxels of an observed vertex along the mesh's edges
+    (rings grown over the edges, as many as ``RIM_VOXELS`` spans in median edge lengths)."""
+    a, b = f[:, [0, 1, 2]].reshape(-1), f[:, [1, 2, 0]].reshape(-1)
+    length = np.linalg.norm(v[a] - v[b], axis=1)
+    med = float(np.median(length)) if len(length) else voxel_size
+    rings = int(np.ceil(RIM_VOXELS * voxel_size / max(med, 1e-12 * voxel_size)))
+    near = observed.copy()
+    for _ in range(min(rings, 64)):
+        grow = near[a] & ~near[b]
+        if not grow.any():
+            break
+        near[b[grow]] = True
+    return near
 
 
 def _face_normals(v, f):
@@ -96,14 +112,8 @@ def lid_report(mesh: Mesh, observed, voxel_size: float) -> dict:
     both_lid = lid[fa] & lid[fb]
     both_data = ~lid[fa] & ~lid[fb]
     if both_lid.any():
-        from scipy.spatial import cKDTree
-
-        if observed.any():
-            # only whether it is within the rim's reach matters: bounded queries stay cheap far out
-            reach = cKDTree(v[observed]).query(v[f[fa[both_lid], 0]], distance_upper_bound=1.01 * RIM_VOXELS
-                                               * float(voxel_size))[0] / float(voxel_size)
-        else:
-            reach = np.full(int(both_lid.sum()), np.inf)
+        near = _near_observed(f, observed, h1, h2, v, float(voxel_size))
+        reach = np.where(near[f[fa[both_lid], 0]], 0.0, np.inf)
         inner = angle[both_lid][reach > RIM_VOXELS]
         rim = angle[both_lid][reach <= RIM_VOXELS]
         if len(inner):
