@@ -1,7 +1,13 @@
 """Marching cubes: recon against scikit-image (lewiner, lorensen) and VTK flying edges.
 
 Sphere and gyroid fields, float32, at each size; median of ``--repeats`` runs
-each, all in one run of this script, then the ratios.  VTK's vtkImageData is
+each, all in one run of this script, then the ratios.
+
+A second table is the band-limited case, the grids the pipeline makes: the same
+fields with NaN beyond ``--band`` voxels of the surface (the field's value over
+its gradient's bound).  recon extracts the NaN grid (its kept path) and the same
+grid with every NaN replaced by a large value of the field's sign (its unmasked
+path), VTK flying edges the latter; same triangles on the band's cells.  VTK's vtkImageData is
 built once per field outside the timing: only ``Update()`` is timed.  recon's
 numba kernels are compiled (warmed up) before timing.  Extra memory of recon is
 numpy's tracemalloc peak during the call (every large buffer recon allocates is
@@ -36,6 +42,21 @@ def make_field(name: str, n: int) -> np.ndarray:
                 np.sin(w * X) * np.cos(w * Y) + np.sin(w * Y) * np.cos(w * Z) + np.sin(w * Z) * np.cos(w * X)
             )
     return out
+
+
+def band_limit(vol: np.ndarray, name: str, band_voxels: float) -> tuple[np.ndarray, np.ndarray]:
+    """(NaN beyond the band, the same with NaN replaced by +-1e6 of the field's sign)."""
+    n = vol.shape[0]
+    h = 2.0 / (n - 1)
+    grad = 1.0 if name == "sphere" else 6 * np.pi * np.sqrt(2.0)  # bound of |grad| (gyroid: 6 pi sqrt 2)
+    limit = np.float32(band_voxels * h * grad)
+    banded = vol.copy()
+    filled = vol.copy()
+    for i in range(n):  # slice by slice: no full-size temporaries
+        out = np.abs(vol[i]) > limit
+        banded[i][out] = np.nan
+        filled[i][out] = np.where(vol[i][out] < 0, np.float32(-1e6), np.float32(1e6))
+    return banded, filled
 
 
 def median_time(fn, repeats: int) -> tuple[float, object]:
@@ -75,6 +96,7 @@ def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--sizes", default="128,256,512", help="comma-separated grid sizes (default 128,256,512)")
     ap.add_argument("--repeats", type=int, default=5, help="runs per timing, median reported (default 5)")
+    ap.add_argument("--band", type=float, default=3.0, help="band half-width in voxels of the band-limited table (default 3)")
     ap.add_argument("--skip-skimage-above", type=int, default=10**9, help="skip scikit-image above this size")
     args = ap.parse_args()
     sizes = [int(s) for s in args.sizes.split(",")]
@@ -121,6 +143,29 @@ def main() -> int:
             if vtk_faces != mesh.n_faces:
                 print(f"        (VTK made {vtk_faces} triangles)")
             del vol, mesh, _keep
+    print()
+    print(f"band-limited grids: NaN beyond {args.band:g} voxels of the surface; 'filled' = NaN replaced by +-1e6")
+    print(
+        f"{'field':7} {'n':>4} {'band %':>6} {'faces':>9} {'nan s':>7} {'filled s':>8} {'vtk_fe s':>8}"
+        f" {'nan/fill':>8} {'nan/vtk':>7}"
+    )
+    for n in sizes:
+        for name in ("sphere", "gyroid"):
+            banded, filled = band_limit(make_field(name, n), name, args.band)
+            finite = float(np.isfinite(banded).mean()) * 100
+            t_nan, mesh = median_time(lambda: marching_cubes(banded, 0.0), args.repeats)
+            t_fill, full = median_time(lambda: marching_cubes(filled, 0.0), args.repeats)
+            run_vtk, _keep = vtk_contour(filled)
+            run_vtk()
+            t_vtk, vtk_faces = median_time(run_vtk, args.repeats)
+            print(
+                f"{name:7} {n:4d} {finite:6.1f} {mesh.n_faces:9d} {t_nan:7.3f} {t_fill:8.3f} {t_vtk:8.3f}"
+                f" {t_nan / t_fill:8.2f} {t_nan / t_vtk:7.2f}",
+                flush=True,
+            )
+            if full.n_faces != mesh.n_faces or vtk_faces != mesh.n_faces:
+                print(f"        (filled: {full.n_faces} triangles, VTK: {vtk_faces})")
+            del banded, filled, mesh, full, _keep
     print("ratios: recon time / peer time (below 1: recon faster); extra = recon's peak allocation minus its output")
     print(f"load average at the end: {os.getloadavg()}")
     return 0

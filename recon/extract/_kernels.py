@@ -41,11 +41,6 @@ import numpy as np
 from numba import njit, prange
 
 
-@njit(cache=True, inline="always")
-def _inside(v, level):
-    return 1 if v < level else 0
-
-
 @njit(cache=True)
 def cell_case(values, level):
     """Configuration (0..255) of one cell from its 8 corner values, corner order of ``tables``."""
@@ -70,131 +65,6 @@ def emit_cell(case, ids, case_ntri, case_tris, faces, pos):
 
 
 @njit(cache=True, inline="always")
-def _kept_at(kept, i, j, k):
-    if i < 0 or j < 0 or k < 0 or i >= kept.shape[0] or j >= kept.shape[1] or k >= kept.shape[2]:
-        return 0
-    return kept[i, j, k]
-
-
-@njit(cache=True)
-def _nv_masked(kept, i, j, k, axis):
-    """Vertices of the crossing edge from point (i, j, k) along ``axis`` when cells may be dropped."""
-    # the four cells around the edge, indexed by their offset -1/0 along the two other axes
-    if axis == 0:
-        mm = _kept_at(kept, i, j - 1, k - 1)
-        pm = _kept_at(kept, i, j, k - 1)
-        mp = _kept_at(kept, i, j - 1, k)
-        pp = _kept_at(kept, i, j, k)
-    elif axis == 1:
-        mm = _kept_at(kept, i - 1, j, k - 1)
-        pm = _kept_at(kept, i, j, k - 1)
-        mp = _kept_at(kept, i - 1, j, k)
-        pp = _kept_at(kept, i, j, k)
-    else:
-        mm = _kept_at(kept, i - 1, j - 1, k)
-        pm = _kept_at(kept, i, j - 1, k)
-        mp = _kept_at(kept, i - 1, j, k)
-        pp = _kept_at(kept, i, j, k)
-    n = mm + pm + mp + pp
-    if n == 2 and ((mm and pp) or (pm and mp)):
-        return 2
-    return 1 if n > 0 else 0
-
-
-@njit(cache=True, inline="always")
-def _nv(cross, kept, use_kept, i, j, k, axis):
-    if cross == 0:
-        return 0
-    if not use_kept:
-        return 1
-    return _nv_masked(kept, i, j, k, axis)
-
-
-@njit(cache=True, parallel=True)
-def row_states(vol, level, nlt, sgt, snonfinite):
-    """Kept path, pass 0: per point row the number of inside points ``nlt`` (n0, n1);
-    per slice the number of values above the level ``sgt`` and of non-finite
-    values ``snonfinite`` (each (n0,)).  Branch-free so it vectorises."""
-    n0, n1, n2 = vol.shape
-    for ip in prange(n0):
-        i = np.int64(ip)
-        gt = 0
-        bad = 0
-        for j in range(n1):
-            lt = 0
-            for k in range(n2):
-                v = vol[i, j, k]
-                lt += v < level
-                gt += v > level
-                bad += not (v - v == 0)
-            nlt[i, j] = lt
-        sgt[i] = gt
-        snonfinite[i] = bad
-
-
-@njit(cache=True, inline="always")
-def _uniform(nlt, i, j, n2):
-    """0: row all outside, 1: all inside, 2: mixed."""
-    c = nlt[i, j]
-    return 0 if c == 0 else (1 if c == n2 else 2)
-
-
-@njit(cache=True, parallel=True)
-def count_rows(vol, level, kept, use_kept, case_ntri, nlt, vcount, tcount):
-    """Pass 1: vertices per (point row, axis) into ``vcount`` (n0, n1, 3) and
-    triangles per cell row into ``tcount`` (n0 - 1, n1 - 1).  Rows whose
-    neighbourhood :func:`row_states` found all inside or all outside are skipped."""
-    n0, n1, n2 = vol.shape
-    for ip in prange(n0):
-        i = np.int64(ip)
-        i1 = i + 1 if i + 1 < n0 else i
-        for j in range(n1):
-            j1 = j + 1 if j + 1 < n1 else j
-            cells = i + 1 < n0 and j + 1 < n1
-            st = _uniform(nlt, i, j, n2)
-            if (
-                st != 2
-                and _uniform(nlt, i1, j, n2) == st
-                and _uniform(nlt, i, j1, n2) == st
-                and _uniform(nlt, i1, j1, n2) == st
-            ):
-                vcount[i, j, 0] = 0
-                vcount[i, j, 1] = 0
-                vcount[i, j, 2] = 0
-                if cells:
-                    tcount[i, j] = 0
-                continue
-            c0 = 0
-            c1 = 0
-            c2 = 0
-            nt = 0
-            prev_col = 0
-            prev_b = 0
-            for k in range(n2):
-                b00 = _inside(vol[i, j, k], level)
-                b10 = _inside(vol[i1, j, k], level)
-                b01 = _inside(vol[i, j1, k], level)
-                b11 = _inside(vol[i1, j1, k], level)
-                c0 += _nv(b00 ^ b10, kept, use_kept, i, j, k, 0)
-                c1 += _nv(b00 ^ b01, kept, use_kept, i, j, k, 1)
-                col = b00 | (b10 << 1) | (b01 << 2) | (b11 << 3)
-                if k > 0:
-                    c2 += _nv(b00 ^ prev_b, kept, use_kept, i, j, k - 1, 2)
-                    if cells:
-                        case = prev_col | (col << 4)
-                        if case != 0 and case != 255:
-                            if not use_kept or kept[i, j, k - 1]:
-                                nt += case_ntri[case]
-                prev_col = col
-                prev_b = b00
-            vcount[i, j, 0] = c0
-            vcount[i, j, 1] = c1
-            vcount[i, j, 2] = c2
-            if cells:
-                tcount[i, j] = nt
-
-
-@njit(cache=True, inline="always")
 def _t(a, b, level):
     """Crossing parameter from value ``a`` (t = 0) to ``b`` (t = 1), in float64."""
     a = np.float64(a)
@@ -207,138 +77,33 @@ def _t(a, b, level):
     return min(max(t, 0.0), 1.0)
 
 
-@njit(cache=True, inline="always")
-def _put(verts, vid, nv, x, y, z):
-    for r in range(nv):
-        verts[vid + r, 0] = x
-        verts[vid + r, 1] = y
-        verts[vid + r, 2] = z
-
-
-@njit(cache=True, parallel=True)
-def emit_rows(vol, level, kept, use_kept, case_ntri, case_tris, vstart, tstart, spacing, origin, verts, faces):
-    """Pass 2: write every vertex (world coordinates, float64) and every triangle.
-
-    ``vstart`` (n0, n1, 3) and ``tstart`` (n0 - 1, n1 - 1) are exclusive prefix
-    sums of :func:`count_rows`'s counts."""
-    n0, n1, n2 = vol.shape
-    s0, s1, s2 = spacing[0], spacing[1], spacing[2]
-    o0, o1, o2 = origin[0], origin[1], origin[2]
-    vflat = vstart.ravel()
-    tflat = tstart.ravel()
-    n_vertices = verts.shape[0]
-    n_faces = faces.shape[0]
-    for ip in prange(n0):
-        i = np.int64(ip)
-        i1 = i + 1 if i + 1 < n0 else i
-        ids = np.empty(12, dtype=np.int64)
-        x_i = o0 + i * s0
-        for j in range(n1):
-            j1 = j + 1 if j + 1 < n1 else j
-            y_j = o1 + j * s1
-            # vertices owned by point row (i, j)
-            p0 = vstart[i, j, 0]
-            p1 = vstart[i, j, 1]
-            p2 = vstart[i, j, 2]
-            r = (i * n1 + j) * 3 + 3
-            row_end = vflat[r] if r < vflat.size else n_vertices
-            for k in range(n2 if row_end > p0 else 0):  # rows without vertices are skipped
-                a = vol[i, j, k]
-                ba = _inside(a, level)
-                z_k = o2 + k * s2
-                if i1 != i:
-                    b = vol[i1, j, k]
-                    nv = _nv(ba ^ _inside(b, level), kept, use_kept, i, j, k, 0)
-                    if nv:
-                        _put(verts, p0, nv, o0 + (i + _t(a, b, level)) * s0, y_j, z_k)
-                        p0 += nv
-                if j1 != j:
-                    b = vol[i, j1, k]
-                    nv = _nv(ba ^ _inside(b, level), kept, use_kept, i, j, k, 1)
-                    if nv:
-                        _put(verts, p1, nv, x_i, o1 + (j + _t(a, b, level)) * s1, z_k)
-                        p1 += nv
-                if k + 1 < n2:
-                    b = vol[i, j, k + 1]
-                    nv = _nv(ba ^ _inside(b, level), kept, use_kept, i, j, k, 2)
-                    if nv:
-                        _put(verts, p2, nv, x_i, y_j, o2 + (k + _t(a, b, level)) * s2)
-                        p2 += nv
-            if i1 == i or j1 == j:
-                continue
-            r = i * (n1 - 1) + j + 1
-            if (tflat[r] if r < tflat.size else n_faces) == tstart[i, j]:
-                continue  # no triangle in this cell row
-            # triangles of cell row (i, j): 8 id streams, (point row, axis)
-            q0 = vstart[i, j, 0]  # edges 0, 2
-            q1 = vstart[i, j1, 0]  # edges 1, 3
-            q2 = vstart[i, j, 1]  # edges 4, 6
-            q3 = vstart[i1, j, 1]  # edges 5, 7
-            q4 = vstart[i, j, 2]  # edge 8
-            q5 = vstart[i1, j, 2]  # edge 9
-            q6 = vstart[i, j1, 2]  # edge 10
-            q7 = vstart[i1, j1, 2]  # edge 11
-            pos = tstart[i, j]
-            b00 = _inside(vol[i, j, 0], level)
-            b10 = _inside(vol[i1, j, 0], level)
-            b01 = _inside(vol[i, j1, 0], level)
-            b11 = _inside(vol[i1, j1, 0], level)
-            for k in range(1, n2):
-                c00 = _inside(vol[i, j, k], level)
-                c10 = _inside(vol[i1, j, k], level)
-                c01 = _inside(vol[i, j1, k], level)
-                c11 = _inside(vol[i1, j1, k], level)
-                # vertices on this cell's edges at k - 1, per stream
-                n0s = _nv(b00 ^ b10, kept, use_kept, i, j, k - 1, 0)
-                n1s = _nv(b01 ^ b11, kept, use_kept, i, j1, k - 1, 0)
-                n2s = _nv(b00 ^ b01, kept, use_kept, i, j, k - 1, 1)
-                n3s = _nv(b10 ^ b11, kept, use_kept, i1, j, k - 1, 1)
-                n4s = _nv(b00 ^ c00, kept, use_kept, i, j, k - 1, 2)
-                n5s = _nv(b10 ^ c10, kept, use_kept, i1, j, k - 1, 2)
-                n6s = _nv(b01 ^ c01, kept, use_kept, i, j1, k - 1, 2)
-                n7s = _nv(b11 ^ c11, kept, use_kept, i1, j1, k - 1, 2)
-                case = b00 | (b10 << 1) | (b01 << 2) | (b11 << 3) | (c00 << 4) | (c10 << 5) | (c01 << 6) | (c11 << 7)
-                if case != 0 and case != 255 and (not use_kept or kept[i, j, k - 1]):
-                    # an edge with two vertices (a pinch) gives its second to the cell on its +q side
-                    ids[0] = q0 + (1 if n0s == 2 else 0)
-                    ids[1] = q1 + (1 if n1s == 2 else 0)
-                    ids[4] = q2 + (1 if n2s == 2 else 0)
-                    ids[5] = q3 + (1 if n3s == 2 else 0)
-                    ids[8] = q4 + (1 if n4s == 2 else 0)
-                    ids[9] = q5 + (1 if n5s == 2 else 0)
-                    ids[10] = q6
-                    ids[11] = q7
-                    ids[2] = q0 + n0s
-                    ids[3] = q1 + n1s
-                    ids[6] = q2 + n2s
-                    ids[7] = q3 + n3s
-                    pos = emit_cell(case, ids, case_ntri, case_tris, faces, pos)
-                q0 += n0s
-                q1 += n1s
-                q2 += n2s
-                q3 += n3s
-                q4 += n4s
-                q5 += n5s
-                q6 += n6s
-                q7 += n7s
-                b00, b10, b01, b11 = c00, c10, c01, c11
-
-
-# ----------------------------------------------------------- fast path: every value finite, no mask
+# ----------------------------------------------------------- the passes, over packed bits
 #
 # Pass 1 (:func:`classify_signs`) reads every value once and packs its sign
 # into ``signs`` (n0, n1, W) uint64, ``W = n2 // 64 + 1``: bit ``k % 64`` of
 # word ``k // 64`` of row (i, j) is set when point (i, j, k) is inside; the
 # bits past ``n2 - 1`` repeat the last point, so "the next point" of the last
-# one is itself.  That is n2 / 8 bytes a row, an eighth of a float32 volume,
-# and passes 2 and 4 (:func:`count_signs`, :func:`emit_signs`) read only these
-# bits -- 64 points per word of each of a cell row's 4 rows -- plus, in pass 4,
-# the two values of each crossing edge.  Within a word, the *marked* points
-# (a crossing edge leaves them, or the cell starting there has triangles) are
-# found by a few bit operations and visited in increasing order; the cell's
-# case is rebuilt from the 4 rows' bits at k and k + 1 in the corner order of
-# ``tables``.  ``thr`` is a threshold of the volume's dtype with ``v < thr``
-# exactly when ``v < level``.
+# one is itself.  In the same read it packs ``finite`` alike (bit set: the
+# value is finite; bits past ``n2 - 1`` clear).  That is n2 / 8 bytes a row
+# each, an eighth of a float32 volume.  Passes 2 and 4 (:func:`count_signs`,
+# :func:`emit_signs`) read only bits -- 64 points per word of each of a cell
+# row's 4 rows -- plus, in pass 4, the two values of each crossing edge.
+# Within a word, the *marked* points (a vertex lies on an edge leaving them,
+# or the cell starting there has triangles) are found by a few bit operations
+# and visited in increasing order; the cell's case is rebuilt from the 4 rows'
+# bits at k and k + 1 in the corner order of ``tables``.  ``thr`` is a
+# threshold of the volume's dtype with ``v < thr`` exactly when ``v < level``
+# (NaN is never below it: outside, like the kept path's comparison).
+#
+# With a keep flag (a mask or non-finite values; ``use_kept``) the cells are
+# bits too: ``kept`` (n0 - 1, n1 - 1, W), bit k of cell row (i, j) set when
+# cell (i, j, k) has 8 kept corners (:func:`keep_cells`).  An edge then has as
+# many vertices as :func:`_vertex_bits` says from the 4 cells around it, one
+# bit word ``one`` (at least one vertex) and ``two`` (a second one, the pinch)
+# per (point row, axis) stream; rows and words without kept cells cost a few
+# bit operations, so a band-limited grid runs at the speed of a full one.
+# Without the flag ``one`` is the crossing and ``two`` is empty: one driver,
+# one numbering for both.
 
 _ONES = np.uint64(0xFFFFFFFFFFFFFFFF)
 _TOP = np.uint64(1 << 63)
@@ -357,9 +122,10 @@ _BIT_OF = _lowest_bit_table()  # frozen into the kernels as a constant
 
 
 @njit(cache=True, parallel=True)
-def classify_signs(vol, thr, signs, snonfinite):
-    """Pass 1: the sign bits ``signs`` (n0, n1, n2 // 64 + 1) uint64 of every
-    point, and per slice the number of non-finite values ``snonfinite`` (n0,)."""
+def classify_signs(vol, thr, signs, finite, snonfinite):
+    """Pass 1: the sign bits ``signs`` and finite bits ``finite`` (each
+    (n0, n1, n2 // 64 + 1) uint64) of every point, and per slice the number of
+    non-finite values ``snonfinite`` (n0,)."""
     n0, n1, n2 = vol.shape
     for ip in prange(n0):
         i = np.int64(ip)
@@ -368,19 +134,40 @@ def classify_signs(vol, thr, signs, snonfinite):
             row = vol[i, j]
             for w in range(n2 // 64):
                 word = np.uint64(0)
+                fin = np.uint64(0)
                 for q in range(64):  # branch-free: vectorises
                     v = row[64 * w + q]
-                    bad += not (v - v == 0)
+                    fin |= np.uint64(v - v == 0) << np.uint64(q)
                     word |= np.uint64(v < thr) << np.uint64(q)
                 signs[i, j, w] = word
+                finite[i, j, w] = fin
+                bad += 64 - _popcount(fin)
             w = n2 // 64
             word = _ONES if row[n2 - 1] < thr else np.uint64(0)  # padding: the last point's sign
+            fin = np.uint64(0)
             for q in range(n2 - 64 * w):
                 v = row[64 * w + q]
-                bad += not (v - v == 0)
+                fin |= np.uint64(v - v == 0) << np.uint64(q)
                 word = (word & ~(np.uint64(1) << np.uint64(q))) | (np.uint64(v < thr) << np.uint64(q))
             signs[i, j, w] = word
+            finite[i, j, w] = fin
+            bad += n2 - 64 * w - _popcount(fin)
         snonfinite[i] = bad
+
+
+@njit(cache=True, parallel=True)
+def mask_finite(mask, finite):
+    """``finite`` &= the packed bits of ``mask`` (n0, n1, n2) bool (True = keep)."""
+    n0, n1, n2 = mask.shape
+    for ip in prange(n0):
+        i = np.int64(ip)
+        for j in range(n1):
+            row = mask[i, j]
+            for w in range((n2 + 63) // 64):
+                word = np.uint64(0)
+                for q in range(min(64, n2 - 64 * w)):
+                    word |= np.uint64(row[64 * w + q]) << np.uint64(q)
+                finite[i, j, w] &= word
 
 
 @njit(cache=True, inline="always")
@@ -426,9 +213,62 @@ def _bits4(a, b, c, d, t):
 
 
 @njit(cache=True, parallel=True)
-def count_signs(signs, n2, case_ntri, vcount, tcount):
-    """Pass 2: crossing edges per (point row, axis) into ``vcount`` (n0, n1, 3)
-    and triangles per cell row into ``tcount`` (n0 - 1, n1 - 1)."""
+def keep_cells(finite, kept):
+    """``kept`` (n0 - 1, n1 - 1, W) bits: cell (i, j, k) has 8 kept corners
+    (their ``finite`` bits, masked); bits past cell ``n2 - 2`` clear."""
+    n0, n1, nw = finite.shape
+    for ip in prange(n0 - 1):
+        i = np.int64(ip)
+        for j in range(n1 - 1):
+            r00 = finite[i, j]
+            r10 = finite[i + 1, j]
+            r01 = finite[i, j + 1]
+            r11 = finite[i + 1, j + 1]
+            for w in range(nw):
+                lo = r00[w] & r10[w] & r01[w] & r11[w]
+                hi = _next(r00, w, nw) & _next(r10, w, nw) & _next(r01, w, nw) & _next(r11, w, nw)
+                kept[i, j, w] = lo & hi  # finite bits past n2 - 1 are clear: no cell at n2 - 1
+
+
+@njit(cache=True, inline="always")
+def _kw(kept, p, q, w):
+    """Word ``w`` of cell row (p, q), empty outside the grid's cells."""
+    if p < 0 or q < 0 or p >= kept.shape[0] or q >= kept.shape[1]:
+        return np.uint64(0)
+    return kept[p, q, w]
+
+
+@njit(cache=True, inline="always")
+def _kprev(kept, p, q, w):
+    """Word ``w`` of cell row (p, q) shifted up one cell: bit t is cell t - 1's."""
+    if p < 0 or q < 0 or p >= kept.shape[0] or q >= kept.shape[1]:
+        return np.uint64(0)
+    down = kept[p, q, w - 1] >> np.uint64(63) if w > 0 else np.uint64(0)
+    return (kept[p, q, w] << np.uint64(1)) | down
+
+
+@njit(cache=True, inline="always")
+def _vertex_bits(cross, mm, pm, mp, pp):
+    """Vertices of a stream's edges from the 4 kept-cell words around them (offsets
+    -1/0 along the two other axes): ``one`` where at least one kept cell uses a
+    crossing edge, ``two`` where the kept ones are exactly two diagonally opposite
+    cells (a vertex each, so their fans do not pinch)."""
+    one = cross & (mm | pm | mp | pp)
+    two = cross & ((mm & pp & ~(pm | mp)) | (pm & mp & ~(mm | pp)))
+    return one, two
+
+
+@njit(cache=True, inline="always")
+def _nbit(one, two, t):
+    """Vertices (0, 1, 2) of a stream's edge at bit ``t``."""
+    s = np.uint64(t)
+    return np.int64((one >> s) & np.uint64(1)) + np.int64((two >> s) & np.uint64(1))
+
+
+@njit(cache=True, parallel=True)
+def count_signs(signs, kept, use_kept, n2, case_ntri, vcount, tcount):
+    """Pass 2: vertices per (point row, axis) into ``vcount`` (n0, n1, 3) and
+    triangles per cell row into ``tcount`` (n0 - 1, n1 - 1)."""
     n0, n1, nw = signs.shape
     for ip in prange(n0):
         i = np.int64(ip)
@@ -451,16 +291,30 @@ def count_signs(signs, n2, case_ntri, vcount, tcount):
                 c = r01[w]
                 d = r11[w]
                 na = _next(r00, w, nw)
-                c0 += _popcount((a ^ b) & points)
-                c1 += _popcount((a ^ c) & points)
-                c2 += _popcount((a ^ na) & points)  # the last point's next is itself
+                if use_kept:
+                    kij = _kw(kept, i, j, w)
+                    kim = _kw(kept, i - 1, j, w)
+                    kjm = _kw(kept, i, j - 1, w)
+                    if (kij | kim | kjm | _kw(kept, i - 1, j - 1, w) | _kprev(kept, i, j, w)
+                            | _kprev(kept, i - 1, j, w) | _kprev(kept, i, j - 1, w)) == 0:
+                        continue  # no kept cell touches this word's edges
+                    one, two = _vertex_bits(a ^ b, _kprev(kept, i, j - 1, w), _kprev(kept, i, j, w), kjm, kij)
+                    c0 += _popcount(one) + _popcount(two)
+                    one, two = _vertex_bits(a ^ c, _kprev(kept, i - 1, j, w), _kprev(kept, i, j, w), kim, kij)
+                    c1 += _popcount(one) + _popcount(two)
+                    one, two = _vertex_bits(a ^ na, _kw(kept, i - 1, j - 1, w), kjm, kim, kij)
+                    c2 += _popcount(one) + _popcount(two)
+                    live = kij
+                else:
+                    c0 += _popcount((a ^ b) & points)
+                    c1 += _popcount((a ^ c) & points)
+                    c2 += _popcount((a ^ na) & points)  # the last point's next is itself
+                    live = _below(n2 - 1 - 64 * w)
                 if cells:
                     nb = _next(r10, w, nw)
                     nc = _next(r01, w, nw)
                     nd = _next(r11, w, nw)
-                    m = ((a ^ b) | (a ^ c) | (a ^ d) | (a ^ na) | (b ^ nb) | (c ^ nc) | (d ^ nd)) & _below(
-                        n2 - 1 - 64 * w
-                    )
+                    m = ((a ^ b) | (a ^ c) | (a ^ d) | (a ^ na) | (b ^ nb) | (c ^ nc) | (d ^ nd)) & live
                     while m:
                         t, m = _lowest(m)
                         nt += case_ntri[_bits4(a, b, c, d, t) | (_bits4(na, nb, nc, nd, t) << 4)]
@@ -472,18 +326,20 @@ def count_signs(signs, n2, case_ntri, vcount, tcount):
 
 
 @njit(cache=True, parallel=True, error_model="numpy")
-def emit_signs(vol, signs, level, case_ntri, case_tris, vstart, tstart, spacing, origin, verts, faces):
-    """Pass 4: every vertex (world coordinates, float64) and every triangle, in
-    the order of :func:`emit_rows` (so both paths number alike).
+def emit_signs(vol, signs, kept, use_kept, level, case_ntri, case_tris, vstart, tstart, spacing, origin, verts, faces):
+    """Pass 4: every vertex (world coordinates, float64) and every triangle.
 
     ``vstart`` (n0, n1, 3) and ``tstart`` (n0 - 1, n1 - 1) are exclusive prefix
     sums of :func:`count_signs`'s counts; ``verts`` has ``n0`` scratch rows
-    after the vertices, one per slab."""
+    after the vertices, one per slab.  An edge with two vertices (a pinch)
+    writes both (same position) and gives its second to the cell on its +q
+    side."""
     n0, n1, n2 = vol.shape
     nw = signs.shape[2]
     n_vertices = verts.shape[0] - n0
     s0, s1, s2 = spacing[0], spacing[1], spacing[2]
     o0, o1, o2 = origin[0], origin[1], origin[2]
+    zero = np.uint64(0)
     for ip in prange(n0):
         i = np.int64(ip)
         i1 = min(i + 1, n0 - 1)
@@ -526,84 +382,122 @@ def emit_signs(vol, signs, level, case_ntri, case_tris, vstart, tstart, spacing,
                     nb = _next(r10, w, nw)
                     nc = _next(r01, w, nw)
                     nd = _next(r11, w, nw)
-                    m = (a ^ b) | (a ^ c) | (a ^ d) | (a ^ na) | (b ^ nb) | (c ^ nc) | (d ^ nd)
                 else:
                     nb = b
                     nc = c
                     nd = d
-                    m = (a ^ b) | (a ^ c) | (a ^ na)
+                # per stream: ``o`` an edge has a vertex, ``t`` a second one
+                if use_kept:
+                    kij = _kw(kept, i, j, w)
+                    kim = _kw(kept, i - 1, j, w)
+                    kjm = _kw(kept, i, j - 1, w)
+                    kimjm = _kw(kept, i - 1, j - 1, w)
+                    ki1 = _kw(kept, i + 1, j, w)
+                    kj1 = _kw(kept, i, j + 1, w)
+                    pij = _kprev(kept, i, j, w)
+                    pim = _kprev(kept, i - 1, j, w)
+                    pjm = _kprev(kept, i, j - 1, w)
+                    pi1 = _kprev(kept, i + 1, j, w)
+                    pj1 = _kprev(kept, i, j + 1, w)
+                    if (kij | kim | kjm | kimjm | ki1 | kj1 | pij | pim | pjm | pi1 | pj1
+                            | _kw(kept, i + 1, j - 1, w) | _kw(kept, i - 1, j + 1, w)
+                            | _kw(kept, i + 1, j + 1, w)) == zero:
+                        continue  # no kept cell touches this word's edges
+                    o0s, t0s = _vertex_bits(a ^ b, pjm, pij, kjm, kij)  # (i, j) axis 0
+                    o2s, t2s = _vertex_bits(a ^ c, pim, pij, kim, kij)  # (i, j) axis 1
+                    o4s, t4s = _vertex_bits(a ^ na, kimjm, kjm, kim, kij)  # (i, j) axis 2
+                    m = o0s | o2s | o4s
+                    if cells:
+                        o1s, t1s = _vertex_bits(c ^ d, pij, pj1, kij, kj1)  # (i, j1) axis 0
+                        o3s, t3s = _vertex_bits(b ^ d, pij, pi1, kij, ki1)  # (i1, j) axis 1
+                        o5s, t5s = _vertex_bits(b ^ nb, kjm, _kw(kept, i + 1, j - 1, w), kij, ki1)  # (i1, j) axis 2
+                        o6s, t6s = _vertex_bits(c ^ nc, kim, kij, _kw(kept, i - 1, j + 1, w), kj1)  # (i, j1) axis 2
+                        o7s, t7s = _vertex_bits(d ^ nd, kij, ki1, kj1, _kw(kept, i + 1, j + 1, w))  # (i1, j1) axis 2
+                        live = kij & ((a ^ b) | (a ^ c) | (a ^ d) | (a ^ na) | (b ^ nb) | (c ^ nc) | (d ^ nd))
+                        m |= o1s | o3s | o5s | o6s | o7s | live
+                    else:
+                        o1s = o3s = o5s = o6s = o7s = t1s = t3s = t5s = t6s = t7s = live = zero
+                else:
+                    o0s = a ^ b
+                    o1s = c ^ d
+                    o2s = a ^ c
+                    o3s = b ^ d
+                    o4s = a ^ na
+                    o5s = b ^ nb
+                    o6s = c ^ nc
+                    o7s = d ^ nd
+                    t0s = t1s = t2s = t3s = t4s = t5s = t6s = t7s = zero
+                    live = _ONES
+                    m = (o0s | o2s | o4s | (o1s | o3s | o5s | o6s | o7s)) if cells else (o0s | o2s | o4s)
                 m &= _below(n2 - 64 * w)
                 while m:  # the marked points of the word, in increasing order
                     t, m = _lowest(m)
                     k = 64 * w + t
-                    lo = _bits4(a, b, c, d, t)
-                    hi = _bits4(na, nb, nc, nd, t)
                     z_k = o2 + k * s2
-                    n0s = (lo ^ (lo >> 1)) & 1
-                    n2s = (lo ^ (lo >> 2)) & 1
-                    x = lo ^ hi
-                    # branch-free: an edge without crossing writes to this slab's
+                    n0s = _nbit(o0s, t0s, t)
+                    n2s = _nbit(o2s, t2s, t)
+                    n4s = _nbit(o4s, t4s, t)
+                    # branch-free: an edge without vertex writes to this slab's
                     # scratch row (its value there, maybe NaN, is never read)
                     e = p0 if n0s else scratch
-                    verts[e, 0] = o0 + (i + _t(v00[k], v10[k], level)) * s0
+                    x = o0 + (i + _t(v00[k], v10[k], level)) * s0
+                    verts[e, 0] = x
                     verts[e, 1] = y_j
                     verts[e, 2] = z_k
+                    if n0s == 2:
+                        verts[e + 1, 0] = x
+                        verts[e + 1, 1] = y_j
+                        verts[e + 1, 2] = z_k
                     p0 += n0s
                     e = p1 if n2s else scratch
+                    y = o1 + (j + _t(v00[k], v01[k], level)) * s1
                     verts[e, 0] = x_i
-                    verts[e, 1] = o1 + (j + _t(v00[k], v01[k], level)) * s1
+                    verts[e, 1] = y
                     verts[e, 2] = z_k
+                    if n2s == 2:
+                        verts[e + 1, 0] = x_i
+                        verts[e + 1, 1] = y
+                        verts[e + 1, 2] = z_k
                     p1 += n2s
-                    e = p2 if x & 1 else scratch
+                    e = p2 if n4s else scratch
+                    z = o2 + (k + _t(v00[k], v00[min(k + 1, n2 - 1)], level)) * s2
                     verts[e, 0] = x_i
                     verts[e, 1] = y_j
-                    verts[e, 2] = o2 + (k + _t(v00[k], v00[min(k + 1, n2 - 1)], level)) * s2
-                    p2 += x & 1
+                    verts[e, 2] = z
+                    if n4s == 2:
+                        verts[e + 1, 0] = x_i
+                        verts[e + 1, 1] = y_j
+                        verts[e + 1, 2] = z
+                    p2 += n4s
                     if cells and k < n2 - 1:
-                        n1s = ((lo >> 2) ^ (lo >> 3)) & 1
-                        n3s = ((lo >> 1) ^ (lo >> 3)) & 1
-                        ids[0] = q0
-                        ids[1] = q1
-                        ids[2] = q0 + n0s
-                        ids[3] = q1 + n1s
-                        ids[4] = q2
-                        ids[5] = q3
-                        ids[6] = q2 + n2s
-                        ids[7] = q3 + n3s
-                        ids[8] = q4
-                        ids[9] = q5
-                        ids[10] = q6
-                        ids[11] = q7
-                        pos = emit_cell(lo | (hi << 4), ids, case_ntri, case_tris, faces, pos)
+                        n1s = _nbit(o1s, t1s, t)
+                        n3s = _nbit(o3s, t3s, t)
+                        n5s = _nbit(o5s, t5s, t)
+                        n6s = _nbit(o6s, t6s, t)
+                        n7s = _nbit(o7s, t7s, t)
+                        if (live >> np.uint64(t)) & np.uint64(1):
+                            ids[0] = q0 + (n0s >> 1)
+                            ids[1] = q1 + (n1s >> 1)
+                            ids[2] = q0 + n0s
+                            ids[3] = q1 + n1s
+                            ids[4] = q2 + (n2s >> 1)
+                            ids[5] = q3 + (n3s >> 1)
+                            ids[6] = q2 + n2s
+                            ids[7] = q3 + n3s
+                            ids[8] = q4 + (n4s >> 1)
+                            ids[9] = q5 + (n5s >> 1)
+                            ids[10] = q6
+                            ids[11] = q7
+                            case = _bits4(a, b, c, d, t) | (_bits4(na, nb, nc, nd, t) << 4)
+                            pos = emit_cell(case, ids, case_ntri, case_tris, faces, pos)
                         q0 += n0s
                         q1 += n1s
                         q2 += n2s
                         q3 += n3s
-                        q4 += x & 1
-                        q5 += (x >> 1) & 1
-                        q6 += (x >> 2) & 1
-                        q7 += (x >> 3) & 1
-
-
-@njit(cache=True, parallel=True)
-def keep_cells(vol, mask, use_mask, kept):
-    """``kept[i, j, k]`` = 1 when all 8 corners of cell (i, j, k) are finite and
-    (if ``use_mask``) unmasked."""
-    n0, n1, n2 = vol.shape
-    for ip in prange(n0 - 1):
-        i = np.int64(ip)
-        for j in range(n1 - 1):
-            for k in range(n2 - 1):
-                ok = 1
-                for c in range(8):
-                    ii = i + (c & 1)
-                    jj = j + ((c >> 1) & 1)
-                    kk = k + ((c >> 2) & 1)
-                    v = vol[ii, jj, kk]
-                    if not (v - v == 0) or (use_mask and not mask[ii, jj, kk]):
-                        ok = 0
-                        break
-                kept[i, j, k] = ok
+                        q4 += n4s
+                        q5 += n5s
+                        q6 += n6s
+                        q7 += n7s
 
 
 @njit(cache=True)

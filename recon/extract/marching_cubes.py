@@ -129,16 +129,25 @@ def marching_cubes(volume, level=0.0, *, spacing=(1.0, 1.0, 1.0), origin=(0.0, 0
         mask = np.ascontiguousarray(mask)
 
     n0, n1, n2 = vol.shape
-    if not use_mask:
-        # pass 1 of the fast path; it also tells whether every value is finite
-        thr = _threshold(level, vol.dtype)
-        signs = np.empty((n0, n1, n2 // 64 + 1), dtype=np.uint64)
-        snonfinite = np.empty(n0, dtype=np.int64)
-        _kernels.classify_signs(vol, thr, signs, snonfinite)
-        if not snonfinite.any():
-            return _extract_finite(vol, level, spacing, origin, signs)
-        del signs
-    return _extract_kept(vol, level, spacing, origin, mask)
+    # pass 1: sign and finite bits; it also tells whether every value is finite
+    thr = _threshold(level, vol.dtype)
+    words = n2 // 64 + 1
+    signs = np.empty((n0, n1, words), dtype=np.uint64)
+    finite = np.empty((n0, n1, words), dtype=np.uint64)
+    snonfinite = np.empty(n0, dtype=np.int64)
+    _kernels.classify_signs(vol, thr, signs, finite, snonfinite)
+    if not use_mask and not snonfinite.any():
+        del finite
+        kept = np.zeros((1, 1, 1), dtype=np.uint64)
+        use_kept = False
+    else:
+        if use_mask:
+            _kernels.mask_finite(mask, finite)
+        kept = np.empty((n0 - 1, n1 - 1, words), dtype=np.uint64)
+        _kernels.keep_cells(finite, kept)
+        del finite
+        use_kept = True
+    return _extract(vol, level, spacing, origin, signs, kept, use_kept, mask)
 
 
 def _threshold(level: float, dtype) -> np.generic:
@@ -151,66 +160,37 @@ def _threshold(level: float, dtype) -> np.generic:
     return thr
 
 
-def _extract_finite(vol, level, spacing, origin, signs) -> Mesh:
-    """Passes 2-4 of the path without a keep flag (no mask, every value finite)."""
+def _extract(vol, level, spacing, origin, signs, kept, use_kept, mask) -> Mesh:
+    """Passes 2-4 over the bits of pass 1 (``kept``: the cells' keep bits when ``use_kept``)."""
     case_ntri, case_tris = case_table()
     n0, n1, n2 = vol.shape
     vcount = np.empty((n0, n1, 3), dtype=np.int64)
     tcount = np.empty((n0 - 1, n1 - 1), dtype=np.int64)
-    _kernels.count_signs(signs, n2, case_ntri, vcount, tcount)
+    _kernels.count_signs(signs, kept, use_kept, n2, case_ntri, vcount, tcount)
     n_vertices = _kernels.exclusive_cumsum(vcount)
     n_faces = _kernels.exclusive_cumsum(tcount)
     if n_faces == 0:
-        lo, hi = float(vol.min()), float(vol.max())
-        if not lo <= level <= hi:
-            raise InvalidInputError(f"level must lie within the data range [{lo:g}, {hi:g}], got {level:g}")
-        raise NoSurfaceError(f"no surface found at level {level:g}")
+        _refuse_empty(vol, level, mask, use_kept)
     verts = np.empty((n_vertices + n0, 3), dtype=np.float64)  # + one scratch row per slab
     faces = np.empty((n_faces, 3), dtype=np.int64)
-    _kernels.emit_signs(vol, signs, level, case_ntri, case_tris, vcount, tcount, spacing, origin, verts, faces)
+    _kernels.emit_signs(
+        vol, signs, kept, use_kept, level, case_ntri, case_tris, vcount, tcount, spacing, origin, verts, faces
+    )
     return Mesh(verts[:n_vertices], faces)
 
 
-def _extract_kept(vol, level, spacing, origin, mask) -> Mesh:
-    """The path with a per-cell keep flag (a mask, or non-finite values)."""
-    case_ntri, case_tris = case_table()
-    n0, n1, n2 = vol.shape
-    use_mask = mask is not None
-    nlt = np.empty((n0, n1), dtype=np.int64)
-    sgt = np.empty(n0, dtype=np.int64)
-    snonfinite = np.empty(n0, dtype=np.int64)
-    _kernels.row_states(vol, level, nlt, sgt, snonfinite)
-    use_kept = use_mask or bool(snonfinite.sum())
+def _refuse_empty(vol, level, mask, use_kept):
+    """No triangle: say why (no kept finite value, the level outside their range, or no crossing)."""
     if use_kept:
-        # the data range over kept finite values, by numpy (the slower path)
-        sel = vol[mask] if use_mask else vol.ravel()
+        # the data range over kept finite values, by numpy (only on this error path)
+        sel = vol[mask] if mask is not None else vol.ravel()
         sel = sel[np.isfinite(sel)]
         if sel.size == 0:
-            what = "unmasked finite" if use_mask else "finite"
+            what = "unmasked finite" if mask is not None else "finite"
             raise InvalidInputError(f"volume has no {what} values")
-        in_range = sel.min() <= level <= sel.max()
-        kept = np.empty((n0 - 1, n1 - 1, n2 - 1), dtype=np.uint8)
-        _kernels.keep_cells(vol, mask if use_mask else kept, use_mask, kept)
     else:
-        # all finite: min <= level iff some value is not above it, level <= max likewise
-        in_range = int(sgt.sum()) < vol.size and int(nlt.sum()) < vol.size
-        kept = np.zeros((1, 1, 1), dtype=np.uint8)
-    if not in_range:
-        sel = vol[mask] if use_mask else vol
-        lo, hi = np.nanmin(np.where(np.isfinite(sel), sel, np.nan)), np.nanmax(np.where(np.isfinite(sel), sel, np.nan))
+        sel = vol
+    lo, hi = float(sel.min()), float(sel.max())
+    if not lo <= level <= hi:
         raise InvalidInputError(f"level must lie within the data range [{lo:g}, {hi:g}], got {level:g}")
-    vcount = np.empty((n0, n1, 3), dtype=np.int64)
-    tcount = np.empty((n0 - 1, n1 - 1), dtype=np.int64)
-    _kernels.count_rows(vol, level, kept, use_kept, case_ntri, nlt, vcount, tcount)
-    del nlt
-
-    n_vertices = _kernels.exclusive_cumsum(vcount)
-    n_faces = _kernels.exclusive_cumsum(tcount)
-    if n_faces == 0:
-        raise NoSurfaceError(f"no surface found at level {level:g}")
-    verts = np.empty((n_vertices, 3), dtype=np.float64)
-    faces = np.empty((n_faces, 3), dtype=np.int64)
-    _kernels.emit_rows(
-        vol, level, kept, use_kept, case_ntri, case_tris, vcount, tcount, spacing, origin, verts, faces
-    )
-    return Mesh(verts, faces)
+    raise NoSurfaceError(f"no surface found at level {level:g}")
