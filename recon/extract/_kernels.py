@@ -16,19 +16,14 @@ Each cell walks along axis 2 keeping, for the 8 (point row, axis) streams its
 12 edges belong to, the number of vertex ids used so far; an edge's id is its
 stream's start plus that count, never a coordinate lookup.
 
-Two drivers share that numbering, so they give the same mesh:
-
-* the fast path (no mask, every value finite): :func:`classify_signs`,
-  :func:`count_signs`, :func:`emit_signs` over packed sign bits (see the
-  comment above them);
-* the kept path: :func:`row_states`, :func:`keep_cells`, :func:`count_rows`,
-  :func:`emit_rows`, reading values.
-
-Inside means ``value < level``.  ``kept`` (uint8, one per cell) is used only
-on the kept path (a mask was given or the volume has non-finite values); then
-an edge gets a vertex only if a kept cell uses it, and an edge whose kept
-neighbours are two diagonally opposite cells gets two vertices (one per cell)
-so the two fans do not pinch into a non-manifold vertex.
+One driver over packed bits serves every grid (:func:`classify_signs`,
+:func:`keep_cells`, :func:`count_signs`, :func:`emit_signs`; see the comment
+above them): without a keep flag (no mask, every value finite) an edge has a
+vertex when it crosses; with one (a mask was given or the volume has
+non-finite values) an edge gets a vertex only if a kept cell uses it, and an
+edge whose kept neighbours are two diagonally opposite cells gets two vertices
+(one per cell) so the two fans do not pinch into a non-manifold vertex.
+Inside means ``value < level``.
 
 The cell kernel :func:`cell_case` / :func:`emit_cell` is shared with other
 drivers (an octree's leaf cells): given a cell's 8 corner values and its 12
@@ -213,38 +208,57 @@ def _bits4(a, b, c, d, t):
 
 
 @njit(cache=True, parallel=True)
-def keep_cells(finite, kept):
-    """``kept`` (n0 - 1, n1 - 1, W) bits: cell (i, j, k) has 8 kept corners
-    (their ``finite`` bits, masked); bits past cell ``n2 - 2`` clear."""
+def keep_cells(finite, kept, active):
+    """The cells' keep bits: bit k of ``kept[i + 1, j + 1, w + 1]`` is cell
+    (i, j, 64 w + k), set when its 8 corners are kept (their ``finite`` bits,
+    masked); ``active[i + 1, j + 1]`` = 1 when cell row (i, j) keeps any cell.
+
+    Both get a ring of empty cell rows around the grid's (``kept``
+    (n0 + 2, n1 + 2, W + 1), ``active`` (n0 + 2, n1 + 2)) and an empty word
+    before each row, so neighbours need no bounds checks."""
     n0, n1, nw = finite.shape
-    for ip in prange(n0 - 1):
-        i = np.int64(ip)
-        for j in range(n1 - 1):
+    for ip in prange(n0 + 2):
+        i = np.int64(ip) - 1
+        for jp in range(n1 + 2):
+            j = np.int64(jp) - 1
+            kept[i + 1, j + 1, 0] = 0
+            if i < 0 or j < 0 or i >= n0 - 1 or j >= n1 - 1:
+                for w in range(nw):
+                    kept[i + 1, j + 1, w + 1] = 0
+                active[i + 1, j + 1] = 0
+                continue
             r00 = finite[i, j]
             r10 = finite[i + 1, j]
             r01 = finite[i, j + 1]
             r11 = finite[i + 1, j + 1]
+            any_kept = np.uint64(0)
             for w in range(nw):
                 lo = r00[w] & r10[w] & r01[w] & r11[w]
                 hi = _next(r00, w, nw) & _next(r10, w, nw) & _next(r01, w, nw) & _next(r11, w, nw)
-                kept[i, j, w] = lo & hi  # finite bits past n2 - 1 are clear: no cell at n2 - 1
+                word = lo & hi  # finite bits past n2 - 1 are clear: no cell at n2 - 1
+                kept[i + 1, j + 1, w + 1] = word
+                any_kept |= word
+            active[i + 1, j + 1] = any_kept != 0
 
 
 @njit(cache=True, inline="always")
 def _kw(kept, p, q, w):
-    """Word ``w`` of cell row (p, q), empty outside the grid's cells."""
-    if p < 0 or q < 0 or p >= kept.shape[0] or q >= kept.shape[1]:
-        return np.uint64(0)
-    return kept[p, q, w]
+    """Word ``w`` of cell row (p, q) (-1 <= p <= n0, -1 <= q <= n1; empty off the grid's cells)."""
+    return kept[p + 1, q + 1, w + 1]
 
 
 @njit(cache=True, inline="always")
 def _kprev(kept, p, q, w):
     """Word ``w`` of cell row (p, q) shifted up one cell: bit t is cell t - 1's."""
-    if p < 0 or q < 0 or p >= kept.shape[0] or q >= kept.shape[1]:
-        return np.uint64(0)
-    down = kept[p, q, w - 1] >> np.uint64(63) if w > 0 else np.uint64(0)
-    return (kept[p, q, w] << np.uint64(1)) | down
+    return (kept[p + 1, q + 1, w + 1] << np.uint64(1)) | (kept[p + 1, q + 1, w] >> np.uint64(63))
+
+
+@njit(cache=True, inline="always")
+def _near(active, i, j):
+    """Any kept cell in the 3 x 3 cell rows around (i, j): the ones point row (i, j)'s and
+    cell row (i, j)'s edges touch."""
+    return (active[i, j] | active[i, j + 1] | active[i, j + 2] | active[i + 1, j] | active[i + 1, j + 1]
+            | active[i + 1, j + 2] | active[i + 2, j] | active[i + 2, j + 1] | active[i + 2, j + 2]) != 0
 
 
 @njit(cache=True, inline="always")
@@ -259,14 +273,17 @@ def _vertex_bits(cross, mm, pm, mp, pp):
 
 
 @njit(cache=True, inline="always")
-def _nbit(one, two, t):
-    """Vertices (0, 1, 2) of a stream's edge at bit ``t``."""
+def _nbit(one, two, t, pinch):
+    """Vertices (0, 1, 2) of a stream's edge at bit ``t`` (``two`` read only if ``pinch``)."""
     s = np.uint64(t)
-    return np.int64((one >> s) & np.uint64(1)) + np.int64((two >> s) & np.uint64(1))
+    n = np.int64((one >> s) & np.uint64(1))
+    if pinch:
+        n += np.int64((two >> s) & np.uint64(1))
+    return n
 
 
 @njit(cache=True, parallel=True)
-def count_signs(signs, kept, use_kept, n2, case_ntri, vcount, tcount):
+def count_signs(signs, kept, active, use_kept, n2, case_ntri, vcount, tcount):
     """Pass 2: vertices per (point row, axis) into ``vcount`` (n0, n1, 3) and
     triangles per cell row into ``tcount`` (n0 - 1, n1 - 1)."""
     n0, n1, nw = signs.shape
@@ -284,23 +301,33 @@ def count_signs(signs, kept, use_kept, n2, case_ntri, vcount, tcount):
             c1 = 0
             c2 = 0
             nt = 0
-            for w in range(nw):
+            for w in range(nw if not use_kept or _near(active, i, j) else 0):
                 points = _below(n2 - 64 * w)
                 a = r00[w]
                 b = r10[w]
                 c = r01[w]
                 d = r11[w]
                 na = _next(r00, w, nw)
+                if cells:
+                    nb = _next(r10, w, nw)
+                    nc = _next(r01, w, nw)
+                    nd = _next(r11, w, nw)
+                else:
+                    nb = b
+                    nc = c
+                    nd = d
+                # every edge of the word's cells (and of a border row's points) that crosses
+                x = (a ^ b) | (a ^ c) | (a ^ d) | (a ^ na) | (b ^ nb) | (c ^ nc) | (d ^ nd)
+                if (x & points) == 0:
+                    continue
                 if use_kept:
                     kij = _kw(kept, i, j, w)
                     kim = _kw(kept, i - 1, j, w)
                     kjm = _kw(kept, i, j - 1, w)
-                    if (kij | kim | kjm | _kw(kept, i - 1, j - 1, w) | _kprev(kept, i, j, w)
-                            | _kprev(kept, i - 1, j, w) | _kprev(kept, i, j - 1, w)) == 0:
-                        continue  # no kept cell touches this word's edges
-                    one, two = _vertex_bits(a ^ b, _kprev(kept, i, j - 1, w), _kprev(kept, i, j, w), kjm, kij)
+                    pij = _kprev(kept, i, j, w)
+                    one, two = _vertex_bits(a ^ b, _kprev(kept, i, j - 1, w), pij, kjm, kij)
                     c0 += _popcount(one) + _popcount(two)
-                    one, two = _vertex_bits(a ^ c, _kprev(kept, i - 1, j, w), _kprev(kept, i, j, w), kim, kij)
+                    one, two = _vertex_bits(a ^ c, _kprev(kept, i - 1, j, w), pij, kim, kij)
                     c1 += _popcount(one) + _popcount(two)
                     one, two = _vertex_bits(a ^ na, _kw(kept, i - 1, j - 1, w), kjm, kim, kij)
                     c2 += _popcount(one) + _popcount(two)
@@ -311,10 +338,7 @@ def count_signs(signs, kept, use_kept, n2, case_ntri, vcount, tcount):
                     c2 += _popcount((a ^ na) & points)  # the last point's next is itself
                     live = _below(n2 - 1 - 64 * w)
                 if cells:
-                    nb = _next(r10, w, nw)
-                    nc = _next(r01, w, nw)
-                    nd = _next(r11, w, nw)
-                    m = ((a ^ b) | (a ^ c) | (a ^ d) | (a ^ na) | (b ^ nb) | (c ^ nc) | (d ^ nd)) & live
+                    m = x & live
                     while m:
                         t, m = _lowest(m)
                         nt += case_ntri[_bits4(a, b, c, d, t) | (_bits4(na, nb, nc, nd, t) << 4)]
@@ -326,7 +350,7 @@ def count_signs(signs, kept, use_kept, n2, case_ntri, vcount, tcount):
 
 
 @njit(cache=True, parallel=True, error_model="numpy")
-def emit_signs(vol, signs, kept, use_kept, level, case_ntri, case_tris, vstart, tstart, spacing, origin, verts, faces):
+def emit_signs(vol, signs, kept, active, use_kept, level, case_ntri, case_tris, vstart, tstart, spacing, origin, verts, faces):
     """Pass 4: every vertex (world coordinates, float64) and every triangle.
 
     ``vstart`` (n0, n1, 3) and ``tstart`` (n0 - 1, n1 - 1) are exclusive prefix
@@ -372,7 +396,7 @@ def emit_signs(vol, signs, kept, use_kept, level, case_ntri, case_tris, vstart, 
             q6 = vstart[i, j1, 2]  # edge 10
             q7 = vstart[i1, j1, 2]  # edge 11
             pos = tstart[i, j] if cells else 0
-            for w in range(nw):
+            for w in range(nw if not use_kept or _near(active, i, j) else 0):
                 a = r00[w]
                 b = r10[w]
                 c = r01[w]
@@ -386,37 +410,36 @@ def emit_signs(vol, signs, kept, use_kept, level, case_ntri, case_tris, vstart, 
                     nb = b
                     nc = c
                     nd = d
+                if cells:
+                    m = (a ^ b) | (a ^ c) | (a ^ d) | (a ^ na) | (b ^ nb) | (c ^ nc) | (d ^ nd)
+                else:
+                    m = (a ^ b) | (a ^ c) | (a ^ na)
+                m &= _below(n2 - 64 * w)
+                if m == zero:
+                    continue
                 # per stream: ``o`` an edge has a vertex, ``t`` a second one
                 if use_kept:
                     kij = _kw(kept, i, j, w)
                     kim = _kw(kept, i - 1, j, w)
                     kjm = _kw(kept, i, j - 1, w)
-                    kimjm = _kw(kept, i - 1, j - 1, w)
                     ki1 = _kw(kept, i + 1, j, w)
                     kj1 = _kw(kept, i, j + 1, w)
                     pij = _kprev(kept, i, j, w)
-                    pim = _kprev(kept, i - 1, j, w)
-                    pjm = _kprev(kept, i, j - 1, w)
-                    pi1 = _kprev(kept, i + 1, j, w)
-                    pj1 = _kprev(kept, i, j + 1, w)
-                    if (kij | kim | kjm | kimjm | ki1 | kj1 | pij | pim | pjm | pi1 | pj1
-                            | _kw(kept, i + 1, j - 1, w) | _kw(kept, i - 1, j + 1, w)
-                            | _kw(kept, i + 1, j + 1, w)) == zero:
-                        continue  # no kept cell touches this word's edges
-                    o0s, t0s = _vertex_bits(a ^ b, pjm, pij, kjm, kij)  # (i, j) axis 0
-                    o2s, t2s = _vertex_bits(a ^ c, pim, pij, kim, kij)  # (i, j) axis 1
-                    o4s, t4s = _vertex_bits(a ^ na, kimjm, kjm, kim, kij)  # (i, j) axis 2
-                    m = o0s | o2s | o4s
+                    o0s, t0s = _vertex_bits(a ^ b, _kprev(kept, i, j - 1, w), pij, kjm, kij)  # (i, j) axis 0
+                    o2s, t2s = _vertex_bits(a ^ c, _kprev(kept, i - 1, j, w), pij, kim, kij)  # (i, j) axis 1
+                    o4s, t4s = _vertex_bits(a ^ na, _kw(kept, i - 1, j - 1, w), kjm, kim, kij)  # (i, j) axis 2
+                    mk = o0s | o2s | o4s
                     if cells:
-                        o1s, t1s = _vertex_bits(c ^ d, pij, pj1, kij, kj1)  # (i, j1) axis 0
-                        o3s, t3s = _vertex_bits(b ^ d, pij, pi1, kij, ki1)  # (i1, j) axis 1
+                        o1s, t1s = _vertex_bits(c ^ d, pij, _kprev(kept, i, j + 1, w), kij, kj1)  # (i, j1) axis 0
+                        o3s, t3s = _vertex_bits(b ^ d, pij, _kprev(kept, i + 1, j, w), kij, ki1)  # (i1, j) axis 1
                         o5s, t5s = _vertex_bits(b ^ nb, kjm, _kw(kept, i + 1, j - 1, w), kij, ki1)  # (i1, j) axis 2
                         o6s, t6s = _vertex_bits(c ^ nc, kim, kij, _kw(kept, i - 1, j + 1, w), kj1)  # (i, j1) axis 2
                         o7s, t7s = _vertex_bits(d ^ nd, kij, ki1, kj1, _kw(kept, i + 1, j + 1, w))  # (i1, j1) axis 2
-                        live = kij & ((a ^ b) | (a ^ c) | (a ^ d) | (a ^ na) | (b ^ nb) | (c ^ nc) | (d ^ nd))
-                        m |= o1s | o3s | o5s | o6s | o7s | live
+                        live = kij & m  # kept cells with triangles
+                        mk |= o1s | o3s | o5s | o6s | o7s | live
                     else:
                         o1s = o3s = o5s = o6s = o7s = t1s = t3s = t5s = t6s = t7s = live = zero
+                    m &= mk
                 else:
                     o0s = a ^ b
                     o1s = c ^ d
@@ -428,76 +451,108 @@ def emit_signs(vol, signs, kept, use_kept, level, case_ntri, case_tris, vstart, 
                     o7s = d ^ nd
                     t0s = t1s = t2s = t3s = t4s = t5s = t6s = t7s = zero
                     live = _ONES
-                    m = (o0s | o2s | o4s | (o1s | o3s | o5s | o6s | o7s)) if cells else (o0s | o2s | o4s)
-                m &= _below(n2 - 64 * w)
-                while m:  # the marked points of the word, in increasing order
-                    t, m = _lowest(m)
-                    k = 64 * w + t
-                    z_k = o2 + k * s2
-                    n0s = _nbit(o0s, t0s, t)
-                    n2s = _nbit(o2s, t2s, t)
-                    n4s = _nbit(o4s, t4s, t)
-                    # branch-free: an edge without vertex writes to this slab's
-                    # scratch row (its value there, maybe NaN, is never read)
-                    e = p0 if n0s else scratch
-                    x = o0 + (i + _t(v00[k], v10[k], level)) * s0
-                    verts[e, 0] = x
-                    verts[e, 1] = y_j
-                    verts[e, 2] = z_k
-                    if n0s == 2:
-                        verts[e + 1, 0] = x
-                        verts[e + 1, 1] = y_j
-                        verts[e + 1, 2] = z_k
-                    p0 += n0s
-                    e = p1 if n2s else scratch
-                    y = o1 + (j + _t(v00[k], v01[k], level)) * s1
-                    verts[e, 0] = x_i
-                    verts[e, 1] = y
-                    verts[e, 2] = z_k
-                    if n2s == 2:
-                        verts[e + 1, 0] = x_i
-                        verts[e + 1, 1] = y
-                        verts[e + 1, 2] = z_k
-                    p1 += n2s
-                    e = p2 if n4s else scratch
-                    z = o2 + (k + _t(v00[k], v00[min(k + 1, n2 - 1)], level)) * s2
-                    verts[e, 0] = x_i
-                    verts[e, 1] = y_j
-                    verts[e, 2] = z
-                    if n4s == 2:
-                        verts[e + 1, 0] = x_i
-                        verts[e + 1, 1] = y_j
-                        verts[e + 1, 2] = z
-                    p2 += n4s
-                    if cells and k < n2 - 1:
-                        n1s = _nbit(o1s, t1s, t)
-                        n3s = _nbit(o3s, t3s, t)
-                        n5s = _nbit(o5s, t5s, t)
-                        n6s = _nbit(o6s, t6s, t)
-                        n7s = _nbit(o7s, t7s, t)
-                        if (live >> np.uint64(t)) & np.uint64(1):
-                            ids[0] = q0 + (n0s >> 1)
-                            ids[1] = q1 + (n1s >> 1)
-                            ids[2] = q0 + n0s
-                            ids[3] = q1 + n1s
-                            ids[4] = q2 + (n2s >> 1)
-                            ids[5] = q3 + (n3s >> 1)
-                            ids[6] = q2 + n2s
-                            ids[7] = q3 + n3s
-                            ids[8] = q4 + (n4s >> 1)
-                            ids[9] = q5 + (n5s >> 1)
-                            ids[10] = q6
-                            ids[11] = q7
-                            case = _bits4(a, b, c, d, t) | (_bits4(na, nb, nc, nd, t) << 4)
-                            pos = emit_cell(case, ids, case_ntri, case_tris, faces, pos)
-                        q0 += n0s
-                        q1 += n1s
-                        q2 += n2s
-                        q3 += n3s
-                        q4 += n4s
-                        q5 += n5s
-                        q6 += n6s
-                        q7 += n7s
+                state = (p0, p1, p2, q0, q1, q2, q3, q4, q5, q6, q7, pos)
+                words = (a, b, c, d, na, nb, nc, nd)
+                ones = (o0s, o1s, o2s, o3s, o4s, o5s, o6s, o7s)
+                twos = (t0s, t1s, t2s, t3s, t4s, t5s, t6s, t7s)
+                where = (i, j, w, n2, scratch, x_i, y_j)
+                if not use_kept:
+                    state = _march_word(m, words, ones, twos, live, False, False, cells, where, v00, v10, v01,
+                                        level, origin, spacing, verts, ids, case_ntri, case_tris, faces, state)
+                elif (t0s | t1s | t2s | t3s | t4s | t5s | t6s | t7s) == zero:
+                    state = _march_word(m, words, ones, twos, live, False, True, cells, where, v00, v10, v01,
+                                        level, origin, spacing, verts, ids, case_ntri, case_tris, faces, state)
+                else:
+                    state = _march_word(m, words, ones, twos, live, True, True, cells, where, v00, v10, v01,
+                                        level, origin, spacing, verts, ids, case_ntri, case_tris, faces, state)
+                p0, p1, p2, q0, q1, q2, q3, q4, q5, q6, q7, pos = state
+
+
+@njit(cache=True, inline="always")
+def _march_word(m, words, ones, twos, live, pinch, gated, cells, where, v00, v10, v01,
+                level, origin, spacing, verts, ids, case_ntri, case_tris, faces, state):
+    """The marked points ``m`` of one word of :func:`emit_signs`, in increasing order:
+    their vertices and their cells' triangles; returns the streams' next ids.
+
+    ``pinch``: some edge of the word has two vertices (``twos``); ``gated``: a cell
+    makes triangles only where ``live`` (kept) is set.  Both are constants at each
+    call site, so each compiles to its own loop."""
+    a, b, c, d, na, nb, nc, nd = words
+    o0s, o1s, o2s, o3s, o4s, o5s, o6s, o7s = ones
+    t0s, t1s, t2s, t3s, t4s, t5s, t6s, t7s = twos
+    i, j, w, n2, scratch, x_i, y_j = where
+    p0, p1, p2, q0, q1, q2, q3, q4, q5, q6, q7, pos = state
+    s0, s1, s2 = spacing[0], spacing[1], spacing[2]
+    o0, o1, o2 = origin[0], origin[1], origin[2]
+    while m:
+        t, m = _lowest(m)
+        k = 64 * w + t
+        z_k = o2 + k * s2
+        n0s = _nbit(o0s, t0s, t, pinch)
+        n2s = _nbit(o2s, t2s, t, pinch)
+        n4s = _nbit(o4s, t4s, t, pinch)
+        # branch-free: an edge without vertex writes to this slab's
+        # scratch row (its value there, maybe NaN, is never read)
+        e = p0 if n0s else scratch
+        x = o0 + (i + _t(v00[k], v10[k], level)) * s0
+        verts[e, 0] = x
+        verts[e, 1] = y_j
+        verts[e, 2] = z_k
+        if pinch and n0s == 2:
+            verts[e + 1, 0] = x
+            verts[e + 1, 1] = y_j
+            verts[e + 1, 2] = z_k
+        p0 += n0s
+        e = p1 if n2s else scratch
+        y = o1 + (j + _t(v00[k], v01[k], level)) * s1
+        verts[e, 0] = x_i
+        verts[e, 1] = y
+        verts[e, 2] = z_k
+        if pinch and n2s == 2:
+            verts[e + 1, 0] = x_i
+            verts[e + 1, 1] = y
+            verts[e + 1, 2] = z_k
+        p1 += n2s
+        e = p2 if n4s else scratch
+        z = o2 + (k + _t(v00[k], v00[min(k + 1, n2 - 1)], level)) * s2
+        verts[e, 0] = x_i
+        verts[e, 1] = y_j
+        verts[e, 2] = z
+        if pinch and n4s == 2:
+            verts[e + 1, 0] = x_i
+            verts[e + 1, 1] = y_j
+            verts[e + 1, 2] = z
+        p2 += n4s
+        if cells and k < n2 - 1:
+            n1s = _nbit(o1s, t1s, t, pinch)
+            n3s = _nbit(o3s, t3s, t, pinch)
+            n5s = _nbit(o5s, t5s, t, pinch)
+            n6s = _nbit(o6s, t6s, t, pinch)
+            n7s = _nbit(o7s, t7s, t, pinch)
+            if not gated or (live >> np.uint64(t)) & np.uint64(1):
+                ids[0] = q0 + (n0s >> 1)
+                ids[1] = q1 + (n1s >> 1)
+                ids[2] = q0 + n0s
+                ids[3] = q1 + n1s
+                ids[4] = q2 + (n2s >> 1)
+                ids[5] = q3 + (n3s >> 1)
+                ids[6] = q2 + n2s
+                ids[7] = q3 + n3s
+                ids[8] = q4 + (n4s >> 1)
+                ids[9] = q5 + (n5s >> 1)
+                ids[10] = q6
+                ids[11] = q7
+                case = _bits4(a, b, c, d, t) | (_bits4(na, nb, nc, nd, t) << 4)
+                pos = emit_cell(case, ids, case_ntri, case_tris, faces, pos)
+            q0 += n0s
+            q1 += n1s
+            q2 += n2s
+            q3 += n3s
+            q4 += n4s
+            q5 += n5s
+            q6 += n6s
+            q7 += n7s
+    return p0, p1, p2, q0, q1, q2, q3, q4, q5, q6, q7, pos
 
 
 @njit(cache=True)

@@ -1,9 +1,9 @@
 """Marching cubes over a regular grid: validation, then the numba kernels.
 
 See :mod:`recon.extract.tables` for the case table and its ambiguous-face rule,
-and :mod:`recon.extract._kernels` for the passes (a fast path over packed sign
-bits when there is no mask and every value is finite, a per-cell keep flag
-otherwise; both number the output alike).
+and :mod:`recon.extract._kernels` for the passes over packed sign bits (with
+the cells' keep bits too when there is a mask or a non-finite value; one
+driver, so both number the output alike).
 """
 
 from __future__ import annotations
@@ -111,9 +111,10 @@ def marching_cubes(volume, level=0.0, *, spacing=(1.0, 1.0, 1.0), origin=(0.0, 0
     Notes
     -----
     Memory: besides the output, int64 tables of ``n0 * n1 * 4`` entries and
-    the sign bits, ``n0 * n1 * (n2 // 64 + 1)`` uint64 (about one bit per grid
-    point); with a mask or non-finite values instead int64 tables of
-    ``n0 * n1 * 5`` entries and one byte per cell.
+    the sign and finite bits, ``n0 * n1 * (n2 // 64 + 1)`` uint64 each (about
+    one bit per grid point); with a mask or non-finite values also the cells'
+    keep bits, ``(n0 + 2) * (n1 + 2) * (n2 // 64 + 2)`` uint64.  A band-limited
+    grid (NaN outside a band) runs at about the speed of the same grid filled.
     """
     vol = _validate_volume(volume)
     level = _validate_level(level)
@@ -139,15 +140,17 @@ def marching_cubes(volume, level=0.0, *, spacing=(1.0, 1.0, 1.0), origin=(0.0, 0
     if not use_mask and not snonfinite.any():
         del finite
         kept = np.zeros((1, 1, 1), dtype=np.uint64)
+        active = np.zeros((1, 1), dtype=np.uint8)
         use_kept = False
     else:
         if use_mask:
             _kernels.mask_finite(mask, finite)
-        kept = np.empty((n0 - 1, n1 - 1, words), dtype=np.uint64)
-        _kernels.keep_cells(finite, kept)
+        kept = np.empty((n0 + 2, n1 + 2, words + 1), dtype=np.uint64)
+        active = np.empty((n0 + 2, n1 + 2), dtype=np.uint8)
+        _kernels.keep_cells(finite, kept, active)
         del finite
         use_kept = True
-    return _extract(vol, level, spacing, origin, signs, kept, use_kept, mask)
+    return _extract(vol, level, spacing, origin, signs, kept, active, use_kept, mask)
 
 
 def _threshold(level: float, dtype) -> np.generic:
@@ -160,13 +163,13 @@ def _threshold(level: float, dtype) -> np.generic:
     return thr
 
 
-def _extract(vol, level, spacing, origin, signs, kept, use_kept, mask) -> Mesh:
+def _extract(vol, level, spacing, origin, signs, kept, active, use_kept, mask) -> Mesh:
     """Passes 2-4 over the bits of pass 1 (``kept``: the cells' keep bits when ``use_kept``)."""
     case_ntri, case_tris = case_table()
     n0, n1, n2 = vol.shape
     vcount = np.empty((n0, n1, 3), dtype=np.int64)
     tcount = np.empty((n0 - 1, n1 - 1), dtype=np.int64)
-    _kernels.count_signs(signs, kept, use_kept, n2, case_ntri, vcount, tcount)
+    _kernels.count_signs(signs, kept, active, use_kept, n2, case_ntri, vcount, tcount)
     n_vertices = _kernels.exclusive_cumsum(vcount)
     n_faces = _kernels.exclusive_cumsum(tcount)
     if n_faces == 0:
@@ -174,7 +177,7 @@ def _extract(vol, level, spacing, origin, signs, kept, use_kept, mask) -> Mesh:
     verts = np.empty((n_vertices + n0, 3), dtype=np.float64)  # + one scratch row per slab
     faces = np.empty((n_faces, 3), dtype=np.int64)
     _kernels.emit_signs(
-        vol, signs, kept, use_kept, level, case_ntri, case_tris, vcount, tcount, spacing, origin, verts, faces
+        vol, signs, kept, active, use_kept, level, case_ntri, case_tris, vcount, tcount, spacing, origin, verts, faces
     )
     return Mesh(verts[:n_vertices], faces)
 
