@@ -469,6 +469,18 @@ def emit_signs(vol, signs, kept, active, use_kept, level, case_ntri, case_tris, 
 
 
 @njit(cache=True, inline="always")
+def _put_vertex(verts, e, n, pinch, x, y, z):
+    """Row ``e`` of ``verts`` (and ``e + 1`` for a pinched edge's second vertex) = (x, y, z)."""
+    verts[e, 0] = x
+    verts[e, 1] = y
+    verts[e, 2] = z
+    if pinch and n == 2:
+        verts[e + 1, 0] = x
+        verts[e + 1, 1] = y
+        verts[e + 1, 2] = z
+
+
+@njit(cache=True, inline="always")
 def _march_word(m, words, ones, twos, live, pinch, gated, cells, where, v00, v10, v01,
                 level, origin, spacing, verts, ids, case_ntri, case_tris, faces, state):
     """The marked points ``m`` of one word of :func:`emit_signs`, in increasing order:
@@ -494,34 +506,13 @@ def _march_word(m, words, ones, twos, live, pinch, gated, cells, where, v00, v10
         # branch-free: an edge without vertex writes to this slab's
         # scratch row (its value there, maybe NaN, is never read)
         e = p0 if n0s else scratch
-        x = o0 + (i + _t(v00[k], v10[k], level)) * s0
-        verts[e, 0] = x
-        verts[e, 1] = y_j
-        verts[e, 2] = z_k
-        if pinch and n0s == 2:
-            verts[e + 1, 0] = x
-            verts[e + 1, 1] = y_j
-            verts[e + 1, 2] = z_k
+        _put_vertex(verts, e, n0s, pinch, o0 + (i + _t(v00[k], v10[k], level)) * s0, y_j, z_k)
         p0 += n0s
         e = p1 if n2s else scratch
-        y = o1 + (j + _t(v00[k], v01[k], level)) * s1
-        verts[e, 0] = x_i
-        verts[e, 1] = y
-        verts[e, 2] = z_k
-        if pinch and n2s == 2:
-            verts[e + 1, 0] = x_i
-            verts[e + 1, 1] = y
-            verts[e + 1, 2] = z_k
+        _put_vertex(verts, e, n2s, pinch, x_i, o1 + (j + _t(v00[k], v01[k], level)) * s1, z_k)
         p1 += n2s
         e = p2 if n4s else scratch
-        z = o2 + (k + _t(v00[k], v00[min(k + 1, n2 - 1)], level)) * s2
-        verts[e, 0] = x_i
-        verts[e, 1] = y_j
-        verts[e, 2] = z
-        if pinch and n4s == 2:
-            verts[e + 1, 0] = x_i
-            verts[e + 1, 1] = y_j
-            verts[e + 1, 2] = z
+        _put_vertex(verts, e, n4s, pinch, x_i, y_j, o2 + (k + _t(v00[k], v00[min(k + 1, n2 - 1)], level)) * s2)
         p2 += n4s
         if cells and k < n2 - 1:
             n1s = _nbit(o1s, t1s, t, pinch)
