@@ -1141,7 +1141,7 @@ def reconstruct_tiled(source, output, *, config: PipelineConfig | None = None, t
 
 def _run(path, out, cfg, spec, scheduler, jobs, retries, say, root, key, t0):
     from recon.io.points import FAR_OUTLIER_TRIM, _FAR_OUTLIER_MIN_POINTS
-    from recon.pipeline import ReconResult, _Timer, _write_outputs, peak_memory_mb
+    from recon.pipeline import ReconResult, _Timer, _write_outputs, _written_precision, peak_memory_mb
     from recon.sdf.grid import check_scale, fit_band, _SPACING_SUBSET
 
     timer = _Timer()
@@ -1325,7 +1325,7 @@ def _run(path, out, cfg, spec, scheduler, jobs, retries, say, root, key, t0):
         report["timings"] = {**timer.timings, "total": timer.total()}
         report["peak_memory_mb"] = peak_memory_mb()
     else:
-        _write_outputs(out, mesh, report, cfg, timer)
+        _write_outputs(out, mesh, report, cfg, timer, _written_precision(cfg.output.precision, mesh, float(h)))
     say("done", f"{mesh.n_faces} faces in {time.perf_counter() - t0:.1f} s")
     return ReconResult(mesh=mesh, grid=None, report=report)
 

@@ -84,7 +84,9 @@ def test_killed_worker_mid_batch_every_scan_completes_once(cluster, tmp_path):
     # correct outputs: the same meshes as the pipeline run here, no temporary file left
     for stem, path in (("t", src / "t.xyzn"), ("s0", src / "s0.xyzn"), ("s2", src / "s2.xyzn")):
         got, ref = read_mesh(out / f"{stem}.ply"), reconstruct(path, config=CFG).mesh
-        assert np.array_equal(got.vertices, ref.vertices) and np.array_equal(got.faces, ref.faces)
+        # (the file holds float32 positions, output.precision's default)
+        assert np.array_equal(got.vertices, ref.vertices.astype(np.float32).astype(np.float64))
+        assert np.array_equal(got.faces, ref.faces)
     assert [p.name for p in out.iterdir() if p.name.endswith(".tmp")] == []
     assert len(list(out.glob("*.ply"))) == 4 and len(list(out.glob("*.done.json"))) == 4
 

@@ -38,8 +38,11 @@ def leftovers(folder: Path) -> list[str]:
     return sorted(p.name for p in folder.iterdir() if p.name.endswith(".tmp"))
 
 
-def same_mesh(a, b) -> bool:
-    return np.array_equal(a.vertices, b.vertices) and np.array_equal(a.faces, b.faces)
+def same_mesh(written, ref) -> bool:
+    """``written`` (read back from a file, float32 positions by default) is ``ref`` (in memory)."""
+    v = ref.vertices if written.vertices.dtype == ref.vertices.dtype and np.array_equal(written.vertices, ref.vertices) \
+        else np.asarray(ref.vertices, dtype=np.float32).astype(np.float64)
+    return np.array_equal(written.vertices, v) and np.array_equal(written.faces, ref.faces)
 
 
 @pytest.fixture(scope="module")
