@@ -106,6 +106,9 @@ def test_batch_summary_files(batch2):
     assert len(csv_lines) == 6 and csv_lines[0].startswith("name,input,status,error,output,attempts,watertight")
     page = (out / "index.html").read_text()
     assert page.count("<img ") == 3 and 'src="torus.png"' in page and "3 ok, 2 failed" in page
+    # each mesh's interactive view sits beside its thumbnail, linked from the page
+    assert (out / "torus.view.html").is_file() and page.count(">3D view</a>") == 3
+    assert 'href="torus.view.html"' in page
 
 
 def test_rerun_skips_unchanged_and_redoes_changed(batch2, scans, tmp_path):

@@ -53,7 +53,8 @@ class ScanSpec:
     input: str
     """The point-cloud file (in staged mode: its original name, for the format)."""
     name: str
-    """Output stem: the worker writes ``<outdir>/<name><suffix>``, ``.report.json``, ``.png``, ``.done.json``."""
+    """Output stem: the worker writes ``<outdir>/<name><suffix>``, ``.report.json``, ``.png``, ``.view.html``,
+    ``.done.json``."""
     outdir: str
     config: dict
     """``PipelineConfig.to_dict()``."""
@@ -76,6 +77,7 @@ def output_paths(outdir: str | Path, name: str, suffix: str) -> dict[str, Path]:
         "mesh": outdir / f"{name}{suffix}",
         "report": outdir / f"{name}.report.json",
         "thumbnail": outdir / f"{name}.png",
+        "viewer": outdir / f"{name}.view.html",
         "done": outdir / f"{name}.done.json",
     }
 
@@ -153,6 +155,9 @@ def execute_scan(spec: ScanSpec, workdir: str | Path | None = None) -> dict[str,
         from recon.report.render import render_mesh_png  # VTK loads only for scans that made a mesh
 
         renderer = render_mesh_png(result.mesh, paths["thumbnail"], size=spec.thumbnail_size)
+        from recon.report.viewer import write_viewer_html
+
+        write_viewer_html(result.mesh, paths["viewer"], title=spec.name)
         row = {
             "status": "ok",
             "output": str(paths["mesh"]),

@@ -13,6 +13,7 @@ Per scan, in the output folder::
     <name>.ply           the mesh (or .obj/.stl/.off)
     <name>.report.json   the run report (see the README, "The run report")
     <name>.png           the thumbnail
+    <name>.view.html     the mesh in an interactive 3D view (WebGL, self-contained, offline)
     <name>.done.json     the manifest, written last: input hash, config hash, file hashes
 
 A scan is *complete* when its manifest's key (sha256 of the input bytes, the config and the recon
@@ -856,12 +857,16 @@ def summary_html(result: dict[str, Any], outdir: str | os.PathLike) -> str:
         thumb = _rel(row.get("thumbnail"), outdir)
         mesh = _rel(row.get("output"), outdir)
         report = _rel(row.get("report"), outdir)
-        img = (f'<a href="{href(mesh or thumb)}"><img src="{href(thumb)}" alt="{esc(row["name"])}" width="160"></a>'
-               if thumb else "")
+        viewer = None  # the interactive page the worker writes beside the thumbnail
+        if thumb and (outdir / Path(thumb).with_suffix(".view.html")).is_file():
+            viewer = str(Path(thumb).with_suffix(".view.html"))
+        img = (f'<a href="{href(viewer or mesh or thumb)}"><img src="{href(thumb)}" alt="{esc(row["name"])}" '
+               'width="160"></a>' if thumb else "")
         wt = row.get("watertight")
         wt_cls = "" if wt is None else ("yes" if wt else "no")
         links = " ".join(
-            f'<a href="{href(target)}">{label}</a>' for target, label in ((mesh, "mesh"), (report, "report")) if target
+            f'<a href="{href(target)}">{label}</a>'
+            for target, label in ((viewer, "3D view"), (mesh, "mesh"), (report, "report")) if target
         )
         rows_html.append(
             "<tr>"
