@@ -163,8 +163,29 @@ def _run(args) -> int:
         print(error_line(exc), file=sys.stderr)
         return exit_code_for(exc)
     except Exception as exc:  # a bug: still one line, and a distinct code
+        interrupt = _interrupt_in_chain(exc)
+        if interrupt is not None:  # a signal's exception surfacing through C code (numba: SystemError)
+            signum = int(getattr(interrupt, "signum", signal.SIGINT))
+            print(f"recon: interrupted ({signal.Signals(signum).name})", file=sys.stderr)
+            return 128 + signum
         print(f"recon: {describe_bug(exc)}", file=sys.stderr)
         return EXIT_INTERNAL
+
+
+def _interrupt_in_chain(exc: BaseException):
+    """The KeyboardInterrupt (Ctrl-C, or SIGTERM/SIGHUP's Interrupted) that ``exc`` was raised over, if any.
+
+    A signal handler that raises while a compiled kernel runs makes the call fail with a
+    ``SystemError`` whose context is the handler's exception: that is an interruption, not a bug.
+    """
+    seen = set()
+    e = exc
+    while e is not None and id(e) not in seen:
+        if isinstance(e, KeyboardInterrupt):
+            return e
+        seen.add(id(e))
+        e = e.__cause__ or e.__context__
+    return None
 
 
 if __name__ == "__main__":

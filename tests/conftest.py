@@ -38,3 +38,24 @@ def data_file(data_dir):
         return p
 
     return get
+
+
+@pytest.fixture(autouse=True)
+def _sigint_handler_restored(request):
+    """Every test starts with Python's own SIGINT handler and leaves it so.
+
+    Signal tests (``test_outputs_safety``, the batch's Ctrl-C) need SIGINT to raise, in this process
+    and in the children it starts (which inherit an ignored SIGINT).  A test, or a library it drives,
+    that leaves another handler installed is named in a warning and the handler put back.
+    """
+    import signal
+    import warnings
+
+    before = signal.getsignal(signal.SIGINT)
+    if before is not signal.default_int_handler:
+        signal.signal(signal.SIGINT, signal.default_int_handler)
+    yield
+    after = signal.getsignal(signal.SIGINT)
+    if after is not signal.default_int_handler:
+        warnings.warn(f"{request.node.nodeid} left SIGINT's handler as {after!r}; restored")
+        signal.signal(signal.SIGINT, signal.default_int_handler)

@@ -433,3 +433,22 @@ def test_stale_temporary_folders_of_a_killed_set_are_removed(tmp_path):
     (tmp_path / ".t.ply.x.tmp").mkdir()  # another scan's: kept
     assert remove_stale_temporaries(tmp_path, ["s"]) == 1
     assert not stale.exists() and (tmp_path / ".t.ply.x.tmp").exists()
+
+
+def test_regression_signal_inside_a_kernel_is_an_interruption_not_a_bug(capsys):
+    """SIGTERM's exception raised while a compiled kernel runs surfaces as a SystemError over it
+    (hostile corpus, signal_SIGTERM_50ms: exit 70 'SystemError at orient.py'): exit 143, not 70."""
+    import types
+
+    from cli.main import _run
+    from recon.io._atomic import Interrupted
+
+    def run(_args):
+        try:
+            raise Interrupted(signal.SIGTERM)
+        except Interrupted as exc:
+            raise SystemError("<built-in function> returned a result with an exception set") from exc
+
+    code = _run(types.SimpleNamespace(command="none", run=run))
+    assert code == 143
+    assert capsys.readouterr().err.strip() == "recon: interrupted (SIGTERM)"
