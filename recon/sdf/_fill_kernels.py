@@ -263,29 +263,6 @@ def restrict_indices(flat, values, nx, ny, nz, f, cx, cy, cz, out, fixed):
 
 
 @njit(cache=True)
-def interior_free(fixed, nx, ny, nz):
-    """Every free node off the lattice's border, split by colour (see :func:`zone_indices`)."""
-    n = fixed.size
-    red = np.empty(n, dtype=np.int64)
-    black = np.empty(n, dtype=np.int64)
-    nr = 0
-    nb = 0
-    for i in range(1, nx - 1):
-        for j in range(1, ny - 1):
-            base = (i * ny + j) * nz
-            for k in range(1, nz - 1):
-                p = base + k
-                if not fixed[p]:
-                    if (i + j + k) % 2 == 0:
-                        red[nr] = p
-                        nr += 1
-                    else:
-                        black[nb] = p
-                        nb += 1
-    return red[:nr].copy(), black[:nb].copy()
-
-
-@njit(cache=True)
 def child_zone(zone, cy, cz, values, nx, ny, nz):
     """The undefined (NaN) interior grid points whose nearest node of the factor-2 lattice is
     in ``zone`` (that lattice's flat indices), as one sorted array."""

@@ -281,7 +281,7 @@ def fill_undefined(values, origin, h, band, points, normals, areas, *, view_dire
         else:
             _fk.prolong(prev[0], *prev[1], 2, u, *lshape)
         if f >= F:  # the coarse lattices relax everywhere (a cascade from the coarsest)
-            red, black = _fk.interior_free(~free, *lshape)
+            red, black = _fk.zone_indices(np.zeros(u.size, dtype=np.uint16), ~free, 0, *lshape)  # all free nodes
             _fk.relax(u, red, black, *lshape, int(sweeps) * (4 if prev is None else 2), OMEGA)
             info["fill_relaxed"] += len(red) + len(black)
         else:
