@@ -118,13 +118,10 @@ def _drop_open_pieces(mesh: Mesh, min_area: float, pairs) -> tuple[Mesh, int, in
     faces = np.asarray(mesh.faces, dtype=np.int64)
     if len(faces) == 0 or not min_area > 0:
         return mesh, 0, 0
-    n_v = mesh.n_vertices
-    a, b = _halfedges(faces)
-    _, label = label_components(n_v, a, b, np.ones(n_v, dtype=bool))
-    face_label = label[faces[:, 0]]
-    n_labels = int(label.max()) + 1
+    face_label = _face_pieces(faces, mesh.n_vertices)
+    n_labels = int(face_label.max()) + 1
     h1, h2 = pairs
-    paired = np.zeros(len(a), dtype=bool)
+    paired = np.zeros(3 * len(faces), dtype=bool)
     paired[h1] = paired[h2] = True
     is_open = np.zeros(n_labels, dtype=bool)
     is_open[face_label[np.flatnonzero(~paired) // 3]] = True
@@ -135,6 +132,13 @@ def _drop_open_pieces(mesh: Mesh, min_area: float, pairs) -> tuple[Mesh, int, in
     if not drop.any():
         return mesh, 0, 0
     return _without_faces(v, faces, drop), int(small.sum()), int(drop.sum())  # (only pieces with faces are open)
+
+
+def _face_pieces(faces, n_vertices) -> np.ndarray:
+    """(F,) the connected piece (vertex-connected, numbered from 0) of every face."""
+    a, b = _halfedges(faces)
+    _, label = label_components(n_vertices, a, b, np.ones(n_vertices, dtype=bool))
+    return label[faces[:, 0]]
 
 
 def _without_faces(vertices, faces, drop) -> Mesh:
@@ -193,7 +197,7 @@ def trim_unsupported(mesh: Mesh, points: np.ndarray, radius: float, *,
         return mesh, info
     a, b = _halfedges(faces)
     h1, h2 = _interior_pairs(faces, mesh.n_vertices)
-    paired = np.zeros(len(a), dtype=bool)
+    paired = np.zeros(3 * len(faces), dtype=bool)
     paired[h1] = paired[h2] = True
     if paired.all():
         return mesh, info  # closed: nothing to trim
@@ -278,10 +282,7 @@ def drop_small_parts(mesh: Mesh, min_share: float) -> tuple[Mesh, int, int]:
     faces = np.asarray(mesh.faces, dtype=np.int64)
     if len(faces) == 0 or not min_share > 0:
         return mesh, 0, 0
-    n_v = mesh.n_vertices
-    a, b = _halfedges(faces)
-    _, label = label_components(n_v, a, b, np.ones(n_v, dtype=bool))
-    face_label = label[faces[:, 0]]
+    face_label = _face_pieces(faces, mesh.n_vertices)
     area = np.bincount(face_label, weights=face_areas(np.asarray(mesh.vertices, dtype=np.float64), faces))
     small = area < float(min_share) * float(area.sum())
     drop = small[face_label]
