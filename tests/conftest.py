@@ -59,3 +59,29 @@ def _sigint_handler_restored(request):
     if after is not signal.default_int_handler:
         warnings.warn(f"{request.node.nodeid} left SIGINT's handler as {after!r}; restored")
         signal.signal(signal.SIGINT, signal.default_int_handler)
+
+
+_THREAD_ENV = ("NUMBA_NUM_THREADS", "NUMBA_THREADING_LAYER", "OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS",
+               "MKL_NUM_THREADS")
+
+
+@pytest.fixture(autouse=True)
+def _thread_env_unchanged(request):
+    """No test leaves the thread pools' environment changed.
+
+    numba re-reads its configuration on every compilation and refuses to compile once
+    ``NUMBA_NUM_THREADS`` differs from the value its threads started with, so a test that sets it in
+    this process breaks every later test that compiles a new signature (CI's clean cache shows it;
+    a warm local cache hides it).  The culprit fails here, by name, and the environment is put back.
+    """
+    before = {k: os.environ.get(k) for k in _THREAD_ENV}
+    yield
+    after = {k: os.environ.get(k) for k in _THREAD_ENV}
+    if after != before:
+        for k, v in before.items():
+            if v is None:
+                os.environ.pop(k, None)
+            else:
+                os.environ[k] = v
+        changed = {k: (before[k], after[k]) for k in _THREAD_ENV if before[k] != after[k]}
+        pytest.fail(f"{request.node.nodeid} changed the thread environment {changed}; restored")

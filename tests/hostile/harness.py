@@ -44,10 +44,14 @@ from __future__ import annotations
 
 import os
 
-for _var in ("NUMBA_NUM_THREADS", "OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
-    os.environ.setdefault(_var, "1")
-os.environ.setdefault("NUMBA_THREADING_LAYER", "workqueue")  # fork-safe
-os.environ.setdefault("MPLBACKEND", "Agg")
+if __name__ == "__main__":
+    # Only as the harness's own process (its forked children inherit this): a test that imports
+    # this module for its helpers must not change the test process's thread pools; numba refuses to
+    # compile once NUMBA_NUM_THREADS differs from the value its threads were launched with.
+    for _var in ("NUMBA_NUM_THREADS", "OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
+        os.environ.setdefault(_var, "1")
+    os.environ.setdefault("NUMBA_THREADING_LAYER", "workqueue")  # fork-safe
+    os.environ.setdefault("MPLBACKEND", "Agg")
 
 import argparse  # noqa: E402
 import base64  # noqa: E402
