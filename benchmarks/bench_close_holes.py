@@ -167,7 +167,7 @@ def _compare(args, tmp, name, src, npz, given_normals) -> list[dict]:
 
 def case_virtual(args, tmp: Path) -> list[dict]:
     from recon import synthetic
-    from recon.mesh.distance import bounding_box_diagonal, unsigned_distance
+    from recon.mesh.distance import bounding_box_diagonal, sample_mesh_surface, unsigned_distance
 
     cup = synthetic.Difference(synthetic.Box(half=(1.0, 1.0, 0.8), center=(0.013, 0.021, 0.017)),
                                synthetic.Cylinder(radius=0.6, half_height=1.0, center=(0.013, 0.021, 0.517)))
@@ -203,9 +203,13 @@ def case_virtual(args, tmp: Path) -> list[dict]:
                 continue
             mesh, q = _quality(out)
             m2s = float(np.abs(shape.sdf(mesh.vertices)).mean())
+            # the same over the mesh's area (uniform samples of its triangles): a vertex mean
+            # underweights the large, coarse triangles of an adaptive mesh (Poisson's octree)
+            m2s_area = float(np.abs(shape.sdf(sample_mesh_surface(mesh, 200_000, seed=3))).mean())
             s2m = float(unsigned_distance(probe, mesh).mean())
             rows.append({"case": name, "method": method, **r, **q, "expected_genus": genus,
-                         "mean_two_sided_rel": 0.5 * (m2s + s2m) / diag})
+                         "mean_two_sided_rel": 0.5 * (m2s + s2m) / diag,
+                         "mean_two_sided_area_rel": 0.5 * (m2s_area + s2m) / diag})
     return rows
 
 
@@ -243,7 +247,8 @@ def _print(rows: list[dict]) -> None:
             if "error" in r:
                 print(f"{m:>8}: error: {r['error']}")
                 continue
-            acc = f"  two-sided mean/diag {r['mean_two_sided_rel']:.3g}" if "mean_two_sided_rel" in r else ""
+            acc = (f"  two-sided mean/diag {r['mean_two_sided_rel']:.3g} (vertices), "
+                   f"{r['mean_two_sided_area_rel']:.3g} (area)" if "mean_two_sided_rel" in r else "")
             lid = (f"  lid {r['lids']['filled_area_share']:.1%} in {r['lids']['lids']} lid(s), bend p95 lid/rim/data "
                    f"{r['lids']['lid_bend_p95_deg'] or 0:.1f}/{r['lids']['rim_bend_p95_deg'] or 0:.1f}/"
                    f"{r['lids']['data_bend_p95_deg'] or 0:.1f} deg" if r.get("lids") else "")
@@ -252,7 +257,8 @@ def _print(rows: list[dict]) -> None:
         if "recon" in sel and "poisson" in sel and "error" not in sel["recon"] and "error" not in sel["poisson"]:
             rc, po = sel["recon"], sel["poisson"]
             print(f"  recon / poisson: time {rc['time'] / po['time']:.2f}x, peak memory {rc['peak_mb'] / po['peak_mb']:.2f}x"
-                  + (f", accuracy {rc['mean_two_sided_rel'] / po['mean_two_sided_rel']:.2f}x"
+                  + (f", accuracy {rc['mean_two_sided_rel'] / po['mean_two_sided_rel']:.2f}x (vertices), "
+                     f"{rc['mean_two_sided_area_rel'] / po['mean_two_sided_area_rel']:.2f}x (area)"
                      if "mean_two_sided_rel" in rc else ""))
             stages = ", ".join(f"{k} {v:.2f}" for k, v in (rc.get("stages") or {}).items() if k != "total")
             print(f"  recon stages (s): {stages}")

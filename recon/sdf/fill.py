@@ -21,9 +21,12 @@ the longest side at most), far from the data only (``free_margin`` coarse nodes)
 * elsewhere the *inside/outside indicator* of the oriented samples: the solution of
   ``lap(chi) = -div(V)`` for the field ``V`` of area-weighted normals, with ``chi = 0`` far
   beyond the grid (Kazhdan's indicator; the free-space solution is the generalized winding
-  number of Barill et al. 2018, which its padded Dirichlet solve approximates): above its
+  number of Barill et al. 2018, which its padded Dirichlet solve approximates): well above its
   median at the samples is inside (1/2 for a closed surface, less for a scan open on a side:
-  Poisson reconstruction's iso-value), below outside;
+  Poisson reconstruction's iso-value), well below outside.  Within ``CHI_MARGIN`` of that
+  level it fixes nothing: where a wall is unseen (a bore, the back of a fold) the coarse
+  indicator only ramps across the gap, its level set sits anywhere in it, and pinning nodes
+  there pulled the membrane off the data; the diffusion decides those nodes;
 * the grid's border is outside, so the zero set is closed even for an open scan (a terrain,
   one view of a room), which the report then shows as mostly lid.
 
@@ -49,6 +52,10 @@ FREE_MARGIN = 3
 """Coarse nodes nearer than this to the data's band take no inside/outside constraint."""
 CARVE_MARGIN = 2
 """Coarse nodes nearer than this to the band are not carved by lines of sight."""
+CHI_MARGIN = 0.35
+"""Indicator values within this of its level fix nothing (the diffusion decides there); chosen
+on the virtual bracket and cup of ``benchmarks/bench_close_holes.py`` (0 to 0.45 tried: the
+bracket's error falls all the way, the cup's is lowest at 0.3-0.35)."""
 ZONE = 4
 """Nodes (of each lattice) within this taxicab distance of a sign change are relaxed."""
 SWEEPS = 12
@@ -294,7 +301,8 @@ def fill_undefined(values, origin, h, band, points, normals, areas, *, view_dire
 def _constrain_far_field(u, band_fixed, shape, origin, H, B, points, normals, areas, view_directions,
                          viewpoints, free_margin, info):
     """Fix the free (NaN) coarse nodes far from the band: outside where a line of sight crossed or
-    the indicator is below 1/2, inside where it is above; nodes near the band stay free."""
+    the indicator is well below its level, inside where it is well above; nodes near the band,
+    and where the indicator is undecided, stay free."""
     nx, ny, nz = shape
     dist = np.where(band_fixed, np.uint16(0), np.uint16(_kernels._FAR))
     _kernels.taxicab_distance(dist, nx, ny, nz)
@@ -306,15 +314,15 @@ def _constrain_far_field(u, band_fixed, shape, origin, H, B, points, normals, ar
                                 view_directions=view_directions, viewpoints=viewpoints).reshape(-1)
         info["fill_carved"] = int(carved.sum())
         outside |= carved & (dist >= CARVE_MARGIN)
-    # Inside is above the indicator's median at the samples (Kazhdan's choice of iso-value, with
+    # The level is the indicator's median at the samples (Kazhdan's choice of iso-value, with
     # the median for robustness): 1/2 for a closed surface, less for a scan open on a side.
     from scipy.ndimage import map_coordinates
 
     at_samples = map_coordinates(chi.reshape(shape), ((np.asarray(points) - origin) / H).T, order=1, mode="nearest")
     level = float(np.clip(np.median(at_samples), 0.05, 0.95))
     far = dist >= int(free_margin)
-    inside = free & far & ~outside & (chi > level)
-    outside = free & (outside | (far & (chi <= level)))
+    inside = free & far & ~outside & (chi > level + CHI_MARGIN)
+    outside = free & (outside | (far & (chi <= level - CHI_MARGIN)))
     u[inside] = -B
     u[outside] = B
     info["fill_fixed_inside"] = int(inside.sum())

@@ -145,6 +145,27 @@ def test_lines_of_sight_keep_a_seen_cavity_open():
     assert counts[True] == 0 and counts[False] > 0
 
 
+def test_an_unseen_bore_wall_stays_a_tube_not_a_neck():
+    # The bracket (a block with a round bore, radius 0.3, and a sphere on top) scanned from six
+    # sensors: the bore's rims are seen, most of its wall is not.  The smoothed indicator only
+    # ramps across the bore (no flux through the unseen wall), so trusting it near its level pinned
+    # "inside" nodes in the empty bore and the diffusion pinched the tube to a neck near the axis
+    # (0.09 from it, 8.8 voxels off the true wall).  Where the indicator is undecided
+    # (``fill.CHI_MARGIN``) the diffusion decides, and the tube keeps near the true wall.
+    shape = synthetic.bracket_with_hole()
+    sensors = synthetic.viewpoints(shape, 6, seed=2)
+    p, _, who = synthetic.scan(shape, sensors, rays=150, noise=0.002, max_incidence=70, seed=1)
+    cloud = PointCloud(points=p, viewpoints=sensors[who], source="<test>")
+    closed = reconstruct(cloud, config=PipelineConfig().replace(grid={"resolution": 96}, sdf={"close_holes": True}))
+    t = closed.report["topology"]
+    assert t["watertight"] and t["components"] == 1 and t["genus"] == 1
+    v, h = closed.mesh.vertices, closed.grid.voxel_size
+    r = np.hypot(v[:, 0] - 0.35, v[:, 1])
+    mid = (np.abs(v[:, 2]) < 0.25) & (r < 0.3 + 2 * h)  # the tube's middle
+    assert mid.sum() > 500 and r[mid].min() > 0.6 * 0.3  # a tube, not a neck
+    assert np.abs(shape.sdf(v)).max() < 6 * h
+
+
 def test_indicator_is_one_inside_a_closed_surface_and_zero_far_outside():
     u = _fib(20000)
     H = 0.1
