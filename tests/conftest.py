@@ -61,18 +61,19 @@ def _sigint_handler_restored(request):
         signal.signal(signal.SIGINT, signal.default_int_handler)
 
 
-_THREAD_ENV = ("NUMBA_NUM_THREADS", "NUMBA_THREADING_LAYER", "OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS",
-               "MKL_NUM_THREADS")
+_THREAD_ENV = ("NUMBA_NUM_THREADS", "NUMBA_THREADING_LAYER")
 
 
 @pytest.fixture(autouse=True)
 def _thread_env_unchanged(request):
-    """No test leaves the thread pools' environment changed.
+    """No test leaves numba's thread environment changed.
 
     numba re-reads its configuration on every compilation and refuses to compile once
     ``NUMBA_NUM_THREADS`` differs from the value its threads started with, so a test that sets it in
     this process breaks every later test that compiles a new signature (CI's clean cache shows it;
     a warm local cache hides it).  The culprit fails here, by name, and the environment is put back.
+    (Dask's LocalCluster sets OMP/MKL/OPENBLAS_NUM_THREADS=1 in the process for its workers; numba
+    does not read those, so they are left alone.)
     """
     before = {k: os.environ.get(k) for k in _THREAD_ENV}
     yield
@@ -84,4 +85,4 @@ def _thread_env_unchanged(request):
             else:
                 os.environ[k] = v
         changed = {k: (before[k], after[k]) for k in _THREAD_ENV if before[k] != after[k]}
-        pytest.fail(f"{request.node.nodeid} changed the thread environment {changed}; restored")
+        pytest.fail(f"{request.node.nodeid} changed numba's thread environment {changed}; restored")
