@@ -190,7 +190,8 @@ def test_regression_config_error_echoes_contents(tmp_path, text, where):
     # messages named the file's unknown key and repeated its bad value; now: the line and column, the
     # section that is known, and what was expected there - nothing the file holds
     msg = _refused(tmp_path, text)
-    assert SECRET not in msg and "93" not in msg, msg
+    said = msg.replace(str(tmp_path), "")  # the temporary folder (pytest-193...) is not the file's
+    assert SECRET not in said and "93" not in said, msg
     assert re.search(where, msg), msg
 
 

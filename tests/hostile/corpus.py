@@ -92,8 +92,11 @@ class Case:
             self.stderr_rule = {"reconstruct": "one_line", "check": "prefixed"}.get(cmd, "")
         if cmd in ("batch", "sweep"):  # a fresh interpreter per scan / resolution, thumbnails: slower
             self.timeout = max(self.timeout, 150.0)
-        if cmd == "check" and "--cross-check" in self.argv:  # each peer runs in a fresh interpreter
-            self.timeout = max(self.timeout, 45.0)
+        if cmd == "check" and "--cross-check" in self.argv:
+            # each peer runs in a fresh interpreter, mesh after mesh, each mesh's peers allowed
+            # recon.mesh.peers.PEER_TIMEOUT_MIN_S (30 s) on a busy machine before they are blamed
+            meshes = sum(not a.startswith("-") for a in self.argv[1:])
+            self.timeout = max(self.timeout, 15.0 + 35.0 * max(1, meshes))
         self.secret = self.secret or any(SECRET.encode() in d for d in self.files.values())
         return self
 
