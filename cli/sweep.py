@@ -53,8 +53,9 @@ def add_parser(sub) -> argparse.ArgumentParser:
             "when given, else the distance from the input points to the mesh and the two-sided distance to "
             "the finest run, all relative to the bounding-box diagonal of the input. The convergence order "
             "between successive resolutions, log(error ratio) / log(resolution ratio), is about 2 where the "
-            "grid limits accuracy. Writes DIR/sweep.csv, sweep.json, summary.md, error.png, cost.png, "
-            "renders.png and res_<N>.ply. Exit code 1 if any run failed or was refused; 3 (before any work) "
+            "grid limits accuracy. Writes DIR/index.html (the error plot beside a render of each run, each linked "
+            "to its 3D view res_<N>.view.html), sweep.csv, sweep.json, summary.md, error.png, cost.png, "
+            "renders.png, res_<N>.png and res_<N>.ply. Exit code 1 if any run failed or was refused; 3 (before any work) "
             "if an output would overwrite the input or the reference; 4 if another sweep or batch holds DIR's lock."
         ),
     )
@@ -73,7 +74,7 @@ def add_parser(sub) -> argparse.ArgumentParser:
     p.add_argument("--timeout", type=float, metavar="S", help="seconds per run; a run over it is killed and failed")
     p.add_argument("--samples", type=int, default=100_000, metavar="N",
                    help="surface samples per mesh for two-sided distances (default: %(default)s)")
-    p.add_argument("--no-renders", action="store_true", help="skip the offscreen renders")
+    p.add_argument("--no-renders", action="store_true", help="skip the offscreen renders and 3D views of the meshes")
     p.add_argument("--config", metavar="FILE", help="YAML preset (default: configs/default.yaml)")
     add_input_options(p)
     p.add_argument("-o", "--output", required=True, metavar="DIR", help="folder for the tables, plots and meshes")
@@ -111,7 +112,7 @@ def run(args: argparse.Namespace) -> int:
         sys.stdout.write(to_json({"runs": result.runs, "recommendation": result.recommendation, "info": result.info}))
     else:
         print(format_summary(result))
-        print(f"outputs: {args.output}/ (sweep.csv, sweep.json, summary.md, *.png, res_<N>.ply)")
+        print(f"outputs: {args.output}/ (index.html, sweep.csv, sweep.json, summary.md, *.png, res_<N>.ply)")
     return 0 if result.ok else 1
 
 

@@ -328,7 +328,102 @@ def test_outputs_from_runs_in_this_process(tmp_path):
     assert result.runs[0]["error"]["finest"]["hausdorff"] > 0
     assert result.runs[0]["memory_delta_mb"] is None  # no per-run delta in a shared process
     written = write_sweep_outputs(result, tmp_path / "o", renders=False)
-    assert set(written) == {"csv", "json", "summary", "error_plot", "cost_plot"}
+    assert set(written) == {"csv", "json", "summary", "html", "error_plot", "cost_plot"}
     doc = json.loads((tmp_path / "o" / "sweep.json").read_text())
     assert doc["runs"][1]["order"] == pytest.approx(result.runs[1]["order"])
     assert math.isfinite(doc["runs"][1]["order"])
+
+
+# --------------------------------------------------------------------------------------------
+# the page: the error plot beside a render of each run
+
+
+def _page_result(tmp_path):
+    """A sweep of two ok runs (icospheres) and a refused one, built by hand: no pipeline runs."""
+    from recon.report.sweep import SweepResult
+
+    runs, meshes = [], {}
+    for res, sub, h, err in ((16, 1, 0.2, 4e-3), (32, 2, 0.1, 1e-3)):
+        s = trimesh.creation.icosphere(subdivisions=sub)
+        meshes[res] = Mesh(np.asarray(s.vertices), np.asarray(s.faces))
+        path = tmp_path / "o" / f"res_{res}.ply"
+        path.parent.mkdir(exist_ok=True)
+        s.export(path)  # as the sweep's runs write it
+        run = _run(res, h, err)
+        run.update(faces=meshes[res].n_faces, timings={"sdf": 0.5, "total": 1.0}, peak_memory_mb=300.0,
+                   baseline_memory_mb=200.0, predicted_memory_mb=90.0, mesh_path=str(path))
+        runs.append(run)
+    runs.append({"resolution": 4096, "status": "refused", "message": "predicted memory 1 TiB exceeds the limit",
+                 "error": {}, "timings": {}, "predicted_memory_mb": 2.0**20})
+    add_convergence_orders(runs)
+    info = {"input": str(tmp_path / "scan <1>.ply"), "points": 1000, "diagonal": 3.46, "reference": None,
+            "metric": "mean", "primary_error": "points", "memory_limit_mb": 1000.0, "memory_measured": "per run"}
+    return SweepResult(runs, recommend_resolution(runs, 2e-3), info, meshes)
+
+
+def _links(page: str) -> list[str]:
+    from html.parser import HTMLParser
+
+    found: list[str] = []
+
+    class P(HTMLParser):
+        def handle_starttag(self, tag, attrs):
+            found.extend(v for k, v in attrs if k in ("src", "href"))
+
+    P().feed(page)
+    return found
+
+
+def test_sweep_page_shows_the_error_plot_beside_a_render_per_resolution(tmp_path):
+    from urllib.parse import unquote
+
+    from recon.report.sweep import THUMBNAIL_SIZE
+
+    result = _page_result(tmp_path)
+    out = tmp_path / "o"
+    written = write_sweep_outputs(result, out)
+    page = (out / "index.html").read_text()
+    assert written["html"] == out / "index.html"
+    links = _links(page)
+    # every link is relative and names a file the sweep wrote: the page works from the folder, offline
+    assert links and not any(":" in link or link.startswith("/") for link in links)
+    for link in links:
+        assert (out / unquote(link)).is_file(), link
+    assert "<script" not in page
+    # one render per ok run, linked to its 3D view; nothing for the refused run but its message
+    renders = [link for link in links if link.startswith("res_") and link.endswith(".png")]
+    assert renders == ["res_16.png", "res_32.png"]
+    assert links.count("res_16.view.html") == 2 and links.count("res_32.view.html") == 2  # picture + "3D view"
+    assert links.count("res_16.ply") == 1 and "res_4096" not in page and "1 TiB exceeds the limit" in page
+    import matplotlib.image as mpimg
+
+    for name in renders:
+        assert mpimg.imread(out / name).shape[:2] == (THUMBNAIL_SIZE[1], THUMBNAIL_SIZE[0])
+    assert "<title>recon sweep: res_32.ply" not in page and "scan &lt;1&gt;.ply" in page  # escaped
+    # side by side: the error plot and the renders in the same row container, plot first
+    side = page.split('<div class="side">')[1].split("</div>\n</div>")[0]
+    assert side.index('src="error.png"') < side.index('src="res_16.png"') < side.index('src="res_32.png"')
+    assert "cost.png" not in side and page.index("cost.png") > page.index("res_32.png")
+    assert '<div class="card rec">' in side and "resolution 32</b> (recommended)" in side  # 1e-3 <= 2e-3
+    assert {"render_16", "view_32", "renders", "error_plot", "cost_plot"} <= set(written)
+
+
+def test_sweep_page_stands_without_a_renderer(tmp_path, monkeypatch):
+    import recon.report.render as render
+
+    def no_renderer(*args, **kwargs):
+        raise RuntimeError("no OpenGL here")
+
+    monkeypatch.setattr(render, "render_mesh_png", no_renderer)
+    result = _page_result(tmp_path)
+    out = tmp_path / "o"
+    written = write_sweep_outputs(result, out)
+    page = (out / "index.html").read_text()
+    links = _links(page)
+    assert not any(link.endswith(".png") and link.startswith("res_") for link in links)
+    assert "renders" not in written and not (out / "renders.png").exists()
+    assert "resolution 16: render skipped: RuntimeError: no OpenGL here" in page
+    assert "render skipped" in (out / "summary.md").read_text()
+    assert "error.png" in links and "res_16.view.html" in links  # the plot and the 3D views stand
+    for link in links:
+        assert (out / link).is_file(), link

@@ -843,14 +843,16 @@ def _fmt(value, spec: str = "") -> str:
     return format(value, spec) if spec else str(value)
 
 
+def href(path: str | None) -> str:
+    """A relative path as an HTML attribute value: percent-encoded, so no name reads as a scheme."""
+    return html.escape(urllib.parse.quote(path or "", safe="/"))
+
+
 def summary_html(result: dict[str, Any], outdir: str | os.PathLike) -> str:
     """The summary as one self-contained page (thumbnails linked relative to ``outdir``)."""
     outdir = Path(outdir)
     t = result["totals"]
     esc = html.escape
-
-    def href(path: str | None) -> str:  # a relative URL: percent-encoded, so no name reads as a scheme
-        return esc(urllib.parse.quote(path or "", safe="/"))
 
     rows_html = []
     for row in result["scans"]:

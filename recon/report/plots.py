@@ -121,27 +121,15 @@ def plot_cost(runs: Sequence[Mapping[str, Any]], path: str | os.PathLike) -> Pat
     return _save(fig, path)
 
 
-def render_side_by_side(
-    meshes: Mapping[int, Any], path: str | os.PathLike, *, size: tuple[int, int] = (360, 360)
-) -> Path:
-    """Offscreen renders of the meshes (by resolution), one panel each, in one PNG.
-
-    Uses :func:`recon.report.render.render_mesh_png` for each panel.
-    """
-    import tempfile
-
+def panels_side_by_side(panels: Sequence[tuple[str | os.PathLike, str]], path: str | os.PathLike) -> Path:
+    """Pictures already rendered (``(png, title)`` pairs, e.g. one mesh render per resolution) in one row, one PNG."""
     import matplotlib.image as mpimg
 
-    from recon.report.render import render_mesh_png
-
-    items = sorted(meshes.items())
-    fig = _figure(figsize=(3.2 * max(len(items), 1), 3.4))
-    axes = fig.subplots(1, max(len(items), 1), squeeze=False)[0]
-    with tempfile.TemporaryDirectory() as tmp:
-        for ax, (res, mesh) in zip(axes, items):
-            png = Path(tmp) / f"res_{res}.png"
-            render_mesh_png(mesh, png, size=size)
-            ax.imshow(mpimg.imread(png))
-            ax.set_title(f"resolution {res}\n{mesh.n_faces:,} faces", fontsize=9)
-            ax.axis("off")
+    fig = _figure(figsize=(3.2 * max(len(panels), 1), 3.4))
+    axes = fig.subplots(1, max(len(panels), 1), squeeze=False)[0]
+    for ax, (png, title) in zip(axes, panels):
+        ax.imshow(mpimg.imread(png))
+        ax.set_title(title, fontsize=9)
+    for ax in axes:
+        ax.axis("off")
     return _save(fig, path)

@@ -68,7 +68,8 @@ METRICS = ("mean", "p99", "hausdorff")
 STATUSES = ("ok", "failed", "refused")
 DEFAULT_MEMORY_FRACTION = 0.5
 DEFAULT_SAMPLES = 100_000
-SWEEP_FILES = ("sweep.csv", "sweep.json", "summary.md", "error.png", "cost.png", "renders.png")
+SWEEP_FILES = ("sweep.csv", "sweep.json", "summary.md", "index.html", "error.png", "cost.png", "renders.png")
+THUMBNAIL_SIZE = (180, 180)  # pixels of each run's render (res_<N>.png): small, so the renders stay cheap
 _KILL_GRACE_S = 3.0  # between SIGTERM (the run removes its temporary files) and SIGKILL
 
 # The memory model is the sampler's (recon.sdf.grid.predict_memory: grid points, samples, band
@@ -398,6 +399,7 @@ def _run_in_worker(conn, reconstruct_fn, source, output, cfg) -> None:
             "peak_memory_mb": peak_memory_mb(),
             "vertices": np.ascontiguousarray(result.mesh.vertices),
             "faces": np.ascontiguousarray(result.mesh.faces),
+            "vertex_attributes": dict(result.mesh.vertex_attributes),  # the renders show the scan's colours
             "voxel_size": float(result.grid.voxel_size),
             "grid_shape": [int(n) for n in result.report["grid"]["shape"]],
             "baseline_memory_mb": baseline,
@@ -476,6 +478,7 @@ def _run_inline(reconstruct_fn, source, output, cfg: PipelineConfig):
             "report": result.report,
             "vertices": result.mesh.vertices,
             "faces": result.mesh.faces,
+            "vertex_attributes": dict(result.mesh.vertex_attributes),
             "voxel_size": float(result.grid.voxel_size),
             "grid_shape": [int(n) for n in result.report["grid"]["shape"]],
             # a shared process has no per-run baseline: its peak only grows
@@ -624,11 +627,12 @@ def check_sweep_outputs(source, resolutions: Sequence[int], out_dir: str | os.Pa
 
 
 def sweep_outputs(out_dir: str | os.PathLike, resolutions: Sequence[int]) -> list[Path]:
-    """Every file a sweep writes into ``out_dir`` (the meshes and their reports, the tables and plots, the lock)."""
+    """Every file a sweep writes into ``out_dir`` (the meshes, their reports, renders and 3D views, the
+    tables and plots, the lock)."""
     out = Path(out_dir)
     files = [out / name for name in (*SWEEP_FILES, LOCK_NAME)]
     for n in resolutions:
-        files += [out / f"res_{int(n)}.ply", out / f"res_{int(n)}.report.json"]
+        files += [out / f"res_{int(n)}{ext}" for ext in (".ply", ".report.json", ".png", ".view.html")]
     return files
 
 
@@ -745,7 +749,7 @@ def _run_sweep(
             run.update(status=status, message=f"{etype}: {text}")
         else:
             _fill_run(run, msg[1], mesh_path)
-            meshes[n] = Mesh(msg[1]["vertices"], msg[1]["faces"])
+            meshes[n] = Mesh(msg[1]["vertices"], msg[1]["faces"], msg[1].get("vertex_attributes") or {})
             try:
                 run["error"] = measure_errors(
                     meshes[n], points, diagonal=diagonal, reference=reference, n_samples=n_samples
@@ -929,21 +933,49 @@ def format_summary(result: SweepResult) -> str:
 
 
 def write_sweep_outputs(result: SweepResult, out_dir: str | os.PathLike, *, renders: bool = True) -> dict[str, Path]:
-    """Write ``sweep.csv``, ``sweep.json``, ``summary.md`` and the PNG plots into ``out_dir``.
+    """Write ``sweep.csv``, ``sweep.json``, ``summary.md``, ``index.html`` and the pictures into ``out_dir``.
 
     Plots (:mod:`recon.report.plots`): ``error.png`` (error against voxel size, log-log,
-    with a slope-2 line), ``cost.png`` (time per stage and memory against resolution),
-    and ``renders.png`` (the meshes side by side) when ``renders`` and a renderer is
-    available.  Every file goes through :func:`recon.io._atomic.atomic_write`.
+    with a slope-2 line) and ``cost.png`` (time per stage and memory against resolution).
+    With ``renders``, each ok run's mesh also gets ``res_<N>.png`` (a small offscreen render,
+    :func:`recon.report.render.render_mesh_png`, as the batch's thumbnails) and
+    ``res_<N>.view.html`` (its interactive 3D view, :mod:`recon.report.viewer`), and the renders
+    are put side by side in ``renders.png``.  A render that fails (no renderer at all) is noted
+    and the rest stands.  ``index.html`` shows the error plot beside the renders, then the cost
+    plot and the table; it links only files in ``out_dir`` (relative), so it works offline from
+    the folder.  Every file goes through :func:`recon.io._atomic.atomic_write`.
 
     Returns
     -------
     dict of str to Path
-        What was written, by kind (``csv``, ``json``, ``summary``, ``error_plot``, ...).
+        What was written, by kind (``csv``, ``json``, ``summary``, ``html``, ``error_plot``,
+        ``cost_plot``, ``renders``, ``render_<N>``, ``view_<N>``).
     """
     out = Path(out_dir)
     with output_lock(out):
         return _write_sweep_outputs(result, out, renders=renders)
+
+
+def _render_runs(result: SweepResult, out: Path) -> tuple[dict[int, dict[str, Path]], list[str]]:
+    """Each mesh's ``res_<N>.png`` and ``res_<N>.view.html``; the files by resolution, and notes on failed renders."""
+    from recon.report.render import render_mesh_png
+    from recon.report.viewer import write_viewer_html
+
+    files: dict[int, dict[str, Path]] = {}
+    notes: list[str] = []
+    name = Path(str(result.info.get("input", "scan"))).name
+    for n, mesh in sorted(result.meshes.items()):
+        files[n] = {}
+        png = out / f"res_{n}.png"
+        try:
+            render_mesh_png(mesh, png, size=THUMBNAIL_SIZE)
+            files[n]["render"] = png
+        except Exception as exc:  # no renderer at all (render_mesh_png already falls back): the rest stands
+            notes.append(f"resolution {n}: render skipped: {type(exc).__name__}: {' '.join(str(exc).split())}")
+        view = out / f"res_{n}.view.html"
+        write_viewer_html(mesh, view, title=f"{name} at resolution {n}")
+        files[n]["view"] = view
+    return files, notes
 
 
 def _write_sweep_outputs(result: SweepResult, out: Path, *, renders: bool) -> dict[str, Path]:
@@ -973,25 +1005,26 @@ def _write_sweep_outputs(result: SweepResult, out: Path, *, renders: bool) -> di
 
     pictures: list[tuple[str, str]] = []
     notes: list[str] = []
+    per_run: dict[int, dict[str, Path]] = {}
     if any(r["status"] == "ok" for r in result.runs):
         written["error_plot"] = plots.plot_error_convergence(result.runs, out / "error.png", metric=result.info["metric"])
         pictures.append(("Error against voxel size", "error.png"))
         written["cost_plot"] = plots.plot_cost(result.runs, out / "cost.png")
         pictures.append(("Time and memory against resolution", "cost.png"))
         if renders and result.meshes:
-            try:
-                written["renders"] = plots.render_side_by_side(result.meshes, out / "renders.png")
+            per_run, notes = _render_runs(result, out)
+            for n, files in per_run.items():
+                written.update({f"{kind}_{n}": p for kind, p in files.items()})
+            panels = [(f["render"], f"resolution {n}\n{result.meshes[n].n_faces:,} faces")
+                      for n, f in per_run.items() if "render" in f]
+            if panels:
+                written["renders"] = plots.panels_side_by_side(panels, out / "renders.png")
                 pictures.append(("The meshes", "renders.png"))
-            except Exception as exc:  # no renderer (e.g. no OpenGL): the rest of the outputs stand
-                notes.append(f"renders skipped: {type(exc).__name__}: {' '.join(str(exc).split())}")
 
     md = [
         f"# Resolution sweep: {result.info['input']}",
         "",
-        f"{result.info['points']:,} input points; errors are the **{result.info['primary_error']}** distance"
-        + (f" (to `{result.info['reference']}`)" if result.info.get("reference") else " (input points to each mesh)")
-        + f", relative to the bounding-box diagonal {result.info['diagonal']:.4g}; the order is that of the "
-        f"{result.info['metric']} between successive resolutions (2 = error falls 4x when the resolution doubles).",
+        _error_sentence(result),
         "",
         format_table(result, markdown=True),
         "",
@@ -1010,4 +1043,109 @@ def _write_sweep_outputs(result: SweepResult, out: Path, *, renders: bool) -> di
         md += [f"- {note}", ""]
     atomic_write_text(out / "summary.md", "\n".join(md))
     written["summary"] = out / "summary.md"
+    atomic_write_text(out / "index.html", sweep_html(result, out, per_run, notes))
+    written["html"] = out / "index.html"
     return written
+
+
+def _error_sentence(result: SweepResult) -> str:
+    info = result.info
+    return (
+        f"{info['points']:,} input points; errors are the **{info['primary_error']}** distance"
+        + (f" (to `{info['reference']}`)" if info.get("reference") else " (input points to each mesh)")
+        + f", relative to the bounding-box diagonal {info['diagonal']:.4g}; the order is that of the "
+        f"{info['metric']} between successive resolutions (2 = error falls 4x when the resolution doubles)."
+    )
+
+
+def sweep_html(result: SweepResult, out_dir: str | os.PathLike, per_run: dict[int, dict[str, Path]],
+               notes: Sequence[str] = ()) -> str:
+    """The sweep as one page: the error plot beside one card per run (its render, linked to its 3D
+    view), then the cost plot and the table.  Links are relative to ``out_dir``: the files given
+    (``per_run``: resolution -> ``render`` / ``view`` paths), each ok run's mesh, and the plots
+    (written whenever a run is ok), so the page works from the folder, offline."""
+    import html
+
+    from recon.report.batch import href
+
+    out = Path(out_dir)
+    esc = html.escape
+    info, rec = result.info, result.recommendation
+
+    def rel(p) -> str:
+        return os.path.relpath(p, out)
+
+    cards = []
+    for r in result.runs:
+        n = r["resolution"]
+        files = per_run.get(n, {})
+        cls = "card rec" if rec.get("resolution") == n else "card"
+        if "render" in files:
+            pic = f'<img src="{href(rel(files["render"]))}" alt="resolution {n}" width="{THUMBNAIL_SIZE[0]}" ' \
+                  f'height="{THUMBNAIL_SIZE[1]}">'
+            if "view" in files:
+                pic = f'<a href="{href(rel(files["view"]))}" title="3D view">{pic}</a>'
+        else:
+            pic = f'<div class="none">{esc(r["status"] if r["status"] != "ok" else "no render")}</div>'
+        if r["status"] == "ok":
+            order = "" if r.get("order") is None else f", order {r['order']:.2f}"
+            facts = (f'{r["faces"]:,} faces, {r["timings"].get("total", float("nan")):.2f} s<br>'
+                     f'{esc(info["metric"])}/diag {_fmt(r["error"].get(info["metric"] + "_rel"))}{esc(order)}')
+        else:
+            facts = f'<span class="msg">{esc(str(r.get("message") or ""))}</span>'
+        mesh = r.get("mesh_path") if r["status"] == "ok" else None
+        links = [(files.get("view"), "3D view"), (mesh if mesh and Path(mesh).is_file() else None, "mesh")]
+        link_html = " ".join(f'<a href="{href(rel(p))}">{label}</a>' for p, label in links if p)
+        tag = " (recommended)" if rec.get("resolution") == n else ""
+        cards.append(f'<div class="{cls}">{pic}<div><b>resolution {n}</b>{tag}<br>{facts}<br>{link_html}</div></div>')
+
+    plotted = any(x["status"] == "ok" for x in result.runs)  # the plots are written when a run is ok
+
+    def figure(name: str, alt: str, cls: str) -> str:
+        return f'<img class="{cls}" src="{href(name)}" alt="{esc(alt)}">' if plotted else ""
+
+    heads = [h for _, h in TABLE_COLUMNS]
+    table = ["<tr>" + "".join(f"<th>{esc(h)}</th>" for h in heads) + "</tr>"]
+    for r in result.runs:
+        table.append("<tr>" + "".join(f'<td class="n">{esc(_fmt(_get(r, key)))}</td>' for key, _ in TABLE_COLUMNS) + "</tr>")
+    failures = "".join(f"<li>resolution {r['resolution']} <b>{esc(r['status'])}</b>: {esc(str(r['message']))}</li>"
+                       for r in result.runs if r["status"] != "ok")
+    note_html = "".join(f"<li>{esc(n)}</li>" for n in notes)
+    sentence = esc(_error_sentence(result)).replace("**", "")
+    recommendation = esc(format_recommendation(rec)).replace("\n", "<br>")
+    return f"""<!DOCTYPE html>
+<html lang="en"><head><meta charset="utf-8"><title>recon sweep: {esc(info["input"])}</title>
+<style>
+body {{ font-family: sans-serif; margin: 1.2em; }}
+.side {{ display: flex; flex-wrap: wrap; gap: 14px; align-items: flex-start; }}
+img.plot {{ width: 480px; max-width: 100%; border: 1px solid #ddd; }}
+img.wide {{ max-width: 100%; border: 1px solid #ddd; }}
+.cards {{ display: flex; flex-wrap: wrap; gap: 8px; flex: 1 1 420px; }}
+.card {{ border: 1px solid #ccc; padding: 4px; width: {THUMBNAIL_SIZE[0]}px; font-size: 85%; }}
+.card.rec {{ border: 2px solid #186a1e; }}
+.card img {{ display: block; }}
+.none {{ width: {THUMBNAIL_SIZE[0]}px; height: {THUMBNAIL_SIZE[1]}px; display: flex; align-items: center;
+  justify-content: center; background: #f4f4f4; color: #a31515; }}
+.msg {{ color: #a31515; }}
+table {{ border-collapse: collapse; margin-top: 1em; }}
+td, th {{ border: 1px solid #ccc; padding: 3px 6px; }}
+th {{ background: #eee; }} td.n {{ text-align: right; font-variant-numeric: tabular-nums; }}
+</style></head><body>
+<h1>Resolution sweep: {esc(Path(str(info["input"])).name)}</h1>
+<p>{sentence}</p>
+<p><b>{recommendation}</b></p>
+<div class="side">
+{figure("error.png", "error against voxel size", "plot")}
+<div class="cards">
+{chr(10).join(cards)}
+</div>
+</div>
+<ul>{failures}{note_html}</ul>
+{figure("cost.png", "time and memory against resolution", "wide")}
+<table>
+{chr(10).join(table)}
+</table>
+<p><small>Memory: {esc(info["memory_measured"])}; limit {info["memory_limit_mb"]:,.0f} MiB. Input: {esc(str(info["input"]))}.
+Click a render for its 3D view (drag to turn, wheel to zoom).</small></p>
+</body></html>
+"""
