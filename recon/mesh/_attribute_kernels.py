@@ -10,8 +10,9 @@ cubic cells (flat cell ``(i * ny + j) * nz + k``; ``start[off + cell] .. start[o
 are the cell's samples in the *binned order*: the samples sorted by class and cell, in increasing
 id within a cell, and the kernels take the samples' arrays in that order, so that a cell's samples
 lie together in memory).  Its cells are as wide as the
-reach of its widest Gaussian, so a vertex visits 2-3 cells a side per class, and wide samples
-(sparse rims, where ``adaptive_sigma`` widens them) do not make every vertex search far.
+reach of its widest Gaussian, so a vertex visits 2-3 cells a side per class (those that meet the
+ball searched: :func:`_class_rows`, the one cell walk), and wide samples (sparse rims, where
+``adaptive_sigma`` widens them) do not make every vertex search far.
 """
 
 from __future__ import annotations
@@ -35,45 +36,93 @@ def _cell_range(x, r, o, c, n):
     return a, b
 
 
-@njit(cache=True, inline="always")
-def _class_cells(x, y, z, r, k, cls_origin, cls_cell, cls_dims):
-    """Cell index ranges ``i0, i1, j0, j1, k0, k1`` of class ``k`` meeting the box of radius ``r`` about (x, y, z)."""
-    cw = cls_cell[k]
-    i0, i1 = _cell_range(x, r, cls_origin[k, 0], cw, cls_dims[k, 0])
-    j0, j1 = _cell_range(y, r, cls_origin[k, 1], cw, cls_dims[k, 1])
-    k0, k1 = _cell_range(z, r, cls_origin[k, 2], cw, cls_dims[k, 2])
-    return i0, i1, j0, j1, k0, k1
+_CHUNK = 256
+"""Vertices per parallel task (each task allocates its buffers once)."""
+
+_CANDIDATES = 512
+"""The blend weighs a cell row's samples in runs of at most this many (its candidate buffer)."""
 
 
 @njit(cache=True, inline="always")
-def _search(x, y, z, r, points, rho2, cls_origin, cls_cell, cls_dims, cls_offset, start, best, arg_best):
+def _gap(x, o, c, i):
+    """Distance from ``x`` to the interval of cell ``i`` (``[o + i c, o + (i + 1) c]``), 0 inside."""
+    lo = o + i * c
+    if x < lo:
+        return lo - x
+    hi = lo + c
+    if x > hi:
+        return x - hi
+    return 0.0
+
+
+def max_rows(band, cls_cell, cls_dims) -> int:
+    """Rows :func:`_class_rows` can give for a radius up to ``band``: the size of its ``rows`` buffer."""
+    return int(max(min((math.floor(2.0 * band / c) + 2) ** 2, int(d[0]) * int(d[1]))
+                   for c, d in zip(cls_cell, cls_dims)))
+
+
+@njit(cache=True, inline="always")
+def _class_rows(x, y, z, r, k, cls_origin, cls_cell, cls_dims, cls_offset, start, rows):
+    """The cell walk: the samples of class ``k`` in cells that meet the ball of radius ``r`` about
+    (x, y, z), as ``n`` ranges ``rows[:n] = (first, end)`` of the binned order, one per non-empty
+    row of cells along z (a row's cells are consecutive, so are their samples), rows in increasing
+    i then j: the samples come in the binned order of the cells met.  Returns ``n``."""
+    c = cls_cell[k]
+    ox = cls_origin[k, 0]
+    oy = cls_origin[k, 1]
+    oz = cls_origin[k, 2]
+    ny = cls_dims[k, 1]
+    nz = cls_dims[k, 2]
+    i0, i1 = _cell_range(x, r, ox, c, cls_dims[k, 0])
+    j0, j1 = _cell_range(y, r, oy, c, ny)
+    r2 = r * r
+    n = 0
+    for i in range(i0, i1 + 1):
+        gx = _gap(x, ox, c, i)
+        gx2 = gx * gx
+        if gx2 > r2:
+            continue
+        for j in range(j0, j1 + 1):
+            gy = _gap(y, oy, c, j)
+            g2 = gx2 + gy * gy
+            if g2 > r2:
+                continue
+            k0, k1 = _cell_range(z, math.sqrt(r2 - g2), oz, c, nz)  # the z cells within the ball
+            if k1 < k0:  # the ball passes beside the grid
+                continue
+            base = cls_offset[k] + (i * ny + j) * nz
+            a = start[base + k0]
+            b = start[base + k1 + 1]
+            if b > a:
+                rows[n, 0] = a
+                rows[n, 1] = b
+                n += 1
+    return n
+
+
+@njit(cache=True, inline="always")
+def _search(x, y, z, r, points, rho2, cls_origin, cls_cell, cls_dims, cls_offset, start, best, arg_best, rows):
     """The nearest sample in every class's cells within ``r`` (if nearer than ``best``), and how many lie
-    within ``sqrt(rho2)``: ``(best, arg_best, count)``."""
+    within ``sqrt(rho2)`` (``rho2`` at most ``r**2``): ``(best, arg_best, count)``."""
     n_near = 0
     for k in range(cls_cell.shape[0]):
-        ny = cls_dims[k, 1]
-        nz = cls_dims[k, 2]
-        i0, i1, j0, j1, k0, k1 = _class_cells(x, y, z, r, k, cls_origin, cls_cell, cls_dims)
-        for i in range(i0, i1 + 1):
-            for j in range(j0, j1 + 1):
-                base = cls_offset[k] + (i * ny + j) * nz
-                for kk in range(k0, k1 + 1):
-                    for s in range(start[base + kk], start[base + kk + 1]):
-                        dx = x - points[s, 0]
-                        dy = y - points[s, 1]
-                        dz = z - points[s, 2]
-                        d2 = dx * dx + dy * dy + dz * dz
-                        if d2 <= rho2:
-                            n_near += 1
-                        if d2 < best or (d2 == best and s < arg_best):
-                            best = d2
-                            arg_best = s
+        n_rows = _class_rows(x, y, z, r, k, cls_origin, cls_cell, cls_dims, cls_offset, start, rows)
+        for t in range(n_rows):
+            for s in range(rows[t, 0], rows[t, 1]):
+                dx = x - points[s, 0]
+                dy = y - points[s, 1]
+                dz = z - points[s, 2]
+                d2 = dx * dx + dy * dy + dz * dz
+                n_near += d2 <= rho2  # no branch: a sample is in or out at random
+                if d2 < best or (d2 == best and s < arg_best):
+                    best = d2
+                    arg_best = s
     return best, arg_best, n_near
 
 
 @njit(cache=True, parallel=True)
 def nearest_and_count(vertices, points, band, reach, rho, cls_origin, cls_cell, cls_dims, cls_offset, start,
-                      nearest, nearest_d2, count):
+                      n_rows, nearest, nearest_d2, count):
     """Each vertex's nearest sample within ``band`` (-1 when none) and the samples within ``rho``.
 
     First the cells within ``max(reach, rho)`` of the vertex are searched; a nearest sample
@@ -88,6 +137,8 @@ def nearest_and_count(vertices, points, band, reach, rho, cls_origin, cls_cell, 
         ``rho`` 0: no count.
     cls_origin, cls_cell, cls_dims, cls_offset, start
         The classes' cell grids (module docstring).
+    n_rows : int
+        :func:`max_rows` of ``band``.
     nearest : (V,) int64, out
         Place in the binned order, -1 where no sample lies within ``band``.
     nearest_d2 : (V,) float64, out
@@ -96,26 +147,29 @@ def nearest_and_count(vertices, points, band, reach, rho, cls_origin, cls_cell, 
     """
     band2 = band * band
     sure = min(max(reach, rho), band)
-    for v in prange(vertices.shape[0]):
-        x = vertices[v, 0]
-        y = vertices[v, 1]
-        z = vertices[v, 2]
-        best, arg_best, n_near = _search(x, y, z, sure, points, rho * rho, cls_origin, cls_cell, cls_dims,
-                                         cls_offset, start, np.inf, -1)
-        if not best <= sure * sure:  # the nearest may lie beyond the cells searched: search to it
-            best, arg_best, _ = _search(x, y, z, min(math.sqrt(best), band), points, -1.0, cls_origin, cls_cell,
-                                        cls_dims, cls_offset, start, best, arg_best)
-        if best > band2:
-            best = np.inf
-            arg_best = -1
-        nearest[v] = arg_best
-        nearest_d2[v] = best
-        count[v] = n_near
+    nv = vertices.shape[0]
+    for chunk in prange((nv + _CHUNK - 1) // _CHUNK):
+        rows = np.empty((n_rows, 2), np.int64)
+        for v in range(chunk * _CHUNK, min(nv, chunk * _CHUNK + _CHUNK)):
+            x = vertices[v, 0]
+            y = vertices[v, 1]
+            z = vertices[v, 2]
+            best, arg_best, n_near = _search(x, y, z, sure, points, rho * rho, cls_origin, cls_cell, cls_dims,
+                                             cls_offset, start, np.inf, -1, rows)
+            if not best <= sure * sure:  # the nearest may lie beyond the cells searched: search to it
+                best, arg_best, _ = _search(x, y, z, min(math.sqrt(best), band), points, -1.0, cls_origin,
+                                            cls_cell, cls_dims, cls_offset, start, best, arg_best, rows)
+            if best > band2:
+                best = np.inf
+                arg_best = -1
+            nearest[v] = arg_best
+            nearest_d2[v] = best
+            count[v] = n_near
 
 
 @njit(cache=True, parallel=True)
 def gaussian_blend(vertices, points, inv_sigma2, values, nearest, nearest_d2, band, rho,
-                   cls_origin, cls_cell, cls_dims, cls_offset, cls_sigma, start, out, count):
+                   cls_origin, cls_cell, cls_dims, cls_offset, cls_sigma, start, n_rows, out, count):
     """Gaussian-weighted mean of ``values`` over the samples around each vertex.
 
     The weights are the distance field's (``recon.sdf._kernels.evaluate_window``): sample ``i``
@@ -123,6 +177,10 @@ def gaussian_blend(vertices, points, inv_sigma2, values, nearest, nearest_d2, ba
     sample's ``d**2 / sigma**2`` and lowered (the sums rescaled) when a wider sample outweighs it;
     samples farther than ``band`` or with ``arg > 12`` are left out.  A vertex farther than
     ``band`` from every sample (``nearest`` -1) is left as it is in ``out`` and ``count``.
+
+    Each cell row's samples are screened first without branches (distance, count, a bound of the
+    weight's exponent with the starting ``ref``, which only falls), and the few that pass are
+    weighed in their order: the same sums, in the same order, as weighing every sample in turn.
 
     Parameters
     ----------
@@ -141,40 +199,55 @@ def gaussian_blend(vertices, points, inv_sigma2, values, nearest, nearest_d2, ba
         Per class: the cell grid's origin, cell width, cells per axis, offset of its cells in
         ``start``, and its widest sample's width.
     start : (sum of cells + 1,) int64
+    n_rows : int
+        :func:`max_rows` of ``band``.
     out : (V, C) float64, out
     count : (V,) int64, out
     """
     n_c = values.shape[1]
     band2 = band * band
     rho2 = rho * rho
-    for v in prange(vertices.shape[0]):
-        s0 = nearest[v]
-        if s0 < 0:
-            continue
-        x = vertices[v, 0]
-        y = vertices[v, 1]
-        z = vertices[v, 2]
-        ref = nearest_d2[v] * inv_sigma2[s0]
-        acc = np.zeros(n_c + 1, np.float64)
-        n_near = 0
-        for k in range(cls_cell.shape[0]):
-            r = min(max(math.sqrt(_WEIGHT_CUTOFF + ref) * cls_sigma[k], rho), band)
-            ny = cls_dims[k, 1]
-            nz = cls_dims[k, 2]
-            i0, i1, j0, j1, k0, k1 = _class_cells(x, y, z, r, k, cls_origin, cls_cell, cls_dims)
-            for i in range(i0, i1 + 1):
-                for j in range(j0, j1 + 1):
-                    base = cls_offset[k] + (i * ny + j) * nz
-                    for kk in range(k0, k1 + 1):
-                        for s in range(start[base + kk], start[base + kk + 1]):
+    nv = vertices.shape[0]
+    for chunk in prange((nv + _CHUNK - 1) // _CHUNK):
+        rows = np.empty((n_rows, 2), np.int64)
+        picked = np.empty(_CANDIDATES, np.int64)
+        acc = np.empty(n_c + 1, np.float64)
+        for v in range(chunk * _CHUNK, min(nv, chunk * _CHUNK + _CHUNK)):
+            s0 = nearest[v]
+            if s0 < 0:
+                continue
+            x = vertices[v, 0]
+            y = vertices[v, 1]
+            z = vertices[v, 2]
+            ref0 = nearest_d2[v] * inv_sigma2[s0]
+            ref = ref0
+            acc[:] = 0.0
+            n_near = 0
+            for k in range(cls_cell.shape[0]):
+                r = min(max(math.sqrt(_WEIGHT_CUTOFF + ref0) * cls_sigma[k], rho), band)
+                n_rows_k = _class_rows(x, y, z, r, k, cls_origin, cls_cell, cls_dims, cls_offset, start, rows)
+                for t in range(n_rows_k):
+                    a = rows[t, 0]
+                    b = rows[t, 1]
+                    while a < b:
+                        e = min(b, a + _CANDIDATES)
+                        m = 0
+                        for s in range(a, e):  # screen: no branches
                             dx = x - points[s, 0]
                             dy = y - points[s, 1]
                             dz = z - points[s, 2]
                             d2 = dx * dx + dy * dy + dz * dz
-                            if d2 <= rho2:
-                                n_near += 1
-                            arg = d2 * inv_sigma2[s] - ref
-                            if arg > _WEIGHT_CUTOFF or d2 > band2:
+                            n_near += d2 <= rho2
+                            picked[m] = s
+                            m += (d2 * inv_sigma2[s] - ref0 <= _WEIGHT_CUTOFF) & (d2 <= band2)
+                        a = e
+                        for q in range(m):  # weigh, in order, against the current ref
+                            s = picked[q]
+                            dx = x - points[s, 0]
+                            dy = y - points[s, 1]
+                            dz = z - points[s, 2]
+                            arg = (dx * dx + dy * dy + dz * dz) * inv_sigma2[s] - ref
+                            if arg > _WEIGHT_CUTOFF:
                                 continue
                             if arg < 0.0:  # a wider sample outweighs the nearest: rescale to it
                                 scale = math.exp(arg)
@@ -186,9 +259,9 @@ def gaussian_blend(vertices, points, inv_sigma2, values, nearest, nearest_d2, ba
                             acc[n_c] += w
                             for c in range(n_c):
                                 acc[c] += w * values[s, c]
-        count[v] = n_near
-        for c in range(n_c):
-            out[v, c] = acc[c] / acc[n_c]
+            count[v] = n_near
+            for c in range(n_c):
+                out[v, c] = acc[c] / acc[n_c]
 
 
 @njit(cache=True)

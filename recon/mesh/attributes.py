@@ -150,8 +150,9 @@ def field_weights(points, grid, *, neighbors=None, tree=None) -> SampleWeights:
 
     ``grid`` is an :class:`~recon.sdf.grid.SDFGrid` or :class:`~recon.sdf.octree.Octree` sampled from
     ``points`` (its ``info``: ``spacing``, ``sigma``, ``sigma_adaptive``, ``k``, ``band``); the
-    per-sample widths are recomputed as the sampler did (``recon.sdf.grid.sample_widths``), from
-    ``neighbors`` when given (the points' kNN, e.g. the normals' own: the same figures, no search).
+    per-sample widths are the grid's own (``sample_sigma``, the regular grid keeps them), else
+    recomputed as the sampler did (``recon.sdf.grid.sample_widths``), from ``neighbors`` when given
+    (the points' kNN, e.g. the normals' own: the same figures, no search).
     """
     from recon.sdf.grid import estimate_spacing, sample_widths
 
@@ -159,7 +160,10 @@ def field_weights(points, grid, *, neighbors=None, tree=None) -> SampleWeights:
     spacing = float(info["spacing"])
     factor = float(info["sigma"]) / spacing
     pts = np.ascontiguousarray(points, dtype=np.float64)
-    if info.get("sigma_adaptive"):
+    kept = getattr(grid, "sample_sigma", None)
+    if kept is not None and len(kept) == len(pts):
+        sigma = kept
+    elif info.get("sigma_adaptive"):
         k = int(info["k"])
         if neighbors is not None and np.asarray(neighbors).shape[1] <= k:
             neighbors = None
@@ -185,7 +189,8 @@ def nearest_samples(vertices, weights: SampleWeights, *, count: bool = True
         # most vertices lie within a sampling spacing of a sample: search that far first
         _k.nearest_and_count(v, weights.binned_points, weights.band, float(weights.sigma.min()),
                              weights.rho if count else 0.0, weights.cls_origin, weights.cls_cell,
-                             weights.cls_dims, weights.cls_offset, weights.start, near, d2, n_near)
+                             weights.cls_dims, weights.cls_offset, weights.start,
+                             _k.max_rows(weights.band, weights.cls_cell, weights.cls_dims), near, d2, n_near)
     far = near < 0
     index = weights.order[np.maximum(near, 0)]
     dist = np.sqrt(d2)
@@ -212,7 +217,8 @@ def blend_samples(vertices, weights: SampleWeights, values, nearest=None) -> tup
         _k.gaussian_blend(v, weights.binned_points, weights.binned_inv_sigma2, np.ascontiguousarray(vals[weights.order]),
                           np.where(far, -1, weights.rank[index]), np.ascontiguousarray(dist * dist), weights.band,
                           weights.rho, weights.cls_origin, weights.cls_cell, weights.cls_dims, weights.cls_offset,
-                          weights.cls_sigma, weights.start, out, count)
+                          weights.cls_sigma, weights.start, _k.max_rows(weights.band, weights.cls_cell, weights.cls_dims),
+                          out, count)
     return out, count
 
 

@@ -119,6 +119,9 @@ class SDFGrid:
     evaluated_bits: np.ndarray | None = field(default=None, repr=False)
     """With hole closing, ``np.packbits`` of the points where the distance was evaluated (the
     data's band); the rest was filled.  None without."""
+    sample_sigma: np.ndarray | None = field(default=None, repr=False)
+    """(N,) float64: the Gaussian width the field gave each sample, in the order the samples were
+    given (``recon.mesh.attributes.field_weights`` weighs with them); None where not kept."""
 
     def evaluated_at(self, flat_index) -> np.ndarray:
         """Whether the points ``flat_index`` (C order) hold evaluated values, not filled ones."""
@@ -664,8 +667,10 @@ def sample_sdf(
         info["holes_closed"] = False
     del flat
     info["defined"] = int(_kernels.count_finite(vflat))
+    sample_sigma = np.full(len(src_pts), sigma) if src_local is None else sample_widths(spacing, sigma_factor,
+                                                                                          src_local)
     return SDFGrid(values=values, origin=origin, voxel_size=float(h), resolution=int(max(shape) - 1), info=info,
-                   evaluated_bits=evaluated_bits)
+                   evaluated_bits=evaluated_bits, sample_sigma=sample_sigma)
 
 
 def _check_views(view_directions, viewpoints, n):

@@ -217,3 +217,20 @@ def test_thumbnail_is_painted_with_the_vertex_colours(tmp_path):
 
     assert red_share(red, "red.png") > 0.3
     assert red_share(m, "plain.png") < 0.05
+
+
+def test_field_weights_take_the_grids_own_widths():
+    """The regular grid keeps each sample's Gaussian width (in the caller's order); the attributes
+    weigh with those, the same figures as recomputing them."""
+    import dataclasses
+
+    from recon.sdf.grid import sample_sdf
+
+    p, n = synthetic.sample_surface(synthetic.Sphere(), 4000, seed=6)
+    p = p * np.where(p[:, :1] > 0, 1.0, 1.6)  # sparser on one side: the adaptive widths differ
+    grid = sample_sdf(p, n, resolution=24)
+    assert grid.sample_sigma.shape == (len(p),) and np.ptp(grid.sample_sigma) > 0
+    kept = A.field_weights(p, grid)
+    recomputed = A.field_weights(p, dataclasses.replace(grid, sample_sigma=None))
+    np.testing.assert_allclose(kept.sigma, recomputed.sigma, rtol=1e-12)
+    np.testing.assert_array_equal(kept.order, recomputed.order)
