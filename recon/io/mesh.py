@@ -636,7 +636,9 @@ def write_mesh(path: str | os.PathLike, mesh: Mesh, *, binary: bool = True, prec
     mesh : Mesh
         Its ``vertex_attributes`` are written as follows.  PLY: vertex properties ``x y z``, then
         ``nx ny nz`` (float), ``red green blue`` (uchar, 0..255), then every scalar attribute under
-        its name and type (uint8 -> uchar, int32 -> int, float32 -> float, float64 -> double, ...).
+        its name and type (uint8 -> uchar, int32 -> int, float32 -> float, float64 -> double, ...);
+        faces ``list uchar int vertex_indices``, in binary ``list uchar uint16`` when the mesh has at
+        most :data:`PLY_SHORT_INDEX_VERTICES` vertices (7 bytes a face instead of 13).
         OBJ: ``v x y z r g b`` (colours in 0..1) and ``vn`` lines, faces ``f a//a b//b c//c`` when
         normals are written.  OFF: ``COFF`` / ``NOFF`` / ``CNOFF`` (colour ``r g b a``, 0..255).
         STL, and the scalar attributes in OBJ and OFF: not written (:func:`unwritable_attributes`).
@@ -763,15 +765,21 @@ def _ply_vertex_dtype(v, normals, colors, scalars) -> np.dtype:
     return np.dtype(fields)
 
 
+PLY_SHORT_INDEX_VERTICES = 2**16
+"""Binary PLY faces index a mesh of at most this many vertices with ``uint16`` (7 bytes a face, not 13)."""
+
+
 def _write_ply(fh, v, f, binary, normals=None, colors=None, scalars=None):
     scalars = scalars or {}
     dt = _ply_vertex_dtype(v, normals, colors, scalars)
     fmt = "binary_little_endian" if binary else "ascii"
     props = "".join(f"property {_PLY_TYPE_OF[dt[name].name]} {name}\n" for name in dt.names)
+    # the narrowest index every reader takes: "uint16" (meshio does not know "ushort"), else "int"
+    short = binary and v.shape[0] <= PLY_SHORT_INDEX_VERTICES
     header = (
         f"ply\nformat {fmt} 1.0\ncomment written by recon\nelement vertex {v.shape[0]}\n"
         f"{props}element face {f.shape[0]}\n"
-        "property list uchar int vertex_indices\nend_header\n"
+        f"property list uchar {'uint16' if short else 'int'} vertex_indices\nend_header\n"
     )
     fh.write(header.encode("ascii"))
     vfmt = "%.17g" if v.dtype == np.float64 else "%.9g"
@@ -801,7 +809,7 @@ def _write_ply(fh, v, f, binary, normals=None, colors=None, scalars=None):
     for k, a in scalars.items():
         rec[k] = a
     fh.write(rec.tobytes())
-    frec = np.zeros(f.shape[0], dtype=np.dtype([("n", "u1"), ("i", "<i4", (3,))]))
+    frec = np.zeros(f.shape[0], dtype=np.dtype([("n", "u1"), ("i", "<u2" if short else "<i4", (3,))]))
     frec["n"] = 3
     frec["i"] = f
     fh.write(frec.tobytes())

@@ -140,17 +140,44 @@ def _bunny_mesh(data_file):
     return read_mesh(data_file("stanford_bunny/reference/bun_zipper_res2.ply"))
 
 
+def _ply_body(path) -> int:
+    data = path.read_bytes()
+    return len(data) - (data.index(b"end_header\n") + len(b"end_header\n"))
+
+
 def test_float32_positions_halve_the_vertex_bytes(tmp_path, data_file):
-    """The bunny mesh: float32 positions take 12 bytes a vertex against float64's 24 (the faces,
-    13 bytes each, stay): the whole file is (12 V + 13 F) / (24 V + 13 F) of the float64 one."""
+    """The bunny mesh: float32 positions take 12 bytes a vertex against float64's 24, and its faces
+    (8,171 vertices: uint16 indices) 7 bytes each: the file is (12 V + 7 F) / (24 V + 13 F) of the
+    float64 file with int indices that recon wrote before, at most 0.6x."""
     m = _bunny_mesh(data_file)
-    f64 = write_mesh(tmp_path / "d.ply", m, precision="float64").stat().st_size
-    f32 = write_mesh(tmp_path / "f.ply", m, precision="float32").stat().st_size
+    f64 = write_mesh(tmp_path / "d.ply", m, precision="float64")
+    f32 = write_mesh(tmp_path / "f.ply", m, precision="float32")
     V, F = m.n_vertices, m.n_faces
-    assert f64 - f32 == 12 * V + 3  # and "double" -> "float" in the three property lines
-    ratio = f32 / f64
-    assert abs(ratio - (12 * V + 13 * F) / (24 * V + 13 * F)) < 1e-3
-    assert ratio < 0.77
+    assert f64.stat().st_size - f32.stat().st_size == 12 * V + 3  # and "double" -> "float" in the three property lines
+    assert _ply_body(f32) == 12 * V + 7 * F and _ply_body(f64) == 24 * V + 7 * F
+    before = (f64.stat().st_size - _ply_body(f64) - len("uint16") + len("int")) + 24 * V + 13 * F
+    ratio = f32.stat().st_size / before
+    assert abs(ratio - (12 * V + 7 * F) / (24 * V + 13 * F)) < 1e-3 and ratio < 0.6
+
+
+def test_regression_ply_face_index_wider_than_needed(tmp_path):
+    """Binary PLY faces take uint16 indices up to 65,536 vertices (every reader the tests use reads
+    them: the other tests here write such files), int above; ascii keeps int."""
+    import trimesh
+
+    from recon.io.mesh import read_mesh
+
+    small = trimesh.creation.icosphere(subdivisions=3)
+    big = trimesh.creation.icosphere(subdivisions=7)  # 163,842 vertices
+    for mesh, index, size in ((small, "uint16", 7), (big, "int", 13)):
+        m = Mesh(np.asarray(mesh.vertices), np.asarray(mesh.faces))
+        p = write_mesh(tmp_path / f"{index}.ply", m, precision="float32")
+        assert f"property list uchar {index} vertex_indices\n".encode() in p.read_bytes()[:400]
+        assert _ply_body(p) == 12 * m.n_vertices + size * m.n_faces
+        got = read_mesh(p)
+        np.testing.assert_array_equal(got.faces, m.faces)
+    a = write_mesh(tmp_path / "a.ply", Mesh(np.asarray(small.vertices), np.asarray(small.faces)), binary=False)
+    assert b"property list uchar int vertex_indices" in a.read_bytes()[:400]
 
 
 def test_regression_reconstruct_output_is_deterministic(tmp_path):
