@@ -529,9 +529,11 @@ def _reconstruct(source, output, config) -> ReconResult:
     if output is not None:
         notes.extend(_unwritten_note(output, mesh))
         if precision != cfg.output.precision:
-            notes.append(
-                f"positions written as float64: float32 steps at coordinates up to {np.abs(mesh.vertices).max():.6g} "
-                f"exceed {FLOAT32_VOXEL_SHARE:g} of the voxel ({h:.3g}); output.precision: float64 asks for it outright")
+            step = float(np.spacing(np.float32(np.abs(mesh.vertices).max())))
+            why = (f"float32 steps at coordinates up to {np.abs(mesh.vertices).max():.6g} exceed "
+                   f"{FLOAT32_VOXEL_SHARE:g} of the voxel ({h:.3g})" if step > FLOAT32_VOXEL_SHARE * h else
+                   "float32 rounding would give faces zero area")
+            notes.append(f"positions written as float64: {why}; output.precision: float64 asks for it outright")
     if topology is not None and topology.get("boundary_edges", 0) > 0:
         notes.append(
             f"the mesh is open: {topology['boundary_loops']} boundary loop(s) where the data has holes wider "
@@ -611,7 +613,12 @@ def _written_precision(asked: str, mesh: Mesh, h: float) -> str:
     if asked != "float32" or mesh.n_vertices == 0:
         return asked
     step = float(np.spacing(np.float32(np.abs(mesh.vertices).max())))
-    return "float64" if step > FLOAT32_VOXEL_SHARE * h else asked
+    if step > FLOAT32_VOXEL_SHARE * h:
+        return "float64"
+    from recon.io.mesh import float32_positions
+
+    # rounding must not collapse a face (the file would then fail the check the report passed)
+    return asked if float32_positions(mesh.vertices, mesh.faces) is not None else "float64"
 
 
 def _unwritten_note(output: Path, mesh: Mesh) -> list[str]:

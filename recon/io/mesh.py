@@ -624,6 +624,65 @@ def unwritable_attributes(path: str | os.PathLike, mesh: Mesh) -> list[str]:
     return [n for n in names if n not in ("colors", "normals")]
 
 
+FLOAT32_FIX_ROUNDS = 4
+"""Rounds of :func:`float32_positions`' repair before it gives up."""
+
+
+def _zero_area_faces(v: np.ndarray, f: np.ndarray) -> np.ndarray:
+    """(F,) bool: faces whose corners repeat no index yet span exactly zero area (as ``recon check`` sees them)."""
+    from recon.mesh._kernels import face_geometry
+    from recon.mesh.topology import collapsed_faces
+
+    zero = np.zeros(len(f), dtype=bool)
+    if len(f):
+        face_geometry(np.ascontiguousarray(v, dtype=np.float64), np.ascontiguousarray(f, dtype=np.int64),
+                      ~collapsed_faces(f), np.zeros(3), zero)
+    return zero
+
+
+def float32_positions(vertices, faces) -> np.ndarray | None:
+    """``vertices`` as float32 such that no face that has an area loses it, or None.
+
+    Rounding each coordinate to the nearest float32 can merge two corners of a face that lie
+    closer than float32's step (marching cubes puts the vertices of the edges around a grid point
+    whose value is nearly zero all but on that point), or line three up; the written mesh would then
+    have zero-area faces its report did not.  In such a face, of the corners that rounding merged
+    (all three where it only lined them up) the one with the largest rounding error is rounded
+    the other way on that axis, toward its exact value (one float32 step: still within a step of
+    it), a vertex once at most; None when faces still collapse.
+    """
+    v = np.asarray(vertices, dtype=np.float64)
+    f = np.asarray(faces, dtype=np.int64)
+    v32 = v.astype(np.float32)
+    if not len(f):
+        return v32
+    had_area = ~_zero_area_faces(v, f)
+    moved = np.zeros(len(v), dtype=bool)
+    for _ in range(FLOAT32_FIX_ROUNDS):
+        bad = np.flatnonzero(_zero_area_faces(v32, f) & had_area)
+        if not len(bad):
+            return v32
+        corners = f[bad]  # (B, 3)
+        p = v32[corners]
+        same = np.stack([(p[:, k] == p[:, (k + 1) % 3]).all(axis=1) | (p[:, k] == p[:, (k + 2) % 3]).all(axis=1)
+                         for k in range(3)], axis=1)  # (B, 3): corner merged with another
+        same[~same.any(axis=1)] = True  # only lined up: any corner may move
+        err = v[corners] - p.astype(np.float64)  # (B, 3 corners, 3 axes)
+        mag = np.where((same & ~moved[corners])[:, :, None], np.abs(err), -1.0).reshape(len(bad), 9)
+        worst = mag.argmax(axis=1)
+        ok = mag[np.arange(len(bad)), worst] > 0
+        if not ok.any():
+            return None
+        worst, rows = worst[ok], np.arange(len(bad))[ok]
+        vid, axis = corners[rows, worst // 3], worst % 3
+        toward = err.reshape(len(bad), 9)[rows, worst]
+        vid, first = np.unique(vid, return_index=True)  # one move a vertex
+        axis, toward = axis[first], toward[first]
+        v32[vid, axis] = np.nextafter(v32[vid, axis], np.where(toward > 0, np.float32(np.inf), np.float32(-np.inf)))
+        moved[vid] = True
+    return v32 if not (_zero_area_faces(v32, f) & had_area).any() else None
+
+
 def write_mesh(path: str | os.PathLike, mesh: Mesh, *, binary: bool = True, precision: str | None = None) -> Path:
     """Write ``mesh`` atomically, with its vertex attributes where the format holds them; the format
     follows the extension.
@@ -670,6 +729,12 @@ def write_mesh(path: str | os.PathLike, mesh: Mesh, *, binary: bool = True, prec
     v = np.asarray(mesh.vertices)
     if precision is None:
         precision = "float32" if v.dtype == np.float32 else "float64"
+    if precision == "float32" and v.dtype != np.float32:
+        v32 = float32_positions(v, mesh.faces)
+        if v32 is None:
+            raise InvalidInputError(f"{path}: float32 positions would leave faces with zero area that have area; "
+                                    "write float64 (precision='float64')")
+        v = v32
     v = v.astype(precision, copy=False)
     f = np.asarray(mesh.faces, dtype=np.int64)
     if f.size and f.max() >= 2**31:

@@ -330,3 +330,22 @@ def test_regression_float32_would_round_georeferenced_positions(tmp_path):
     res = reconstruct(PointCloud(points=p, normals=n), tmp_path / "near.ply", config=FAST)
     assert b"property float x" in (tmp_path / "near.ply").read_bytes()[:300]
     assert not any(x.startswith("positions written as float64") for x in res.report["notes"])
+
+
+def test_regression_float32_rounding_collapses_faces(tmp_path):
+    """Two corners of a face closer than float32's step (marching cubes' vertices beside a grid point
+    whose value is nearly 0) rounded to one point: the written mesh had zero-area faces its report
+    did not, and ``recon check`` called the file not watertight.  The writer now rounds such a
+    corner the other way (one step), and every face keeps an area."""
+    from recon.io.mesh import _zero_area_faces, float32_positions, read_mesh
+
+    # corner 2 rounds by more than the merged pair: the merged corners are the ones to move
+    v = np.array([[1.0, 0.0, 0.0], [1.0 + 1e-9, 0.0, 0.0], [0.0, 1.0 + 5e-8, 0.0], [1.0 - 2e-9, 0.0, 0.0], [0.0, 0.0, 1.0]])
+    f = np.array([[0, 1, 2], [0, 3, 4], [1, 2, 4]])
+    assert not _zero_area_faces(v, f).any()
+    assert _zero_area_faces(v.astype(np.float32), f)[:2].all()  # plain rounding collapses both
+    v32 = float32_positions(v, f)
+    assert v32.dtype == np.float32 and not _zero_area_faces(v32, f).any()
+    assert np.abs(v32 - v).max() <= np.spacing(np.float32(1.0))  # within one float32 step
+    p = write_mesh(tmp_path / "m.ply", Mesh(v, f), precision="float32")
+    assert not _zero_area_faces(read_mesh(p).vertices, f).any()
