@@ -533,6 +533,9 @@ def dask_client(scheduler: str, jobs: int, retries: int, *, connect_timeout: flo
     from distributed import Client, LocalCluster
 
     cluster = None
+    # A LocalCluster's nannies set distributed.nanny.pre-spawn-environ (OMP_NUM_THREADS=1, ...) in this
+    # process to pass it on to the workers they spawn; it is put back when the cluster closes.
+    environ = {k: os.environ.get(k) for k in dask.config.get("distributed.nanny.pre-spawn-environ", {}) or {}}
     # A worker that dies mid-task makes the scheduler rerun the task elsewhere; a task that kills
     # every worker it lands on is given up after this many deaths (its own retries come on top).
     with dask.config.set({"distributed.scheduler.allowed-failures": max(3, retries + 2)}):
@@ -552,6 +555,11 @@ def dask_client(scheduler: str, jobs: int, retries: int, *, connect_timeout: flo
         client.close()
         if cluster is not None:
             cluster.close()
+        for k, v in environ.items():
+            if v is None:
+                os.environ.pop(k, None)
+            else:
+                os.environ[k] = v
 
 
 def _run_dask(todo, outdir, config, opts, events, rows) -> None:
