@@ -60,7 +60,10 @@ from recon.config import PipelineConfig
 from recon.errors import InvalidInputError, NoSurfaceError, ReconError, ReconIOError
 
 TILE_POINTS = 1_000_000
-"""``tiles="auto"``: about this many points per tile."""
+"""``tiles="auto"``: at most about this many points per tile (fewer, larger tiles pay the halo and
+the per-task costs less often; a worker's memory follows its tile)."""
+AUTO_MIN_TILE_POINTS = 100_000
+"""``tiles="auto"``: two tiles per worker where every tile still gets this many points."""
 CHUNK_POINTS = 1 << 20
 """Points per chunk of the streaming passes."""
 _HIST_BINS = 4096
@@ -92,17 +95,33 @@ def parse_tiles(spec) -> str | tuple[int, int, int] | int:
     return dims
 
 
-def tile_dims(spec, n_points: int, extent) -> tuple[int, int, int]:
-    """Tiles per axis: ``spec`` as :func:`parse_tiles` gives it; a count is split along the longest sides."""
+def tile_dims(spec, n_points: int, extent, workers: int = 1) -> tuple[int, int, int]:
+    """Tiles per axis: ``spec`` as :func:`parse_tiles` gives it; a count is split to cut the least area.
+
+    ``"auto"``: enough tiles for :data:`TILE_POINTS` each, and with several workers two per worker
+    (the later ones fill the gaps the uneven tiles leave) as far as :data:`AUTO_MIN_TILE_POINTS` allows.
+    """
     if isinstance(spec, tuple):
         return spec
-    count = max(1, math.ceil(n_points / TILE_POINTS)) if spec == "auto" else int(spec)
-    dims = [1, 1, 1]
+    if spec == "auto":
+        share = min(2 * max(1, int(workers)), n_points // AUTO_MIN_TILE_POINTS) if workers > 1 else 1
+        count = max(1, math.ceil(n_points / TILE_POINTS), share)
+    else:
+        count = int(spec)
+    # the fewest cut area (the halos' size) among the tilings with count to 1.25 count tiles
     ext = np.maximum(np.asarray(extent, dtype=np.float64), 1e-300)
-    while math.prod(dims) < count:
-        a = int(np.argmax(ext / np.array(dims)))  # halve the tiles' longest side
-        dims[a] += 1
-    return tuple(dims)
+    ext = ext / ext.max()
+    best, best_cost = (count, 1, 1), None
+    top = max(count, math.ceil(1.25 * count))
+    for a in range(1, top + 1):
+        for b in range(1, top // a + 1):
+            c = max(1, math.ceil(count / (a * b)))
+            if a * b * c > top:
+                continue
+            cost = (a - 1) * ext[1] * ext[2] + (b - 1) * ext[0] * ext[2] + (c - 1) * ext[0] * ext[1]
+            if best_cost is None or cost < best_cost - 1e-12:
+                best, best_cost = (a, b, c), cost
+    return best
 
 
 def _axis_tile(x: np.ndarray, splits: np.ndarray) -> np.ndarray:
@@ -291,7 +310,7 @@ def _cached(stage: Stage, name: str, compute: Callable[[], dict]) -> dict:
     return out
 
 
-def _write_cores(path: str, cfg: PipelineConfig, root: Path, tiles_spec, progress) -> dict:
+def _write_cores(path: str, cfg: PipelineConfig, root: Path, tiles_spec, progress, workers: int = 1) -> dict:
     """Passes 1 and 2 over the input: counts and bounds, then every point into its tile's core files."""
     it = iter_chunks(path, cfg)
     fmt, n, view_kind, has_normals, info = next(it)
@@ -310,7 +329,7 @@ def _write_cores(path: str, cfg: PipelineConfig, root: Path, tiles_spec, progres
     progress("scan", f"{count} points, bounds {lo.tolist()} .. {hi.tolist()}")
     if count == 0:
         raise InvalidInputError(f"{path}: the file holds no points")
-    dims = tile_dims(tiles_spec, count, hi - lo)
+    dims = tile_dims(tiles_spec, count, hi - lo, workers)
     splits = [[float(lo[a] + (hi[a] - lo[a]) * i / dims[a]) for i in range(1, dims[a])] for a in range(3)]
     root.mkdir(parents=True, exist_ok=True)
     n_tiles = math.prod(dims)
@@ -791,7 +810,8 @@ def task_extract(stage: Stage, t: int, fill: np.ndarray) -> dict:
         c1 = np.minimum(p1, np.asarray(shape) - 1)
         sub = np.ascontiguousarray(values[tuple(slice(int(a - o), int(b - o) + 1) for a, b, o in zip(p0, c1, b0))])
         empty = {"keys": np.zeros(0, np.int64), "verts": np.zeros((0, 3)), "faces": np.zeros((0, 3), np.int64),
-                 "cells": np.zeros(0, np.int64), "dropped": np.int64(dropped), "defined": np.int64(defined)}
+                 "cells": np.zeros(0, np.int64), "support": np.zeros(0), "dropped": np.int64(dropped),
+                 "defined": np.int64(defined)}
         if min(sub.shape) < 2:
             return empty
         try:
@@ -800,9 +820,26 @@ def task_extract(stage: Stage, t: int, fill: np.ndarray) -> dict:
             return empty  # no crossing in this tile's cells
         keys, verts, cells = _global_vertices(values, b0, p0, c1, shape, origin, h, mesh)
         return {"keys": keys, "verts": verts, "faces": np.asarray(mesh.faces, dtype=np.int64), "cells": cells,
-                "dropped": np.int64(dropped), "defined": np.int64(defined)}
+                "support": _support_distances(stage, verts, h), "dropped": np.int64(dropped),
+                "defined": np.int64(defined)}
 
     return _cached(stage, f"r_extract{t}", compute)
+
+
+def _support_distances(stage: Stage, verts: np.ndarray, h: float) -> np.ndarray:
+    """Each vertex's distance to its nearest cleaned sample, for the trim (``distances`` of
+    :func:`recon.mesh.trim.trim_unsupported`): exact up to the trim radius plus two voxels (longer
+    than any edge of a cell), inf beyond, from the samples within that reach of the tile's vertices."""
+    cfg = _config(stage)
+    if not cfg.trim.enabled or len(verts) == 0:
+        return np.zeros(len(verts) if cfg.trim.enabled else 0)
+    from scipy.spatial import cKDTree
+
+    reach = cfg.trim.radius * float(stage.meta["global"]["spacing"]) + 2.0 * h
+    reg = _region(stage, verts.min(axis=0) - reach - h, verts.max(axis=0) + reach + h)
+    if len(reg["points"]) == 0:
+        return np.full(len(verts), np.inf)
+    return cKDTree(reg["points"]).query(verts, distance_upper_bound=reach, workers=-1)[0]
 
 
 def _nv(mm, pm, mp, pp):
@@ -1154,19 +1191,19 @@ def _run(path, out, cfg, spec, scheduler, jobs, retries, say, root, key, t0):
             meta = None
         if meta is None or meta.get("key") != key or meta.get("tiles") != str(spec):
             meta = None
-    if meta is None:
-        shutil.rmtree(root, ignore_errors=True)
-        with timer.stage("read"):
-            meta = _write_cores(path, cfg, root, spec, say)
-        meta.update(key=key, tiles=str(spec), input=path, config=cfg.to_dict())
-        from recon.io._atomic import atomic_write_text
-
-        atomic_write_text(manifest, json.dumps(meta))
-    stage = Stage(root, meta)
-    n_tiles = stage.n_tiles
-    tiles = range(n_tiles)
     runner = _Runner(scheduler, jobs, retries, say)
-    with runner.open():
+    with runner.open():  # first: "auto" tiles by the workers it has
+        if meta is None:
+            shutil.rmtree(root, ignore_errors=True)
+            with timer.stage("read"):
+                meta = _write_cores(path, cfg, root, spec, say, runner.workers)
+            meta.update(key=key, tiles=str(spec), input=path, config=cfg.to_dict())
+            from recon.io._atomic import atomic_write_text
+
+            atomic_write_text(manifest, json.dumps(meta))
+        stage = Stage(root, meta)
+        n_tiles = stage.n_tiles
+        tiles = range(n_tiles)
         stage.meta["threads"] = runner.threads
         with timer.stage("clean"):
             cl = runner.map("clean", t_clean, stage, tiles)
@@ -1267,7 +1304,7 @@ def _run(path, out, cfg, spec, scheduler, jobs, retries, say, root, key, t0):
         with timer.stage("extract"):
             ex = runner.map("extract", t_extract, field_tiles, range(field_tiles.n_tiles), fills)
     with timer.stage("extract"):
-        mesh = _stitch(ex)
+        mesh, support = _stitch(ex)
     sign["fill_dropped"] = int(sum(int(e["dropped"]) for e in ex))
     sign["sign_resolved"] -= sign["fill_dropped"]
     if mesh.n_faces == 0:
@@ -1280,11 +1317,10 @@ def _run(path, out, cfg, spec, scheduler, jobs, retries, say, root, key, t0):
     if cfg.trim.enabled:
         from recon.mesh.trim import trim_unsupported
 
-        with timer.stage("trim"):
-            pts_all = _all_points(stage)
-            mesh, info = trim_unsupported(mesh, pts_all, cfg.trim.radius * spacing,
+        with timer.stage("trim"):  # the vertices' distances to the samples came from the tiles
+            pts_all = _all_points(stage) if support is None else None  # a stage from before the tiles did it
+            mesh, info = trim_unsupported(mesh, pts_all, cfg.trim.radius * spacing, distances=support,
                                           min_fragment_area=cfg.trim.min_fragment_area * spacing**2)
-            del pts_all
             trim_info.update(info)
     topology = None
     with timer.stage("validate"):
@@ -1427,7 +1463,8 @@ def _global_sign(fi: list, shape, band: float, tolerance: float):
 
 
 def _stitch(ex: list):
-    """The tiles' pieces as one mesh: vertices by global edge (marching cubes' order), faces by cell."""
+    """The tiles' pieces as one mesh: vertices by global edge (marching cubes' order), faces by cell;
+    and the vertices' distances to the samples (the first tile's copy: both are the same)."""
     from recon.mesh.mesh import Mesh
 
     keys = np.concatenate([e["keys"] for e in ex])
@@ -1440,4 +1477,6 @@ def _stitch(ex: list):
     faces = np.concatenate([inv[e["faces"] + base[i]] for i, e in enumerate(ex)]) if ex else np.zeros((0, 3), np.int64)
     cells = np.concatenate([e["cells"] for e in ex])
     order = np.argsort(cells, kind="stable")
-    return Mesh(np.ascontiguousarray(v), np.ascontiguousarray(faces[order].astype(np.int64)))
+    sup = [e.get("support", np.zeros(0)) for e in ex]
+    support = np.concatenate(sup)[first] if len(keys) and sum(map(len, sup)) == len(keys) else None
+    return Mesh(np.ascontiguousarray(v), np.ascontiguousarray(faces[order].astype(np.int64))), support

@@ -130,3 +130,13 @@ def test_cli_tiles_options_refused_before_work(xyz_torus, tmp_path, capsys, extr
     assert main(["reconstruct", str(xyz_torus), "-o", str(out), *extra]) == 3
     err = capsys.readouterr().err.strip()
     assert err and "\n" not in err and not out.exists()
+
+
+def test_auto_tiles_by_points_and_workers():
+    from recon.tiles import AUTO_MIN_TILE_POINTS, TILE_POINTS, tile_dims
+
+    ext = (100.0, 50.0, 10.0)
+    assert tile_dims("auto", 200_000, ext) == (1, 1, 1)  # one worker: one tile up to TILE_POINTS
+    assert tile_dims("auto", 3 * TILE_POINTS, ext) == (3, 1, 1)  # ceil(n / TILE_POINTS), along the longest side
+    assert tile_dims("auto", 4 * AUTO_MIN_TILE_POINTS, ext, workers=2) == (2, 2, 1)  # two per worker
+    assert tile_dims("auto", AUTO_MIN_TILE_POINTS, ext, workers=2) == (1, 1, 1)  # too few points to share

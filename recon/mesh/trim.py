@@ -151,7 +151,7 @@ def _without_faces(vertices, faces, drop) -> Mesh:
 
 
 def trim_unsupported(mesh: Mesh, points: np.ndarray, radius: float, *,
-                     min_fragment_area: float = 0.0, tree=None) -> tuple[Mesh, dict]:
+                     min_fragment_area: float = 0.0, tree=None, distances=None) -> tuple[Mesh, dict]:
     """Cut away the flaps that extend open boundaries beyond the data, at ``radius`` from it.
 
     A vertex is *unsupported* when no sample lies within ``radius`` of it; the flap is
@@ -178,6 +178,11 @@ def trim_unsupported(mesh: Mesh, points: np.ndarray, radius: float, *,
         :func:`drop_fragments`).
     tree : scipy.spatial.cKDTree, optional
         A tree of ``points`` the caller already has (the pipeline shares one with the attributes).
+    distances : (V,) float64, optional
+        Each vertex's distance to its nearest sample, computed by the caller (the tiled run's
+        tiles do it for their vertices); then ``points`` and ``tree`` are not used.  It must be
+        exact up to ``radius`` plus the longest edge; beyond that any value above it (inf) gives
+        the same mesh.
 
     Returns
     -------
@@ -203,7 +208,9 @@ def trim_unsupported(mesh: Mesh, points: np.ndarray, radius: float, *,
         return mesh, info  # closed: nothing to trim
     vertices = np.asarray(mesh.vertices, dtype=np.float64)
     n_v = len(vertices)
-    excess = (tree if tree is not None else cKDTree(points)).query(vertices, workers=-1)[0] - float(radius)  # > 0: unsupported
+    if distances is None:
+        distances = (tree if tree is not None else cKDTree(points)).query(vertices, workers=-1)[0]
+    excess = np.asarray(distances, dtype=np.float64) - float(radius)  # > 0: unsupported
     out = excess > 0
     boundary = np.zeros(n_v, dtype=bool)
     boundary[a[~paired]] = True
