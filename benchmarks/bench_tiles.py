@@ -1,7 +1,7 @@
 """Tiled reconstruction (recon.tiles): exactness against the untiled run, Dask workers, a large input.
 
     .venv/bin/python benchmarks/bench_tiles.py --case exact [--resolution 256] [--tiles 2x2x1,4x4x2]
-    .venv/bin/python benchmarks/bench_tiles.py --case workers [--points 2000000] [--tiles 4x4x1]
+    .venv/bin/python benchmarks/bench_tiles.py --case workers [--points 2000000] [--tiles auto] [--repeat 3]
     .venv/bin/python benchmarks/bench_tiles.py --case big [--points 10000000] [--voxel-size 30]
 
 * exact: the untiled run and the tiled runs (tasks in this process) on the three Stanford scans
@@ -9,8 +9,9 @@
   with 0.1 mm noise (no viewpoint: propagation), and the shared LAS (no viewpoint); "exact" means
   the same vertex array bit for bit and the same faces in the same order.
 * workers: a generated terrain, the shared LAS repeated over a K x K area with offsets and 0.1-unit
-  noise (written as LAS), on a Dask LocalCluster of 1 worker and of 2 workers, same tiling; the
-  two meshes must be identical.  Wall time of the whole run (scan, stage, tasks, stitch, write).
+  noise (written as LAS): the untiled pipeline, then the tiled run on a Dask LocalCluster of 1 worker
+  and of 2 workers (``--tiles auto`` tiles by the workers), rounds interleaved; the three meshes must
+  be identical.  Wall time of the whole run (scan, stage, tasks, stitch, write), the load average.
 * big: the same generator at ``--points``; peak memory per worker (VmHWM of the worker processes)
   and of this process, time per point.
 
@@ -108,25 +109,42 @@ def terrain_las(path: Path, n_points: int, seed: int = 0) -> dict:
 
 
 def workers_case(args, tmp: Path) -> list[dict]:
+    """The untiled pipeline, then the tiled run on 1 and on 2 LocalCluster workers, ``--repeat`` rounds
+    interleaved (the load on a shared machine drifts), on the same generated input; medians."""
+    from recon.pipeline import reconstruct
     from recon.tiles import reconstruct_tiled
 
     path = tmp / "terrain.las"
     gen = terrain_las(path, args.points)
     cfg = _config(voxel_size=args.voxel_size)
-    rows, meshes = [], []
-    for jobs in (1, 2):
-        t = time.perf_counter()
-        res = reconstruct_tiled(path, tmp / f"out{jobs}" / "terrain.ply", config=cfg, tiles=args.tiles,
-                                scheduler="local", jobs=jobs)
-        meshes.append(res.mesh)
-        rows.append({"case": "workers", "points": gen["points"], "tiles": args.tiles, "jobs": jobs,
-                     "seconds": round(time.perf_counter() - t, 1), "faces": res.mesh.n_faces,
-                     "worker_peak_mb": res.report["tiled"]["worker_peak_mb"],
-                     "client_peak_mb": res.report["tiled"]["client_peak_mb"],
-                     "timings": res.report["timings"]})
-        print(json.dumps(rows[-1]), flush=True)
-    rows.append({"case": "workers", "speedup_2_vs_1": round(rows[0]["seconds"] / rows[1]["seconds"], 2),
-                 "same_mesh": _same(*meshes)})
+    times: dict[str, list[float]] = {"untiled": [], "1": [], "2": []}
+    rows, meshes = [], {}
+    for rnd in range(args.repeat):
+        for what in ("untiled", "1", "2"):
+            load = os.getloadavg()[0]
+            t = time.perf_counter()
+            if what == "untiled":
+                res = reconstruct(path, None, config=cfg)
+            else:
+                res = reconstruct_tiled(path, tmp / f"out{what}_{rnd}" / "terrain.ply", config=cfg, tiles=args.tiles,
+                                        scheduler="local", jobs=int(what))
+            sec = time.perf_counter() - t
+            times[what].append(sec)
+            meshes.setdefault(what, res.mesh)
+            tiled = res.report.get("tiled") or {}
+            rows.append({"case": "workers", "round": rnd, "run": what, "points": gen["points"],
+                         "tiles": tiled.get("tiles"), "seconds": round(sec, 1),
+                         "us_per_point": round(1e6 * sec / gen["points"], 1), "faces": res.mesh.n_faces,
+                         "load_before": round(load, 2), "load_after": round(os.getloadavg()[0], 2),
+                         "worker_peak_mb": tiled.get("worker_peak_mb"),
+                         "client_peak_mb": tiled.get("client_peak_mb", res.report.get("peak_memory_mb")),
+                         "timings": res.report["timings"]})
+            print(json.dumps(rows[-1]), flush=True)
+    med = {k: float(np.median(v)) for k, v in times.items()}
+    rows.append({"case": "workers", "median_s": {k: round(v, 1) for k, v in med.items()},
+                 "us_per_point": {k: round(1e6 * v / gen["points"], 1) for k, v in med.items()},
+                 "speedup_2_vs_1": round(med["1"] / med["2"], 2), "tiled1_vs_untiled": round(med["1"] / med["untiled"], 2),
+                 "same_mesh": _same(meshes["1"], meshes["2"]) and _same(meshes["untiled"], meshes["1"])})
     print(json.dumps(rows[-1]), flush=True)
     return rows
 
@@ -159,9 +177,10 @@ def main(argv=None) -> int:
     ap.add_argument("--points", type=int, default=2_000_000)
     ap.add_argument("--voxel-size", type=float, default=30.0)
     ap.add_argument("--jobs", type=int, default=2)
+    ap.add_argument("--repeat", type=int, default=1)
     args = ap.parse_args(argv)
     if args.tiles is None:
-        args.tiles = {"exact": "2x2x1,4x4x2", "workers": "4x4x1", "big": "auto"}[args.case]
+        args.tiles = {"exact": "2x2x1,4x4x2", "workers": "auto", "big": "auto"}[args.case]
     with tempfile.TemporaryDirectory(prefix="bench_tiles_") as tmp:
         fn = {"exact": exact_case, "workers": workers_case, "big": big_case}[args.case]
         fn(args, Path(tmp))

@@ -571,6 +571,12 @@ def task_spacing(stage: Stage, t: int) -> dict:
             kth = cKDTree(pts).query(pts, k=sk + 1, workers=-1)[0][:, sk]
         sel = inner & np.isin(reg["idx"], own["idx"][mine])
         out.update(pick_idx=reg["idx"][sel], pick_kth=kth[sel], r_max=np.float64(dk[inner].max()))
+        # the tile's exact rows (unoriented normals, kNN by input index): the field tasks read them
+        # instead of searching and fitting again
+        ix = np.int32 if int(stage.meta["n"]) < 2**31 else np.int64
+        for name, arr in (("idx", reg["idx"][inner]), ("normals", normals[inner]),
+                          ("nbr", reg["idx"][nbr[inner]].astype(ix))):
+            stage._write(f"rows{t}.{name}.npy", lambda fh, a=arr: np.save(fh, np.ascontiguousarray(a)))
         if need_all:
             out.update(idx=reg["idx"][inner], normals=normals[inner], nbr=reg["idx"][nbr[inner]])
         return out
@@ -628,6 +634,36 @@ def _point_ranges(stage: Stage, t: int):
     return np.array(p0), np.array(p1), np.array(b0), np.array(b1)
 
 
+def _rows(stage: Stage, reg_idx: np.ndarray, lo, hi):
+    """The spacing tasks' rows for the region's points (input indices ``reg_idx``, ascending):
+    unoriented normals, the kNN as indices into the region (a neighbour outside it: the point
+    itself), and whether the whole row lies in the region; None where a row file is missing."""
+    dims, splits = _input_tiling(stage)
+    idx_p, nrm_p, nbr_p = [], [], []
+    for t in range(math.prod(dims)):
+        clo, chi = _core_box(t, dims, splits)
+        if np.any(chi < lo) or np.any(clo > hi):
+            continue
+        if not stage.path(f"rows{t}.nbr.npy").exists():
+            return None
+        idx = np.load(stage.path(f"rows{t}.idx.npy"))
+        sel = np.flatnonzero(np.isin(idx, reg_idx))
+        idx_p.append(idx[sel])
+        nrm_p.append(np.load(stage.path(f"rows{t}.normals.npy"), mmap_mode="r")[sel])
+        nbr_p.append(np.load(stage.path(f"rows{t}.nbr.npy"), mmap_mode="r")[sel])
+    idx = np.concatenate(idx_p)
+    order = np.argsort(idx, kind="stable")
+    if not np.array_equal(idx[order], reg_idx):  # pragma: no cover - every kept point has one row
+        raise RuntimeError("tile rows do not cover the region's points")
+    normals = np.ascontiguousarray(np.concatenate(nrm_p)[order])
+    gnbr = np.concatenate(nbr_p)[order]
+    n = len(reg_idx)
+    pos = np.minimum(np.searchsorted(reg_idx, gnbr), n - 1)
+    found = reg_idx[pos] == gnbr
+    nbr = np.where(found, pos, np.arange(n)[:, None])
+    return normals, np.ascontiguousarray(nbr), found.all(axis=1)
+
+
 def _kill_once_for_tests(t: int) -> None:
     """``RECON_TILES_KILL_ONCE=<marker path>``: the first field task to run SIGKILLs its own worker
     (the marker records it), so tests can check that a dead worker costs only its tile's retry."""
@@ -680,9 +716,13 @@ def task_field(stage: Stage, t: int) -> dict:
             if len(pts) < max(cfg.normals.k, s.k) + 1:  # too few for a neighbourhood: widen the halo
                 margin *= 2.0
                 continue
-            normals, nbr, dk = _neighbors(stage, pts)
-            bd = _boundary_distance(pts, s_lo - margin, s_hi + margin, g["lo"], g["hi"])
-            exact = dk * (1 + 1e-9) < bd
+            rows = _rows(stage, reg["idx"], s_lo - margin, s_hi + margin) if cfg.normals.k >= s.k else None
+            if rows is not None:
+                normals, nbr, exact = rows
+            else:
+                normals, nbr, dk = _neighbors(stage, pts)
+                bd = _boundary_distance(pts, s_lo - margin, s_hi + margin, g["lo"], g["hi"])
+                exact = dk * (1 + 1e-9) < bd
             grazing = None
             if mode == "viewpoint":
                 toward = reg["view"] - pts if stage.meta["view_kind"] == "viewpoints" else reg["view"]
