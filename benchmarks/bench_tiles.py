@@ -9,9 +9,10 @@
   with 0.1 mm noise (no viewpoint: propagation), and the shared LAS (no viewpoint); "exact" means
   the same vertex array bit for bit and the same faces in the same order.
 * workers: a generated terrain, the shared LAS repeated over a K x K area with offsets and 0.1-unit
-  noise (written as LAS): the untiled pipeline, then the tiled run on a Dask LocalCluster of 1 worker
-  and of 2 workers (``--tiles auto`` tiles by the workers), rounds interleaved; the three meshes must
-  be identical.  Wall time of the whole run (scan, stage, tasks, stitch, write), the load average.
+  noise (written as LAS): the untiled pipeline, the tiled run with its tasks in this process, then
+  on a Dask LocalCluster of 1 worker and of 2 workers (``--tiles auto`` tiles by the workers), rounds interleaved; the three meshes must
+  be identical.  Wall time of the whole run (scan, stage, tasks, stitch, write), CPU time (this
+  process and the cluster's workers, reaped when it closes), the load average.
 * big: the same generator at ``--points``; peak memory per worker (VmHWM of the worker processes)
   and of this process, time per point.
 
@@ -108,6 +109,13 @@ def terrain_las(path: Path, n_points: int, seed: int = 0) -> dict:
     return {"points": written, "repeat": k, "extent": [float(k * ext[0]), float(k * ext[1]), float(ext[2])]}
 
 
+def _cpu_seconds() -> float:
+    import resource
+
+    me, kids = resource.getrusage(resource.RUSAGE_SELF), resource.getrusage(resource.RUSAGE_CHILDREN)
+    return me.ru_utime + me.ru_stime + kids.ru_utime + kids.ru_stime
+
+
 def workers_case(args, tmp: Path) -> list[dict]:
     """The untiled pipeline, then the tiled run on 1 and on 2 LocalCluster workers, ``--repeat`` rounds
     interleaved (the load on a shared machine drifts), on the same generated input; medians."""
@@ -117,24 +125,32 @@ def workers_case(args, tmp: Path) -> list[dict]:
     path = tmp / "terrain.las"
     gen = terrain_las(path, args.points)
     cfg = _config(voxel_size=args.voxel_size)
-    times: dict[str, list[float]] = {"untiled": [], "1": [], "2": []}
+    runs = ("untiled", "in-process", "1", "2")
+    times: dict[str, list[float]] = {k: [] for k in runs}
+    cpus: dict[str, list[float]] = {k: [] for k in runs}
     rows, meshes = [], {}
     for rnd in range(args.repeat):
-        for what in ("untiled", "1", "2"):
+        for what in runs:
             load = os.getloadavg()[0]
+            c = _cpu_seconds()
             t = time.perf_counter()
             if what == "untiled":
                 res = reconstruct(path, None, config=cfg)
+            elif what == "in-process":
+                res = reconstruct_tiled(path, None, config=cfg, tiles=args.tiles, scheduler=None)
             else:
                 res = reconstruct_tiled(path, tmp / f"out{what}_{rnd}" / "terrain.ply", config=cfg, tiles=args.tiles,
                                         scheduler="local", jobs=int(what))
             sec = time.perf_counter() - t
+            cpu = _cpu_seconds() - c  # this process and its reaped children (the cluster's workers)
             times[what].append(sec)
+            cpus[what].append(cpu)
             meshes.setdefault(what, res.mesh)
             tiled = res.report.get("tiled") or {}
             rows.append({"case": "workers", "round": rnd, "run": what, "points": gen["points"],
                          "tiles": tiled.get("tiles"), "seconds": round(sec, 1),
-                         "us_per_point": round(1e6 * sec / gen["points"], 1), "faces": res.mesh.n_faces,
+                         "us_per_point": round(1e6 * sec / gen["points"], 1), "cpu_s": round(cpu, 1),
+                         "cpu_us_per_point": round(1e6 * cpu / gen["points"], 1), "faces": res.mesh.n_faces,
                          "load_before": round(load, 2), "load_after": round(os.getloadavg()[0], 2),
                          "worker_peak_mb": tiled.get("worker_peak_mb"),
                          "client_peak_mb": tiled.get("client_peak_mb", res.report.get("peak_memory_mb")),
@@ -143,8 +159,9 @@ def workers_case(args, tmp: Path) -> list[dict]:
     med = {k: float(np.median(v)) for k, v in times.items()}
     rows.append({"case": "workers", "median_s": {k: round(v, 1) for k, v in med.items()},
                  "us_per_point": {k: round(1e6 * v / gen["points"], 1) for k, v in med.items()},
+                 "cpu_us_per_point": {k: round(1e6 * float(np.median(v)) / gen["points"], 1) for k, v in cpus.items()},
                  "speedup_2_vs_1": round(med["1"] / med["2"], 2), "tiled1_vs_untiled": round(med["1"] / med["untiled"], 2),
-                 "same_mesh": _same(meshes["1"], meshes["2"]) and _same(meshes["untiled"], meshes["1"])})
+                 "same_mesh": all(_same(meshes["untiled"], meshes[k]) for k in runs[1:])})
     print(json.dumps(rows[-1]), flush=True)
     return rows
 

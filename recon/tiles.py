@@ -854,11 +854,16 @@ def task_extract(stage: Stage, t: int, fill: np.ndarray) -> dict:
                  "defined": np.int64(defined)}
         if min(sub.shape) < 2:
             return empty
+        whole = stage.n_tiles == 1  # the whole grid: the extraction's own placement and order
         try:
-            mesh = marching_cubes(sub, 0.0)
+            mesh = marching_cubes(sub, 0.0, spacing=(h, h, h), origin=origin) if whole else marching_cubes(sub, 0.0)
         except (NoSurfaceError, InvalidInputError):
             return empty  # no crossing in this tile's cells
-        keys, verts, cells = _global_vertices(values, b0, p0, c1, shape, origin, h, mesh)
+        if whole:
+            verts = np.asarray(mesh.vertices, dtype=np.float64)
+            keys, cells = np.arange(len(verts), dtype=np.int64), np.arange(mesh.n_faces, dtype=np.int64)
+        else:
+            keys, verts, cells = _global_vertices(values, b0, p0, c1, shape, origin, h, mesh)
         return {"keys": keys, "verts": verts, "faces": np.asarray(mesh.faces, dtype=np.int64), "cells": cells,
                 "support": _support_distances(stage, verts, h), "dropped": np.int64(dropped),
                 "defined": np.int64(defined)}
@@ -962,7 +967,7 @@ def _global_vertices(vb, b0, p0, c1, shape, origin, h, mesh):
         copy = np.where(ng[rep] == 2, np.where(nl[rep] == 2, c_l, plus[rep].astype(np.int64)), 0)
         lists.append((ii[rep], jj[rep], kk[rep], np.full(len(rep), axis), c_l, copy))
     ii, jj, kk, ax, cl, copy = (np.concatenate([l[c] for l in lists]) for c in range(6))
-    order = np.lexsort((cl, kk, ax, jj, ii))
+    order = np.argsort(((((ii * n1 + jj) * 3 + ax) * n2 + kk) * 2 + cl).astype(np.int64))  # unique keys
     ii, jj, kk, ax, copy = ii[order], jj[order], kk[order], ax[order], copy[order]
     if len(ii) != mesh.n_vertices:  # pragma: no cover - would mean the rule above is not marching cubes'
         raise RuntimeError(f"tile vertex rule found {len(ii)} vertices, marching cubes made {mesh.n_vertices}")

@@ -52,7 +52,7 @@ def untiled(xyz_torus, pcd_scan):
     return {"mst": reconstruct(xyz_torus, None, config=CFG), "viewpoint": reconstruct(pcd_scan, None, config=CFG)}
 
 
-@pytest.mark.parametrize("tiles", ["2x2x1", "3x2x2"])
+@pytest.mark.parametrize("tiles", ["1x1x1", "2x2x1", "3x2x2"])
 def test_tiled_equals_untiled_without_viewpoints(xyz_torus, untiled, tiles):
     res = reconstruct_tiled(xyz_torus, None, config=CFG, tiles=tiles, scheduler=None)
     assert untiled["mst"].report["normals"]["method"] == "mst"
