@@ -540,13 +540,26 @@ def task_spacing(stage: Stage, t: int) -> dict:
             return out
         pick = np.asarray(g["pick"], dtype=np.int64) if g["pick"] is not None else None
         mine = np.isin(own["idx"], pick) if pick is not None else np.ones(len(own["idx"]), bool)
-        # the k-th distance among the tile's own points bounds the true one: a halo that wide is exact
+        # the halo: the k-th distance among the tile's own points bounds the true one, so a point needs
+        # the halo to reach (its own k-th distance - its distance to the tile's inner faces); that is
+        # searched for a sample and the points near those faces only (the check below makes it exact)
         kk = max(cfg.normals.k, cfg.sdf.k)
         from scipy.spatial import cKDTree
 
         m = min(kk + 1, len(own["points"]))
-        r_own = float(cKDTree(own["points"]).query(own["points"], k=m)[0][:, -1].max()) if m > 1 else 0.0
         lo, hi = _owned_world(stage, t)
+        r_own = 0.0
+        if m > 1:
+            opts = own["points"]
+            tree = cKDTree(opts)
+            sample = opts[np.linspace(0, len(opts) - 1, min(len(opts), 4096)).astype(np.int64)]
+            guess = float(tree.query(sample, k=m)[0][:, -1].max())
+            bd_own = _boundary_distance(opts, lo, hi, g["lo"], g["hi"])
+            near = np.flatnonzero(bd_own < 4.0 * guess)
+            r_own = guess
+            if len(near):
+                r_near = tree.query(opts[near], k=m, workers=-1)[0][:, -1]
+                r_own = max(guess, float((r_near - bd_own[near]).max()))
         w = r_own * (1 + 1e-6) + 1e-12 * max(1.0, float(np.abs(np.asarray(g["hi"])).max()))
         if m < kk + 1:  # fewer points than neighbours: the halo must find them elsewhere (grown below)
             w = float(np.max(np.asarray(g["hi"]) - np.asarray(g["lo"]))) / 64.0
@@ -561,7 +574,7 @@ def task_spacing(stage: Stage, t: int) -> dict:
             bd = _boundary_distance(pts, lo - w, hi + w, g["lo"], g["hi"])
             if np.all(dk[inner] * (1 + 1e-9) < bd[inner]):
                 break
-            w *= 2.0  # pragma: no cover - the bound above holds; kept as a guard
+            w *= 2.0  # a point far from the inner faces with a longer k-th distance than the sample had
         sk = cfg.sdf.k
         if cfg.normals.k > sk:
             kth = np.linalg.norm(pts[nbr[:, sk]] - pts, axis=1)
@@ -864,9 +877,12 @@ def task_extract(stage: Stage, t: int, fill: np.ndarray) -> dict:
             keys, cells = np.arange(len(verts), dtype=np.int64), np.arange(mesh.n_faces, dtype=np.int64)
         else:
             keys, verts, cells = _global_vertices(values, b0, p0, c1, shape, origin, h, mesh)
+        support = _support_distances(stage, verts, h)
+        from recon.pipeline import peak_memory_mb
+
         return {"keys": keys, "verts": verts, "faces": np.asarray(mesh.faces, dtype=np.int64), "cells": cells,
-                "support": _support_distances(stage, verts, h), "dropped": np.int64(dropped),
-                "defined": np.int64(defined)}
+                "support": support, "dropped": np.int64(dropped), "defined": np.int64(defined),
+                "peak_mb": np.float64(peak_memory_mb())}
 
     return _cached(stage, f"r_extract{t}", compute)
 
@@ -1399,7 +1415,7 @@ def _run(path, out, cfg, spec, scheduler, jobs, retries, say, root, key, t0):
         "tiled": {"key": key, "tiles": list(field_tiles.dims), "input_tiles": list(stage.dims),
                   "scheduler": scheduler or "in-process", "workers": runner.workers,
                   "samples_per_tile_max": int(max(int(f["n_samples"]) for f in fi)),
-                  "worker_peak_mb": float(max(float(f["peak_mb"]) for f in fi)),
+                  "worker_peak_mb": float(max(float(f.get("peak_mb", 0.0)) for f in [*fi, *ex])),
                   "client_peak_mb": peak_memory_mb(), "unchanged": False},
     }
     if out is None:
