@@ -17,8 +17,10 @@ every tile works on the *global* lattice and every figure a value depends on is 
    point's k-th neighbour among the tile's own points bounds its true one), the k-th neighbour
    distance of the samples :func:`recon.sdf.grid.estimate_spacing` picks (by their rank in the
    cleaned cloud); the median of those is the global spacing, hence the grid (``fit_band`` on the
-   global bounds) and the band.  Without viewpoints the unoriented normals and their kNN come
-   back too: Hoppe's propagation is a global decision, made on the whole graph in this process.
+   global bounds) and the band.  Each tile stores its points' exact rows (unoriented normal, kNN
+   by input index), which the field tasks read instead of searching again.  Without viewpoints the
+   normals and their kNN come back too: Hoppe's propagation is a global decision, made on the
+   whole graph in this process.
 4. *Field* (a task per tile): the tile owns a half-open range of cells (and of grid points);
    it evaluates the grid points of that range plus a margin of two layers below and three above
    from every sample whose band ball can reach them, with those samples' normals and widths
@@ -29,14 +31,16 @@ every tile works on the *global* lattice and every figure a value depends on is 
    region gets the sign :func:`recon.sdf.grid.resolve_sign` would give it.
 5. *Extract* (a task per tile): the regions' fills, the contradiction marks (all 26 neighbours
    of an owned point are in the margin), marching cubes over the owned cells; every vertex is
-   named by its global grid edge and placed by the global formula.
+   named by its global grid edge and placed by the global formula; and each vertex's distance to
+   the nearest sample, for the trim (exact as far as the trim uses it).
 6. *Stitch* (this process): vertices by edge in marching cubes' own order, faces by cell; then
    trim and the topology report on the stitched mesh, and the mesh and report written as one set.
 
 Memory: each task holds its tile's points, margin and field; this process holds the stitched
-mesh (about 100 B per face with trim and topology), the cleaned points for trim (24 B each) and,
+mesh (about 800 B per face with the trim's and the topology's working arrays, measured) and,
 without viewpoints, the normals and kNN graph of the whole cloud for the propagation (~140 B per
-point): that is where the limit lies (a few 10^7 points on a 24 GiB machine).
+point): that is where the limit lies (about 4 KiB per point of the terrain in bench_tiles.py, some
+5M points on a 24 GiB machine).
 """
 
 from __future__ import annotations

@@ -160,3 +160,19 @@ def test_trim_reports_the_fragments_it_drops():
     assert info["fragments_removed"] == 1 and info["fragment_faces_removed"] > 0
     assert analyze_mesh(cleaned)["components"] == 1
     assert np.linalg.norm(cleaned.vertices[:, :2] - lone[0, :2], axis=1).min() > 2 * h
+
+
+def test_given_distances_cut_alike_when_exact_to_radius_plus_an_edge():
+    """The tiled run hands the trim each vertex's sample distance, exact up to radius + 2 voxels and inf
+    beyond (its tiles search no farther): the same mesh as the trim's own search."""
+    sheet, h = _plane_mesh()
+    rng = np.random.default_rng(0)
+    data = np.column_stack([rng.uniform(-0.1, 0.5, 20000), rng.uniform(-0.1, 1.1, 20000), np.zeros(20000)])
+    radius = 2 * h
+    own, info = trim_unsupported(sheet, data, radius=radius)
+    d = cKDTree(data).query(sheet.vertices, distance_upper_bound=radius + 2 * h)[0]
+    assert np.isinf(d).any() and info["faces_clipped"] > 0
+    given, info2 = trim_unsupported(sheet, None, radius=radius, distances=d)
+    assert info2 == info
+    assert np.array_equal(given.vertices.view(np.uint64), own.vertices.view(np.uint64))
+    assert np.array_equal(given.faces, own.faces)
