@@ -538,7 +538,11 @@ def dask_client(scheduler: str, jobs: int, retries: int, *, connect_timeout: flo
     environ = {k: os.environ.get(k) for k in dask.config.get("distributed.nanny.pre-spawn-environ", {}) or {}}
     # A worker that dies mid-task makes the scheduler rerun the task elsewhere; a task that kills
     # every worker it lands on is given up after this many deaths (its own retries come on top).
-    with dask.config.set({"distributed.scheduler.allowed-failures": max(3, retries + 2)}):
+    # Dask's nannies give their workers MALLOC_TRIM_THRESHOLD_=65536, which also turns off glibc's
+    # adaptive mmap threshold: every array over 128 KiB is then mapped fresh and faulted in page by
+    # page (measured: the tiled run's tasks +44% CPU); recon's workers keep glibc's defaults.
+    with dask.config.set({"distributed.scheduler.allowed-failures": max(3, retries + 2),
+                          "distributed.nanny.pre-spawn-environ.MALLOC_TRIM_THRESHOLD_": None}):
         if scheduler == "local":
             cluster = LocalCluster(
                 n_workers=jobs, threads_per_worker=1, processes=True, dashboard_address=None,
