@@ -17,8 +17,10 @@ every tile works on the *global* lattice and every figure a value depends on is 
    point's k-th neighbour among the tile's own points bounds its true one), the k-th neighbour
    distance of the samples :func:`recon.sdf.grid.estimate_spacing` picks (by their rank in the
    cleaned cloud); the median of those is the global spacing, hence the grid (``fit_band`` on the
-   global bounds) and the band.  Without viewpoints the unoriented normals and their kNN come
-   back too: Hoppe's propagation is a global decision, made on the whole graph in this process.
+   global bounds) and the band.  Each tile stores its points' exact rows (unoriented normal, kNN
+   by input index), which the field tasks read instead of searching again.  Without viewpoints the
+   normals and their kNN come back too: Hoppe's propagation is a global decision, made on the
+   whole graph in this process.
 4. *Field* (a task per tile): the tile owns a half-open range of cells (and of grid points);
    it evaluates the grid points of that range plus a margin of two layers below and three above
    from every sample whose band ball can reach them, with those samples' normals and widths
@@ -29,14 +31,16 @@ every tile works on the *global* lattice and every figure a value depends on is 
    region gets the sign :func:`recon.sdf.grid.resolve_sign` would give it.
 5. *Extract* (a task per tile): the regions' fills, the contradiction marks (all 26 neighbours
    of an owned point are in the margin), marching cubes over the owned cells; every vertex is
-   named by its global grid edge and placed by the global formula.
+   named by its global grid edge and placed by the global formula; and each vertex's distance to
+   the nearest sample, for the trim (exact as far as the trim uses it).
 6. *Stitch* (this process): vertices by edge in marching cubes' own order, faces by cell; then
    trim and the topology report on the stitched mesh, and the mesh and report written as one set.
 
 Memory: each task holds its tile's points, margin and field; this process holds the stitched
-mesh (about 100 B per face with trim and topology), the cleaned points for trim (24 B each) and,
+mesh (about 800 B per face with the trim's and the topology's working arrays, measured) and,
 without viewpoints, the normals and kNN graph of the whole cloud for the propagation (~140 B per
-point): that is where the limit lies (a few 10^7 points on a 24 GiB machine).
+point): that is where the limit lies (about 4 KiB per point of the terrain in bench_tiles.py, some
+5M points on a 24 GiB machine).
 """
 
 from __future__ import annotations
@@ -60,7 +64,10 @@ from recon.config import PipelineConfig
 from recon.errors import InvalidInputError, NoSurfaceError, ReconError, ReconIOError
 
 TILE_POINTS = 1_000_000
-"""``tiles="auto"``: about this many points per tile."""
+"""``tiles="auto"``: at most about this many points per tile (fewer, larger tiles pay the halo and
+the per-task costs less often; a worker's memory follows its tile)."""
+AUTO_MIN_TILE_POINTS = 100_000
+"""``tiles="auto"``: two tiles per worker where every tile still gets this many points."""
 CHUNK_POINTS = 1 << 20
 """Points per chunk of the streaming passes."""
 _HIST_BINS = 4096
@@ -92,17 +99,33 @@ def parse_tiles(spec) -> str | tuple[int, int, int] | int:
     return dims
 
 
-def tile_dims(spec, n_points: int, extent) -> tuple[int, int, int]:
-    """Tiles per axis: ``spec`` as :func:`parse_tiles` gives it; a count is split along the longest sides."""
+def tile_dims(spec, n_points: int, extent, workers: int = 1) -> tuple[int, int, int]:
+    """Tiles per axis: ``spec`` as :func:`parse_tiles` gives it; a count is split to cut the least area.
+
+    ``"auto"``: enough tiles for :data:`TILE_POINTS` each, and with several workers two per worker
+    (the later ones fill the gaps the uneven tiles leave) as far as :data:`AUTO_MIN_TILE_POINTS` allows.
+    """
     if isinstance(spec, tuple):
         return spec
-    count = max(1, math.ceil(n_points / TILE_POINTS)) if spec == "auto" else int(spec)
-    dims = [1, 1, 1]
+    if spec == "auto":
+        share = min(2 * max(1, int(workers)), n_points // AUTO_MIN_TILE_POINTS) if workers > 1 else 1
+        count = max(1, math.ceil(n_points / TILE_POINTS), share)
+    else:
+        count = int(spec)
+    # the fewest cut area (the halos' size) among the tilings with count to 1.25 count tiles
     ext = np.maximum(np.asarray(extent, dtype=np.float64), 1e-300)
-    while math.prod(dims) < count:
-        a = int(np.argmax(ext / np.array(dims)))  # halve the tiles' longest side
-        dims[a] += 1
-    return tuple(dims)
+    ext = ext / ext.max()
+    best, best_cost = (count, 1, 1), None
+    top = max(count, math.ceil(1.25 * count))
+    for a in range(1, top + 1):
+        for b in range(1, top // a + 1):
+            c = max(1, math.ceil(count / (a * b)))
+            if a * b * c > top:
+                continue
+            cost = (a - 1) * ext[1] * ext[2] + (b - 1) * ext[0] * ext[2] + (c - 1) * ext[0] * ext[1]
+            if best_cost is None or cost < best_cost - 1e-12:
+                best, best_cost = (a, b, c), cost
+    return best
 
 
 def _axis_tile(x: np.ndarray, splits: np.ndarray) -> np.ndarray:
@@ -291,7 +314,7 @@ def _cached(stage: Stage, name: str, compute: Callable[[], dict]) -> dict:
     return out
 
 
-def _write_cores(path: str, cfg: PipelineConfig, root: Path, tiles_spec, progress) -> dict:
+def _write_cores(path: str, cfg: PipelineConfig, root: Path, tiles_spec, progress, workers: int = 1) -> dict:
     """Passes 1 and 2 over the input: counts and bounds, then every point into its tile's core files."""
     it = iter_chunks(path, cfg)
     fmt, n, view_kind, has_normals, info = next(it)
@@ -310,7 +333,7 @@ def _write_cores(path: str, cfg: PipelineConfig, root: Path, tiles_spec, progres
     progress("scan", f"{count} points, bounds {lo.tolist()} .. {hi.tolist()}")
     if count == 0:
         raise InvalidInputError(f"{path}: the file holds no points")
-    dims = tile_dims(tiles_spec, count, hi - lo)
+    dims = tile_dims(tiles_spec, count, hi - lo, workers)
     splits = [[float(lo[a] + (hi[a] - lo[a]) * i / dims[a]) for i in range(1, dims[a])] for a in range(3)]
     root.mkdir(parents=True, exist_ok=True)
     n_tiles = math.prod(dims)
@@ -521,13 +544,26 @@ def task_spacing(stage: Stage, t: int) -> dict:
             return out
         pick = np.asarray(g["pick"], dtype=np.int64) if g["pick"] is not None else None
         mine = np.isin(own["idx"], pick) if pick is not None else np.ones(len(own["idx"]), bool)
-        # the k-th distance among the tile's own points bounds the true one: a halo that wide is exact
+        # the halo: the k-th distance among the tile's own points bounds the true one, so a point needs
+        # the halo to reach (its own k-th distance - its distance to the tile's inner faces); that is
+        # searched for a sample and the points near those faces only (the check below makes it exact)
         kk = max(cfg.normals.k, cfg.sdf.k)
         from scipy.spatial import cKDTree
 
         m = min(kk + 1, len(own["points"]))
-        r_own = float(cKDTree(own["points"]).query(own["points"], k=m)[0][:, -1].max()) if m > 1 else 0.0
         lo, hi = _owned_world(stage, t)
+        r_own = 0.0
+        if m > 1:
+            opts = own["points"]
+            tree = cKDTree(opts)
+            sample = opts[np.linspace(0, len(opts) - 1, min(len(opts), 4096)).astype(np.int64)]
+            guess = float(tree.query(sample, k=m)[0][:, -1].max())
+            bd_own = _boundary_distance(opts, lo, hi, g["lo"], g["hi"])
+            near = np.flatnonzero(bd_own < 4.0 * guess)
+            r_own = guess
+            if len(near):
+                r_near = tree.query(opts[near], k=m, workers=-1)[0][:, -1]
+                r_own = max(guess, float((r_near - bd_own[near]).max()))
         w = r_own * (1 + 1e-6) + 1e-12 * max(1.0, float(np.abs(np.asarray(g["hi"])).max()))
         if m < kk + 1:  # fewer points than neighbours: the halo must find them elsewhere (grown below)
             w = float(np.max(np.asarray(g["hi"]) - np.asarray(g["lo"]))) / 64.0
@@ -542,7 +578,7 @@ def task_spacing(stage: Stage, t: int) -> dict:
             bd = _boundary_distance(pts, lo - w, hi + w, g["lo"], g["hi"])
             if np.all(dk[inner] * (1 + 1e-9) < bd[inner]):
                 break
-            w *= 2.0  # pragma: no cover - the bound above holds; kept as a guard
+            w *= 2.0  # a point far from the inner faces with a longer k-th distance than the sample had
         sk = cfg.sdf.k
         if cfg.normals.k > sk:
             kth = np.linalg.norm(pts[nbr[:, sk]] - pts, axis=1)
@@ -552,6 +588,12 @@ def task_spacing(stage: Stage, t: int) -> dict:
             kth = cKDTree(pts).query(pts, k=sk + 1, workers=-1)[0][:, sk]
         sel = inner & np.isin(reg["idx"], own["idx"][mine])
         out.update(pick_idx=reg["idx"][sel], pick_kth=kth[sel], r_max=np.float64(dk[inner].max()))
+        # the tile's exact rows (unoriented normals, kNN by input index): the field tasks read them
+        # instead of searching and fitting again
+        ix = np.int32 if int(stage.meta["n"]) < 2**31 else np.int64
+        for name, arr in (("idx", reg["idx"][inner]), ("normals", normals[inner]),
+                          ("nbr", reg["idx"][nbr[inner]].astype(ix))):
+            stage._write(f"rows{t}.{name}.npy", lambda fh, a=arr: np.save(fh, np.ascontiguousarray(a)))
         if need_all:
             out.update(idx=reg["idx"][inner], normals=normals[inner], nbr=reg["idx"][nbr[inner]])
         return out
@@ -609,6 +651,36 @@ def _point_ranges(stage: Stage, t: int):
     return np.array(p0), np.array(p1), np.array(b0), np.array(b1)
 
 
+def _rows(stage: Stage, reg_idx: np.ndarray, lo, hi):
+    """The spacing tasks' rows for the region's points (input indices ``reg_idx``, ascending):
+    unoriented normals, the kNN as indices into the region (a neighbour outside it: the point
+    itself), and whether the whole row lies in the region; None where a row file is missing."""
+    dims, splits = _input_tiling(stage)
+    idx_p, nrm_p, nbr_p = [], [], []
+    for t in range(math.prod(dims)):
+        clo, chi = _core_box(t, dims, splits)
+        if np.any(chi < lo) or np.any(clo > hi):
+            continue
+        if not stage.path(f"rows{t}.nbr.npy").exists():
+            return None
+        idx = np.load(stage.path(f"rows{t}.idx.npy"))
+        sel = np.flatnonzero(np.isin(idx, reg_idx))
+        idx_p.append(idx[sel])
+        nrm_p.append(np.load(stage.path(f"rows{t}.normals.npy"), mmap_mode="r")[sel])
+        nbr_p.append(np.load(stage.path(f"rows{t}.nbr.npy"), mmap_mode="r")[sel])
+    idx = np.concatenate(idx_p)
+    order = np.argsort(idx, kind="stable")
+    if not np.array_equal(idx[order], reg_idx):  # pragma: no cover - every kept point has one row
+        raise RuntimeError("tile rows do not cover the region's points")
+    normals = np.ascontiguousarray(np.concatenate(nrm_p)[order])
+    gnbr = np.concatenate(nbr_p)[order]
+    n = len(reg_idx)
+    pos = np.minimum(np.searchsorted(reg_idx, gnbr), n - 1)
+    found = reg_idx[pos] == gnbr
+    nbr = np.where(found, pos, np.arange(n)[:, None])
+    return normals, np.ascontiguousarray(nbr), found.all(axis=1)
+
+
 def _kill_once_for_tests(t: int) -> None:
     """``RECON_TILES_KILL_ONCE=<marker path>``: the first field task to run SIGKILLs its own worker
     (the marker records it), so tests can check that a dead worker costs only its tile's retry."""
@@ -661,9 +733,13 @@ def task_field(stage: Stage, t: int) -> dict:
             if len(pts) < max(cfg.normals.k, s.k) + 1:  # too few for a neighbourhood: widen the halo
                 margin *= 2.0
                 continue
-            normals, nbr, dk = _neighbors(stage, pts)
-            bd = _boundary_distance(pts, s_lo - margin, s_hi + margin, g["lo"], g["hi"])
-            exact = dk * (1 + 1e-9) < bd
+            rows = _rows(stage, reg["idx"], s_lo - margin, s_hi + margin) if cfg.normals.k >= s.k else None
+            if rows is not None:
+                normals, nbr, exact = rows
+            else:
+                normals, nbr, dk = _neighbors(stage, pts)
+                bd = _boundary_distance(pts, s_lo - margin, s_hi + margin, g["lo"], g["hi"])
+                exact = dk * (1 + 1e-9) < bd
             grazing = None
             if mode == "viewpoint":
                 toward = reg["view"] - pts if stage.meta["view_kind"] == "viewpoints" else reg["view"]
@@ -791,18 +867,44 @@ def task_extract(stage: Stage, t: int, fill: np.ndarray) -> dict:
         c1 = np.minimum(p1, np.asarray(shape) - 1)
         sub = np.ascontiguousarray(values[tuple(slice(int(a - o), int(b - o) + 1) for a, b, o in zip(p0, c1, b0))])
         empty = {"keys": np.zeros(0, np.int64), "verts": np.zeros((0, 3)), "faces": np.zeros((0, 3), np.int64),
-                 "cells": np.zeros(0, np.int64), "dropped": np.int64(dropped), "defined": np.int64(defined)}
+                 "cells": np.zeros(0, np.int64), "support": np.zeros(0), "dropped": np.int64(dropped),
+                 "defined": np.int64(defined)}
         if min(sub.shape) < 2:
             return empty
+        whole = stage.n_tiles == 1  # the whole grid: the extraction's own placement and order
         try:
-            mesh = marching_cubes(sub, 0.0)
+            mesh = marching_cubes(sub, 0.0, spacing=(h, h, h), origin=origin) if whole else marching_cubes(sub, 0.0)
         except (NoSurfaceError, InvalidInputError):
             return empty  # no crossing in this tile's cells
-        keys, verts, cells = _global_vertices(values, b0, p0, c1, shape, origin, h, mesh)
+        if whole:
+            verts = np.asarray(mesh.vertices, dtype=np.float64)
+            keys, cells = np.arange(len(verts), dtype=np.int64), np.arange(mesh.n_faces, dtype=np.int64)
+        else:
+            keys, verts, cells = _global_vertices(values, b0, p0, c1, shape, origin, h, mesh)
+        support = _support_distances(stage, verts, h)
+        from recon.pipeline import peak_memory_mb
+
         return {"keys": keys, "verts": verts, "faces": np.asarray(mesh.faces, dtype=np.int64), "cells": cells,
-                "dropped": np.int64(dropped), "defined": np.int64(defined)}
+                "support": support, "dropped": np.int64(dropped), "defined": np.int64(defined),
+                "peak_mb": np.float64(peak_memory_mb())}
 
     return _cached(stage, f"r_extract{t}", compute)
+
+
+def _support_distances(stage: Stage, verts: np.ndarray, h: float) -> np.ndarray:
+    """Each vertex's distance to its nearest cleaned sample, for the trim (``distances`` of
+    :func:`recon.mesh.trim.trim_unsupported`): exact up to the trim radius plus two voxels (longer
+    than any edge of a cell), inf beyond, from the samples within that reach of the tile's vertices."""
+    cfg = _config(stage)
+    if not cfg.trim.enabled or len(verts) == 0:
+        return np.zeros(len(verts) if cfg.trim.enabled else 0)
+    from scipy.spatial import cKDTree
+
+    reach = cfg.trim.radius * float(stage.meta["global"]["spacing"]) + 2.0 * h
+    reg = _region(stage, verts.min(axis=0) - reach - h, verts.max(axis=0) + reach + h)
+    if len(reg["points"]) == 0:
+        return np.full(len(verts), np.inf)
+    return cKDTree(reg["points"]).query(verts, distance_upper_bound=reach, workers=-1)[0]
 
 
 def _nv(mm, pm, mp, pp):
@@ -885,7 +987,7 @@ def _global_vertices(vb, b0, p0, c1, shape, origin, h, mesh):
         copy = np.where(ng[rep] == 2, np.where(nl[rep] == 2, c_l, plus[rep].astype(np.int64)), 0)
         lists.append((ii[rep], jj[rep], kk[rep], np.full(len(rep), axis), c_l, copy))
     ii, jj, kk, ax, cl, copy = (np.concatenate([l[c] for l in lists]) for c in range(6))
-    order = np.lexsort((cl, kk, ax, jj, ii))
+    order = np.argsort(((((ii * n1 + jj) * 3 + ax) * n2 + kk) * 2 + cl).astype(np.int64))  # unique keys
     ii, jj, kk, ax, copy = ii[order], jj[order], kk[order], ax[order], copy[order]
     if len(ii) != mesh.n_vertices:  # pragma: no cover - would mean the rule above is not marching cubes'
         raise RuntimeError(f"tile vertex rule found {len(ii)} vertices, marching cubes made {mesh.n_vertices}")
@@ -1154,19 +1256,19 @@ def _run(path, out, cfg, spec, scheduler, jobs, retries, say, root, key, t0):
             meta = None
         if meta is None or meta.get("key") != key or meta.get("tiles") != str(spec):
             meta = None
-    if meta is None:
-        shutil.rmtree(root, ignore_errors=True)
-        with timer.stage("read"):
-            meta = _write_cores(path, cfg, root, spec, say)
-        meta.update(key=key, tiles=str(spec), input=path, config=cfg.to_dict())
-        from recon.io._atomic import atomic_write_text
-
-        atomic_write_text(manifest, json.dumps(meta))
-    stage = Stage(root, meta)
-    n_tiles = stage.n_tiles
-    tiles = range(n_tiles)
     runner = _Runner(scheduler, jobs, retries, say)
-    with runner.open():
+    with runner.open():  # first: "auto" tiles by the workers it has
+        if meta is None:
+            shutil.rmtree(root, ignore_errors=True)
+            with timer.stage("read"):
+                meta = _write_cores(path, cfg, root, spec, say, runner.workers)
+            meta.update(key=key, tiles=str(spec), input=path, config=cfg.to_dict())
+            from recon.io._atomic import atomic_write_text
+
+            atomic_write_text(manifest, json.dumps(meta))
+        stage = Stage(root, meta)
+        n_tiles = stage.n_tiles
+        tiles = range(n_tiles)
         stage.meta["threads"] = runner.threads
         with timer.stage("clean"):
             cl = runner.map("clean", t_clean, stage, tiles)
@@ -1267,7 +1369,7 @@ def _run(path, out, cfg, spec, scheduler, jobs, retries, say, root, key, t0):
         with timer.stage("extract"):
             ex = runner.map("extract", t_extract, field_tiles, range(field_tiles.n_tiles), fills)
     with timer.stage("extract"):
-        mesh = _stitch(ex)
+        mesh, support = _stitch(ex)
     sign["fill_dropped"] = int(sum(int(e["dropped"]) for e in ex))
     sign["sign_resolved"] -= sign["fill_dropped"]
     if mesh.n_faces == 0:
@@ -1280,11 +1382,10 @@ def _run(path, out, cfg, spec, scheduler, jobs, retries, say, root, key, t0):
     if cfg.trim.enabled:
         from recon.mesh.trim import trim_unsupported
 
-        with timer.stage("trim"):
-            pts_all = _all_points(stage)
-            mesh, info = trim_unsupported(mesh, pts_all, cfg.trim.radius * spacing,
+        with timer.stage("trim"):  # the vertices' distances to the samples came from the tiles
+            pts_all = _all_points(stage) if support is None else None  # a stage from before the tiles did it
+            mesh, info = trim_unsupported(mesh, pts_all, cfg.trim.radius * spacing, distances=support,
                                           min_fragment_area=cfg.trim.min_fragment_area * spacing**2)
-            del pts_all
             trim_info.update(info)
     topology = None
     with timer.stage("validate"):
@@ -1318,7 +1419,7 @@ def _run(path, out, cfg, spec, scheduler, jobs, retries, say, root, key, t0):
         "tiled": {"key": key, "tiles": list(field_tiles.dims), "input_tiles": list(stage.dims),
                   "scheduler": scheduler or "in-process", "workers": runner.workers,
                   "samples_per_tile_max": int(max(int(f["n_samples"]) for f in fi)),
-                  "worker_peak_mb": float(max(float(f["peak_mb"]) for f in fi)),
+                  "worker_peak_mb": float(max(float(f.get("peak_mb", 0.0)) for f in [*fi, *ex])),
                   "client_peak_mb": peak_memory_mb(), "unchanged": False},
     }
     if out is None:
@@ -1427,7 +1528,8 @@ def _global_sign(fi: list, shape, band: float, tolerance: float):
 
 
 def _stitch(ex: list):
-    """The tiles' pieces as one mesh: vertices by global edge (marching cubes' order), faces by cell."""
+    """The tiles' pieces as one mesh: vertices by global edge (marching cubes' order), faces by cell;
+    and the vertices' distances to the samples (the first tile's copy: both are the same)."""
     from recon.mesh.mesh import Mesh
 
     keys = np.concatenate([e["keys"] for e in ex])
@@ -1440,4 +1542,6 @@ def _stitch(ex: list):
     faces = np.concatenate([inv[e["faces"] + base[i]] for i, e in enumerate(ex)]) if ex else np.zeros((0, 3), np.int64)
     cells = np.concatenate([e["cells"] for e in ex])
     order = np.argsort(cells, kind="stable")
-    return Mesh(np.ascontiguousarray(v), np.ascontiguousarray(faces[order].astype(np.int64)))
+    sup = [e.get("support", np.zeros(0)) for e in ex]
+    support = np.concatenate(sup)[first] if len(keys) and sum(map(len, sup)) == len(keys) else None
+    return Mesh(np.ascontiguousarray(v), np.ascontiguousarray(faces[order].astype(np.int64))), support
