@@ -85,3 +85,45 @@ def _thread_env_unchanged(request):
                 os.environ[k] = v
         changed = {k: (before[k], after[k]) for k in _THREAD_ENV if before[k] != after[k]}
         pytest.fail(f"{request.node.nodeid} changed the thread environment {changed}; restored")
+
+
+def _serialize_numba_cache_saves() -> None:
+    """Make numba's cache saves whole under ``pytest -n``: one process at a time adds an entry.
+
+    numba adds a compiled signature to a kernel's cache by reading the index, taking the first free
+    data-file number, writing the index, then the data.  Two test workers compiling two signatures
+    of one kernel at once (float32 and float64 volumes, say) can both take number 2: the index then
+    names one signature's machine code for the other's, which a later process would load.  A lock
+    around the read-modify-write closes that window (it costs nothing: saves are rare and small).
+    """
+    import fcntl
+
+    import recon  # noqa: F401  (first: it sets numba's threading-layer and cache environment)
+    from numba.core import caching
+
+    save = caching.IndexDataCacheFile.save
+    if getattr(save, "_recon_locked", False):
+        return
+
+    def locked_save(self, key, data):
+        os.makedirs(self._cache_path, exist_ok=True)
+        with open(os.path.join(self._cache_path, ".recon-numba-save.lock"), "a") as lock:
+            fcntl.flock(lock, fcntl.LOCK_EX)
+            return save(self, key, data)
+
+    locked_save._recon_locked = True
+    caching.IndexDataCacheFile.save = locked_save
+
+
+_serialize_numba_cache_saves()
+
+# Files whose tests run longest, started first under ``pytest -n`` (``--dist loadfile`` keeps a file on
+# one worker and hands files out in order): the others then fill the second worker meanwhile.
+_FIRST = ("tests/test_hostile_corpus.py",)
+
+
+def pytest_collection_modifyitems(config, items):
+    if not os.environ.get("PYTEST_XDIST_WORKER"):
+        return
+    rank = {name: i for i, name in enumerate(_FIRST)}
+    items.sort(key=lambda item: rank.get(item.nodeid.split("::")[0], len(_FIRST)))  # stable: files stay whole

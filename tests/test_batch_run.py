@@ -218,7 +218,7 @@ def test_ctrl_c_stops_cleanly_and_the_rerun_resumes(tmp_path, monkeypatch):
     _wait_for(lambda: len(list(markers.glob("*.started"))) >= 2)  # two scans running, sleeping
     time.sleep(0.5)
     os.killpg(proc.pid, signal.SIGINT)  # what Ctrl-C in a terminal does: the whole process group
-    _, err = proc.communicate(timeout=60)
+    _, err = proc.communicate(timeout=180)  # a hang guard (slower under pytest -n)
     assert proc.returncode != 0 and "KeyboardInterrupt" in err
     assert leftovers(out) == []
     assert not list(out.glob("*.ply"))  # interrupted before any scan finished: no mesh at all

@@ -27,10 +27,13 @@ pytestmark = pytest.mark.hostile
 def _run_harness(out: Path, *extra: str, timeout: float = 1500) -> dict:
     """``python -m tests.hostile.harness`` in a fresh interpreter; its summary.json.
 
-    ``RECON_HOSTILE_JOBS`` (default: 2 where there are 2 cores or more) and
-    ``RECON_HOSTILE_TIMEOUT_SCALE`` (default 1; e.g. 3 on a crowded machine) pass through."""
+    ``RECON_HOSTILE_JOBS`` (default: 2 where there are 2 cores or more per pytest worker, else 1: under
+    ``pytest -n 2`` on 2 cores the other worker has the second core, so the cases see the load they
+    see with 2 jobs alone) and ``RECON_HOSTILE_TIMEOUT_SCALE`` (default 1; e.g. 3 on a crowded machine)
+    pass through."""
     env = dict(os.environ, PYTHONPATH=str(ROOT) + os.pathsep + os.environ.get("PYTHONPATH", ""))
-    jobs = os.environ.get("RECON_HOSTILE_JOBS", "2" if (os.cpu_count() or 1) >= 2 else "1")
+    workers = max(1, int(os.environ.get("PYTEST_XDIST_WORKER_COUNT", "1")))
+    jobs = os.environ.get("RECON_HOSTILE_JOBS", "2" if (os.cpu_count() or 1) >= 2 * workers else "1")
     scale = os.environ.get("RECON_HOSTILE_TIMEOUT_SCALE", "1")
     proc = subprocess.run([sys.executable, "-m", "tests.hostile.harness", "--out", str(out), "--quiet",
                            "--jobs", jobs, "--timeout-scale", scale, *extra],
