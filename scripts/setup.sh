@@ -41,7 +41,7 @@ fi
 if [ ! -x .venv/bin/python ]; then
     "$PY" -m venv .venv
 fi
-if ! .venv/bin/python -c "import recon, open3d, numba, skimage, pyvista, hypothesis" >/dev/null 2>&1 \
+if ! .venv/bin/python -c "import recon, open3d, numba, skimage, pyvista, hypothesis, xdist" >/dev/null 2>&1 \
    || [ pyproject.toml -nt .venv/.recon-installed ]; then
     .venv/bin/python -m pip install -q --upgrade pip
     .venv/bin/python -m pip install -q -e ".[test]"
@@ -62,7 +62,8 @@ case "${1:-}" in
         ;;
     test)
         shift
-        .venv/bin/python -m pytest -q "$@"
+        # one pytest worker per core (pytest-xdist; RECON_TEST_WORKERS=0 runs the suite in this process)
+        .venv/bin/python -m pytest -q -n "${RECON_TEST_WORKERS:-auto}" --dist loadfile "$@"
         ;;
     "") echo "setup: done (.venv ready)";;
     *) echo "usage: scripts/setup.sh [demo|test [pytest args]]" >&2; exit 2;;
