@@ -62,8 +62,9 @@ case "${1:-}" in
         ;;
     test)
         shift
-        # one pytest worker per core (pytest-xdist; RECON_TEST_WORKERS=0 runs the suite in this process)
-        .venv/bin/python -m pytest -q -n "${RECON_TEST_WORKERS:-auto}" --dist loadfile "$@"
+        # one pytest worker per core (pytest-xdist; RECON_TEST_WORKERS=0 runs the suite in this process); files in
+        # collection order (tests/conftest.py puts the longest first), not largest first
+        .venv/bin/python -m pytest -q -n "${RECON_TEST_WORKERS:-auto}" --dist loadfile --no-loadscope-reorder "$@"
         ;;
     "") echo "setup: done (.venv ready)";;
     *) echo "usage: scripts/setup.sh [demo|test [pytest args]]" >&2; exit 2;;
