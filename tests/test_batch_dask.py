@@ -24,6 +24,15 @@ ROOT = Path(__file__).resolve().parents[1]
 CFG = PipelineConfig().replace(**FAST)
 
 
+def keep_thread_env(monkeypatch):
+    """distributed's nanny writes OMP/OPENBLAS/MKL_NUM_THREADS=1 into this process's environment for the
+    workers it spawns: recorded here so that monkeypatch puts them back (conftest fails a test leaving them)."""
+    for var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
+        monkeypatch.setenv(var, os.environ.get(var, ""))
+        if not os.environ[var]:
+            monkeypatch.delenv(var)
+
+
 @pytest.fixture
 def cluster(monkeypatch, tmp_path):
     # set before the workers start: they and the scan processes they launch inherit it
@@ -32,6 +41,7 @@ def cluster(monkeypatch, tmp_path):
     markers.mkdir()
     monkeypatch.setenv("RECON_TEST_MARKERS", str(markers))
     monkeypatch.setenv("RECON_TEST_DELAY", "3")
+    keep_thread_env(monkeypatch)
     cl = distributed.LocalCluster(n_workers=2, threads_per_worker=1, processes=True, dashboard_address=None,
                                   silence_logs=logging.WARNING)
     try:
@@ -92,6 +102,7 @@ def test_killed_worker_mid_batch_every_scan_completes_once(cluster, tmp_path):
 
 
 def test_local_scheduler_and_staged_inputs_match_the_process_pool(tmp_path, monkeypatch):
+    keep_thread_env(monkeypatch)
     monkeypatch.setenv("PYTHONPATH", os.pathsep.join([str(ROOT), os.environ.get("PYTHONPATH", "")]))
     src = tmp_path / "in"
     write_xyzn(src / "t.xyzn", *torus_cloud(n=1500))
