@@ -53,9 +53,11 @@ FREE_MARGIN = 3
 CARVE_MARGIN = 2
 """Coarse nodes nearer than this to the band are not carved by lines of sight."""
 CHI_MARGIN = 0.35
-"""Indicator values within this of its level fix nothing (the diffusion decides there); chosen
-on the virtual bracket and cup of ``benchmarks/bench_close_holes.py`` (0 to 0.45 tried: the
-bracket's error falls all the way, the cup's is lowest at 0.3-0.35)."""
+"""Indicator values within this of its level fix nothing (the diffusion decides there).  Chosen on
+the virtual bracket and cup of ``benchmarks/bench_close_holes.py`` at 256 cells (two-sided mean
+distance / diagonal, Poisson depth 8: 9.7e-4 and 1.18e-2): bracket 2.0e-3 at 0, 1.29e-3 at 0.25,
+1.07e-3 at 0.3, 8.8e-4 at 0.35; cup 5.6e-3, 5.0e-3, 5.4e-3, 7.4e-3.  Only 0.35 puts both below
+Poisson; the cup pays for the bracket's bore."""
 ZONE = 4
 """Nodes (of each lattice) within this taxicab distance of a sign change are relaxed."""
 SWEEPS = 12
