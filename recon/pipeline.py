@@ -525,14 +525,11 @@ def _reconstruct(source, output, config) -> ReconResult:
             f"the file's normals are not consistently oriented ({normals_info['file_normals_conflicting_share']:.0%} "
             "of neighbour pairs disagree): they were oriented anew by propagation"
         )
-    precision = _written_precision(cfg.output.precision, mesh, h)
+    precision = cfg.output.precision
     if output is not None:
         notes.extend(_unwritten_note(output, mesh))
-        if precision != cfg.output.precision:
-            step = float(np.spacing(np.float32(np.abs(mesh.vertices).max())))
-            why = (f"float32 steps at coordinates up to {np.abs(mesh.vertices).max():.6g} exceed "
-                   f"{FLOAT32_VOXEL_SHARE:g} of the voxel ({h:.3g})" if step > FLOAT32_VOXEL_SHARE * h else
-                   "float32 rounding would give faces zero area")
+        precision, why = _written_precision(cfg.output.precision, mesh, h)
+        if why:
             notes.append(f"positions written as float64: {why}; output.precision: float64 asks for it outright")
     if topology is not None and topology.get("boundary_edges", 0) > 0:
         notes.append(
@@ -607,18 +604,22 @@ FLOAT32_VOXEL_SHARE = 1e-3
 """float32 positions are written only while their rounding step stays below this share of the voxel."""
 
 
-def _written_precision(asked: str, mesh: Mesh, h: float) -> str:
-    """``asked``, or float64 where float32 would round the positions by more than a thousandth of a
-    voxel (georeferenced coordinates: at 5e6, float32 steps are 0.5)."""
+def _written_precision(asked: str, mesh: Mesh, h: float) -> tuple[str, str | None]:
+    """``(precision, why)``: ``asked``, or float64 where float32 would round the positions by more
+    than a thousandth of a voxel (georeferenced coordinates: at 5e6, float32 steps are 0.5) or give
+    a face zero area; ``why`` says which (None when ``asked`` stands)."""
     if asked != "float32" or mesh.n_vertices == 0:
-        return asked
-    step = float(np.spacing(np.float32(np.abs(mesh.vertices).max())))
-    if step > FLOAT32_VOXEL_SHARE * h:
-        return "float64"
+        return asked, None
+    top = float(np.abs(mesh.vertices).max())
+    if float(np.spacing(np.float32(top))) > FLOAT32_VOXEL_SHARE * h:
+        return "float64", (f"float32 steps at coordinates up to {top:.6g} exceed {FLOAT32_VOXEL_SHARE:g} of "
+                           f"the voxel ({h:.3g})")
     from recon.io.mesh import float32_positions
 
     # rounding must not collapse a face (the file would then fail the check the report passed)
-    return asked if float32_positions(mesh.vertices, mesh.faces) is not None else "float64"
+    if float32_positions(mesh.vertices, mesh.faces) is None:
+        return "float64", "float32 rounding would give faces zero area"
+    return asked, None
 
 
 def _unwritten_note(output: Path, mesh: Mesh) -> list[str]:

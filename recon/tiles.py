@@ -1426,7 +1426,7 @@ def _run(path, out, cfg, spec, scheduler, jobs, retries, say, root, key, t0):
         report["timings"] = {**timer.timings, "total": timer.total()}
         report["peak_memory_mb"] = peak_memory_mb()
     else:
-        _write_outputs(out, mesh, report, cfg, timer, _written_precision(cfg.output.precision, mesh, float(h)))
+        _write_outputs(out, mesh, report, cfg, timer, _written_precision(cfg.output.precision, mesh, float(h))[0])
     say("done", f"{mesh.n_faces} faces in {time.perf_counter() - t0:.1f} s")
     return ReconResult(mesh=mesh, grid=None, report=report)
 
