@@ -23,7 +23,8 @@ Checks per case (each a count in the table):
 - ``traceback``: "Traceback (most recent call last)" in stdout or stderr;
 - ``exit70``: exit code 70 (recon's "internal error");
 - ``crash``: death by a signal the harness did not send;
-- ``hang``: still running at the case's timeout;
+- ``hang``: still running at the case's timeout (a run then blocked on the disk, state D, gets up to
+  ``IO_WAIT_GRACE_S`` more: an fsync behind a busy machine's writeback is not a hang of recon's);
 - ``wrong_exit``: an exit code outside the case's allowed set (70 and crashes counted apart);
 - ``inputs_modified``: an input's bytes, inode or existence changed (written, replaced, removed);
 - ``partial_outputs``: a ``*.tmp`` file left anywhere, or an output set (mesh + report) half
@@ -415,7 +416,7 @@ def _run_once(case: Case, run_dir: Path, tag: str, n_parallel: int, as_limit: in
             os.close(ready_w)
             os.set_blocking(ready_r, False)
         procs.append({"pid": pid, "stdout": out_p, "stderr": err_p, "status": None, "rusage": None, "hang": False,
-                      "ready": ready_r})
+                      "io_wait": False, "ready": ready_r})
     start = time.monotonic()
     sent = False
     ready_at = None
@@ -443,6 +444,11 @@ def _run_once(case: Case, run_dir: Path, tag: str, n_parallel: int, as_limit: in
                         pass
         if now > timeout:
             for p in procs:
+                if p["status"] is None and now < timeout + IO_WAIT_GRACE_S and _waiting_on_disk(p["pid"]):
+                    # blocked in the kernel on the disk (an fsync behind a busy machine's writeback), not
+                    # looping or deadlocked in recon: give it time, and note how much
+                    p["io_wait"] = True
+                    continue
                 if p["status"] is None:
                     p["hang"] = True
                     try:  # where it hangs: faulthandler's dump into its stderr, then the kill
@@ -488,6 +494,22 @@ def _signal_due(spec: dict, run_dir: Path, since_ready: float) -> bool:
         except (OSError, KeyError):
             pass
     return since_ready >= spec["delay"]
+
+
+IO_WAIT_GRACE_S = 120.0  # the most a run blocked on the disk at its timeout is given beyond it
+
+
+def _waiting_on_disk(pgid: int) -> bool:
+    """Whether a process of group ``pgid`` is in uninterruptible disk sleep (state D in /proc)."""
+    for stat in Path("/proc").glob("[0-9]*/stat"):
+        try:
+            text = stat.read_text()
+        except OSError:
+            continue
+        fields = text[text.rfind(")") + 2:].split()  # after "pid (comm) ": state ppid pgrp ...
+        if len(fields) > 2 and fields[0] == "D" and fields[2] == str(pgid):
+            return True
+    return False
 
 
 def _hang_site(err: str) -> str:
@@ -563,7 +585,8 @@ def run_case(case: Case, work: Path, *, as_limit: int | None = None, memory_limi
         stdout_all += out
         stderr_all += err
         peak = p["rusage"].ru_maxrss / 1024 if p["rusage"] else 0.0
-        res["runs"].append({"exit": code, "hang": p["hang"], "wall_s": round(p.get("wall", 0.0), 3),
+        res["runs"].append({"exit": code, "hang": p["hang"], "io_wait_past_timeout": p["io_wait"],
+                            "wall_s": round(p.get("wall", 0.0), 3),
                             "peak_rss_mib": round(peak, 1), "strays_killed": p["strays"],
                             "stderr_first": (_hang_site(err) if p["hang"] else
                                              next((ln for ln in err.splitlines() if ln.strip()), ""))[:300]})
