@@ -62,9 +62,11 @@ case "${1:-}" in
         ;;
     test)
         shift
-        # in this process by default (the suite is proven so); RECON_TEST_WORKERS=auto (or N) spreads its
-        # files over pytest-xdist workers, a file on one worker, the longest first (tests/conftest.py)
-        .venv/bin/python -m pytest -q -n "${RECON_TEST_WORKERS:-0}" --dist loadfile --no-loadscope-reorder "$@"
+        # files spread over two pytest-xdist workers where there are two cores or more (on this 2-core box:
+        # 13.6 min against 19.2 in one process), a file on one worker, the longest first
+        # (tests/conftest.py); RECON_TEST_WORKERS=0 runs it in this process, N on N workers
+        if [ "$(nproc)" -ge 2 ]; then workers=2; else workers=0; fi
+        .venv/bin/python -m pytest -q -n "${RECON_TEST_WORKERS:-$workers}" --dist loadfile --no-loadscope-reorder "$@"
         ;;
     "") echo "setup: done (.venv ready)";;
     *) echo "usage: scripts/setup.sh [demo|test [pytest args]]" >&2; exit 2;;

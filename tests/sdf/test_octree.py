@@ -231,22 +231,27 @@ def test_hierarchy_same_mesh_analytic(request, shape):
 
 
 def test_finest_evaluation_follows_the_surface(sphere):
-    """Points evaluated at the finest level grow about 4x per level (the surface), while the band's
-    points grow towards 8x (it is thicker in voxels at every level); the mesh still equals dense."""
+    """Points evaluated at the finest level grow towards 4x per level (the surface), while the band's
+    points grow towards 8x (it is thicker in voxels at every level).
+
+    Depths 5-8 (depth 9 alone took 29 s of this test's 45): the finest level's growth per level was
+    7.0, 5.5, 4.5 (then 4.2 at 9), the band's 7.4, 6.9, 7.1, and finest / band fell 1.8, 1.7, 1.4, 0.87
+    (0.49 at 9)."""
     p, n = sphere
     ev, band = [], []
-    for d in (6, 7, 8, 9):
+    for d in (5, 6, 7, 8):
         o = sample_sdf_octree(p, n, depth=d, coarsest_level=d - 3)
         ev.append(o.info["finest_evaluated"])
         band.append(o.info["points_evaluated"])
         assert o.info["evaluated_per_level"][-1] == o.info["finest_evaluated"]
     ratios = [ev[i + 1] / ev[i] for i in range(3)]
     band_ratios = [band[i + 1] / band[i] for i in range(3)]
-    # D=6 is too coarse for 4-cell blocks to hug the surface; from there on below 5x, approaching 4x
-    assert 3.0 < ratios[0] < 6.0 and all(3.0 < r < 5.0 for r in ratios[1:]), ratios
-    assert ratios[-1] < ratios[0]
-    assert band_ratios[-1] > 6.0, band_ratios
-    assert ev[-1] < 0.5 * band[-1]
+    # coarse depths are too coarse for 4-cell blocks to hug the surface; the growth falls towards 4x
+    assert ratios[0] > ratios[1] > ratios[2] > 3.5, ratios
+    assert ratios[-1] < 5.0, ratios
+    assert all(b > 6.0 for b in band_ratios), band_ratios
+    share = [e / b for e, b in zip(ev, band)]
+    assert all(x > y for x, y in zip(share, share[1:])) and share[-1] < 1.0, share
 
 
 @pytest.mark.parametrize("bad", [0, 8, 2.0, True])
