@@ -59,18 +59,25 @@ def face_geometry(v, f, valid, centroid, zero_area):
     return total / 6.0
 
 
-@njit(cache=True)
-def interior_pairs(faces, n_vertices):
-    """Opposite halfedge pairs ``(h1, h2)`` over the edges used by exactly two faces, consistently.
+#: buckets longer than this (a vertex of that many edges: a fan, or a hostile file) are sorted by
+#: merge sort; shorter ones by insertion, which is faster on a vertex's usual handful of edges
+_INSERTION_MAX = 32
 
-    Halfedge ``h = 3 f + i`` runs ``faces[f, i] -> faces[f, (i + 1) % 3]``.  An edge counts when
-    exactly two halfedges lie on it and they run in opposite directions; ``h1 < h2``, pairs in
-    increasing ``(min vertex, max vertex)`` order of their edge.  Linear time: halfedges are
-    bucketed by their smaller vertex (a counting sort), then matched within each bucket.
+
+@njit(cache=True)
+def halfedges_by_edge(faces, n_vertices, valid):
+    """The halfedges of ``valid`` faces sorted by undirected edge: ``(order, lo, hi)``.
+
+    Halfedge ``h = 3 f + i`` runs ``faces[f, i] -> faces[f, (i + 1) % 3]``; its edge is
+    ``(lo, hi) = (min, max)`` of its ends.  ``order`` (H,) lists the halfedges of valid faces in
+    increasing ``(lo, hi, h)``, the same as a stable sort by ``lo * n_vertices + hi``; ``lo`` and
+    ``hi`` (3F,) are every halfedge's ends.  Linear time: a counting sort by ``lo``, then each
+    vertex's bucket sorted stably by ``hi``.
     """
     n_h = faces.shape[0] * 3
     lo = np.empty(n_h, np.int64)
     hi = np.empty(n_h, np.int64)
+    start = np.zeros(n_vertices + 1, np.int64)
     for f in range(faces.shape[0]):
         for i in range(3):
             a = faces[f, i]
@@ -78,41 +85,93 @@ def interior_pairs(faces, n_vertices):
             h = 3 * f + i
             lo[h] = min(a, b)
             hi[h] = max(a, b)
-    start = np.zeros(n_vertices + 1, np.int64)
-    for h in range(n_h):
-        start[lo[h] + 1] += 1
+            if valid[f]:
+                start[lo[h] + 1] += 1
     for v in range(n_vertices):
         start[v + 1] += start[v]
     fill = start[:-1].copy()
-    bucket = np.empty(n_h, np.int64)
+    order = np.empty(start[n_vertices], np.int64)
     for h in range(n_h):  # increasing h within each bucket
-        bucket[fill[lo[h]]] = h
-        fill[lo[h]] += 1
+        if valid[h // 3]:
+            order[fill[lo[h]]] = h
+            fill[lo[h]] += 1
+    for v in range(n_vertices):
+        s0, s1 = start[v], start[v + 1]
+        if s1 - s0 > _INSERTION_MAX:
+            bucket = order[s0:s1].copy()
+            keys = np.empty(s1 - s0, np.int64)
+            for t in range(s1 - s0):
+                keys[t] = hi[bucket[t]]
+            srt = np.argsort(keys, kind="mergesort")  # stable
+            for t in range(s1 - s0):
+                order[s0 + t] = bucket[srt[t]]
+            continue
+        for t in range(s0 + 1, s1):
+            x = order[t]
+            u = t - 1
+            while u >= s0 and hi[order[u]] > hi[x]:
+                order[u + 1] = order[u]
+                u -= 1
+            order[u + 1] = x
+    return order, lo, hi
+
+
+@njit(cache=True)
+def edge_table(faces, n_vertices, valid):
+    """The undirected edges of ``valid`` faces from one sort of their halfedges.
+
+    Returns ``(edges (E, 2), count (E,), n_forward (E,), he_edge (3F,), order (H,))`` as
+    :class:`recon.mesh.topology.EdgeTable` describes them; ``he_edge`` is -1 on halfedges of faces
+    that are not valid.
+    """
+    order, lo, hi = halfedges_by_edge(faces, n_vertices, valid)
+    n = order.shape[0]
+    n_edges = 0
+    for t in range(n):
+        if t == 0 or lo[order[t]] != lo[order[t - 1]] or hi[order[t]] != hi[order[t - 1]]:
+            n_edges += 1
+    edges = np.empty((n_edges, 2), np.int64)
+    count = np.zeros(n_edges, np.int64)
+    n_forward = np.zeros(n_edges, np.int64)
+    he_edge = np.full(faces.shape[0] * 3, -1, np.int64)
+    g = -1
+    for t in range(n):
+        h = order[t]
+        if t == 0 or lo[h] != lo[order[t - 1]] or hi[h] != hi[order[t - 1]]:
+            g += 1
+            edges[g, 0] = lo[h]
+            edges[g, 1] = hi[h]
+        count[g] += 1
+        if faces[h // 3, h % 3] < faces[h // 3, (h % 3 + 1) % 3]:
+            n_forward[g] += 1
+        he_edge[h] = g
+    return edges, count, n_forward, he_edge, order
+
+
+@njit(cache=True)
+def interior_pairs(faces, n_vertices):
+    """Opposite halfedge pairs ``(h1, h2)`` over the edges used by exactly two faces, consistently.
+
+    Halfedge ``h = 3 f + i`` runs ``faces[f, i] -> faces[f, (i + 1) % 3]``.  An edge counts when
+    exactly two halfedges lie on it and they run in opposite directions; ``h1 < h2``, pairs in
+    increasing ``(min vertex, max vertex)`` order of their edge (see :func:`halfedges_by_edge`).
+    """
+    order, lo, hi = halfedges_by_edge(faces, n_vertices, np.ones(faces.shape[0], np.bool_))
+    n_h = order.shape[0]
     h1 = np.empty(n_h // 2, np.int64)
     h2 = np.empty(n_h // 2, np.int64)
     m = 0
-    for v in range(n_vertices):
-        s0, s1 = start[v], start[v + 1]
-        # edges of this bucket in increasing order of their other vertex
-        # (a stable insertion sort: buckets hold a vertex's few edges)
-        for t in range(s0 + 1, s1):
-            x = bucket[t]
-            u = t - 1
-            while u >= s0 and hi[bucket[u]] > hi[x]:
-                bucket[u + 1] = bucket[u]
-                u -= 1
-            bucket[u + 1] = x
-        t = s0
-        while t < s1:
-            u = t
-            while u + 1 < s1 and hi[bucket[u + 1]] == hi[bucket[t]]:
-                u += 1
-            if u == t + 1:
-                x = bucket[t]
-                y = bucket[u]
-                if faces[x // 3, x % 3] != faces[y // 3, y % 3]:  # opposite directions
-                    h1[m] = min(x, y)
-                    h2[m] = max(x, y)
-                    m += 1
-            t = u + 1
+    t = 0
+    while t < n_h:
+        u = t
+        while u + 1 < n_h and lo[order[u + 1]] == lo[order[t]] and hi[order[u + 1]] == hi[order[t]]:
+            u += 1
+        if u == t + 1:
+            x = order[t]
+            y = order[u]
+            if faces[x // 3, x % 3] != faces[y // 3, y % 3]:  # opposite directions
+                h1[m] = min(x, y)
+                h2[m] = max(x, y)
+                m += 1
+        t = u + 1
     return h1[:m], h2[:m]

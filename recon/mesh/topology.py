@@ -51,7 +51,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from recon._unionfind import label_components
-from recon.mesh._kernels import face_geometry
+from recon.mesh._kernels import edge_table, face_geometry
 from recon.errors import InvalidInputError
 from recon.mesh.mesh import Mesh
 
@@ -139,27 +139,12 @@ def build_edge_table(faces: np.ndarray, n_vertices: int, valid: np.ndarray | Non
     valid : (F,) bool, optional
         Faces to include; default: those that do not repeat a vertex index.
     """
-    faces = np.ascontiguousarray(faces, dtype=np.int64)
-    if valid is None:
-        valid = ~collapsed_faces(faces)
-    src, dst = halfedge_endpoints(faces)
-    hv = np.flatnonzero(np.repeat(valid, 3))
-    a, b = src[hv], dst[hv]
-    lo, hi = np.minimum(a, b), np.maximum(a, b)
-    key = lo * np.int64(max(n_vertices, 1)) + hi
-    srt = np.argsort(key, kind="stable")
-    ks = key[srt]
-    start = np.ones(ks.shape[0], dtype=bool)
-    start[1:] = ks[1:] != ks[:-1]
-    gid = np.cumsum(start) - 1
-    first = np.flatnonzero(start)
-    count = np.diff(np.append(first, ks.shape[0])).astype(np.int64)
-    fwd = (a[srt] < b[srt]).astype(np.int64)
-    n_forward = np.add.reduceat(fwd, first) if first.size else np.zeros(0, np.int64)
-    he_edge = np.full(src.shape[0], -1, dtype=np.int64)
-    order = hv[srt]
-    he_edge[order] = gid
-    edges = np.stack([lo[srt][first], hi[srt][first]], axis=1) if first.size else np.zeros((0, 2), np.int64)
+    faces = np.ascontiguousarray(faces, dtype=np.int64).reshape(-1, 3)
+    if faces.size and (faces.min() < 0 or faces.max() >= n_vertices):  # the kernel indexes by them unchecked
+        raise InvalidInputError(f"face indices must lie in [0, {n_vertices}), "
+                                f"found {faces.min()}..{faces.max()}")
+    valid = ~collapsed_faces(faces) if valid is None else np.ascontiguousarray(valid, dtype=bool)
+    edges, count, n_forward, he_edge, order = edge_table(faces, int(n_vertices), valid)
     return EdgeTable(edges=edges, count=count, n_forward=n_forward, he_edge=he_edge, order=order)
 
 
@@ -339,32 +324,59 @@ def check_mesh(mesh: Mesh, *, self_intersections: bool = False) -> TopologyRepor
     nonmanifold = count > 2
     inconsistent = (nfwd > 1) | (count - nfwd > 1)
 
-    # consecutive halfedges of one edge in sorted order: their faces are adjacent
+    # consecutive halfedges of one edge in sorted order: their faces are adjacent.  Temporaries are
+    # dropped as soon as a check is done (a mesh of millions of faces holds ~24 bytes a face each)
     o = et.order
     same = et.he_edge[o[1:]] == et.he_edge[o[:-1]] if o.size else np.zeros(0, bool)
     h1, h2 = o[:-1][same], o[1:][same]
+    del same
     f1, f2 = h1 // 3, h2 // 3
 
     # components: faces through shared edges
     n_comp, face_comp = _components(nf, f1, f2, valid)
 
-    # fans: corners linked across each shared edge, on both of its endpoints
+    # orientability: a face and its flipped copy as two nodes; an edge shared by two faces with the
+    # same direction links f to flip(g), with opposite directions f to g.  Orientable iff no face
+    # ends up in the same component as its own flip.
     src, _dst = halfedge_endpoints(faces)
+    del _dst
+    two = count[et.he_edge[h1]] == 2 if h1.size else np.zeros(0, bool)
+    g1, g2 = f1[two], f2[two]
+    del f1, f2
+    flip = (src[h1[two]] == src[h2[two]]).astype(np.int64)
+    del two
+    _, olab = _components(
+        2 * nf,
+        np.concatenate([g1, g1 + nf]),
+        np.concatenate([g2 + flip * nf, g2 + (1 - flip) * nf]),
+    )
+    del g1, g2, flip
+    comp_orientable = np.ones(n_comp, dtype=bool)
+    if nf:
+        bad_face = valid & (olab[:nf] == olab[nf:])
+        comp_orientable[face_comp[bad_face]] = False
+    del olab
+    orientable = None if nonmanifold.any() else bool(comp_orientable.all())
+
+    # fans: corners linked across each shared edge, on both of its endpoints
     nxt = lambda h: 3 * (h // 3) + (h % 3 + 1) % 3  # noqa: E731
-    e12 = et.he_edge[h1]
-    lo = et.edges[e12, 0] if e12.size else np.zeros(0, np.int64)
-    c1_lo = np.where(src[h1] == lo, h1, nxt(h1))
-    c1_hi = np.where(src[h1] == lo, nxt(h1), h1)
-    c2_lo = np.where(src[h2] == lo, h2, nxt(h2))
-    c2_hi = np.where(src[h2] == lo, nxt(h2), h2)
+    lo = et.edges[et.he_edge[h1], 0] if h1.size else np.zeros(0, np.int64)
+    at_lo1, at_lo2 = src[h1] == lo, src[h2] == lo
+    del lo
+    n1, n2 = nxt(h1), nxt(h2)
+    corner_a = np.concatenate([np.where(at_lo1, h1, n1), np.where(at_lo1, n1, h1)])
+    corner_b = np.concatenate([np.where(at_lo2, h2, n2), np.where(at_lo2, n2, h2)])
+    del at_lo1, at_lo2, n1, n2, h1, h2
     valid_corner = np.repeat(valid, 3)
-    n_fans, fan_of_corner = _components(3 * nf, np.concatenate([c1_lo, c1_hi]), np.concatenate([c2_lo, c2_hi]),
-                                        valid_corner)
+    n_fans, fan_of_corner = _components(3 * nf, corner_a, corner_b, valid_corner)
+    del corner_a, corner_b
     fan_vertex = np.zeros(n_fans, dtype=np.int64)
     fan_comp = np.zeros(n_fans, dtype=np.int64)
     vc = np.flatnonzero(valid_corner)
+    del valid_corner
     fan_vertex[fan_of_corner[vc]] = src[vc]
     fan_comp[fan_of_corner[vc]] = face_comp[vc // 3]
+    del vc, fan_of_corner
     fans_per_vertex = np.bincount(fan_vertex, minlength=nv)
     on_nm_edge = np.zeros(nv, dtype=bool)
     on_nm_edge[et.edges[nonmanifold].ravel()] = True
@@ -379,28 +391,16 @@ def check_mesh(mesh: Mesh, *, self_intersections: bool = False) -> TopologyRepor
         loop_lengths = np.sort(np.bincount(loop_of_edge))[::-1].astype(np.int64)
     else:
         loop_lengths = np.zeros(0, dtype=np.int64)
-
-    # orientability: a face and its flipped copy as two nodes; an edge shared by two faces with the
-    # same direction links f to flip(g), with opposite directions f to g.  Orientable iff no face
-    # ends up in the same component as its own flip.
-    two = count[et.he_edge[h1]] == 2 if h1.size else np.zeros(0, bool)
-    g1, g2 = f1[two], f2[two]
-    flip = (src[h1[two]] == src[h2[two]]).astype(np.int64)
-    _, olab = _components(
-        2 * nf,
-        np.concatenate([g1, g1 + nf]),
-        np.concatenate([g2 + flip * nf, g2 + (1 - flip) * nf]),
-    )
-    comp_orientable = np.ones(n_comp, dtype=bool)
-    if nf:
-        bad_face = valid & (olab[:nf] == olab[nf:])
-        comp_orientable[face_comp[bad_face]] = False
-    orientable = None if nonmanifold.any() else bool(comp_orientable.all())
+    del vlab
 
     # per component: V (fans), E, F, closedness
     edge_face = np.zeros(et.edges.shape[0], dtype=np.int64)
-    edge_face[et.he_edge[et.order]] = et.order // 3  # any face of each edge
+    edge_face[et.he_edge[o]] = o // 3  # any face of each edge
+    del o, src
+    edges = et.edges
+    del et  # the halfedge arrays (~50 bytes a face)
     edge_comp = face_comp[edge_face] if nf else np.zeros(0, np.int64)
+    del edge_face
     comp_f = np.bincount(face_comp[valid], minlength=n_comp)
     comp_e = np.bincount(edge_comp, minlength=n_comp)
     comp_v = np.bincount(fan_comp, minlength=n_comp)
@@ -417,7 +417,7 @@ def check_mesh(mesh: Mesh, *, self_intersections: bool = False) -> TopologyRepor
 
     referenced = np.zeros(nv, dtype=bool)
     referenced[faces.ravel()] = True
-    euler = int(ref_valid.sum()) - int(et.edges.shape[0]) + int(valid.sum())
+    euler = int(ref_valid.sum()) - int(edges.shape[0]) + int(valid.sum())
 
     # duplicated faces: same vertex set as an earlier face
     vf = np.flatnonzero(valid)
@@ -442,13 +442,13 @@ def check_mesh(mesh: Mesh, *, self_intersections: bool = False) -> TopologyRepor
     report = TopologyReport(
         n_vertices=nv,
         n_faces=nf,
-        n_edges=int(et.edges.shape[0]),
+        n_edges=int(edges.shape[0]),
         boundary_edges=bedges,
         boundary_loop_lengths=loop_lengths,
-        nonmanifold_edges=et.edges[nonmanifold],
+        nonmanifold_edges=edges[nonmanifold],
         nonmanifold_edge_face_counts=count[nonmanifold],
         nonmanifold_vertices=nm_vertices,
-        inconsistent_edges=et.edges[inconsistent],
+        inconsistent_edges=edges[inconsistent],
         degenerate_faces=degenerate,
         collapsed_faces=np.flatnonzero(collapsed),
         duplicated_faces=duplicated,

@@ -102,6 +102,65 @@ def test_edge_counts_match_brute_force_on_random_soups(tris):
     assert r.unreferenced_vertices.tolist() == [v for v in range(8) if v not in ref]
 
 
+def _edge_table_by_argsort(faces, n_vertices, valid):
+    """The reference: one stable argsort of the halfedges' undirected keys (the table's definition)."""
+    src, dst = faces.reshape(-1), faces[:, [1, 2, 0]].reshape(-1)
+    hv = np.flatnonzero(np.repeat(valid, 3))
+    a, b = src[hv], dst[hv]
+    lo, hi = np.minimum(a, b), np.maximum(a, b)
+    srt = np.argsort(lo * np.int64(max(n_vertices, 1)) + hi, kind="stable")
+    order = hv[srt]
+    ks = (lo * n_vertices + hi)[srt]
+    start = np.ones(ks.shape[0], dtype=bool)
+    start[1:] = ks[1:] != ks[:-1]
+    first = np.flatnonzero(start)
+    he_edge = np.full(src.shape[0], -1, dtype=np.int64)
+    he_edge[order] = np.cumsum(start) - 1
+    count = np.diff(np.append(first, ks.shape[0]))
+    n_forward = np.add.reduceat((a[srt] < b[srt]).astype(np.int64), first) if first.size else np.zeros(0, int)
+    edges = np.stack([lo[srt][first], hi[srt][first]], axis=1) if first.size else np.zeros((0, 2), int)
+    return edges, count, n_forward, he_edge, order
+
+
+@pytest.mark.parametrize("case", ["soup", "fan", "torus", "collapsed", "empty"])
+def test_edge_table_equals_a_stable_argsort_of_the_halfedges(case):
+    """The linear-time kernel (counting sort by the smaller vertex, insertion or merge sort within a
+    vertex) gives the table a stable sort by ``lo * V + hi`` gives, array for array."""
+    from recon.mesh.topology import build_edge_table, collapsed_faces
+
+    rng = np.random.default_rng(7)
+    if case == "soup":  # repeated, flipped and non-manifold edges
+        nv, faces = 40, rng.integers(0, 40, size=(2000, 3))
+    elif case == "fan":  # one vertex of 300 edges: the merge-sorted bucket, and duplicated faces
+        ring = rng.permutation(300)
+        faces = np.stack([np.zeros(300, int), ring + 1, np.roll(ring, 1) + 1], axis=1)
+        nv, faces = 301, np.concatenate([faces, faces[:40], faces[:20, ::-1]])
+    elif case == "torus":
+        t = torus(20, 12)
+        nv, faces = t.n_vertices, t.faces[rng.permutation(t.n_faces)]
+    elif case == "collapsed":
+        nv, faces = 10, rng.integers(0, 4, size=(200, 3))
+    else:
+        nv, faces = 5, np.zeros((0, 3), int)
+    faces = faces.astype(np.int64)
+    valid = ~collapsed_faces(faces)
+    et = build_edge_table(faces, nv, valid)
+    want = _edge_table_by_argsort(faces, nv, valid)
+    for name, got, ref in zip(("edges", "count", "n_forward", "he_edge", "order"),
+                              (et.edges, et.count, et.n_forward, et.he_edge, et.order), want):
+        assert got.dtype == np.int64, name
+        np.testing.assert_array_equal(got, ref.reshape(got.shape), err_msg=name)
+    if case == "fan":
+        assert et.count.max() > 2 and np.bincount(et.edges[:, 0]).max() > 32  # the merge-sort path ran
+
+
+def test_edge_table_refuses_indices_outside_the_vertices():
+    from recon.mesh.topology import build_edge_table
+
+    with pytest.raises(InvalidInputError, match=r"face indices must lie in \[0, 3\), found 0\.\.3"):
+        build_edge_table(np.array([[0, 1, 3]]), 3)
+
+
 @settings(max_examples=25, deadline=None)
 @given(st.integers(0, 2**32 - 1))
 def test_invariant_under_relabelling_and_face_order(seed):
