@@ -1,8 +1,8 @@
 """Compile recon's numba kernels ahead of use, and say so when a run will have to.
 
 numba compiles each kernel on its first call and keeps the machine code in its
-cache (``cache=True``): the first run on a fresh install pays ~25 s on a 2-core
-machine, every later run loads the cache in well under a second.  Two things
+cache (``cache=True``): the first reconstruction on a fresh install pays about 3
+minutes on a 2-core machine, every later run loads the cache (about 1.3 s of a run).  Two things
 here:
 
 * :func:`compile_kernels` runs every stage on tiny inputs (a regular grid, the
@@ -32,8 +32,14 @@ from pathlib import Path
 
 PACKAGE = Path(__file__).resolve().parent
 _DECORATOR = re.compile(r"^\s*@(numba\.)?n?jit\b", re.MULTILINE)
-#: measured on this project's 2-core machine (setup's warm-up: 24-28 s); told to the user as "about"
-COMPILE_SECONDS = 30
+#: measured on this project's 2-core machine, idle: the first ``recon reconstruct`` of the bundled torus
+#: sample with an empty cache took 170 s (the next 7.6 s); told to the user as "about"
+COMPILE_SECONDS = 170
+
+
+def _about(seconds: float) -> str:
+    """'about 3 minutes', 'about 40 s'."""
+    return f"about {round(seconds / 60)} minutes" if seconds >= 90 else f"about {round(seconds)} s"
 
 
 def _kernel_sources() -> list[Path]:
@@ -109,10 +115,11 @@ class _CompileNotice:
         import recon
 
         if getattr(recon, "KERNEL_CACHE", "") == "uncached":
-            text = (f"recon: compiling kernels (about {COMPILE_SECONDS} s): no folder for their cache can be "
+            text = (f"recon: compiling kernels ({_about(COMPILE_SECONDS)} on 2 cores): no folder for their cache can be "
                     "written, so every run compiles them; set NUMBA_CACHE_DIR to a writable folder")
         else:
-            text = f"recon: compiling kernels, once, about {COMPILE_SECONDS} s (later runs start at once)"
+            text = (f"recon: compiling kernels, once, {_about(COMPILE_SECONDS)} on 2 cores "
+                    "(later runs load them in about a second)")
         try:
             print(text, file=self.stream if self.stream is not None else sys.stderr, flush=True)
         except (OSError, ValueError):
