@@ -144,6 +144,8 @@ def build_edge_table(faces: np.ndarray, n_vertices: int, valid: np.ndarray | Non
         raise InvalidInputError(f"face indices must lie in [0, {n_vertices}), "
                                 f"found {faces.min()}..{faces.max()}")
     valid = ~collapsed_faces(faces) if valid is None else np.ascontiguousarray(valid, dtype=bool)
+    if valid.shape != (faces.shape[0],):
+        raise InvalidInputError(f"valid must be ({faces.shape[0]},) bools, one per face, got {valid.shape}")
     edges, count, n_forward, he_edge, order = edge_table(faces, int(n_vertices), valid)
     return EdgeTable(edges=edges, count=count, n_forward=n_forward, he_edge=he_edge, order=order)
 

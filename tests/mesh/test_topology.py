@@ -159,6 +159,8 @@ def test_edge_table_refuses_indices_outside_the_vertices():
 
     with pytest.raises(InvalidInputError, match=r"face indices must lie in \[0, 3\), found 0\.\.3"):
         build_edge_table(np.array([[0, 1, 3]]), 3)
+    with pytest.raises(InvalidInputError, match=r"valid must be \(1,\) bools, one per face, got \(2,\)"):
+        build_edge_table(np.array([[0, 1, 2]]), 3, np.ones(2, bool))
 
 
 @settings(max_examples=25, deadline=None)
