@@ -345,13 +345,24 @@ def _radix_argsort_u32(keys):
     return order
 
 
+@njit(cache=True, inline="always")
+def _lighter(keys, e, f):
+    """Edge ``e`` before edge ``f`` in the forest's strict order: by key, then by index."""
+    return keys[e] < keys[f] or (keys[e] == keys[f] and e < f)
+
+
 @njit(cache=True)
 def kruskal_forest(n, indptr, indices, weights):
-    """Minimum spanning forest of an undirected CSR graph (each edge stored once), Kruskal's way.
+    """Minimum spanning forest of an undirected CSR graph (each edge stored once).
 
-    Weights (>= 0, < 2) are quantised to 32-bit keys (steps of 5e-10) and radix sorted, stably,
-    so ties go to the edge stored first: deterministic.  Returns the forest as a symmetric CSR
-    (indptr int64 (n+1,), indices int64).
+    Weights (>= 0, < 2) are quantised to 32-bit keys (steps of 5e-10); edges are ordered by key,
+    then by their index, a strict order, so the forest is unique: the one Kruskal's algorithm
+    with a stable sort gives (``tests/normals/test_orient.py`` checks it against one).  Found
+    Boruvka's way: each round every component takes its lightest outgoing edge, in passes over
+    the edges in their stored order (the points' spatial order: cache-friendly, where Kruskal's
+    union-find in weight order jumps across the whole cloud); edges inside a component are dropped
+    as rounds go.  Returns the forest as a symmetric CSR (indptr int64 (n+1,), indices int64), the
+    edges entered in Kruskal's order.
     """
     m = indices.shape[0]
     keys = np.empty(m, np.uint32)
@@ -363,27 +374,57 @@ def kruskal_forest(n, indptr, indices, weights):
     for i in range(n):
         for e in range(indptr[i], indptr[i + 1]):
             rows[e] = i
-    order = _radix_argsort_u32(keys)
     parent = np.arange(n).astype(np.int64)
-    size = np.ones(n, np.int64)
-    tu = np.empty(max(n - 1, 0), np.int64)
-    tv = np.empty(max(n - 1, 0), np.int64)
+    best = np.full(n, -1, np.int64)
+    active = np.arange(m).astype(np.int64)
+    n_active = m
+    chosen = np.zeros(m, np.bool_)
     t = 0
-    for q in range(m):
-        e = order[q]
-        a = find_root(parent, rows[e])
-        b = find_root(parent, np.int64(indices[e]))
-        if a == b:
-            continue
-        if size[a] < size[b]:
-            a, b = b, a
-        parent[b] = a
-        size[a] += size[b]
-        tu[t] = rows[e]
-        tv[t] = indices[e]
-        t += 1
-        if t == n - 1:
-            break
+    while n_active > 0:
+        kept = 0
+        for q in range(n_active):
+            e = active[q]
+            a = find_root(parent, rows[e])
+            b = find_root(parent, np.int64(indices[e]))
+            if a == b:
+                continue  # inside a component now: never needed again
+            active[kept] = e
+            kept += 1
+            if best[a] < 0 or _lighter(keys, e, best[a]):
+                best[a] = e
+            if best[b] < 0 or _lighter(keys, e, best[b]):
+                best[b] = e
+        n_active = kept
+        for r in range(n):
+            e = best[r]
+            if e < 0:
+                continue
+            best[r] = -1
+            a = find_root(parent, rows[e])
+            b = find_root(parent, np.int64(indices[e]))
+            if a != b:  # (the two components may have picked the same edge)
+                if a < b:
+                    parent[b] = a
+                else:
+                    parent[a] = b
+                chosen[e] = True
+                t += 1
+    picked = np.empty(t, np.int64)
+    c = 0
+    for e in range(m):
+        if chosen[e]:
+            picked[c] = e
+            c += 1
+    pkeys = np.empty(t, np.uint32)
+    for s in range(t):
+        pkeys[s] = keys[picked[s]]
+    by_key = _radix_argsort_u32(pkeys)  # stable: equal keys stay in index order
+    tu = np.empty(t, np.int64)
+    tv = np.empty(t, np.int64)
+    for s in range(t):
+        e = picked[by_key[s]]
+        tu[s] = rows[e]
+        tv[s] = indices[e]
     deg = np.zeros(n + 1, np.int64)
     for s in range(t):
         deg[tu[s] + 1] += 1

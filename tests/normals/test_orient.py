@@ -159,6 +159,63 @@ def test_kruskal_forest_matches_scipy_minimum_spanning_tree():
     assert connected_components(ours)[0] == connected_components(g, directed=False)[0]
 
 
+def _kruskal_reference(n, indptr, indices, weights):
+    """Kruskal's forest with a stable sort of the quantised keys (ties: the edge stored first),
+    as a symmetric CSR with the edges entered in the order Kruskal adds them."""
+    keys = (np.clip(weights, 0.0, 2.0) * (4294967295.0 / 2.0)).astype(np.uint32)
+    rows = np.repeat(np.arange(n), np.diff(indptr))
+    parent = list(range(n))
+
+    def find(x):
+        while parent[x] != x:
+            parent[x] = parent[parent[x]]
+            x = parent[x]
+        return x
+
+    tu, tv = [], []
+    for e in np.argsort(keys, kind="stable"):
+        a, b = find(int(rows[e])), find(int(indices[e]))
+        if a != b:
+            parent[max(a, b)] = min(a, b)
+            tu.append(int(rows[e]))
+            tv.append(int(indices[e]))
+    deg = np.bincount(np.array(tu + tv, dtype=np.int64), minlength=n)
+    ptr = np.concatenate([[0], np.cumsum(deg)])
+    fill = ptr[:-1].copy()
+    idx = np.empty(2 * len(tu), np.int64)
+    for u, v in zip(tu, tv):
+        idx[fill[u]] = v
+        fill[u] += 1
+        idx[fill[v]] = u
+        fill[v] += 1
+    return ptr, idx
+
+
+@pytest.mark.parametrize("ties", [False, True])
+def test_kruskal_forest_is_kruskals_forest_array_for_array(ties):
+    """The Boruvka rounds give Kruskal's forest itself (the strict order by key, then index, makes
+    it unique), entered in Kruskal's order: the CSR arrays are equal, ties included."""
+    import scipy.sparse as sp
+
+    from recon.normals import _kernels
+
+    rng = np.random.default_rng(5)
+    n = 2000
+    rows, cols = rng.integers(0, n, 9000), rng.integers(0, n, 9000)
+    keep = rows < cols
+    rows, cols = rows[keep], cols[keep]
+    _, first = np.unique(rows * n + cols, return_index=True)
+    rows, cols = rows[first], cols[first]
+    w = rng.choice([0.25, 0.5, 1.0], len(rows)) if ties else rng.uniform(0.01, 1.9, len(rows))
+    g = sp.csr_matrix((w, (rows, cols)), shape=(n, n))
+    g.sort_indices()
+    args = (n, g.indptr.astype(np.int64), g.indices.astype(np.int32), g.data)
+    ptr, idx = _kernels.kruskal_forest(*args)
+    ref_ptr, ref_idx = _kruskal_reference(*args)
+    np.testing.assert_array_equal(ptr, ref_ptr)
+    np.testing.assert_array_equal(idx, ref_idx)
+
+
 def test_neighbors_from_the_estimation_give_the_same_orientation():
     from recon.normals.estimate import complete_normals, knn
 
