@@ -2,8 +2,9 @@
 
 Without a viewpoint (Hoppe et al. 1992): build the kNN graph, weight each edge ``1 - |n_i . n_j|``
 (plus a small distance term so that equal weights on flat parts are broken toward near neighbours),
-take its minimum spanning forest (Kruskal in numba over radix-sorted 32-bit weight keys: scipy's
-``minimum_spanning_tree`` spends most of its time in a float64 argsort), and walk each tree
+take its minimum spanning forest (Kruskal's forest over 32-bit weight keys, found in numba by
+Boruvka rounds over the edges in spatial order: scipy's ``minimum_spanning_tree`` spends most of its
+time in a float64 argsort, and Kruskal's union-find in weight order in cache misses), and walk each tree
 breadth first from its first point in Morton order, flipping each child to agree with its parent.  The walk
 visits each point once: it cannot loop, whatever the input (flat, coplanar, duplicated).
 
