@@ -446,7 +446,7 @@ def _run_once(case: Case, run_dir: Path, tag: str, n_parallel: int, as_limit: in
             for p in procs:
                 if p["status"] is None and now < timeout + IO_WAIT_GRACE_S and _waiting_on_disk(p["pid"]):
                     # blocked in the kernel on the disk (an fsync behind a busy machine's writeback), not
-                    # looping or deadlocked in recon: give it time, and note how much
+                    # looping or deadlocked in recon: give it time, and note that it waited
                     p["io_wait"] = True
                     continue
                 if p["status"] is None:
