@@ -45,3 +45,56 @@ def label_components(n, i, j, keep):
                 count += 1
             labels[x] = rank[r]
     return count, labels
+
+
+@njit(cache=True)
+def label_knn_components(neighbors):
+    """Connected components of the (undirected) kNN graph whose rows are ``neighbors`` ((N, m)
+    int, each row a point's neighbours; entries < 0 or >= N are no edge).
+
+    Returns ``(count, labels)``, numbered like :func:`label_components` (by each component's
+    first point), without building an edge list: the graph's N*m edges are read in place.
+    """
+    n, m = neighbors.shape
+    parent = np.arange(n)
+    for x in range(n):
+        for c in range(m):
+            y = neighbors[x, c]
+            if y < 0 or y >= n or y == x:
+                continue
+            a = find_root(parent, x)
+            b = find_root(parent, y)
+            if a != b:
+                if a < b:
+                    parent[b] = a
+                else:
+                    parent[a] = b
+    rank = np.full(n, -1, np.int64)
+    labels = np.empty(n, np.int64)
+    count = 0
+    for x in range(n):
+        r = find_root(parent, x)
+        if rank[r] < 0:
+            rank[r] = count
+            count += 1
+        labels[x] = rank[r]
+    return count, labels
+
+
+@njit(cache=True)
+def component_boxes(points, labels, slot, n_slots):
+    """Bounding boxes ``(lo, hi)``, each (n_slots, 3), of the points whose component ``labels[i]``
+    has ``slot[labels[i]] >= 0``, one box per slot."""
+    lo = np.full((n_slots, 3), np.inf)
+    hi = np.full((n_slots, 3), -np.inf)
+    for i in range(points.shape[0]):
+        s = slot[labels[i]]
+        if s < 0:
+            continue
+        for d in range(3):
+            v = points[i, d]
+            if v < lo[s, d]:
+                lo[s, d] = v
+            if v > hi[s, d]:
+                hi[s, d] = v
+    return lo, hi

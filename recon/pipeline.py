@@ -689,28 +689,19 @@ def cloud_parts(points: np.ndarray, neighbors=None) -> tuple[np.ndarray, np.ndar
     n = len(points)
     if n < 40:
         return np.zeros(0, np.int64), np.zeros(0)
-    from scipy.sparse import csr_matrix
-    from scipy.sparse.csgraph import connected_components
-
+    from recon._unionfind import component_boxes, label_knn_components
     from recon.normals.estimate import knn
 
     nb = np.asarray(neighbors) if neighbors is not None else knn(points, min(8, n - 1))
-    m = nb.shape[1]
-    graph = csr_matrix((np.ones(n * m, dtype=np.int8), np.ascontiguousarray(nb, dtype=np.int32).reshape(-1),
-                        np.arange(0, n * m + 1, m, dtype=np.int64)), shape=(n, n))
-    n_parts, label = connected_components(graph, directed=True, connection="weak")
-    del graph
+    n_parts, label = label_knn_components(np.ascontiguousarray(nb))
     sizes = np.bincount(label, minlength=n_parts)
     big = np.flatnonzero(sizes >= max(20, 0.01 * n))
     if n_parts < 2 or len(big) < 2:
         return sizes[big], np.zeros(len(big))
-    order = np.argsort(label, kind="stable")
-    bounds = np.concatenate([[0], np.cumsum(sizes)])
-    spans = []
-    for c in big:
-        sel = points[order[bounds[c]:bounds[c + 1]]]
-        spans.append(float(np.linalg.norm(sel.max(axis=0) - sel.min(axis=0))))
-    return sizes[big], np.array(spans)
+    slot = np.full(n_parts, -1, np.int64)
+    slot[big] = np.arange(len(big))
+    lo, hi = component_boxes(np.ascontiguousarray(points, dtype=np.float64), label, slot, len(big))
+    return sizes[big], np.linalg.norm(hi - lo, axis=1)
 
 
 def _jsonable(obj):

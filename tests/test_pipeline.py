@@ -204,3 +204,31 @@ def test_close_holes_closes_a_wide_opening(cap):
     # (the band carries the sphere on past the rim by up to its width; the lid spans from there)
     reach = 2 * g["band"] + 2 * g["voxel_size"]
     assert (res.mesh.vertices > lo - reach).all() and (res.mesh.vertices < hi + reach).all()
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_cloud_parts_are_the_weak_components_of_the_knn_graph(seed):
+    # reference: scipy's weakly connected components of the same directed kNN graph, their sizes
+    # and bounding-box diagonals, parts under 1 % and 20 points left out
+    from scipy.sparse import csr_matrix
+    from scipy.sparse.csgraph import connected_components
+
+    from recon.normals.estimate import knn
+    from recon.pipeline import cloud_parts
+
+    rng = np.random.default_rng(seed)
+    blobs = [rng.normal(c, s, (m, 3)) for c, s, m in
+             [((0, 0, 0), 0.1, 3000), ((5, 0, 0), 0.3, 800), ((0, 9, 0), 0.05, 25), ((0, 0, -7), 0.01, 6)]]
+    pts = np.concatenate(blobs)[rng.permutation(3831)]
+    nb = knn(pts, 8)
+    n, m = nb.shape
+    graph = csr_matrix((np.ones(n * m), nb.reshape(-1), np.arange(0, n * m + 1, m)), shape=(n, n))
+    count, label = connected_components(graph, directed=True, connection="weak")
+    want = []
+    for c in range(count):
+        sel = pts[label == c]
+        if len(sel) >= max(20, 0.01 * n):
+            want.append((len(sel), float(np.linalg.norm(sel.max(axis=0) - sel.min(axis=0)))))
+    sizes, spans = cloud_parts(pts, nb)
+    assert sorted(zip(sizes.tolist(), spans.tolist())) == sorted(want)
+    assert len(want) >= 2  # the case has separate parts to find
