@@ -359,6 +359,23 @@ def test_clean_drops_non_finite_and_merges_duplicates_keeping_first():
     np.testing.assert_array_equal(out.scan_index, [0, 1, 6])
 
 
+@pytest.mark.parametrize("n", [1, 2, 50, 20_000])
+def test_duplicate_merge_keeps_what_a_sort_of_the_rows_keeps(n):
+    # reference: numpy's row-wise unique (the first index of each set of equal rows, in order);
+    # heavy duplication on a coarse lattice, and -0.0 beside 0.0 (equal values, other bits)
+    rng = np.random.default_rng(n)
+    p = rng.integers(-2, 3, (n, 3)).astype(np.float64) * 0.25
+    p[rng.random(n) < 0.3] *= -1.0  # makes -0.0 out of some zeros
+    if n >= 2:
+        p[0], p[1] = [0.0, -0.0, 1.0], [-0.0, 0.0, 1.0]
+    out, info = clean_points(_cloud(p, scan_index=np.arange(n, dtype=np.int32)), far_outlier_factor=None)
+    _, first = np.unique(p, axis=0, return_index=True)
+    first.sort()
+    assert info["duplicates"] == n - len(first)
+    np.testing.assert_array_equal(out.scan_index, first)
+    np.testing.assert_array_equal(out.points, p[first])
+
+
 def test_clean_voxel_centroids_match_a_direct_computation():
     rng = np.random.default_rng(3)
     p = rng.uniform(0, 1, (5000, 3))

@@ -1,0 +1,51 @@
+"""Kernels of the cleaning stage (:func:`recon.io.points.clean_points`)."""
+
+from __future__ import annotations
+
+import numpy as np
+from numba import njit
+
+
+@njit(cache=True, inline="always")
+def _mix(x):
+    """splitmix64's finaliser: a bijection of uint64 that spreads every input bit."""
+    x ^= x >> np.uint64(30)
+    x *= np.uint64(0xBF58476D1CE4E5B9)
+    x ^= x >> np.uint64(27)
+    x *= np.uint64(0x94D049BB133111EB)
+    x ^= x >> np.uint64(31)
+    return x
+
+
+@njit(cache=True)
+def first_of_equal_rows(bits):
+    """``keep[i]``: row ``i`` of ``bits`` ((N, d) uint64, e.g. float64 coordinates viewed as
+    integers) equals no earlier row.  One pass with an open-addressing hash table of rows seen,
+    so linear in N, and the first of each set of equal rows is the one kept."""
+    n, d = bits.shape
+    size = 1
+    while size < 2 * n:
+        size *= 2
+    mask = np.uint64(size - 1)
+    table = np.full(size, -1, np.int64)
+    keep = np.zeros(n, np.bool_)
+    for i in range(n):
+        h = np.uint64(0x9E3779B97F4A7C15)
+        for c in range(d):
+            h = _mix(h ^ bits[i, c])
+        slot = h & mask
+        while True:
+            j = table[slot]
+            if j < 0:
+                table[slot] = i
+                keep[i] = True
+                break
+            same = True
+            for c in range(d):
+                if bits[j, c] != bits[i, c]:
+                    same = False
+                    break
+            if same:
+                break
+            slot = (slot + np.uint64(1)) & mask
+    return keep
