@@ -206,8 +206,7 @@ def check_outward(points, normals, *, k: int = 16, neighbors=None):
         disagreeing as given, counted once each, over ``N * k``), ``file_normals_reoriented`` (bool: inconsistent, oriented anew;
         then ``orient_normals``' info keys too).
     """
-    from scipy.sparse import csr_matrix
-    from scipy.sparse.csgraph import connected_components
+    from recon._unionfind import label_knn_components
 
     pts = _as_points(points, k, "check_outward")
     n = len(pts)
@@ -221,10 +220,8 @@ def check_outward(points, normals, *, k: int = 16, neighbors=None):
         info.update(oinfo)
         info.update(file_normals_reoriented=True, file_normals_flipped=False, file_normals_flipped_points=0)
         return out, info
-    rows = np.repeat(np.arange(n, dtype=np.int32), nbr.shape[1])
-    graph = csr_matrix((np.ones(rows.size, dtype=np.int8), (rows, nbr.ravel())), shape=(n, n))
-    ncomp, label = connected_components(graph, directed=False)
-    votes = _kernels.extreme_votes(pts, nrm, label.astype(np.int64), int(ncomp), _DIRS)
+    ncomp, label = label_knn_components(np.ascontiguousarray(nbr))
+    votes = _kernels.extreme_votes(pts, nrm, label, int(ncomp), _DIRS)
     comp_flip = votes < 0
     flip = comp_flip[label]
     out = np.where(flip[:, None], -nrm, nrm)
