@@ -466,17 +466,22 @@ def _reconstruct(source, output, config) -> ReconResult:
                                  "vertices_split": 0, "fragments_removed": 0, "fragment_faces_removed": 0}
     oc = cfg.output
     want_colors = oc.colors and cloud.colors is not None
-    tree = None  # one tree of the samples serves the trim and the attributes
+    weights = None  # the samples binned once serve the trim's search and the attributes
     if cfg.trim.enabled:
-        from scipy.spatial import cKDTree
-
+        from recon.mesh.attributes import attribute_weights, support_distances
+        from recon.mesh.stats import longest_edge
         from recon.mesh.trim import trim_unsupported
 
         with timer.stage("trim"):
             spacing = float(grid.info.get("spacing", h))
-            tree = cKDTree(cloud.points)
-            mesh, info = trim_unsupported(mesh, cloud.points, cfg.trim.radius * spacing,
-                                          min_fragment_area=cfg.trim.min_fragment_area * spacing**2, tree=tree)
+            radius = cfg.trim.radius * spacing
+            weights = attribute_weights(cloud.points, grid, colors=cloud.colors if want_colors else None,
+                                        normals=oc.normals, neighbors=knn)
+            # the trim needs each vertex's distance exactly up to its radius plus the longest edge
+            support = support_distances(mesh.vertices, weights, radius + longest_edge(mesh))
+            mesh, info = trim_unsupported(mesh, cloud.points, radius,
+                                          min_fragment_area=cfg.trim.min_fragment_area * spacing**2,
+                                          distances=support)
             trim_info.update(info)
     trim_info.update(parts_info)
 
@@ -505,7 +510,7 @@ def _reconstruct(source, output, config) -> ReconResult:
         with timer.stage("attributes"):
             mesh, attributes_info = compute_attributes(
                 mesh, cloud.points, grid, colors=cloud.colors if want_colors else None, sample_normals=normals,
-                normals=oc.normals, quality=oc.quality, neighbors=knn, tree=tree)
+                normals=oc.normals, quality=oc.quality, neighbors=knn, weights=weights)
 
     topology: dict[str, Any] | None = None
     with timer.stage("validate"):

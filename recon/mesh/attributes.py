@@ -297,8 +297,55 @@ def quantiles(a: np.ndarray) -> dict[str, float | None]:
     return {"p5": float(p[0]), "p50": float(p[1]), "p95": float(p[2]), "max": float(a.max())}
 
 
+def attribute_weights(points, grid, *, colors=None, normals: bool = True, neighbors=None,
+                      tree=None) -> SampleWeights:
+    """The binned samples :func:`compute_attributes` searches and blends in, for the same arguments.
+
+    Blending (colours, or the octree's normals) needs the field's own Gaussian widths
+    (:func:`field_weights`); the nearest sample and the density count alone do not: one width,
+    one class, cheaper to bin.
+    """
+    if colors is not None or (normals and not hasattr(grid, "values")):
+        return field_weights(points, grid, neighbors=neighbors, tree=tree)
+    spacing = float(grid.info["spacing"])
+    return sample_weights(points, np.full(len(points), float(grid.info["sigma"])), float(grid.info["band"]),
+                          rho=DENSITY_RADIUS * spacing, tree=tree)
+
+
+def support_distances(vertices, weights: SampleWeights, reach: float) -> np.ndarray:
+    """Each vertex's distance to its nearest sample, exact up to ``reach`` (above it: any larger
+    value, inf), as :func:`recon.mesh.trim.trim_unsupported` takes them.
+
+    Searched in the weights' cells, which hold the exact nearest sample within their band; a
+    vertex with none there is farther than the band, so it gets inf when ``reach`` lies within
+    the band, else its exact distance from a tree of the samples.  The distances are those
+    scipy's cKDTree gives, bit for bit (the same sum of squares, then the square root).
+    """
+    from scipy.spatial import cKDTree
+
+    v = np.ascontiguousarray(vertices, dtype=np.float64)
+    near = np.empty(len(v), np.int64)
+    d2 = np.empty(len(v), np.float64)
+    n_near = np.zeros(len(v), np.int64)
+    if len(v):
+        _k.nearest_and_count(v, weights.binned_points, weights.band, float(weights.sigma.min()), 0.0,
+                             weights.cls_origin, weights.cls_cell, weights.cls_dims, weights.cls_offset,
+                             weights.start, _k.max_rows(weights.band, weights.cls_cell, weights.cls_dims),
+                             near, d2, n_near)
+    dist = np.sqrt(d2)
+    far = near < 0
+    if far.any():
+        if reach <= weights.band:
+            dist[far] = np.inf
+        else:
+            tree = weights.tree if weights.tree is not None else cKDTree(weights.points)
+            dist[far] = tree.query(v[far], workers=-1)[0]
+    return dist
+
+
 def compute_attributes(mesh: Mesh, points, grid, *, colors=None, sample_normals=None, normals: bool = True,
-                       quality: bool = True, neighbors=None, tree=None) -> tuple[Mesh, dict]:
+                       quality: bool = True, neighbors=None, tree=None,
+                       weights: SampleWeights | None = None) -> tuple[Mesh, dict]:
     """The mesh with its vertex attributes, and what the report says of them.
 
     Parameters
@@ -318,6 +365,9 @@ def compute_attributes(mesh: Mesh, points, grid, *, colors=None, sample_normals=
         The points' kNN (the widths of the adaptive Gaussians come from it without a search).
     tree : scipy.spatial.cKDTree, optional
         Of ``points``, when the caller has one.
+    weights : SampleWeights, optional
+        :func:`attribute_weights` of the same ``points``, ``grid``, ``colors`` and ``normals``, when
+        the caller has them (the pipeline's trim searched in them); else built here.
 
     Returns
     -------
@@ -336,12 +386,8 @@ def compute_attributes(mesh: Mesh, points, grid, *, colors=None, sample_normals=
     attrs: dict[str, np.ndarray] = {}
     blend = want_colors or octree_normals
     if blend or quality:
-        if blend:  # the field's own widths
-            weights = field_weights(points, grid, neighbors=neighbors, tree=tree)
-        else:  # nearest and count only: the widths do not matter, one class
-            spacing = float(grid.info["spacing"])
-            weights = sample_weights(points, np.full(len(points), float(grid.info["sigma"])), float(grid.info["band"]),
-                                     rho=DENSITY_RADIUS * spacing, tree=tree)
+        if weights is None:
+            weights = attribute_weights(points, grid, colors=colors, normals=normals, neighbors=neighbors, tree=tree)
         nearest = nearest_samples(mesh.vertices, weights, count=not blend)  # the blend counts on its way
         count = nearest[2]
     if blend:

@@ -7,6 +7,8 @@ the report shows how far a mesh is from that.
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 from recon.mesh._kernels import triangle_area_sum
@@ -50,6 +52,19 @@ def face_areas(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
     v = np.asarray(vertices, dtype=np.float64)
     a, b, c = v[faces[:, 0]], v[faces[:, 1]], v[faces[:, 2]]
     return 0.5 * np.linalg.norm(np.cross(b - a, c - a), axis=1)
+
+
+def longest_edge(mesh: Mesh) -> float:
+    """Length of the mesh's longest triangle edge (0 for no faces)."""
+    faces = np.asarray(mesh.faces)
+    if not len(faces):
+        return 0.0
+    v = np.asarray(mesh.vertices, dtype=np.float64)
+    longest = 0.0
+    for a, b in ((0, 1), (1, 2), (2, 0)):
+        d = v[faces[:, a]] - v[faces[:, b]]
+        longest = max(longest, float(np.einsum("ij,ij->i", d, d).max()))
+    return math.sqrt(longest)
 
 
 def surface_area(mesh: Mesh) -> float:

@@ -153,6 +153,33 @@ def test_regression_nearest_sample_beyond_the_first_cells():
     np.testing.assert_array_equal(count, (full <= 0.02).sum(axis=1))
 
 
+@pytest.mark.parametrize("reach", [0.15, 0.35])
+def test_support_distances_are_the_trees_up_to_their_reach(reach):
+    """The trim's distances from the binned samples: scipy's cKDTree's bit for bit within the band;
+    beyond it inf when the reach lies within the band (0.15 < 0.2), else exact (0.35 > 0.2)."""
+    rng = np.random.default_rng(6)
+    points = rng.random((2000, 3)) * [1.0, 1.0, 0.01]
+    w = A.sample_weights(points, np.full(2000, 0.01), band=0.2, rho=0.02)
+    vertices = rng.random((800, 3)) * [1.0, 1.0, 0.8] - [0.0, 0.0, 0.4]
+    got = A.support_distances(vertices, w, reach)
+    want = cKDTree(points).query(vertices)[0]
+    inside = want <= 0.2
+    assert inside.any() and (~inside).any()
+    np.testing.assert_array_equal(got[inside], want[inside])
+    if reach <= 0.2:
+        assert np.isinf(got[~inside]).all()
+    else:
+        np.testing.assert_array_equal(got, want)
+
+
+def test_longest_edge():
+    from recon.mesh.stats import longest_edge
+
+    m = Mesh(np.array([[0, 0, 0], [3, 0, 0], [0, 4, 0], [0, 0, 1.0]]), np.array([[0, 1, 2], [0, 2, 3]]))
+    assert longest_edge(m) == 5.0
+    assert longest_edge(Mesh(np.zeros((0, 3)), np.zeros((0, 3), np.int64))) == 0.0
+
+
 def test_gradient_normals_fall_back_to_face_normals_at_undefined_corners():
     grid = _plane_grid()
     verts = np.array([[0.5, 0.5, 1.5], [2.5, 2.5, 1.5]])  # the second's cell has a NaN corner
