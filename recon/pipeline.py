@@ -133,12 +133,12 @@ def prepare_normals(cloud, cfg: PipelineConfig, *, return_neighbors: bool = Fals
     points = cloud.points
     info: dict[str, Any] = {"k": ncfg.k}
     given = cloud.normals is not None and not ncfg.reestimate
-    neighbors = None
+    neighbors = morton = None
     if given:
         normals, n_fixed, neighbors = complete_normals(points, cloud.normals, k=ncfg.k, return_neighbors=True)
         info.update(source="file", reestimated=int(n_fixed))
     else:
-        normals, neighbors = estimate_normals(points, k=ncfg.k, return_neighbors=True)
+        normals, neighbors, morton = estimate_normals(points, k=ncfg.k, return_neighbors=True, return_morton=True)
         info.update(source="estimated", reestimated=int(len(points)))
 
     mode = ncfg.orientation
@@ -169,7 +169,8 @@ def prepare_normals(cloud, cfg: PipelineConfig, *, return_neighbors: bool = Fals
             neighbors=neighbors,
         )
     else:
-        normals, oinfo = orient_normals(points, normals, k=ncfg.k, neighbors=neighbors)
+        normals, oinfo = orient_normals(points, normals, k=ncfg.k, neighbors=neighbors, morton=morton)
+    del morton
     info.update(oinfo)
     return (normals, info, neighbors) if return_neighbors else (normals, info)
 

@@ -156,7 +156,7 @@ def knn(points: np.ndarray, k: int) -> np.ndarray:
 
 
 def estimate_normals(points, *, k: int = 16, return_planarity: bool = False, return_neighbors: bool = False,
-                     frame=None):
+                     frame=None, return_morton: bool = False):
     """Unit normals (unoriented) by PCA over each point's k nearest neighbours.
 
     Parameters
@@ -173,6 +173,11 @@ def estimate_normals(points, *, k: int = 16, return_planarity: bool = False, ret
         Bounds of a larger cloud these points are part of (``recon.tiles``: the whole scan): the
         Morton order, which breaks the ties between equally near neighbours, is then that cloud's,
         so each point gets the neighbours and the normal it gets in the whole cloud, bit for bit.
+    return_morton : bool, default: False
+        Also return ``(order, sorted_neighbors)``: the Morton order it worked in (what
+        :func:`spatial_order` gives when ``frame`` is None) and the kNN in that order (rows and
+        indices of ``points[order]``), for :func:`recon.normals.orient.orient_normals` to work in
+        without sorting again.
 
     Returns
     -------
@@ -208,6 +213,8 @@ def estimate_normals(points, *, k: int = 16, return_planarity: bool = False, ret
         out.append(out_p)
     if return_neighbors:
         out.append(_unsort_neighbors(nbr, order))
+    if return_morton:
+        out.append((order, nbr))
     return out[0] if len(out) == 1 else tuple(out)
 
 

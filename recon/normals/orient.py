@@ -59,7 +59,8 @@ def _conflicts(normals, nbr) -> int:
     return int(_kernels.count_conflicts(normals, nbr))
 
 
-def orient_normals(points, normals, *, k: int = 16, viewpoints=None, view_directions=None, neighbors=None):
+def orient_normals(points, normals, *, k: int = 16, viewpoints=None, view_directions=None, neighbors=None,
+                   morton=None):
     """Orient normals consistently.
 
     Parameters
@@ -80,6 +81,10 @@ def orient_normals(points, normals, *, k: int = 16, viewpoints=None, view_direct
     neighbors : (N, k + 1) int, optional
         ``knn(points, k)`` when the caller has it (``estimate_normals(...,
         return_neighbors=True)``); the result is the same, the search is saved.
+    morton : (order, sorted_neighbors), optional
+        What ``estimate_normals(points, k=k, return_morton=True)`` gives (without a ``frame``): the
+        points' Morton order and their kNN in it.  The propagation works in that order; given, it
+        is not sorted again (the same result).
 
     Returns
     -------
@@ -143,15 +148,21 @@ def orient_normals(points, normals, *, k: int = 16, viewpoints=None, view_direct
         return out, info
 
     # Hoppe's minimum spanning tree over the kNN graph, worked in Morton order for locality
-    order = spatial_order(pts)
-    pts = pts[order]
-    nrm = nrm[order]
-    if neighbors is None:
-        nbr = knn(pts, k)
-    else:  # the same rows in Morton order, as knn(pts[order]) would give them
-        rank = np.empty(n, dtype=np.int32)
-        rank[order] = np.arange(n, dtype=np.int32)
-        nbr = rank[neighbors[order]]
+    if morton is not None:
+        order, nbr = morton
+        if np.shape(order) != (n,) or np.shape(nbr) != (n, k + 1):
+            raise InvalidInputError(f"orient_normals: morton must be ((N,), (N, k + 1)) arrays for N = {n}, "
+                                    f"k = {k}; got {np.shape(order)} and {np.shape(nbr)}")
+        pts, nrm = pts[order], nrm[order]
+    else:
+        order = spatial_order(pts)
+        pts, nrm = pts[order], nrm[order]
+        if neighbors is None:
+            nbr = knn(pts, k)
+        else:  # the same rows in Morton order, as knn(pts[order]) would give them
+            rank = np.empty(n, dtype=np.int32)
+            rank[order] = np.arange(n, dtype=np.int32)
+            nbr = rank[neighbors[order]]
     d1 = np.linalg.norm(pts[nbr[:, 1]] - pts, axis=1)
     med = float(np.median(d1))
     med = med if med > 0 else 1.0

@@ -235,6 +235,17 @@ def test_neighbors_from_the_estimation_give_the_same_orientation():
         b, ib = orient_normals(p, normals, k=16, neighbors=nbr, **kwargs)
         np.testing.assert_array_equal(a, b)
         assert ia == ib
+    # the estimation's own Morton order and sorted kNN: the propagation skips its sort, same result
+    _, _, morton = estimate_normals(p, k=16, return_neighbors=True, return_morton=True)
+    from recon.normals.estimate import spatial_order
+
+    np.testing.assert_array_equal(morton[0], spatial_order(p))
+    c, ic = orient_normals(p, normals, k=16, neighbors=nbr, morton=morton)
+    a, ia = orient_normals(p, normals, k=16)
+    np.testing.assert_array_equal(c, a)
+    assert ic == ia
+    with pytest.raises(InvalidInputError, match="morton"):
+        orient_normals(p, normals, k=16, morton=(morton[0][:-1], morton[1]))
 
 
 @pytest.mark.parametrize("bad", [np.zeros((10, 17), np.int32), np.full((100, 17), 100), np.zeros((100, 17)),
