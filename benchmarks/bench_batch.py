@@ -31,7 +31,7 @@ sys.path.insert(0, str(ROOT))
 import numpy as np  # noqa: E402
 
 from recon.config import PipelineConfig  # noqa: E402
-from recon.report.batch import run_batch  # noqa: E402
+from recon.jobs.batch import run_batch  # noqa: E402
 
 
 def make_scans(folder: Path, n: int, points: int) -> list[Path]:

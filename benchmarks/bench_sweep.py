@@ -71,7 +71,7 @@ def bench_distance(tmp: Path) -> None:
 
 
 def bench_memory_model(tmp: Path) -> None:
-    from recon.report.sweep import run_sweep
+    from recon.jobs.sweep import run_sweep
     from recon.synthetic import Sphere, sample_surface
 
     p, n = sample_surface(Sphere(), 100_000, seed=1)

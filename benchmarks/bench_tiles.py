@@ -1,4 +1,4 @@
-"""Tiled reconstruction (recon.tiles): exactness against the untiled run, Dask workers, a large input.
+"""Tiled reconstruction (recon.jobs.tiles): exactness against the untiled run, Dask workers, a large input.
 
     .venv/bin/python benchmarks/bench_tiles.py --case exact [--resolution 256] [--tiles 2x2x1,4x4x2]
     .venv/bin/python benchmarks/bench_tiles.py --case workers [--points 2000000] [--tiles auto] [--repeat 3]
@@ -55,7 +55,7 @@ def exact_case(args, tmp: Path) -> list[dict]:
 
     from recon.io.mesh import read_mesh
     from recon.pipeline import reconstruct
-    from recon.tiles import reconstruct_tiled
+    from recon.jobs.tiles import reconstruct_tiled
 
     dense = tmp / "bunny_dense.xyz"
     ref = read_mesh(DATA / "stanford_bunny" / "reference" / "bun_zipper_res2.ply")
@@ -120,7 +120,7 @@ def workers_case(args, tmp: Path) -> list[dict]:
     """The untiled pipeline, then the tiled run on 1 and on 2 LocalCluster workers, ``--repeat`` rounds
     interleaved (the load on a shared machine drifts), on the same generated input; medians."""
     from recon.pipeline import reconstruct
-    from recon.tiles import reconstruct_tiled
+    from recon.jobs.tiles import reconstruct_tiled
 
     path = tmp / "terrain.las"
     gen = terrain_las(path, args.points)
@@ -167,7 +167,7 @@ def workers_case(args, tmp: Path) -> list[dict]:
 
 
 def big_case(args, tmp: Path) -> list[dict]:
-    from recon.tiles import reconstruct_tiled
+    from recon.jobs.tiles import reconstruct_tiled
 
     path = tmp / "terrain.las"
     t = time.perf_counter()

@@ -48,8 +48,8 @@ def add_parser(sub) -> argparse.ArgumentParser:
 def run(args: argparse.Namespace) -> int:
     from recon.errors import InvalidInputError
     from recon.pipeline import to_json
-    from recon.report.batch import batch_exit_code, run_batch
-    from recon.report.progress import make_progress
+    from recon.jobs.batch import batch_exit_code, run_batch
+    from recon.jobs.progress import make_progress
 
     if args.thumbnail_size < 16:
         raise InvalidInputError(f"--thumbnail-size: expected at least 16 pixels, got {args.thumbnail_size}")

@@ -46,7 +46,7 @@ def run(args: argparse.Namespace) -> int:
             raise InvalidInputError("--scheduler and --jobs go with --tiles")
         result = reconstruct(args.input, args.output, config=cfg)
     else:
-        from recon.tiles import reconstruct_tiled
+        from recon.jobs.tiles import reconstruct_tiled
 
         jobs = 2 if args.jobs is None else args.jobs
         if jobs < 1:

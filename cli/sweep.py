@@ -86,7 +86,7 @@ def add_parser(sub) -> argparse.ArgumentParser:
 def run(args: argparse.Namespace) -> int:
     from recon.config import load_config
     from recon.pipeline import to_json
-    from recon.report.sweep import format_summary, run_sweep, write_sweep_outputs
+    from recon.jobs.sweep import format_summary, run_sweep, write_sweep_outputs
 
     resolutions = parse_resolutions(args.resolutions)
     cfg = load_config(args.config)
@@ -103,7 +103,7 @@ def run(args: argparse.Namespace) -> int:
     if args.timeout is not None and not args.timeout > 0:
         raise InvalidInputError(f"--timeout: must be positive, got {args.timeout}")
     from recon.io._atomic import output_lock
-    from recon.report.sweep import check_sweep_outputs
+    from recon.jobs.sweep import check_sweep_outputs
 
     check_sweep_outputs(args.input, resolutions, args.output, reference=args.reference)  # before the lock file
     with output_lock(args.output):  # one lock for the runs and the tables: no other sweep or batch in between

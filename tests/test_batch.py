@@ -14,7 +14,7 @@ import pytest
 from recon.config import PipelineConfig
 from recon.errors import InvalidInputError, ReconIOError
 from recon.mesh.mesh import Mesh
-from recon.report.batch import (
+from recon.jobs.batch import (
     PlannedScan,
     completed_row,
     expand_inputs,
@@ -27,8 +27,8 @@ from recon.report.batch import (
     summary_csv,
     summary_html,
 )
-from recon.report._worker import file_sha256, output_paths, run_isolated, ScanSpec
-from recon.report.progress import LiveProgress, LogProgress, format_duration, make_progress
+from recon.jobs._worker import file_sha256, output_paths, run_isolated, ScanSpec
+from recon.jobs.progress import LiveProgress, LogProgress, format_duration, make_progress
 from recon.report.render import render_mesh_png
 
 
@@ -142,7 +142,7 @@ def test_regression_conf_key_misses_outside_scans_with_allow_flag(tmp_path):
 def test_regression_conf_outside_scan_in_outdir_overwritten(tmp_path):
     """A scan outside the .conf's folder (read under --allow-outside-conf) is an input too: an output
     name that would land on it is changed (it was missing from the inputs, so it was overwritten)."""
-    from recon.report.batch import spare_inputs
+    from recon.jobs.batch import spare_inputs
 
     touch(tmp_path / "out" / "s.ply", "ply")
     conf = touch(tmp_path / "confs" / "s.conf", "bmesh ../out/s.ply 0 0 0 0 0 0 1\n")
@@ -324,7 +324,7 @@ def test_live_progress_redraws_running_scans_and_eta():
 
 
 def test_threads_per_scan_outside_a_dask_worker():
-    from recon.report._worker import _host_of, default_threads
+    from recon.jobs._worker import _host_of, default_threads
 
     assert _host_of("tcp://10.0.0.5:40123") == "10.0.0.5" and _host_of("tls://[::1]:8786") == "[::1]"
     assert default_threads() == os.cpu_count()  # no worker: this process's cores, one slot

@@ -15,7 +15,7 @@ import pytest
 from recon.config import PipelineConfig
 from recon.io.mesh import read_mesh
 from recon.pipeline import reconstruct
-from recon.report.batch import run_batch
+from recon.jobs.batch import run_batch
 from tests.test_batch_hooks import FAST, sphere_cloud, torus_cloud, write_xyzn
 
 distributed = pytest.importorskip("distributed")

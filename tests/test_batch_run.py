@@ -17,7 +17,7 @@ from cli.main import main
 from recon.config import PipelineConfig
 from recon.io.mesh import read_mesh
 from recon.pipeline import reconstruct
-from recon.report.batch import run_batch
+from recon.jobs.batch import run_batch
 from tests.test_batch_hooks import FAST, sphere_cloud, torus_cloud, write_xyzn
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -209,7 +209,7 @@ def test_ctrl_c_stops_cleanly_and_the_rerun_resumes(tmp_path, monkeypatch):
     runner = (
         "import sys\n"
         "from recon.config import load_config\n"
-        "from recon.report.batch import run_batch\n"
+        "from recon.jobs.batch import run_batch\n"
         f"run_batch([{str(src)!r}], {str(out)!r}, config=load_config({str(cfg)!r}), jobs=2,\n"
         f"          reconstruct='{HOOKS}:slow')\n"
     )
@@ -241,7 +241,7 @@ def test_killed_batch_leaves_no_orphan_and_no_partial_file(tmp_path, monkeypatch
     monkeypatch.setenv("RECON_TEST_DELAY", "30")
     runner = (
         "from recon.config import PipelineConfig\n"
-        "from recon.report.batch import run_batch\n"
+        "from recon.jobs.batch import run_batch\n"
         f"run_batch([{str(src)!r}], {str(out)!r}, config=PipelineConfig().replace(grid={{'resolution': 32}}),\n"
         f"          jobs=2, reconstruct='{HOOKS}:slow')\n"
     )

@@ -30,7 +30,7 @@ from recon.io._atomic import (
     refuse_overwriting_inputs,
 )
 from recon.io.mesh import read_mesh
-from recon.report.batch import run_batch, spreadsheet_cell, summary_csv, summary_html
+from recon.jobs.batch import run_batch, spreadsheet_cell, summary_csv, summary_html
 from tests.test_batch_hooks import sphere_cloud, write_xyzn
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -306,7 +306,7 @@ def test_regression_unreadable_input_aborts_batch(tmp_path, monkeypatch):
     good = cloud(tmp_path / "in" / "good.xyzn")
     bad = cloud(tmp_path / "in" / "bad.xyzn", seed=1)
     bad.chmod(0)
-    import recon.report.batch as batch
+    import recon.jobs.batch as batch
 
     real = batch.file_sha256
 
@@ -425,7 +425,7 @@ def test_regression_html_path_escaped(hostile_batch):
 
 def test_stale_temporary_folders_of_a_killed_set_are_removed(tmp_path):
     """A SIGKILLed run leaves its set's folder (.<mesh>.<random>.tmp/); the next batch, under the lock, removes it."""
-    from recon.report.batch import remove_stale_temporaries
+    from recon.jobs.batch import remove_stale_temporaries
 
     stale = tmp_path / ".s.ply.k1ll3d.tmp"
     stale.mkdir()

@@ -18,7 +18,7 @@ from cli.sweep import parse_memory, parse_resolutions
 from recon.config import PipelineConfig
 from recon.errors import InvalidInputError, NoSurfaceError
 from recon.mesh.mesh import Mesh
-from recon.report.sweep import (
+from recon.jobs.sweep import (
     add_convergence_orders,
     convergence_order,
     predict_geometry,
@@ -340,7 +340,7 @@ def test_outputs_from_runs_in_this_process(tmp_path):
 
 def _page_result(tmp_path):
     """A sweep of two ok runs (icospheres) and a refused one, built by hand: no pipeline runs."""
-    from recon.report.sweep import SweepResult
+    from recon.jobs.sweep import SweepResult
 
     runs, meshes = [], {}
     for res, sub, h, err in ((16, 1, 0.2, 4e-3), (32, 2, 0.1, 1e-3)):
@@ -377,7 +377,7 @@ def _links(page: str) -> list[str]:
 def test_sweep_page_shows_the_error_plot_beside_a_render_per_resolution(tmp_path):
     from urllib.parse import unquote
 
-    from recon.report.sweep import THUMBNAIL_SIZE
+    from recon.jobs.sweep import THUMBNAIL_SIZE
 
     result = _page_result(tmp_path)
     out = tmp_path / "o"

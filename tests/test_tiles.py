@@ -1,4 +1,4 @@
-"""Tiled reconstruction (recon.tiles): the mesh is the untiled one, bit for bit, whatever the tiling,
+"""Tiled reconstruction (recon.jobs.tiles): the mesh is the untiled one, bit for bit, whatever the tiling,
 the scheduler or a worker's death; bad input fails whole, naming the file; a rerun does nothing."""
 
 from __future__ import annotations
@@ -13,7 +13,7 @@ from recon.config import PipelineConfig
 from recon.errors import InvalidInputError, ReconIOError
 from recon.pipeline import reconstruct
 from recon.synthetic import Sphere, Torus, sample_surface, scan
-from recon.tiles import parse_tiles, reconstruct_tiled, stage_folder
+from recon.jobs.tiles import parse_tiles, reconstruct_tiled, stage_folder
 
 CFG = PipelineConfig().replace(source="test", validation={"compare_skimage": False}, grid={"resolution": 48})
 
@@ -133,7 +133,7 @@ def test_cli_tiles_options_refused_before_work(xyz_torus, tmp_path, capsys, extr
 
 
 def test_auto_tiles_by_points_and_workers():
-    from recon.tiles import AUTO_MIN_TILE_POINTS, TILE_POINTS, tile_dims
+    from recon.jobs.tiles import AUTO_MIN_TILE_POINTS, TILE_POINTS, tile_dims
 
     ext = (100.0, 50.0, 10.0)
     assert tile_dims("auto", 200_000, ext) == (1, 1, 1)  # one worker: one tile up to TILE_POINTS

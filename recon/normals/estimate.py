@@ -170,7 +170,7 @@ def estimate_normals(points, *, k: int = 16, return_planarity: bool = False, ret
         Also return the kNN it used (what :func:`knn` gives), for
         :func:`recon.normals.orient.orient_normals` to reuse.
     frame : (lo, hi), optional
-        Bounds of a larger cloud these points are part of (``recon.tiles``: the whole scan): the
+        Bounds of a larger cloud these points are part of (``recon.jobs.tiles``: the whole scan): the
         Morton order, which breaks the ties between equally near neighbours, is then that cloud's,
         so each point gets the neighbours and the normal it gets in the whole cloud, bit for bit.
     return_morton : bool, default: False

@@ -1,6 +1,6 @@
 """Pictures of a resolution sweep (matplotlib, Agg backend: no display needed).
 
-Each function takes the sweep's run dicts (see :mod:`recon.report.sweep`) and a
+Each function takes the sweep's run dicts (see :mod:`recon.jobs.sweep`) and a
 PNG path, writes the figure atomically, and returns the path.
 """
 

@@ -313,7 +313,7 @@ def evaluate_grid_box(points, normals, origin, h, box_lo, mx, my, mz, band, sigm
     The bricks are the whole grid's (``brick_lo`` global), each cut to the box; ``values`` is the
     box's own ``(mx * my * mz,)`` float32 array.  A point's value is what :func:`evaluate_grid`
     writes there, bit for bit (:func:`evaluate_window` works in global coordinates), so boxes
-    evaluated apart (the tiles of ``recon.tiles``) agree with the whole grid and with each other.
+    evaluated apart (the tiles of ``recon.jobs.tiles``) agree with the whole grid and with each other.
     """
     nb = brick_lo.shape[0]
     for b in prange(nb):

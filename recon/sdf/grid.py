@@ -62,7 +62,7 @@ _SPACING_SUBSET = 20000  # samples used to estimate the spacing (a median needs 
 _BRICK = 32  # grid points per side of an evaluation window: its scratch (~0.5 MB) stays in cache
 _METHOD_CODE = {"hoppe": 0, "imls": 1, "simls": 2}
 # The memory model (predict_memory), bytes: one copy, used by sample_sdf's refusals and by
-# recon.report.sweep's predictions.  Fitted on the whole process's peak (VmHWM) of pipeline runs
+# recon.jobs.sweep's predictions.  Fitted on the whole process's peak (VmHWM) of pipeline runs
 # (tests/test_numerics_hostile.py measures it at several resolutions) and rounded up, so the
 # prediction bounds the peak.
 _BYTES_PER_POINT = 12  # values (4 B), the sign runs, marching cubes' sign bits, allocator slack
@@ -791,7 +791,7 @@ def evaluate_box(pts, nrm, origin, h, shape, band, method, sigma, lo, hi):
 
     ``pts``, ``nrm``, ``sigma`` as :func:`_evaluate` sees them (unit normals, :func:`order_samples`'
     order); every sample whose band ball meets the box must be among them.  Each value is the
-    one :func:`sample_sdf` computes at that grid point, bit for bit (the tiles of ``recon.tiles``
+    one :func:`sample_sdf` computes at that grid point, bit for bit (the tiles of ``recon.jobs.tiles``
     rely on it); NaN outside the band.
 
     Returns

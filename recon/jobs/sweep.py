@@ -985,7 +985,7 @@ def _write_sweep_outputs(result: SweepResult, out: Path, *, renders: bool) -> di
     from recon.io._atomic import atomic_write_text
     from recon.pipeline import to_json
     from recon.report import plots
-    from recon.report.batch import spreadsheet_cell
+    from recon.jobs.batch import spreadsheet_cell
 
     written: dict[str, Path] = {}
 
@@ -1066,7 +1066,7 @@ def sweep_html(result: SweepResult, out_dir: str | os.PathLike, per_run: dict[in
     (written whenever a run is ok), so the page works from the folder, offline."""
     import html
 
-    from recon.report.batch import href
+    from recon.jobs.batch import href
 
     out = Path(out_dir)
     esc = html.escape

@@ -2,7 +2,7 @@
 
 :func:`run_batch` expands the inputs (files, folders, globs), plans one output name per scan, skips
 the scans whose outputs are complete for an unchanged input and config, and reconstructs the rest,
-each in its own fresh process (:mod:`recon.report._worker`) so that a crash, a kill or an
+each in its own fresh process (:mod:`recon.jobs._worker`) so that a crash, a kill or an
 out-of-memory death fails that scan only.  The processes run either from a local pool of ``jobs``
 slots or as one task per scan on a Dask distributed cluster (``scheduler="local"`` starts a
 ``LocalCluster``; ``"tcp://host:port"`` joins an existing one).  It ends by writing the summary:
@@ -53,7 +53,7 @@ from recon.io._atomic import (
     refuse_overwriting_inputs,
     remove_temporaries,
 )
-from recon.report._worker import (
+from recon.jobs._worker import (
     DEFAULT_RECONSTRUCT,
     ScanSpec,
     cancel_all,
@@ -528,7 +528,7 @@ def dask_client(scheduler: str, jobs: int, retries: int, *, connect_timeout: flo
     """``(client, threads)`` for ``scheduler`` ("local": a ``LocalCluster`` of ``jobs`` one-thread
     worker processes; else the address of a running scheduler), closed on exit.  ``threads``: the
     cores each task may use (an int locally, per host otherwise).  Shared by ``recon batch`` and
-    the tiled runs (:mod:`recon.tiles`)."""
+    the tiled runs (:mod:`recon.jobs.tiles`)."""
     import dask
     from distributed import Client, LocalCluster
 
@@ -615,7 +615,7 @@ def _run_dask_on(client, threads, todo, outdir, config, opts, events, rows, as_c
 def _threads_by_host(client) -> dict[str, int]:
     """Per worker host, its cores divided among the task slots of all its workers (several workers
     on one machine must not each take every core)."""
-    from recon.report._worker import _host_of
+    from recon.jobs._worker import _host_of
 
     workers = client.scheduler_info().get("workers", {})
     cores = client.run(os.cpu_count)
@@ -680,7 +680,7 @@ def run_batch(
         that do not share this machine's filesystem.
     progress : object, optional
         Receives ``begin(names, skipped)``, ``start(name, attempt)``, ``finish(name, row)``, ``end(totals)``
-        (see ``recon.report.progress``).
+        (see ``recon.jobs.progress``).
     reconstruct : str, default: "recon.pipeline:reconstruct"
         ``module:function`` the workers call as ``f(input, output, config=cfg)``.
 

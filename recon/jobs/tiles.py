@@ -1051,7 +1051,7 @@ class _Runner:
         if self.scheduler is None:
             yield self
             return
-        from recon.report.batch import dask_client
+        from recon.jobs.batch import dask_client
 
         with dask_client(self.scheduler, self.jobs, self.retries) as (client, threads):
             self.client = client
@@ -1100,7 +1100,7 @@ class _Runner:
     def _tick(self, name, done, total, t0):
         el = time.monotonic() - t0
         eta = el / done * (total - done) if done else None
-        from recon.report.progress import format_duration
+        from recon.jobs.progress import format_duration
 
         self.progress(name, f"{done}/{total} tiles, elapsed {format_duration(el)}, ETA {format_duration(eta)}")
 
@@ -1150,7 +1150,7 @@ def t_extract(stage, t, fill):
 
 def run_key(path: str, cfg: PipelineConfig) -> str:
     """What a tiled run's mesh depends on: the input's bytes, the config, recon's version (not the tiling)."""
-    from recon.report.batch import config_sha256, input_sha256
+    from recon.jobs.batch import config_sha256, input_sha256
 
     text = json.dumps({"input": input_sha256(path, allow_outside_conf=cfg.input.allow_outside_conf),
                        "config": config_sha256(cfg), "recon": __version__, "mode": "tiled"}, sort_keys=True)

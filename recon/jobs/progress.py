@@ -3,7 +3,7 @@
 :func:`make_progress` picks :class:`LiveProgress` when the stream is a terminal (a line per
 running scan with its elapsed time, and an overall line with counts and ETA, redrawn twice a
 second) and :class:`LogProgress` when it is not (one line per finished scan, with the ETA).
-Both receive the events :func:`recon.report.batch.run_batch` sends: ``begin``, ``start``,
+Both receive the events :func:`recon.jobs.batch.run_batch` sends: ``begin``, ``start``,
 ``finish``, ``end``.
 """
 

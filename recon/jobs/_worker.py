@@ -1,6 +1,6 @@
 """One scan in one fresh process: the kernel of ``recon batch``.
 
-The parent side, :func:`run_isolated`, starts ``python -m recon.report._worker SCRATCH PARENT_PID``
+The parent side, :func:`run_isolated`, starts ``python -m recon.jobs._worker SCRATCH PARENT_PID``
 with the scan's :class:`ScanSpec` pickled in ``SCRATCH/spec.pkl``, waits for it (killing it when
 its time is up), and reads the outcome from ``SCRATCH/result.pkl``.  A child that dies without
 writing one (segfault, SIGKILL from the OOM killer or a user, abort) fails its scan only, with
@@ -59,7 +59,7 @@ class ScanSpec:
     config: dict
     """``PipelineConfig.to_dict()``."""
     key: str
-    """Content hash of the input, the config and the recon version (see ``recon.report.batch.scan_key``)."""
+    """Content hash of the input, the config and the recon version (see ``recon.jobs.batch.scan_key``)."""
     input_sha256: str
     suffix: str = ".ply"
     thumbnail_size: int = 256
@@ -317,7 +317,7 @@ def _attempt(spec: ScanSpec, timeout: float | None, threads: int) -> dict[str, A
                 if _cancelled.is_set():
                     return _failure("interrupted before it started", retryable=False)
                 proc = subprocess.Popen(
-                    [sys.executable, "-m", "recon.report._worker", str(scratch), str(os.getpid())],
+                    [sys.executable, "-m", "recon.jobs._worker", str(scratch), str(os.getpid())],
                     stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=err, env=env,
                 )
                 _live.add(proc)
