@@ -49,3 +49,10 @@ def first_of_equal_rows(bits):
                 break
             slot = (slot + np.uint64(1)) & mask
     return keep
+
+
+def first_of_equal_points(points) -> np.ndarray:
+    """``keep[i]``: point ``i`` ((N, 3) finite float64) equals no earlier point exactly (``-0.0``
+    equals ``0.0``, as numpy's comparison has it): :func:`first_of_equal_rows` of their bits."""
+    bits = np.ascontiguousarray(np.asarray(points, dtype=np.float64) + 0.0).view(np.uint64)  # + 0.0: -0.0 -> 0.0
+    return first_of_equal_rows(bits)

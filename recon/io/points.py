@@ -612,12 +612,6 @@ def far_outliers(points: np.ndarray, factor: float = FAR_OUTLIER_FACTOR) -> tupl
     return far, info
 
 
-def _exact_bits(points: np.ndarray) -> np.ndarray:
-    """(N, 3) float64 coordinates as uint64 bit patterns that are equal exactly when the values
-    are (``-0.0`` made ``+0.0``; the points are finite)."""
-    return np.ascontiguousarray(np.asarray(points, dtype=np.float64) + 0.0).view(np.uint64)
-
-
 def clean_points(cloud: PointCloud, *, voxel_size: float | None = None, outlier_k: int | None = None,
                  outlier_std_ratio: float = 2.0, merge_duplicates: bool = True,
                  far_outlier_factor: float | None = FAR_OUTLIER_FACTOR) -> tuple[PointCloud, dict]:
@@ -661,9 +655,9 @@ def clean_points(cloud: PointCloud, *, voxel_size: float | None = None, outlier_
         raise InvalidInputError(f"clean_points: all {len(pts)} points of {cloud.source or 'the cloud'} are non-finite")
     out = _take(cloud, finite) if info["non_finite"] else replace(cloud, info=dict(cloud.info))
     if merge_duplicates:
-        from recon.io._clean_kernels import first_of_equal_rows
+        from recon.io._clean_kernels import first_of_equal_points
 
-        keep = first_of_equal_rows(_exact_bits(out.points))
+        keep = first_of_equal_points(out.points)
         info["duplicates"] = out.n_points - int(np.count_nonzero(keep))
         if info["duplicates"]:
             out = _take(out, keep)  # the first of each set, in the original order

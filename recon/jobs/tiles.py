@@ -383,10 +383,9 @@ def task_clean(stage: Stage, t: int) -> dict:
         pts, idx, view = stage.core(t)
         dup = np.zeros(0, np.int64)
         if len(pts):
-            _, first = np.unique(pts, axis=0, return_index=True)
-            first.sort()
-            keep = np.zeros(len(pts), dtype=bool)
-            keep[first] = True
+            from recon.io._clean_kernels import first_of_equal_points
+
+            keep = first_of_equal_points(pts)  # as clean_points: the first of each equal set
             dup = idx[~keep]
             pts, idx = pts[keep], idx[keep]
             view = None if view is None else view[keep]
