@@ -33,6 +33,9 @@ def add_parser(sub) -> argparse.ArgumentParser:
     )
     p.add_argument("--stage", action="store_true",
                    help="with --scheduler: ship inputs to the workers and outputs back (no shared filesystem)")
+    p.add_argument("--tiles", metavar="auto|N|AxBxC",
+                   help="reconstruct each scan tile by tile in its own process (scans bigger than one piece); "
+                        "the mesh is the untiled one, exactly")
     p.add_argument("--timeout", type=float, metavar="SECONDS", help="kill a scan's attempt after this long (default: none)")
     p.add_argument("--retries", type=int, default=1, metavar="N",
                    help="further attempts after a crash, out-of-memory or timeout (default: 1)")
@@ -66,6 +69,7 @@ def run(args: argparse.Namespace) -> int:
         thumbnail_size=args.thumbnail_size,
         force=args.force,
         stage=args.stage,
+        tiles=args.tiles,
         progress=None if args.quiet else make_progress(sys.stderr),
     )
     if args.quiet:  # no progress display, whose FAILED line would name it: one line per unusable input

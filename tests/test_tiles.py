@@ -140,3 +140,34 @@ def test_auto_tiles_by_points_and_workers():
     assert tile_dims("auto", 3 * TILE_POINTS, ext) == (3, 1, 1)  # ceil(n / TILE_POINTS), along the longest side
     assert tile_dims("auto", 4 * AUTO_MIN_TILE_POINTS, ext, workers=2) == (2, 2, 1)  # two per worker
     assert tile_dims("auto", AUTO_MIN_TILE_POINTS, ext, workers=2) == (1, 1, 1)  # too few points to share
+
+
+def test_batch_tiles_gives_the_untiled_mesh_and_a_rerun_skips(xyz_torus, pcd_scan, untiled, tmp_path):
+    """``recon batch --tiles``: every scan tiled in its own process, each mesh the untiled one bit for
+    bit; the summary's rows say ok, then skipped on a rerun; changing the tiles runs them again."""
+    from recon.io.mesh import read_mesh
+    from recon.jobs.batch import run_batch
+
+    cfg = CFG.replace(output={"precision": "float64"})
+    res = run_batch([xyz_torus, pcd_scan], tmp_path / "out", config=cfg, tiles="2x2x1")
+    assert [r["status"] for r in res["scans"]] == ["ok", "ok"], res["scans"]
+    for row, which in zip(res["scans"], ("mst", "viewpoint")):
+        report = json.loads(open(row["report"], encoding="utf-8").read())
+        assert report["tiled"]["tiles"] == [2, 2, 1]
+        _same_mesh(untiled[which].mesh, read_mesh(row["output"]))
+    again = run_batch([xyz_torus, pcd_scan], tmp_path / "out", config=cfg, tiles="2x2x1")
+    assert [r["status"] for r in again["scans"]] == ["skipped", "skipped"]
+    other = run_batch([xyz_torus], tmp_path / "out", config=cfg, tiles="1x1x2")
+    assert [r["status"] for r in other["scans"]] == ["ok"]
+    assert not list((tmp_path / "out").glob("*.tiles*")), "a tile stage folder was left behind"
+
+
+@pytest.mark.parametrize("extra, says", [(["--tiles", "2x2"], "AxBxC"), (["--tiles", "2", "--close-holes"], "close_holes"),
+                                         (["--tiles", "2", "--grid", "octree"], "octree")])
+def test_cli_batch_tiles_refused_before_work(xyz_torus, tmp_path, capsys, extra, says):
+    from cli.main import main
+
+    rc = main(["batch", str(xyz_torus), "-o", str(tmp_path / "out"), "-q", *extra])
+    err = capsys.readouterr().err.strip()
+    assert rc == 3 and "\n" not in err and says in err, err
+    assert not (tmp_path / "out").exists() or not any((tmp_path / "out").iterdir())

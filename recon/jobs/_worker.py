@@ -42,6 +42,7 @@ THREAD_ENV_VARS = (
     "VECLIB_MAXIMUM_THREADS", "NUMEXPR_NUM_THREADS",
 )
 DEFAULT_RECONSTRUCT = "recon.pipeline:reconstruct"
+TILED_RECONSTRUCT = "recon.jobs.tiles:reconstruct_tiled"
 _KILL_GRACE_S = 3.0  # between SIGTERM (the child cleans up its temporary files) and SIGKILL
 _STDERR_TAIL = 2000  # characters of a dead child's stderr kept in its error message
 
@@ -65,6 +66,10 @@ class ScanSpec:
     thumbnail_size: int = 256
     reconstruct: str = DEFAULT_RECONSTRUCT
     """``module:function`` called as ``f(input, output, config=cfg)``; tests point it at a wrapper that crashes."""
+    tiles: str | None = None
+    """``recon batch --tiles``: reconstruct in these tiles (:func:`recon.jobs.tiles.reconstruct_tiled`,
+    in the scan's own process, one tile after another: its memory is a tile's plus the stitched mesh);
+    the mesh is the untiled one.  None: in one piece."""
     staged_input: bytes | None = field(default=None, repr=False)
     """Staged mode: the input's bytes.  The worker then writes into its scratch folder and returns the
     output files' bytes instead of writing ``outdir`` (which it need not be able to see)."""
@@ -139,7 +144,8 @@ def execute_scan(spec: ScanSpec, workdir: str | Path | None = None) -> dict[str,
     from recon.io._atomic import atomic_write_text
 
     cfg = config_from_dict(spec.config, source=f"{spec.name}: config")
-    reconstruct = _resolve(spec.reconstruct)
+    reconstruct = _resolve(TILED_RECONSTRUCT if spec.tiles is not None and spec.reconstruct == DEFAULT_RECONSTRUCT
+                           else spec.reconstruct)
     scratch = None
     source, outdir = spec.input, spec.outdir
     if spec.staged_input is not None:
@@ -151,7 +157,11 @@ def execute_scan(spec: ScanSpec, workdir: str | Path | None = None) -> dict[str,
         outdir = str(scratch / "out")
     try:
         paths = output_paths(outdir, spec.name, spec.suffix)
-        result = reconstruct(source, paths["mesh"], config=cfg)
+        if spec.tiles is not None:
+            # the batch has decided this scan runs: no second "unchanged" check
+            result = reconstruct(source, paths["mesh"], config=cfg, tiles=spec.tiles, scheduler=None, force=True)
+        else:
+            result = reconstruct(source, paths["mesh"], config=cfg)
         from recon.report.render import render_mesh_png  # VTK loads only for scans that made a mesh
 
         renderer = render_mesh_png(result.mesh, paths["thumbnail"], size=spec.thumbnail_size)

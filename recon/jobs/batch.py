@@ -267,19 +267,21 @@ def config_sha256(config: PipelineConfig) -> str:
     return hashlib.sha256(text.encode()).hexdigest()
 
 
-def scan_key(input_digest: str, config: PipelineConfig, *, suffix: str = ".ply", thumbnail_size: int = 256) -> str:
-    """What a scan's outputs depend on: its input bytes, the config, the output format and recon's version."""
-    text = json.dumps(
-        {"input": input_digest, "config": config_sha256(config), "suffix": suffix,
-         "thumbnail": thumbnail_size, "recon": __version__},
-        sort_keys=True,
-    )
+def scan_key(input_digest: str, config: PipelineConfig, *, suffix: str = ".ply", thumbnail_size: int = 256,
+             tiles: str | None = None) -> str:
+    """What a scan's outputs depend on: its input bytes, the config, the output format and recon's version
+    (and the tiles, when tiled: the mesh is the same, the report says how it was made)."""
+    what = {"input": input_digest, "config": config_sha256(config), "suffix": suffix,
+            "thumbnail": thumbnail_size, "recon": __version__}
+    if tiles is not None:
+        what["tiles"] = str(tiles)
+    text = json.dumps(what, sort_keys=True)
     return hashlib.sha256(text.encode()).hexdigest()
 
 
 def plan_scans(
     inputs: Sequence[Path], config: PipelineConfig, *, suffix: str = ".ply", thumbnail_size: int = 256,
-    outdir: str | os.PathLike | None = None, unusable: Sequence[str | None] | None = None,
+    outdir: str | os.PathLike | None = None, unusable: Sequence[str | None] | None = None, tiles: str | None = None,
 ) -> list[PlannedScan]:
     """Name, hash and key every input (reading each input once, in full).
 
@@ -303,7 +305,7 @@ def plan_scans(
             plans.append(PlannedScan(path, name, None, None, error=f"{type(exc).__name__}: {exc}"))
             continue
         plans.append(PlannedScan(path, name, digest, scan_key(digest, config, suffix=suffix,
-                                                                 thumbnail_size=thumbnail_size)))
+                                                                 thumbnail_size=thumbnail_size, tiles=tiles)))
     return plans
 
 
@@ -458,6 +460,7 @@ def _spec(plan: PlannedScan, outdir: Path, config: PipelineConfig, opts: dict[st
         suffix=opts["suffix"],
         thumbnail_size=opts["thumbnail_size"],
         reconstruct=opts["reconstruct"],
+        tiles=opts["tiles"],
         staged_input=plan.input.read_bytes() if stage else None,
     )
 
@@ -650,6 +653,7 @@ def run_batch(
     stage: bool = False,
     progress=None,
     reconstruct: str = DEFAULT_RECONSTRUCT,
+    tiles: str | int | None = None,
 ) -> dict[str, Any]:
     """Reconstruct many scans, each in its own process, and write the summary.
 
@@ -683,6 +687,9 @@ def run_batch(
         (see ``recon.jobs.progress``).
     reconstruct : str, default: "recon.pipeline:reconstruct"
         ``module:function`` the workers call as ``f(input, output, config=cfg)``.
+    tiles : "auto", N or "AxBxC", optional
+        Reconstruct each scan in tiles (:func:`recon.jobs.tiles.reconstruct_tiled`, in the scan's own
+        process, tile after tile), for scans too large for one piece: the same mesh as untiled.
 
     Returns
     -------
@@ -713,6 +720,12 @@ def run_batch(
         raise InvalidInputError(f"scheduler: expected 'local' or an address like tcp://host:8786, got {scheduler!r}")
     if stage and scheduler is None:
         raise InvalidInputError("stage: staged inputs need a Dask scheduler (--scheduler)")
+    if tiles is not None:  # refused here, once, rather than by every scan
+        from recon.jobs.tiles import check_tiled_config, parse_tiles
+
+        parsed = parse_tiles(tiles)
+        tiles = "x".join(map(str, parsed)) if isinstance(parsed, tuple) else str(parsed)
+        check_tiled_config(config)
     outdir = Path(outdir)
     if outdir.exists() and not outdir.is_dir():
         raise ReconIOError(f"{outdir}: output folder is a file")
@@ -730,15 +743,15 @@ def run_batch(
         keep = set(kept)
         found = [(p, why) for p, why in found if why is not None or p in keep]
         plans = plan_scans([p for p, _ in found], config, suffix=suffix, thumbnail_size=thumbnail_size,
-                           outdir=outdir, unusable=[why for _, why in found])
+                           outdir=outdir, unusable=[why for _, why in found], tiles=tiles)
         remove_stale_temporaries(outdir, [p.name for p in plans])
         return _run_locked(plans, outdir, config, ignored=ignored, t0=t0, jobs=jobs, scheduler=scheduler,
                            timeout=timeout, retries=retries, suffix=suffix, thumbnail_size=thumbnail_size,
-                           force=force, stage=stage, progress=progress, reconstruct=reconstruct)
+                           force=force, stage=stage, progress=progress, reconstruct=reconstruct, tiles=tiles)
 
 
 def _run_locked(plans, outdir, config, *, ignored, t0, jobs, scheduler, timeout, retries, suffix, thumbnail_size,
-                force, stage, progress, reconstruct) -> dict[str, Any]:
+                force, stage, progress, reconstruct, tiles=None) -> dict[str, Any]:
     rows: list[dict[str, Any] | None] = [None] * len(plans)
     todo = []
     for i, plan in enumerate(plans):
@@ -754,7 +767,7 @@ def _run_locked(plans, outdir, config, *, ignored, t0, jobs, scheduler, timeout,
             output_paths(outdir, plan.name, suffix)["done"].unlink(missing_ok=True)
             todo.append((i, plan))
     opts = dict(jobs=jobs, scheduler=scheduler, timeout=timeout, retries=retries, suffix=suffix,
-                thumbnail_size=thumbnail_size, reconstruct=reconstruct, stage=stage)
+                thumbnail_size=thumbnail_size, reconstruct=reconstruct, stage=stage, tiles=tiles)
     events = _Events(progress)
     if progress is not None:
         progress.begin([p.name for p in plans],

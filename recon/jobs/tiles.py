@@ -99,6 +99,19 @@ def parse_tiles(spec) -> str | tuple[int, int, int] | int:
     return dims
 
 
+def check_tiled_config(cfg: PipelineConfig) -> None:
+    """Refuse, with one line, the settings a tiled run does not support (yet)."""
+    if cfg.grid.kind != "regular":
+        raise InvalidInputError("tiled runs use the regular grid (grid.kind 'octree' is not tiled yet)")
+    if cfg.sdf.close_holes:
+        raise InvalidInputError("sdf.close_holes is not available with --tiles yet (hole closing is a global "
+                                "re-evaluation); run without --tiles or without --close-holes")
+    if cfg.clean.voxel_size is not None or cfg.clean.outlier_k is not None:
+        raise InvalidInputError("clean.voxel_size and clean.outlier_k are not available with --tiles yet")
+    if cfg.normals.orientation == "keep":
+        raise InvalidInputError("normals.orientation 'keep' is not available with --tiles (normals are estimated)")
+
+
 def tile_dims(spec, n_points: int, extent, workers: int = 1) -> tuple[int, int, int]:
     """Tiles per axis: ``spec`` as :func:`parse_tiles` gives it; a count is split to cut the least area.
 
@@ -1162,7 +1175,8 @@ def stage_folder(output: Path) -> Path:
 
 def reconstruct_tiled(source, output, *, config: PipelineConfig | None = None, tiles="auto",
                       scheduler: str | None = "local", jobs: int = 2, retries: int = 2,
-                      progress: Callable[[str, str], None] | None = None, keep_stage: bool = False):
+                      progress: Callable[[str, str], None] | None = None, keep_stage: bool = False,
+                      force: bool = False):
     """Reconstruct ``source`` tile by tile; the mesh is :func:`recon.pipeline.reconstruct`'s.
 
     Parameters
@@ -1178,6 +1192,8 @@ def reconstruct_tiled(source, output, *, config: PipelineConfig | None = None, t
     retries : int
         Task retries on Dask (a killed worker's task reruns elsewhere: its result files are atomic).
     progress : callable(stage, text), optional
+    force : bool, default: False
+        Run even when the mesh and report are up to date (``recon batch`` decides that itself).
 
     Returns
     -------
@@ -1190,15 +1206,7 @@ def reconstruct_tiled(source, output, *, config: PipelineConfig | None = None, t
     spec = parse_tiles(tiles)
     if scheduler is not None and scheduler != "local" and "://" not in str(scheduler):
         raise InvalidInputError(f"scheduler: expected 'local' or an address like tcp://host:8786, got {scheduler!r}")
-    if cfg.grid.kind != "regular":
-        raise InvalidInputError("tiled runs use the regular grid (grid.kind 'octree' is not tiled yet)")
-    if cfg.sdf.close_holes:
-        raise InvalidInputError("sdf.close_holes is not available with --tiles yet (hole closing is a global "
-                                "re-evaluation); run without --tiles or without --close-holes")
-    if cfg.clean.voxel_size is not None or cfg.clean.outlier_k is not None:
-        raise InvalidInputError("clean.voxel_size and clean.outlier_k are not available with --tiles yet")
-    if cfg.normals.orientation == "keep":
-        raise InvalidInputError("normals.orientation 'keep' is not available with --tiles (normals are estimated)")
+    check_tiled_config(cfg)
     path = str(source)
     if not os.path.isfile(path):
         raise ReconIOError(f"{path}: cannot read input: not a regular file")
@@ -1209,7 +1217,7 @@ def reconstruct_tiled(source, output, *, config: PipelineConfig | None = None, t
         check_outputs_spare_inputs(path, out, cfg)
         key = run_key(path, cfg)
         rep = report_path_for(out)
-        if out.exists() and rep.exists():
+        if out.exists() and rep.exists() and not force:
             try:
                 old = json.loads(rep.read_text(encoding="utf-8"))
             except (OSError, ValueError):
