@@ -786,3 +786,47 @@ def taxicab_distance(dist, nx, ny, nz):
                 d = min(dist[base + sx + k], _FAR - 1) + 1
                 if d < dist[base + k]:
                     dist[base + k] = d
+
+
+@njit(cache=True)
+def brick_lists(lo, hi, nb_y, nb_z, n_bricks):
+    """Which samples meet which bricks, grouped by brick: a counting sort, no comparison sort.
+
+    Sample ``s`` meets the bricks ``lo[s] <= q <= hi[s]`` (per axis; flat id
+    ``(qx * nb_y + qy) * nb_z + qz`` of ``n_bricks``).  Returns ``(brick_ids, start, samples)``:
+    the bricks met, increasing, and brick ``b``'s samples ``samples[start[b]:start[b + 1]]``,
+    increasing (the samples are visited in order, so each list fills in order).
+    """
+    n = lo.shape[0]
+    count = np.zeros(n_bricks + 1, np.int64)
+    for s in range(n):
+        for qx in range(lo[s, 0], hi[s, 0] + 1):
+            for qy in range(lo[s, 1], hi[s, 1] + 1):
+                for qz in range(lo[s, 2], hi[s, 2] + 1):
+                    count[(qx * nb_y + qy) * nb_z + qz] += 1
+    n_met = 0
+    for b in range(n_bricks):
+        if count[b] > 0:
+            n_met += 1
+    brick_ids = np.empty(n_met, np.int64)
+    start = np.empty(n_met + 1, np.int64)
+    slot = np.full(n_bricks, -1, np.int64)  # where each met brick's next sample goes
+    total = 0
+    j = 0
+    for b in range(n_bricks):
+        if count[b] > 0:
+            brick_ids[j] = b
+            start[j] = total
+            slot[b] = total
+            total += count[b]
+            j += 1
+    start[n_met] = total
+    samples = np.empty(total, np.int64)
+    for s in range(n):
+        for qx in range(lo[s, 0], hi[s, 0] + 1):
+            for qy in range(lo[s, 1], hi[s, 1] + 1):
+                for qz in range(lo[s, 2], hi[s, 2] + 1):
+                    b = (qx * nb_y + qy) * nb_z + qz
+                    samples[slot[b]] = s
+                    slot[b] += 1
+    return brick_ids, start, samples

@@ -731,23 +731,8 @@ def brick_pairs(pts, origin, h, band, bsize, shape, *, closed):
         lo = np.floor((c - rb) / bsize).astype(np.int64)
     lo = np.clip(lo, 0, nb_axes - 1)
     hi = np.clip(np.floor((c + rb) / bsize).astype(np.int64), 0, nb_axes - 1)
-    span = hi - lo + 1
-    ids_list, smp_list = [], []
-    sample = np.arange(len(pts), dtype=np.int64)
-    for dx in range(int(span[:, 0].max())):
-        for dy in range(int(span[:, 1].max())):
-            for dz in range(int(span[:, 2].max())):
-                sel = (dx < span[:, 0]) & (dy < span[:, 1]) & (dz < span[:, 2])
-                q = lo[sel] + np.array([dx, dy, dz])
-                ids_list.append((q[:, 0] * nb_axes[1] + q[:, 1]) * nb_axes[2] + q[:, 2])
-                smp_list.append(sample[sel])
-    ids = np.concatenate(ids_list)
-    smp = np.concatenate(smp_list)
-    order = np.lexsort((smp, ids))
-    ids = ids[order]
-    smp = np.ascontiguousarray(smp[order])
-    brick_ids, start = np.unique(ids, return_index=True)
-    start = np.append(start, len(ids)).astype(np.int64)
+    brick_ids, start, smp = _kernels.brick_lists(np.ascontiguousarray(lo), np.ascontiguousarray(hi),
+                                                 int(nb_axes[1]), int(nb_axes[2]), int(np.prod(nb_axes)))
     q = np.stack([brick_ids // (nb_axes[1] * nb_axes[2]), (brick_ids // nb_axes[2]) % nb_axes[1],
                   brick_ids % nb_axes[2]], axis=1)
     brick_lo = np.ascontiguousarray(q * bsize, dtype=np.int64)

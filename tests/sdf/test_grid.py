@@ -425,3 +425,34 @@ def test_spacing_from_given_neighbors_equals_its_own_search(torus_scan):
     np.testing.assert_allclose(np.nan_to_num(b.values, nan=9.0), np.nan_to_num(a.values, nan=9.0), atol=1e-6)
     with pytest.raises(InvalidInputError, match="neighbors"):
         sample_sdf(p, n, resolution=48, neighbors=nbr[:, :5])
+
+
+@pytest.mark.parametrize("closed", [False, True])
+def test_brick_pairs_list_each_bricks_samples_in_order(closed):
+    """The bricks' sample lists (a counting sort) against a direct enumeration sorted by (brick, sample)."""
+    from collections import Counter
+
+    from recon.sdf.grid import brick_pairs
+
+    rng = np.random.default_rng(8 + closed)
+    pts = np.concatenate([rng.random((3000, 3)) * [2.0, 1.0, 0.5], rng.random((50, 3)) * 0.01 + 1.9])
+    origin, h, band, bsize, shape = np.array([-0.1, -0.1, -0.1]), 0.02, 0.05, 8, (116, 66, 41)
+    ids, lo_pts, start, smp, nb_axes = brick_pairs(pts, origin, h, band, bsize, shape, closed=closed)
+    c = (pts - origin) / h
+    rb = band / h
+    lo = (np.ceil((c - rb) / bsize) - 1 if closed else np.floor((c - rb) / bsize)).astype(np.int64)
+    lo = np.clip(lo, 0, nb_axes - 1)
+    hi = np.clip(np.floor((c + rb) / bsize).astype(np.int64), 0, nb_axes - 1)
+    pairs = sorted(((qx * nb_axes[1] + qy) * nb_axes[2] + qz, s)
+                   for s in range(len(pts))
+                   for qx in range(lo[s, 0], hi[s, 0] + 1)
+                   for qy in range(lo[s, 1], hi[s, 1] + 1)
+                   for qz in range(lo[s, 2], hi[s, 2] + 1))
+    want_ids = sorted({b for b, _ in pairs})
+    np.testing.assert_array_equal(ids, want_ids)
+    np.testing.assert_array_equal(smp, [s for _, s in pairs])
+    per_brick = Counter(b for b, _ in pairs)
+    np.testing.assert_array_equal(np.diff(start), [per_brick[q] for q in want_ids])
+    assert start[0] == 0 and start[-1] == len(pairs)
+    q = np.stack([ids // (nb_axes[1] * nb_axes[2]), (ids // nb_axes[2]) % nb_axes[1], ids % nb_axes[2]], axis=1)
+    np.testing.assert_array_equal(lo_pts, q * bsize)
