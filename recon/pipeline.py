@@ -209,13 +209,15 @@ def grid_edge_keys(vertices: np.ndarray, origin, h: float, shape) -> np.ndarray:
 
 
 def _vertex_to_mesh_max(points: np.ndarray, point_keys: np.ndarray, mesh: Mesh, mesh_keys: np.ndarray,
-                        tol: float, longest_edge: float) -> float:
+                        tol: float, longest_edge: float, lattice=None) -> float:
     """Largest distance from ``points`` to ``mesh``'s triangles, exact to within ``tol`` (an upper bound).
 
     A point's distance to the triangles is at most its distance to any vertex of the mesh; the two
     extractions share almost every vertex (the same grid edge, :func:`grid_edge_keys`), and where
     that shared vertex lies within ``tol`` its distance stands in for the exact one.  The rest (a
-    vertex scikit-image adds inside an ambiguous cell, any disagreement) are measured exactly.
+    vertex scikit-image adds inside an ambiguous cell, any disagreement) are measured exactly;
+    ``lattice`` ``(origin, h)``, the grid both meshes come from (each triangle inside one of its
+    cells), lets those be measured against the triangles near them first.
     """
     from scipy.spatial import cKDTree
 
@@ -238,10 +240,51 @@ def _vertex_to_mesh_max(points: np.ndarray, point_keys: np.ndarray, mesh: Mesh, 
     near_max = float(d_match[~far].max(initial=0.0))
     if not far.any():
         return near_max
-    tree = cKDTree(mv)
-    d_vertex = tree.query(points[far], workers=-1)[0]
-    return max(near_max, float(local_distance(points[far], mesh, d_vertex, tree=tree,
-                                              longest_edge=longest_edge).max()))
+    rest = points[far]
+    # First against the triangles in the cells around the points only (a few thousand points
+    # against a mesh of millions of faces): a triangle lies inside one cell, so one that is left
+    # out lies two or more cells away, at least a voxel from the point; a distance found within a
+    # voxel is therefore exact.  The others are measured against the whole mesh.
+    d = np.full(len(rest), np.inf)
+    guard = -1.0
+    if lattice is not None:
+        origin, h = lattice
+        guard = h * (1 - 1e-3)  # a voxel, less what float32 positions may stray from their cell
+        sub = _faces_near(rest, mesh, origin, h)
+        if sub.n_faces:
+            sub_tree = cKDTree(sub.vertices)
+            d = local_distance(rest, sub, sub_tree.query(rest)[0], tree=sub_tree, longest_edge=longest_edge)
+    again = ~(d <= guard)
+    if again.any():
+        tree = cKDTree(mv)
+        d_vertex = tree.query(rest[again], workers=-1)[0]
+        d[again] = local_distance(rest[again], mesh, d_vertex, tree=tree, longest_edge=longest_edge)
+    return max(near_max, float(d.max()))
+
+
+def _faces_near(points: np.ndarray, mesh: Mesh, origin, h: float) -> Mesh:
+    """The faces of ``mesh`` whose first corner lies in a cell of the lattice (``origin``, ``h``)
+    within two cells (per axis) of a cell holding one of ``points``, with only the vertices they
+    use.  (A corner on a cell's face or edge is counted in the cell above: within one cell of the
+    face's own.)"""
+    o = np.asarray(origin, dtype=np.float64)
+    pc = np.floor((np.asarray(points, dtype=np.float64) - o) / h).astype(np.int64)
+    v = np.asarray(mesh.vertices, dtype=np.float64)
+    f = np.asarray(mesh.faces)
+    vc = np.floor((v - o) / h).astype(np.int64)
+    lo = np.minimum(pc.min(axis=0), vc.min(axis=0)) - 3
+    dims = np.maximum(pc.max(axis=0), vc.max(axis=0)) - lo + 4
+
+    def key(c):
+        c = c - lo
+        return (c[:, 0] * dims[1] + c[:, 1]) * dims[2] + c[:, 2]
+
+    steps = np.arange(-2, 3)
+    offsets = np.stack(np.meshgrid(steps, steps, steps, indexing="ij"), axis=-1).reshape(-1, 3)
+    near = np.unique(np.concatenate([key(pc + d) for d in offsets]))
+    kept = f[np.isin(key(vc), near)[f[:, 0]]]
+    used, inverse = np.unique(kept.reshape(-1), return_inverse=True)
+    return Mesh(v[used], inverse.reshape(-1, 3))
 
 
 def compare_with_skimage(grid, mesh: Mesh) -> dict[str, Any]:
@@ -297,8 +340,9 @@ def compare_with_skimage(grid, mesh: Mesh) -> dict[str, Any]:
     keys_sk = grid_edge_keys(sk_verts, grid.origin, h, values.shape)
     # both meshes keep every triangle inside one cell: no edge is longer than its diagonal
     diagonal = math.sqrt(3.0) * h * (1 + 1e-6)
-    hausdorff = max(_vertex_to_mesh_max(mesh.vertices, keys_ours, theirs, keys_sk, 1e-4 * h, diagonal),
-                    _vertex_to_mesh_max(sk_verts, keys_sk, mesh, keys_ours, 1e-4 * h, diagonal))
+    lattice = (np.asarray(grid.origin, dtype=np.float64), h)
+    hausdorff = max(_vertex_to_mesh_max(mesh.vertices, keys_ours, theirs, keys_sk, 1e-4 * h, diagonal, lattice),
+                    _vertex_to_mesh_max(sk_verts, keys_sk, mesh, keys_ours, 1e-4 * h, diagonal, lattice))
     area_ours = float(surface_area(mesh))
     area_sk = float(surface_area(theirs))
     return {

@@ -232,3 +232,32 @@ def test_cloud_parts_are_the_weak_components_of_the_knn_graph(seed):
     sizes, spans = cloud_parts(pts, nb)
     assert sorted(zip(sizes.tolist(), spans.tolist())) == sorted(want)
     assert len(want) >= 2  # the case has separate parts to find
+
+
+def test_vertex_to_mesh_distance_near_first_equals_the_whole_mesh():
+    """The self-check's Hausdorff distance measured against the triangles near each point first
+    (then the whole mesh where that is not within a voxel) equals the whole-mesh measurement, on a
+    field with many ambiguous cells (scikit-image adds vertices inside them) and a mesh shifted by
+    more than a voxel (every distance then comes from the fallback)."""
+    from skimage.measure import marching_cubes as sk_marching_cubes
+
+    from recon import marching_cubes
+    from recon.mesh.mesh import Mesh
+    from recon.pipeline import _vertex_to_mesh_max, grid_edge_keys
+
+    x = np.linspace(0, 6 * np.pi, 40)
+    X, Y, Z = np.meshgrid(x, x, x, indexing="ij")
+    values = (np.sin(X) * np.cos(Y) + np.sin(Y) * np.cos(Z) + np.sin(Z) * np.cos(X)).astype(np.float32)
+    h, origin = 0.5, np.array([1.0, -2.0, 0.25])
+    ours = marching_cubes(values, 0.0, spacing=(h, h, h), origin=origin)
+    v, f, _, _ = sk_marching_cubes(values, 0.0, spacing=(h, h, h), method="lewiner")
+    theirs = Mesh(v.astype(np.float64) + origin, f)
+    shifted = Mesh(np.asarray(theirs.vertices) + [1.3 * h, 0, 0], f)
+    diag = np.sqrt(3.0) * h * (1 + 1e-6)
+    for a, b in ((ours, theirs), (theirs, ours), (shifted, ours)):
+        ka = grid_edge_keys(a.vertices, origin, h, values.shape)
+        kb = grid_edge_keys(b.vertices, origin, h, values.shape)
+        near_first = _vertex_to_mesh_max(a.vertices, ka, b, kb, 1e-4 * h, diag, (origin, h))
+        whole = _vertex_to_mesh_max(a.vertices, ka, b, kb, 1e-4 * h, diag)
+        assert near_first == whole
+    assert whole > h  # the shifted case went through the fallback
