@@ -28,7 +28,7 @@ from recon.errors import InvalidInputError, NoSurfaceError, ReconError, ReconIOE
 from recon.mesh.mesh import Mesh
 
 MESH_SUFFIXES = (".ply", ".obj", ".stl", ".off")
-SKIMAGE_SLAB = 32  # cells along axis 0 per scikit-image call in the self-check
+SKIMAGE_SLAB = 64  # cells a side of the blocks the self-check hands scikit-image one at a time
 
 
 @dataclass
@@ -301,36 +301,43 @@ def compare_with_skimage(grid, mesh: Mesh) -> dict[str, Any]:
 
     values = grid.values
     h = float(grid.voxel_size)
-    # Slabs of cells along axis 0 (each with its closing layer of grid points), so the filled copy
-    # scikit-image needs is a slab, not the grid; the cells partition, so areas add up exactly, and
-    # vertices on slab faces repeat, which no distance minds.
+    # Blocks of SKIMAGE_SLAB cells a side (each with its closing layer of grid points), so the
+    # filled copy scikit-image needs is a block, not the grid, and blocks the band does not reach
+    # (most of a band-limited grid) are skipped after one look; the cells partition, so areas add
+    # up exactly, and vertices on block faces repeat, which no distance minds.
     verts, faces, n_verts = [], [], 0
-    for x0 in range(0, values.shape[0] - 1, SKIMAGE_SLAB):
-        sub = values[x0:min(x0 + SKIMAGE_SLAB, values.shape[0] - 1) + 1]
-        f = np.isfinite(sub)
-        # scikit-image consults its mask once per cell, at the cell's far corner (i+1, j+1, k+1)
-        # (established by experiment: a mask there reproduces our exclusion of every cell with a
-        # NaN corner; at the near corner it drops or adds whole layers).  So hand it the per-cell
-        # verdict "all 8 corners finite", shifted by one along each axis.
-        cell_ok = np.zeros_like(f)
-        ok = cell_ok[1:, 1:, 1:]
-        np.copyto(ok, f[:-1, :-1, :-1])
-        for a, b, c in ((1, 0, 0), (0, 1, 0), (0, 0, 1), (1, 1, 0), (1, 0, 1), (0, 1, 1), (1, 1, 1)):
-            ok &= f[a:f.shape[0] - 1 + a, b:f.shape[1] - 1 + b, c:f.shape[2] - 1 + c]
-        if not ok.any():
-            continue
-        filled = np.where(f, sub, np.float32(0)).astype(np.float32, copy=False)
-        try:
-            v, tri, _, _ = sk_marching_cubes(
-                filled, 0.0, spacing=(h, h, h), mask=cell_ok, method="lewiner", allow_degenerate=True
-            )
-        except (ValueError, RuntimeError):
-            continue  # no crossing in this slab: scikit-image refuses a level outside its values
-        v[:, 0] += np.float32(x0 * h)
-        verts.append(v)
-        faces.append(tri + n_verts)
-        n_verts += len(v)
-    sk_verts = np.concatenate(verts) if verts else np.zeros((0, 3), np.float32)
+    nx, ny, nz = values.shape
+    for x0 in range(0, nx - 1, SKIMAGE_SLAB):
+        for y0 in range(0, ny - 1, SKIMAGE_SLAB):
+            for z0 in range(0, nz - 1, SKIMAGE_SLAB):
+                sub = values[x0:min(x0 + SKIMAGE_SLAB, nx - 1) + 1, y0:min(y0 + SKIMAGE_SLAB, ny - 1) + 1,
+                             z0:min(z0 + SKIMAGE_SLAB, nz - 1) + 1]
+                f = np.isfinite(sub)
+                if not f.any():
+                    continue
+                # scikit-image consults its mask once per cell, at the cell's far corner (i+1, j+1, k+1)
+                # (established by experiment: a mask there reproduces our exclusion of every cell with
+                # a NaN corner; at the near corner it drops or adds whole layers).  So hand it the
+                # per-cell verdict "all 8 corners finite", shifted by one along each axis.
+                cell_ok = np.zeros_like(f)
+                ok = cell_ok[1:, 1:, 1:]
+                np.copyto(ok, f[:-1, :-1, :-1])
+                for a, b, c in ((1, 0, 0), (0, 1, 0), (0, 0, 1), (1, 1, 0), (1, 0, 1), (0, 1, 1), (1, 1, 1)):
+                    ok &= f[a:f.shape[0] - 1 + a, b:f.shape[1] - 1 + b, c:f.shape[2] - 1 + c]
+                if not ok.any():
+                    continue
+                filled = np.where(f, sub, np.float32(0)).astype(np.float32, copy=False)
+                try:
+                    v, tri, _, _ = sk_marching_cubes(
+                        filled, 0.0, spacing=(h, h, h), mask=cell_ok, method="lewiner", allow_degenerate=True
+                    )
+                except (ValueError, RuntimeError):
+                    continue  # no crossing in this block: scikit-image refuses a level outside its values
+                v = v.astype(np.float64) + np.array([x0 * h, y0 * h, z0 * h])  # float32 within the block only
+                verts.append(v)
+                faces.append(tri + n_verts)
+                n_verts += len(v)
+    sk_verts = np.concatenate(verts) if verts else np.zeros((0, 3))
     sk_faces = np.concatenate(faces) if faces else np.zeros((0, 3), np.int64)
     sk_verts = sk_verts + np.asarray(grid.origin)[None, :]
     theirs = Mesh(sk_verts, sk_faces)

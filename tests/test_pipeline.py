@@ -150,7 +150,7 @@ def test_octree_refuses_what_it_cannot_do():
         reconstruct(sphere_cloud(), config=config(grid={"kind": "octree", "voxel_size": 0.1}))
 
 
-def test_self_check_in_slabs_equals_one_call(monkeypatch):
+def test_self_check_in_blocks_equals_one_call(monkeypatch):
     import recon.pipeline as pipeline
 
     res = reconstruct(sphere_cloud(cap=0.6), config=config(validation={"compare_skimage": False}))
@@ -160,7 +160,7 @@ def test_self_check_in_slabs_equals_one_call(monkeypatch):
         whole[slab] = pipeline.compare_with_skimage(res.grid, res.mesh)
     a, b = whole[10**6], whole[7]
     assert a["skimage_faces"] == b["skimage_faces"] > 0
-    # (scikit-image returns float32 vertices; shifting a slab rounds them at float32 precision)
+    # (scikit-image returns float32 vertices, within their block: rounded at float32 precision)
     assert a["area_skimage"] == pytest.approx(b["area_skimage"], rel=1e-7)
     assert a["hausdorff"] == pytest.approx(b["hausdorff"], abs=1e-6 * res.report["grid"]["voxel_size"])
 
