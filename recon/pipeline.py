@@ -481,6 +481,12 @@ def _reconstruct(source, output, config) -> ReconResult:
                 max_memory=max_memory,
             )
 
+    # The kNN array (N x (k + 1) indices) serves after the field only to recompute the samples'
+    # widths for blending on the octree; the regular grid keeps them, so it goes (0.27 GiB at 4M points).
+    neighbors = None
+    kept_widths = getattr(grid, "sample_sigma", None)
+    if kept_widths is not None and len(kept_widths) == cloud.n_points:
+        knn = None
     h = float(grid.voxel_size)
     notes: list[str] = _scale_notes(clean_info, cfg, cloud.points, parts, h)
     with timer.stage("extract"):

@@ -193,6 +193,10 @@ def compile_kernels(*, verbose: bool = False) -> float:
         check_mesh(mesh)
         mesh_statistics(mesh)
         say("check")
+        from recon.pipeline import cloud_parts
+
+        cloud_parts(np.concatenate([points, points + 10.0]))  # two separate parts: their boxes
+        say("cloud parts")
         viewed = PointCloud(points=points, normals=None, source="warmup",
                             viewpoints=np.tile([0.0, 0.0, 5.0], (len(points), 1)))
         reconstruct(viewed, None, config=base)
