@@ -352,7 +352,26 @@ def _lighter(keys, e, f):
 
 
 @njit(cache=True)
+def edge_keys(weights):
+    """The weights (>= 0, < 2) quantised to the 32-bit keys :func:`kruskal_forest_keys` orders
+    edges by (steps of 5e-10; clipped to [0, 2])."""
+    m = weights.shape[0]
+    keys = np.empty(m, np.uint32)
+    scale = 4294967295.0 / 2.0
+    for e in range(m):
+        w = min(max(weights[e], 0.0), 2.0)
+        keys[e] = np.uint32(w * scale)
+    return keys
+
+
+@njit(cache=True)
 def kruskal_forest(n, indptr, indices, weights):
+    """:func:`kruskal_forest_keys` of the weights' :func:`edge_keys`."""
+    return kruskal_forest_keys(n, indptr, indices, edge_keys(weights))
+
+
+@njit(cache=True)
+def kruskal_forest_keys(n, indptr, indices, keys):
     """Minimum spanning forest of an undirected CSR graph (each edge stored once).
 
     Weights (>= 0, < 2) are quantised to 32-bit keys (steps of 5e-10); edges are ordered by key,
@@ -362,33 +381,30 @@ def kruskal_forest(n, indptr, indices, weights):
     the edges in their stored order (the points' spatial order: cache-friendly, where Kruskal's
     union-find in weight order jumps across the whole cloud); edges inside a component are dropped
     as rounds go.  Returns the forest as a symmetric CSR (indptr int64 (n+1,), indices int64), the
-    edges entered in Kruskal's order.
+    edges entered in Kruskal's order.  ``keys``: :func:`edge_keys` of the weights (the caller can
+    drop the float weights first).  Each edge's row and the active edges are held as int32 (n and
+    the number of edges below 2**31, which the caller checks): 8 bytes an edge less.
     """
     m = indices.shape[0]
-    keys = np.empty(m, np.uint32)
-    scale = 4294967295.0 / 2.0
-    for e in range(m):
-        w = min(max(weights[e], 0.0), 2.0)
-        keys[e] = np.uint32(w * scale)
-    rows = np.empty(m, np.int64)
+    rows = np.empty(m, np.int32)
     for i in range(n):
         for e in range(indptr[i], indptr[i + 1]):
             rows[e] = i
     parent = np.arange(n).astype(np.int64)
     best = np.full(n, -1, np.int64)
-    active = np.arange(m).astype(np.int64)
+    active = np.arange(m).astype(np.int32)
     n_active = m
     chosen = np.zeros(m, np.bool_)
     t = 0
     while n_active > 0:
         kept = 0
         for q in range(n_active):
-            e = active[q]
-            a = find_root(parent, rows[e])
+            e = np.int64(active[q])
+            a = find_root(parent, np.int64(rows[e]))
             b = find_root(parent, np.int64(indices[e]))
             if a == b:
                 continue  # inside a component now: never needed again
-            active[kept] = e
+            active[kept] = np.int32(e)
             kept += 1
             if best[a] < 0 or _lighter(keys, e, best[a]):
                 best[a] = e
@@ -400,7 +416,7 @@ def kruskal_forest(n, indptr, indices, weights):
             if e < 0:
                 continue
             best[r] = -1
-            a = find_root(parent, rows[e])
+            a = find_root(parent, np.int64(rows[e]))
             b = find_root(parent, np.int64(indices[e]))
             if a != b:  # (the two components may have picked the same edge)
                 if a < b:

@@ -22,7 +22,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from recon.errors import InvalidInputError
+from recon.errors import InvalidInputError, ResourceLimitError
 from recon.normals import _kernels
 from recon.normals.estimate import _as_points, check_neighbors, knn, spatial_order
 
@@ -167,8 +167,13 @@ def orient_normals(points, normals, *, k: int = 16, viewpoints=None, view_direct
     med = float(np.median(d1))
     med = med if med > 0 else 1.0
     indptr, indices, weights = _kernels.knn_graph(pts, nrm, nbr, _DIST_WEIGHT / med)
-    tree_ptr, tree_idx = _kernels.kruskal_forest(n, indptr, indices, weights)
-    del weights
+    if max(n, len(indices)) >= 2**31:  # the forest holds rows and edge numbers as int32
+        raise ResourceLimitError(f"orient_normals: {n} points with {len(indices)} kNN edges; at most 2**31 - 1 "
+                                 "of each can be oriented by propagation (give viewpoints, or use --tiles)")
+    keys = _kernels.edge_keys(weights)
+    del weights  # (8 bytes an edge) before the forest's own arrays
+    tree_ptr, tree_idx = _kernels.kruskal_forest_keys(n, indptr, indices, keys)
+    del keys
     out = nrm.copy()
     label, ncomp = _kernels.propagate_signs(out, tree_ptr, tree_idx)
     del tree_ptr, tree_idx
