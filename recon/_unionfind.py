@@ -16,24 +16,23 @@ def find_root(parent, x):
     return x
 
 
-@njit(cache=True)
-def label_components(n, i, j, keep):
-    """Connected components of the graph on ``n`` nodes with edges ``(i[e], j[e])``.
+@njit(cache=True, inline="always")
+def _union(parent, x, y):
+    """Join the trees of ``x`` and ``y``, the smaller root becoming the root."""
+    a = find_root(parent, x)
+    b = find_root(parent, y)
+    if a != b:
+        if a < b:
+            parent[b] = a
+        else:
+            parent[a] = b
 
-    Returns ``(count, labels)``: nodes where ``keep`` is true are numbered ``0..count-1`` by
-    their component, in order of the component's first kept node; other nodes get -1 (they
-    still connect the components they join).  Deterministic: the union order is the edge
-    order, and the numbering depends only on the partition.
-    """
-    parent = np.arange(n)
-    for e in range(i.shape[0]):
-        a = find_root(parent, i[e])
-        b = find_root(parent, j[e])
-        if a != b:
-            if a < b:
-                parent[b] = a
-            else:
-                parent[a] = b
+
+@njit(cache=True)
+def _numbered(parent, keep):
+    """``(count, labels)`` of the forest ``parent``: kept nodes numbered by their tree, in order of
+    each tree's first kept node; the others -1."""
+    n = parent.shape[0]
     rank = np.full(n, -1, np.int64)
     labels = np.full(n, -1, np.int64)
     count = 0
@@ -45,6 +44,21 @@ def label_components(n, i, j, keep):
                 count += 1
             labels[x] = rank[r]
     return count, labels
+
+
+@njit(cache=True)
+def label_components(n, i, j, keep):
+    """Connected components of the graph on ``n`` nodes with edges ``(i[e], j[e])``.
+
+    Returns ``(count, labels)``: nodes where ``keep`` is true are numbered ``0..count-1`` by
+    their component, in order of the component's first kept node; other nodes get -1 (they
+    still connect the components they join).  Deterministic: the union order is the edge
+    order, and the numbering depends only on the partition.
+    """
+    parent = np.arange(n)
+    for e in range(i.shape[0]):
+        _union(parent, i[e], j[e])
+    return _numbered(parent, keep)
 
 
 @njit(cache=True)
@@ -60,25 +74,9 @@ def label_knn_components(neighbors):
     for x in range(n):
         for c in range(m):
             y = neighbors[x, c]
-            if y < 0 or y >= n or y == x:
-                continue
-            a = find_root(parent, x)
-            b = find_root(parent, y)
-            if a != b:
-                if a < b:
-                    parent[b] = a
-                else:
-                    parent[a] = b
-    rank = np.full(n, -1, np.int64)
-    labels = np.empty(n, np.int64)
-    count = 0
-    for x in range(n):
-        r = find_root(parent, x)
-        if rank[r] < 0:
-            rank[r] = count
-            count += 1
-        labels[x] = rank[r]
-    return count, labels
+            if 0 <= y < n and y != x:
+                _union(parent, x, y)
+    return _numbered(parent, np.ones(n, np.bool_))
 
 
 @njit(cache=True)
