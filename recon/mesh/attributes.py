@@ -174,6 +174,22 @@ def field_weights(points, grid, *, neighbors=None, tree=None) -> SampleWeights:
     return sample_weights(pts, sigma, float(info["band"]), rho=DENSITY_RADIUS * spacing, tree=tree)
 
 
+def _search_cells(v: np.ndarray, weights: SampleWeights, rho: float):
+    """``(near, d2, count)`` of :func:`_k.nearest_and_count` for the vertices ``v`` (float64, C order):
+    the nearest sample within the band (its place in the binned order, -1 where none), its squared
+    distance, and the samples within ``rho`` (0: no count)."""
+    near = np.empty(len(v), np.int64)
+    d2 = np.empty(len(v), np.float64)
+    n_near = np.zeros(len(v), np.int64)
+    if len(v):
+        # most vertices lie within a sampling spacing of a sample: search that far first
+        _k.nearest_and_count(v, weights.binned_points, weights.band, float(weights.sigma.min()), rho,
+                             weights.cls_origin, weights.cls_cell, weights.cls_dims, weights.cls_offset,
+                             weights.start, _k.max_rows(weights.band, weights.cls_cell, weights.cls_dims),
+                             near, d2, n_near)
+    return near, d2, n_near
+
+
 def nearest_samples(vertices, weights: SampleWeights, *, count: bool = True
                     ) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
     """``(index, distance, count)``: each vertex's nearest sample, the distance to it, and (with
@@ -182,15 +198,7 @@ def nearest_samples(vertices, weights: SampleWeights, *, count: bool = True
     from scipy.spatial import cKDTree
 
     v = np.ascontiguousarray(vertices, dtype=np.float64)
-    near = np.empty(len(v), np.int64)
-    d2 = np.empty(len(v), np.float64)
-    n_near = np.zeros(len(v), np.int64)
-    if len(v):
-        # most vertices lie within a sampling spacing of a sample: search that far first
-        _k.nearest_and_count(v, weights.binned_points, weights.band, float(weights.sigma.min()),
-                             weights.rho if count else 0.0, weights.cls_origin, weights.cls_cell,
-                             weights.cls_dims, weights.cls_offset, weights.start,
-                             _k.max_rows(weights.band, weights.cls_cell, weights.cls_dims), near, d2, n_near)
+    near, d2, n_near = _search_cells(v, weights, weights.rho if count else 0.0)
     far = near < 0
     index = weights.order[np.maximum(near, 0)]
     dist = np.sqrt(d2)
@@ -324,14 +332,7 @@ def support_distances(vertices, weights: SampleWeights, reach: float) -> np.ndar
     from scipy.spatial import cKDTree
 
     v = np.ascontiguousarray(vertices, dtype=np.float64)
-    near = np.empty(len(v), np.int64)
-    d2 = np.empty(len(v), np.float64)
-    n_near = np.zeros(len(v), np.int64)
-    if len(v):
-        _k.nearest_and_count(v, weights.binned_points, weights.band, float(weights.sigma.min()), 0.0,
-                             weights.cls_origin, weights.cls_cell, weights.cls_dims, weights.cls_offset,
-                             weights.start, _k.max_rows(weights.band, weights.cls_cell, weights.cls_dims),
-                             near, d2, n_near)
+    near, d2, _ = _search_cells(v, weights, 0.0)
     dist = np.sqrt(d2)
     far = near < 0
     if far.any():
