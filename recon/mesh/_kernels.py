@@ -7,6 +7,8 @@ import math
 import numpy as np
 from numba import njit
 
+from recon._unionfind import _numbered, _union
+
 
 @njit(cache=True, inline="always")
 def _edge_cross(v, a, b, c):
@@ -175,3 +177,51 @@ def interior_pairs(faces, n_vertices):
                 m += 1
         t = u + 1
     return h1[:m], h2[:m]
+
+
+@njit(cache=True)
+def face_areas(v, f):
+    """(F,) area of each triangle, ``|(b - a) x (c - a)| / 2``, rounded as numpy's cross and norm
+    round it (the same products and the same order of sums)."""
+    out = np.empty(f.shape[0], np.float64)
+    for t in range(f.shape[0]):
+        cx, cy, cz = _edge_cross(v, f[t, 0], f[t, 1], f[t, 2])
+        out[t] = 0.5 * math.sqrt(cx * cx + cy * cy + cz * cz)
+    return out
+
+
+@njit(cache=True)
+def label_face_pieces(faces, n_vertices):
+    """``(count, labels)``: the vertex-connected pieces of a face array, one label per vertex
+    (``recon._unionfind.label_components`` over every halfedge, without the edge arrays)."""
+    parent = np.arange(n_vertices)
+    for t in range(faces.shape[0]):
+        _union(parent, faces[t, 0], faces[t, 1])
+        _union(parent, faces[t, 1], faces[t, 2])
+    return _numbered(parent, np.ones(n_vertices, np.bool_))
+
+
+@njit(cache=True)
+def label_corner_fans(h1, h2, n_faces):
+    """``(count, labels)`` of the fans of face corners: corner ``3 f + i`` (vertex ``faces[f, i]``)
+    joined across each interior edge ``h1: a -> b`` / ``h2: b -> a`` to the corner of the same
+    vertex on the other side (a: ``h1`` and ``next(h2)``; b: ``next(h1)`` and ``h2``)."""
+    n_c = 3 * n_faces
+    parent = np.arange(n_c)
+    for e in range(h1.shape[0]):
+        x = h1[e]
+        y = h2[e]
+        nx = x - x % 3 + (x % 3 + 1) % 3
+        ny = y - y % 3 + (y % 3 + 1) % 3
+        _union(parent, x, ny)
+        _union(parent, nx, y)
+    return _numbered(parent, np.ones(n_c, np.bool_))
+
+
+@njit(cache=True)
+def faces_touching(faces, mark):
+    """(F,) bool: the faces with at least one corner where ``mark`` (per vertex) is true."""
+    out = np.zeros(faces.shape[0], np.bool_)
+    for t in range(faces.shape[0]):
+        out[t] = mark[faces[t, 0]] or mark[faces[t, 1]] or mark[faces[t, 2]]
+    return out

@@ -11,6 +11,7 @@ import math
 
 import numpy as np
 
+from recon.mesh._kernels import face_areas as _face_areas
 from recon.mesh._kernels import triangle_area_sum
 from recon.mesh.mesh import Mesh
 from recon.mesh.topology import build_edge_table, collapsed_faces, validate_mesh
@@ -49,9 +50,7 @@ def triangle_aspect_ratios(vertices: np.ndarray, faces: np.ndarray) -> np.ndarra
 
 def face_areas(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
     """(F,) float64 area of each triangle, ``|(b - a) x (c - a)| / 2``."""
-    v = np.asarray(vertices, dtype=np.float64)
-    a, b, c = v[faces[:, 0]], v[faces[:, 1]], v[faces[:, 2]]
-    return 0.5 * np.linalg.norm(np.cross(b - a, c - a), axis=1)
+    return _face_areas(np.ascontiguousarray(vertices, dtype=np.float64), np.ascontiguousarray(faces, dtype=np.int64))
 
 
 def longest_edge(mesh: Mesh) -> float:

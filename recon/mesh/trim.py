@@ -21,7 +21,7 @@ from __future__ import annotations
 
 import numpy as np
 from recon._unionfind import label_components
-from recon.mesh._kernels import interior_pairs
+from recon.mesh._kernels import faces_touching, interior_pairs, label_corner_fans, label_face_pieces
 from recon.mesh.mesh import Mesh
 from recon.mesh.stats import face_areas
 
@@ -65,14 +65,9 @@ def _split_fans(mesh: Mesh, pairs) -> tuple[Mesh, int]:
     if n_f == 0:
         return mesh, 0
     h1, h2 = pairs
-    # corner c = 3 f + i holds vertex faces[f, i]; halfedge h = 3 f + i runs from corner h to
-    # corner next(h).  Across an interior edge a->b (h1) / b->a (h2): a's corners are h1 and
-    # next(h2); b's corners are next(h1) and h2.
-    nxt = lambda h: h - h % 3 + (h % 3 + 1) % 3  # noqa: E731
-    rows = np.concatenate([h1, nxt(h1)])
-    cols = np.concatenate([nxt(h2), h2])
-    n_c = 3 * n_f
-    _, fan = label_components(n_c, rows, cols, np.ones(n_c, dtype=bool))
+    # corner c = 3 f + i holds vertex faces[f, i]; across an interior edge a->b (h1) / b->a (h2),
+    # a's corners are h1 and next(h2), b's corners are next(h1) and h2 (label_corner_fans)
+    _, fan = label_corner_fans(np.ascontiguousarray(h1, dtype=np.int64), np.ascontiguousarray(h2, dtype=np.int64), n_f)
     vertex = faces.reshape(-1)
     n_fans = int(fan.max()) + 1
     fan_vertex = np.zeros(n_fans, dtype=np.int64)
@@ -118,11 +113,13 @@ def _drop_open_pieces(mesh: Mesh, min_area: float, pairs) -> tuple[Mesh, int, in
     faces = np.asarray(mesh.faces, dtype=np.int64)
     if len(faces) == 0 or not min_area > 0:
         return mesh, 0, 0
-    face_label = _face_pieces(faces, mesh.n_vertices)
-    n_labels = int(face_label.max()) + 1
     h1, h2 = pairs
     paired = np.zeros(3 * len(faces), dtype=bool)
     paired[h1] = paired[h2] = True
+    if paired.all():
+        return mesh, 0, 0  # closed: no open piece
+    face_label = _face_pieces(faces, mesh.n_vertices)
+    n_labels = int(face_label.max()) + 1
     is_open = np.zeros(n_labels, dtype=bool)
     is_open[face_label[np.flatnonzero(~paired) // 3]] = True
     v = np.asarray(mesh.vertices, dtype=np.float64)
@@ -136,8 +133,7 @@ def _drop_open_pieces(mesh: Mesh, min_area: float, pairs) -> tuple[Mesh, int, in
 
 def _face_pieces(faces, n_vertices) -> np.ndarray:
     """(F,) the connected piece (vertex-connected, numbered from 0) of every face."""
-    a, b = _halfedges(faces)
-    _, label = label_components(n_vertices, a, b, np.ones(n_vertices, dtype=bool))
+    _, label = label_face_pieces(np.ascontiguousarray(faces, dtype=np.int64), int(n_vertices))
     return label[faces[:, 0]]
 
 
@@ -200,29 +196,34 @@ def trim_unsupported(mesh: Mesh, points: np.ndarray, radius: float, *,
             "fragments_removed": 0, "fragment_faces_removed": 0}
     if len(faces) == 0:
         return mesh, info
-    a, b = _halfedges(faces)
-    h1, h2 = _interior_pairs(faces, mesh.n_vertices)
-    paired = np.zeros(3 * len(faces), dtype=bool)
-    paired[h1] = paired[h2] = True
-    if paired.all():
-        return mesh, info  # closed: nothing to trim
     vertices = np.asarray(mesh.vertices, dtype=np.float64)
     n_v = len(vertices)
     if distances is None:
         distances = (tree if tree is not None else cKDTree(points)).query(vertices, workers=-1)[0]
     excess = np.asarray(distances, dtype=np.float64) - float(radius)  # > 0: unsupported
     out = excess > 0
+    # Every decision of the cut is made on the faces with an unsupported corner (the candidates):
+    # an edge with an unsupported end has all its faces there, so whether an unsupported vertex
+    # starts an unpaired halfedge (a seed), and every edge between two unsupported vertices (the
+    # flap's components), are the same there as in the whole mesh.  The rest is kept as it is.
+    cand = np.flatnonzero(faces_touching(faces, out)) if out.any() else np.zeros(0, np.int64)
+    cf = faces[cand]
+    a, b = _halfedges(cf)
+    h1, h2 = _interior_pairs(cf, n_v)
+    paired = np.zeros(3 * len(cf), dtype=bool)
+    paired[h1] = paired[h2] = True
     boundary = np.zeros(n_v, dtype=bool)
     boundary[a[~paired]] = True
     seed = boundary & out
-    if not seed.any():
-        return _drop_fragments_into(mesh, min_fragment_area, info, (h1, h2))
+    if not seed.any():  # no flap (a closed mesh among them: its pieces are closed, none is dropped)
+        return _drop_fragments_into(mesh, min_fragment_area, info, _interior_pairs(faces, n_v))
     # the flap: components of unsupported vertices (over edges between two of them) with a seed
     both = out[a] & out[b]
     _, label = label_components(n_v, a[both], b[both], np.ones(n_v, dtype=bool))
     flap = np.isin(label, np.unique(label[seed])) & out
-    in_flap = flap[faces]
-    n_in = in_flap.sum(axis=1)
+    n_in_c = flap[cf].sum(axis=1)
+    n_in = np.zeros(len(faces), dtype=n_in_c.dtype)
+    n_in[cand] = n_in_c
     keep = faces[n_in == 0]
     cut = np.flatnonzero((n_in == 1) | (n_in == 2))
     info["faces_removed"] = int((n_in == 3).sum() + len(cut))
@@ -231,7 +232,7 @@ def trim_unsupported(mesh: Mesh, points: np.ndarray, radius: float, *,
     new_vertices = np.empty((0, 3))
     if len(cut):
         cf = faces[cut]
-        cin = in_flap[cut]
+        cin = flap[cf]
         # roll each clipped face so that corner 0 is the odd one out: the only flap corner
         # (one in the flap) or the only kept corner (two in the flap); orientation is kept
         odd = np.where(cin.sum(axis=1) == 1, np.argmax(cin, axis=1), np.argmin(cin, axis=1))

@@ -176,3 +176,148 @@ def test_given_distances_cut_alike_when_exact_to_radius_plus_an_edge():
     assert info2 == info
     assert np.array_equal(given.vertices.view(np.uint64), own.vertices.view(np.uint64))
     assert np.array_equal(given.faces, own.faces)
+
+
+def _whole_mesh_trim(mesh, distances, radius, min_fragment_area):
+    """The trim as it was written before it looked only at the faces with an unsupported corner:
+    every decision on the whole mesh, numpy's cross and norm for the areas, components from
+    explicit edge lists.  The reference :func:`trim_unsupported` must equal bit for bit."""
+    from recon._unionfind import label_components
+    from recon.mesh._kernels import interior_pairs
+    from recon.mesh.mesh import Mesh
+
+    def pairs_of(f, n):
+        return interior_pairs(np.ascontiguousarray(f, dtype=np.int64), n)
+
+    def areas(v, f):
+        return 0.5 * np.linalg.norm(np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]]), axis=1)
+
+    def drop_open(m):
+        f = np.asarray(m.faces, dtype=np.int64)
+        h1, h2 = pairs_of(f, m.n_vertices)
+        a, b = f.reshape(-1), f[:, [1, 2, 0]].reshape(-1)
+        _, lab = label_components(m.n_vertices, a, b, np.ones(m.n_vertices, dtype=bool))
+        fl = lab[f[:, 0]]
+        paired = np.zeros(3 * len(f), dtype=bool)
+        paired[h1] = paired[h2] = True
+        is_open = np.zeros(fl.max() + 1, dtype=bool)
+        is_open[fl[np.flatnonzero(~paired) // 3]] = True
+        area = np.bincount(fl, weights=areas(np.asarray(m.vertices, dtype=np.float64), f), minlength=len(is_open))
+        drop = (is_open & (area < min_fragment_area))[fl]
+        if not min_fragment_area > 0 or not drop.any():
+            return m
+        kept = f[~drop]
+        used = np.zeros(m.n_vertices, dtype=bool)
+        used[kept.reshape(-1)] = True
+        return Mesh(np.asarray(m.vertices)[used], (np.cumsum(used) - 1)[kept])
+
+    faces = np.asarray(mesh.faces, dtype=np.int64)
+    v = np.asarray(mesh.vertices, dtype=np.float64)
+    n_v = len(v)
+    a, b = faces.reshape(-1), faces[:, [1, 2, 0]].reshape(-1)
+    h1, h2 = pairs_of(faces, n_v)
+    paired = np.zeros(3 * len(faces), dtype=bool)
+    paired[h1] = paired[h2] = True
+    if paired.all():
+        return mesh
+    excess = np.asarray(distances, dtype=np.float64) - radius
+    out = excess > 0
+    boundary = np.zeros(n_v, dtype=bool)
+    boundary[a[~paired]] = True
+    seed = boundary & out
+    if not seed.any():
+        return drop_open(mesh)
+    both = out[a] & out[b]
+    _, label = label_components(n_v, a[both], b[both], np.ones(n_v, dtype=bool))
+    flap = np.isin(label, np.unique(label[seed])) & out
+    in_flap = flap[faces]
+    n_in = in_flap.sum(axis=1)
+    pieces = [faces[n_in == 0]]
+    cut = np.flatnonzero((n_in == 1) | (n_in == 2))
+    cf, cin = faces[cut], in_flap[cut]
+    odd = np.where(cin.sum(axis=1) == 1, np.argmax(cin, axis=1), np.argmin(cin, axis=1))
+    f = np.take_along_axis(cf, (odd[:, None] + np.arange(3)[None, :]) % 3, axis=1)
+    one_out = cin.sum(axis=1) == 1
+    keys, inv = np.unique(np.concatenate([np.sort(f[:, [0, 1]], axis=1), np.sort(f[:, [2, 0]], axis=1)]),
+                          axis=0, return_inverse=True)
+    inv = inv.reshape(-1)
+    lo, hi = keys[:, 0], keys[:, 1]
+    p_out, p_in = np.where(flap[lo], lo, hi), np.where(flap[lo], hi, lo)
+    t = np.clip(excess[p_out] / (excess[p_out] - excess[p_in]), 0.0, 0.99)[:, None]
+    new_v = v[p_out] + t * (v[p_in] - v[p_out])
+    x01, x20 = n_v + inv[: len(f)], n_v + inv[len(f):]
+    q, r = one_out, ~one_out
+    pieces += [np.column_stack([x01[q], f[q, 1], f[q, 2]]), np.column_stack([x01[q], f[q, 2], x20[q]]),
+               np.column_stack([f[r, 0], x01[r], x20[r]])]
+    kept = np.concatenate(pieces)
+    all_v = np.concatenate([v, new_v])
+    used = np.zeros(len(all_v), dtype=bool)
+    used[kept.reshape(-1)] = True
+    trimmed = Mesh(all_v[used], (np.cumsum(used) - 1)[kept])
+    # the fans, from explicit corner edges (the split is a safeguard: a manifold input needs none)
+    tf = np.asarray(trimmed.faces, dtype=np.int64)
+    g1, g2 = pairs_of(tf, trimmed.n_vertices)
+    nxt = lambda h: h - h % 3 + (h % 3 + 1) % 3  # noqa: E731
+    _, fan = label_components(3 * len(tf), np.concatenate([g1, nxt(g1)]), np.concatenate([nxt(g2), g2]),
+                              np.ones(3 * len(tf), dtype=bool))
+    fan_vertex = np.zeros(fan.max() + 1, dtype=np.int64)
+    fan_vertex[fan] = tf.reshape(-1)
+    assert np.bincount(fan_vertex).max() <= 1, "the reference covers inputs that need no split"
+    return drop_open(trimmed)
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_trim_equals_the_whole_mesh_algorithm(seed):
+    """Cut decided on the faces with an unsupported corner only, kernels for the fans, the pieces
+    and the areas: the same mesh as every decision taken on the whole mesh (a scan patch with a
+    ragged edge, stray samples that leave islands, and a closed ball that is never touched)."""
+    from recon.mesh.mesh import Mesh
+
+    sheet, h = _plane_mesh()
+    g = np.linspace(-1.5, 1.5, 16)
+    x, y, z = np.meshgrid(g, g, g, indexing="ij")
+    ball = marching_cubes(np.sqrt(x**2 + y**2 + z**2) - 1.0, 0.0, spacing=(0.05,) * 3, origin=(3, 3, 3))
+    mesh = Mesh(np.concatenate([sheet.vertices, ball.vertices]),
+                np.concatenate([sheet.faces, ball.faces + sheet.n_vertices]))
+    rng = np.random.default_rng(seed)
+    n = 20000
+    ragged = 0.4 + 0.1 * np.sin(7 * rng.uniform(0, 1, n))
+    data = np.column_stack([rng.uniform(-0.1, 1.1, n) * ragged, rng.uniform(-0.1, 1.1, n), np.zeros(n)])
+    strays = np.column_stack([rng.uniform(0.7, 1.1, 6), rng.uniform(-0.1, 1.1, 6), np.zeros(6)])
+    data = np.concatenate([data, strays])
+    d = cKDTree(data).query(mesh.vertices)[0]
+    d[sheet.n_vertices:] = np.inf  # the ball: unsupported everywhere, closed, so kept whole
+    for mfa in (0.0, (10 * h) ** 2):
+        got, info = trim_unsupported(mesh, None, 2 * h, distances=d, min_fragment_area=mfa)
+        want = _whole_mesh_trim(mesh, d, 2 * h, mfa)
+        assert info["faces_clipped"] > 0 and info["vertices_split"] == 0
+        assert (info["fragments_removed"] > 0) == (mfa > 0)
+        np.testing.assert_array_equal(got.vertices, want.vertices)
+        np.testing.assert_array_equal(got.faces, want.faces)
+
+
+def test_mesh_kernels_equal_the_numpy_they_replace():
+    from recon._unionfind import label_components
+    from recon.mesh._kernels import face_areas, interior_pairs, label_corner_fans, label_face_pieces
+
+    sheet, _ = _plane_mesh()
+    rng = np.random.default_rng(5)
+    v = sheet.vertices * rng.uniform(0.5, 2.0, 3) + rng.normal(0, 1e-3, sheet.vertices.shape)
+    f = np.ascontiguousarray(sheet.faces[rng.permutation(sheet.n_faces)], dtype=np.int64)
+    want = 0.5 * np.linalg.norm(np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]]), axis=1)
+    np.testing.assert_array_equal(face_areas(v, f), want)  # bit for bit
+    # two pieces: the sheet cut in two by dropping a band of faces
+    cx = v[f].mean(axis=1)[:, 0]
+    f2 = f[np.abs(cx - np.median(cx)) > 0.05]
+    n_v = len(v)
+    want = label_components(n_v, f2.reshape(-1), f2[:, [1, 2, 0]].reshape(-1), np.ones(n_v, dtype=bool))
+    got = label_face_pieces(f2, n_v)
+    assert got[0] == want[0] >= 2
+    np.testing.assert_array_equal(got[1], want[1])
+    h1, h2 = interior_pairs(f2, n_v)
+    nxt = lambda h: h - h % 3 + (h % 3 + 1) % 3  # noqa: E731
+    want = label_components(3 * len(f2), np.concatenate([h1, nxt(h1)]), np.concatenate([nxt(h2), h2]),
+                            np.ones(3 * len(f2), dtype=bool))
+    got = label_corner_fans(h1, h2, len(f2))
+    assert got[0] == want[0]
+    np.testing.assert_array_equal(got[1], want[1])
