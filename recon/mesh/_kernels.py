@@ -225,3 +225,58 @@ def faces_touching(faces, mark):
     for t in range(faces.shape[0]):
         out[t] = mark[faces[t, 0]] or mark[faces[t, 1]] or mark[faces[t, 2]]
     return out
+
+
+@njit(cache=True)
+def adjacency_labels(faces, valid, order, he_edge, count, edges):
+    """The three partitions :func:`recon.mesh.topology.check_mesh` reads off the sorted halfedges,
+    from one walk over the pairs of consecutive halfedges of one edge (their faces are adjacent):
+
+    * faces joined through shared edges (``valid`` faces numbered, the others -1);
+    * a face and its flipped copy as nodes ``f`` and ``f + F``: across an edge of exactly two
+      faces with the same direction ``f`` joins ``flip(g)``, with opposite directions ``g``;
+    * face corners (``3 f + i``) joined across each shared edge to the corner of the same vertex
+      (valid faces' corners numbered, the others -1).
+
+    Each is numbered as ``recon._unionfind.label_components`` numbers it (by the first kept node
+    of each part): the same labels as unions over explicit edge lists.  Returns
+    ``(n_comp, face_comp, flip_labels, n_fans, corner_fan)``.
+    """
+    nf = faces.shape[0]
+    pf = np.arange(nf)
+    po = np.arange(2 * nf)
+    pc = np.arange(3 * nf)
+    for t in range(order.shape[0] - 1):
+        h1 = order[t]
+        h2 = order[t + 1]
+        e = he_edge[h1]
+        if he_edge[h2] != e:
+            continue
+        f1 = h1 // 3
+        f2 = h2 // 3
+        _union(pf, f1, f2)
+        s1 = faces[f1, h1 % 3]
+        s2 = faces[f2, h2 % 3]
+        if count[e] == 2:
+            if s1 == s2:
+                _union(po, f1, f2 + nf)
+                _union(po, f1 + nf, f2)
+            else:
+                _union(po, f1, f2)
+                _union(po, f1 + nf, f2 + nf)
+        n1 = h1 - h1 % 3 + (h1 % 3 + 1) % 3
+        n2 = h2 - h2 % 3 + (h2 % 3 + 1) % 3
+        lo = edges[e, 0]
+        a1 = h1 if s1 == lo else n1
+        b1 = n1 if s1 == lo else h1
+        a2 = h2 if s2 == lo else n2
+        b2 = n2 if s2 == lo else h2
+        _union(pc, a1, a2)
+        _union(pc, b1, b2)
+    n_comp, face_comp = _numbered(pf, valid)
+    _, flip_labels = _numbered(po, np.ones(2 * nf, np.bool_))
+    keep_c = np.empty(3 * nf, np.bool_)
+    for c in range(3 * nf):
+        keep_c[c] = valid[c // 3]
+    n_fans, corner_fan = _numbered(pc, keep_c)
+    return n_comp, face_comp, flip_labels, n_fans, corner_fan

@@ -51,7 +51,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from recon._unionfind import label_components
-from recon.mesh._kernels import edge_table, face_geometry
+from recon.mesh._kernels import adjacency_labels, edge_table, face_geometry
 from recon.errors import InvalidInputError
 from recon.mesh.mesh import Mesh
 
@@ -326,52 +326,22 @@ def check_mesh(mesh: Mesh, *, self_intersections: bool = False) -> TopologyRepor
     nonmanifold = count > 2
     inconsistent = (nfwd > 1) | (count - nfwd > 1)
 
-    # consecutive halfedges of one edge in sorted order: their faces are adjacent.  Temporaries are
-    # dropped as soon as a check is done (a mesh of millions of faces holds ~24 bytes a face each)
+    # consecutive halfedges of one edge in sorted order: their faces are adjacent.  One walk over
+    # them labels the components (faces through shared edges), the orientability (a face and its
+    # flipped copy as two nodes: orientable iff no face ends up with its own flip) and the fans
+    # (corners linked across each shared edge, on both of its endpoints)
     o = et.order
-    same = et.he_edge[o[1:]] == et.he_edge[o[:-1]] if o.size else np.zeros(0, bool)
-    h1, h2 = o[:-1][same], o[1:][same]
-    del same
-    f1, f2 = h1 // 3, h2 // 3
-
-    # components: faces through shared edges
-    n_comp, face_comp = _components(nf, f1, f2, valid)
-
-    # orientability: a face and its flipped copy as two nodes; an edge shared by two faces with the
-    # same direction links f to flip(g), with opposite directions f to g.  Orientable iff no face
-    # ends up in the same component as its own flip.
     src, _dst = halfedge_endpoints(faces)
     del _dst
-    two = count[et.he_edge[h1]] == 2 if h1.size else np.zeros(0, bool)
-    g1, g2 = f1[two], f2[two]
-    del f1, f2
-    flip = (src[h1[two]] == src[h2[two]]).astype(np.int64)
-    del two
-    _, olab = _components(
-        2 * nf,
-        np.concatenate([g1, g1 + nf]),
-        np.concatenate([g2 + flip * nf, g2 + (1 - flip) * nf]),
-    )
-    del g1, g2, flip
+    n_comp, face_comp, olab, n_fans, fan_of_corner = adjacency_labels(faces, valid, o, et.he_edge, count, et.edges)
+    n_comp, n_fans = int(n_comp), int(n_fans)
     comp_orientable = np.ones(n_comp, dtype=bool)
     if nf:
         bad_face = valid & (olab[:nf] == olab[nf:])
         comp_orientable[face_comp[bad_face]] = False
     del olab
     orientable = None if nonmanifold.any() else bool(comp_orientable.all())
-
-    # fans: corners linked across each shared edge, on both of its endpoints
-    nxt = lambda h: 3 * (h // 3) + (h % 3 + 1) % 3  # noqa: E731
-    lo = et.edges[et.he_edge[h1], 0] if h1.size else np.zeros(0, np.int64)
-    at_lo1, at_lo2 = src[h1] == lo, src[h2] == lo
-    del lo
-    n1, n2 = nxt(h1), nxt(h2)
-    corner_a = np.concatenate([np.where(at_lo1, h1, n1), np.where(at_lo1, n1, h1)])
-    corner_b = np.concatenate([np.where(at_lo2, h2, n2), np.where(at_lo2, n2, h2)])
-    del at_lo1, at_lo2, n1, n2, h1, h2
     valid_corner = np.repeat(valid, 3)
-    n_fans, fan_of_corner = _components(3 * nf, corner_a, corner_b, valid_corner)
-    del corner_a, corner_b
     fan_vertex = np.zeros(n_fans, dtype=np.int64)
     fan_comp = np.zeros(n_fans, dtype=np.int64)
     vc = np.flatnonzero(valid_corner)

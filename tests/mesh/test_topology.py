@@ -223,3 +223,42 @@ def test_self_intersections_through_pymeshlab():
 def test_bad_input_is_named(vertices, faces, match):
     with pytest.raises(InvalidInputError, match=match):
         analyze_mesh(Mesh(np.array(vertices, float), np.array(faces)))
+
+
+@pytest.mark.parametrize("name", ["torus", "bowtie", "tetrahedra_touching", "flipped_face", "three_faces_on_edge",
+                                  "duplicated_face", "degenerate_face", "mobius", "open_cone"])
+def test_adjacency_kernel_equals_unions_over_edge_lists(name):
+    """``adjacency_labels`` (one walk over the sorted halfedges) gives the labels of unions over
+    explicit edge lists, as check_mesh built them before: components, orientation, fans."""
+    from recon._unionfind import label_components
+    from recon.mesh._kernels import adjacency_labels
+    from recon.mesh.topology import build_edge_table, collapsed_faces
+
+    m = FIXTURES[name]()
+    rng = np.random.default_rng(0)
+    faces = np.ascontiguousarray(np.asarray(m.faces, dtype=np.int64)[rng.permutation(m.n_faces)])
+    nf = len(faces)
+    valid = ~collapsed_faces(faces)
+    et = build_edge_table(faces, m.n_vertices, valid)
+    o = et.order
+    same = et.he_edge[o[1:]] == et.he_edge[o[:-1]]
+    h1, h2 = o[:-1][same], o[1:][same]
+    f1, f2 = h1 // 3, h2 // 3
+    src = faces.reshape(-1)
+    want_comp = label_components(nf, f1, f2, valid)
+    two = et.count[et.he_edge[h1]] == 2
+    g1, g2 = f1[two], f2[two]
+    flip = (src[h1[two]] == src[h2[two]]).astype(np.int64)
+    want_flip = label_components(2 * nf, np.concatenate([g1, g1 + nf]),
+                                 np.concatenate([g2 + flip * nf, g2 + (1 - flip) * nf]), np.ones(2 * nf, bool))
+    nxt = lambda h: 3 * (h // 3) + (h % 3 + 1) % 3  # noqa: E731
+    lo = et.edges[et.he_edge[h1], 0]
+    at1, at2 = src[h1] == lo, src[h2] == lo
+    n1, n2 = nxt(h1), nxt(h2)
+    want_fan = label_components(3 * nf, np.concatenate([np.where(at1, h1, n1), np.where(at1, n1, h1)]),
+                                np.concatenate([np.where(at2, h2, n2), np.where(at2, n2, h2)]), np.repeat(valid, 3))
+    n_comp, comp, flips, n_fans, fans = adjacency_labels(faces, valid, o, et.he_edge, et.count, et.edges)
+    assert n_comp == want_comp[0] and n_fans == want_fan[0]
+    np.testing.assert_array_equal(comp, want_comp[1])
+    np.testing.assert_array_equal(flips, want_flip[1])
+    np.testing.assert_array_equal(fans, want_fan[1])
