@@ -282,7 +282,9 @@ def _faces_near(points: np.ndarray, mesh: Mesh, origin, h: float) -> Mesh:
     steps = np.arange(-2, 3)
     offsets = np.stack(np.meshgrid(steps, steps, steps, indexing="ij"), axis=-1).reshape(-1, 3)
     near = np.unique(np.concatenate([key(pc + d) for d in offsets]))
-    kept = f[np.isin(key(vc), near)[f[:, 0]]]
+    first = key(vc[f[:, 0]])
+    pos = np.minimum(np.searchsorted(near, first), len(near) - 1)
+    kept = f[near[pos] == first]
     used, inverse = np.unique(kept.reshape(-1), return_inverse=True)
     return Mesh(v[used], inverse.reshape(-1, 3))
 

@@ -172,26 +172,26 @@ def local_distance(points, mesh: Mesh, bound, *, tree=None, longest_edge=None) -
         edges = v[f] - v[f[:, [1, 2, 0]]]
         longest = float(np.sqrt(np.einsum("ijk,ijk->ij", edges, edges).max())) if len(f) else 0.0
     near = (tree if tree is not None else cKDTree(v)).query_ball_point(pts, bound + longest * (1 + 1e-9) + 1e-12)
-    # faces incident to each near vertex, as CSR over the candidate faces only (those touching one)
+    # faces incident to each near vertex, as CSR over the candidate faces only (those touching one);
+    # then every (point, face) pair once, all in numpy (no loop over the points)
+    counts = np.fromiter((len(vs) for vs in near), dtype=np.int64, count=len(near))
+    pv = np.fromiter((x for vs in near for x in vs), dtype=np.int64, count=int(counts.sum()))
+    pp = np.repeat(np.arange(len(pts), dtype=np.int64), counts)
     mark = np.zeros(len(v), dtype=bool)
-    for vs in near:
-        mark[vs] = True
+    mark[pv] = True
     cand = np.flatnonzero(mark[f].any(axis=1))
     corner_vertex = f[cand].reshape(-1)
     order = np.argsort(corner_vertex, kind="stable")
     sorted_vertex = corner_vertex[order]
-    pi, fi = [], []
-    for i, vs in enumerate(near):
-        if not vs:
-            continue
-        vs = np.asarray(vs)
-        lo, hi = np.searchsorted(sorted_vertex, vs), np.searchsorted(sorted_vertex, vs, side="right")
-        faces_i = np.unique(np.concatenate([order[a:b] for a, b in zip(lo, hi)]) // 3)
-        pi.append(np.full(len(faces_i), i))
-        fi.append(cand[faces_i])
+    lo, hi = np.searchsorted(sorted_vertex, pv), np.searchsorted(sorted_vertex, pv, side="right")
+    n_each = hi - lo
+    pair_point = np.repeat(pp, n_each)
+    first = np.repeat(lo - np.concatenate([[0], np.cumsum(n_each)[:-1]]), n_each) if len(n_each) else n_each
+    pair_face = cand[order[np.arange(len(pair_point)) + first] // 3]
+    key = np.unique(pair_point * max(len(f), 1) + pair_face)
+    pi, fi = key // max(len(f), 1), key % max(len(f), 1)
     out = np.full(len(pts), np.inf)
-    if pi:
-        pi, fi = np.concatenate(pi), np.concatenate(fi)
+    if len(pi):
         d = _point_triangle_distance(pts[pi], v[f[fi, 0]], v[f[fi, 1]], v[f[fi, 2]])
         np.minimum.at(out, pi, d)
     return out
