@@ -280,3 +280,20 @@ def adjacency_labels(faces, valid, order, he_edge, count, edges):
         keep_c[c] = valid[c // 3]
     n_fans, corner_fan = _numbered(pc, keep_c)
     return n_comp, face_comp, flip_labels, n_fans, corner_fan
+
+
+@njit(cache=True)
+def longest_edge_squared(v, f):
+    """The largest squared length of a triangle edge ``(0, 1)``, ``(1, 2)``, ``(2, 0)`` (0 for no faces)."""
+    best = 0.0
+    for t in range(f.shape[0]):
+        for i in range(3):
+            a = f[t, i]
+            b = f[t, (i + 1) % 3]
+            dx = v[a, 0] - v[b, 0]
+            dy = v[a, 1] - v[b, 1]
+            dz = v[a, 2] - v[b, 2]
+            d = dx * dx + dy * dy + dz * dz
+            if d > best:
+                best = d
+    return best

@@ -12,7 +12,7 @@ import math
 import numpy as np
 
 from recon.mesh._kernels import face_areas as _face_areas
-from recon.mesh._kernels import triangle_area_sum
+from recon.mesh._kernels import longest_edge_squared, triangle_area_sum
 from recon.mesh.mesh import Mesh
 from recon.mesh.topology import build_edge_table, collapsed_faces, validate_mesh
 
@@ -58,12 +58,8 @@ def longest_edge(mesh: Mesh) -> float:
     faces = np.asarray(mesh.faces)
     if not len(faces):
         return 0.0
-    v = np.asarray(mesh.vertices, dtype=np.float64)
-    longest = 0.0
-    for a, b in ((0, 1), (1, 2), (2, 0)):
-        d = v[faces[:, a]] - v[faces[:, b]]
-        longest = max(longest, float(np.einsum("ij,ij->i", d, d).max()))
-    return math.sqrt(longest)
+    v = np.ascontiguousarray(mesh.vertices, dtype=np.float64)
+    return math.sqrt(longest_edge_squared(v, np.ascontiguousarray(faces, dtype=np.int64)))
 
 
 def surface_area(mesh: Mesh) -> float:

@@ -66,3 +66,18 @@ def test_aspect_ratio():
     assert q[2] == pytest.approx((2**0.5 / 2) / (2 - 2**0.5))
     s = mesh_statistics(Mesh(v, np.array([[0, 1, 2], [0, 1, 3]])))
     assert s["aspect_ratio"]["flat"] == 1 and s["aspect_ratio"]["max"] == pytest.approx(1.0)
+
+
+def test_longest_edge_kernel_equals_numpy():
+    from recon.mesh import Mesh
+    from recon.mesh.stats import longest_edge
+
+    rng = np.random.default_rng(0)
+    v = rng.normal(size=(5000, 3)) * np.array([1.0, 1e-3, 1e3])
+    f = rng.integers(0, len(v), size=(20000, 3))
+    want = 0.0
+    for a, b in ((0, 1), (1, 2), (2, 0)):
+        d = v[f[:, a]] - v[f[:, b]]
+        want = max(want, float(np.einsum("ij,ij->i", d, d).max()))
+    assert longest_edge(Mesh(v, f)) == np.sqrt(want)
+    assert longest_edge(Mesh(v, np.zeros((0, 3), np.int64))) == 0.0
