@@ -297,3 +297,24 @@ def longest_edge_squared(v, f):
             if d > best:
                 best = d
     return best
+
+
+@njit(cache=True)
+def compact_faces(faces, n_vertices):
+    """``(used, faces')``: the vertices ``faces`` (F, 3) use, and the faces renumbered onto them in
+    their order (vertex ``v`` becomes the number of used vertices before it)."""
+    used = np.zeros(n_vertices, np.bool_)
+    for t in range(faces.shape[0]):
+        for i in range(3):
+            used[faces[t, i]] = True
+    remap = np.empty(n_vertices, np.int64)
+    c = 0
+    for v in range(n_vertices):
+        remap[v] = c
+        if used[v]:
+            c += 1
+    out = np.empty_like(faces)
+    for t in range(faces.shape[0]):
+        for i in range(3):
+            out[t, i] = remap[faces[t, i]]
+    return used, out

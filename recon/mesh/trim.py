@@ -21,7 +21,8 @@ from __future__ import annotations
 
 import numpy as np
 from recon._unionfind import label_components
-from recon.mesh._kernels import faces_touching, interior_pairs, label_corner_fans, label_face_pieces
+from recon.mesh._kernels import (compact_faces, faces_touching, interior_pairs, label_corner_fans,
+                                 label_face_pieces)
 from recon.mesh.mesh import Mesh
 from recon.mesh.stats import face_areas
 
@@ -139,11 +140,8 @@ def _face_pieces(faces, n_vertices) -> np.ndarray:
 
 def _without_faces(vertices, faces, drop) -> Mesh:
     """The mesh without the faces ``drop`` (bool) and the vertices only they used."""
-    kept = faces[~drop]
-    used = np.zeros(len(vertices), dtype=bool)
-    used[kept.reshape(-1)] = True
-    remap = np.cumsum(used) - 1
-    return Mesh(np.asarray(vertices)[used], remap[kept])
+    used, kept = compact_faces(np.ascontiguousarray(faces[~drop], dtype=np.int64), len(vertices))
+    return Mesh(np.asarray(vertices)[used], kept)
 
 
 def trim_unsupported(mesh: Mesh, points: np.ndarray, radius: float, *,
@@ -242,9 +240,11 @@ def trim_unsupported(mesh: Mesh, points: np.ndarray, radius: float, *,
         # the cut edges are (f0, f1) and (f2, f0); one new vertex per distinct edge
         e01 = np.sort(f[:, [0, 1]], axis=1)
         e20 = np.sort(f[:, [2, 0]], axis=1)
-        keys, inv = np.unique(np.concatenate([e01, e20]), axis=0, return_inverse=True)
+        # one int64 key per edge (lo * V + hi, V < 2**31): the order of the (lo, hi) pairs
+        pair = np.concatenate([e01, e20])
+        keys, inv = np.unique(pair[:, 0] * np.int64(n_v) + pair[:, 1], return_inverse=True)
         inv = inv.reshape(-1)
-        lo, hi = keys[:, 0], keys[:, 1]
+        lo, hi = keys // n_v, keys % n_v
         p_out = np.where(flap[lo], lo, hi)
         p_in = np.where(flap[lo], hi, lo)
         t = excess[p_out] / (excess[p_out] - excess[p_in])  # excess[p_in] <= 0 < excess[p_out]
@@ -261,10 +261,8 @@ def trim_unsupported(mesh: Mesh, points: np.ndarray, radius: float, *,
         pieces.append(np.column_stack([f[r, 0], x01[r], x20[r]]))
     kept = np.concatenate(pieces)
     all_vertices = np.concatenate([vertices, new_vertices])
-    used = np.zeros(len(all_vertices), dtype=bool)
-    used[kept.reshape(-1)] = True
-    remap = np.cumsum(used) - 1
-    trimmed = Mesh(all_vertices[used], remap[kept])
+    used, kept = compact_faces(np.ascontiguousarray(kept, dtype=np.int64), len(all_vertices))
+    trimmed = Mesh(all_vertices[used], kept)
     # the trimmed mesh's halfedge pairs serve the split and, when it changes nothing, the fragments
     pairs = _interior_pairs(trimmed.faces, trimmed.n_vertices)
     trimmed, n_split = _split_fans(trimmed, pairs)
