@@ -228,7 +228,7 @@ def faces_touching(faces, mark):
 
 
 @njit(cache=True)
-def adjacency_labels(faces, valid, order, he_edge, count, edges):
+def adjacency_labels(faces, valid, order, he_edge, count, edges, flips):
     """The three partitions :func:`recon.mesh.topology.check_mesh` reads off the sorted halfedges,
     from one walk over the pairs of consecutive halfedges of one edge (their faces are adjacent):
 
@@ -240,11 +240,13 @@ def adjacency_labels(faces, valid, order, he_edge, count, edges):
 
     Each is numbered as ``recon._unionfind.label_components`` numbers it (by the first kept node
     of each part): the same labels as unions over explicit edge lists.  Returns
-    ``(n_comp, face_comp, flip_labels, n_fans, corner_fan)``.
+    ``(n_comp, face_comp, flip_labels, n_fans, corner_fan)``; ``flip_labels`` is empty unless
+    ``flips`` (the caller skips it where every edge of two faces has them in opposite directions:
+    then no face meets its own flip, and each component is orientable as it stands).
     """
     nf = faces.shape[0]
     pf = np.arange(nf)
-    po = np.arange(2 * nf)
+    po = np.arange(2 * nf if flips else 0)
     pc = np.arange(3 * nf)
     for t in range(order.shape[0] - 1):
         h1 = order[t]
@@ -257,7 +259,7 @@ def adjacency_labels(faces, valid, order, he_edge, count, edges):
         _union(pf, f1, f2)
         s1 = faces[f1, h1 % 3]
         s2 = faces[f2, h2 % 3]
-        if count[e] == 2:
+        if flips and count[e] == 2:
             if s1 == s2:
                 _union(po, f1, f2 + nf)
                 _union(po, f1 + nf, f2)
@@ -274,7 +276,7 @@ def adjacency_labels(faces, valid, order, he_edge, count, edges):
         _union(pc, a1, a2)
         _union(pc, b1, b2)
     n_comp, face_comp = _numbered(pf, valid)
-    _, flip_labels = _numbered(po, np.ones(2 * nf, np.bool_))
+    _, flip_labels = _numbered(po, np.ones(po.shape[0], np.bool_))
     keep_c = np.empty(3 * nf, np.bool_)
     for c in range(3 * nf):
         keep_c[c] = valid[c // 3]

@@ -333,10 +333,12 @@ def check_mesh(mesh: Mesh, *, self_intersections: bool = False) -> TopologyRepor
     o = et.order
     src, _dst = halfedge_endpoints(faces)
     del _dst
-    n_comp, face_comp, olab, n_fans, fan_of_corner = adjacency_labels(faces, valid, o, et.he_edge, count, et.edges)
+    flips = bool(inconsistent[count == 2].any())  # else each component is oriented as it stands
+    n_comp, face_comp, olab, n_fans, fan_of_corner = adjacency_labels(faces, valid, o, et.he_edge, count, et.edges,
+                                                                       flips)
     n_comp, n_fans = int(n_comp), int(n_fans)
     comp_orientable = np.ones(n_comp, dtype=bool)
-    if nf:
+    if nf and flips:
         bad_face = valid & (olab[:nf] == olab[nf:])
         comp_orientable[face_comp[bad_face]] = False
     del olab

@@ -257,8 +257,14 @@ def test_adjacency_kernel_equals_unions_over_edge_lists(name):
     n1, n2 = nxt(h1), nxt(h2)
     want_fan = label_components(3 * nf, np.concatenate([np.where(at1, h1, n1), np.where(at1, n1, h1)]),
                                 np.concatenate([np.where(at2, h2, n2), np.where(at2, n2, h2)]), np.repeat(valid, 3))
-    n_comp, comp, flips, n_fans, fans = adjacency_labels(faces, valid, o, et.he_edge, et.count, et.edges)
+    n_comp, comp, flips, n_fans, fans = adjacency_labels(faces, valid, o, et.he_edge, et.count, et.edges, True)
     assert n_comp == want_comp[0] and n_fans == want_fan[0]
     np.testing.assert_array_equal(comp, want_comp[1])
     np.testing.assert_array_equal(flips, want_flip[1])
     np.testing.assert_array_equal(fans, want_fan[1])
+    # without the orientation walk (check_mesh skips it when every two-face edge is consistent),
+    # the other two partitions are the same
+    again = adjacency_labels(faces, valid, o, et.he_edge, et.count, et.edges, False)
+    assert again[0] == n_comp and again[3] == n_fans and again[2].shape == (0,)
+    np.testing.assert_array_equal(again[1], comp)
+    np.testing.assert_array_equal(again[4], fans)
