@@ -71,6 +71,61 @@ def test_tiled_equals_untiled_with_viewpoints(pcd_scan, untiled, tiles):
     assert res.report["mesh"]["trim"] == untiled["viewpoint"].report["mesh"]["trim"]
 
 
+def _canonical(mesh):
+    """Vertices sorted by their bits, faces renumbered onto them, each rotated to start at its
+    smallest index (orientation kept), sorted: two meshes are the same up to order iff equal."""
+    v, f = np.asarray(mesh.vertices), np.asarray(mesh.faces)
+    order = np.lexsort(v.view(np.uint64).T[::-1])
+    rank = np.empty_like(order)
+    rank[order] = np.arange(len(order))
+    g = rank[f]
+    g = np.take_along_axis(g, (np.argmin(g, axis=1)[:, None] + np.arange(3)) % 3, axis=1)
+    return v[order].view(np.uint64), g[np.lexsort(g.T[::-1])]
+
+
+@pytest.mark.parametrize("source,tiles,box", [("xyz_torus", "2x2x1", None), ("xyz_torus", "1x1x1", 20_000),
+                                              ("pcd_scan", "2x1x1", 8_000)])
+def test_tiled_octree_equals_untiled_octree_up_to_order(request, monkeypatch, source, tiles, box):
+    """An octree configuration runs tiled: each field tile evaluates its box densely (the octree's
+    values bit for bit), boxes cut small enough (``OCTREE_BOX_POINTS``, here forced small: 8 to 64
+    field tiles); the same vertices bit for bit and the same triangles as the untiled octree run,
+    in the dense grid's order instead of the octree's."""
+    import recon.jobs.tiles as tiles_mod
+
+    path = request.getfixturevalue(source)
+    cfg = CFG.replace(grid={"kind": "octree", "resolution": 64})
+    want = reconstruct(path, None, config=cfg)
+    if box:
+        monkeypatch.setattr(tiles_mod, "OCTREE_BOX_POINTS", box)
+    got = reconstruct_tiled(path, None, config=cfg, tiles=tiles, scheduler=None)
+    if box:
+        assert np.prod(got.report["tiled"]["tiles"]) >= 8
+    assert got.report["grid"]["kind"] == "octree" and got.report["grid"]["depth"] == want.report["grid"]["depth"] == 6
+    for key in ("origin", "voxel_size", "shape", "spacing", "band"):
+        assert got.report["grid"][key] == want.report["grid"][key], key
+    for a, b in zip(_canonical(got.mesh), _canonical(want.mesh)):
+        assert a.shape == b.shape and np.array_equal(a, b)
+    assert got.report["mesh"]["trim"] == want.report["mesh"]["trim"]
+    t_got, t_want = dict(got.report["topology"]), dict(want.report["topology"])
+    # the volume is summed in the other order, and the located examples are indices in it
+    assert t_got.pop("signed_volume") == pytest.approx(t_want.pop("signed_volume"), rel=1e-12)
+    t_got.pop("where"), t_want.pop("where")
+    assert t_got == t_want
+
+
+def test_bounded_splits_keep_every_box_small():
+    from recon.jobs.tiles import bounded_splits
+
+    shape = (1025, 700, 300)
+    cuts = bounded_splits([[], [350], []], shape, 1 << 25)
+    assert 350 in cuts[1]
+    for c, n in zip(cuts, shape):
+        assert c == sorted(set(c)) and all(1 <= x <= n - 2 for x in c)
+    longest = [max(b - a for a, b in zip([0, *c], [*c, n])) for c, n in zip(cuts, shape)]
+    assert np.prod([x + 5 for x in longest]) <= 1 << 25
+    assert bounded_splits([[10], [], []], (40, 30, 20), 1 << 25) == [[10], [], []]  # small already
+
+
 def test_tiled_dask_worker_killed_same_mesh_then_rerun_does_nothing(xyz_torus, untiled, tmp_path, monkeypatch):
     """test_regression_tiled_worker_killed_mid_run: a SIGKILLed worker costs its tile's retry only."""
     marker = tmp_path / "killed"
@@ -113,8 +168,6 @@ def test_regression_tiled_corrupt_laz_chunk_names_file_writes_nothing(tmp_path):
 def test_tiled_refuses_what_it_cannot_do_exactly(xyz_torus, tmp_path):
     with pytest.raises(InvalidInputError, match="close_holes"):
         reconstruct_tiled(xyz_torus, None, config=CFG.replace(sdf={"close_holes": True}), scheduler=None)
-    with pytest.raises(InvalidInputError, match="octree"):
-        reconstruct_tiled(xyz_torus, None, config=CFG.replace(grid={"kind": "octree"}), scheduler=None)
     for bad in ("0", "2x2", "axbxc", "-1", "2x2x0"):
         with pytest.raises(InvalidInputError):
             parse_tiles(bad)
@@ -162,8 +215,7 @@ def test_batch_tiles_gives_the_untiled_mesh_and_a_rerun_skips(xyz_torus, pcd_sca
     assert not list((tmp_path / "out").glob("*.tiles*")), "a tile stage folder was left behind"
 
 
-@pytest.mark.parametrize("extra, says", [(["--tiles", "2x2"], "AxBxC"), (["--tiles", "2", "--close-holes"], "close_holes"),
-                                         (["--tiles", "2", "--grid", "octree"], "octree")])
+@pytest.mark.parametrize("extra, says", [(["--tiles", "2x2"], "AxBxC"), (["--tiles", "2", "--close-holes"], "close_holes")])
 def test_cli_batch_tiles_refused_before_work(xyz_torus, tmp_path, capsys, extra, says):
     from cli.main import main
 

@@ -36,6 +36,11 @@ every tile works on the *global* lattice and every figure a value depends on is 
 6. *Stitch* (this process): vertices by edge in marching cubes' own order, faces by cell; then
    trim and the topology report on the stitched mesh, and the mesh and report written as one set.
 
+An octree configuration (``grid.kind: octree``) runs the same way on the dense lattice at
+``2**depth``, whose values the octree holds bit for bit (:mod:`recon.sdf.octree`), with the field
+tiles cut so that no box exceeds :data:`OCTREE_BOX_POINTS`: the untiled octree run's mesh, up to
+the order of its vertices and faces.
+
 Memory: each task holds its tile's points, margin and field; this process holds the stitched
 mesh (about 800 B per face with the trim's and the topology's working arrays, measured) and,
 without viewpoints, the normals and kNN graph of the whole cloud for the propagation (~140 B per
@@ -70,6 +75,9 @@ AUTO_MIN_TILE_POINTS = 100_000
 """``tiles="auto"``: two tiles per worker where every tile still gets this many points."""
 CHUNK_POINTS = 1 << 20
 """Points per chunk of the streaming passes."""
+OCTREE_BOX_POINTS = 1 << 25
+"""An octree configuration's field tiles are cut so that no tile's box (its owned grid points and
+margin, evaluated densely) exceeds about this many grid points (128 MiB of float32 values)."""
 _HIST_BINS = 4096
 _LAS_SUFFIXES = (".las", ".laz")
 
@@ -101,8 +109,6 @@ def parse_tiles(spec) -> str | tuple[int, int, int] | int:
 
 def check_tiled_config(cfg: PipelineConfig) -> None:
     """Refuse, with one line, the settings a tiled run does not support (yet)."""
-    if cfg.grid.kind != "regular":
-        raise InvalidInputError("tiled runs use the regular grid (grid.kind 'octree' is not tiled yet)")
     if cfg.sdf.close_holes:
         raise InvalidInputError("sdf.close_holes is not available with --tiles yet (hole closing is a global "
                                 "re-evaluation); run without --tiles or without --close-holes")
@@ -143,6 +149,22 @@ def tile_dims(spec, n_points: int, extent, workers: int = 1) -> tuple[int, int, 
 
 def _axis_tile(x: np.ndarray, splits: np.ndarray) -> np.ndarray:
     return np.searchsorted(splits, x, side="right")
+
+
+def bounded_splits(cell_splits, shape, max_points: int) -> list[list[int]]:
+    """``cell_splits`` (per axis, increasing cell indices in ``[1, shape - 2]``) with more splits, so
+    that every tile's box of grid points, with its margin of five layers, holds at most about
+    ``max_points``: the longest piece of the longest-piece axis halved until it does (or every
+    piece is a few cells long)."""
+    cuts = [[0, *c, int(n) - 1] for c, n in zip(cell_splits, shape)]
+    while True:
+        longest = [max(b - a for a, b in zip(c[:-1], c[1:])) for c in cuts]
+        if math.prod(x + 6 for x in longest) <= max_points or max(longest) <= 8:
+            return [c[1:-1] for c in cuts]
+        a = int(np.argmax(longest))
+        c = cuts[a]
+        i = max(range(len(c) - 1), key=lambda j: c[j + 1] - c[j])
+        c.insert(i + 1, (c[i] + c[i + 1]) // 2)
 
 
 def tile_of(points: np.ndarray, splits) -> np.ndarray:
@@ -1357,13 +1379,23 @@ def _run(path, out, cfg, spec, scheduler, jobs, retries, say, root, key, t0):
                 _orient_globally(stage, sp, n, glo, ghi, cfg, normals_info)
         g = cfg.grid
         s = cfg.sdf
+        octree = g.kind == "octree"
+        if octree:  # the octree's field is the dense grid's at 2**depth, bit for bit (recon.sdf.octree)
+            from recon.pipeline import octree_depth
+
+            depth = octree_depth(g)
+            resolution, voxel_size = 2**depth, None
+        else:
+            resolution, voxel_size = (None if g.voxel_size else g.resolution), g.voxel_size
         origin, h, shape, bw, padding = fit_band(
-            np.array([glo, ghi]), spacing, resolution=None if g.voxel_size else g.resolution,
-            voxel_size=g.voxel_size, band=s.band, band_factor=2.5, band_voxels=2.0)
+            np.array([glo, ghi]), spacing, resolution=resolution, voxel_size=voxel_size, band=s.band,
+            band_factor=2.5, band_voxels=2.0)
         cell_splits = []
         for a in range(3):
             cs = sorted({int(np.clip(np.rint((x - origin[a]) / h), 1, shape[a] - 2)) for x in stage.splits[a]})
             cell_splits.append(cs)
+        if octree:  # a tile evaluates its box densely: boxes small enough whatever the depth
+            cell_splits = bounded_splits(cell_splits, shape, OCTREE_BOX_POINTS)
         stage.meta["global"].update(origin=origin.tolist(), h=float(h), shape=[int(x) for x in shape],
                                     band=float(bw), spacing=float(spacing), cell_splits=cell_splits,
                                     r_tiles=[float(s_["r_max"]) for s_ in sp])
@@ -1412,7 +1444,10 @@ def _run(path, out, cfg, spec, scheduler, jobs, retries, say, root, key, t0):
                   + clean_info["far_outliers"], "non_finite_on_read": int(read_info.get("non_finite_dropped", 0)),
                   "clean": clean_info},
         "normals": normals_info,
-        "grid": {"kind": "regular", "resolution": int(max(shape) - 1), "shape": [int(x) for x in shape],
+        "grid": {"kind": "octree" if octree else "regular", "resolution": int(max(shape) - 1),
+                 **({"depth": int(depth), "tiled_field": "each tile's box evaluated densely: the octree's "
+                     "values bit for bit, the same mesh (tests/test_tiles.py)"} if octree else {}),
+                 "shape": [int(x) for x in shape],
                  "voxel_size": float(h), "origin": [float(x) for x in origin],
                  "points_evaluated": int(sum(int(f["n_band"]) for f in fi)), "method": s.method,
                  "spacing": float(spacing), "band": float(bw), "padding": int(padding), "k": int(s.k),
