@@ -1,13 +1,15 @@
 """Tiled reconstruction (recon.jobs.tiles): exactness against the untiled run, Dask workers, a large input.
 
-    .venv/bin/python benchmarks/bench_tiles.py --case exact [--resolution 256] [--tiles 2x2x1,4x4x2]
+    .venv/bin/python benchmarks/bench_tiles.py --case exact [--resolution 256] [--tiles 2x2x1,4x4x2] [--grid octree]
     .venv/bin/python benchmarks/bench_tiles.py --case workers [--points 2000000] [--tiles auto] [--repeat 3]
     .venv/bin/python benchmarks/bench_tiles.py --case big [--points 10000000] [--voxel-size 30]
 
 * exact: the untiled run and the tiled runs (tasks in this process) on the three Stanford scans
   aligned by ``bun3.conf`` (viewpoint orientation), ~360k points sampled on ``bun_zipper_res2``
   with 0.1 mm noise (no viewpoint: propagation), and the shared LAS (no viewpoint); "exact" means
-  the same vertex array bit for bit and the same faces in the same order.
+  the same vertex array bit for bit and the same faces in the same order; with ``--grid octree``
+  both runs use the octree configuration and "exact" is the same vertices bit for bit and the same
+  triangles, up to order (the untiled octree lists them in its own order).
 * workers: a generated terrain, the shared LAS repeated over a K x K area with offsets and 0.1-unit
   noise (written as LAS): the untiled pipeline, the tiled run with its tasks in this process, then
   on a Dask LocalCluster of 1 worker and of 2 workers (``--tiles auto`` tiles by the workers), rounds interleaved; the three meshes must
@@ -43,11 +45,25 @@ def _same(a, b) -> bool:
             and np.array_equal(np.asarray(a.faces), np.asarray(b.faces)))
 
 
-def _config(resolution=None, voxel_size=None):
+def _same_up_to_order(a, b) -> bool:
+    """The same vertices bit for bit and the same triangles (orientation kept), in any order."""
+    def canonical(m):
+        v, f = np.asarray(m.vertices), np.asarray(m.faces)
+        order = np.lexsort(v.view(np.uint64).T[::-1])
+        rank = np.empty_like(order)
+        rank[order] = np.arange(len(order))
+        g = rank[f]
+        g = np.take_along_axis(g, (np.argmin(g, axis=1)[:, None] + np.arange(3)) % 3, axis=1)
+        return v[order].view(np.uint64), g[np.lexsort(g.T[::-1])]
+
+    return all(x.shape == y.shape and np.array_equal(x, y) for x, y in zip(canonical(a), canonical(b)))
+
+
+def _config(resolution=None, voxel_size=None, kind="regular"):
     from recon.config import PipelineConfig
 
     grid = {"voxel_size": voxel_size} if voxel_size else {"resolution": resolution}
-    return PipelineConfig().replace(source="bench", validation={"compare_skimage": False}, grid=grid)
+    return PipelineConfig().replace(source="bench", validation={"compare_skimage": False}, grid={**grid, "kind": kind})
 
 
 def exact_case(args, tmp: Path) -> list[dict]:
@@ -63,7 +79,9 @@ def exact_case(args, tmp: Path) -> list[dict]:
     cases = [("bunny bun3.conf (viewpoints)", DATA / "stanford_bunny" / "scans" / "bun3.conf"),
              ("bunny-dense 360k (no viewpoint)", dense),
              ("autzen-thin.las (no viewpoint)", DATA / "las" / "autzen-thin.las")]
-    cfg = _config(args.resolution)
+    cfg = _config(args.resolution, kind=args.grid)
+    # the octree's untiled mesh is in its own order; the tiled one in the dense grid's
+    same = _same if args.grid == "regular" else _same_up_to_order
     rows = []
     for name, path in cases:
         t = time.perf_counter()
@@ -73,7 +91,7 @@ def exact_case(args, tmp: Path) -> list[dict]:
             t = time.perf_counter()
             res = reconstruct_tiled(path, None, config=cfg, tiles=tiles, scheduler=None)
             rows.append({"case": name, "points": base.report["input"]["points_used"], "tiles": tiles,
-                         "faces": res.mesh.n_faces, "exact": _same(base.mesh, res.mesh),
+                         "grid": args.grid, "faces": res.mesh.n_faces, "exact": same(base.mesh, res.mesh),
                          "untiled_s": round(t_base, 1), "tiled_s": round(time.perf_counter() - t, 1),
                          "orientation": res.report["normals"]["method"]})
             print(json.dumps(rows[-1]), flush=True)
@@ -190,6 +208,8 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--case", choices=("exact", "workers", "big"), default="exact")
     ap.add_argument("--resolution", type=int, default=256)
+    ap.add_argument("--grid", choices=("regular", "octree"), default="regular",
+                    help="exact case: the grid of both runs (octree: compared up to order)")
     ap.add_argument("--tiles", default=None)
     ap.add_argument("--points", type=int, default=2_000_000)
     ap.add_argument("--voxel-size", type=float, default=30.0)

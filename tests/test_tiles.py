@@ -18,11 +18,19 @@ from recon.jobs.tiles import parse_tiles, reconstruct_tiled, stage_folder
 CFG = PipelineConfig().replace(source="test", validation={"compare_skimage": False}, grid={"resolution": 48})
 
 
-def _same_mesh(a, b):
+def _same_mesh(a, b, attributes=True):
     va, vb = np.asarray(a.vertices), np.asarray(b.vertices)
     assert va.shape == vb.shape
     assert np.array_equal(va.view(np.uint64), vb.view(np.uint64)), "vertex positions differ in some bit"
     assert np.array_equal(np.asarray(a.faces), np.asarray(b.faces))
+    if not attributes:
+        return
+    # the vertex attributes too (normals from the field gradient, sample distance and density)
+    attrs_a, attrs_b = a.vertex_attributes or {}, b.vertex_attributes or {}
+    assert sorted(attrs_a) == sorted(attrs_b)
+    for name in attrs_a:
+        x, y = np.asarray(attrs_a[name]), np.asarray(attrs_b[name])
+        assert x.shape == y.shape and np.array_equal(x.view(np.uint32), y.view(np.uint32)), name
 
 
 @pytest.fixture(scope="module")
@@ -61,6 +69,7 @@ def test_tiled_equals_untiled_without_viewpoints(xyz_torus, untiled, tiles):
                 "outside_regions", "open_regions", "sign_resolved", "fill_dropped", "points_evaluated"):
         assert res.report["grid"][key] == untiled["mst"].report["grid"][key], key
     assert res.report["topology"] == untiled["mst"].report["topology"]
+    assert res.report["mesh"]["attributes"] == untiled["mst"].report["mesh"]["attributes"]
 
 
 @pytest.mark.parametrize("tiles", ["2x1x1", "2x2x2"])
@@ -69,6 +78,8 @@ def test_tiled_equals_untiled_with_viewpoints(pcd_scan, untiled, tiles):
     assert res.report["normals"]["method"] == "viewpoint"
     _same_mesh(untiled["viewpoint"].mesh, res.mesh)
     assert res.report["mesh"]["trim"] == untiled["viewpoint"].report["mesh"]["trim"]
+    assert res.report["mesh"]["trim"]["faces_clipped"] > 0  # the trim's new vertices got attributes too
+    assert res.report["mesh"]["attributes"] == untiled["viewpoint"].report["mesh"]["attributes"]
 
 
 def _canonical(mesh):
@@ -207,7 +218,8 @@ def test_batch_tiles_gives_the_untiled_mesh_and_a_rerun_skips(xyz_torus, pcd_sca
     for row, which in zip(res["scans"], ("mst", "viewpoint")):
         report = json.loads(open(row["report"], encoding="utf-8").read())
         assert report["tiled"]["tiles"] == [2, 2, 1]
-        _same_mesh(untiled[which].mesh, read_mesh(row["output"]))
+        _same_mesh(untiled[which].mesh, read_mesh(row["output"]), attributes=False)  # (read_mesh: positions, faces)
+        assert report["mesh"]["attributes"] == untiled[which].report["mesh"]["attributes"]
     again = run_batch([xyz_torus, pcd_scan], tmp_path / "out", config=cfg, tiles="2x2x1")
     assert [r["status"] for r in again["scans"]] == ["skipped", "skipped"]
     other = run_batch([xyz_torus], tmp_path / "out", config=cfg, tiles="1x1x2")

@@ -221,7 +221,8 @@ def iter_chunks(path: str, cfg: PipelineConfig, chunk_points: int = CHUNK_POINTS
             raise ReconIOError(f"{path}: cannot read LAS/LAZ (laspy: {type(exc).__name__})") from None
         with fh:
             n = int(fh.header.point_count)
-            yield ("las", n, None, False, {"format": "las"})
+            rgb = "red" in set(fh.header.point_format.dimension_names)
+            yield ("las", n, None, False, {"format": "las", "has_colors": bool(rgb)})
             start = 0
             it = fh.chunk_iterator(chunk_points)
             while start < n:
@@ -252,7 +253,8 @@ def iter_chunks(path: str, cfg: PipelineConfig, chunk_points: int = CHUNK_POINTS
     n = cloud.n_points
     yield (cloud.info.get("format"), n, kind, cloud.normals is not None,
            {"format": cloud.info.get("format"), "points_read": int(cloud.info.get("points_read", n)),
-            "non_finite_dropped": int(cloud.info.get("non_finite_dropped", 0))})
+            "non_finite_dropped": int(cloud.info.get("non_finite_dropped", 0)),
+            "has_colors": cloud.colors is not None})
     for s in range(0, n, chunk_points):
         e = min(n, s + chunk_points)
         yield Chunk(cloud.points[s:e], None if view is None else view[s:e], s, f"points {s}-{e - 1}")
@@ -801,6 +803,8 @@ def task_field(stage: Stage, t: int) -> dict:
             nrm_s = np.ascontiguousarray(nrm_s / np.linalg.norm(nrm_s, axis=1)[:, None])
             spts, snrm, widths = order_samples(pts_s, nrm_s, origin, h, bw, shape, float(g["spacing"]), 1.0, local)
             values, n_eval = evaluate_box(spts, snrm, origin, h, shape, bw, s.method, widths, b0, b1)
+            if cfg.output.quality:  # the attributes' nearest-sample search, after the trim
+                stage.save(f"samples{t}", points=pts_s)
             break
         owned = _owned_slices(p0, p1, b0)
         n_band_owned = int(np.isfinite(values[owned]).sum())
@@ -923,6 +927,91 @@ def task_extract(stage: Stage, t: int, fill: np.ndarray) -> dict:
                 "peak_mb": np.float64(peak_memory_mb())}
 
     return _cached(stage, f"r_extract{t}", compute)
+
+
+def task_attributes(stage: Stage, t: int, fill: np.ndarray, verts: np.ndarray) -> dict:
+    """The field gradient, nearest-sample distance and density count at the final mesh's vertices
+    whose cell tile ``t`` owns (the trim's new vertices among them): from the tile's box, filled as
+    its extraction filled it (exact on its owned points and one layer beyond, all the gradient
+    reads), and its samples (all those within the band of its box, hence of the vertices: every
+    vertex of a band-limited mesh is). Not cached: cheap, and the vertices are the client's."""
+    from recon.mesh.attributes import DENSITY_RADIUS, field_gradients, nearest_samples, sample_weights
+    from recon.sdf import _kernels
+
+    g = stage.meta["global"]
+    cfg = _config(stage)
+    origin, h, shape = np.asarray(g["origin"], dtype=np.float64), float(g["h"]), tuple(g["shape"])
+    _, _, b0, _ = _point_ranges(stage, t)
+    verts = np.ascontiguousarray(verts, dtype=np.float64)
+    out: dict[str, np.ndarray] = {}
+    if cfg.output.normals:
+        values = stage.load(f"values{t}")["values"]
+        runs, _, _ = _runs_labels(values)
+        nx, ny, nz = values.shape
+        vflat = values.reshape(-1)
+        fl = np.asarray(fill, dtype=np.float32)
+        _kernels.drop_contradicting_fill(vflat, *runs, fl, nx, ny, nz)
+        _kernels.fill_runs(vflat, *runs, fl, nz)
+        out["gradient"] = field_gradients(verts, values, b0, shape, origin, h)
+    if cfg.output.quality:
+        spacing, band = float(g["spacing"]), float(g["band"])
+        pts = stage.load(f"samples{t}")["points"] if stage.has(f"samples{t}") else np.zeros((0, 3))
+        if len(pts) and len(verts):
+            w = sample_weights(pts, np.full(len(pts), spacing), band, rho=DENSITY_RADIUS * spacing)
+            _, dist, count = nearest_samples(verts, w)
+        else:
+            dist, count = np.full(len(verts), np.inf), np.zeros(len(verts), np.int64)
+        out["distance"], out["count"] = np.asarray(dist, dtype=np.float64), np.asarray(count, dtype=np.int64)
+    return out
+
+
+def _vertex_tiles(stage: Stage, verts: np.ndarray) -> np.ndarray:
+    """The field tile owning each vertex's cell (the cell the gradient interpolates over)."""
+    g = stage.meta["global"]
+    origin, h, shape = np.asarray(g["origin"], dtype=np.float64), float(g["h"]), g["shape"]
+    t = np.zeros(len(verts), np.int64)
+    for a in range(3):
+        c = np.clip(np.floor((verts[:, a] - origin[a]) / h), 0, shape[a] - 2).astype(np.int64)
+        t = t * stage.dims[a] + np.searchsorted(np.asarray(g["cell_splits"][a], dtype=np.int64), c, side="right")
+    return t
+
+
+def _tiled_attributes(runner, stage: Stage, mesh, fills: list, cfg: PipelineConfig):
+    """``compute_attributes``' normals and quality for the stitched mesh, from the tiles (the field
+    and the samples never come to this process), and the report's ``mesh.attributes``."""
+    from recon.mesh.attributes import DENSITY_RADIUS, face_normals_at_vertices, quantiles, sample_quality, unit_gradients
+
+    verts = np.asarray(mesh.vertices, dtype=np.float64)
+    owner = _vertex_tiles(stage, verts)
+    order = np.argsort(owner, kind="stable")
+    bounds = np.searchsorted(owner[order], np.arange(stage.n_tiles + 1))
+    parts = [order[bounds[t]:bounds[t + 1]] for t in range(stage.n_tiles)]
+    busy = [t for t in range(stage.n_tiles) if len(parts[t])]
+    res = runner.map("attributes", t_attributes, stage, busy, [fills[t] for t in busy], [verts[parts[t]] for t in busy])
+    attrs: dict[str, np.ndarray] = {}
+    info: dict[str, Any] = {"computed": []}
+    if cfg.output.normals:
+        grad = np.empty((len(verts), 3))
+        for t, r in zip(busy, res):
+            grad[parts[t]] = r["gradient"]
+        n = unit_gradients(grad)
+        bad = ~np.isfinite(n).all(axis=1)
+        if bad.any():
+            n[bad] = face_normals_at_vertices(mesh)[bad]
+        attrs["normals"] = n.astype(np.float32)
+        info["normals"] = {"source": "field gradient", "fallback": int(bad.sum())}
+    if cfg.output.quality:
+        dist, count = np.empty(len(verts)), np.empty(len(verts), np.int64)
+        for t, r in zip(busy, res):
+            dist[parts[t]], count[parts[t]] = r["distance"], r["count"]
+        rho = DENSITY_RADIUS * float(stage.meta["global"]["spacing"])
+        q = sample_quality(dist, count, min(rho, float(stage.meta["global"]["band"])))
+        attrs.update(q)
+        info["density_radius"] = min(rho, float(stage.meta["global"]["band"]))
+        for name, a in q.items():
+            info[name] = quantiles(a)
+    info["computed"] = list(attrs)
+    return mesh.with_attributes(**attrs), info
 
 
 def _support_distances(stage: Stage, verts: np.ndarray, h: float) -> np.ndarray:
@@ -1179,6 +1268,10 @@ def t_extract(stage, t, fill):
     return _named(task_extract, stage, t, fill)
 
 
+def t_attributes(stage, t, fill, verts):
+    return _named(task_attributes, stage, t, fill, verts)
+
+
 # ----------------------------------------------------------------------------- the run
 
 
@@ -1407,25 +1500,29 @@ def _run(path, out, cfg, spec, scheduler, jobs, retries, say, root, key, t0):
             fills, sign = _global_sign(fi, shape, bw, 0.05)
         with timer.stage("extract"):
             ex = runner.map("extract", t_extract, field_tiles, range(field_tiles.n_tiles), fills)
-    with timer.stage("extract"):
-        mesh, support = _stitch(ex)
-    sign["fill_dropped"] = int(sum(int(e["dropped"]) for e in ex))
-    sign["sign_resolved"] -= sign["fill_dropped"]
-    if mesh.n_faces == 0:
-        raise NoSurfaceError("no surface was extracted: the signed distance never crosses zero")
-    clean_info = {"non_finite": 0, "duplicates": int(len(dups)),
-                  "far_outliers": int(far_info["removed"]) if far_info else 0, "voxel_merged": 0, "outliers": 0,
-                  "far_outlier_info": far_info, "n_points": int(n)}
-    trim_info: dict[str, Any] = {"enabled": cfg.trim.enabled, "faces_removed": 0, "faces_clipped": 0,
-                                 "vertices_split": 0, "fragments_removed": 0, "fragment_faces_removed": 0}
-    if cfg.trim.enabled:
-        from recon.mesh.trim import trim_unsupported
+        with timer.stage("extract"):
+            mesh, support = _stitch(ex)
+        sign["fill_dropped"] = int(sum(int(e["dropped"]) for e in ex))
+        sign["sign_resolved"] -= sign["fill_dropped"]
+        if mesh.n_faces == 0:
+            raise NoSurfaceError("no surface was extracted: the signed distance never crosses zero")
+        clean_info = {"non_finite": 0, "duplicates": int(len(dups)),
+                      "far_outliers": int(far_info["removed"]) if far_info else 0, "voxel_merged": 0, "outliers": 0,
+                      "far_outlier_info": far_info, "n_points": int(n)}
+        trim_info: dict[str, Any] = {"enabled": cfg.trim.enabled, "faces_removed": 0, "faces_clipped": 0,
+                                     "vertices_split": 0, "fragments_removed": 0, "fragment_faces_removed": 0}
+        if cfg.trim.enabled:
+            from recon.mesh.trim import trim_unsupported
 
-        with timer.stage("trim"):  # the vertices' distances to the samples came from the tiles
-            pts_all = _all_points(stage) if support is None else None  # a stage from before the tiles did it
-            mesh, info = trim_unsupported(mesh, pts_all, cfg.trim.radius * spacing, distances=support,
-                                          min_fragment_area=cfg.trim.min_fragment_area * spacing**2)
-            trim_info.update(info)
+            with timer.stage("trim"):  # the vertices' distances to the samples came from the tiles
+                pts_all = _all_points(stage) if support is None else None  # a stage from before the tiles did it
+                mesh, info = trim_unsupported(mesh, pts_all, cfg.trim.radius * spacing, distances=support,
+                                              min_fragment_area=cfg.trim.min_fragment_area * spacing**2)
+                trim_info.update(info)
+        attributes_info: dict[str, Any] = {"computed": []}
+        if cfg.output.normals or cfg.output.quality:
+            with timer.stage("attributes"):
+                mesh, attributes_info = _tiled_attributes(runner, field_tiles, mesh, fills, cfg)
     topology = None
     with timer.stage("validate"):
         if cfg.validation.topology:
@@ -1437,6 +1534,9 @@ def _run(path, out, cfg, spec, scheduler, jobs, retries, say, root, key, t0):
         notes.append(f"the mesh is open: {topology['boundary_loops']} boundary loop(s) where the data has holes "
                      "wider than the data-proximity band")
     read_info = meta["read_info"]
+    if cfg.output.colors and read_info.get("has_colors"):
+        notes.append("the input's colours are not carried by a tiled run yet: the mesh has normals and "
+                     "quality but no colours (run without --tiles for them)")
     report: dict[str, Any] = {
         "recon_version": __version__,
         "input": {"path": path, "format": meta["format"], "points_read": int(read_info.get("points_read", meta["n"])),
@@ -1452,7 +1552,8 @@ def _run(path, out, cfg, spec, scheduler, jobs, retries, say, root, key, t0):
                  "points_evaluated": int(sum(int(f["n_band"]) for f in fi)), "method": s.method,
                  "spacing": float(spacing), "band": float(bw), "padding": int(padding), "k": int(s.k),
                  "close_holes": False, **sign},
-        "mesh": {"vertices": mesh.n_vertices, "faces": mesh.n_faces, "path": None, "trim": trim_info},
+        "mesh": {"vertices": mesh.n_vertices, "faces": mesh.n_faces, "path": None, "trim": trim_info,
+                 "attributes": attributes_info},
         "topology": topology,
         "validation": {"skipped": "tiled run: the field is never whole in one place for scikit-image; the mesh "
                                   "equals the untiled run's (tests/test_tiles.py)"},

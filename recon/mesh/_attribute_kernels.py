@@ -328,7 +328,7 @@ def _gradient_at(values, i, j, k, h, g):
 
 
 @njit(cache=True, parallel=True)
-def grid_gradients(values, origin, h, vertices, out):
+def grid_gradients(values, offset, shape, origin, h, vertices, out):
     """Gradient of the field at each vertex: the grid points' central differences, interpolated
     trilinearly over the vertex's cell (on a marching-cubes vertex: linearly along its edge).
 
@@ -336,13 +336,20 @@ def grid_gradients(values, origin, h, vertices, out):
 
     Parameters
     ----------
-    values : (nx, ny, nz) float32
+    values : (mx, my, mz) float32
+        The grid's values, or a box of them from grid point ``offset`` (a tile of a tiled run:
+        the vertices' cells, their corners and one layer beyond, wherever the grid has them).
+    offset : (3,) int64
+        Grid index of ``values[0, 0, 0]`` (zeros for the whole grid).
+    shape : (3,) int64
+        The whole grid's points per axis (``values.shape`` for the whole grid).
     origin : (3,) float64
+        The whole grid's origin: positions are placed on the grid alike whatever the box.
     h : float
     vertices : (V, 3) float64
     out : (V, 3) float64, out
     """
-    nx, ny, nz = values.shape
+    nx, ny, nz = shape[0], shape[1], shape[2]
     for v in prange(vertices.shape[0]):
         gx = (vertices[v, 0] - origin[0]) / h
         gy = (vertices[v, 1] - origin[1]) / h
@@ -353,6 +360,9 @@ def grid_gradients(values, origin, h, vertices, out):
         tx = min(max(gx - i, 0.0), 1.0)
         ty = min(max(gy - j, 0.0), 1.0)
         tz = min(max(gz - k, 0.0), 1.0)
+        i -= offset[0]
+        j -= offset[1]
+        k -= offset[2]
         g = np.zeros(3, np.float64)
         s = np.zeros(3, np.float64)
         ok = True

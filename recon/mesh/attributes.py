@@ -255,14 +255,27 @@ def _unit(n: np.ndarray) -> np.ndarray:
 
 def gradient_normals(mesh: Mesh, grid) -> np.ndarray:
     """(V, 3) float64 unit field gradients of a regular ``grid`` at the vertices; NaN rows where undefined."""
-    v = np.ascontiguousarray(mesh.vertices, dtype=np.float64)
+    values = np.ascontiguousarray(grid.values)
+    return unit_gradients(field_gradients(mesh.vertices, values, np.zeros(3, np.int64), values.shape,
+                                          grid.origin, float(grid.voxel_size)))
+
+
+def field_gradients(vertices, values, offset, shape, origin, h: float) -> np.ndarray:
+    """(V, 3) float64 field gradients at ``vertices`` (:func:`recon.mesh._attribute_kernels.grid_gradients`:
+    ``values`` is the grid, or its box from grid point ``offset``, of a grid of ``shape`` points)."""
+    v = np.ascontiguousarray(vertices, dtype=np.float64)
     out = np.empty((len(v), 3))
     if len(v):
-        _k.grid_gradients(np.ascontiguousarray(grid.values), np.asarray(grid.origin, dtype=np.float64),
-                          float(grid.voxel_size), v, out)
-    ln = np.linalg.norm(out, axis=1, keepdims=True)
+        _k.grid_gradients(np.ascontiguousarray(values), np.asarray(offset, dtype=np.int64),
+                          np.asarray(shape, dtype=np.int64), np.asarray(origin, dtype=np.float64), float(h), v, out)
+    return out
+
+
+def unit_gradients(g: np.ndarray) -> np.ndarray:
+    """Rows of ``g`` scaled to unit length; NaN rows where a gradient is zero or undefined."""
+    ln = np.linalg.norm(g, axis=1, keepdims=True)
     with np.errstate(invalid="ignore"):
-        return np.where(ln > 0, out / np.where(ln > 0, ln, 1.0), np.nan)
+        return np.where(ln > 0, g / np.where(ln > 0, ln, 1.0), np.nan)
 
 
 def vertex_normals(mesh: Mesh, grid=None, *, weights: SampleWeights | None = None, sample_normals=None,
