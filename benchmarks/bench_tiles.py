@@ -47,16 +47,9 @@ def _same(a, b) -> bool:
 
 def _same_up_to_order(a, b) -> bool:
     """The same vertices bit for bit and the same triangles (orientation kept), in any order."""
-    def canonical(m):
-        v, f = np.asarray(m.vertices), np.asarray(m.faces)
-        order = np.lexsort(v.view(np.uint64).T[::-1])
-        rank = np.empty_like(order)
-        rank[order] = np.arange(len(order))
-        g = rank[f]
-        g = np.take_along_axis(g, (np.argmin(g, axis=1)[:, None] + np.arange(3)) % 3, axis=1)
-        return v[order].view(np.uint64), g[np.lexsort(g.T[::-1])]
+    from recon.mesh.mesh import canonical_form
 
-    return all(x.shape == y.shape and np.array_equal(x, y) for x, y in zip(canonical(a), canonical(b)))
+    return all(x.shape == y.shape and np.array_equal(x, y) for x, y in zip(canonical_form(a), canonical_form(b)))
 
 
 def _config(resolution=None, voxel_size=None, kind="regular"):

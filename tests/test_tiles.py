@@ -82,18 +82,6 @@ def test_tiled_equals_untiled_with_viewpoints(pcd_scan, untiled, tiles):
     assert res.report["mesh"]["attributes"] == untiled["viewpoint"].report["mesh"]["attributes"]
 
 
-def _canonical(mesh):
-    """Vertices sorted by their bits, faces renumbered onto them, each rotated to start at its
-    smallest index (orientation kept), sorted: two meshes are the same up to order iff equal."""
-    v, f = np.asarray(mesh.vertices), np.asarray(mesh.faces)
-    order = np.lexsort(v.view(np.uint64).T[::-1])
-    rank = np.empty_like(order)
-    rank[order] = np.arange(len(order))
-    g = rank[f]
-    g = np.take_along_axis(g, (np.argmin(g, axis=1)[:, None] + np.arange(3)) % 3, axis=1)
-    return v[order].view(np.uint64), g[np.lexsort(g.T[::-1])]
-
-
 @pytest.mark.parametrize("source,tiles,box", [("xyz_torus", "2x2x1", None), ("xyz_torus", "1x1x1", 20_000),
                                               ("pcd_scan", "2x1x1", 8_000)])
 def test_tiled_octree_equals_untiled_octree_up_to_order(request, monkeypatch, source, tiles, box):
@@ -114,7 +102,9 @@ def test_tiled_octree_equals_untiled_octree_up_to_order(request, monkeypatch, so
     assert got.report["grid"]["kind"] == "octree" and got.report["grid"]["depth"] == want.report["grid"]["depth"] == 6
     for key in ("origin", "voxel_size", "shape", "spacing", "band"):
         assert got.report["grid"][key] == want.report["grid"][key], key
-    for a, b in zip(_canonical(got.mesh), _canonical(want.mesh)):
+    from recon.mesh.mesh import canonical_form
+
+    for a, b in zip(canonical_form(got.mesh), canonical_form(want.mesh)):
         assert a.shape == b.shape and np.array_equal(a, b)
     assert got.report["mesh"]["trim"] == want.report["mesh"]["trim"]
     t_got, t_want = dict(got.report["topology"]), dict(want.report["topology"])

@@ -94,3 +94,19 @@ def _checked_attributes(attributes, n_vertices: int) -> dict:
                                  f"{', '.join(SCALAR_DTYPES)}")
         out[name] = a
     return out
+
+
+def canonical_form(mesh: Mesh) -> tuple[np.ndarray, np.ndarray]:
+    """``(vertex bits, faces)`` of ``mesh`` in an order of its own: the vertices sorted by the bits of
+    their coordinates (float64 viewed as uint64), the faces renumbered onto them, each rotated to
+    start at its smallest index (its orientation kept), and sorted.  Two meshes hold the same
+    vertices bit for bit and the same triangles, whatever their order, iff these are equal (the
+    tiled octree run against the untiled one, which lists them in the octree's order)."""
+    v = np.ascontiguousarray(mesh.vertices, dtype=np.float64)
+    f = np.asarray(mesh.faces, dtype=np.int64)
+    order = np.lexsort(v.view(np.uint64).T[::-1])
+    rank = np.empty_like(order)
+    rank[order] = np.arange(len(order))
+    g = rank[f]
+    g = np.take_along_axis(g, (np.argmin(g, axis=1)[:, None] + np.arange(3)) % 3, axis=1)
+    return v[order].view(np.uint64), g[np.lexsort(g.T[::-1])]

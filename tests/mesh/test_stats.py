@@ -81,3 +81,23 @@ def test_longest_edge_kernel_equals_numpy():
         want = max(want, float(np.einsum("ij,ij->i", d, d).max()))
     assert longest_edge(Mesh(v, f)) == np.sqrt(want)
     assert longest_edge(Mesh(v, np.zeros((0, 3), np.int64))) == 0.0
+
+
+def test_canonical_form_equal_up_to_order_only():
+    from recon.mesh.mesh import canonical_form
+
+    m = icosphere(2)
+    rng = np.random.default_rng(1)
+    pv, pf = rng.permutation(m.n_vertices), rng.permutation(m.n_faces)
+    inv = np.empty_like(pv)
+    inv[pv] = np.arange(len(pv))
+    f = inv[np.asarray(m.faces)[pf]]
+    f = np.roll(f, 1, axis=1)  # each face rotated: the same triangle, the same orientation
+    same = Mesh(np.asarray(m.vertices)[pv], f)
+    for a, b in zip(canonical_form(m), canonical_form(same)):
+        assert a.shape == b.shape and np.array_equal(a, b)
+    flipped = Mesh(same.vertices, f[:, ::-1].copy())  # every triangle's orientation reversed
+    assert not np.array_equal(canonical_form(m)[1], canonical_form(flipped)[1])
+    moved = np.array(same.vertices)
+    moved[0, 0] = np.nextafter(moved[0, 0], np.inf)  # one bit of one vertex
+    assert not np.array_equal(canonical_form(m)[0], canonical_form(Mesh(moved, f))[0])
