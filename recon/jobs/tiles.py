@@ -962,6 +962,9 @@ def task_attributes(stage: Stage, t: int, fill: np.ndarray, verts: np.ndarray) -
         else:
             dist, count = np.full(len(verts), np.inf), np.zeros(len(verts), np.int64)
         out["distance"], out["count"] = np.asarray(dist, dtype=np.float64), np.asarray(count, dtype=np.int64)
+    from recon.pipeline import peak_memory_mb
+
+    out["peak_mb"] = np.float64(peak_memory_mb())
     return out
 
 
@@ -978,7 +981,8 @@ def _vertex_tiles(stage: Stage, verts: np.ndarray) -> np.ndarray:
 
 def _tiled_attributes(runner, stage: Stage, mesh, fills: list, cfg: PipelineConfig):
     """``compute_attributes``' normals and quality for the stitched mesh, from the tiles (the field
-    and the samples never come to this process), and the report's ``mesh.attributes``."""
+    and the samples never come to this process): the mesh, the report's ``mesh.attributes`` and
+    the tasks' peak memory (MiB)."""
     from recon.mesh.attributes import DENSITY_RADIUS, face_normals_at_vertices, quantiles, sample_quality, unit_gradients
 
     verts = np.asarray(mesh.vertices, dtype=np.float64)
@@ -1011,7 +1015,7 @@ def _tiled_attributes(runner, stage: Stage, mesh, fills: list, cfg: PipelineConf
         for name, a in q.items():
             info[name] = quantiles(a)
     info["computed"] = list(attrs)
-    return mesh.with_attributes(**attrs), info
+    return mesh.with_attributes(**attrs), info, max([0.0] + [float(r["peak_mb"]) for r in res])
 
 
 def _support_distances(stage: Stage, verts: np.ndarray, h: float) -> np.ndarray:
@@ -1498,11 +1502,18 @@ def _run(path, out, cfg, spec, scheduler, jobs, retries, say, root, key, t0):
         with timer.stage("sdf"):
             fi = runner.map("field", t_field, field_tiles, range(field_tiles.n_tiles))
             fills, sign = _global_sign(fi, shape, bw, 0.05)
+            # what the report takes of the field tasks; their label arrays go
+            n_band = int(sum(int(f["n_band"]) for f in fi))
+            samples_max = int(max(int(f["n_samples"]) for f in fi))
+            worker_peak = max(float(f.get("peak_mb", 0.0)) for f in fi)
+            del fi
         with timer.stage("extract"):
             ex = runner.map("extract", t_extract, field_tiles, range(field_tiles.n_tiles), fills)
         with timer.stage("extract"):
             mesh, support = _stitch(ex)
         sign["fill_dropped"] = int(sum(int(e["dropped"]) for e in ex))
+        worker_peak = max([worker_peak] + [float(e.get("peak_mb", 0.0)) for e in ex])
+        del ex  # the pieces are in the stitched mesh now
         sign["sign_resolved"] -= sign["fill_dropped"]
         if mesh.n_faces == 0:
             raise NoSurfaceError("no surface was extracted: the signed distance never crosses zero")
@@ -1522,7 +1533,8 @@ def _run(path, out, cfg, spec, scheduler, jobs, retries, say, root, key, t0):
         attributes_info: dict[str, Any] = {"computed": []}
         if cfg.output.normals or cfg.output.quality:
             with timer.stage("attributes"):
-                mesh, attributes_info = _tiled_attributes(runner, field_tiles, mesh, fills, cfg)
+                mesh, attributes_info, peak = _tiled_attributes(runner, field_tiles, mesh, fills, cfg)
+                worker_peak = max(worker_peak, peak)
     topology = None
     with timer.stage("validate"):
         if cfg.validation.topology:
@@ -1549,7 +1561,7 @@ def _run(path, out, cfg, spec, scheduler, jobs, retries, say, root, key, t0):
                      "values bit for bit, the same mesh (tests/test_tiles.py)"} if octree else {}),
                  "shape": [int(x) for x in shape],
                  "voxel_size": float(h), "origin": [float(x) for x in origin],
-                 "points_evaluated": int(sum(int(f["n_band"]) for f in fi)), "method": s.method,
+                 "points_evaluated": n_band, "method": s.method,
                  "spacing": float(spacing), "band": float(bw), "padding": int(padding), "k": int(s.k),
                  "close_holes": False, **sign},
         "mesh": {"vertices": mesh.n_vertices, "faces": mesh.n_faces, "path": None, "trim": trim_info,
@@ -1561,8 +1573,7 @@ def _run(path, out, cfg, spec, scheduler, jobs, retries, say, root, key, t0):
         "config": cfg.to_dict(),
         "tiled": {"key": key, "tiles": list(field_tiles.dims), "input_tiles": list(stage.dims),
                   "scheduler": scheduler or "in-process", "workers": runner.workers,
-                  "samples_per_tile_max": int(max(int(f["n_samples"]) for f in fi)),
-                  "worker_peak_mb": float(max(float(f.get("peak_mb", 0.0)) for f in [*fi, *ex])),
+                  "samples_per_tile_max": samples_max, "worker_peak_mb": float(worker_peak),
                   "client_peak_mb": peak_memory_mb(), "unchanged": False},
     }
     if out is None:
