@@ -41,11 +41,12 @@ An octree configuration (``grid.kind: octree``) runs the same way on the dense l
 tiles cut so that no box exceeds :data:`OCTREE_BOX_POINTS`: the untiled octree run's mesh, up to
 the order of its vertices and faces.
 
-Memory: each task holds its tile's points, margin and field; this process holds the stitched
-mesh (about 800 B per face with the trim's and the topology's working arrays, measured) and,
-without viewpoints, the normals and kNN graph of the whole cloud for the propagation (~140 B per
-point): that is where the limit lies (about 4 KiB per point of the terrain in bench_tiles.py, some
-5M points on a 24 GiB machine).
+Memory: each task holds its tile's points, margin and field (an octree configuration's boxes are
+cut below :data:`OCTREE_BOX_POINTS`); this process holds the stitched mesh (about 380 B per face at
+its peak with the trim's and the topology's working arrays: 1,786 MiB for the 4.7M faces of the
+1M-point terrain in bench_tiles.py, VmHWM) and, without viewpoints, the normals and kNN graph of
+the whole cloud for the propagation (~140 B per point): that is where the limit lies (some 2 KiB
+per point of that terrain, ~10M points on a 24 GiB machine).
 """
 
 from __future__ import annotations
