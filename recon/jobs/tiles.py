@@ -804,8 +804,6 @@ def task_field(stage: Stage, t: int) -> dict:
             nrm_s = np.ascontiguousarray(nrm_s / np.linalg.norm(nrm_s, axis=1)[:, None])
             spts, snrm, widths = order_samples(pts_s, nrm_s, origin, h, bw, shape, float(g["spacing"]), 1.0, local)
             values, n_eval = evaluate_box(spts, snrm, origin, h, shape, bw, s.method, widths, b0, b1)
-            if cfg.output.quality:  # the attributes' nearest-sample search, after the trim
-                stage.save(f"samples{t}", points=pts_s)
             break
         owned = _owned_slices(p0, p1, b0)
         n_band_owned = int(np.isfinite(values[owned]).sum())
@@ -930,20 +928,23 @@ def task_extract(stage: Stage, t: int, fill: np.ndarray) -> dict:
     return _cached(stage, f"r_extract{t}", compute)
 
 
-def task_attributes(stage: Stage, t: int, fill: np.ndarray, verts: np.ndarray) -> dict:
+def task_attributes(stage: Stage, t: int, fill: np.ndarray) -> dict:
     """The field gradient, nearest-sample distance and density count at the final mesh's vertices
-    whose cell tile ``t`` owns (the trim's new vertices among them): from the tile's box, filled as
+    whose cell tile ``t`` owns (the trim's new vertices among them; the client saved them as
+    ``attr_verts<t>``): from the tile's box, filled as
     its extraction filled it (exact on its owned points and one layer beyond, all the gradient
-    reads), and its samples (all those within the band of its box, hence of the vertices: every
-    vertex of a band-limited mesh is). Not cached: cheap, and the vertices are the client's."""
+    reads), and the samples its field task read (all those within the band of its box, hence every
+    sample a vertex's nearest search or density count can reach: every vertex of a band-limited
+    mesh lies within the band of a sample, the trim's new ones within a cell more). Not cached:
+    cheap, and the vertices are the client's."""
     from recon.mesh.attributes import DENSITY_RADIUS, field_gradients, nearest_samples, sample_weights
     from recon.sdf import _kernels
 
     g = stage.meta["global"]
     cfg = _config(stage)
     origin, h, shape = np.asarray(g["origin"], dtype=np.float64), float(g["h"]), tuple(g["shape"])
-    _, _, b0, _ = _point_ranges(stage, t)
-    verts = np.ascontiguousarray(verts, dtype=np.float64)
+    _, _, b0, b1 = _point_ranges(stage, t)
+    verts = np.ascontiguousarray(stage.load(f"attr_verts{t}")["verts"], dtype=np.float64)
     out: dict[str, np.ndarray] = {}
     if cfg.output.normals:
         values = stage.load(f"values{t}")["values"]
@@ -956,7 +957,8 @@ def task_attributes(stage: Stage, t: int, fill: np.ndarray, verts: np.ndarray) -
         out["gradient"] = field_gradients(verts, values, b0, shape, origin, h)
     if cfg.output.quality:
         spacing, band = float(g["spacing"]), float(g["band"])
-        pts = stage.load(f"samples{t}")["points"] if stage.has(f"samples{t}") else np.zeros((0, 3))
+        # the samples the field task evaluated the box from: all those within the band (and a cell)
+        pts = _region(stage, origin + h * b0 - band - 2 * h, origin + h * (b1 - 1) + band + 2 * h)["points"]
         if len(pts) and len(verts):
             w = sample_weights(pts, np.full(len(pts), spacing), band, rho=DENSITY_RADIUS * spacing)
             _, dist, count = nearest_samples(verts, w)
@@ -992,7 +994,9 @@ def _tiled_attributes(runner, stage: Stage, mesh, fills: list, cfg: PipelineConf
     bounds = np.searchsorted(owner[order], np.arange(stage.n_tiles + 1))
     parts = [order[bounds[t]:bounds[t + 1]] for t in range(stage.n_tiles)]
     busy = [t for t in range(stage.n_tiles) if len(parts[t])]
-    res = runner.map("attributes", t_attributes, stage, busy, [fills[t] for t in busy], [verts[parts[t]] for t in busy])
+    for t in busy:  # through the staging folder, not the task graph (megabytes of vertices)
+        stage.save(f"attr_verts{t}", verts=verts[parts[t]])
+    res = runner.map("attributes", t_attributes, stage, busy, [fills[t] for t in busy])
     attrs: dict[str, np.ndarray] = {}
     info: dict[str, Any] = {"computed": []}
     if cfg.output.normals:
@@ -1273,8 +1277,8 @@ def t_extract(stage, t, fill):
     return _named(task_extract, stage, t, fill)
 
 
-def t_attributes(stage, t, fill, verts):
-    return _named(task_attributes, stage, t, fill, verts)
+def t_attributes(stage, t, fill):
+    return _named(task_attributes, stage, t, fill)
 
 
 # ----------------------------------------------------------------------------- the run
