@@ -193,6 +193,13 @@ def compile_kernels(*, verbose: bool = False) -> float:
         check_mesh(mesh)
         mesh_statistics(mesh)
         say("check")
+        from recon.mesh.mesh import Mesh
+        from recon.mesh.trim import trim_unsupported
+
+        m = result.mesh  # half of it, unsupported on one side: a flap to cut, fans, pieces, areas
+        half = Mesh(m.vertices, m.faces[m.vertices[m.faces].mean(axis=1)[:, 0] < 0])
+        trim_unsupported(half, None, 0.1, distances=np.maximum(half.vertices[:, 1], 0.0), min_fragment_area=1e-6)
+        say("trim")
         from recon.pipeline import cloud_parts
 
         cloud_parts(np.concatenate([points, points + 10.0]))  # two separate parts: their boxes
