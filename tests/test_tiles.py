@@ -127,6 +127,19 @@ def test_bounded_splits_keep_every_box_small():
     assert bounded_splits([[10], [], []], (40, 30, 20), 1 << 25) == [[10], [], []]  # small already
 
 
+@pytest.mark.parametrize("tiles", ["1x1x1", "3x2x2"])
+def test_tiled_run_checks_itself_against_scikit_image(xyz_torus, tiles):
+    """Each tile runs the untiled self-check on the cells it extracted: the same scikit-image faces,
+    our area exactly, scikit-image's area and the Hausdorff distance to its float32 placement."""
+    cfg = CFG.replace(validation={"compare_skimage": True})
+    want = reconstruct(xyz_torus, None, config=cfg).report["validation"]
+    got = reconstruct_tiled(xyz_torus, None, config=cfg, tiles=tiles, scheduler=None).report["validation"]
+    assert got["reference"] == want["reference"] and got["skimage_faces"] == want["skimage_faces"] > 0
+    assert got["area"] == want["area"]
+    assert got["area_skimage"] == pytest.approx(want["area_skimage"], rel=1e-7)
+    assert got["hausdorff_voxels"] < 1e-3 and abs(got["hausdorff_voxels"] - want["hausdorff_voxels"]) < 1e-4
+
+
 def test_tiled_dask_worker_killed_same_mesh_then_rerun_does_nothing(xyz_torus, untiled, tmp_path, monkeypatch):
     """test_regression_tiled_worker_killed_mid_run: a SIGKILLed worker costs its tile's retry only."""
     marker = tmp_path / "killed"

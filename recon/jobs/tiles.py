@@ -32,7 +32,8 @@ every tile works on the *global* lattice and every figure a value depends on is 
 5. *Extract* (a task per tile): the regions' fills, the contradiction marks (all 26 neighbours
    of an owned point are in the margin), marching cubes over the owned cells; every vertex is
    named by its global grid edge and placed by the global formula; and each vertex's distance to
-   the nearest sample, for the trim (exact as far as the trim uses it).
+   the nearest sample, for the trim (exact as far as the trim uses it); and scikit-image's
+   extraction of the same cells, for the report's self-check.
 6. *Stitch* (this process): vertices by edge in marching cubes' own order, faces by cell; then
    trim and the topology report on the stitched mesh, and the mesh and report written as one set.
 
@@ -919,11 +920,23 @@ def task_extract(stage: Stage, t: int, fill: np.ndarray) -> dict:
         else:
             keys, verts, cells = _global_vertices(values, b0, p0, c1, shape, origin, h, mesh)
         support = _support_distances(stage, verts, h)
-        from recon.pipeline import peak_memory_mb
+        from recon.pipeline import compare_with_skimage, peak_memory_mb
 
-        return {"keys": keys, "verts": verts, "faces": np.asarray(mesh.faces, dtype=np.int64), "cells": cells,
-                "support": support, "dropped": np.int64(dropped), "defined": np.int64(defined),
-                "peak_mb": np.float64(peak_memory_mb())}
+        faces = np.asarray(mesh.faces, dtype=np.int64)
+        out = {"keys": keys, "verts": verts, "faces": faces, "cells": cells,
+               "support": support, "dropped": np.int64(dropped), "defined": np.int64(defined)}
+        if _config(stage).validation.compare_skimage:
+            # scikit-image on the very cells this tile extracted (the untiled check, cut by tile)
+            from types import SimpleNamespace
+
+            from recon.mesh.mesh import Mesh
+
+            check = compare_with_skimage(SimpleNamespace(values=sub, origin=origin + h * p0, voxel_size=h),
+                                         Mesh(verts, faces))
+            out.update(sk_faces=np.int64(check["skimage_faces"]), sk_area=np.float64(check["area_skimage"]),
+                       sk_hausdorff=np.float64(check["hausdorff"]))
+        out["peak_mb"] = np.float64(peak_memory_mb())
+        return out
 
     return _cached(stage, f"r_extract{t}", compute)
 
@@ -1021,6 +1034,30 @@ def _tiled_attributes(runner, stage: Stage, mesh, fills: list, cfg: PipelineConf
             info[name] = quantiles(a)
     info["computed"] = list(attrs)
     return mesh.with_attributes(**attrs), info, max([0.0] + [float(r["peak_mb"]) for r in res])
+
+
+def _tiled_validation(ex: list, mesh, h: float, cfg: PipelineConfig) -> dict:
+    """The report's ``validation`` from the tiles' scikit-image checks (the stitched mesh before the
+    trim, as the untiled run checks it): scikit-image's faces and areas summed, our area from the
+    stitched mesh, the Hausdorff distance the largest of the tiles' (a vertex near a tile's face is
+    measured against that tile's triangles only).  scikit-image places its vertices in float32
+    within each block it is given, so its area and the Hausdorff distance's last digits (1e-6 voxel
+    here) follow the blocks, which the tiles cut differently from the untiled run."""
+    if not cfg.validation.compare_skimage:
+        return {}
+    if any("sk_faces" not in e for e in ex if len(e["faces"])):  # pragma: no cover - a stage from before the check
+        return {"skipped": "a resumed tiled run whose tiles were extracted without the scikit-image check"}
+    from recon.mesh.stats import surface_area
+
+    faces_sk = int(sum(int(e.get("sk_faces", 0)) for e in ex))
+    area_sk = float(sum(float(e.get("sk_area", 0.0)) for e in ex))
+    haus = float(max([0.0] + [float(e["sk_hausdorff"]) for e in ex if "sk_hausdorff" in e]))
+    area = float(surface_area(mesh))
+    return {"reference": "skimage.measure.marching_cubes(method='lewiner')", "skimage_faces": faces_sk,
+            "hausdorff": haus, "hausdorff_voxels": haus / h, "area": area, "area_skimage": area_sk,
+            "area_rel_diff": abs(area - area_sk) / area_sk if area_sk > 0 else None,
+            "tiled": "scikit-image per tile, on the cells each tile extracted: its faces and area summed, the "
+                     "Hausdorff distance the largest of the tiles'"}
 
 
 def _support_distances(stage: Stage, verts: np.ndarray, h: float) -> np.ndarray:
@@ -1518,6 +1555,7 @@ def _run(path, out, cfg, spec, scheduler, jobs, retries, say, root, key, t0):
             mesh, support = _stitch(ex)
         sign["fill_dropped"] = int(sum(int(e["dropped"]) for e in ex))
         worker_peak = max([worker_peak] + [float(e.get("peak_mb", 0.0)) for e in ex])
+        validation = _tiled_validation(ex, mesh, float(h), cfg)
         del ex  # the pieces are in the stitched mesh now
         sign["sign_resolved"] -= sign["fill_dropped"]
         if mesh.n_faces == 0:
@@ -1572,8 +1610,7 @@ def _run(path, out, cfg, spec, scheduler, jobs, retries, say, root, key, t0):
         "mesh": {"vertices": mesh.n_vertices, "faces": mesh.n_faces, "path": None, "trim": trim_info,
                  "attributes": attributes_info},
         "topology": topology,
-        "validation": {"skipped": "tiled run: the field is never whole in one place for scikit-image; the mesh "
-                                  "equals the untiled run's (tests/test_tiles.py)"},
+        "validation": validation,
         "notes": notes,
         "config": cfg.to_dict(),
         "tiled": {"key": key, "tiles": list(field_tiles.dims), "input_tiles": list(stage.dims),
