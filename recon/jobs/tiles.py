@@ -879,27 +879,38 @@ def _label_box(values, p0, p1, b0, b1, shape) -> dict:
             "share_owned": own[share]}
 
 
+def _filled_box(stage: Stage, t: int, fill: np.ndarray):
+    """Tile ``t``'s box of the field with its undefined regions filled (``fill``: a value per label
+    of :func:`_runs_labels`), the contradicting fills left undefined: ``(values, marked)``, marked
+    the points the contradiction check kept from their fill.  What the extraction triangulates and
+    the attributes' gradient reads."""
+    from recon.sdf import _kernels
+
+    values = stage.load(f"values{t}")["values"]
+    runs, _, _ = _runs_labels(values)
+    nx, ny, nz = values.shape
+    vflat = values.reshape(-1)
+    was_nan = np.isnan(values)
+    fl = np.asarray(fill, dtype=np.float32)
+    _kernels.drop_contradicting_fill(vflat, *runs, fl, nx, ny, nz)
+    marked = was_nan & ~np.isnan(values)
+    _kernels.fill_runs(vflat, *runs, fl, nz)
+    return values, marked
+
+
 def task_extract(stage: Stage, t: int, fill: np.ndarray) -> dict:
     """Fill, mark contradictions, extract the owned cells; vertices named by global edge (step 5)."""
     def compute():
         from recon.extract.marching_cubes import marching_cubes
-        from recon.sdf import _kernels
 
         g = stage.meta["global"]
         shape = tuple(g["shape"])
         origin = np.asarray(g["origin"], dtype=np.float64)
         h = float(g["h"])
         p0, p1, b0, b1 = _point_ranges(stage, t)
-        values = stage.load(f"values{t}")["values"]
-        runs, n_comp, _ = _runs_labels(values)
-        nx, ny, nz = values.shape
-        vflat = values.reshape(-1)
-        was_nan = np.isnan(values)
-        fl = np.asarray(fill, dtype=np.float32)
-        _kernels.drop_contradicting_fill(vflat, *runs, fl, nx, ny, nz)
+        values, marked = _filled_box(stage, t, fill)
         own = _owned_slices(p0, p1, b0)
-        dropped = int((was_nan & ~np.isnan(values))[own].sum())
-        _kernels.fill_runs(vflat, *runs, fl, nz)
+        dropped = int(marked[own].sum())
         defined = int(np.isfinite(values[own]).sum())
         # owned cells [p0, p1) (the last tile along an axis: up to the last cell), their corner points
         c1 = np.minimum(p1, np.asarray(shape) - 1)
@@ -951,7 +962,6 @@ def task_attributes(stage: Stage, t: int, fill: np.ndarray) -> dict:
     mesh lies within the band of a sample, the trim's new ones within a cell more). Not cached:
     cheap, and the vertices are the client's."""
     from recon.mesh.attributes import DENSITY_RADIUS, field_gradients, nearest_samples, sample_weights
-    from recon.sdf import _kernels
 
     g = stage.meta["global"]
     cfg = _config(stage)
@@ -960,13 +970,7 @@ def task_attributes(stage: Stage, t: int, fill: np.ndarray) -> dict:
     verts = np.ascontiguousarray(stage.load(f"attr_verts{t}")["verts"], dtype=np.float64)
     out: dict[str, np.ndarray] = {}
     if cfg.output.normals:
-        values = stage.load(f"values{t}")["values"]
-        runs, _, _ = _runs_labels(values)
-        nx, ny, nz = values.shape
-        vflat = values.reshape(-1)
-        fl = np.asarray(fill, dtype=np.float32)
-        _kernels.drop_contradicting_fill(vflat, *runs, fl, nx, ny, nz)
-        _kernels.fill_runs(vflat, *runs, fl, nz)
+        values, _ = _filled_box(stage, t, fill)
         out["gradient"] = field_gradients(verts, values, b0, shape, origin, h)
     if cfg.output.quality:
         spacing, band = float(g["spacing"]), float(g["band"])
@@ -1026,10 +1030,11 @@ def _tiled_attributes(runner, stage: Stage, mesh, fills: list, cfg: PipelineConf
         dist, count = np.empty(len(verts)), np.empty(len(verts), np.int64)
         for t, r in zip(busy, res):
             dist[parts[t]], count[parts[t]] = r["distance"], r["count"]
-        rho = DENSITY_RADIUS * float(stage.meta["global"]["spacing"])
-        q = sample_quality(dist, count, min(rho, float(stage.meta["global"]["band"])))
+        g = stage.meta["global"]
+        rho = min(DENSITY_RADIUS * float(g["spacing"]), float(g["band"]))  # as sample_weights bounds it
+        q = sample_quality(dist, count, rho)
         attrs.update(q)
-        info["density_radius"] = min(rho, float(stage.meta["global"]["band"]))
+        info["density_radius"] = rho
         for name, a in q.items():
             info[name] = quantiles(a)
     info["computed"] = list(attrs)
