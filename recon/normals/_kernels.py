@@ -320,31 +320,6 @@ def count_conflicts_csr(normals, indptr, indices):
     return total
 
 
-@njit(cache=True)
-def _radix_argsort_u32(keys):
-    """Stable argsort of uint32 keys: two counting passes over 16-bit digits, keys carried along."""
-    n = keys.shape[0]
-    order = np.arange(n).astype(np.int64)
-    k_cur = keys.copy()
-    tmp = np.empty(n, np.int64)
-    k_tmp = np.empty(n, np.uint32)
-    for shift in (0, 16):
-        count = np.zeros(65537, np.int64)
-        for i in range(n):
-            count[((k_cur[i] >> shift) & 0xFFFF) + 1] += 1
-        for d in range(65536):
-            count[d + 1] += count[d]
-        for i in range(n):
-            d = (k_cur[i] >> shift) & 0xFFFF
-            c = count[d]
-            tmp[c] = order[i]
-            k_tmp[c] = k_cur[i]
-            count[d] = c + 1
-        order, tmp = tmp, order
-        k_cur, k_tmp = k_tmp, k_cur
-    return order
-
-
 @njit(cache=True, inline="always")
 def _lighter(keys, e, f):
     """Edge ``e`` before edge ``f`` in the forest's strict order: by key, then by index."""
@@ -364,95 +339,260 @@ def edge_keys(weights):
     return keys
 
 
-@njit(cache=True)
-def kruskal_forest(n, indptr, indices, weights):
+def kruskal_forest(n, indptr, indices, weights, chunks=1):
     """:func:`kruskal_forest_keys` of the weights' :func:`edge_keys`."""
-    return kruskal_forest_keys(n, indptr, indices, edge_keys(weights))
+    return kruskal_forest_keys(n, indptr, indices, edge_keys(weights), chunks)
+
+
+@njit(cache=True, parallel=True)
+def _lightest_in_rows(indptr, indices, keys, lab, c, chunks):
+    """For each of ``c`` labels, the lightest edge of the CSR graph leaving it (-1: none) and the
+    label at its other end.
+
+    ``lab`` (n,) labels the points; edges inside one label are skipped.  The rows are cut into
+    ``chunks`` runs, each with its own table, merged per label: the same result for any ``chunks``
+    (the order is strict).
+    """
+    n = indptr.shape[0] - 1
+    part = np.full((chunks, c), -1, np.int32)
+    ends = np.empty((chunks, c), np.int32)
+    step = (n + chunks - 1) // chunks
+    for t in prange(chunks):
+        best = part[t]
+        end = ends[t]
+        for i in range(t * step, min(n, (t + 1) * step)):
+            a = lab[i]
+            for e in range(indptr[i], indptr[i + 1]):
+                b = lab[indices[e]]
+                if a == b:
+                    continue
+                if best[a] < 0 or _lighter(keys, e, best[a]):
+                    best[a] = e
+                    end[a] = b
+                if best[b] < 0 or _lighter(keys, e, best[b]):
+                    best[b] = e
+                    end[b] = a
+    out = np.full(c, -1, np.int32)
+    other = np.empty(c, np.int32)
+    for v in prange(c):
+        for t in range(chunks):
+            f = part[t, v]
+            if f >= 0 and (out[v] < 0 or _lighter(keys, f, out[v])):
+                out[v] = f
+                other[v] = ends[t, v]
+    return out, other
+
+
+@njit(cache=True, parallel=True)
+def _lightest_in_list(ea, eb, eid, na, keys, c, chunks):
+    """:func:`_lightest_in_rows` over a list of edges (labels ``ea``, ``eb``, edge numbers ``eid``);
+    gives positions in the list."""
+    part = np.full((chunks, c), -1, np.int32)
+    step = (na + chunks - 1) // chunks
+    for t in prange(chunks):
+        best = part[t]
+        for q in range(t * step, min(na, (t + 1) * step)):
+            e = eid[q]
+            a = ea[q]
+            b = eb[q]
+            f = best[a]
+            if f < 0 or _lighter(keys, e, eid[f]):
+                best[a] = q
+            f = best[b]
+            if f < 0 or _lighter(keys, e, eid[f]):
+                best[b] = q
+    out = np.full(c, -1, np.int32)
+    for v in prange(c):
+        for t in range(chunks):
+            f = part[t, v]
+            if f >= 0 and (out[v] < 0 or _lighter(keys, eid[f], eid[out[v]])):
+                out[v] = f
+    return out
 
 
 @njit(cache=True)
-def kruskal_forest_keys(n, indptr, indices, keys):
+def _compact_labels(parent):
+    """Flatten a union-find whose roots are each tree's smallest member into labels 0..count-1
+    (in the order of the roots): returns (labels int32, count)."""
+    c = parent.shape[0]
+    lab = np.empty(c, np.int32)
+    nc = 0
+    for v in range(c):
+        r = find_root(parent, np.int64(v))
+        if r == v:
+            lab[v] = nc
+            nc += 1
+        else:
+            lab[v] = lab[r]  # r < v: labelled already
+    return lab, nc
+
+
+@njit(cache=True, inline="always")
+def _join(parent, a, b):
+    """Union by the smaller root; False when a and b were joined already."""
+    ra = find_root(parent, np.int64(a))
+    rb = find_root(parent, np.int64(b))
+    if ra == rb:
+        return False
+    if ra < rb:
+        parent[rb] = ra
+    else:
+        parent[ra] = rb
+    return True
+
+
+@njit(cache=True, parallel=True)
+def _relabel(lab, new):
+    for i in prange(lab.shape[0]):
+        lab[i] = new[lab[i]]
+
+
+@njit(cache=True, parallel=True)
+def _list_between(indptr, indices, lab, chunks):
+    """The edges of the CSR graph whose ends carry different labels, in stored order:
+    (labels ea, eb, edge numbers eid, count)."""
+    n = indptr.shape[0] - 1
+    step = (n + chunks - 1) // chunks
+    count = np.zeros(chunks + 1, np.int64)
+    for t in prange(chunks):
+        c = 0
+        for i in range(t * step, min(n, (t + 1) * step)):
+            a = lab[i]
+            for e in range(indptr[i], indptr[i + 1]):
+                if lab[indices[e]] != a:
+                    c += 1
+        count[t + 1] = c
+    off = np.cumsum(count)
+    na = off[chunks]
+    ea = np.empty(na, np.int32)
+    eb = np.empty(na, np.int32)
+    eid = np.empty(na, np.int32)
+    for t in prange(chunks):
+        q = off[t]
+        for i in range(t * step, min(n, (t + 1) * step)):
+            a = lab[i]
+            for e in range(indptr[i], indptr[i + 1]):
+                b = lab[indices[e]]
+                if b != a:
+                    ea[q] = a
+                    eb[q] = b
+                    eid[q] = e
+                    q += 1
+    return ea, eb, eid, na
+
+
+@njit(cache=True, parallel=True)
+def _relabel_list(ea, eb, eid, na, lab, chunks):
+    """Relabel the listed edges by ``lab`` and drop those now inside one label, in place, in order;
+    returns the new count.  Each chunk compacts its own run, then the runs are moved together."""
+    step = (na + chunks - 1) // chunks
+    kept = np.zeros(chunks, np.int64)
+    for t in prange(chunks):
+        w = t * step
+        for q in range(t * step, min(na, (t + 1) * step)):
+            a = lab[ea[q]]
+            b = lab[eb[q]]
+            if a != b:
+                ea[w] = a
+                eb[w] = b
+                eid[w] = eid[q]
+                w += 1
+        kept[t] = w - t * step
+    w = kept[0]
+    for t in range(1, chunks):  # forward moves: the destination never passes the source
+        src = t * step
+        for s in range(kept[t]):
+            ea[w] = ea[src + s]
+            eb[w] = eb[src + s]
+            eid[w] = eid[src + s]
+            w += 1
+    return w
+
+
+def kruskal_forest_keys(n, indptr, indices, keys, chunks=1):
     """Minimum spanning forest of an undirected CSR graph (each edge stored once).
 
     Weights (>= 0, < 2) are quantised to 32-bit keys (steps of 5e-10); edges are ordered by key,
     then by their index, a strict order, so the forest is unique: the one Kruskal's algorithm
     with a stable sort gives (``tests/normals/test_orient.py`` checks it against one).  Found
-    Boruvka's way: each round every component takes its lightest outgoing edge, in passes over
-    the edges in their stored order (the points' spatial order: cache-friendly, where Kruskal's
-    union-find in weight order jumps across the whole cloud); edges inside a component are dropped
-    as rounds go.  Returns the forest as a symmetric CSR (indptr int64 (n+1,), indices int64), the
-    edges entered in Kruskal's order.  ``keys``: :func:`edge_keys` of the weights (the caller can
-    drop the float weights first).  Each edge's row and the active edges are held as int32 (n and
-    the number of edges below 2**31, which the caller checks): 8 bytes an edge less.
+    Boruvka's way, contracting: each round every component takes its lightest outgoing edge, the
+    components are relabelled 0..c-1 and the edges between them kept (in their stored order, the
+    points' spatial order: cache-friendly, where Kruskal's union-find in weight order jumps across
+    the whole cloud) with their ends' labels, so later rounds read labels directly and shrink with
+    the graph.  The first two rounds read the CSR itself.  The scans of the edges run in
+    ``chunks`` parallel runs (any number gives the same forest; each needs 8 bytes a point).
+    Returns the forest as a symmetric CSR (indptr int64 (n+1,), indices int64), the edges entered
+    in their stored order (a breadth-first walk gives the same signs in any order of a row).
+    ``keys``: :func:`edge_keys` of the weights (the caller can drop the float weights first).
+    Edge numbers and labels are held as int32 (n and the number of edges below 2**31, which the
+    caller checks).
     """
     m = indices.shape[0]
-    rows = np.empty(m, np.int32)
+    chunks = max(1, int(chunks))
+    chosen = np.zeros(m, np.bool_)
+    lab = np.arange(n, dtype=np.int32)
+    c = n
+    for _ in range(2):  # rounds on the CSR itself
+        if c <= 1:
+            break
+        best, other = _lightest_in_rows(indptr, indices, keys, lab, c, chunks)
+        new, c = _compact_labels(_join_rowwise(best, other, chosen))
+        _relabel(lab, new)
+    if c > 1:
+        ea, eb, eid, na = _list_between(indptr, indices, lab, chunks)
+        while na > 0:
+            best = _lightest_in_list(ea, eb, eid, na, keys, c, chunks)
+            new, c = _compact_labels(_join_listed(best, ea, eb, eid, chosen))
+            na = _relabel_list(ea, eb, eid, na, new, chunks)
+    return _forest_csr(n, indptr, indices, chosen)
+
+
+@njit(cache=True)
+def _join_rowwise(best, other, chosen):
+    """Join each label ``r`` to ``other[r]`` along its lightest edge ``best[r]`` (-1: none), marking
+    the edges that joined two trees in ``chosen``; returns the union-find."""
+    parent = np.arange(best.shape[0]).astype(np.int64)
+    for r in range(best.shape[0]):
+        e = best[r]
+        if e >= 0 and not chosen[e] and _join(parent, r, other[r]):
+            chosen[e] = True
+    return parent
+
+
+@njit(cache=True)
+def _join_listed(best, ea, eb, eid, chosen):
+    """:func:`_join_rowwise` for picks given as positions in the edge list (ends ``ea``, ``eb``)."""
+    parent = np.arange(best.shape[0]).astype(np.int64)
+    for r in range(best.shape[0]):
+        q = best[r]
+        if q >= 0 and _join(parent, ea[q], eb[q]):
+            chosen[eid[q]] = True
+    return parent
+
+
+@njit(cache=True)
+def _forest_csr(n, indptr, indices, chosen):
+    """The chosen edges as a symmetric CSR (indptr int64 (n+1,), indices int64), entered in their
+    stored order (spatially coherent: the fill stays in cache, where Kruskal's order jumps)."""
+    deg = np.zeros(n + 1, np.int64)
+    t = 0
     for i in range(n):
         for e in range(indptr[i], indptr[i + 1]):
-            rows[e] = i
-    parent = np.arange(n).astype(np.int64)
-    best = np.full(n, -1, np.int64)
-    active = np.arange(m).astype(np.int32)
-    n_active = m
-    chosen = np.zeros(m, np.bool_)
-    t = 0
-    while n_active > 0:
-        kept = 0
-        for q in range(n_active):
-            e = np.int64(active[q])
-            a = find_root(parent, np.int64(rows[e]))
-            b = find_root(parent, np.int64(indices[e]))
-            if a == b:
-                continue  # inside a component now: never needed again
-            active[kept] = np.int32(e)
-            kept += 1
-            if best[a] < 0 or _lighter(keys, e, best[a]):
-                best[a] = e
-            if best[b] < 0 or _lighter(keys, e, best[b]):
-                best[b] = e
-        n_active = kept
-        for r in range(n):
-            e = best[r]
-            if e < 0:
-                continue
-            best[r] = -1
-            a = find_root(parent, np.int64(rows[e]))
-            b = find_root(parent, np.int64(indices[e]))
-            if a != b:  # (the two components may have picked the same edge)
-                if a < b:
-                    parent[b] = a
-                else:
-                    parent[a] = b
-                chosen[e] = True
+            if chosen[e]:
+                deg[i + 1] += 1
+                deg[indices[e] + 1] += 1
                 t += 1
-    picked = np.empty(t, np.int64)
-    c = 0
-    for e in range(m):
-        if chosen[e]:
-            picked[c] = e
-            c += 1
-    pkeys = np.empty(t, np.uint32)
-    for s in range(t):
-        pkeys[s] = keys[picked[s]]
-    by_key = _radix_argsort_u32(pkeys)  # stable: equal keys stay in index order
-    tu = np.empty(t, np.int64)
-    tv = np.empty(t, np.int64)
-    for s in range(t):
-        e = picked[by_key[s]]
-        tu[s] = rows[e]
-        tv[s] = indices[e]
-    deg = np.zeros(n + 1, np.int64)
-    for s in range(t):
-        deg[tu[s] + 1] += 1
-        deg[tv[s] + 1] += 1
     tree_ptr = np.cumsum(deg)
     fill = tree_ptr[:-1].copy()
     tree_idx = np.empty(2 * t, np.int64)
-    for s in range(t):
-        tree_idx[fill[tu[s]]] = tv[s]
-        fill[tu[s]] += 1
-        tree_idx[fill[tv[s]]] = tu[s]
-        fill[tv[s]] += 1
+    for i in range(n):
+        for e in range(indptr[i], indptr[i + 1]):
+            if chosen[e]:
+                j = indices[e]
+                tree_idx[fill[i]] = j
+                fill[i] += 1
+                tree_idx[fill[j]] = i
+                fill[j] += 1
     return tree_ptr, tree_idx
 
 

@@ -3,7 +3,7 @@
 Without a viewpoint (Hoppe et al. 1992): build the kNN graph, weight each edge ``1 - |n_i . n_j|``
 (plus a small distance term so that equal weights on flat parts are broken toward near neighbours),
 take its minimum spanning forest (Kruskal's forest over 32-bit weight keys, found in numba by
-Boruvka rounds over the edges in spatial order: scipy's ``minimum_spanning_tree`` spends most of its
+contracting Boruvka rounds over the edges in spatial order: scipy's ``minimum_spanning_tree`` spends most of its
 time in a float64 argsort, and Kruskal's union-find in weight order in cache misses), and walk each tree
 breadth first from its first point in Morton order, flipping each child to agree with its parent.  The walk
 visits each point once: it cannot loop, whatever the input (flat, coplanar, duplicated).
@@ -20,6 +20,7 @@ viewpoints when the scanner pose is known.
 
 from __future__ import annotations
 
+import numba
 import numpy as np
 
 from recon.errors import InvalidInputError, ResourceLimitError
@@ -172,7 +173,8 @@ def orient_normals(points, normals, *, k: int = 16, viewpoints=None, view_direct
                                  "of each can be oriented by propagation (give viewpoints, or use --tiles)")
     keys = _kernels.edge_keys(weights)
     del weights  # (8 bytes an edge) before the forest's own arrays
-    tree_ptr, tree_idx = _kernels.kruskal_forest_keys(n, indptr, indices, keys)
+    # parallel scans of the edges, each with its own table of 8 bytes a point (at most 4)
+    tree_ptr, tree_idx = _kernels.kruskal_forest_keys(n, indptr, indices, keys, min(4, numba.get_num_threads()))
     del keys
     out = nrm.copy()
     label, ncomp = _kernels.propagate_signs(out, tree_ptr, tree_idx)

@@ -194,7 +194,8 @@ def _kruskal_reference(n, indptr, indices, weights):
 @pytest.mark.parametrize("ties", [False, True])
 def test_kruskal_forest_is_kruskals_forest_array_for_array(ties):
     """The Boruvka rounds give Kruskal's forest itself (the strict order by key, then index, makes
-    it unique), entered in Kruskal's order: the CSR arrays are equal, ties included."""
+    it unique): the same rows, each with the same entries, ties included, whatever the number
+    of parallel chunks."""
     import scipy.sparse as sp
 
     from recon.normals import _kernels
@@ -210,10 +211,42 @@ def test_kruskal_forest_is_kruskals_forest_array_for_array(ties):
     g = sp.csr_matrix((w, (rows, cols)), shape=(n, n))
     g.sort_indices()
     args = (n, g.indptr.astype(np.int64), g.indices.astype(np.int32), g.data)
-    ptr, idx = _kernels.kruskal_forest(*args)
     ref_ptr, ref_idx = _kruskal_reference(*args)
-    np.testing.assert_array_equal(ptr, ref_ptr)
-    np.testing.assert_array_equal(idx, ref_idx)
+    rows = np.repeat(np.arange(n), np.diff(ref_ptr))
+    for chunks in (1, 2, 3, 8):
+        ptr, idx = _kernels.kruskal_forest(*args, chunks=chunks)
+        np.testing.assert_array_equal(ptr, ref_ptr)
+        # a row's entries in any order: the breadth-first walk's signs do not depend on it
+        np.testing.assert_array_equal(idx[np.lexsort((idx, rows))], ref_idx[np.lexsort((ref_idx, rows))])
+
+
+def test_propagated_signs_do_not_depend_on_the_order_within_rows():
+    """The forest's rows come in edge order, not Kruskal's: the walk gives the same signs and labels
+    for any order of each row's entries (a tree fixes every point's parent)."""
+    import scipy.sparse as sp
+
+    from recon.normals import _kernels
+
+    rng = np.random.default_rng(9)
+    n = 3000
+    rows, cols = rng.integers(0, n, 12_000), rng.integers(0, n, 12_000)
+    keep = rows < cols
+    g = sp.csr_matrix((rng.uniform(0.01, 1.9, keep.sum()), (rows[keep], cols[keep])), shape=(n, n))
+    g.sum_duplicates()
+    g.sort_indices()
+    ptr, idx = _kernels.kruskal_forest(n, g.indptr.astype(np.int64), g.indices.astype(np.int32), g.data)
+    shuffled = idx.copy()
+    for r in range(n):
+        rng.shuffle(shuffled[ptr[r]:ptr[r + 1]])
+    assert not np.array_equal(shuffled, idx)
+    normals = rng.normal(size=(n, 3))
+    a, b = normals.copy(), normals.copy()
+    la, ca = _kernels.propagate_signs(a, ptr, idx)
+    lb, cb = _kernels.propagate_signs(b, ptr, shuffled)
+    assert ca == cb and ca > 1
+    np.testing.assert_array_equal(la, lb)
+    np.testing.assert_array_equal(a, b)
+    assert (a != normals).any()  # some signs were flipped
 
 
 def test_neighbors_from_the_estimation_give_the_same_orientation():
