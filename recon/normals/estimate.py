@@ -16,6 +16,7 @@ import numba
 import numpy as np
 from scipy.spatial import cKDTree
 
+from recon._arrays import argsort_stable, bounds, nonfinite_rows, put_rows, take_rows
 from recon.errors import InvalidInputError
 from recon.normals import _kernels
 
@@ -33,10 +34,10 @@ def _as_points(points, k: int, who: str) -> np.ndarray:
         raise InvalidInputError(f"{who}: k must be an integer >= 2, got {k!r}")
     if pts.shape[0] < k + 1:
         raise InvalidInputError(f"{who}: need at least k + 1 = {k + 1} points, got {pts.shape[0]}")
-    bad = ~np.isfinite(pts).all(axis=1)
-    if bad.any():
+    n_bad, first = nonfinite_rows(pts)
+    if n_bad:
         raise InvalidInputError(
-            f"{who}: {int(bad.sum())} of {len(pts)} points are NaN or infinite (first: row {int(np.argmax(bad))}); "
+            f"{who}: {n_bad} of {len(pts)} points are NaN or infinite (first: row {first}); "
             f"drop them first (recon.clean_points)"
         )
     return pts
@@ -44,8 +45,8 @@ def _as_points(points, k: int, who: str) -> np.ndarray:
 
 def _check_not_degenerate(pts: np.ndarray, who: str) -> None:
     """Refuse clouds whose points all lie on one line (or one point): no normal is defined."""
-    c = pts - pts.mean(axis=0)
-    s = np.linalg.svd(c[:: max(1, len(c) // 100_000)], compute_uv=False)
+    c = pts[:: max(1, len(pts) // 100_000)] - pts.mean(axis=0)  # (the full array is not copied)
+    s = np.linalg.svd(c, compute_uv=False)
     if s[0] == 0 or s[1] <= 1e-9 * s[0]:
         what = "identical" if s[0] == 0 else "collinear"
         raise InvalidInputError(f"{who}: all {len(pts)} points are {what}: a surface normal is not defined")
@@ -53,8 +54,8 @@ def _check_not_degenerate(pts: np.ndarray, who: str) -> None:
 
 def _morton_frame(points: np.ndarray) -> tuple[np.ndarray, float]:
     """Lower corner and scale of the 2^21-per-axis quantisation of `_kernels.morton_codes`."""
-    lo = points.min(axis=0)
-    extent = float((points.max(axis=0) - lo).max())
+    lo, hi = bounds(points)
+    extent = float((hi - lo).max())
     return lo, ((1 << 21) - 1) / extent if extent > 0 else 0.0
 
 
@@ -66,7 +67,7 @@ def spatial_order(points: np.ndarray) -> np.ndarray:
     scan-line order, but a shuffled or merged cloud does not).
     """
     lo, scale = _morton_frame(points)
-    return np.argsort(_kernels.morton_codes(points, lo, scale), kind="stable")
+    return argsort_stable(_kernels.morton_codes(points, lo, scale))
 
 
 def _knn_sorted(points: np.ndarray, codes: np.ndarray, scale: float, lo: np.ndarray, k: int) -> np.ndarray:
@@ -151,8 +152,8 @@ def knn(points: np.ndarray, k: int) -> np.ndarray:
     codes = _kernels.morton_codes(pts, lo, scale)
     if np.all(codes[1:] >= codes[:-1]):
         return _knn_sorted(pts, codes, scale, lo, k)
-    order = np.argsort(codes, kind="stable")
-    return _unsort_neighbors(_knn_sorted(np.ascontiguousarray(pts[order]), codes[order], scale, lo, k), order)
+    order = argsort_stable(codes)
+    return _unsort_neighbors(_knn_sorted(take_rows(pts, order), codes[order], scale, lo, k), order)
 
 
 def estimate_normals(points, *, k: int = 16, return_planarity: bool = False, return_neighbors: bool = False,
@@ -197,20 +198,17 @@ def estimate_normals(points, *, k: int = 16, return_planarity: bool = False, ret
     _check_not_degenerate(pts, "estimate_normals")
     lo, scale = _morton_frame(pts if frame is None else np.asarray(frame, dtype=np.float64))
     codes = _kernels.morton_codes(pts, lo, scale)
-    order = np.argsort(codes, kind="stable")
-    sorted_pts = np.ascontiguousarray(pts[order])
+    order = argsort_stable(codes)
+    sorted_pts = take_rows(pts, order)
     n = len(pts)
     normals = np.empty((n, 3))
     planarity = np.empty(n)
     nbr = _knn_sorted(sorted_pts, codes[order], scale, lo, k)
+    del codes
     _kernels.pca_normals(sorted_pts, nbr, normals, planarity)
-    out_n = np.empty_like(normals)
-    out_n[order] = normals
-    out = [out_n]
+    out = [put_rows(normals, order)]
     if return_planarity:
-        out_p = np.empty_like(planarity)
-        out_p[order] = planarity
-        out.append(out_p)
+        out.append(put_rows(planarity, order))
     if return_neighbors:
         out.append(_unsort_neighbors(nbr, order))
     if return_morton:
@@ -221,8 +219,7 @@ def estimate_normals(points, *, k: int = 16, return_planarity: bool = False, ret
 def _unsort_neighbors(nbr: np.ndarray, order: np.ndarray) -> np.ndarray:
     """kNN rows of points in ``order`` back in the input's indices and rows (as :func:`knn` returns them)."""
     out = np.empty_like(nbr)
-    for s in range(0, len(order), CHUNK):  # chunks: order[nbr] is int64, twice nbr's size
-        out[order[s:s + CHUNK]] = order[nbr[s:s + CHUNK]]
+    _kernels.unsort_neighbors(nbr, order, out)
     return out
 
 

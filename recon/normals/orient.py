@@ -23,6 +23,7 @@ from __future__ import annotations
 import numba
 import numpy as np
 
+from recon._arrays import put_rows, take_rows
 from recon.errors import InvalidInputError, ResourceLimitError
 from recon.normals import _kernels
 from recon.normals.estimate import _as_points, check_neighbors, knn, spatial_order
@@ -154,18 +155,17 @@ def orient_normals(points, normals, *, k: int = 16, viewpoints=None, view_direct
         if np.shape(order) != (n,) or np.shape(nbr) != (n, k + 1):
             raise InvalidInputError(f"orient_normals: morton must be ((N,), (N, k + 1)) arrays for N = {n}, "
                                     f"k = {k}; got {np.shape(order)} and {np.shape(nbr)}")
-        pts, nrm = pts[order], nrm[order]
+        pts, nrm = take_rows(pts, order), take_rows(nrm, order)
     else:
         order = spatial_order(pts)
-        pts, nrm = pts[order], nrm[order]
+        pts, nrm = take_rows(pts, order), take_rows(nrm, order)
         if neighbors is None:
             nbr = knn(pts, k)
         else:  # the same rows in Morton order, as knn(pts[order]) would give them
             rank = np.empty(n, dtype=np.int32)
             rank[order] = np.arange(n, dtype=np.int32)
             nbr = rank[neighbors[order]]
-    d1 = np.linalg.norm(pts[nbr[:, 1]] - pts, axis=1)
-    med = float(np.median(d1))
+    med = float(np.median(_kernels.nearest_distances(pts, nbr)))
     med = med if med > 0 else 1.0
     indptr, indices, weights = _kernels.knn_graph(pts, nrm, nbr, _DIST_WEIGHT / med)
     if max(n, len(indices)) >= 2**31:  # the forest holds rows and edge numbers as int32
@@ -185,9 +185,7 @@ def orient_normals(points, normals, *, k: int = 16, viewpoints=None, view_direct
     flips = int((np.einsum("ij,ij->i", out, nrm) < 0).sum())
     info.update(method="mst", components=int(ncomp), component_flips=int(comp_flip.sum()), flips=flips,
                 conflicting_edges=int(_kernels.count_conflicts_csr(out, indptr, indices)))
-    result = np.empty_like(out)
-    result[order] = out
-    return result, info
+    return put_rows(out, order), info
 
 
 #: share of the kNN edges whose normals disagree above which given normals count as inconsistent

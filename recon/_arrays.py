@@ -1,0 +1,171 @@
+"""numba kernels for the array chores numpy does slowly on (N, 3) rows: bounds, gathers, scatters,
+the stable order of integer keys.
+
+numpy's ``a[idx]`` and ``a.min(axis=0)`` on an (N, 3) float64 array run a generic strided loop
+(0.4 s each at 4M points on this 2-core box); these are plain parallel loops (0.01-0.1 s) that
+give the same arrays, bit for bit.  Every result is independent of the thread count.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from numba import njit, prange
+
+_CHUNKS = 64  # fixed pieces of the reductions: the same result for any number of threads
+
+
+@njit(cache=True, parallel=True)
+def _bounds(a):
+    n, d = a.shape
+    step = (n + _CHUNKS - 1) // _CHUNKS
+    lo = np.full((_CHUNKS, d), np.inf)
+    hi = np.full((_CHUNKS, d), -np.inf)
+    for t in prange(_CHUNKS):
+        for i in range(t * step, min(n, (t + 1) * step)):
+            for c in range(d):
+                v = a[i, c]
+                if v < lo[t, c]:
+                    lo[t, c] = v
+                if v > hi[t, c]:
+                    hi[t, c] = v
+    out_lo = np.empty(d)
+    out_hi = np.empty(d)
+    for c in range(d):
+        out_lo[c] = lo[:, c].min()
+        out_hi[c] = hi[:, c].max()
+    return out_lo, out_hi
+
+
+def bounds(points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """``(points.min(axis=0), points.max(axis=0))`` of a finite (N, d) float64 array, N >= 1."""
+    return _bounds(np.ascontiguousarray(points, dtype=np.float64))
+
+
+@njit(cache=True, parallel=True)
+def _take_rows(a, idx, out):
+    for i in prange(idx.shape[0]):
+        r = idx[i]
+        for c in range(a.shape[1]):
+            out[i, c] = a[r, c]
+
+
+@njit(cache=True, parallel=True)
+def _put_rows(a, idx, out):
+    for i in prange(idx.shape[0]):
+        r = idx[i]
+        for c in range(a.shape[1]):
+            out[r, c] = a[i, c]
+
+
+def _as_2d(a):
+    return a.reshape(a.shape[0], int(np.prod(a.shape[1:], dtype=np.int64)))
+
+
+def take_rows(a: np.ndarray, idx: np.ndarray) -> np.ndarray:
+    """``a[idx]`` for a C-contiguous (N,) or (N, d) array and integer indices in range, as a new
+    C-contiguous array."""
+    a2 = _as_2d(a)
+    out = np.empty((len(idx), a2.shape[1]), a.dtype)
+    _take_rows(a2, idx, out)
+    return out.reshape((len(idx),) + a.shape[1:])
+
+
+def put_rows(a: np.ndarray, order: np.ndarray) -> np.ndarray:
+    """The array ``out`` with ``out[order] = a``: rows worked on in ``order`` (a permutation) put
+    back in their own places."""
+    a2 = _as_2d(a)
+    out = np.empty_like(a2)
+    _put_rows(a2, order, out)
+    return out.reshape(a.shape)
+
+
+@njit(cache=True)
+def _fix_runs(packed, keys, low_bits):
+    """Sort the runs of equal high bits by the low ``low_bits`` bits of their keys, stably."""
+    n = packed.shape[0]
+    order = np.empty(n, np.int64)
+    mask = np.uint64((1 << 32) - 1)
+    for i in range(n):
+        order[i] = np.int64(packed[i] & mask)
+    lmask = np.uint64((1 << low_bits) - 1)
+    i = 0
+    while i < n:
+        j = i + 1
+        hi = packed[i] >> np.uint64(32)
+        while j < n and (packed[j] >> np.uint64(32)) == hi:
+            j += 1
+        if j - i > 32:  # a long run (points packed in one place): a stable sort of it
+            run = order[i:j].copy()
+            low = np.empty(j - i, np.uint64)
+            for a in range(j - i):
+                low[a] = np.uint64(keys[run[a]]) & lmask
+            by = np.argsort(low, kind="mergesort")
+            for a in range(j - i):
+                order[i + a] = run[by[a]]
+        elif j - i > 1:  # insertion sort by the low bits; equal ones keep their (index) order
+            for a in range(i + 1, j):
+                v = order[a]
+                kv = np.uint64(keys[v]) & lmask
+                b = a - 1
+                while b >= i and (np.uint64(keys[order[b]]) & lmask) > kv:
+                    order[b + 1] = order[b]
+                    b -= 1
+                order[b + 1] = v
+        i = j
+    return order
+
+
+@njit(cache=True, parallel=True)
+def _pack(keys, shift, out):
+    for i in prange(keys.shape[0]):
+        out[i] = ((np.uint64(keys[i]) >> np.uint64(shift)) << np.uint64(32)) | np.uint64(i)
+
+
+def argsort_stable(keys: np.ndarray) -> np.ndarray:
+    """``np.argsort(keys, kind="stable")`` of non-negative integer keys (below 2**63), int64.
+
+    The keys' high 32 bits and each index are packed into one uint64 and sorted by numpy's
+    (SIMD) sort, 5-10x faster than its stable argsort; the rare runs of equal high bits are then
+    put in the order of their low bits.  Falls back to numpy past 2**32 keys.
+    """
+    keys = np.ascontiguousarray(keys)
+    n = len(keys)
+    if n >= 1 << 32 or n < 2:
+        return np.argsort(keys, kind="stable").astype(np.int64, copy=False)
+    top = int(keys.max())
+    low_bits = max(0, top.bit_length() - 32)
+    packed = np.empty(n, np.uint64)
+    _pack(keys, low_bits, packed)
+    packed.sort()
+    return _fix_runs(packed, keys, low_bits)
+
+
+@njit(cache=True, parallel=True)
+def _nonfinite_rows(a):
+    n = a.shape[0]
+    step = (n + _CHUNKS - 1) // _CHUNKS
+    count = np.zeros(_CHUNKS, np.int64)
+    first = np.full(_CHUNKS, -1, np.int64)
+    for t in prange(_CHUNKS):
+        for i in range(t * step, min(n, (t + 1) * step)):
+            for c in range(a.shape[1]):
+                if not np.isfinite(a[i, c]):
+                    if first[t] < 0:
+                        first[t] = i
+                    count[t] += 1
+                    break
+    f = -1
+    for t in range(_CHUNKS):
+        if first[t] >= 0:
+            f = first[t]
+            break
+    return count.sum(), f
+
+
+def nonfinite_rows(a: np.ndarray) -> tuple[int, int]:
+    """``(rows holding a NaN or infinity, the first such row or -1)`` of a float (N, d) array."""
+    if len(a) == 0:
+        return 0, -1
+    a2 = _as_2d(np.ascontiguousarray(a))
+    count, first = _nonfinite_rows(a2)
+    return int(count), int(first)

@@ -1,0 +1,47 @@
+"""The array kernels give numpy's own results, bit for bit."""
+
+import numpy as np
+import pytest
+
+from recon import _arrays
+
+
+@pytest.mark.parametrize("case", ["u63", "small", "u40", "pile", "zeros", "repeats", "int64", "sorted", "reversed"])
+def test_argsort_stable_is_numpys_stable_argsort(case):
+    rng = np.random.default_rng(3)
+    keys = {
+        "u63": lambda: rng.integers(0, 2**63, 50_000, dtype=np.uint64),
+        "small": lambda: rng.integers(0, 50, 50_000),
+        "u40": lambda: rng.integers(0, 2**40, 50_000),
+        # one far key makes the high bits of all the others equal: a long run sorted by its low bits
+        "pile": lambda: np.concatenate([rng.integers(2**62, 2**62 + 1000, 5000, dtype=np.uint64),
+                                        np.array([2**62 + 2**40], np.uint64)]),
+        "zeros": lambda: np.zeros(10, np.int64),
+        "repeats": lambda: rng.integers(0, 2**63, 1000, dtype=np.uint64).repeat(5),
+        "int64": lambda: rng.integers(0, 2**62, 20_000, dtype=np.int64),
+        "sorted": lambda: np.sort(rng.integers(0, 2**50, 20_000)),
+        "reversed": lambda: np.sort(rng.integers(0, 2**50, 20_000))[::-1].copy(),
+    }[case]()
+    got = _arrays.argsort_stable(keys)
+    assert got.dtype == np.int64
+    np.testing.assert_array_equal(got, np.argsort(keys, kind="stable"))
+
+
+def test_rows_bounds_and_nonfinite_match_numpy():
+    rng = np.random.default_rng(4)
+    a = rng.normal(size=(10_001, 3))
+    idx = rng.permutation(len(a))
+    np.testing.assert_array_equal(_arrays.take_rows(a, idx), a[idx])
+    np.testing.assert_array_equal(_arrays.take_rows(a[:, 0].copy(), idx), a[idx, 0])
+    np.testing.assert_array_equal(_arrays.put_rows(a[idx], idx), a)
+    lo, hi = _arrays.bounds(a)
+    np.testing.assert_array_equal(lo, a.min(axis=0))
+    np.testing.assert_array_equal(hi, a.max(axis=0))
+    assert _arrays.nonfinite_rows(a) == (0, -1)
+    a[[7, 4000, 9000], [2, 0, 1]] = [np.nan, np.inf, -np.inf]
+    a[4000, 1] = np.nan  # two in one row: counted once
+    assert _arrays.nonfinite_rows(a) == (3, 7)
+    assert _arrays.nonfinite_rows(np.empty((0, 3))) == (0, -1)
+    none = np.empty(0, np.int64)
+    assert _arrays.take_rows(a, none).shape == (0, 3)
+    assert _arrays.put_rows(np.empty((0, 3)), none).shape == (0, 3)
