@@ -28,16 +28,27 @@ def _bounds(a):
                     lo[t, c] = v
                 if v > hi[t, c]:
                     hi[t, c] = v
+                if v != v:  # NaN wins, as in numpy
+                    lo[t, c] = v
+                    hi[t, c] = v
     out_lo = np.empty(d)
     out_hi = np.empty(d)
     for c in range(d):
-        out_lo[c] = lo[:, c].min()
-        out_hi[c] = hi[:, c].max()
+        out_lo[c] = lo[0, c]
+        out_hi[c] = hi[0, c]
+        for t in range(1, _CHUNKS):
+            if lo[t, c] < out_lo[c] or lo[t, c] != lo[t, c]:
+                out_lo[c] = lo[t, c]
+            if hi[t, c] > out_hi[c] or hi[t, c] != hi[t, c]:
+                out_hi[c] = hi[t, c]
+            if out_lo[c] != out_lo[c]:
+                break
     return out_lo, out_hi
 
 
 def bounds(points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """``(points.min(axis=0), points.max(axis=0))`` of a finite (N, d) float64 array, N >= 1."""
+    """``(points.min(axis=0), points.max(axis=0))`` of an (N, d) float64 array, N >= 1 (NaN in a
+    column gives NaN there, as numpy does)."""
     return _bounds(np.ascontiguousarray(points, dtype=np.float64))
 
 
@@ -169,3 +180,26 @@ def nonfinite_rows(a: np.ndarray) -> tuple[int, int]:
     a2 = _as_2d(np.ascontiguousarray(a))
     count, first = _nonfinite_rows(a2)
     return int(count), int(first)
+
+
+@njit(cache=True, parallel=True)
+def _unit_rows(a, out, length):
+    for i in prange(a.shape[0]):
+        x = a[i, 0]
+        y = a[i, 1]
+        z = a[i, 2]
+        ln = np.sqrt(x * x + y * y + z * z)
+        length[i] = ln
+        out[i, 0] = x / ln
+        out[i, 1] = y / ln
+        out[i, 2] = z / ln
+
+
+def unit_rows(a: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """``(a / |a|, |a|)`` per row of a float64 (N, 3) array, as ``np.linalg.norm(a, axis=1)`` and the
+    division give them (zero rows give NaN, as there); a new C-contiguous array."""
+    a = np.ascontiguousarray(a, dtype=np.float64)
+    out = np.empty_like(a)
+    length = np.empty(len(a))
+    _unit_rows(a, out, length)
+    return out, length

@@ -45,3 +45,17 @@ def test_rows_bounds_and_nonfinite_match_numpy():
     none = np.empty(0, np.int64)
     assert _arrays.take_rows(a, none).shape == (0, 3)
     assert _arrays.put_rows(np.empty((0, 3)), none).shape == (0, 3)
+
+
+def test_bounds_carry_nan_and_unit_rows_match_numpy():
+    rng = np.random.default_rng(6)
+    a = rng.normal(size=(5000, 3)) * rng.uniform(1e-6, 1e6, (5000, 1))
+    unit, length = _arrays.unit_rows(a)
+    ref_len = np.linalg.norm(a, axis=1)
+    np.testing.assert_array_equal(length, ref_len)
+    np.testing.assert_array_equal(unit, a / ref_len[:, None])
+    a[1234, 1] = np.nan
+    lo, hi = _arrays.bounds(a)
+    np.testing.assert_array_equal(lo, a.min(axis=0))  # nan in column 1
+    np.testing.assert_array_equal(hi, a.max(axis=0))
+    assert np.isnan(lo[1]) and np.isfinite(lo[[0, 2]]).all()

@@ -336,6 +336,93 @@ def evaluate_grid_box(points, normals, origin, h, box_lo, mx, my, mz, band, sigm
                 values[g] = val[t]
 
 
+@njit(cache=True, parallel=True)
+def kth_distances(points, nbr, k):
+    """``|points[nbr[:, k]] - points|`` per row (numpy's arithmetic: differences, squares summed in
+    x, y, z order, square root)."""
+    n = points.shape[0]
+    out = np.empty(n)
+    for i in prange(n):
+        j = nbr[i, k]
+        dx = points[j, 0] - points[i, 0]
+        dy = points[j, 1] - points[i, 1]
+        dz = points[j, 2] - points[i, 2]
+        out[i] = math.sqrt(dx * dx + dy * dy + dz * dz)
+    return out
+
+
+@njit(cache=True, parallel=True)
+def neighbour_means(vals, nbr, k):
+    """``vals[nbr[:, :k + 1]].mean(axis=1)``, bit for bit: numpy sums a row of up to 128 values
+    in eight interleaved partial sums, combined pairwise, then the rest in order (the caller
+    keeps ``k + 1 <= 128``)."""
+    n = nbr.shape[0]
+    m = k + 1
+    out = np.empty(n)
+    for i in prange(n):
+        if m < 8:
+            s = 0.0
+            for t in range(m):
+                s += vals[nbr[i, t]]
+        else:
+            r0 = vals[nbr[i, 0]]
+            r1 = vals[nbr[i, 1]]
+            r2 = vals[nbr[i, 2]]
+            r3 = vals[nbr[i, 3]]
+            r4 = vals[nbr[i, 4]]
+            r5 = vals[nbr[i, 5]]
+            r6 = vals[nbr[i, 6]]
+            r7 = vals[nbr[i, 7]]
+            t = 8
+            while t + 8 <= m:
+                r0 += vals[nbr[i, t]]
+                r1 += vals[nbr[i, t + 1]]
+                r2 += vals[nbr[i, t + 2]]
+                r3 += vals[nbr[i, t + 3]]
+                r4 += vals[nbr[i, t + 4]]
+                r5 += vals[nbr[i, t + 5]]
+                r6 += vals[nbr[i, t + 6]]
+                r7 += vals[nbr[i, t + 7]]
+                t += 8
+            s = ((r0 + r1) + (r2 + r3)) + ((r4 + r5) + (r6 + r7))
+            while t < m:
+                s += vals[nbr[i, t]]
+                t += 1
+        out[i] = s / m
+    return out
+
+
+@njit(cache=True, parallel=True)
+def block_keys(points, origin, block, s1, s2):
+    """``(c0 * s1 + c1) * s2 + c2`` with ``c = floor((p - origin) / block)`` per sample, int64 (as
+    numpy computes it: the same IEEE operations)."""
+    n = points.shape[0]
+    out = np.empty(n, np.int64)
+    for i in prange(n):
+        c0 = np.int64(math.floor((points[i, 0] - origin[0]) / block))
+        c1 = np.int64(math.floor((points[i, 1] - origin[1]) / block))
+        c2 = np.int64(math.floor((points[i, 2] - origin[2]) / block))
+        out[i] = (c0 * s1 + c1) * s2 + c2
+    return out
+
+
+@njit(cache=True, parallel=True)
+def brick_ranges(points, origin, h, rb, bsize, closed, nb_axes, lo, hi):
+    """Per sample and axis, the first and last brick its band ball (radius ``rb`` grid steps) meets,
+    clipped to the bricks: :func:`recon.sdf.grid.brick_pairs`' arithmetic, in one pass."""
+    for i in prange(points.shape[0]):
+        for a in range(3):
+            c = (points[i, a] - origin[a]) / h
+            if closed:
+                q0 = np.int64(math.ceil((c - rb) / bsize)) - 1
+            else:
+                q0 = np.int64(math.floor((c - rb) / bsize))
+            q1 = np.int64(math.floor((c + rb) / bsize))
+            top = nb_axes[a] - 1
+            lo[i, a] = min(max(q0, 0), top)
+            hi[i, a] = min(max(q1, 0), top)
+
+
 @njit(cache=True)
 def weighted_values(acc, symmetric, fallback):
     """Field values from the weighted sums of :func:`evaluate_window` (its ``acc``).

@@ -50,6 +50,7 @@ import numba
 import numpy as np
 from scipy.spatial import cKDTree
 
+from recon._arrays import argsort_stable, bounds, nonfinite_rows, take_rows, unit_rows
 from recon.errors import InvalidInputError, ResourceLimitError
 from recon.sdf import _kernels
 
@@ -142,10 +143,11 @@ def _as_points(points, name: str) -> np.ndarray:
         raise InvalidInputError(f"{name} must be an (N, 3) array of numbers: {exc}") from None
     if arr.ndim != 2 or arr.shape[1] != 3:
         raise InvalidInputError(f"{name} must have shape (N, 3), got {arr.shape}")
-    if not np.isfinite(arr).all():
-        bad = int(np.flatnonzero(~np.isfinite(arr).all(axis=1))[0])
+    arr = np.ascontiguousarray(arr)
+    n_bad, bad = nonfinite_rows(arr)
+    if n_bad:
         raise InvalidInputError(f"{name} must be finite; row {bad} is {arr[bad].tolist()}")
-    return np.ascontiguousarray(arr)
+    return arr
 
 
 def check_scale(points, name="points"):
@@ -164,8 +166,7 @@ def check_scale(points, name="points"):
     pts = np.asarray(points, dtype=np.float64)
     if len(pts) == 0:
         return 0.0
-    lo = pts.min(axis=0)
-    hi = pts.max(axis=0)
+    lo, hi = bounds(pts)
     with np.errstate(over="ignore", invalid="ignore"):
         longest = float((hi - lo).max())
     magnitude = float(max(np.abs(lo).max(), np.abs(hi).max()))
@@ -274,8 +275,7 @@ def grid_geometry(points, *, resolution=None, voxel_size=None, padding=4):
     padding = int(padding)
     if padding < 0:
         raise InvalidInputError(f"padding must be >= 0 voxels, got {padding}")
-    lo = pts.min(axis=0)
-    hi = pts.max(axis=0)
+    lo, hi = bounds(pts)
     extent = hi - lo
     longest = float(extent.max())
     if voxel_size is not None:
@@ -355,8 +355,8 @@ def estimate_spacing(points, k: int = 8, *, local: bool = False, neighbors=None)
     if neighbors is not None:
         from recon.normals.estimate import check_neighbors
 
-        idx = check_neighbors(neighbors, len(pts), k + 1, at_least=True)[:, :k + 1]
-        kth = np.linalg.norm(pts[idx[:, k]] - pts, axis=1)
+        idx = check_neighbors(neighbors, len(pts), k + 1, at_least=True)
+        kth = _kernels.kth_distances(pts, idx, k)
     elif local:
         dist, idx = cKDTree(pts).query(pts, k=k + 1, workers=-1)
         kth = dist[:, k]
@@ -371,7 +371,9 @@ def estimate_spacing(points, k: int = 8, *, local: bool = False, neighbors=None)
     scale = math.sqrt(math.pi / k)
     if not local:
         return rk * scale
-    return rk * scale, (kth * scale)[idx].mean(axis=1)
+    if k + 1 <= 128:  # (neighbour_means' exact copy of numpy's summation)
+        return rk * scale, _kernels.neighbour_means(kth * scale, idx, k)
+    return rk * scale, (kth * scale)[idx[:, :k + 1]].mean(axis=1)
 
 
 def sample_widths(spacing, sigma_factor, local_spacing=None):
@@ -424,11 +426,11 @@ def check_sampler_inputs(points, normals, *, method, k, band, band_factor, band_
     nrm = _as_points(normals, "normals")
     if nrm.shape != pts.shape:
         raise InvalidInputError(f"normals must match points' shape {pts.shape}, got {nrm.shape}")
-    length = np.linalg.norm(nrm, axis=1)
+    unit, length = unit_rows(nrm)
     if len(length) and not (length > 1e-12).all():
         bad = int(np.flatnonzero(length <= 1e-12)[0])
         raise InvalidInputError(f"normals must be non-zero; row {bad} is {nrm[bad].tolist()}")
-    nrm = np.ascontiguousarray(nrm / length[:, None])
+    nrm = unit
     if method not in METHODS:
         raise InvalidInputError(f"method must be one of {METHODS}, got {method!r}")
     if isinstance(k, bool) or not isinstance(k, (int, np.integer)) or k < 1:
@@ -493,9 +495,10 @@ def block_order(pts, nrm, origin, h, band, shape, *extra):
     both take it from here.
     """
     block = h * max(1, int(math.ceil(band / h)))
-    cell = np.floor((pts - origin) / block).astype(np.int64)
-    order = np.argsort((cell[:, 0] * (shape[1] + 1) + cell[:, 1]) * (shape[2] + 1) + cell[:, 2], kind="stable")
-    return tuple(np.ascontiguousarray(a[order]) for a in (pts, nrm, *extra))
+    keys = _kernels.block_keys(pts, np.asarray(origin, dtype=np.float64), float(block), int(shape[1] + 1),
+                               int(shape[2] + 1))
+    order = argsort_stable(keys)
+    return tuple(take_rows(np.ascontiguousarray(a), order) for a in (pts, nrm, *extra))
 
 
 def sample_sdf(
@@ -721,17 +724,13 @@ def brick_pairs(pts, origin, h, band, bsize, shape, *, closed):
         nb_axes = np.array([max(1, -(-(n - 1) // bsize)) for n in shape], dtype=np.int64)
     else:
         nb_axes = np.array([-(-n // bsize) for n in shape], dtype=np.int64)
-    c = (pts - origin) / h
-    rb = band / h
-    # the ball holds the points [c - rb, c + rb]; point x lies in the bricks
-    # ceil(x / B) - 1 <= q <= floor(x / B) (closed) or q = floor(x / B) (half-open)
-    if closed:
-        lo = np.ceil((c - rb) / bsize).astype(np.int64) - 1
-    else:
-        lo = np.floor((c - rb) / bsize).astype(np.int64)
-    lo = np.clip(lo, 0, nb_axes - 1)
-    hi = np.clip(np.floor((c + rb) / bsize).astype(np.int64), 0, nb_axes - 1)
-    brick_ids, start, smp = _kernels.brick_lists(np.ascontiguousarray(lo), np.ascontiguousarray(hi),
+    # the ball holds the points [c - rb, c + rb] (c = (p - origin) / h, rb = band / h); point x lies
+    # in the bricks ceil(x / B) - 1 <= q <= floor(x / B) (closed) or q = floor(x / B) (half-open)
+    lo = np.empty((len(pts), 3), np.int64)
+    hi = np.empty((len(pts), 3), np.int64)
+    _kernels.brick_ranges(np.ascontiguousarray(pts, dtype=np.float64), np.asarray(origin, dtype=np.float64),
+                          float(h), float(band / h), int(bsize), bool(closed), nb_axes, lo, hi)
+    brick_ids, start, smp = _kernels.brick_lists(lo, hi,
                                                  int(nb_axes[1]), int(nb_axes[2]), int(np.prod(nb_axes)))
     q = np.stack([brick_ids // (nb_axes[1] * nb_axes[2]), (brick_ids // nb_axes[2]) % nb_axes[1],
                   brick_ids % nb_axes[2]], axis=1)
