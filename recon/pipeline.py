@@ -397,9 +397,11 @@ def reconstruct(
 
 def _naming(exc: ReconError, source) -> ReconError:
     """``exc`` with its message led by the input's name, when a stage's message does not already say it."""
-    name = str(source) if source not in (None, "") else ""
+    if not isinstance(source, (str, os.PathLike)) or str(source) == "":
+        return exc
+    name = str(source)
     text = str(exc)
-    if not name or text.startswith(name) or not isinstance(source, (str, os.PathLike)):
+    if text.startswith(name):
         return exc
     named = type(exc)(f"{name}: {text}")
     named.__traceback__ = exc.__traceback__
@@ -412,6 +414,10 @@ def _reconstruct(source, output, config) -> ReconResult:
     from recon.sdf.grid import check_scale, sample_sdf
 
     cfg = config or PipelineConfig()
+    if not isinstance(source, (str, os.PathLike, PointCloud)):
+        what = f"an array of shape {np.shape(source)}" if isinstance(source, np.ndarray) else type(source).__name__
+        raise InvalidInputError(f"source must be a file path or a PointCloud, got {what}; wrap points in "
+                                "recon.PointCloud(points=...)")
     if output is not None:
         output = check_output_path(output)
         check_outputs_spare_inputs(source, output, cfg)

@@ -261,3 +261,14 @@ def test_vertex_to_mesh_distance_near_first_equals_the_whole_mesh():
         whole = _vertex_to_mesh_max(a.vertices, ka, b, kb, 1e-4 * h, diag)
         assert near_first == whole
     assert whole > h  # the shifted case went through the fallback
+
+
+def test_an_array_as_source_is_refused_by_name():
+    """A bare array is neither a file nor a cloud: one clear error, not a search for a file named by its repr."""
+    from recon.errors import InvalidInputError
+    from recon.pipeline import reconstruct
+
+    with pytest.raises(InvalidInputError, match=r"source must be a file path or a PointCloud, got an array of shape \(10, 3\)"):
+        reconstruct(np.zeros((10, 3)))
+    with pytest.raises(InvalidInputError, match="got int"):
+        reconstruct(3)
