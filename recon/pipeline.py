@@ -24,6 +24,7 @@ import numpy as np
 
 from recon import __version__
 from recon.config import PipelineConfig
+from recon._arrays import argsort_stable, bounds
 from recon.errors import InvalidInputError, NoSurfaceError, ReconError, ReconIOError
 from recon.mesh.mesh import Mesh
 
@@ -197,15 +198,12 @@ def grid_edge_keys(vertices: np.ndarray, origin, h: float, shape) -> np.ndarray:
     numbered ``((i * ny + j) * nz + k) * 3 + axis``.  A vertex on a grid point (all three
     integer) or off the lattice gets -1.
     """
-    g = (np.asarray(vertices, dtype=np.float64) - np.asarray(origin, dtype=np.float64)) / h
-    r = np.rint(g)
-    on = np.abs(g - r) < 1e-3
-    ok = on.sum(axis=1) == 2
-    axis = np.argmin(on, axis=1)
-    low = np.where(on, r, np.floor(g)).astype(np.int64)
-    _, ny, nz = shape
-    key = ((low[:, 0] * ny + low[:, 1]) * nz + low[:, 2]) * 3 + axis
-    return np.where(ok, key, -1)
+    from recon.extract._check_kernels import grid_edge_keys as kernel
+
+    v = np.ascontiguousarray(vertices, dtype=np.float64)
+    out = np.empty(len(v), np.int64)
+    kernel(v, np.asarray(origin, dtype=np.float64), float(h), int(shape[1]), int(shape[2]), out)
+    return out
 
 
 def _vertex_to_mesh_max(points: np.ndarray, point_keys: np.ndarray, mesh: Mesh, mesh_keys: np.ndarray,
@@ -227,7 +225,7 @@ def _vertex_to_mesh_max(points: np.ndarray, point_keys: np.ndarray, mesh: Mesh, 
     if len(points) == 0:
         return 0.0
     mv = np.asarray(mesh.vertices, dtype=np.float64)
-    order = np.argsort(mesh_keys, kind="stable")
+    order = argsort_stable(mesh_keys + 1)  # (-1: off the lattice)
     sk = mesh_keys[order]
     matched = np.zeros(len(points), dtype=bool)
     if len(sk):
@@ -267,13 +265,16 @@ def _faces_near(points: np.ndarray, mesh: Mesh, origin, h: float) -> Mesh:
     within two cells (per axis) of a cell holding one of ``points``, with only the vertices they
     use.  (A corner on a cell's face or edge is counted in the cell above: within one cell of the
     face's own.)"""
+    from recon.extract._check_kernels import first_corner_cells
+
     o = np.asarray(origin, dtype=np.float64)
     pc = np.floor((np.asarray(points, dtype=np.float64) - o) / h).astype(np.int64)
-    v = np.asarray(mesh.vertices, dtype=np.float64)
-    f = np.asarray(mesh.faces)
-    vc = np.floor((v - o) / h).astype(np.int64)
-    lo = np.minimum(pc.min(axis=0), vc.min(axis=0)) - 3
-    dims = np.maximum(pc.max(axis=0), vc.max(axis=0)) - lo + 4
+    v = np.ascontiguousarray(mesh.vertices, dtype=np.float64)
+    f = np.ascontiguousarray(mesh.faces, dtype=np.int64)
+    # the vertices' cells' bounds from their coordinates' (floor is monotonic): no per-vertex array
+    v_lo, v_hi = bounds(v) if len(v) else (np.zeros(3), np.zeros(3))
+    lo = np.minimum(pc.min(axis=0), np.floor((v_lo - o) / h).astype(np.int64)) - 3
+    dims = np.maximum(pc.max(axis=0), np.floor((v_hi - o) / h).astype(np.int64)) - lo + 4
 
     def key(c):
         c = c - lo
@@ -282,7 +283,8 @@ def _faces_near(points: np.ndarray, mesh: Mesh, origin, h: float) -> Mesh:
     steps = np.arange(-2, 3)
     offsets = np.stack(np.meshgrid(steps, steps, steps, indexing="ij"), axis=-1).reshape(-1, 3)
     near = np.unique(np.concatenate([key(pc + d) for d in offsets]))
-    first = key(vc[f[:, 0]])
+    first = np.empty(len(f), np.int64)
+    first_corner_cells(v, f, o, float(h), lo, int(dims[1]), int(dims[2]), first)
     pos = np.minimum(np.searchsorted(near, first), len(near) - 1)
     kept = f[near[pos] == first]
     used, inverse = np.unique(kept.reshape(-1), return_inverse=True)
@@ -299,6 +301,7 @@ def compare_with_skimage(grid, mesh: Mesh) -> dict[str, Any]:
     """
     from skimage.measure import marching_cubes as sk_marching_cubes
 
+    from recon.extract._check_kernels import skimage_block
     from recon.mesh.stats import surface_area
 
     values = grid.values
@@ -314,21 +317,15 @@ def compare_with_skimage(grid, mesh: Mesh) -> dict[str, Any]:
             for z0 in range(0, nz - 1, SKIMAGE_SLAB):
                 sub = values[x0:min(x0 + SKIMAGE_SLAB, nx - 1) + 1, y0:min(y0 + SKIMAGE_SLAB, ny - 1) + 1,
                              z0:min(z0 + SKIMAGE_SLAB, nz - 1) + 1]
-                f = np.isfinite(sub)
-                if not f.any():
-                    continue
                 # scikit-image consults its mask once per cell, at the cell's far corner (i+1, j+1, k+1)
                 # (established by experiment: a mask there reproduces our exclusion of every cell with
                 # a NaN corner; at the near corner it drops or adds whole layers).  So hand it the
                 # per-cell verdict "all 8 corners finite", shifted by one along each axis.
-                cell_ok = np.zeros_like(f)
-                ok = cell_ok[1:, 1:, 1:]
-                np.copyto(ok, f[:-1, :-1, :-1])
-                for a, b, c in ((1, 0, 0), (0, 1, 0), (0, 0, 1), (1, 1, 0), (1, 0, 1), (0, 1, 1), (1, 1, 1)):
-                    ok &= f[a:f.shape[0] - 1 + a, b:f.shape[1] - 1 + b, c:f.shape[2] - 1 + c]
-                if not ok.any():
+                filled = np.empty(sub.shape, np.float32)
+                cell_ok = np.empty(sub.shape, bool)
+                _, any_ok = skimage_block(sub, filled, cell_ok)
+                if not any_ok:
                     continue
-                filled = np.where(f, sub, np.float32(0)).astype(np.float32, copy=False)
                 try:
                     v, tri, _, _ = sk_marching_cubes(
                         filled, 0.0, spacing=(h, h, h), mask=cell_ok, method="lewiner", allow_degenerate=True
