@@ -80,6 +80,26 @@ def label_knn_components(neighbors):
 
 
 @njit(cache=True)
+def renumber_by_first(labels, order, count):
+    """Labels ``0..count-1`` of the points ``order[i]`` (``labels[i]``), given back per point in
+    its own place and renumbered by each component's first point there: what
+    :func:`label_knn_components` numbers on the points themselves."""
+    n = labels.shape[0]
+    first = np.full(count, n, np.int64)
+    for i in range(n):
+        if order[i] < first[labels[i]]:
+            first[labels[i]] = order[i]
+    rank = np.empty(count, np.int64)
+    by = np.argsort(first)  # distinct: each point has one label
+    for r in range(count):
+        rank[by[r]] = r
+    out = np.empty(n, np.int64)
+    for i in range(n):
+        out[order[i]] = rank[labels[i]]
+    return out
+
+
+@njit(cache=True)
 def component_boxes(points, labels, slot, n_slots):
     """Bounding boxes ``(lo, hi)``, each (n_slots, 3), of the points whose component ``labels[i]``
     has ``slot[labels[i]] >= 0``, one box per slot."""

@@ -232,6 +232,15 @@ def test_cloud_parts_are_the_weak_components_of_the_knn_graph(seed):
     sizes, spans = cloud_parts(pts, nb)
     assert sorted(zip(sizes.tolist(), spans.tolist())) == sorted(want)
     assert len(want) >= 2  # the case has separate parts to find
+    # walked in the estimation's Morton order: the same parts in the same order, bit for bit
+    from recon.normals.estimate import estimate_normals
+
+    _, nb16, morton = estimate_normals(pts, k=16, return_neighbors=True, return_morton=True)
+    by_input = cloud_parts(pts, nb16)
+    by_morton = cloud_parts(pts, None, morton=morton)
+    for a, b in zip(by_input, by_morton):
+        np.testing.assert_array_equal(a, b)
+    assert len(by_input[0]) >= 2
 
 
 def test_vertex_to_mesh_distance_near_first_equals_the_whole_mesh():

@@ -264,17 +264,11 @@ def gaussian_blend(vertices, points, inv_sigma2, values, nearest, nearest_d2, ba
                 out[v, c] = acc[c] / acc[n_c]
 
 
-@njit(cache=True)
-def bin_samples(points, cls, cls_origin, cls_cell, cls_dims, cls_offset, start, order):
-    """Counting sort of the samples by class and cell: ``start`` (cells + 1,) and ``order`` (N,), out.
-
-    Sample ``s`` of class ``cls[s]`` lies in that class's cell ``floor((p - origin) / cell)``
-    (clipped to the grid); a cell's samples come out in increasing id.
-    """
-    n = points.shape[0]
-    key = np.empty(n, np.int64)
-    start[:] = 0
-    for s in range(n):
+@njit(cache=True, parallel=True)
+def sample_cells(points, cls, cls_origin, cls_cell, cls_dims, cls_offset, key):
+    """Each sample's cell id, out: sample ``s`` of class ``cls[s]`` lies in that class's cell
+    ``floor((p - origin) / cell)`` (clipped to the grid), numbered from the class's offset."""
+    for s in prange(points.shape[0]):
         k = cls[s]
         lin = 0
         for a in range(3):
@@ -282,13 +276,6 @@ def bin_samples(points, cls, cls_origin, cls_cell, cls_dims, cls_offset, start, 
             q = min(max(q, 0), cls_dims[k, a] - 1)
             lin = lin * cls_dims[k, a] + q
         key[s] = cls_offset[k] + lin
-        start[key[s] + 1] += 1
-    for c in range(1, start.shape[0]):
-        start[c] += start[c - 1]
-    fill = start[:-1].copy()
-    for s in range(n):
-        order[fill[key[s]]] = s
-        fill[key[s]] += 1
 
 
 @njit(cache=True, inline="always")

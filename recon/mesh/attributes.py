@@ -27,6 +27,7 @@ from typing import Any
 
 import numpy as np
 
+from recon._arrays import argsort_stable, bounds, put_rows, take_rows
 from recon.errors import InvalidInputError
 from recon.mesh import _attribute_kernels as _k
 from recon.mesh.mesh import Mesh
@@ -117,7 +118,7 @@ def sample_weights(points, sigma, band: float, *, rho: float | None = None, tree
         sel = cls == c
         sub = pts[sel]
         w = float(sig[sel].max())
-        lo, hi = sub.min(axis=0), sub.max(axis=0)
+        lo, hi = bounds(sub)
         # as wide as the widest Gaussian's reach (a third of it visits fewer samples, no faster: measured)
         cell = max(min(reach * w, band), 1e-300)
         limit = _CELLS_PER_SAMPLE * len(sub) + 2**16
@@ -132,13 +133,17 @@ def sample_weights(points, sigma, band: float, *, rho: float | None = None, tree
     offsets = np.concatenate([[0], np.cumsum(n_cells)[:-1]]).astype(np.int64)
     origins = np.ascontiguousarray(origins, dtype=np.float64)
     cells = np.asarray(cells, dtype=np.float64)
-    start = np.empty(int(n_cells.sum()) + 1, np.int64)
-    order = np.empty(len(pts), np.int64)
-    _k.bin_samples(pts, cls, origins, cells, dims, offsets, start, order)
-    rank = np.empty_like(order)
-    rank[order] = np.arange(len(order))
+    # sorted by class and cell, stably (a cell's samples in increasing id): a counting sort's
+    # result, by the packed sort (the counting sort's scatter missed the cache at every sample)
+    key = np.empty(len(pts), np.int64)
+    _k.sample_cells(pts, cls, origins, cells, dims, offsets, key)
+    order = argsort_stable(key)
+    start = np.zeros(int(n_cells.sum()) + 1, np.int64)
+    np.cumsum(np.bincount(key, minlength=len(start) - 1), out=start[1:])
+    del key
+    rank = put_rows(np.arange(len(order)), order)
     return SampleWeights(
-        points=pts, sigma=sig, order=order, rank=rank, binned_points=np.ascontiguousarray(pts[order]),
+        points=pts, sigma=sig, order=order, rank=rank, binned_points=take_rows(pts, order),
         binned_inv_sigma2=np.ascontiguousarray(1.0 / sig[order] ** 2), band=band, rho=float(rho), tree=tree,
         cls_origin=origins, cls_cell=cells, cls_dims=dims, cls_offset=offsets,
         cls_sigma=np.asarray(widths, dtype=np.float64), start=start,
