@@ -237,39 +237,54 @@ def _in_row(nbr, j, i):
 
 
 @njit(cache=True, parallel=True)
-def knn_graph(points, normals, nbr, dist_scale):
-    """Undirected kNN graph as CSR rows: each edge once, weight 1 - |n_i . n_j| + dist_scale * |p_i - p_j|.
+def knn_graph_keys(points, normals, nbr, dist_scale):
+    """Undirected kNN graph as CSR rows: each edge once, with the :func:`edge_keys` of its weight
+    ``1 - |n_i . n_j| + dist_scale * |p_i - p_j| + 1e-12`` (+1e-12: no weight is zero).
 
     nbr (N, K) int32 holds each point's nearest points (itself included).  An edge i-j found from
-    both ends is kept in the row of the smaller index only; self entries are dropped.  Weights get
-    +1e-12 so none is zero (scipy drops zero entries).  Returns (indptr int64, indices int32,
-    weights float64).
+    both ends is kept in the row of the smaller index only; self entries are dropped.  The first
+    pass marks each row's kept entries in a bit mask (K <= 64; else it checks again), so the
+    second does not search the other rows again.  Returns (indptr int64, indices int32, keys
+    uint32): 4 bytes an edge, where float weights took 8 before their keys were taken.
     """
     n, k = nbr.shape
     count = np.zeros(n + 1, np.int64)
+    masked = k <= 64
+    keep = np.zeros(n if masked else 0, np.uint64)
     for i in prange(n):
         c = 0
+        bits = np.uint64(0)
         for t in range(k):
             j = nbr[i, t]
             if j != i and (i < j or not _in_row(nbr, j, i)):
                 c += 1
+                if masked:
+                    bits |= np.uint64(1) << np.uint64(t)
         count[i + 1] = c
+        if masked:
+            keep[i] = bits
     indptr = np.cumsum(count)
     indices = np.empty(indptr[n], np.int32)
-    weights = np.empty(indptr[n], np.float64)
+    keys = np.empty(indptr[n], np.uint32)
+    scale = 4294967295.0 / 2.0
     for i in prange(n):
         e = indptr[i]
         for t in range(k):
             j = nbr[i, t]
-            if j != i and (i < j or not _in_row(nbr, j, i)):
+            if masked:
+                kept = (keep[i] >> np.uint64(t)) & np.uint64(1) != 0
+            else:
+                kept = j != i and (i < j or not _in_row(nbr, j, i))
+            if kept:
                 d = normals[i, 0] * normals[j, 0] + normals[i, 1] * normals[j, 1] + normals[i, 2] * normals[j, 2]
                 dx = points[i, 0] - points[j, 0]
                 dy = points[i, 1] - points[j, 1]
                 dz = points[i, 2] - points[j, 2]
+                w = 1.0 - abs(d) + dist_scale * np.sqrt(dx * dx + dy * dy + dz * dz) + 1e-12
                 indices[e] = j
-                weights[e] = 1.0 - abs(d) + dist_scale * np.sqrt(dx * dx + dy * dy + dz * dz) + 1e-12
+                keys[e] = np.uint32(min(max(w, 0.0), 2.0) * scale)
                 e += 1
-    return indptr, indices, weights
+    return indptr, indices, keys
 
 
 @njit(cache=True, parallel=True)

@@ -167,12 +167,10 @@ def orient_normals(points, normals, *, k: int = 16, viewpoints=None, view_direct
             nbr = rank[neighbors[order]]
     med = float(np.median(_kernels.nearest_distances(pts, nbr)))
     med = med if med > 0 else 1.0
-    indptr, indices, weights = _kernels.knn_graph(pts, nrm, nbr, _DIST_WEIGHT / med)
+    indptr, indices, keys = _kernels.knn_graph_keys(pts, nrm, nbr, _DIST_WEIGHT / med)
     if max(n, len(indices)) >= 2**31:  # the forest holds rows and edge numbers as int32
         raise ResourceLimitError(f"orient_normals: {n} points with {len(indices)} kNN edges; at most 2**31 - 1 "
                                  "of each can be oriented by propagation (give viewpoints, or use --tiles)")
-    keys = _kernels.edge_keys(weights)
-    del weights  # (8 bytes an edge) before the forest's own arrays
     # parallel scans of the edges, each with its own table of 8 bytes a point (at most 4)
     tree_ptr, tree_idx = _kernels.kruskal_forest_keys(n, indptr, indices, keys, min(4, numba.get_num_threads()))
     del keys
