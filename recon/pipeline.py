@@ -129,7 +129,7 @@ def prepare_normals(cloud, cfg: PipelineConfig, *, return_neighbors: bool = Fals
     ``return_morton`` also the estimation's ``(order, sorted_neighbors)`` (what
     :func:`recon.normals.estimate.estimate_normals` gives with ``return_morton``), else None.
     """
-    from recon.normals.estimate import complete_normals, estimate_normals
+    from recon.normals.estimate import complete_normals, estimate_normals, unsorted_neighbors
     from recon.normals.orient import check_outward, orient_normals
 
     ncfg = cfg.normals
@@ -141,7 +141,9 @@ def prepare_normals(cloud, cfg: PipelineConfig, *, return_neighbors: bool = Fals
         normals, n_fixed, neighbors = complete_normals(points, cloud.normals, k=ncfg.k, return_neighbors=True)
         info.update(source="file", reestimated=int(n_fixed))
     else:
-        normals, neighbors, morton = estimate_normals(points, k=ncfg.k, return_neighbors=True, return_morton=True)
+        # the kNN in the input's order is made after the orientation, which works in Morton order:
+        # the two copies (N x (k + 1) int32 each) are then never held with the propagation's graph
+        normals, morton = estimate_normals(points, k=ncfg.k, return_morton=True)
         info.update(source="estimated", reestimated=int(len(points)))
 
     mode = ncfg.orientation
@@ -165,14 +167,20 @@ def prepare_normals(cloud, cfg: PipelineConfig, *, return_neighbors: bool = Fals
             info.update(cinfo)
             if cinfo["file_normals_flipped"]:
                 info["flips"] = cinfo["file_normals_flipped_points"]
+        if neighbors is None and morton is not None and return_neighbors:
+            neighbors = unsorted_neighbors(morton)
         return _normals_result(normals, info, neighbors, morton, return_neighbors, return_morton)
     if mode == "viewpoint":
+        if neighbors is None and morton is not None:
+            neighbors = unsorted_neighbors(morton)
         normals, oinfo = orient_normals(
             points, normals, k=ncfg.k, viewpoints=cloud.viewpoints, view_directions=cloud.view_directions,
             neighbors=neighbors,
         )
     else:
         normals, oinfo = orient_normals(points, normals, k=ncfg.k, neighbors=neighbors, morton=morton)
+    if neighbors is None and morton is not None and return_neighbors:
+        neighbors = unsorted_neighbors(morton)
     info.update(oinfo)
     return _normals_result(normals, info, neighbors, morton, return_neighbors, return_morton)
 
@@ -584,6 +592,8 @@ def _reconstruct(source, output, config) -> ReconResult:
             mesh, attributes_info = compute_attributes(
                 mesh, cloud.points, grid, colors=cloud.colors if want_colors else None, sample_normals=normals,
                 normals=oc.normals, quality=oc.quality, neighbors=knn, weights=weights)
+    # the binned samples (about 60 bytes a point) and the kNN are done with: not held during the topology check
+    weights = knn = support = None
 
     topology: dict[str, Any] | None = None
     with timer.stage("validate"):

@@ -216,6 +216,13 @@ def estimate_normals(points, *, k: int = 16, return_planarity: bool = False, ret
     return out[0] if len(out) == 1 else tuple(out)
 
 
+def unsorted_neighbors(morton) -> np.ndarray:
+    """The kNN in the input's rows and indices (what :func:`knn` gives) from ``(order,
+    sorted_neighbors)`` as :func:`estimate_normals` returns them with ``return_morton``."""
+    order, nbr = morton
+    return _unsort_neighbors(np.asarray(nbr), np.asarray(order))
+
+
 def _unsort_neighbors(nbr: np.ndarray, order: np.ndarray) -> np.ndarray:
     """kNN rows of points in ``order`` back in the input's indices and rows (as :func:`knn` returns them)."""
     out = np.empty_like(nbr)

@@ -726,8 +726,8 @@ def brick_pairs(pts, origin, h, band, bsize, shape, *, closed):
         nb_axes = np.array([-(-n // bsize) for n in shape], dtype=np.int64)
     # the ball holds the points [c - rb, c + rb] (c = (p - origin) / h, rb = band / h); point x lies
     # in the bricks ceil(x / B) - 1 <= q <= floor(x / B) (closed) or q = floor(x / B) (half-open)
-    lo = np.empty((len(pts), 3), np.int64)
-    hi = np.empty((len(pts), 3), np.int64)
+    lo = np.empty((len(pts), 3), np.int32)  # brick coordinates (< 2**31): half the memory of int64
+    hi = np.empty((len(pts), 3), np.int32)
     _kernels.brick_ranges(np.ascontiguousarray(pts, dtype=np.float64), np.asarray(origin, dtype=np.float64),
                           float(h), float(band / h), int(bsize), bool(closed), nb_axes, lo, hi)
     brick_ids, start, smp = _kernels.brick_lists(lo, hi,
