@@ -115,9 +115,12 @@ def sample_weights(points, sigma, band: float, *, rho: float | None = None, tree
     reach = math.sqrt(_k._WEIGHT_CUTOFF)
     origins, cells, dims, widths = [], [], [], []
     for c in range(len(present)):
-        sel = cls == c
-        sub = pts[sel]
-        w = float(sig[sel].max())
+        if len(present) == 1:  # one class (one width): no copy of the points
+            sub, w = pts, float(sig.max())
+        else:
+            sel = cls == c
+            sub = pts[sel]
+            w = float(sig[sel].max())
         lo, hi = bounds(sub)
         # as wide as the widest Gaussian's reach (a third of it visits fewer samples, no faster: measured)
         cell = max(min(reach * w, band), 1e-300)
@@ -137,17 +140,25 @@ def sample_weights(points, sigma, band: float, *, rho: float | None = None, tree
     # result, by the packed sort (the counting sort's scatter missed the cache at every sample)
     key = np.empty(len(pts), np.int64)
     _k.sample_cells(pts, cls, origins, cells, dims, offsets, key)
-    order = argsort_stable(key)
-    start = np.zeros(int(n_cells.sum()) + 1, np.int64)
+    # int32 indices where they fit (4 bytes a point or cell less each, held to the end of the attributes)
+    idx_type = np.int32 if len(pts) < 2**31 else np.int64
+    order = argsort_stable(key).astype(idx_type)
+    start = np.zeros(int(n_cells.sum()) + 1, idx_type)
     np.cumsum(np.bincount(key, minlength=len(start) - 1), out=start[1:])
     del key
-    rank = put_rows(np.arange(len(order)), order)
+    rank = put_rows(np.arange(len(order), dtype=idx_type), order)
     return SampleWeights(
         points=pts, sigma=sig, order=order, rank=rank, binned_points=take_rows(pts, order),
-        binned_inv_sigma2=np.ascontiguousarray(1.0 / sig[order] ** 2), band=band, rho=float(rho), tree=tree,
+        binned_inv_sigma2=_inverse_squares(take_rows(sig, order)), band=band, rho=float(rho), tree=tree,
         cls_origin=origins, cls_cell=cells, cls_dims=dims, cls_offset=offsets,
         cls_sigma=np.asarray(widths, dtype=np.float64), start=start,
     )
+
+
+def _inverse_squares(x: np.ndarray) -> np.ndarray:
+    """``1.0 / x ** 2``, in place (no temporaries; the same values)."""
+    np.square(x, out=x)
+    return np.divide(1.0, x, out=x)
 
 
 def field_weights(points, grid, *, neighbors=None, tree=None) -> SampleWeights:
