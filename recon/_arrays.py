@@ -1,5 +1,5 @@
 """numba kernels for the array chores numpy does slowly on (N, 3) rows: bounds, gathers, scatters,
-the stable order of integer keys.
+unit rows, distances to a neighbour, the finite check, and the stable order of integer keys.
 
 numpy's ``a[idx]`` and ``a.min(axis=0)`` on an (N, 3) float64 array run a generic strided loop
 (0.4 s each at 4M points on this 2-core box); these are plain parallel loops (0.01-0.1 s) that
@@ -203,3 +203,21 @@ def unit_rows(a: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     length = np.empty(len(a))
     _unit_rows(a, out, length)
     return out, length
+
+
+@njit(cache=True, parallel=True)
+def _column_distances(points, nbr, col, out):
+    for i in prange(points.shape[0]):
+        j = nbr[i, col]
+        dx = points[j, 0] - points[i, 0]
+        dy = points[j, 1] - points[i, 1]
+        dz = points[j, 2] - points[i, 2]
+        out[i] = np.sqrt(dx * dx + dy * dy + dz * dz)
+
+
+def neighbour_distances(points: np.ndarray, neighbors: np.ndarray, col: int) -> np.ndarray:
+    """``np.linalg.norm(points[neighbors[:, col]] - points, axis=1)``, bit for bit (differences,
+    squares summed in x, y, z order, square root), without the (N, 3) temporaries."""
+    out = np.empty(len(points))
+    _column_distances(np.ascontiguousarray(points, dtype=np.float64), neighbors, int(col), out)
+    return out

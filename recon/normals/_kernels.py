@@ -304,21 +304,6 @@ def count_conflicts(normals, nbr):
 
 
 @njit(cache=True, parallel=True)
-def nearest_distances(points, nbr):
-    """``|points[nbr[:, 1]] - points|`` per row (as numpy computes it: differences, squares summed
-    in x, y, z order, square root)."""
-    n = points.shape[0]
-    out = np.empty(n)
-    for i in prange(n):
-        j = nbr[i, 1]
-        dx = points[j, 0] - points[i, 0]
-        dy = points[j, 1] - points[i, 1]
-        dz = points[j, 2] - points[i, 2]
-        out[i] = np.sqrt(dx * dx + dy * dy + dz * dz)
-    return out
-
-
-@njit(cache=True, parallel=True)
 def unsort_neighbors(nbr, order, out):
     """``out[order[i]] = order[nbr[i]]``: kNN rows of points taken in ``order`` back in the input's
     rows and indices."""

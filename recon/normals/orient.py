@@ -23,7 +23,7 @@ from __future__ import annotations
 import numba
 import numpy as np
 
-from recon._arrays import put_rows, take_rows
+from recon._arrays import neighbour_distances, put_rows, take_rows
 from recon.errors import InvalidInputError, ResourceLimitError
 from recon.normals import _kernels
 from recon.normals.estimate import _as_points, check_neighbors, knn, spatial_order
@@ -165,7 +165,7 @@ def orient_normals(points, normals, *, k: int = 16, viewpoints=None, view_direct
             rank = np.empty(n, dtype=np.int32)
             rank[order] = np.arange(n, dtype=np.int32)
             nbr = rank[neighbors[order]]
-    med = float(np.median(_kernels.nearest_distances(pts, nbr)))
+    med = float(np.median(neighbour_distances(pts, nbr, 1)))
     med = med if med > 0 else 1.0
     indptr, indices, keys = _kernels.knn_graph_keys(pts, nrm, nbr, _DIST_WEIGHT / med)
     if max(n, len(indices)) >= 2**31:  # the forest holds rows and edge numbers as int32

@@ -337,21 +337,6 @@ def evaluate_grid_box(points, normals, origin, h, box_lo, mx, my, mz, band, sigm
 
 
 @njit(cache=True, parallel=True)
-def kth_distances(points, nbr, k):
-    """``|points[nbr[:, k]] - points|`` per row (numpy's arithmetic: differences, squares summed in
-    x, y, z order, square root)."""
-    n = points.shape[0]
-    out = np.empty(n)
-    for i in prange(n):
-        j = nbr[i, k]
-        dx = points[j, 0] - points[i, 0]
-        dy = points[j, 1] - points[i, 1]
-        dz = points[j, 2] - points[i, 2]
-        out[i] = math.sqrt(dx * dx + dy * dy + dz * dz)
-    return out
-
-
-@njit(cache=True, parallel=True)
 def neighbour_means(vals, nbr, k):
     """``vals[nbr[:, :k + 1]].mean(axis=1)``, bit for bit: numpy sums a row of up to 128 values
     in eight interleaved partial sums, combined pairwise, then the rest in order (the caller

@@ -50,7 +50,7 @@ import numba
 import numpy as np
 from scipy.spatial import cKDTree
 
-from recon._arrays import argsort_stable, bounds, nonfinite_rows, take_rows, unit_rows
+from recon._arrays import argsort_stable, bounds, neighbour_distances, nonfinite_rows, take_rows, unit_rows
 from recon.errors import InvalidInputError, ResourceLimitError
 from recon.sdf import _kernels
 
@@ -356,7 +356,7 @@ def estimate_spacing(points, k: int = 8, *, local: bool = False, neighbors=None)
         from recon.normals.estimate import check_neighbors
 
         idx = check_neighbors(neighbors, len(pts), k + 1, at_least=True)
-        kth = _kernels.kth_distances(pts, idx, k)
+        kth = neighbour_distances(pts, idx, k)
     elif local:
         dist, idx = cKDTree(pts).query(pts, k=k + 1, workers=-1)
         kth = dist[:, k]

@@ -15,12 +15,15 @@ def test_neighbour_means_are_numpys_means(k):
     np.testing.assert_array_equal(_kernels.neighbour_means(vals, nbr, k), vals[nbr[:, :k + 1]].mean(axis=1))
 
 
-def test_kth_distances_block_keys_and_brick_ranges_are_numpys():
+def test_neighbour_distances_block_keys_and_brick_ranges_are_numpys():
     rng = np.random.default_rng(2)
     pts = rng.normal(size=(30_000, 3)) * 7.0
     nbr = rng.integers(0, len(pts), (len(pts), 9)).astype(np.int32)
-    np.testing.assert_array_equal(_kernels.kth_distances(pts, nbr, 8),
-                                  np.linalg.norm(pts[nbr[:, 8]] - pts, axis=1))
+    from recon._arrays import neighbour_distances
+
+    for col in (1, 8):
+        np.testing.assert_array_equal(neighbour_distances(pts, nbr, col),
+                                      np.linalg.norm(pts[nbr[:, col]] - pts, axis=1))
     origin = pts.min(axis=0) - 0.37
     block = 0.73
     cell = np.floor((pts - origin) / block).astype(np.int64)
