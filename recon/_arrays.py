@@ -11,39 +11,27 @@ from __future__ import annotations
 import numpy as np
 from numba import njit, prange
 
-_CHUNKS = 64  # fixed pieces of the reductions: the same result for any number of threads
-
-
-@njit(cache=True, parallel=True)
+@njit(cache=True)
 def _bounds(a):
+    """One pass (memory-bound: a serial loop is as fast as a parallel one, and compiles in a fraction)."""
     n, d = a.shape
-    step = (n + _CHUNKS - 1) // _CHUNKS
-    lo = np.full((_CHUNKS, d), np.inf)
-    hi = np.full((_CHUNKS, d), -np.inf)
-    for t in prange(_CHUNKS):
-        for i in range(t * step, min(n, (t + 1) * step)):
-            for c in range(d):
-                v = a[i, c]
-                if v < lo[t, c]:
-                    lo[t, c] = v
-                if v > hi[t, c]:
-                    hi[t, c] = v
-                if v != v:  # NaN wins, as in numpy
-                    lo[t, c] = v
-                    hi[t, c] = v
-    out_lo = np.empty(d)
-    out_hi = np.empty(d)
+    lo = np.full(d, np.inf)
+    hi = np.full(d, -np.inf)
+    nan = np.zeros(d, np.bool_)
+    for i in range(n):
+        for c in range(d):
+            v = a[i, c]
+            if v < lo[c]:
+                lo[c] = v
+            if v > hi[c]:
+                hi[c] = v
+            if v != v:
+                nan[c] = True
     for c in range(d):
-        out_lo[c] = lo[0, c]
-        out_hi[c] = hi[0, c]
-        for t in range(1, _CHUNKS):
-            if lo[t, c] < out_lo[c] or lo[t, c] != lo[t, c]:
-                out_lo[c] = lo[t, c]
-            if hi[t, c] > out_hi[c] or hi[t, c] != hi[t, c]:
-                out_hi[c] = hi[t, c]
-            if out_lo[c] != out_lo[c]:
-                break
-    return out_lo, out_hi
+        if nan[c]:  # NaN wins, as in numpy
+            lo[c] = np.nan
+            hi[c] = np.nan
+    return lo, hi
 
 
 def bounds(points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -91,28 +79,24 @@ def put_rows(a: np.ndarray, order: np.ndarray) -> np.ndarray:
 
 
 @njit(cache=True)
-def _fix_runs(packed, keys, low_bits):
-    """Sort the runs of equal high bits by the low ``low_bits`` bits of their keys, stably."""
+def _fix_runs(packed, keys, low_bits, order):
+    """Unpack the sorted ``packed`` into ``order`` and sort its short runs of equal high bits by
+    the low ``low_bits`` bits of their keys, stably (insertion sort); returns the long runs'
+    ``(start, end)`` pairs, left to the caller."""
     n = packed.shape[0]
-    order = np.empty(n, np.int64)
     mask = np.uint64((1 << 32) - 1)
     for i in range(n):
         order[i] = np.int64(packed[i] & mask)
     lmask = np.uint64((1 << low_bits) - 1)
+    long_runs = []
     i = 0
     while i < n:
         j = i + 1
         hi = packed[i] >> np.uint64(32)
         while j < n and (packed[j] >> np.uint64(32)) == hi:
             j += 1
-        if j - i > 32:  # a long run (points packed in one place): a stable sort of it
-            run = order[i:j].copy()
-            low = np.empty(j - i, np.uint64)
-            for a in range(j - i):
-                low[a] = np.uint64(keys[run[a]]) & lmask
-            by = np.argsort(low, kind="mergesort")
-            for a in range(j - i):
-                order[i + a] = run[by[a]]
+        if j - i > 32:  # points packed in one place: sorted by the caller
+            long_runs.append((i, j))
         elif j - i > 1:  # insertion sort by the low bits; equal ones keep their (index) order
             for a in range(i + 1, j):
                 v = order[a]
@@ -123,7 +107,7 @@ def _fix_runs(packed, keys, low_bits):
                     b -= 1
                 order[b + 1] = v
         i = j
-    return order
+    return long_runs
 
 
 @njit(cache=True, parallel=True)
@@ -148,29 +132,26 @@ def argsort_stable(keys: np.ndarray) -> np.ndarray:
     packed = np.empty(n, np.uint64)
     _pack(keys, low_bits, packed)
     packed.sort()
-    return _fix_runs(packed, keys, low_bits)
+    order = np.empty(n, np.int64)
+    for i, j in _fix_runs(packed, keys, low_bits, order):
+        run = order[i:j]
+        low = keys[run].astype(np.uint64) & np.uint64((1 << low_bits) - 1)
+        order[i:j] = run[np.argsort(low, kind="stable")]
+    return order
 
 
-@njit(cache=True, parallel=True)
+@njit(cache=True)
 def _nonfinite_rows(a):
-    n = a.shape[0]
-    step = (n + _CHUNKS - 1) // _CHUNKS
-    count = np.zeros(_CHUNKS, np.int64)
-    first = np.full(_CHUNKS, -1, np.int64)
-    for t in prange(_CHUNKS):
-        for i in range(t * step, min(n, (t + 1) * step)):
-            for c in range(a.shape[1]):
-                if not np.isfinite(a[i, c]):
-                    if first[t] < 0:
-                        first[t] = i
-                    count[t] += 1
-                    break
-    f = -1
-    for t in range(_CHUNKS):
-        if first[t] >= 0:
-            f = first[t]
-            break
-    return count.sum(), f
+    count = 0
+    first = -1
+    for i in range(a.shape[0]):
+        for c in range(a.shape[1]):
+            if not np.isfinite(a[i, c]):
+                if first < 0:
+                    first = i
+                count += 1
+                break
+    return count, first
 
 
 def nonfinite_rows(a: np.ndarray) -> tuple[int, int]:

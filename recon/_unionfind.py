@@ -89,10 +89,16 @@ def renumber_by_first(labels, order, count):
     for i in range(n):
         if order[i] < first[labels[i]]:
             first[labels[i]] = order[i]
+    # rank the labels by their first points (distinct: each point has one label), by one pass
+    at = np.full(n, -1, np.int64)
+    for c in range(count):
+        at[first[c]] = c
     rank = np.empty(count, np.int64)
-    by = np.argsort(first)  # distinct: each point has one label
-    for r in range(count):
-        rank[by[r]] = r
+    r = 0
+    for v in range(n):
+        if at[v] >= 0:
+            rank[at[v]] = r
+            r += 1
     out = np.empty(n, np.int64)
     for i in range(n):
         out[order[i]] = rank[labels[i]]
