@@ -318,7 +318,7 @@ def compare_with_skimage(grid, mesh: Mesh) -> dict[str, Any]:
     from recon.extract._check_kernels import skimage_block
     from recon.mesh.stats import surface_area
 
-    values = grid.values
+    values = np.ascontiguousarray(grid.values, dtype=np.float32)
     h = float(grid.voxel_size)
     # Blocks of SKIMAGE_SLAB cells a side (each with its closing layer of grid points), so the
     # filled copy scikit-image needs is a block, not the grid, and blocks the band does not reach
@@ -329,15 +329,15 @@ def compare_with_skimage(grid, mesh: Mesh) -> dict[str, Any]:
     for x0 in range(0, nx - 1, SKIMAGE_SLAB):
         for y0 in range(0, ny - 1, SKIMAGE_SLAB):
             for z0 in range(0, nz - 1, SKIMAGE_SLAB):
-                sub = values[x0:min(x0 + SKIMAGE_SLAB, nx - 1) + 1, y0:min(y0 + SKIMAGE_SLAB, ny - 1) + 1,
-                             z0:min(z0 + SKIMAGE_SLAB, nz - 1) + 1]
+                block = (min(x0 + SKIMAGE_SLAB, nx - 1) + 1 - x0, min(y0 + SKIMAGE_SLAB, ny - 1) + 1 - y0,
+                         min(z0 + SKIMAGE_SLAB, nz - 1) + 1 - z0)
                 # scikit-image consults its mask once per cell, at the cell's far corner (i+1, j+1, k+1)
                 # (established by experiment: a mask there reproduces our exclusion of every cell with
                 # a NaN corner; at the near corner it drops or adds whole layers).  So hand it the
                 # per-cell verdict "all 8 corners finite", shifted by one along each axis.
-                filled = np.empty(sub.shape, np.float32)
-                cell_ok = np.empty(sub.shape, bool)
-                _, any_ok = skimage_block(sub, filled, cell_ok)
+                filled = np.empty(block, np.float32)
+                cell_ok = np.empty(block, bool)
+                _, any_ok = skimage_block(values, x0, y0, z0, filled, cell_ok)
                 if not any_ok:
                     continue
                 try:

@@ -13,19 +13,21 @@ from numba import njit, prange
 
 
 @njit(cache=True)
-def skimage_block(sub, filled, cell_ok):
-    """scikit-image's inputs for one block ``sub`` (float32, NaN outside the band) of the grid.
+def skimage_block(values, x0, y0, z0, filled, cell_ok):
+    """scikit-image's inputs for the block ``sub = values[x0:, y0:, z0:]`` of ``filled.shape``
+    (float32, NaN outside the band).
 
     ``filled = where(isfinite(sub), sub, 0)``; ``cell_ok[i + 1, j + 1, k + 1]`` is True where the
     cell from grid point ``(i, j, k)`` has 8 finite corners (scikit-image reads a cell's mask at
-    its far corner), False elsewhere.  Returns ``(any finite, any cell ok)``.
+    its far corner), False elsewhere.  Returns ``(any finite, any cell ok)``.  (The grid and the
+    block's corner rather than a view: one compiled layout for every block.)
     """
-    sx, sy, sz = sub.shape
+    sx, sy, sz = filled.shape
     any_finite = False
     for i in range(sx):
         for j in range(sy):
             for k in range(sz):
-                v = sub[i, j, k]
+                v = values[x0 + i, y0 + j, z0 + k]
                 if np.isfinite(v):
                     filled[i, j, k] = v
                     any_finite = True
@@ -42,7 +44,7 @@ def skimage_block(sub, filled, cell_ok):
                 for a in range(2):
                     for b in range(2):
                         for c in range(2):
-                            if not np.isfinite(sub[i + a, j + b, k + c]):
+                            if not np.isfinite(values[x0 + i + a, y0 + j + b, z0 + k + c]):
                                 ok = False
                 if ok:
                     cell_ok[i + 1, j + 1, k + 1] = True

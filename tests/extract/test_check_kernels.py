@@ -39,7 +39,7 @@ def test_skimage_block_inputs_match_numpy():
     rng = np.random.default_rng(2)
     vals = rng.normal(size=(23, 17, 19)).astype(np.float32)
     vals[rng.uniform(size=vals.shape) < 0.1] = np.nan
-    sub = vals[2:20, 1:15, 3:19]  # a strided view, as the self-check hands it
+    sub = vals[2:20, 1:15, 3:19]  # the block the kernel reads from the grid
     f = np.isfinite(sub)
     cell_ok = np.zeros_like(f)
     ok = cell_ok[1:, 1:, 1:]
@@ -48,12 +48,12 @@ def test_skimage_block_inputs_match_numpy():
         ok &= f[a:f.shape[0] - 1 + a, b:f.shape[1] - 1 + b, c:f.shape[2] - 1 + c]
     filled = np.empty(sub.shape, np.float32)
     got_ok = np.empty(sub.shape, bool)
-    any_finite, any_ok = K.skimage_block(sub, filled, got_ok)
+    any_finite, any_ok = K.skimage_block(vals, 2, 1, 3, filled, got_ok)
     np.testing.assert_array_equal(filled, np.where(f, sub, np.float32(0)))
     np.testing.assert_array_equal(got_ok, cell_ok)
     assert any_finite and any_ok == bool(ok.any()) and ok.any()
     empty = np.full((5, 5, 5), np.nan, np.float32)
-    assert K.skimage_block(empty, np.empty_like(empty), np.empty(empty.shape, bool)) == (False, False)
+    assert K.skimage_block(empty, 0, 0, 0, np.empty_like(empty), np.empty(empty.shape, bool)) == (False, False)
 
 
 def test_first_corner_cells_match_numpy():
