@@ -117,7 +117,8 @@ def _pack(keys, shift, out):
 
 
 def argsort_stable(keys: np.ndarray) -> np.ndarray:
-    """``np.argsort(keys, kind="stable")`` of non-negative integer keys (below 2**63), int64.
+    """``np.argsort(keys, kind="stable")`` of integer keys, int64 (negative keys, or 2**32 of them
+    and more: numpy's own).
 
     The keys' high 32 bits and each index are packed into one uint64 and sorted by numpy's
     (SIMD) sort, 5-10x faster than its stable argsort; the rare runs of equal high bits are then
@@ -125,7 +126,7 @@ def argsort_stable(keys: np.ndarray) -> np.ndarray:
     """
     keys = np.ascontiguousarray(keys)
     n = len(keys)
-    if n >= 1 << 32 or n < 2:
+    if n >= 1 << 32 or n < 2 or keys.dtype.kind not in "iu" or (keys.dtype.kind == "i" and keys.min() < 0):
         return np.argsort(keys, kind="stable").astype(np.int64, copy=False)
     top = int(keys.max())
     low_bits = max(0, top.bit_length() - 32)

@@ -186,8 +186,7 @@ def prepare_normals(cloud, cfg: PipelineConfig, *, return_neighbors: bool = Fals
 
 
 def _normals_result(normals, info, neighbors, morton, return_neighbors, return_morton):
-    out = (normals, info) + ((neighbors,) if return_neighbors else ()) + ((morton,) if return_morton else ())
-    return out
+    return (normals, info) + ((neighbors,) if return_neighbors else ()) + ((morton,) if return_morton else ())
 
 
 def default_memory_limit() -> float:

@@ -6,7 +6,8 @@ import pytest
 from recon import _arrays
 
 
-@pytest.mark.parametrize("case", ["u63", "small", "u40", "pile", "zeros", "repeats", "int64", "sorted", "reversed"])
+@pytest.mark.parametrize("case", ["u63", "small", "u40", "pile", "zeros", "repeats", "int64", "sorted", "reversed",
+                                  "negative", "u64"])
 def test_argsort_stable_is_numpys_stable_argsort(case):
     rng = np.random.default_rng(3)
     keys = {
@@ -21,6 +22,8 @@ def test_argsort_stable_is_numpys_stable_argsort(case):
         "int64": lambda: rng.integers(0, 2**62, 20_000, dtype=np.int64),
         "sorted": lambda: np.sort(rng.integers(0, 2**50, 20_000)),
         "reversed": lambda: np.sort(rng.integers(0, 2**50, 20_000))[::-1].copy(),
+        "negative": lambda: rng.integers(-1000, 1000, 20_000),
+        "u64": lambda: rng.integers(0, 2**64 - 1, 20_000, dtype=np.uint64, endpoint=True),
     }[case]()
     got = _arrays.argsort_stable(keys)
     assert got.dtype == np.int64
