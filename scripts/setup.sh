@@ -49,10 +49,10 @@ if ! .venv/bin/python -c "import recon, open3d, numba, skimage, pyvista, hypothe
 fi
 
 export PYVISTA_OFF_SCREEN=true
-# Compile numba's kernels once now (2-3 minutes on an idle 2-core machine, longer when it is busy) so that no run, test or batch worker waits for it;
+# Compile numba's kernels once now (about 4 minutes on a 2-core machine, longer when it is busy) so that no run, test or batch worker waits for it;
 # a no-op when the cache already holds them for these sources.
 .venv/bin/python -c "import sys, recon.warmup as w; sys.exit(0 if w.is_warm() else 1)" \
-    || { echo "setup: compiling recon's kernels once (2-3 minutes on 2 cores)" >&2; .venv/bin/python -m recon.warmup --quiet; }
+    || { echo "setup: compiling recon's kernels once (about 4 minutes on 2 cores)" >&2; .venv/bin/python -m recon.warmup --quiet; }
 case "${1:-}" in
     demo)
         .venv/bin/python samples/make_samples.py --quiet
