@@ -1,7 +1,7 @@
 """Compile recon's numba kernels ahead of use, and say so when a run will have to.
 
 numba compiles each kernel on its first call and keeps the machine code in its
-cache (``cache=True``): the first reconstruction on a fresh install pays about 3
+cache (``cache=True``): the first reconstruction on a fresh install pays about 4
 minutes on a 2-core machine, every later run loads the cache (about 1.3 s of a run).  Two things
 here:
 
@@ -32,9 +32,10 @@ from pathlib import Path
 
 PACKAGE = Path(__file__).resolve().parent
 _DECORATOR = re.compile(r"^\s*@(numba\.)?n?jit\b", re.MULTILINE)
-#: measured on this project's 2-core machine, idle: the first ``recon reconstruct`` of the bundled torus
-#: sample with an empty cache took 170 s (the next 7.6 s); told to the user as "about"
-COMPILE_SECONDS = 170
+#: measured on this project's 2-core machine (2026-12-17, load ~1): the first ``recon reconstruct`` of the
+#: bundled torus sample with an empty cache took 223 s (the next 6.4 s; 170 s in an earlier, idle
+#: measurement with fewer kernels); told to the user as "about"
+COMPILE_SECONDS = 223
 
 
 def _about(seconds: float) -> str:
