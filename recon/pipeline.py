@@ -167,8 +167,6 @@ def prepare_normals(cloud, cfg: PipelineConfig, *, return_neighbors: bool = Fals
             info.update(cinfo)
             if cinfo["file_normals_flipped"]:
                 info["flips"] = cinfo["file_normals_flipped_points"]
-        if neighbors is None and morton is not None and return_neighbors:
-            neighbors = unsorted_neighbors(morton)
         return _normals_result(normals, info, neighbors, morton, return_neighbors, return_morton)
     if mode == "viewpoint":
         if neighbors is None and morton is not None:
@@ -179,13 +177,16 @@ def prepare_normals(cloud, cfg: PipelineConfig, *, return_neighbors: bool = Fals
         )
     else:
         normals, oinfo = orient_normals(points, normals, k=ncfg.k, neighbors=neighbors, morton=morton)
-    if neighbors is None and morton is not None and return_neighbors:
-        neighbors = unsorted_neighbors(morton)
     info.update(oinfo)
     return _normals_result(normals, info, neighbors, morton, return_neighbors, return_morton)
 
 
 def _normals_result(normals, info, neighbors, morton, return_neighbors, return_morton):
+    """prepare_normals' tuple; the kNN in input order made from the Morton one when asked and not made yet."""
+    if return_neighbors and neighbors is None and morton is not None:
+        from recon.normals.estimate import unsorted_neighbors
+
+        neighbors = unsorted_neighbors(morton)
     return (normals, info) + ((neighbors,) if return_neighbors else ()) + ((morton,) if return_morton else ())
 
 

@@ -266,7 +266,6 @@ def knn_graph_keys(points, normals, nbr, dist_scale):
     indptr = np.cumsum(count)
     indices = np.empty(indptr[n], np.int32)
     keys = np.empty(indptr[n], np.uint32)
-    scale = 4294967295.0 / 2.0
     for i in prange(n):
         e = indptr[i]
         for t in range(k):
@@ -282,7 +281,7 @@ def knn_graph_keys(points, normals, nbr, dist_scale):
                 dz = points[i, 2] - points[j, 2]
                 w = 1.0 - abs(d) + dist_scale * np.sqrt(dx * dx + dy * dy + dz * dz) + 1e-12
                 indices[e] = j
-                keys[e] = np.uint32(min(max(w, 0.0), 2.0) * scale)
+                keys[e] = _weight_key(w)
                 e += 1
     return indptr, indices, keys
 
@@ -351,16 +350,19 @@ def _lighter(keys, e, f):
     return keys[e] < keys[f] or (keys[e] == keys[f] and e < f)
 
 
+@njit(cache=True, inline="always")
+def _weight_key(w):
+    """One weight (>= 0, < 2) quantised to the 32-bit key the forest orders edges by (steps of
+    5e-10; clipped to [0, 2])."""
+    return np.uint32(min(max(w, 0.0), 2.0) * (4294967295.0 / 2.0))
+
+
 @njit(cache=True)
 def edge_keys(weights):
-    """The weights (>= 0, < 2) quantised to the 32-bit keys :func:`kruskal_forest_keys` orders
-    edges by (steps of 5e-10; clipped to [0, 2])."""
-    m = weights.shape[0]
-    keys = np.empty(m, np.uint32)
-    scale = 4294967295.0 / 2.0
-    for e in range(m):
-        w = min(max(weights[e], 0.0), 2.0)
-        keys[e] = np.uint32(w * scale)
+    """:func:`_weight_key` of every weight: the keys :func:`kruskal_forest_keys` orders edges by."""
+    keys = np.empty(weights.shape[0], np.uint32)
+    for e in range(weights.shape[0]):
+        keys[e] = _weight_key(weights[e])
     return keys
 
 
