@@ -2,7 +2,7 @@
 
     .venv/bin/python benchmarks/bench_tiles.py --case exact [--resolution 256] [--tiles 2x2x1,4x4x2] [--grid octree]
     .venv/bin/python benchmarks/bench_tiles.py --case workers [--points 2000000] [--tiles auto] [--repeat 3]
-    .venv/bin/python benchmarks/bench_tiles.py --case big [--points 10000000] [--voxel-size 30]
+    .venv/bin/python benchmarks/bench_tiles.py --case big [--points 10000000,50000000] [--voxel-size 30]
 
 * exact: the untiled run and the tiled runs (tasks in this process) on the three Stanford scans
   aligned by ``bun3.conf`` (viewpoint orientation), ~360k points sampled on ``bun_zipper_res2``
@@ -134,7 +134,7 @@ def workers_case(args, tmp: Path) -> list[dict]:
     from recon.jobs.tiles import reconstruct_tiled
 
     path = tmp / "terrain.las"
-    gen = terrain_las(path, args.points)
+    gen = terrain_las(path, int(args.points))
     cfg = _config(voxel_size=args.voxel_size)
     runs = ("untiled", "in-process", "1", "2")
     times: dict[str, list[float]] = {k: [] for k in runs}
@@ -151,7 +151,7 @@ def workers_case(args, tmp: Path) -> list[dict]:
                 res = reconstruct_tiled(path, None, config=cfg, tiles=args.tiles, scheduler=None)
             else:
                 res = reconstruct_tiled(path, tmp / f"out{what}_{rnd}" / "terrain.ply", config=cfg, tiles=args.tiles,
-                                        scheduler="local", jobs=int(what))
+                                        scheduler="local", jobs=int(what), threads=args.threads)
             sec = time.perf_counter() - t
             cpu = _cpu_seconds() - c  # this process and its reaped children (the cluster's workers)
             times[what].append(sec)
@@ -177,24 +177,88 @@ def workers_case(args, tmp: Path) -> list[dict]:
     return rows
 
 
+class _RssSteps:
+    """Peak resident memory of this process (the client) per progress step, sampled every 50 ms:
+    a step runs from its first progress line to the next step's, so ``orient`` is the global
+    propagation and ``stitch``, ``trim``, ``topology``, ``write`` the client's work on the mesh."""
+
+    def __init__(self):
+        import threading
+
+        self.step, self.peaks, self._stop = "start", {}, False
+        self._thread = threading.Thread(target=self._run, daemon=True)
+        self._thread.start()
+
+    @staticmethod
+    def rss_mb() -> float:
+        with open("/proc/self/status", encoding="ascii") as fh:
+            for line in fh:
+                if line.startswith("VmRSS:"):
+                    return int(line.split()[1]) / 1024
+        return 0.0
+
+    def _run(self):
+        while not self._stop:
+            k = self.step
+            self.peaks[k] = max(self.peaks.get(k, 0.0), self.rss_mb())
+            time.sleep(0.05)
+
+    def close(self) -> dict:
+        self._stop = True
+        self._thread.join()
+        return {k: round(v) for k, v in self.peaks.items()}
+
+
 def big_case(args, tmp: Path) -> list[dict]:
+    """The generated terrain at each of ``--points`` (a comma list), one after the other, on the
+    same voxel size (the same density: the area grows with the count); each input and its staging
+    folder removed before the next."""
+    import shutil
+
     from recon.jobs.tiles import reconstruct_tiled
 
-    path = tmp / "terrain.las"
-    t = time.perf_counter()
-    gen = terrain_las(path, args.points)
-    t_gen = time.perf_counter() - t
-    cfg = _config(voxel_size=args.voxel_size)
-    t = time.perf_counter()
-    res = reconstruct_tiled(path, tmp / "out" / "terrain.ply", config=cfg, tiles=args.tiles, scheduler="local",
-                            jobs=args.jobs, progress=lambda s, x: print(f"  [{s}] {x}", flush=True))
-    sec = time.perf_counter() - t
-    row = {"case": "big", "points": gen["points"], "generate_s": round(t_gen, 1), "tiles": res.report["tiled"]["tiles"],
-           "jobs": args.jobs, "seconds": round(sec, 1), "us_per_point": round(1e6 * sec / gen["points"], 2),
-           "faces": res.mesh.n_faces, "worker_peak_mb": res.report["tiled"]["worker_peak_mb"],
-           "client_peak_mb": res.report["tiled"]["client_peak_mb"], "timings": res.report["timings"]}
-    print(json.dumps(row), flush=True)
-    return [row]
+    rows = []
+    for n in [int(x) for x in str(args.points).split(",")]:
+        work = tmp / f"big{n}"
+        work.mkdir()
+        path = work / "terrain.las"
+        t = time.perf_counter()
+        gen = terrain_las(path, n)
+        t_gen = time.perf_counter() - t
+        cfg = _config(voxel_size=args.voxel_size)
+        mon = _RssSteps()
+        load = os.getloadavg()[0]
+
+        def progress(step, text, mon=mon):
+            mon.step = step
+            if "tiles, elapsed" in text:  # a task's tick: only the last of the step
+                done, total = text.split(" ", 1)[0].split("/")
+                if done != total:
+                    return
+            print(f"  [{step}] {text}", flush=True)
+
+        t = time.perf_counter()
+        res = reconstruct_tiled(path, work / "out" / "terrain.ply", config=cfg, tiles=args.tiles, scheduler="local",
+                                jobs=args.jobs, threads=args.threads, progress=progress)
+        sec = time.perf_counter() - t
+        steps = mon.close()
+        rep = res.report
+        row = {"case": "big", "points": gen["points"], "extent": gen["extent"], "generate_s": round(t_gen, 1),
+               "voxel_size": args.voxel_size, "lattice": rep["grid"]["shape"], "tiles": rep["tiled"]["tiles"],
+               "jobs": args.jobs, "threads_per_worker": args.threads, "seconds": round(sec, 1),
+               "us_per_point": round(1e6 * sec / gen["points"], 2), "faces": res.mesh.n_faces,
+               "worker_peak_mb": rep["tiled"]["worker_peak_mb"], "client_peak_mb": rep["tiled"]["client_peak_mb"],
+               "client_step_peaks_mb": steps, "load_before": round(load, 2),
+               "load_after": round(os.getloadavg()[0], 2), "timings": rep["timings"]}
+        print(json.dumps(row), flush=True)
+        rows.append(row)
+        del res
+        shutil.rmtree(work, ignore_errors=True)
+    if len(rows) > 1:
+        per = [r["us_per_point"] for r in rows]
+        print(json.dumps({"case": "big", "us_per_point": per, "largest_vs_smallest": round(per[-1] / per[0], 2)}),
+              flush=True)
+    return rows
 
 
 def main(argv=None) -> int:
@@ -204,9 +268,10 @@ def main(argv=None) -> int:
     ap.add_argument("--grid", choices=("regular", "octree"), default="regular",
                     help="exact case: the grid of both runs (octree: compared up to order)")
     ap.add_argument("--tiles", default=None)
-    ap.add_argument("--points", type=int, default=2_000_000)
+    ap.add_argument("--points", default="2000000", help="big case: a comma list of sizes, run one after the other")
     ap.add_argument("--voxel-size", type=float, default=30.0)
     ap.add_argument("--jobs", type=int, default=2)
+    ap.add_argument("--threads", type=int, default=None, help="cores per worker (default: the machine's cores / jobs)")
     ap.add_argument("--repeat", type=int, default=1)
     args = ap.parse_args(argv)
     if args.tiles is None:

@@ -29,6 +29,8 @@ def add_parser(sub) -> argparse.ArgumentParser:
     p.add_argument("--scheduler", metavar="local|tcp://HOST:PORT", default=None,
                    help="with --tiles: Dask scheduler (default: local, a LocalCluster of --jobs workers)")
     p.add_argument("--jobs", type=int, default=None, metavar="N", help="with --tiles: LocalCluster workers (default 2)")
+    p.add_argument("--threads", type=int, default=None, metavar="N",
+                   help="with --tiles: cores each worker uses (default: this machine's cores / --jobs)")
     p.add_argument("--json", action="store_true", help="print the report as JSON on stdout")
     p.set_defaults(run=run)
     return p
@@ -40,10 +42,10 @@ def run(args: argparse.Namespace) -> int:
 
     cfg = config_from_args(args)
     if args.tiles is None:
-        if args.scheduler is not None or args.jobs is not None:
+        if args.scheduler is not None or args.jobs is not None or args.threads is not None:
             from recon.errors import InvalidInputError
 
-            raise InvalidInputError("--scheduler and --jobs go with --tiles")
+            raise InvalidInputError("--scheduler, --jobs and --threads go with --tiles")
         result = reconstruct(args.input, args.output, config=cfg)
     else:
         from recon.jobs.tiles import reconstruct_tiled
@@ -53,8 +55,12 @@ def run(args: argparse.Namespace) -> int:
             from recon.errors import InvalidInputError
 
             raise InvalidInputError(f"--jobs must be at least 1, got {jobs}")
+        if args.threads is not None and args.threads < 1:
+            from recon.errors import InvalidInputError
+
+            raise InvalidInputError(f"--threads must be at least 1, got {args.threads}")
         result = reconstruct_tiled(args.input, args.output, config=cfg, tiles=args.tiles,
-                                   scheduler=args.scheduler or "local", jobs=jobs,
+                                   scheduler=args.scheduler or "local", jobs=jobs, threads=args.threads,
                                    progress=lambda stage, text: print(f"[tiles] {stage}: {text}", file=sys.stderr))
     if args.json:
         sys.stdout.write(to_json(result.report))

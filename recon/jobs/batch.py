@@ -527,11 +527,12 @@ def _write_staged(outdir: Path, plan: PlannedScan, outcome: dict[str, Any], suff
 
 
 @contextlib.contextmanager
-def dask_client(scheduler: str, jobs: int, retries: int, *, connect_timeout: float = 30):
+def dask_client(scheduler: str, jobs: int, retries: int, *, connect_timeout: float = 30, threads: int | None = None):
     """``(client, threads)`` for ``scheduler`` ("local": a ``LocalCluster`` of ``jobs`` one-thread
     worker processes; else the address of a running scheduler), closed on exit.  ``threads``: the
     cores each task may use (an int locally, per host otherwise).  Shared by ``recon batch`` and
-    the tiled runs (:mod:`recon.jobs.tiles`)."""
+    the tiled runs (:mod:`recon.jobs.tiles`).  ``threads`` given: the cores each task may use, instead
+    of the machine's cores shared among the local workers (the same, capped, on a cluster)."""
     import dask
     from distributed import Client, LocalCluster
 
@@ -552,10 +553,13 @@ def dask_client(scheduler: str, jobs: int, retries: int, *, connect_timeout: flo
                 silence_logs=logging.WARNING,  # not a line per worker start on the user's terminal
             )
             client = Client(cluster)
-            threads = max(1, (os.cpu_count() or 1) // jobs)
+            threads = max(1, (os.cpu_count() or 1) // jobs) if threads is None else max(1, int(threads))
         else:
             client = Client(scheduler, timeout=connect_timeout)
-            threads = _threads_by_host(client)
+            share = _threads_by_host(client)
+            if threads is not None:
+                share = {host: max(1, min(int(threads), c)) for host, c in share.items()}
+            threads = share
     try:
         yield client, threads
     finally:

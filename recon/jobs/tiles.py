@@ -81,6 +81,10 @@ OCTREE_BOX_POINTS = 1 << 25
 """An octree configuration's field tiles are cut so that no tile's box (its owned grid points and
 margin, evaluated densely) exceeds about this many grid points (128 MiB of float32 values)."""
 _HIST_BINS = 4096
+TILED_MAX_CELLS = 1 << 16
+"""Most cells along the global lattice's longest side of a tiled run (a whole grid in one process
+allows :data:`recon.sdf.grid.MAX_RESOLUTION`): only the tiles' boxes are ever allocated, and every
+global index (grid point, cell, edge key) is an int64."""
 _LAS_SUFFIXES = (".las", ".laz")
 
 
@@ -574,10 +578,6 @@ def task_spacing(stage: Stage, t: int) -> dict:
         cfg = _config(stage)
         own = _kept(stage, t)
         out = {"pick_idx": np.zeros(0, np.int64), "pick_kth": np.zeros(0), "r_max": np.float64(0.0)}
-        need_all = stage.meta["orientation"] == "mst"
-        if need_all:
-            out.update(idx=np.zeros(0, np.int64), normals=np.zeros((0, 3)),
-                       nbr=np.zeros((0, cfg.normals.k + 1), np.int64))
         if len(own["points"]) == 0:
             return out
         pick = np.asarray(g["pick"], dtype=np.int64) if g["pick"] is not None else None
@@ -632,8 +632,6 @@ def task_spacing(stage: Stage, t: int) -> dict:
         for name, arr in (("idx", reg["idx"][inner]), ("normals", normals[inner]),
                           ("nbr", reg["idx"][nbr[inner]].astype(ix))):
             stage._write(f"rows{t}.{name}.npy", lambda fh, a=arr: np.save(fh, np.ascontiguousarray(a)))
-        if need_all:
-            out.update(idx=reg["idx"][inner], normals=normals[inner], nbr=reg["idx"][nbr[inner]])
         return out
 
     return _cached(stage, f"r_spacing{t}", compute)
@@ -1211,8 +1209,9 @@ def _ranks(stage: Stage, idx: np.ndarray) -> np.ndarray:
 class _Runner:
     """Maps a task over the tiles: in this process (``scheduler=None``) or on Dask."""
 
-    def __init__(self, scheduler, jobs, retries, progress):
+    def __init__(self, scheduler, jobs, retries, progress, threads=None):
         self.scheduler = scheduler
+        self.want_threads = threads
         self.jobs = jobs
         self.retries = retries
         self.progress = progress
@@ -1227,7 +1226,7 @@ class _Runner:
             return
         from recon.jobs.batch import dask_client
 
-        with dask_client(self.scheduler, self.jobs, self.retries) as (client, threads):
+        with dask_client(self.scheduler, self.jobs, self.retries, threads=self.want_threads) as (client, threads):
             self.client = client
             self.workers = max(1, len(client.scheduler_info().get("workers", {})))
             # cores per task: one figure locally; on a cluster the smallest share of any host
@@ -1340,7 +1339,7 @@ def stage_folder(output: Path) -> Path:
 
 
 def reconstruct_tiled(source, output, *, config: PipelineConfig | None = None, tiles="auto",
-                      scheduler: str | None = "local", jobs: int = 2, retries: int = 2,
+                      scheduler: str | None = "local", jobs: int = 2, threads: int | None = None, retries: int = 2,
                       progress: Callable[[str, str], None] | None = None, keep_stage: bool = False,
                       force: bool = False):
     """Reconstruct ``source`` tile by tile; the mesh is :func:`recon.pipeline.reconstruct`'s.
@@ -1355,6 +1354,10 @@ def reconstruct_tiled(source, output, *, config: PipelineConfig | None = None, t
     tiles : "auto", int or (A, B, C) or "AxBxC"
     scheduler : None, "local" or "tcp://host:port"
         None: the tasks run in this process; "local": a Dask ``LocalCluster`` of ``jobs`` workers.
+    threads : int, optional
+        Cores each worker's tasks use (numba's threads).  Default: the machine's cores shared
+        among the ``jobs`` local workers (on a cluster, each host's cores among its workers).
+        The mesh does not depend on it.
     retries : int
         Task retries on Dask (a killed worker's task reruns elsewhere: its result files are atomic).
     progress : callable(stage, text), optional
@@ -1404,7 +1407,7 @@ def reconstruct_tiled(source, output, *, config: PipelineConfig | None = None, t
 
         root = Path(tempfile.mkdtemp(prefix="recon-tiles-"))
     try:
-        result = _run(path, out, cfg, spec, scheduler, jobs, retries, say, root, key, t0)
+        result = _run(path, out, cfg, spec, scheduler, jobs, threads, retries, say, root, key, t0)
     except BaseException:
         if not keep_stage:
             shutil.rmtree(root, ignore_errors=True)  # nothing half-written is left behind
@@ -1414,7 +1417,7 @@ def reconstruct_tiled(source, output, *, config: PipelineConfig | None = None, t
     return result
 
 
-def _run(path, out, cfg, spec, scheduler, jobs, retries, say, root, key, t0):
+def _run(path, out, cfg, spec, scheduler, jobs, threads, retries, say, root, key, t0):
     from recon.io.points import FAR_OUTLIER_TRIM, _FAR_OUTLIER_MIN_POINTS
     from recon.pipeline import ReconResult, _Timer, _write_outputs, _written_precision, peak_memory_mb
     from recon.sdf.grid import check_scale, fit_band, _SPACING_SUBSET
@@ -1429,7 +1432,7 @@ def _run(path, out, cfg, spec, scheduler, jobs, retries, say, root, key, t0):
             meta = None
         if meta is None or meta.get("key") != key or meta.get("tiles") != str(spec):
             meta = None
-    runner = _Runner(scheduler, jobs, retries, say)
+    runner = _Runner(scheduler, jobs, retries, say, threads)
     with runner.open():  # first: "auto" tiles by the workers it has
         if meta is None:
             shutil.rmtree(root, ignore_errors=True)
@@ -1512,6 +1515,8 @@ def _run(path, out, cfg, spec, scheduler, jobs, retries, say, root, key, t0):
         with timer.stage("normals"):
             sp = runner.map("spacing", t_spacing, stage, tiles)
             kth = np.concatenate([s["pick_kth"] for s in sp])
+            r_tiles = [float(s_["r_max"]) for s_ in sp]
+            del sp  # the rows stay in the staging folder
             rk = float(np.median(kth))
             if rk <= 0:
                 raise InvalidInputError(f"{path}: points are mostly duplicates: the median distance to the "
@@ -1520,7 +1525,8 @@ def _run(path, out, cfg, spec, scheduler, jobs, retries, say, root, key, t0):
             normals_info: dict[str, Any] = {"k": cfg.normals.k, "source": "estimated", "reestimated": n,
                                             "method": mode}
             if mode == "mst":
-                _orient_globally(stage, sp, n, glo, ghi, cfg, normals_info)
+                say("orient", f"propagating the normals' orientation over {n} points (this process)")
+                _orient_globally(stage, n, glo, ghi, cfg, normals_info)
         g = cfg.grid
         s = cfg.sdf
         octree = g.kind == "octree"
@@ -1533,7 +1539,7 @@ def _run(path, out, cfg, spec, scheduler, jobs, retries, say, root, key, t0):
             resolution, voxel_size = (None if g.voxel_size else g.resolution), g.voxel_size
         origin, h, shape, bw, padding = fit_band(
             np.array([glo, ghi]), spacing, resolution=resolution, voxel_size=voxel_size, band=s.band,
-            band_factor=2.5, band_voxels=2.0)
+            band_factor=2.5, band_voxels=2.0, max_cells=TILED_MAX_CELLS)
         cell_splits = []
         for a in range(3):
             cs = sorted({int(np.clip(np.rint((x - origin[a]) / h), 1, shape[a] - 2)) for x in stage.splits[a]})
@@ -1542,7 +1548,7 @@ def _run(path, out, cfg, spec, scheduler, jobs, retries, say, root, key, t0):
             cell_splits = bounded_splits(cell_splits, shape, OCTREE_BOX_POINTS)
         stage.meta["global"].update(origin=origin.tolist(), h=float(h), shape=[int(x) for x in shape],
                                     band=float(bw), spacing=float(spacing), cell_splits=cell_splits,
-                                    r_tiles=[float(s_["r_max"]) for s_ in sp])
+                                    r_tiles=r_tiles)
         # tiles of the field: the cell splits (a world split that rounds onto another merges them)
         fdims = tuple(len(c) + 1 for c in cell_splits)
         field_tiles = _FieldTiles(stage, fdims)
@@ -1557,6 +1563,7 @@ def _run(path, out, cfg, spec, scheduler, jobs, retries, say, root, key, t0):
         with timer.stage("extract"):
             ex = runner.map("extract", t_extract, field_tiles, range(field_tiles.n_tiles), fills)
         with timer.stage("extract"):
+            say("stitch", f"{sum(len(e['faces']) for e in ex)} faces from {len(ex)} tiles")
             mesh, support = _stitch(ex)
         sign["fill_dropped"] = int(sum(int(e["dropped"]) for e in ex))
         worker_peak = max([worker_peak] + [float(e.get("peak_mb", 0.0)) for e in ex])
@@ -1573,6 +1580,7 @@ def _run(path, out, cfg, spec, scheduler, jobs, retries, say, root, key, t0):
         if cfg.trim.enabled:
             from recon.mesh.trim import trim_unsupported
 
+            say("trim", f"{mesh.n_faces} faces")
             with timer.stage("trim"):  # the vertices' distances to the samples came from the tiles
                 pts_all = _all_points(stage) if support is None else None  # a stage from before the tiles did it
                 mesh, info = trim_unsupported(mesh, pts_all, cfg.trim.radius * spacing, distances=support,
@@ -1586,6 +1594,7 @@ def _run(path, out, cfg, spec, scheduler, jobs, retries, say, root, key, t0):
     topology = None
     with timer.stage("validate"):
         if cfg.validation.topology:
+            say("topology", f"{mesh.n_faces} faces")
             from recon.mesh.topology import analyze_mesh
 
             topology = analyze_mesh(mesh)
@@ -1627,6 +1636,7 @@ def _run(path, out, cfg, spec, scheduler, jobs, retries, say, root, key, t0):
         report["timings"] = {**timer.timings, "total": timer.total()}
         report["peak_memory_mb"] = peak_memory_mb()
     else:
+        say("write", str(out))
         _write_outputs(out, mesh, report, cfg, timer, _written_precision(cfg.output.precision, mesh, float(h))[0])
     say("done", f"{mesh.n_faces} faces in {time.perf_counter() - t0:.1f} s")
     return ReconResult(mesh=mesh, grid=None, report=report)
@@ -1648,19 +1658,49 @@ class _FieldTiles(Stage):
         return math.prod(self._dims)
 
 
-def _orient_globally(stage: Stage, sp: list, n: int, glo, ghi, cfg: PipelineConfig, info: dict) -> None:
-    """Hoppe's propagation on the whole cloud's graph (a global decision), from the tiles' exact rows."""
-    from recon.normals.orient import orient_normals
+def _orient_globally(stage: Stage, n: int, glo, ghi, cfg: PipelineConfig, info: dict) -> None:
+    """Hoppe's propagation on the whole cloud's graph (a global decision), from the tiles' exact rows.
 
-    idx = np.concatenate([s["idx"] for s in sp])
-    order = np.argsort(idx, kind="stable")
-    idx = idx[order]
-    normals = np.concatenate([s["normals"] for s in sp])[order]
-    nbr = _ranks(stage, np.concatenate([s["nbr"] for s in sp])[order]).astype(np.int32)
-    pts = _all_points(stage)
-    oriented, oinfo = orient_normals(pts, normals, k=cfg.normals.k, neighbors=nbr)
+    The rows are put tile by tile straight into the Morton order the propagation works in (the
+    frame of the cleaned cloud's bounds ``glo``, ``ghi``, as :func:`recon.normals.orient.orient_normals`
+    takes it), so this process holds one copy of them and no concatenation: points, unit normals
+    and kNN (int32), about 116 B a point with k = 16; the kNN goes once the graph is built."""
+    from recon._arrays import argsort_stable, take_rows
+    from recon.normals import _kernels as nk
+    from recon.normals.orient import _unit_normals, mst_graph, orient_on_graph
+
+    n_in = math.prod(_input_tiling(stage)[0])
+    lo = np.asarray(glo, dtype=np.float64)
+    extent = float((np.asarray(ghi, dtype=np.float64) - lo).max())
+    scale = ((1 << 21) - 1) / extent if extent > 0 else 0.0
+    codes = np.empty(n, np.uint64)
+    for t in range(n_in):
+        kept = _kept(stage, t)
+        codes[_ranks(stage, kept["idx"])] = nk.morton_codes(kept["points"], lo, scale)
+    order = argsort_stable(codes)
+    del codes
+    where = np.empty(n, np.int32)  # each cleaned point's row in the Morton order
+    where[order] = np.arange(n, dtype=np.int32)
+    del order
+    k1 = cfg.normals.k + 1
+    pts = np.empty((n, 3))
+    nrm = np.empty((n, 3))
+    nbr = np.empty((n, k1), np.int32)
+    for t in range(n_in):
+        kept = _kept(stage, t)
+        pts[where[_ranks(stage, kept["idx"])]] = kept["points"]
+        if not len(kept["idx"]):
+            continue  # an empty tile wrote no rows
+        del kept
+        rows = where[_ranks(stage, np.load(stage.path(f"rows{t}.idx.npy")))]
+        nrm[rows] = _unit_normals(np.load(stage.path(f"rows{t}.normals.npy")), len(rows), "orient_normals")
+        nbr[rows] = where[_ranks(stage, np.load(stage.path(f"rows{t}.nbr.npy")).astype(np.int64))]
+    graph = mst_graph(pts, nrm, nbr)
+    del nbr  # the graph holds what the forest needs
+    oriented, oinfo = orient_on_graph(pts, nrm, *graph)
+    del pts, nrm, graph
     info.update(oinfo)
-    np.save(stage.path("oriented.npy"), oriented)
+    np.save(stage.path("oriented.npy"), take_rows(oriented, where))
 
 
 def _all_points(stage: Stage) -> np.ndarray:

@@ -165,15 +165,41 @@ def orient_normals(points, normals, *, k: int = 16, viewpoints=None, view_direct
             rank = np.empty(n, dtype=np.int32)
             rank[order] = np.arange(n, dtype=np.int32)
             nbr = rank[neighbors[order]]
-    med = float(np.median(neighbour_distances(pts, nbr, 1)))
+    out, minfo = orient_sorted(pts, nrm, nbr)
+    info.update(minfo)
+    return put_rows(out, order), info
+
+
+def orient_sorted(points, normals, nbr):
+    """Hoppe's propagation on points already in Morton order (what :func:`orient_normals` does
+    after sorting them): ``points`` (N, 3) float64, ``normals`` (N, 3) unit float64, ``nbr``
+    (N, k + 1) int32, each point's kNN (itself first) as row numbers of that order.  Returns the
+    oriented normals (in that order) and the info's ``method``, ``components``,
+    ``component_flips``, ``flips`` and ``conflicting_edges``.  A caller that fills these rows
+    itself (the tiled run, :mod:`recon.jobs.tiles`) calls the two halves, :func:`mst_graph` and
+    :func:`orient_on_graph`, and drops ``nbr`` between them."""
+    return orient_on_graph(points, normals, *mst_graph(points, normals, nbr))
+
+
+def mst_graph(points, normals, nbr):
+    """The propagation's graph: the undirected kNN edges (CSR ``indptr``, ``indices``) and their
+    32-bit weight keys, the distance term scaled by the median distance to the first neighbour."""
+    n = len(points)
+    med = float(np.median(neighbour_distances(points, nbr, 1)))
     med = med if med > 0 else 1.0
-    indptr, indices, keys = _kernels.knn_graph_keys(pts, nrm, nbr, _DIST_WEIGHT / med)
+    indptr, indices, keys = _kernels.knn_graph_keys(points, normals, nbr, _DIST_WEIGHT / med)
     if max(n, len(indices)) >= 2**31:  # the forest holds rows and edge numbers as int32
         raise ResourceLimitError(f"orient_normals: {n} points with {len(indices)} kNN edges; at most 2**31 - 1 "
                                  "of each can be oriented by propagation (give viewpoints, or use --tiles)")
+    return indptr, indices, keys
+
+
+def orient_on_graph(points, normals, indptr, indices, keys):
+    """:func:`orient_sorted` on the graph :func:`mst_graph` built: the spanning forest, the walk,
+    the outward test."""
+    pts, nrm, n = points, normals, len(points)
     # parallel scans of the edges, each with its own table of 8 bytes a point (at most 4)
     tree_ptr, tree_idx = _kernels.kruskal_forest_keys(n, indptr, indices, keys, min(4, numba.get_num_threads()))
-    del keys
     out = nrm.copy()
     label, ncomp = _kernels.propagate_signs(out, tree_ptr, tree_idx)
     del tree_ptr, tree_idx
@@ -181,9 +207,9 @@ def orient_normals(points, normals, *, k: int = 16, viewpoints=None, view_direct
     comp_flip = votes < 0
     out[comp_flip[label]] *= -1
     flips = int((np.einsum("ij,ij->i", out, nrm) < 0).sum())
-    info.update(method="mst", components=int(ncomp), component_flips=int(comp_flip.sum()), flips=flips,
+    info = dict(method="mst", components=int(ncomp), component_flips=int(comp_flip.sum()), flips=flips,
                 conflicting_edges=int(_kernels.count_conflicts_csr(out, indptr, indices)))
-    return put_rows(out, order), info
+    return out, info
 
 
 #: share of the kNN edges whose normals disagree above which given normals count as inconsistent

@@ -241,7 +241,7 @@ def resident_memory() -> int:
     return int(psutil.Process().memory_info().rss)
 
 
-def grid_geometry(points, *, resolution=None, voxel_size=None, padding=4):
+def grid_geometry(points, *, resolution=None, voxel_size=None, padding=4, max_cells=MAX_RESOLUTION):
     """Place a regular grid around ``points``.
 
     Parameters
@@ -255,6 +255,10 @@ def grid_geometry(points, *, resolution=None, voxel_size=None, padding=4):
     padding : int, default: 4
         Grid layers (voxels) between the bounding box of the points and the
         grid border, on every side (at least; the box is centred).
+    max_cells : int, default: MAX_RESOLUTION
+        Most cells a ``voxel_size`` may give along the points' extent.  A whole grid in one
+        process keeps the default; the tiled run's global lattice (only its tiles' boxes are
+        ever allocated) allows :data:`recon.jobs.tiles.TILED_MAX_CELLS`.
 
     Returns
     -------
@@ -289,10 +293,10 @@ def grid_geometry(points, *, resolution=None, voxel_size=None, padding=4):
             )
         with np.errstate(over="ignore"):
             cells_needed = longest / h
-        if not cells_needed <= MAX_RESOLUTION:
+        if not cells_needed <= max_cells:
             raise InvalidInputError(
                 f"voxel_size {h:g} gives {cells_needed:.3g} cells along the points' extent {longest:g}; "
-                f"at most {MAX_RESOLUTION} are allowed"
+                f"at most {max_cells} are allowed"
             )
     else:
         n = _check_resolution(resolution)
@@ -445,7 +449,8 @@ def check_sampler_inputs(points, normals, *, method, k, band, band_factor, band_
     return pts, nrm
 
 
-def fit_band(pts, spacing, *, resolution, voxel_size, band, band_factor, band_voxels, room=1.0):
+def fit_band(pts, spacing, *, resolution, voxel_size, band, band_factor, band_voxels, room=1.0,
+             max_cells=MAX_RESOLUTION):
     """The grid and the band together: ``(origin, h, shape, band, padding)``.
 
     The padding depends on the band, which may depend on ``h``, which depends on the padding;
@@ -460,7 +465,8 @@ def fit_band(pts, spacing, *, resolution, voxel_size, band, band_factor, band_vo
     """
     padding = 4
     for _ in range(8):
-        origin, h, shape = grid_geometry(pts, resolution=resolution, voxel_size=voxel_size, padding=padding)
+        origin, h, shape = grid_geometry(pts, resolution=resolution, voxel_size=voxel_size, padding=padding,
+                                         max_cells=max_cells)
         bw = float(band) if band is not None else band_factor * spacing + band_voxels * h
         reach = bw * room / h
         if not reach < MAX_RESOLUTION:  # also keeps the padding's integer small
