@@ -156,6 +156,39 @@ def test_tiled_dask_worker_killed_same_mesh_then_rerun_does_nothing(xyz_torus, u
     assert json.loads(out.with_name("torus.report.json").read_text())["mesh"]["faces"] == res.mesh.n_faces
 
 
+def test_tiled_workers_of_one_core_give_the_same_mesh(xyz_torus, untiled):
+    """``threads``: the cores each worker's tasks use (a cluster of one-core workers, emulated on
+    one machine); the report says it, and the mesh does not depend on it."""
+    res = reconstruct_tiled(xyz_torus, None, config=CFG, tiles="2x2x1", scheduler="local", jobs=1, threads=1)
+    _same_mesh(untiled["mst"].mesh, res.mesh)
+    assert res.report["tiled"]["workers"] == 1 and res.report["tiled"]["threads_per_worker"] == 1
+
+
+def test_tiled_lattice_longer_than_one_process_allows(tmp_path, monkeypatch):
+    """A tiled run's global lattice may be longer than MAX_RESOLUTION cells (only its tiles' boxes
+    are allocated): a capped cylinder 2,200 voxels long, tiled 4x1x1, equals the untiled run made
+    with the cap lifted (the only way to get it in one process), bit for bit."""
+    from recon.sdf import grid as grid_mod
+    from recon.synthetic import Cylinder
+
+    h = 0.01
+    pts, _ = sample_surface(Cylinder(radius=3.5 * h, half_height=1100 * h), 60_000, seed=4)
+    pts = pts[:, [2, 0, 1]]  # along x
+    path = tmp_path / "rod.xyz"
+    np.savetxt(path, pts, fmt="%.17g")
+    cfg = CFG.replace(grid={"voxel_size": h})
+    with pytest.raises(InvalidInputError, match="at most 2048"):
+        reconstruct(path, None, config=cfg)
+    res = reconstruct_tiled(path, None, config=cfg, tiles="4x1x1", scheduler=None)
+    assert res.report["grid"]["shape"][0] - 1 > grid_mod.MAX_RESOLUTION
+    monkeypatch.setattr(grid_mod, "MAX_RESOLUTION", 4096)
+    for fn in (grid_mod.grid_geometry, grid_mod.fit_band):
+        monkeypatch.setitem(fn.__kwdefaults__, "max_cells", 4096)
+    base = reconstruct(path, None, config=cfg)
+    _same_mesh(base.mesh, res.mesh)
+    assert res.report["topology"]["watertight"], res.report["topology"]
+
+
 def test_regression_tiled_corrupt_laz_chunk_names_file_writes_nothing(tmp_path):
     laspy = pytest.importorskip("laspy")
     pts, _ = sample_surface(Torus(100.0, 40.0), 120_000, seed=5)
@@ -189,7 +222,8 @@ def test_tiled_refuses_what_it_cannot_do_exactly(xyz_torus, tmp_path):
 
 
 @pytest.mark.parametrize("extra", [["--tiles", "2x2"], ["--scheduler", "local"], ["--tiles", "2", "--jobs", "0"],
-                                   ["--tiles", "2", "--close-holes"]])
+                                   ["--tiles", "2", "--close-holes"], ["--threads", "1"],
+                                   ["--tiles", "2", "--threads", "0"]])
 def test_cli_tiles_options_refused_before_work(xyz_torus, tmp_path, capsys, extra):
     from cli.main import main
 

@@ -1629,6 +1629,7 @@ def _run(path, out, cfg, spec, scheduler, jobs, threads, retries, say, root, key
         "config": cfg.to_dict(),
         "tiled": {"key": key, "tiles": list(field_tiles.dims), "input_tiles": list(stage.dims),
                   "scheduler": scheduler or "in-process", "workers": runner.workers,
+                  "threads_per_worker": runner.threads,
                   "samples_per_tile_max": samples_max, "worker_peak_mb": float(worker_peak),
                   "client_peak_mb": peak_memory_mb(), "unchanged": False},
     }
