@@ -156,6 +156,39 @@ def test_tiled_dask_worker_killed_same_mesh_then_rerun_does_nothing(xyz_torus, u
     assert json.loads(out.with_name("torus.report.json").read_text())["mesh"]["faces"] == res.mesh.n_faces
 
 
+@pytest.mark.parametrize("fmt", ["ply", "las"])
+def test_tiled_carries_colours_as_the_untiled_run(tmp_path, fmt):
+    """The input's colours blended onto the vertices tile by tile, with the field's weights binned in
+    the whole cloud's frame: the untiled colours bit for bit (PLY in 0..255; LAS 16-bit, scaled by
+    the whole file's largest value, which the scan's first pass finds)."""
+    pts, _ = sample_surface(Torus(1.0, 0.4), 6000, seed=7)
+    pts = pts + np.random.default_rng(2).normal(scale=0.004, size=pts.shape)
+    rgb = np.clip((pts - pts.min(axis=0)) / np.ptp(pts, axis=0), 0, 1)
+    if fmt == "ply":
+        path = tmp_path / "torus.ply"
+        c8 = np.rint(rgb * 255).astype(int)
+        head = (f"ply\nformat ascii 1.0\nelement vertex {len(pts)}\nproperty double x\nproperty double y\n"
+                "property double z\nproperty uchar red\nproperty uchar green\nproperty uchar blue\nend_header\n")
+        path.write_text(head + "\n".join(f"{float(p[0])!r} {float(p[1])!r} {float(p[2])!r} {c[0]} {c[1]} {c[2]}" for p, c in zip(pts, c8)) + "\n")
+    else:
+        laspy = pytest.importorskip("laspy")
+        header = laspy.LasHeader(point_format=3, version="1.2")
+        header.scales = np.array([1e-5, 1e-5, 1e-5])
+        header.offsets = np.zeros(3)
+        las = laspy.LasData(header)
+        las.x, las.y, las.z = pts[:, 0], pts[:, 1], pts[:, 2]
+        c16 = np.rint(rgb * 65535).astype(np.uint16)
+        las.red, las.green, las.blue = c16[:, 0], c16[:, 1], c16[:, 2]
+        path = tmp_path / "torus.las"
+        las.write(str(path))
+    base = reconstruct(path, None, config=CFG)
+    assert "colors" in base.mesh.vertex_attributes
+    for tiles in ("2x2x1", "3x2x2"):
+        res = reconstruct_tiled(path, None, config=CFG, tiles=tiles, scheduler=None)
+        _same_mesh(base.mesh, res.mesh)
+        assert not any("colour" in n for n in res.report["notes"]), res.report["notes"]
+
+
 def test_tiled_workers_of_one_core_give_the_same_mesh(xyz_torus, untiled):
     """``threads``: the cores each worker's tasks use (a cluster of one-core workers, emulated on
     one machine); the report says it, and the mesh does not depend on it."""

@@ -201,15 +201,20 @@ class Chunk:
     view: np.ndarray | None  # view directions or viewpoints (Stage.view_kind says which)
     start: int  # input index of the first point
     where: str  # "points a-b" for messages
+    colors: np.ndarray | None = None  # (n, 3) float64: in 0..1, or a LAS file's raw integers (see iter_chunks)
 
 
-def iter_chunks(path: str, cfg: PipelineConfig, chunk_points: int = CHUNK_POINTS):
+def iter_chunks(path: str, cfg: PipelineConfig, chunk_points: int = CHUNK_POINTS, colors: bool = False):
     """Yield the input's points in chunks, in the order :func:`recon.io.points.read_points` gives them.
 
     LAS/LAZ: laspy's chunk iterator (the header checked first); a chunk laspy cannot decode is a
     :class:`~recon.errors.ReconIOError` naming the file and the chunk's points.  Other formats
     are read once (:func:`read_points`) and handed out in slices.  The first item is the
-    ``(format, n_points, view_kind, has_normals, info)`` header.
+    ``(format, n_points, view_kind, has_normals, info)`` header.  With ``colors``, each chunk
+    carries its points' colours: in 0..1 as :func:`read_points` gives them, except a LAS file's,
+    which come as its raw integers (float64) with ``info["color_scale"]`` None: the reader divides
+    them by 65535 or 255 by the *whole file's* largest value, which only the scan's first pass
+    knows (:func:`_write_cores`).
     """
     from recon.io.points import read_points
 
@@ -228,7 +233,7 @@ def iter_chunks(path: str, cfg: PipelineConfig, chunk_points: int = CHUNK_POINTS
         with fh:
             n = int(fh.header.point_count)
             rgb = "red" in set(fh.header.point_format.dimension_names)
-            yield ("las", n, None, False, {"format": "las", "has_colors": bool(rgb)})
+            yield ("las", n, None, False, {"format": "las", "has_colors": bool(rgb), "color_scale": None})
             start = 0
             it = fh.chunk_iterator(chunk_points)
             while start < n:
@@ -236,6 +241,8 @@ def iter_chunks(path: str, cfg: PipelineConfig, chunk_points: int = CHUNK_POINTS
                 try:
                     rec = next(it)
                     pts = np.stack([np.asarray(rec.x), np.asarray(rec.y), np.asarray(rec.z)], axis=1)
+                    col = (np.stack([rec.red, rec.green, rec.blue], axis=1).astype(np.float64)
+                           if colors and rgb else None)  # as recon.io._las reads them, before the scale
                 except StopIteration:
                     raise ReconIOError(f"{path}: cannot read LAS/LAZ: truncated at {where} of {n}") from None
                 except BaseException as exc:  # laspy's own errors, a LAZ decoder panic (pyo3 PanicException)
@@ -247,7 +254,7 @@ def iter_chunks(path: str, cfg: PipelineConfig, chunk_points: int = CHUNK_POINTS
                     raise ReconIOError(f"{path}: cannot read LAS/LAZ: no points at {where} of {n}")
                 if not np.isfinite(pts).all():  # scaled integers are finite; a corrupt scale is not
                     raise InvalidInputError(f"{path}: LAS chunk at {where} has non-finite coordinates")
-                yield Chunk(pts, None, start, where)
+                yield Chunk(pts, None, start, where, col)
                 start += len(pts)
         return
     cloud = read_points(path, allow_outside_conf=cfg.input.allow_outside_conf)
@@ -260,10 +267,12 @@ def iter_chunks(path: str, cfg: PipelineConfig, chunk_points: int = CHUNK_POINTS
     yield (cloud.info.get("format"), n, kind, cloud.normals is not None,
            {"format": cloud.info.get("format"), "points_read": int(cloud.info.get("points_read", n)),
             "non_finite_dropped": int(cloud.info.get("non_finite_dropped", 0)),
-            "has_colors": cloud.colors is not None})
+            "has_colors": cloud.colors is not None, "color_scale": 1.0})
+    col = cloud.colors if colors else None
     for s in range(0, n, chunk_points):
         e = min(n, s + chunk_points)
-        yield Chunk(cloud.points[s:e], None if view is None else view[s:e], s, f"points {s}-{e - 1}")
+        yield Chunk(cloud.points[s:e], None if view is None else view[s:e], s, f"points {s}-{e - 1}",
+                    None if col is None else col[s:e])
 
 
 # ----------------------------------------------------------------------------- the stage folder
@@ -318,17 +327,19 @@ class Stage:
     def has(self, name: str) -> bool:
         return self.path(name + ".npz").exists()
 
-    def save_cloud(self, name: str, points, idx, view) -> None:
-        """Points, input indices and view as raw files ``name.xyz/.idx/.view`` (read back in blocks)."""
-        for ext, arr in (("xyz", points), ("idx", idx), ("view", view)):
+    def save_cloud(self, name: str, points, idx, view, colors=None) -> None:
+        """Points, input indices, view and colours as raw files ``name.xyz/.idx/.view/.rgb`` (read
+        back in blocks)."""
+        for ext, arr in (("xyz", points), ("idx", idx), ("view", view), ("rgb", colors)):
             if arr is not None:
                 self._write(f"{name}.{ext}", lambda fh, a=arr: fh.write(np.ascontiguousarray(a).tobytes()))
 
     def iter_cloud(self, name: str, block: int = CHUNK_POINTS):
-        """Blocks ``{"points", "idx"[, "view"]}`` of a cloud :meth:`save_cloud` wrote: the memory
-        a reader holds is a block, not the file."""
+        """Blocks ``{"points", "idx"[, "view"][, "colors"]}`` of a cloud :meth:`save_cloud` wrote:
+        the memory a reader holds is a block, not the file."""
         n = self.path(f"{name}.idx").stat().st_size // 8
         has_view = self.path(f"{name}.view").exists()
+        has_rgb = self.path(f"{name}.rgb").exists()
         for s in range(0, n, block):
             m = min(block, n - s)
             d = {"points": np.fromfile(self.path(f"{name}.xyz"), dtype=np.float64, count=3 * m,
@@ -337,16 +348,21 @@ class Stage:
             if has_view:
                 d["view"] = np.fromfile(self.path(f"{name}.view"), dtype=np.float64, count=3 * m,
                                         offset=24 * s).reshape(-1, 3)
+            if has_rgb:
+                d["colors"] = np.fromfile(self.path(f"{name}.rgb"), dtype=np.float64, count=3 * m,
+                                          offset=24 * s).reshape(-1, 3)
             yield d
 
-    def core(self, t: int) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
-        """Tile ``t``'s raw core: points, input indices, view (or None)."""
+    def core(self, t: int):
+        """Tile ``t``'s raw core: points, input indices, view (or None), colours (or None)."""
         pts = np.fromfile(self.path(f"core{t}.xyz"), dtype=np.float64).reshape(-1, 3)
         idx = np.fromfile(self.path(f"core{t}.idx"), dtype=np.int64)
-        view = None
+        view = colors = None
         if self.meta["view_kind"]:
             view = np.fromfile(self.path(f"core{t}.view"), dtype=np.float64).reshape(-1, 3)
-        return pts, idx, view
+        if self.meta.get("colors"):
+            colors = np.fromfile(self.path(f"core{t}.rgb"), dtype=np.float64).reshape(-1, 3)
+        return pts, idx, view, colors
 
 
 def _cached(stage: Stage, name: str, compute: Callable[[], dict]) -> dict:
@@ -359,8 +375,10 @@ def _cached(stage: Stage, name: str, compute: Callable[[], dict]) -> dict:
 
 def _write_cores(path: str, cfg: PipelineConfig, root: Path, tiles_spec, progress, workers: int = 1) -> dict:
     """Passes 1 and 2 over the input: counts and bounds, then every point into its tile's core files."""
-    it = iter_chunks(path, cfg)
+    want_rgb = bool(cfg.output.colors)
+    it = iter_chunks(path, cfg, colors=want_rgb)
     fmt, n, view_kind, has_normals, info = next(it)
+    want_rgb = want_rgb and bool(info.get("has_colors"))
     if has_normals and not cfg.normals.reestimate:
         raise InvalidInputError(
             f"{path}: the file carries normals; tiled runs estimate them (set normals.reestimate: true), "
@@ -369,10 +387,16 @@ def _write_cores(path: str, cfg: PipelineConfig, root: Path, tiles_spec, progres
     lo = np.full(3, np.inf)
     hi = np.full(3, -np.inf)
     count = 0
+    cmax = 0.0
     for ch in (it if held is None else held):
         lo = np.minimum(lo, ch.points.min(axis=0))
         hi = np.maximum(hi, ch.points.max(axis=0))
         count += len(ch.points)
+        if want_rgb and info.get("color_scale") is None:
+            cmax = max(cmax, float(ch.colors.max(initial=0)))
+    # a LAS file's colours are scaled by its largest value, as recon.io._las does it
+    scale = info.pop("color_scale", 1.0)
+    divisor = None if scale is not None else (65535.0 if cmax > 255 else 255.0)
     progress("scan", f"{count} points, bounds {lo.tolist()} .. {hi.tolist()}")
     if count == 0:
         raise InvalidInputError(f"{path}: the file holds no points")
@@ -386,8 +410,10 @@ def _write_cores(path: str, cfg: PipelineConfig, root: Path, tiles_spec, progres
             files[t] = [open(root / f"core{t}.xyz", "wb"), open(root / f"core{t}.idx", "wb")]
             if view_kind:
                 files[t].append(open(root / f"core{t}.view", "wb"))
+            if want_rgb:
+                files[t].append(open(root / f"core{t}.rgb", "wb"))
         if held is None:
-            it = iter_chunks(path, cfg)
+            it = iter_chunks(path, cfg, colors=want_rgb)
             next(it)
         for ch in (it if held is None else held):
             tid = tile_of(ch.points, splits)
@@ -400,13 +426,16 @@ def _write_cores(path: str, cfg: PipelineConfig, root: Path, tiles_spec, progres
                 files[t][1].write(np.ascontiguousarray(gidx[bounds[t]:bounds[t + 1]], dtype=np.int64).tobytes())
                 if view_kind:
                     files[t][2].write(np.ascontiguousarray(ch.view[sel], dtype=np.float64).tobytes())
+                if want_rgb:
+                    rgb = ch.colors[sel] if divisor is None else ch.colors[sel] / divisor
+                    files[t][-1].write(np.ascontiguousarray(rgb, dtype=np.float64).tobytes())
     finally:
         for fs in files.values():
             for f in fs:
                 f.close()
     info.update(points_read=int(info.get("points_read", count)))
     return {"dims": list(dims), "splits": splits, "n": count, "raw_lo": lo.tolist(), "raw_hi": hi.tolist(),
-            "view_kind": view_kind, "format": fmt, "read_info": info}
+            "view_kind": view_kind, "colors": want_rgb, "format": fmt, "read_info": info}
 
 
 # ----------------------------------------------------------------------------- tasks (run on the workers)
@@ -423,7 +452,7 @@ def _hist_bin(x: np.ndarray, lo: float, hi: float) -> np.ndarray:
 def task_clean(stage: Stage, t: int) -> dict:
     """Merge exact duplicates (keep the first by input index); per-axis histograms for the core box."""
     def compute():
-        pts, idx, view = stage.core(t)
+        pts, idx, view, colors = stage.core(t)
         dup = np.zeros(0, np.int64)
         if len(pts):
             from recon.io._clean_kernels import first_of_equal_points
@@ -432,7 +461,8 @@ def task_clean(stage: Stage, t: int) -> dict:
             dup = idx[~keep]
             pts, idx = pts[keep], idx[keep]
             view = None if view is None else view[keep]
-        stage.save_cloud(f"clean{t}", pts, idx, view)
+            colors = None if colors is None else colors[keep]
+        stage.save_cloud(f"clean{t}", pts, idx, view, colors)
         lo, hi = stage.meta["raw_lo"], stage.meta["raw_hi"]
         hist = np.stack([np.bincount(_hist_bin(pts[:, a], lo[a], hi[a]), minlength=_HIST_BINS) for a in range(3)])
         return {"n": np.int64(len(pts)), "dup": dup, "hist": hist}
@@ -468,7 +498,8 @@ def _kept(stage: Stage, t: int, box=None) -> dict:
         parts.append({k: v[keep] for k, v in d.items()})
     if not parts:
         view = {"view": np.zeros((0, 3))} if stage.meta["view_kind"] else {}
-        return {"points": np.zeros((0, 3)), "idx": np.zeros(0, np.int64), **view}
+        rgb = {"colors": np.zeros((0, 3))} if stage.meta.get("colors") else {}
+        return {"points": np.zeros((0, 3)), "idx": np.zeros(0, np.int64), **view, **rgb}
     return {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
 
 
@@ -803,6 +834,8 @@ def task_field(stage: Stage, t: int) -> dict:
             nrm_s = np.ascontiguousarray(nrm_s / np.linalg.norm(nrm_s, axis=1)[:, None])
             spts, snrm, widths = order_samples(pts_s, nrm_s, origin, h, bw, shape, float(g["spacing"]), 1.0, local)
             values, n_eval = evaluate_box(spts, snrm, origin, h, shape, bw, s.method, widths, b0, b1)
+            if _carries_colors(stage, cfg):
+                colour_info = _save_widths(stage, t, reg["idx"][in_s], pts_s, float(g["spacing"]), local)
             break
         owned = _owned_slices(p0, p1, b0)
         n_band_owned = int(np.isfinite(values[owned]).sum())
@@ -811,9 +844,44 @@ def task_field(stage: Stage, t: int) -> dict:
         info["n_band"] = np.int64(n_band_owned)
         info["n_samples"] = np.int64(int(in_s.sum()) if len(pts) else 0)
         info["peak_mb"] = np.float64(peak_memory_mb())
+        if _carries_colors(stage, cfg):
+            info.update(colour_info if values is not None and in_s.any() else _no_widths())
         return info
 
     return _cached(stage, f"r_field{t}", compute)
+
+
+def _save_widths(stage: Stage, t: int, idx, pts, spacing: float, local) -> dict:
+    """For the colours' blend: the Gaussian widths of the samples field tile ``t`` read (the same
+    box as its attributes task's, in input order), and the smallest width among the samples whose
+    cell it owns (each sample counted once over the tiles)."""
+    from recon.sdf.grid import sample_widths
+
+    sigma = np.full(len(pts), 1.0 * spacing) if local is None else sample_widths(spacing, 1.0, local)
+    stage.save(f"widths{t}", idx=idx, sigma=sigma)
+    owned = _vertex_tiles(stage, pts) == t
+    stage.save(f"owned_widths{t}", points=pts[owned], sigma=sigma[owned])
+    return {"sigma_min": np.float64(sigma[owned].min() if owned.any() else np.inf)}
+
+
+def _no_widths() -> dict:
+    return {"sigma_min": np.float64(np.inf)}
+
+
+def _colour_frame(stage: Stage, fi: list) -> None:
+    """The whole cloud's width classes and cell grids for the colours' blend (each tile's owned
+    samples read one tile at a time), into ``stage.meta["global"]["colour_frame"]``."""
+    from recon.mesh.attributes import class_stats, merge_class_stats, weight_frame
+
+    s_min = float(min(float(f["sigma_min"]) for f in fi))
+    stats = None
+    for t in range(stage.n_tiles):
+        if not stage.has(f"owned_widths{t}"):
+            continue
+        d = stage.load(f"owned_widths{t}")
+        st = class_stats(d["points"], d["sigma"], s_min)
+        stats = st if stats is None else merge_class_stats(stats, st)
+    stage.meta["global"]["colour_frame"] = weight_frame(stats, s_min, float(stage.meta["global"]["band"]))
 
 
 def _owned_slices(p0, p1, b0):
@@ -970,10 +1038,24 @@ def task_attributes(stage: Stage, t: int, fill: np.ndarray) -> dict:
     if cfg.output.normals:
         values, _ = _filled_box(stage, t, fill)
         out["gradient"] = field_gradients(verts, values, b0, shape, origin, h)
-    if cfg.output.quality:
+    want_rgb = _carries_colors(stage, cfg)
+    if cfg.output.quality or want_rgb:
         spacing, band = float(g["spacing"]), float(g["band"])
         # the samples the field task evaluated the box from: all those within the band (and a cell)
-        pts = _region(stage, origin + h * b0 - band - 2 * h, origin + h * (b1 - 1) + band + 2 * h)["points"]
+        reg = _region(stage, origin + h * b0 - band - 2 * h, origin + h * (b1 - 1) + band + 2 * h)
+        pts = reg["points"]
+    if want_rgb:  # the field's own weights, binned in the whole cloud's frame
+        from recon.mesh.attributes import blend_samples
+
+        if len(pts) and len(verts):
+            wd = stage.load(f"widths{t}")
+            if not np.array_equal(wd["idx"], reg["idx"]):  # pragma: no cover - the same box as the field task's
+                raise RuntimeError(f"tile {t}: the attributes' samples are not the field task's")
+            w = sample_weights(pts, wd["sigma"], band, rho=DENSITY_RADIUS * spacing, frame=g["colour_frame"])
+            out["colors"] = blend_samples(verts, w, reg["colors"])[0]
+        else:
+            out["colors"] = np.zeros((len(verts), 3))
+    if cfg.output.quality:
         if len(pts) and len(verts):
             w = sample_weights(pts, np.full(len(pts), spacing), band, rho=DENSITY_RADIUS * spacing)
             _, dist, count = nearest_samples(verts, w)
@@ -984,6 +1066,11 @@ def task_attributes(stage: Stage, t: int, fill: np.ndarray) -> dict:
 
     out["peak_mb"] = np.float64(peak_memory_mb())
     return out
+
+
+def _carries_colors(stage: Stage, cfg: PipelineConfig) -> bool:
+    """Whether the mesh gets the input's colours: asked for, and the input has them."""
+    return bool(cfg.output.colors and stage.meta.get("colors"))
 
 
 def _vertex_tiles(stage: Stage, verts: np.ndarray) -> np.ndarray:
@@ -1014,6 +1101,11 @@ def _tiled_attributes(runner, stage: Stage, mesh, fills: list, cfg: PipelineConf
     res = runner.map("attributes", t_attributes, stage, busy, [fills[t] for t in busy])
     attrs: dict[str, np.ndarray] = {}
     info: dict[str, Any] = {"computed": []}
+    if _carries_colors(stage, cfg):  # as compute_attributes: the blend, clipped to 0..1
+        rgb = np.empty((len(verts), 3))
+        for t, r in zip(busy, res):
+            rgb[parts[t]] = r["colors"]
+        attrs["colors"] = np.clip(rgb, 0.0, 1.0).astype(np.float32)
     if cfg.output.normals:
         grad = np.empty((len(verts), 3))
         for t, r in zip(busy, res):
@@ -1510,7 +1602,7 @@ def _run(path, out, cfg, spec, scheduler, jobs, threads, retries, say, root, key
         if mode == "viewpoint" and not meta["view_kind"]:
             raise InvalidInputError(f"{path}: normals.orientation is 'viewpoint' but the input carries no scan viewpoint")
         stage.meta["orientation"] = mode
-        stage.meta["global"] = {"lo": glo.tolist(), "hi": ghi.tolist(),
+        stage.meta["global"] = {"lo": glo.tolist(), "hi": ghi.tolist(), "n": int(n),
                                 "pick": None if pick is None else pick.tolist()}
         with timer.stage("normals"):
             sp = runner.map("spacing", t_spacing, stage, tiles)
@@ -1555,6 +1647,8 @@ def _run(path, out, cfg, spec, scheduler, jobs, threads, retries, say, root, key
         with timer.stage("sdf"):
             fi = runner.map("field", t_field, field_tiles, range(field_tiles.n_tiles))
             fills, sign = _global_sign(fi, shape, bw, 0.05)
+            if _carries_colors(stage, cfg):
+                _colour_frame(field_tiles, fi)
             # what the report takes of the field tasks; their label arrays go
             n_band = int(sum(int(f["n_band"]) for f in fi))
             samples_max = int(max(int(f["n_samples"]) for f in fi))
@@ -1587,7 +1681,7 @@ def _run(path, out, cfg, spec, scheduler, jobs, threads, retries, say, root, key
                                               min_fragment_area=cfg.trim.min_fragment_area * spacing**2)
                 trim_info.update(info)
         attributes_info: dict[str, Any] = {"computed": []}
-        if cfg.output.normals or cfg.output.quality:
+        if cfg.output.normals or cfg.output.quality or _carries_colors(field_tiles, cfg):
             with timer.stage("attributes"):
                 mesh, attributes_info, peak = _tiled_attributes(runner, field_tiles, mesh, fills, cfg)
                 worker_peak = max(worker_peak, peak)
@@ -1603,9 +1697,6 @@ def _run(path, out, cfg, spec, scheduler, jobs, threads, retries, say, root, key
         notes.append(f"the mesh is open: {topology['boundary_loops']} boundary loop(s) where the data has holes "
                      "wider than the data-proximity band")
     read_info = meta["read_info"]
-    if cfg.output.colors and read_info.get("has_colors"):
-        notes.append("the input's colours are not carried by a tiled run yet: the mesh has normals and "
-                     "quality but no colours (run without --tiles for them)")
     report: dict[str, Any] = {
         "recon_version": __version__,
         "input": {"path": path, "format": meta["format"], "points_read": int(read_info.get("points_read", meta["n"])),

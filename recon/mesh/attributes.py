@@ -84,7 +84,77 @@ class SampleWeights:
     start: np.ndarray
 
 
-def sample_weights(points, sigma, band: float, *, rho: float | None = None, tree=None) -> SampleWeights:
+def width_classes(sigma, s_min: float) -> np.ndarray:
+    """Each sample's width class: ``ceil(log2(sigma / s_min))``, at most ``MAX_CLASSES - 1``."""
+    return np.minimum(np.ceil(np.log2(sigma / s_min) - 1e-9), MAX_CLASSES - 1).clip(0).astype(np.int64)
+
+
+@dataclass(frozen=True, eq=False)
+class WeightFrame:
+    """The width classes and their cell grids of a whole set of samples (:func:`weight_frame`).
+
+    The blend visits the cells and their samples in these grids' order, so a caller holding a
+    subset of the samples (a tile of a tiled run) passes the whole set's frame to
+    :func:`sample_weights` and gets the whole set's sums at its vertices, bit for bit."""
+
+    s_min: float
+    present: np.ndarray  # (K,) the classes that have samples
+    origins: np.ndarray  # (K, 3)
+    cells: np.ndarray  # (K,)
+    dims: np.ndarray  # (K, 3)
+    widths: np.ndarray  # (K,) the widest Gaussian of each class
+
+
+def class_stats(points, sigma, s_min: float) -> dict[str, np.ndarray]:
+    """Per width class (all ``MAX_CLASSES``): ``count``, bounds ``lo``/``hi`` and widest ``width``
+    of the samples; merged over parts by :func:`merge_class_stats` (exact: counts, minima, maxima)."""
+    pts = np.ascontiguousarray(points, dtype=np.float64)
+    sig = np.ascontiguousarray(sigma, dtype=np.float64)
+    out = {"count": np.zeros(MAX_CLASSES, np.int64), "lo": np.full((MAX_CLASSES, 3), np.inf),
+           "hi": np.full((MAX_CLASSES, 3), -np.inf), "width": np.zeros(MAX_CLASSES)}
+    if len(pts) == 0:
+        return out
+    cls = width_classes(sig, s_min)
+    for c in np.flatnonzero(np.bincount(cls, minlength=MAX_CLASSES)):
+        sel = cls == c
+        out["count"][c] = int(sel.sum())
+        out["lo"][c], out["hi"][c] = bounds(pts[sel])
+        out["width"][c] = float(sig[sel].max())
+    return out
+
+
+def merge_class_stats(a: dict, b: dict) -> dict:
+    return {"count": a["count"] + b["count"], "lo": np.minimum(a["lo"], b["lo"]), "hi": np.maximum(a["hi"], b["hi"]),
+            "width": np.maximum(a["width"], b["width"])}
+
+
+def weight_frame(stats: dict, s_min: float, band: float) -> WeightFrame:
+    """The frame :func:`sample_weights` would lay for the whole set whose :func:`class_stats` these are."""
+    present = np.flatnonzero(stats["count"])
+    frames = [class_frame(stats["lo"][c], stats["hi"][c], int(stats["count"][c]), float(stats["width"][c]), float(band))
+              for c in present]
+    return WeightFrame(s_min=float(s_min), present=present,
+                       origins=np.ascontiguousarray([f[0] for f in frames], dtype=np.float64).reshape(-1, 3),
+                       cells=np.asarray([f[1] for f in frames], dtype=np.float64),
+                       dims=np.ascontiguousarray([f[2] for f in frames], dtype=np.int64).reshape(-1, 3),
+                       widths=np.asarray([float(stats["width"][c]) for c in present], dtype=np.float64))
+
+
+def class_frame(lo, hi, n: int, width: float, band: float) -> tuple[np.ndarray, float, np.ndarray]:
+    """``(origin, cell, dims)`` of one width class's cell grid: ``n`` samples within the bounds
+    ``lo``, ``hi``, the widest Gaussian ``width``."""
+    lo = np.asarray(lo, dtype=np.float64)
+    hi = np.asarray(hi, dtype=np.float64)
+    # as wide as the widest Gaussian's reach (a third of it visits fewer samples, no faster: measured)
+    cell = max(min(math.sqrt(_k._WEIGHT_CUTOFF) * float(width), float(band)), 1e-300)
+    limit = _CELLS_PER_SAMPLE * int(n) + 2**16
+    while np.prod(np.floor((hi - lo) / cell) + 1) > limit:  # a sparse spread: coarser cells
+        cell *= 2.0
+    return lo, cell, (np.floor((hi - lo) / cell) + 1).astype(np.int64)
+
+
+def sample_weights(points, sigma, band: float, *, rho: float | None = None, tree=None,
+                   frame=None) -> SampleWeights:
     """Bin ``points`` by their Gaussian width ``sigma`` for :func:`blend_samples`.
 
     Parameters
@@ -97,6 +167,9 @@ def sample_weights(points, sigma, band: float, *, rho: float | None = None, tree
         Radius of the density count.
     tree : scipy.spatial.cKDTree, optional
         A tree of ``points`` the caller already has.
+    frame : WeightFrame, optional
+        :func:`weight_frame` of the whole set when ``points`` are a subset of it: the classes,
+        cell grids and (without ``rho``) the density radius are the whole set's.
     """
     pts = np.ascontiguousarray(points, dtype=np.float64)
     sig = np.ascontiguousarray(sigma, dtype=np.float64)
@@ -107,30 +180,32 @@ def sample_weights(points, sigma, band: float, *, rho: float | None = None, tree
     band = float(band)
     if not (band > 0 and math.isfinite(band)):
         raise InvalidInputError(f"sample_weights: band must be positive and finite, got {band!r}")
-    s_min = float(sig.min())
+    s_min = float(sig.min()) if frame is None else frame.s_min
     rho = min(DENSITY_RADIUS * s_min, band) if rho is None else min(float(rho), band)
-    cls = np.minimum(np.ceil(np.log2(sig / s_min) - 1e-9), MAX_CLASSES - 1).clip(0).astype(np.int64)
-    present = np.flatnonzero(np.bincount(cls, minlength=MAX_CLASSES))
-    cls = np.searchsorted(present, cls)  # classes numbered 0.. without gaps
-    reach = math.sqrt(_k._WEIGHT_CUTOFF)
-    origins, cells, dims, widths = [], [], [], []
-    for c in range(len(present)):
-        if len(present) == 1:  # one class (one width): no copy of the points
-            sub, w = pts, float(sig.max())
-        else:
-            sel = cls == c
-            sub = pts[sel]
-            w = float(sig[sel].max())
-        lo, hi = bounds(sub)
-        # as wide as the widest Gaussian's reach (a third of it visits fewer samples, no faster: measured)
-        cell = max(min(reach * w, band), 1e-300)
-        limit = _CELLS_PER_SAMPLE * len(sub) + 2**16
-        while np.prod(np.floor((hi - lo) / cell) + 1) > limit:  # a sparse spread: coarser cells
-            cell *= 2.0
-        origins.append(lo)
-        cells.append(cell)
-        dims.append((np.floor((hi - lo) / cell) + 1).astype(np.int64))
-        widths.append(w)
+    cls = width_classes(sig, s_min)
+    if frame is None:
+        present = np.flatnonzero(np.bincount(cls, minlength=MAX_CLASSES))
+        cls = np.searchsorted(present, cls)  # classes numbered 0.. without gaps
+        origins, cells, dims, widths = [], [], [], []
+        for c in range(len(present)):
+            if len(present) == 1:  # one class (one width): no copy of the points
+                sub, w = pts, float(sig.max())
+            else:
+                sel = cls == c
+                sub = pts[sel]
+                w = float(sig[sel].max())
+            lo, cell, dim = class_frame(*bounds(sub), len(sub), w, band)
+            origins.append(lo)
+            cells.append(cell)
+            dims.append(dim)
+            widths.append(w)
+    else:
+        present = frame.present
+        at = np.searchsorted(present, cls)
+        if np.any(at >= len(present)) or np.any(present[np.minimum(at, len(present) - 1)] != cls):
+            raise InvalidInputError("sample_weights: a sample's width class is not in the given frame")
+        cls = at
+        origins, cells, dims, widths = list(frame.origins), list(frame.cells), frame.dims, list(frame.widths)
     dims = np.ascontiguousarray(dims, dtype=np.int64)
     n_cells = np.prod(dims, axis=1)
     offsets = np.concatenate([[0], np.cumsum(n_cells)[:-1]]).astype(np.int64)
