@@ -189,6 +189,25 @@ def test_tiled_carries_colours_as_the_untiled_run(tmp_path, fmt):
         assert not any("colour" in n for n in res.report["notes"]), res.report["notes"]
 
 
+@pytest.mark.parametrize("room, says", [(1e5, "propagation"), (None, "stitching the mesh")])
+def test_tiled_client_short_of_memory_refused_with_the_figures(xyz_torus, tmp_path, monkeypatch, room, says):
+    """The client's two big steps are refused before they start when the memory they need (the
+    propagation's ~240 B a point, the stitched mesh's ~360 B a face) is not there: one line naming
+    the file, nothing written, instead of an out-of-memory kill."""
+    from recon.errors import ResourceLimitError
+    import recon.jobs.tiles as tiles_mod
+
+    if room is None:  # enough for the propagation, not for the mesh
+        room = 1.05 * tiles_mod.CLIENT_BYTES_PER_POINT * 6000 / 0.9
+    monkeypatch.setattr(tiles_mod, "available_memory", lambda: room)
+    out = tmp_path / "out" / "torus.ply"
+    with pytest.raises(ResourceLimitError) as err:
+        reconstruct_tiled(xyz_torus, out, config=CFG, tiles="2x2x1", scheduler=None)
+    msg = str(err.value)
+    assert str(xyz_torus) in msg and says in msg and "GiB" in msg and "\n" not in msg
+    assert not out.exists() and not stage_folder(out).exists()
+
+
 def test_tiled_workers_of_one_core_give_the_same_mesh(xyz_torus, untiled):
     """``threads``: the cores each worker's tasks use (a cluster of one-core workers, emulated on
     one machine); the report says it, and the mesh does not depend on it."""

@@ -43,11 +43,19 @@ tiles cut so that no box exceeds :data:`OCTREE_BOX_POINTS`: the untiled octree r
 the order of its vertices and faces.
 
 Memory: each task holds its tile's points, margin and field (an octree configuration's boxes are
-cut below :data:`OCTREE_BOX_POINTS`); this process holds the stitched mesh (about 380 B per face at
-its peak with the trim's and the topology's working arrays: 1,786 MiB for the 4.7M faces of the
-1M-point terrain in bench_tiles.py, VmHWM) and, without viewpoints, the normals and kNN graph of
-the whole cloud for the propagation (~140 B per point): that is where the limit lies (some 2 KiB
-per point of that terrain, ~10M points on a 24 GiB machine).
+cut below :data:`OCTREE_BOX_POINTS`): under 1 GiB a worker at ~1M points a tile, whatever the
+input's size.  This process holds, without viewpoints, the propagation's rows and graph (read tile
+by tile straight into Morton order: ~210 B a point at its peak), then the stitched mesh with the
+trim's and the topology's working arrays (~310 B a face at the peak).  Measured on the generated
+terrain of ``benchmarks/bench_tiles.py --case big`` (voxel 75, 2 workers): 50M points, 33.8M faces
+in 569 s, 890 MiB a worker, 12.5 GiB here; so about 90M points of such a terrain on a 24 GiB
+machine (streaming the mesh out and trimming per tile would lift it).
+
+Colours (when the input has them and the output asks for them) are staged with the points; each
+field task keeps the Gaussian widths of the samples it read, this process gathers the whole cloud's
+width classes and their cell grids from the samples each tile owns
+(:func:`recon.mesh.attributes.weight_frame`), and each tile blends its samples' colours in that
+frame, so every vertex's sum runs in the untiled run's order: the same colours bit for bit.
 """
 
 from __future__ import annotations
@@ -81,6 +89,13 @@ OCTREE_BOX_POINTS = 1 << 25
 """An octree configuration's field tiles are cut so that no tile's box (its owned grid points and
 margin, evaluated densely) exceeds about this many grid points (128 MiB of float32 values)."""
 _HIST_BINS = 4096
+# What this process adds at its peaks (the rest of the run is in the tasks), measured on the 10M- and
+# 50M-point terrains of bench_tiles.py --case big (VmRSS per step) and rounded up: the propagation's
+# rows, graph and forest (~210 B a point), and the stitched mesh with the trim's and the topology's
+# working arrays (~310 B a face).  A run that would exceed the memory it has is refused before
+# that step, with the figures, rather than killed by the kernel.
+CLIENT_BYTES_PER_POINT = 240
+CLIENT_BYTES_PER_FACE = 360
 TILED_MAX_CELLS = 1 << 16
 """Most cells along the global lattice's longest side of a tiled run (a whole grid in one process
 allows :data:`recon.sdf.grid.MAX_RESOLUTION`): only the tiles' boxes are ever allocated, and every
@@ -1617,6 +1632,10 @@ def _run(path, out, cfg, spec, scheduler, jobs, threads, retries, say, root, key
             normals_info: dict[str, Any] = {"k": cfg.normals.k, "source": "estimated", "reestimated": n,
                                             "method": mode}
             if mode == "mst":
+                _check_client_memory(path, cfg, "the normals' propagation", CLIENT_BYTES_PER_POINT * n,
+                                     f"{n} points without a viewpoint",
+                                     "give the scan's viewpoints (the orientation is then local to the tiles), "
+                                     "or run on a machine with more memory")
                 say("orient", f"propagating the normals' orientation over {n} points (this process)")
                 _orient_globally(stage, n, glo, ghi, cfg, normals_info)
         g = cfg.grid
@@ -1657,7 +1676,11 @@ def _run(path, out, cfg, spec, scheduler, jobs, threads, retries, say, root, key
         with timer.stage("extract"):
             ex = runner.map("extract", t_extract, field_tiles, range(field_tiles.n_tiles), fills)
         with timer.stage("extract"):
-            say("stitch", f"{sum(len(e['faces']) for e in ex)} faces from {len(ex)} tiles")
+            n_faces = sum(len(e["faces"]) for e in ex)
+            _check_client_memory(path, cfg, "stitching the mesh", CLIENT_BYTES_PER_FACE * n_faces,
+                                 f"{n_faces} faces, with the trim and the topology check",
+                                 "give a coarser grid.voxel_size (the faces fall with its square)")
+            say("stitch", f"{n_faces} faces from {len(ex)} tiles")
             mesh, support = _stitch(ex)
         sign["fill_dropped"] = int(sum(int(e["dropped"]) for e in ex))
         worker_peak = max([worker_peak] + [float(e.get("peak_mb", 0.0)) for e in ex])
@@ -1748,6 +1771,28 @@ class _FieldTiles(Stage):
     @property
     def n_tiles(self) -> int:
         return math.prod(self._dims)
+
+
+def available_memory() -> float:
+    """Bytes this process may still take: ``MemAvailable`` (psutil)."""
+    import psutil
+
+    return float(psutil.virtual_memory().available)
+
+
+def _check_client_memory(path: str, cfg: PipelineConfig, step: str, need: float, what: str, advice: str) -> None:
+    """Refuse ``step`` when it needs more than 90% of the available memory (or than ``grid.max_memory_gb``
+    less what this process holds): a clear error naming the file, not an out-of-memory kill."""
+    from recon.errors import ResourceLimitError
+    from recon.sdf.grid import resident_memory
+
+    room = 0.9 * available_memory()
+    if cfg.grid.max_memory_gb is not None:
+        room = min(room, cfg.grid.max_memory_gb * 2**30 - resident_memory())
+    if need > room:
+        raise ResourceLimitError(
+            f"{path}: {step} needs about {need / 2**30:.1f} GiB more in this process ({what}), and "
+            f"{max(room, 0.0) / 2**30:.1f} GiB are available to it; {advice}")
 
 
 def _orient_globally(stage: Stage, n: int, glo, ghi, cfg: PipelineConfig, info: dict) -> None:
