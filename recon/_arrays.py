@@ -203,3 +203,84 @@ def neighbour_distances(points: np.ndarray, neighbors: np.ndarray, col: int) -> 
     out = np.empty(len(points))
     _column_distances(np.ascontiguousarray(points, dtype=np.float64), neighbors, int(col), out)
     return out
+
+
+@njit(cache=True)
+def _hash_slot(k, shift):
+    # Fibonacci hashing: the high bits of the key times 2**64 / phi (uint64 arithmetic wraps)
+    return np.int64((np.uint64(k) * np.uint64(0x9E3779B97F4A7C15)) >> np.uint64(shift))
+
+
+@njit(cache=True)
+def _build_table(keys, bits):
+    size = 1 << bits
+    shift = 64 - bits
+    tkey = np.full(size, -1, np.int64)
+    tval = np.empty(size, np.int64)
+    for i in range(len(keys)):
+        s = _hash_slot(keys[i], shift)
+        while tkey[s] != -1:
+            s = (s + 1) & (size - 1)
+        tkey[s] = keys[i]
+        tval[s] = i
+    return tkey, tval
+
+
+@njit(cache=True, parallel=True)
+def _probe(tkey, tval, bits, queries, out):
+    size = tkey.shape[0]
+    shift = 64 - bits
+    q = queries.ravel()
+    o = out.ravel()
+    for i in prange(q.shape[0]):
+        k = q[i]
+        r = -1
+        if k >= 0:
+            s = _hash_slot(k, shift)
+            while tkey[s] != -1:
+                if tkey[s] == k:
+                    r = tval[s]
+                    break
+                s = (s + 1) & (size - 1)
+        o[i] = r
+
+
+def lookup(keys: np.ndarray, queries: np.ndarray) -> np.ndarray:
+    """Position in ``keys`` (distinct non-negative integers) of each of ``queries`` (any shape), -1
+    where absent: ``np.searchsorted`` on sorted keys plus the equality check, or ``np.isin``'s
+    positions, by a hash table (one cache miss a query, not a binary search's twenty)."""
+    k = np.ascontiguousarray(keys, dtype=np.int64)
+    q = np.ascontiguousarray(queries, dtype=np.int64)
+    out = np.empty(q.shape, np.int64)
+    if q.size == 0:
+        return out
+    if len(k) == 0:
+        out[...] = -1
+        return out
+    if k.min() < 0:
+        raise ValueError("lookup: keys must be non-negative")
+    bits = max(4, int(2 * len(k) - 1).bit_length())  # a table at least twice the keys: short probes
+    tkey, tval = _build_table(k, bits)
+    _probe(tkey, tval, bits, q, out)
+    return out
+
+
+@njit(cache=True, parallel=True)
+def _in_box(points, lo, hi, out):
+    for i in prange(points.shape[0]):
+        ok = True
+        for c in range(3):
+            v = points[i, c]
+            if not (v >= lo[c] and v <= hi[c]):
+                ok = False
+        out[i] = ok
+
+
+def rows_in_box(points: np.ndarray, lo, hi) -> np.ndarray:
+    """``np.all((points >= lo) & (points <= hi), axis=1)`` of (N, 3) float64 rows (NaN: outside)."""
+    p = np.ascontiguousarray(points, dtype=np.float64)
+    out = np.empty(len(p), np.bool_)
+    if len(p):
+        _in_box(p, np.ascontiguousarray(np.broadcast_to(lo, 3), dtype=np.float64),
+                np.ascontiguousarray(np.broadcast_to(hi, 3), dtype=np.float64), out)
+    return out

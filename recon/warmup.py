@@ -158,8 +158,8 @@ def compile_kernels(*, verbose: bool = False) -> float:
 
     Covers what the commands call: reading a PLY, cleaning, normal estimation and both orientations
     (propagation and viewpoint), the regular grid with and without hole closing, the octree, marching
-    cubes (dense and octree), the scikit-image self-check, the trim, the topology check, the
-    self-intersection test and the compressed-PCD decoder.
+    cubes (dense and octree), the scikit-image self-check, the trim, the topology check, a tiled run
+    (with colours), the self-intersection test and the compressed-PCD decoder.
     """
     import tempfile
 
@@ -220,6 +220,21 @@ def compile_kernels(*, verbose: bool = False) -> float:
 
         self_intersections(mesh.vertices, mesh.faces)
         say("self-intersections")
+        coloured = Path(tmp) / "colours.ply"  # a tiled run (in this process), colours carried
+        rgb = (np.abs(points) / np.abs(points).max() * 255).astype(np.uint8)
+        rows = np.zeros(len(points), dtype=[("x", "<f4"), ("y", "<f4"), ("z", "<f4"), ("red", "u1"),
+                                            ("green", "u1"), ("blue", "u1")])
+        for i, c in enumerate("xyz"):
+            rows[c] = points[:, i]
+        rows["red"], rows["green"], rows["blue"] = rgb[:, 0], rgb[:, 1], rgb[:, 2]
+        coloured.write_bytes((f"ply\nformat binary_little_endian 1.0\nelement vertex {len(points)}\n"
+                              + "".join(f"property float {c}\n" for c in "xyz")
+                              + "".join(f"property uchar {c}\n" for c in ("red", "green", "blue"))
+                              + "end_header\n").encode("ascii") + rows.tobytes())
+        from recon.jobs.tiles import reconstruct_tiled
+
+        reconstruct_tiled(coloured, None, config=base, tiles="2x1x1", scheduler=None)
+        say("tiled run")
         from recon.io._pcd import lzf_decompress
 
         lzf_decompress(b"\x02abc", 3)  # one literal run: the LZF decoder of compressed PCD

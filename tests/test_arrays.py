@@ -62,3 +62,37 @@ def test_bounds_carry_nan_and_unit_rows_match_numpy():
     np.testing.assert_array_equal(lo, a.min(axis=0))  # nan in column 1
     np.testing.assert_array_equal(hi, a.max(axis=0))
     assert np.isnan(lo[1]) and np.isfinite(lo[[0, 2]]).all()
+
+
+def test_lookup_is_the_position_in_the_keys_or_minus_one():
+    from recon._arrays import lookup
+
+    rng = np.random.default_rng(5)
+    keys = rng.choice(10**7, size=50_000, replace=False)
+    queries = np.concatenate([keys[rng.integers(0, len(keys), 30_000)], rng.integers(0, 10**7, 30_000),
+                              [-1, 10**12]])
+    got = lookup(keys, queries)
+    order = np.argsort(keys)
+    pos = np.minimum(np.searchsorted(keys[order], queries), len(keys) - 1)
+    want = np.where(keys[order][pos] == queries, order[pos], -1)
+    assert np.array_equal(got, want) and (got >= 0).sum() >= 30_000
+    # any shape of queries (a kNN table), keys given sorted or not; empty keys or queries
+    table = queries[:60_000].reshape(-1, 6)
+    assert np.array_equal(lookup(keys, table), want[:60_000].reshape(-1, 6))
+    assert np.array_equal(lookup(np.sort(keys), queries[:10]), np.where(want[:10] >= 0, pos[:10], -1))
+    assert lookup(np.zeros(0, np.int64), [3, 4]).tolist() == [-1, -1] and lookup(keys, []).shape == (0,)
+    with pytest.raises(ValueError):
+        lookup([-2, 3], [3])
+
+
+def test_rows_in_box_is_numpys_all_within():
+    from recon._arrays import rows_in_box
+
+    rng = np.random.default_rng(6)
+    p = rng.uniform(-2, 2, (20_000, 3))
+    p[::97, 1] = np.nan
+    p[5] = [1.0, -1.0, 0.5]  # on the box's faces: inside (closed box)
+    lo, hi = np.array([-1.0, -1.0, -1.0]), np.array([1.0, 1.5, 0.5])
+    want = np.all((p >= lo) & (p <= hi), axis=1)
+    assert np.array_equal(rows_in_box(p, lo, hi), want) and want[5] and want.sum() > 1000
+    assert rows_in_box(np.zeros((0, 3)), lo, hi).shape == (0,)

@@ -75,6 +75,7 @@ from typing import Any, Callable
 import numpy as np
 
 from recon import __version__
+from recon._arrays import lookup, rows_in_box
 from recon.config import PipelineConfig
 from recon.errors import InvalidInputError, NoSurfaceError, ReconError, ReconIOError
 
@@ -509,7 +510,7 @@ def _kept(stage: Stage, t: int, box=None) -> dict:
             dist = _far_distance(d["points"], np.asarray(far["lo"]), np.asarray(far["hi"]))
             keep &= ~(dist > far["threshold"]) if far["threshold"] > 0 else ~(dist > 0.0)
         if box is not None:
-            keep &= np.all((d["points"] >= box[0]) & (d["points"] <= box[1]), axis=1)
+            keep &= rows_in_box(d["points"], box[0], box[1])
         parts.append({k: v[keep] for k, v in d.items()})
     if not parts:
         view = {"view": np.zeros((0, 3))} if stage.meta["view_kind"] else {}
@@ -658,7 +659,7 @@ def task_spacing(stage: Stage, t: int) -> dict:
                 w *= 2.0
                 continue
             normals, nbr, dk = _neighbors(stage, pts)
-            inner = np.isin(reg["idx"], own["idx"])
+            inner = lookup(own["idx"], reg["idx"]) >= 0
             bd = _boundary_distance(pts, lo - w, hi + w, g["lo"], g["hi"])
             if np.all(dk[inner] * (1 + 1e-9) < bd[inner]):
                 break
@@ -670,7 +671,7 @@ def task_spacing(stage: Stage, t: int) -> dict:
             from scipy.spatial import cKDTree
 
             kth = cKDTree(pts).query(pts, k=sk + 1, workers=-1)[0][:, sk]
-        sel = inner & np.isin(reg["idx"], own["idx"][mine])
+        sel = inner & (lookup(own["idx"][mine], reg["idx"]) >= 0)
         out.update(pick_idx=reg["idx"][sel], pick_kth=kth[sel], r_max=np.float64(dk[inner].max()))
         # the tile's exact rows (unoriented normals, kNN by input index): the field tasks read them
         # instead of searching and fitting again
@@ -746,7 +747,7 @@ def _rows(stage: Stage, reg_idx: np.ndarray, lo, hi):
         if not stage.path(f"rows{t}.nbr.npy").exists():
             return None
         idx = np.load(stage.path(f"rows{t}.idx.npy"))
-        sel = np.flatnonzero(np.isin(idx, reg_idx))
+        sel = np.flatnonzero(lookup(reg_idx, idx) >= 0)
         idx_p.append(idx[sel])
         nrm_p.append(np.load(stage.path(f"rows{t}.normals.npy"), mmap_mode="r")[sel])
         nbr_p.append(np.load(stage.path(f"rows{t}.nbr.npy"), mmap_mode="r")[sel])
@@ -757,8 +758,8 @@ def _rows(stage: Stage, reg_idx: np.ndarray, lo, hi):
     normals = np.ascontiguousarray(np.concatenate(nrm_p)[order])
     gnbr = np.concatenate(nbr_p)[order]
     n = len(reg_idx)
-    pos = np.minimum(np.searchsorted(reg_idx, gnbr), n - 1)
-    found = reg_idx[pos] == gnbr
+    pos = lookup(reg_idx, gnbr)
+    found = pos >= 0
     nbr = np.where(found, pos, np.arange(n)[:, None])
     return normals, np.ascontiguousarray(nbr), found.all(axis=1)
 
@@ -808,7 +809,7 @@ def task_field(stage: Stage, t: int) -> dict:
         while True:
             reg = _region(stage, s_lo - margin, s_hi + margin)
             pts = reg["points"]
-            in_s = np.all((pts >= s_lo) & (pts <= s_hi), axis=1) if len(pts) else np.zeros(0, bool)
+            in_s = rows_in_box(pts, s_lo, s_hi)
             if not in_s.any():
                 values = np.full(tuple(b1 - b0), np.nan, dtype=np.float32)
                 break
