@@ -208,6 +208,27 @@ def test_tiled_client_short_of_memory_refused_with_the_figures(xyz_torus, tmp_pa
     assert not out.exists() and not stage_folder(out).exists()
 
 
+def test_tiled_equals_untiled_with_duplicates_and_far_outliers(tmp_path):
+    """Removed points (exact duplicates, far outliers) shift every later point's rank in the cleaned
+    cloud: the propagation's rows, the spacing's picks and the colours must follow them exactly."""
+    pts, _ = sample_surface(Torus(1.0, 0.4), 6000, seed=8)
+    pts = pts + np.random.default_rng(3).normal(scale=0.004, size=pts.shape)
+    rng = np.random.default_rng(4)
+    dups = pts[rng.choice(len(pts), 300, replace=False)]
+    far = np.array([[500.0, 0, 0], [0, -600.0, 0], [0, 0, 700.0], [-550.0, 20, 0], [300, 400, 0], [0, 0, -900.0]])
+    cloud = np.concatenate([pts[:3000], dups, far[:3], pts[3000:], far[3:]])
+    path = tmp_path / "torus_dups.xyz"
+    np.savetxt(path, cloud, fmt="%.17g")
+    base = reconstruct(path, None, config=CFG)
+    clean = base.report["input"]["clean"]
+    assert clean["duplicates"] == 300 and clean["far_outliers"] == 6, clean
+    for tiles in ("2x2x1", "3x2x2"):
+        res = reconstruct_tiled(path, None, config=CFG, tiles=tiles, scheduler=None)
+        _same_mesh(base.mesh, res.mesh)
+        got = res.report["input"]["clean"]
+        assert (got["duplicates"], got["far_outliers"]) == (300, clean["far_outliers"])
+
+
 def test_tiled_workers_of_one_core_give_the_same_mesh(xyz_torus, untiled):
     """``threads``: the cores each worker's tasks use (a cluster of one-core workers, emulated on
     one machine); the report says it, and the mesh does not depend on it."""

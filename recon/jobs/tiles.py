@@ -1705,7 +1705,7 @@ def _run(path, out, cfg, spec, scheduler, jobs, threads, retries, say, root, key
                                               min_fragment_area=cfg.trim.min_fragment_area * spacing**2)
                 trim_info.update(info)
         attributes_info: dict[str, Any] = {"computed": []}
-        if cfg.output.normals or cfg.output.quality or _carries_colors(field_tiles, cfg):
+        if (cfg.output.normals or cfg.output.quality or _carries_colors(field_tiles, cfg)) and mesh.n_vertices:
             with timer.stage("attributes"):
                 mesh, attributes_info, peak = _tiled_attributes(runner, field_tiles, mesh, fills, cfg)
                 worker_peak = max(worker_peak, peak)
@@ -1808,16 +1808,19 @@ def _orient_globally(stage: Stage, n: int, glo, ghi, cfg: PipelineConfig, info: 
     from recon.normals.orient import _unit_normals, mst_graph, orient_on_graph
 
     n_in = math.prod(_input_tiling(stage)[0])
+    n_input = int(stage.meta["n"])  # every point read, the removed ones included
     lo = np.asarray(glo, dtype=np.float64)
     extent = float((np.asarray(ghi, dtype=np.float64) - lo).max())
     scale = ((1 << 21) - 1) / extent if extent > 0 else 0.0
-    codes = np.empty(n, np.uint64)
+    # Morton codes by input index (a removed point sorts last): ties by input index, which is the
+    # cleaned cloud's order, so the first n of the stable order are the cleaned cloud's Morton order
+    codes = np.full(n_input, np.iinfo(np.uint64).max, np.uint64)
     for t in range(n_in):
         kept = _kept(stage, t)
-        codes[_ranks(stage, kept["idx"])] = nk.morton_codes(kept["points"], lo, scale)
-    order = argsort_stable(codes)
+        codes[kept["idx"]] = nk.morton_codes(kept["points"], lo, scale)
+    order = argsort_stable(codes)[:n]
     del codes
-    where = np.empty(n, np.int32)  # each cleaned point's row in the Morton order
+    where = np.full(n_input, -1, np.int32)  # each input point's row in the Morton order (-1: removed)
     where[order] = np.arange(n, dtype=np.int32)
     del order
     k1 = cfg.normals.k + 1
@@ -1826,18 +1829,19 @@ def _orient_globally(stage: Stage, n: int, glo, ghi, cfg: PipelineConfig, info: 
     nbr = np.empty((n, k1), np.int32)
     for t in range(n_in):
         kept = _kept(stage, t)
-        pts[where[_ranks(stage, kept["idx"])]] = kept["points"]
+        pts[where[kept["idx"]]] = kept["points"]
         if not len(kept["idx"]):
             continue  # an empty tile wrote no rows
         del kept
-        rows = where[_ranks(stage, np.load(stage.path(f"rows{t}.idx.npy")))]
+        rows = where[np.load(stage.path(f"rows{t}.idx.npy"))]
         nrm[rows] = _unit_normals(np.load(stage.path(f"rows{t}.normals.npy")), len(rows), "orient_normals")
-        nbr[rows] = where[_ranks(stage, np.load(stage.path(f"rows{t}.nbr.npy")).astype(np.int64))]
+        nbr[rows] = where[np.load(stage.path(f"rows{t}.nbr.npy"))]
     graph = mst_graph(pts, nrm, nbr)
     del nbr  # the graph holds what the forest needs
     oriented, oinfo = orient_on_graph(pts, nrm, *graph)
     del pts, nrm, graph
     info.update(oinfo)
+    where = where[where >= 0]  # by rank in the cleaned cloud (input order without the removed)
     np.save(stage.path("oriented.npy"), take_rows(oriented, where))
 
 
