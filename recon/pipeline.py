@@ -479,6 +479,12 @@ def _reconstruct(source, output, config) -> ReconResult:
     knn = neighbors  # the attributes' Gaussian widths come from it, whatever the sampler takes
     if neighbors is not None and neighbors.shape[1] <= s.k:
         neighbors = None  # normals.k < sdf.k: too few for the spacing, which then searches its own
+    if neighbors is not None and not octree:
+        # The regular grid keeps its samples' widths (the attributes take them from it, not from
+        # the kNN), and the sampler's local spacing reads the first sdf.k + 1 columns only: those
+        # are copied and the whole array goes before the field (0.27 -> 0.14 GiB at 4M points, k 16).
+        neighbors = np.ascontiguousarray(neighbors[:, :s.k + 1])
+        knn = None
     with timer.stage("sdf"):
         if octree:
             from recon.sdf.octree import sample_sdf_octree

@@ -175,9 +175,9 @@ def orient_sorted(points, normals, nbr):
     after sorting them): ``points`` (N, 3) float64, ``normals`` (N, 3) unit float64, ``nbr``
     (N, k + 1) int32, each point's kNN (itself first) as row numbers of that order.  Returns the
     oriented normals (in that order) and the info's ``method``, ``components``,
-    ``component_flips``, ``flips`` and ``conflicting_edges``.  A caller that fills these rows
-    itself (the tiled run, :mod:`recon.jobs.tiles`) calls the two halves, :func:`mst_graph` and
-    :func:`orient_on_graph`, and drops ``nbr`` between them."""
+    ``component_flips``, ``flips`` and ``conflicting_edges``; ``normals`` are oriented in place.
+    A caller that fills these rows itself (the tiled run, :mod:`recon.jobs.tiles`) calls the two
+    halves, :func:`mst_graph` and :func:`orient_on_graph`, and drops ``nbr`` between them."""
     return orient_on_graph(points, normals, *mst_graph(points, normals, nbr))
 
 
@@ -196,17 +196,23 @@ def mst_graph(points, normals, nbr):
 
 def orient_on_graph(points, normals, indptr, indices, keys):
     """:func:`orient_sorted` on the graph :func:`mst_graph` built: the spanning forest, the walk,
-    the outward test."""
-    pts, nrm, n = points, normals, len(points)
+    the outward test.  ``normals`` (float64, C order) are oriented in place and returned (no copy:
+    0.1 GiB less at 4M points)."""
+    pts, n = points, len(points)
+    out = normals
+    if out.dtype != np.float64 or not out.flags.c_contiguous or not out.flags.writeable:
+        raise InvalidInputError("orient_on_graph: normals must be a writeable C-ordered float64 array")
+    # a row is flipped exactly when its first component's sign bit is (the walk and the outward
+    # test negate whole rows, and negation flips the sign bit of every float, 0.0 included)
+    before = np.signbit(out[:, 0])
     # parallel scans of the edges, each with its own table of 8 bytes a point (at most 4)
     tree_ptr, tree_idx = _kernels.kruskal_forest_keys(n, indptr, indices, keys, min(4, numba.get_num_threads()))
-    out = nrm.copy()
     label, ncomp = _kernels.propagate_signs(out, tree_ptr, tree_idx)
     del tree_ptr, tree_idx
     votes = _kernels.extreme_votes(pts, out, label, ncomp, _DIRS)
     comp_flip = votes < 0
     out[comp_flip[label]] *= -1
-    flips = int((np.einsum("ij,ij->i", out, nrm) < 0).sum())
+    flips = int(np.count_nonzero(np.signbit(out[:, 0]) != before))
     info = dict(method="mst", components=int(ncomp), component_flips=int(comp_flip.sum()), flips=flips,
                 conflicting_edges=int(_kernels.count_conflicts_csr(out, indptr, indices)))
     return out, info
