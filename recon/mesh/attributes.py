@@ -115,11 +115,16 @@ def class_stats(points, sigma, s_min: float) -> dict[str, np.ndarray]:
     if len(pts) == 0:
         return out
     cls = width_classes(sig, s_min)
-    for c in np.flatnonzero(np.bincount(cls, minlength=MAX_CLASSES)):
-        sel = cls == c
-        out["count"][c] = int(sel.sum())
-        out["lo"][c], out["hi"][c] = bounds(pts[sel])
-        out["width"][c] = float(sig[sel].max())
+    present = np.flatnonzero(np.bincount(cls, minlength=MAX_CLASSES))
+    for c in present:
+        if len(present) == 1:  # one class (one width): no copy of the points
+            sub, w = pts, sig
+        else:
+            sel = cls == c
+            sub, w = pts[sel], sig[sel]
+        out["count"][c] = len(sub)
+        out["lo"][c], out["hi"][c] = bounds(sub)
+        out["width"][c] = float(w.max())
     return out
 
 
@@ -182,30 +187,16 @@ def sample_weights(points, sigma, band: float, *, rho: float | None = None, tree
         raise InvalidInputError(f"sample_weights: band must be positive and finite, got {band!r}")
     s_min = float(sig.min()) if frame is None else frame.s_min
     rho = min(DENSITY_RADIUS * s_min, band) if rho is None else min(float(rho), band)
+    given = frame is not None
+    if not given:  # the whole set is these samples
+        frame = weight_frame(class_stats(pts, sig, s_min), s_min, band)
     cls = width_classes(sig, s_min)
-    if frame is None:
-        present = np.flatnonzero(np.bincount(cls, minlength=MAX_CLASSES))
-        cls = np.searchsorted(present, cls)  # classes numbered 0.. without gaps
-        origins, cells, dims, widths = [], [], [], []
-        for c in range(len(present)):
-            if len(present) == 1:  # one class (one width): no copy of the points
-                sub, w = pts, float(sig.max())
-            else:
-                sel = cls == c
-                sub = pts[sel]
-                w = float(sig[sel].max())
-            lo, cell, dim = class_frame(*bounds(sub), len(sub), w, band)
-            origins.append(lo)
-            cells.append(cell)
-            dims.append(dim)
-            widths.append(w)
-    else:
-        present = frame.present
-        at = np.searchsorted(present, cls)
-        if np.any(at >= len(present)) or np.any(present[np.minimum(at, len(present) - 1)] != cls):
-            raise InvalidInputError("sample_weights: a sample's width class is not in the given frame")
-        cls = at
-        origins, cells, dims, widths = list(frame.origins), list(frame.cells), frame.dims, list(frame.widths)
+    present = frame.present
+    at = np.searchsorted(present, cls)  # classes numbered 0.. without gaps
+    if given and (np.any(at >= len(present)) or np.any(present[np.minimum(at, len(present) - 1)] != cls)):
+        raise InvalidInputError("sample_weights: a sample's width class is not in the given frame")
+    cls = at
+    origins, cells, dims, widths = frame.origins, frame.cells, frame.dims, frame.widths
     dims = np.ascontiguousarray(dims, dtype=np.int64)
     n_cells = np.prod(dims, axis=1)
     offsets = np.concatenate([[0], np.cumsum(n_cells)[:-1]]).astype(np.int64)
