@@ -18,9 +18,10 @@ every tile works on the *global* lattice and every figure a value depends on is 
    distance of the samples :func:`recon.sdf.grid.estimate_spacing` picks (by their rank in the
    cleaned cloud); the median of those is the global spacing, hence the grid (``fit_band`` on the
    global bounds) and the band.  Each tile stores its points' exact rows (unoriented normal, kNN
-   by input index), which the field tasks read instead of searching again.  Without viewpoints the
-   normals and their kNN come back too: Hoppe's propagation is a global decision, made on the
-   whole graph in this process.
+   by input index), which the field tasks read instead of searching again.  Without viewpoints
+   Hoppe's propagation is a global decision, made on the whole graph in this process
+   (:class:`_Propagation`): it reads each tile's rows from the staging folder as the tile's task
+   returns, straight into the Morton order it works in.
 4. *Field* (a task per tile): the tile owns a half-open range of cells (and of grid points);
    it evaluates the grid points of that range plus a margin of two layers below and three above
    from every sample whose band ball can reach them, with those samples' normals and widths
@@ -1341,13 +1342,19 @@ class _Runner:
             self.threads = threads if isinstance(threads, int) else min(threads.values(), default=None)
             yield self
 
-    def map(self, name: str, fn, stage: Stage, tiles, *args_per_tile) -> list:
+    def map(self, name: str, fn, stage: Stage, tiles, *args_per_tile, on_start=None, on_result=None) -> list:
+        """``fn(stage, t, ...)`` for every tile; ``on_start()`` runs here once the tasks are handed out
+        (on Dask: while they run), ``on_result(n, result)`` as each one's result comes back."""
         tiles = list(tiles)
         t0 = time.monotonic()
         out: list = [None] * len(tiles)
         if self.client is None:
+            if on_start is not None:
+                on_start()
             for n, t in enumerate(tiles):
                 out[n] = fn(stage, t, *[a[n] for a in args_per_tile])
+                if on_result is not None:
+                    on_result(n, out[n])
                 self._tick(name, n + 1, len(tiles), t0)
             return out
         from distributed import as_completed
@@ -1359,6 +1366,8 @@ class _Runner:
             futs[f] = n
         done = 0
         try:
+            if on_start is not None:
+                on_start()
             for f in as_completed(list(futs)):
                 n = futs[f]
                 try:
@@ -1370,6 +1379,8 @@ class _Runner:
                         raise ReconIOError(f"tile {tiles[n]} ({name}): Dask gave up after its workers died: "
                                            f"{' '.join(str(exc).split())}") from None
                     raise
+                if on_result is not None:
+                    on_result(n, out[n])
                 done += 1
                 self._tick(name, done, len(tiles), t0)
                 f.release()
@@ -1621,7 +1632,15 @@ def _run(path, out, cfg, spec, scheduler, jobs, threads, retries, say, root, key
         stage.meta["global"] = {"lo": glo.tolist(), "hi": ghi.tolist(), "n": int(n),
                                 "pick": None if pick is None else pick.tolist()}
         with timer.stage("normals"):
-            sp = runner.map("spacing", t_spacing, stage, tiles)
+            prop = None
+            if mode == "mst":  # its reading overlaps the spacing tasks
+                _check_client_memory(path, cfg, "the normals' propagation", CLIENT_BYTES_PER_POINT * n,
+                                     f"{n} points without a viewpoint",
+                                     "give the scan's viewpoints (the orientation is then local to the tiles), "
+                                     "or run on a machine with more memory")
+                prop = _Propagation(stage, n, glo, ghi, cfg)
+            sp = runner.map("spacing", t_spacing, stage, tiles, on_start=prop and prop.start,
+                            on_result=prop and prop.add)
             kth = np.concatenate([s["pick_kth"] for s in sp])
             r_tiles = [float(s_["r_max"]) for s_ in sp]
             del sp  # the rows stay in the staging folder
@@ -1632,13 +1651,10 @@ def _run(path, out, cfg, spec, scheduler, jobs, threads, retries, say, root, key
             spacing = rk * math.sqrt(math.pi / cfg.sdf.k)
             normals_info: dict[str, Any] = {"k": cfg.normals.k, "source": "estimated", "reestimated": n,
                                             "method": mode}
-            if mode == "mst":
-                _check_client_memory(path, cfg, "the normals' propagation", CLIENT_BYTES_PER_POINT * n,
-                                     f"{n} points without a viewpoint",
-                                     "give the scan's viewpoints (the orientation is then local to the tiles), "
-                                     "or run on a machine with more memory")
+            if prop is not None:
                 say("orient", f"propagating the normals' orientation over {n} points (this process)")
-                _orient_globally(stage, n, glo, ghi, cfg, normals_info)
+                prop.finish(normals_info)
+                del prop
         g = cfg.grid
         s = cfg.sdf
         octree = g.kind == "octree"
@@ -1796,53 +1812,70 @@ def _check_client_memory(path: str, cfg: PipelineConfig, step: str, need: float,
             f"{max(room, 0.0) / 2**30:.1f} GiB are available to it; {advice}")
 
 
-def _orient_globally(stage: Stage, n: int, glo, ghi, cfg: PipelineConfig, info: dict) -> None:
+class _Propagation:
     """Hoppe's propagation on the whole cloud's graph (a global decision), from the tiles' exact rows.
 
     The rows are put tile by tile straight into the Morton order the propagation works in (the
     frame of the cleaned cloud's bounds ``glo``, ``ghi``, as :func:`recon.normals.orient.orient_normals`
-    takes it), so this process holds one copy of them and no concatenation: points, unit normals
-    and kNN (int32), about 116 B a point with k = 16; the kNN goes once the graph is built."""
-    from recon._arrays import argsort_stable, take_rows
-    from recon.normals import _kernels as nk
-    from recon.normals.orient import _unit_normals, mst_graph, orient_on_graph
+    takes it), placed by input index (a removed point sorts last), so this process holds one copy
+    of them and no concatenation: points, unit normals and kNN (int32), about 116 B a point with
+    k = 16; the kNN goes once the graph is built.  The reading overlaps the spacing tasks that
+    make the rows: :meth:`start` (the Morton order, the points) runs while they run, :meth:`add`
+    places a tile's rows when its task returns, :meth:`finish` builds the graph and walks it."""
 
-    n_in = math.prod(_input_tiling(stage)[0])
-    n_input = int(stage.meta["n"])  # every point read, the removed ones included
-    lo = np.asarray(glo, dtype=np.float64)
-    extent = float((np.asarray(ghi, dtype=np.float64) - lo).max())
-    scale = ((1 << 21) - 1) / extent if extent > 0 else 0.0
-    # Morton codes by input index (a removed point sorts last): ties by input index, which is the
-    # cleaned cloud's order, so the first n of the stable order are the cleaned cloud's Morton order
-    codes = np.full(n_input, np.iinfo(np.uint64).max, np.uint64)
-    for t in range(n_in):
-        kept = _kept(stage, t)
-        codes[kept["idx"]] = nk.morton_codes(kept["points"], lo, scale)
-    order = argsort_stable(codes)[:n]
-    del codes
-    where = np.full(n_input, -1, np.int32)  # each input point's row in the Morton order (-1: removed)
-    where[order] = np.arange(n, dtype=np.int32)
-    del order
-    k1 = cfg.normals.k + 1
-    pts = np.empty((n, 3))
-    nrm = np.empty((n, 3))
-    nbr = np.empty((n, k1), np.int32)
-    for t in range(n_in):
-        kept = _kept(stage, t)
-        pts[where[kept["idx"]]] = kept["points"]
-        if not len(kept["idx"]):
-            continue  # an empty tile wrote no rows
-        del kept
+    def __init__(self, stage: Stage, n: int, glo, ghi, cfg: PipelineConfig):
+        self.stage, self.n, self.cfg = stage, int(n), cfg
+        self.lo = np.asarray(glo, dtype=np.float64)
+        extent = float((np.asarray(ghi, dtype=np.float64) - self.lo).max())
+        self.scale = ((1 << 21) - 1) / extent if extent > 0 else 0.0
+        self.n_in = math.prod(_input_tiling(stage)[0])
+
+    def start(self) -> None:
+        from recon._arrays import argsort_stable
+        from recon.normals import _kernels as nk
+
+        stage, n = self.stage, self.n
+        n_input = int(stage.meta["n"])  # every point read, the removed ones included
+        # Morton codes by input index (a removed point sorts last): ties by input index, which is the
+        # cleaned cloud's order, so the first n of the stable order are the cleaned cloud's Morton order
+        codes = np.full(n_input, np.iinfo(np.uint64).max, np.uint64)
+        for t in range(self.n_in):
+            kept = _kept(stage, t)
+            codes[kept["idx"]] = nk.morton_codes(kept["points"], self.lo, self.scale)
+        order = argsort_stable(codes)[:n]
+        del codes
+        self.where = np.full(n_input, -1, np.int32)  # each input point's row in the Morton order (-1: removed)
+        self.where[order] = np.arange(n, dtype=np.int32)
+        del order
+        self.pts = np.empty((n, 3))
+        self.nrm = np.empty((n, 3))
+        self.nbr = np.empty((n, self.cfg.normals.k + 1), np.int32)
+        for t in range(self.n_in):
+            kept = _kept(stage, t)
+            self.pts[self.where[kept["idx"]]] = kept["points"]
+
+    def add(self, t: int, result=None) -> None:
+        from recon.normals.orient import _unit_normals
+
+        stage, where = self.stage, self.where
+        if not stage.path(f"rows{t}.idx.npy").exists():
+            return  # an empty tile wrote no rows
         rows = where[np.load(stage.path(f"rows{t}.idx.npy"))]
-        nrm[rows] = _unit_normals(np.load(stage.path(f"rows{t}.normals.npy")), len(rows), "orient_normals")
-        nbr[rows] = where[np.load(stage.path(f"rows{t}.nbr.npy"))]
-    graph = mst_graph(pts, nrm, nbr)
-    del nbr  # the graph holds what the forest needs
-    oriented, oinfo = orient_on_graph(pts, nrm, *graph)
-    del pts, nrm, graph
-    info.update(oinfo)
-    where = where[where >= 0]  # by rank in the cleaned cloud (input order without the removed)
-    np.save(stage.path("oriented.npy"), take_rows(oriented, where))
+        self.nrm[rows] = _unit_normals(np.load(stage.path(f"rows{t}.normals.npy")), len(rows), "orient_normals")
+        self.nbr[rows] = where[np.load(stage.path(f"rows{t}.nbr.npy"))]
+
+    def finish(self, info: dict) -> None:
+        from recon._arrays import take_rows
+        from recon.normals.orient import mst_graph, orient_on_graph
+
+        graph = mst_graph(self.pts, self.nrm, self.nbr)
+        self.nbr = None  # the graph holds what the forest needs
+        oriented, oinfo = orient_on_graph(self.pts, self.nrm, *graph)
+        self.pts = self.nrm = graph = None
+        info.update(oinfo)
+        where = self.where[self.where >= 0]  # by rank in the cleaned cloud (input order without the removed)
+        self.where = None
+        np.save(self.stage.path("oriented.npy"), take_rows(oriented, where))
 
 
 def _all_points(stage: Stage) -> np.ndarray:
