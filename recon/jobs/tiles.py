@@ -1101,10 +1101,10 @@ def _vertex_tiles(stage: Stage, verts: np.ndarray) -> np.ndarray:
     return t
 
 
-def _tiled_attributes(runner, stage: Stage, mesh, fills: list, cfg: PipelineConfig):
-    """``compute_attributes``' normals and quality for the stitched mesh, from the tiles (the field
-    and the samples never come to this process): the mesh, the report's ``mesh.attributes`` and
-    the tasks' peak memory (MiB)."""
+def _tiled_attributes(runner, stage: Stage, mesh, fills: list, cfg: PipelineConfig, on_start=None):
+    """``compute_attributes``' colours, normals and quality for the stitched mesh, from the tiles (the
+    field and the samples never come to this process): the mesh, the report's ``mesh.attributes`` and
+    the tasks' peak memory (MiB).  ``on_start()`` runs here while the tasks run."""
     from recon.mesh.attributes import DENSITY_RADIUS, face_normals_at_vertices, quantiles, sample_quality, unit_gradients
 
     verts = np.asarray(mesh.vertices, dtype=np.float64)
@@ -1115,7 +1115,7 @@ def _tiled_attributes(runner, stage: Stage, mesh, fills: list, cfg: PipelineConf
     busy = [t for t in range(stage.n_tiles) if len(parts[t])]
     for t in busy:  # through the staging folder, not the task graph (megabytes of vertices)
         stage.save(f"attr_verts{t}", verts=verts[parts[t]])
-    res = runner.map("attributes", t_attributes, stage, busy, [fills[t] for t in busy])
+    res = runner.map("attributes", t_attributes, stage, busy, [fills[t] for t in busy], on_start=on_start)
     attrs: dict[str, np.ndarray] = {}
     info: dict[str, Any] = {"computed": []}
     if _carries_colors(stage, cfg):  # as compute_attributes: the blend, clipped to 0..1
@@ -1721,17 +1721,29 @@ def _run(path, out, cfg, spec, scheduler, jobs, threads, retries, say, root, key
                                               min_fragment_area=cfg.trim.min_fragment_area * spacing**2)
                 trim_info.update(info)
         attributes_info: dict[str, Any] = {"computed": []}
-        if (cfg.output.normals or cfg.output.quality or _carries_colors(field_tiles, cfg)) and mesh.n_vertices:
-            with timer.stage("attributes"):
-                mesh, attributes_info, peak = _tiled_attributes(runner, field_tiles, mesh, fills, cfg)
-                worker_peak = max(worker_peak, peak)
-    topology = None
-    with timer.stage("validate"):
-        if cfg.validation.topology:
-            say("topology", f"{mesh.n_faces} faces")
-            from recon.mesh.topology import analyze_mesh
+        checked: dict[str, Any] = {}
 
-            topology = analyze_mesh(mesh)
+        def check_topology():  # the mesh's faces, not its attributes: run while the tiles compute those
+            t = time.perf_counter()
+            with timer.stage("validate"):
+                checked["topology"] = None
+                if cfg.validation.topology:
+                    say("topology", f"{mesh.n_faces} faces")
+                    from recon.mesh.topology import analyze_mesh
+
+                    checked["topology"] = analyze_mesh(mesh)
+            return time.perf_counter() - t
+
+        if (cfg.output.normals or cfg.output.quality or _carries_colors(field_tiles, cfg)) and mesh.n_vertices:
+            t_check = []
+            with timer.stage("attributes"):
+                mesh, attributes_info, peak = _tiled_attributes(runner, field_tiles, mesh, fills, cfg,
+                                                                on_start=lambda: t_check.append(check_topology()))
+                worker_peak = max(worker_peak, peak)
+            timer.timings["attributes"] = round(timer.timings["attributes"] - sum(t_check), 6)  # not twice
+    if "topology" not in checked:
+        check_topology()
+    topology = checked["topology"]
     notes = []
     if topology is not None and topology.get("boundary_edges", 0) > 0:
         notes.append(f"the mesh is open: {topology['boundary_loops']} boundary loop(s) where the data has holes "
