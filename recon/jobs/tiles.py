@@ -1343,19 +1343,21 @@ class _Runner:
             yield self
 
     def map(self, name: str, fn, stage: Stage, tiles, *args_per_tile, on_start=None, on_result=None) -> list:
-        """``fn(stage, t, ...)`` for every tile; ``on_start()`` runs here once the tasks are handed out
-        (on Dask: while they run), ``on_result(n, result)`` as each one's result comes back."""
+        """``fn(stage, t, ...)`` for every tile; on Dask ``on_start()`` runs here while the tasks run
+        and ``on_result(n, result)`` as each one's result comes back.  In this process both come
+        after the tasks (nothing to overlap, and the tasks' memory is then released)."""
         tiles = list(tiles)
         t0 = time.monotonic()
         out: list = [None] * len(tiles)
         if self.client is None:
-            if on_start is not None:
-                on_start()
             for n, t in enumerate(tiles):
                 out[n] = fn(stage, t, *[a[n] for a in args_per_tile])
-                if on_result is not None:
-                    on_result(n, out[n])
                 self._tick(name, n + 1, len(tiles), t0)
+            if on_start is not None:
+                on_start()
+            if on_result is not None:
+                for n in range(len(tiles)):
+                    on_result(n, out[n])
             return out
         from distributed import as_completed
 
