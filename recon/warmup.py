@@ -182,10 +182,17 @@ def compile_kernels(*, verbose: bool = False) -> float:
     points, normals = synthetic.sample_surface(synthetic.Torus(), 3000, seed=0)
     base = PipelineConfig().replace(grid={"resolution": 32}, source="warmup")
     with tempfile.TemporaryDirectory(prefix="recon-warmup-") as tmp:
-        scan = Path(tmp) / "scan.ply"
-        header = f"ply\nformat binary_little_endian 1.0\nelement vertex {len(points)}\n" + "".join(
-            f"property float {c}\n" for c in "xyz") + "end_header\n"
-        scan.write_bytes(header.encode("ascii") + np.ascontiguousarray(points, dtype="<f4").tobytes())
+        scan = Path(tmp) / "scan.ply"  # with colours: the reader, the blend and the tiled run take them
+        rgb = (np.abs(points) / np.abs(points).max() * 255).astype(np.uint8)
+        rows = np.zeros(len(points), dtype=[("x", "<f4"), ("y", "<f4"), ("z", "<f4"), ("red", "u1"),
+                                            ("green", "u1"), ("blue", "u1")])
+        for i, c in enumerate("xyz"):
+            rows[c] = points[:, i]
+        rows["red"], rows["green"], rows["blue"] = rgb[:, 0], rgb[:, 1], rgb[:, 2]
+        scan.write_bytes((f"ply\nformat binary_little_endian 1.0\nelement vertex {len(points)}\n"
+                          + "".join(f"property float {c}\n" for c in "xyz")
+                          + "".join(f"property uchar {c}\n" for c in ("red", "green", "blue"))
+                          + "end_header\n").encode("ascii") + rows.tobytes())
         cloud = read_points(scan)
         say("read")
         result = reconstruct(cloud, Path(tmp) / "mesh.ply", config=base)  # estimated + propagated normals
@@ -220,20 +227,9 @@ def compile_kernels(*, verbose: bool = False) -> float:
 
         self_intersections(mesh.vertices, mesh.faces)
         say("self-intersections")
-        coloured = Path(tmp) / "colours.ply"  # a tiled run (in this process), colours carried
-        rgb = (np.abs(points) / np.abs(points).max() * 255).astype(np.uint8)
-        rows = np.zeros(len(points), dtype=[("x", "<f4"), ("y", "<f4"), ("z", "<f4"), ("red", "u1"),
-                                            ("green", "u1"), ("blue", "u1")])
-        for i, c in enumerate("xyz"):
-            rows[c] = points[:, i]
-        rows["red"], rows["green"], rows["blue"] = rgb[:, 0], rgb[:, 1], rgb[:, 2]
-        coloured.write_bytes((f"ply\nformat binary_little_endian 1.0\nelement vertex {len(points)}\n"
-                              + "".join(f"property float {c}\n" for c in "xyz")
-                              + "".join(f"property uchar {c}\n" for c in ("red", "green", "blue"))
-                              + "end_header\n").encode("ascii") + rows.tobytes())
         from recon.jobs.tiles import reconstruct_tiled
 
-        reconstruct_tiled(coloured, None, config=base, tiles="2x1x1", scheduler=None)
+        reconstruct_tiled(scan, None, config=base, tiles="2x1x1", scheduler=None)  # in this process
         say("tiled run")
         from recon.io._pcd import lzf_decompress
 

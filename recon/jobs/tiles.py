@@ -807,6 +807,7 @@ def task_field(stage: Stage, t: int) -> dict:
                           or np.any(_core_box(ti, dims_in, splits_in)[0] > s_hi))]
         margin = 3.0 * max(r_near + [0.0]) * (1 + 1e-6) + h
         n_eval, values = 0, None
+        colour_info = {"sigma_min": np.float64(np.inf)}  # no sample evaluated here: none owned
         while True:
             reg = _region(stage, s_lo - margin, s_hi + margin)
             pts = reg["points"]
@@ -862,7 +863,7 @@ def task_field(stage: Stage, t: int) -> dict:
         info["n_samples"] = np.int64(int(in_s.sum()) if len(pts) else 0)
         info["peak_mb"] = np.float64(peak_memory_mb())
         if _carries_colors(stage, cfg):
-            info.update(colour_info if values is not None and in_s.any() else _no_widths())
+            info.update(colour_info)
         return info
 
     return _cached(stage, f"r_field{t}", compute)
@@ -872,17 +873,13 @@ def _save_widths(stage: Stage, t: int, idx, pts, spacing: float, local) -> dict:
     """For the colours' blend: the Gaussian widths of the samples field tile ``t`` read (the same
     box as its attributes task's, in input order), and the smallest width among the samples whose
     cell it owns (each sample counted once over the tiles)."""
-    from recon.sdf.grid import sample_widths
+    from recon.sdf.grid import sample_sigmas
 
-    sigma = np.full(len(pts), 1.0 * spacing) if local is None else sample_widths(spacing, 1.0, local)
+    sigma = sample_sigmas(len(pts), spacing, 1.0, local)
     stage.save(f"widths{t}", idx=idx, sigma=sigma)
     owned = _vertex_tiles(stage, pts) == t
     stage.save(f"owned_widths{t}", points=pts[owned], sigma=sigma[owned])
     return {"sigma_min": np.float64(sigma[owned].min() if owned.any() else np.inf)}
-
-
-def _no_widths() -> dict:
-    return {"sigma_min": np.float64(np.inf)}
 
 
 def _colour_frame(stage: Stage, fi: list) -> None:
@@ -1838,10 +1835,10 @@ class _Propagation:
     places a tile's rows when its task returns, :meth:`finish` builds the graph and walks it."""
 
     def __init__(self, stage: Stage, n: int, glo, ghi, cfg: PipelineConfig):
+        from recon.normals.estimate import _morton_frame
+
         self.stage, self.n, self.cfg = stage, int(n), cfg
-        self.lo = np.asarray(glo, dtype=np.float64)
-        extent = float((np.asarray(ghi, dtype=np.float64) - self.lo).max())
-        self.scale = ((1 << 21) - 1) / extent if extent > 0 else 0.0
+        self.lo, self.scale = _morton_frame(np.array([glo, ghi], dtype=np.float64))  # the whole cloud's frame
         self.n_in = math.prod(_input_tiling(stage)[0])
 
     def start(self) -> None:

@@ -198,7 +198,7 @@ def orient_on_graph(points, normals, indptr, indices, keys):
     """:func:`orient_sorted` on the graph :func:`mst_graph` built: the spanning forest, the walk,
     the outward test.  ``normals`` (float64, C order) are oriented in place and returned (no copy:
     0.1 GiB less at 4M points)."""
-    pts, n = points, len(points)
+    n = len(points)
     out = normals
     if out.dtype != np.float64 or not out.flags.c_contiguous or not out.flags.writeable:
         raise InvalidInputError("orient_on_graph: normals must be a writeable C-ordered float64 array")
@@ -209,7 +209,7 @@ def orient_on_graph(points, normals, indptr, indices, keys):
     tree_ptr, tree_idx = _kernels.kruskal_forest_keys(n, indptr, indices, keys, min(4, numba.get_num_threads()))
     label, ncomp = _kernels.propagate_signs(out, tree_ptr, tree_idx)
     del tree_ptr, tree_idx
-    votes = _kernels.extreme_votes(pts, out, label, ncomp, _DIRS)
+    votes = _kernels.extreme_votes(points, out, label, ncomp, _DIRS)
     comp_flip = votes < 0
     out[comp_flip[label]] *= -1
     flips = int(np.count_nonzero(np.signbit(out[:, 0]) != before))

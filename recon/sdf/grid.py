@@ -403,6 +403,14 @@ def sample_widths(spacing, sigma_factor, local_spacing=None):
     return np.ascontiguousarray(np.maximum(sigma, float(sigma_factor) * np.asarray(local_spacing, dtype=np.float64)))
 
 
+def sample_sigmas(n, spacing, sigma_factor, local_spacing=None):
+    """(n,) Gaussian widths: ``sigma_factor * spacing`` for every sample, or :func:`sample_widths`
+    of the local spacings when given (the samplers' and the tiled run's one rule)."""
+    if local_spacing is None:
+        return np.full(int(n), float(sigma_factor) * float(spacing))
+    return sample_widths(spacing, sigma_factor, local_spacing)
+
+
 def sampler_spacing(pts, k, adaptive, neighbors=None):
     """``(spacing, local spacing or None)``: one kNN query serves both (shared by both samplers)."""
     if adaptive:
@@ -414,9 +422,9 @@ def order_samples(pts, nrm, origin, h, band, shape, spacing, sigma_factor, local
     """Samples, normals and their Gaussian widths in :func:`block_order` (shared by both samplers)."""
     if local is None:
         pts, nrm = block_order(pts, nrm, origin, h, band, shape)
-        return pts, nrm, np.full(len(pts), float(sigma_factor) * spacing)
-    pts, nrm, local = block_order(pts, nrm, origin, h, band, shape, local)
-    return pts, nrm, sample_widths(spacing, sigma_factor, local)
+    else:
+        pts, nrm, local = block_order(pts, nrm, origin, h, band, shape, local)
+    return pts, nrm, sample_sigmas(len(pts), spacing, sigma_factor, local)
 
 
 def check_sampler_inputs(points, normals, *, method, k, band, band_factor, band_voxels, sigma_factor):
@@ -676,8 +684,7 @@ def sample_sdf(
         info["holes_closed"] = False
     del flat
     info["defined"] = int(_kernels.count_finite(vflat))
-    sample_sigma = np.full(len(src_pts), sigma) if src_local is None else sample_widths(spacing, sigma_factor,
-                                                                                          src_local)
+    sample_sigma = sample_sigmas(len(src_pts), spacing, sigma_factor, src_local)
     return SDFGrid(values=values, origin=origin, voxel_size=float(h), resolution=int(max(shape) - 1), info=info,
                    evaluated_bits=evaluated_bits, sample_sigma=sample_sigma)
 
