@@ -46,7 +46,7 @@ def run(args: argparse.Namespace) -> int:
             from recon.errors import InvalidInputError
 
             raise InvalidInputError("--scheduler, --jobs and --threads go with --tiles")
-        result = reconstruct(args.input, args.output, config=cfg)
+        result = reconstruct(args.input, args.output, config=cfg, keep_grid=False)
     else:
         from recon.jobs.tiles import reconstruct_tiled
 

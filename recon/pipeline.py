@@ -381,6 +381,7 @@ def reconstruct(
     output: str | Path | None = None,
     *,
     config: PipelineConfig | None = None,
+    keep_grid: bool = True,
 ) -> ReconResult:
     """Reconstruct a closed (where the data allows) mesh from a point cloud, check it, and write it.
 
@@ -392,16 +393,20 @@ def reconstruct(
         Mesh path (``.ply``, ``.obj``, ``.stl`` or ``.off``); written atomically, with the report
         beside it as ``<stem>.report.json`` when ``config.output.write_report``.  ``None`` writes nothing.
     config : PipelineConfig, default: the built-in defaults
+    keep_grid : bool, default: True
+        Return the sampled grid.  False lets it go once the vertex attributes are computed, so the
+        topology check does not hold it (resolution 512: 0.5 GiB); ``.grid`` is then None.  The
+        command line and the batch workers pass False.
 
     Returns
     -------
     ReconResult
         ``.mesh`` (with its ``vertex_attributes``: colours, normals, qualities, as ``config.output``
-        asks; :mod:`recon.mesh.attributes`), ``.grid`` (the sampled :class:`~recon.sdf.grid.SDFGrid`)
-        and ``.report``.
+        asks; :mod:`recon.mesh.attributes`), ``.grid`` (the sampled :class:`~recon.sdf.grid.SDFGrid`,
+        or None with ``keep_grid=False``) and ``.report``.
     """
     try:
-        return _reconstruct(source, output, config)
+        return _reconstruct(source, output, config, keep_grid)
     except ReconError as exc:
         raise _naming(exc, getattr(source, "source", None) or source) from exc.__cause__
 
@@ -419,7 +424,7 @@ def _naming(exc: ReconError, source) -> ReconError:
     return named
 
 
-def _reconstruct(source, output, config) -> ReconResult:
+def _reconstruct(source, output, config, keep_grid: bool = True) -> ReconResult:
     from recon.extract.marching_cubes import marching_cubes
     from recon.io.points import PointCloud, clean_points, read_points
     from recon.sdf.grid import check_scale, sample_sdf
@@ -600,6 +605,17 @@ def _reconstruct(source, output, config) -> ReconResult:
                 normals=oc.normals, quality=oc.quality, neighbors=knn, weights=weights)
     # the binned samples (about 60 bytes a point) and the kNN are done with: not held during the topology check
     weights = knn = support = None
+    grid_report = {
+        "kind": cfg.grid.kind,
+        "resolution": int(2**grid.depth if octree else grid.resolution),
+        "shape": [int(n) for n in (grid.shape if octree else grid.values.shape)],
+        "voxel_size": float(grid.voxel_size),
+        "origin": [float(x) for x in grid.origin],
+        "points_evaluated": int(grid.info.get("points_evaluated", -1)),
+        **{k: v for k, v in grid.info.items() if k != "points_evaluated"},
+    }
+    if not keep_grid:
+        grid = None  # nor the grid, when the caller does not want it back
 
     topology: dict[str, Any] | None = None
     with timer.stage("validate"):
@@ -643,15 +659,7 @@ def _reconstruct(source, output, config) -> ReconResult:
             "clean": clean_info,
         },
         "normals": normals_info,
-        "grid": {
-            "kind": cfg.grid.kind,
-            "resolution": int(2**grid.depth if octree else grid.resolution),
-            "shape": [int(n) for n in (grid.shape if octree else grid.values.shape)],
-            "voxel_size": float(grid.voxel_size),
-            "origin": [float(x) for x in grid.origin],
-            "points_evaluated": int(grid.info.get("points_evaluated", -1)),
-            **{k: v for k, v in grid.info.items() if k != "points_evaluated"},
-        },
+        "grid": grid_report,
         "mesh": {"vertices": mesh.n_vertices, "faces": mesh.n_faces, "path": None, "trim": trim_info,
                  "attributes": attributes_info},
         "topology": topology,

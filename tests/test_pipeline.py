@@ -82,6 +82,22 @@ def test_same_input_same_mesh():
     np.testing.assert_array_equal(a.faces, b.faces)
 
 
+def test_without_the_grid_the_same_mesh_and_report():
+    """keep_grid=False (the command line's and the batch's) lets the grid go before the topology
+    check: the same mesh, attributes and report, and no grid in the result."""
+    kept = reconstruct(sphere_cloud(), config=config())
+    dropped = reconstruct(sphere_cloud(), config=config(), keep_grid=False)
+    assert kept.grid is not None and dropped.grid is None
+    np.testing.assert_array_equal(kept.mesh.vertices, dropped.mesh.vertices)
+    np.testing.assert_array_equal(kept.mesh.faces, dropped.mesh.faces)
+    for name, values in kept.mesh.vertex_attributes.items():
+        np.testing.assert_array_equal(values, dropped.mesh.vertex_attributes[name])
+    strip = ("timings", "peak_memory_mb")
+    assert ({k: v for k, v in kept.report.items() if k not in strip}
+            == {k: v for k, v in dropped.report.items() if k not in strip})
+    assert dropped.report["grid"]["shape"] == list(kept.grid.values.shape)
+
+
 def test_estimated_normals_are_oriented_and_close():
     cloud = sphere_cloud()
     cloud = PointCloud(points=cloud.points, normals=None, source="<sphere without normals>")

@@ -161,7 +161,9 @@ def execute_scan(spec: ScanSpec, workdir: str | Path | None = None) -> dict[str,
             # the batch has decided this scan runs: no second "unchanged" check
             result = reconstruct(source, paths["mesh"], config=cfg, tiles=spec.tiles, scheduler=None, force=True)
         else:
-            result = reconstruct(source, paths["mesh"], config=cfg)
+            # the pipeline's own reconstruct lets the grid go before its topology check (a hook keeps its signature)
+            extra = {"keep_grid": False} if spec.reconstruct == DEFAULT_RECONSTRUCT else {}
+            result = reconstruct(source, paths["mesh"], config=cfg, **extra)
         from recon.report.render import render_mesh_png  # VTK loads only for scans that made a mesh
 
         renderer = render_mesh_png(result.mesh, paths["thumbnail"], size=spec.thumbnail_size)

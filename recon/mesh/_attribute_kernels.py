@@ -278,6 +278,17 @@ def sample_cells(points, cls, cls_origin, cls_cell, cls_dims, cls_offset, key):
         key[s] = cls_offset[k] + lin
 
 
+@njit(cache=True)
+def cell_starts(key, start):
+    """Each cell's first position in the samples sorted by cell, in place: ``start`` (cells + 1,),
+    zeros on entry, becomes ``cumsum(bincount(key))`` behind a leading 0, in its own integer type
+    (numpy's bincount held an int64 count of every cell beside it: 0.5 GB at 4M samples)."""
+    for s in range(key.shape[0]):
+        start[key[s] + 1] += 1
+    for c in range(1, start.shape[0]):
+        start[c] += start[c - 1]
+
+
 @njit(cache=True, inline="always")
 def _gradient_at(values, i, j, k, h, g):
     """Central-difference gradient at grid point (i, j, k) into ``g``; one-sided where a neighbour is

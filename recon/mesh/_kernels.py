@@ -150,32 +150,72 @@ def edge_table(faces, n_vertices, valid):
     return edges, count, n_forward, he_edge, order
 
 
+@njit(cache=True, inline="always")
+def _far_end(faces, h):
+    """The larger vertex of halfedge ``h``'s two ends."""
+    return max(faces[h // 3, h % 3], faces[h // 3, (h % 3 + 1) % 3])
+
+
 @njit(cache=True)
 def interior_pairs(faces, n_vertices):
     """Opposite halfedge pairs ``(h1, h2)`` over the edges used by exactly two faces, consistently.
 
     Halfedge ``h = 3 f + i`` runs ``faces[f, i] -> faces[f, (i + 1) % 3]``.  An edge counts when
     exactly two halfedges lie on it and they run in opposite directions; ``h1 < h2``, pairs in
-    increasing ``(min vertex, max vertex)`` order of their edge (see :func:`halfedges_by_edge`).
+    increasing ``(min vertex, max vertex)`` order of their edge.  The halfedges are sorted as
+    :func:`halfedges_by_edge` sorts them (by ``lo``, then ``hi``, then ``h``), but their ends are
+    read from ``faces`` instead of held: 48 bytes a face (the order, the pairs), not 96.
     """
-    order, lo, hi = halfedges_by_edge(faces, n_vertices, np.ones(faces.shape[0], np.bool_))
-    n_h = order.shape[0]
+    n_h = faces.shape[0] * 3
+    start = np.zeros(n_vertices + 1, np.int64)
+    for f in range(faces.shape[0]):
+        for i in range(3):
+            start[min(faces[f, i], faces[f, (i + 1) % 3]) + 1] += 1
+    for v in range(n_vertices):
+        start[v + 1] += start[v]
+    order = np.empty(n_h, np.int64)
+    fill = start[:-1].copy()
+    for h in range(n_h):  # increasing h within each bucket
+        lo = min(faces[h // 3, h % 3], faces[h // 3, (h % 3 + 1) % 3])
+        order[fill[lo]] = h
+        fill[lo] += 1
+    fill = fill[:0]
     h1 = np.empty(n_h // 2, np.int64)
     h2 = np.empty(n_h // 2, np.int64)
     m = 0
-    t = 0
-    while t < n_h:
-        u = t
-        while u + 1 < n_h and lo[order[u + 1]] == lo[order[t]] and hi[order[u + 1]] == hi[order[t]]:
-            u += 1
-        if u == t + 1:
-            x = order[t]
-            y = order[u]
-            if faces[x // 3, x % 3] != faces[y // 3, y % 3]:  # opposite directions
-                h1[m] = min(x, y)
-                h2[m] = max(x, y)
-                m += 1
-        t = u + 1
+    for v in range(n_vertices):
+        s0, s1 = start[v], start[v + 1]
+        if s1 - s0 > _INSERTION_MAX:  # stable by the far end
+            keys = np.empty(s1 - s0, np.int64)
+            for t in range(s1 - s0):
+                keys[t] = _far_end(faces, order[s0 + t])
+            srt = np.argsort(keys, kind="mergesort")
+            bucket = order[s0:s1].copy()
+            for t in range(s1 - s0):
+                order[s0 + t] = bucket[srt[t]]
+        else:
+            for t in range(s0 + 1, s1):
+                x = order[t]
+                hx = _far_end(faces, x)
+                u = t - 1
+                while u >= s0 and _far_end(faces, order[u]) > hx:
+                    order[u + 1] = order[u]
+                    u -= 1
+                order[u + 1] = x
+        t = s0
+        while t < s1:
+            ht = _far_end(faces, order[t])
+            u = t
+            while u + 1 < s1 and _far_end(faces, order[u + 1]) == ht:
+                u += 1
+            if u == t + 1:
+                x = order[t]
+                y = order[u]
+                if faces[x // 3, x % 3] != faces[y // 3, y % 3]:  # opposite directions
+                    h1[m] = min(x, y)
+                    h2[m] = max(x, y)
+                    m += 1
+            t = u + 1
     return h1[:m], h2[:m]
 
 

@@ -190,12 +190,7 @@ def sample_weights(points, sigma, band: float, *, rho: float | None = None, tree
     given = frame is not None
     if not given:  # the whole set is these samples
         frame = weight_frame(class_stats(pts, sig, s_min), s_min, band)
-    cls = width_classes(sig, s_min)
-    present = frame.present
-    at = np.searchsorted(present, cls)  # classes numbered 0.. without gaps
-    if given and (np.any(at >= len(present)) or np.any(present[np.minimum(at, len(present) - 1)] != cls)):
-        raise InvalidInputError("sample_weights: a sample's width class is not in the given frame")
-    cls = at
+    cls = _class_numbers(sig, s_min, frame.present, given)
     origins, cells, dims, widths = frame.origins, frame.cells, frame.dims, frame.widths
     dims = np.ascontiguousarray(dims, dtype=np.int64)
     n_cells = np.prod(dims, axis=1)
@@ -206,11 +201,12 @@ def sample_weights(points, sigma, band: float, *, rho: float | None = None, tree
     # result, by the packed sort (the counting sort's scatter missed the cache at every sample)
     key = np.empty(len(pts), np.int64)
     _k.sample_cells(pts, cls, origins, cells, dims, offsets, key)
+    del cls
     # int32 indices where they fit (4 bytes a point or cell less each, held to the end of the attributes)
     idx_type = np.int32 if len(pts) < 2**31 else np.int64
     order = argsort_stable(key).astype(idx_type)
     start = np.zeros(int(n_cells.sum()) + 1, idx_type)
-    np.cumsum(np.bincount(key, minlength=len(start) - 1), out=start[1:])
+    _k.cell_starts(key, start)
     del key
     rank = put_rows(np.arange(len(order), dtype=idx_type), order)
     return SampleWeights(
@@ -219,6 +215,24 @@ def sample_weights(points, sigma, band: float, *, rho: float | None = None, tree
         cls_origin=origins, cls_cell=cells, cls_dims=dims, cls_offset=offsets,
         cls_sigma=np.asarray(widths, dtype=np.float64), start=start,
     )
+
+
+_CLASS_BLOCK = 1 << 20  # samples a block of :func:`_class_numbers` (its temporaries: 8 MB each)
+
+
+def _class_numbers(sig: np.ndarray, s_min: float, present: np.ndarray, given: bool) -> np.ndarray:
+    """Each sample's width class as its position in ``present`` (numbered 0.. without gaps), int64;
+    computed in blocks, so the temporaries of :func:`width_classes` are a block's, not the whole
+    set's (~96 MB less at 4M samples).  ``given``: ``present`` is a given frame's, which must hold
+    every sample's class."""
+    out = np.empty(len(sig), np.int64)
+    for s in range(0, len(sig), _CLASS_BLOCK):
+        cls = width_classes(sig[s:s + _CLASS_BLOCK], s_min)
+        at = np.searchsorted(present, cls)
+        if given and (np.any(at >= len(present)) or np.any(present[np.minimum(at, len(present) - 1)] != cls)):
+            raise InvalidInputError("sample_weights: a sample's width class is not in the given frame")
+        out[s:s + _CLASS_BLOCK] = at
+    return out
 
 
 def _inverse_squares(x: np.ndarray) -> np.ndarray:

@@ -260,9 +260,12 @@ def trim_unsupported(mesh: Mesh, points: np.ndarray, radius: float, *,
         r = ~one_out
         pieces.append(np.column_stack([f[r, 0], x01[r], x20[r]]))
     kept = np.concatenate(pieces)
+    # what the cut held goes before the trimmed mesh's pairs (at 1.9M faces: ~90 MB)
+    del pieces, keep, n_in, cand, cf, a, b, h1, h2, paired, label, flap
     all_vertices = np.concatenate([vertices, new_vertices])
     used, kept = compact_faces(np.ascontiguousarray(kept, dtype=np.int64), len(all_vertices))
     trimmed = Mesh(all_vertices[used], kept)
+    del all_vertices, used, kept
     # the trimmed mesh's halfedge pairs serve the split and, when it changes nothing, the fragments
     pairs = _interior_pairs(trimmed.faces, trimmed.n_vertices)
     trimmed, n_split = _split_fans(trimmed, pairs)

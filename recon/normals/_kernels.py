@@ -475,9 +475,9 @@ def _relabel(lab, new):
 
 
 @njit(cache=True, parallel=True)
-def _list_between(indptr, indices, lab, chunks):
-    """The edges of the CSR graph whose ends carry different labels, in stored order:
-    (labels ea, eb, edge numbers eid, count)."""
+def _count_between(indptr, indices, lab, chunks):
+    """Per run of rows (``chunks`` runs), the CSR edges whose ends carry different labels: (chunks + 1,)
+    int64 with the counts from index 1 (their cumulative sum places each run's edges)."""
     n = indptr.shape[0] - 1
     step = (n + chunks - 1) // chunks
     count = np.zeros(chunks + 1, np.int64)
@@ -489,6 +489,16 @@ def _list_between(indptr, indices, lab, chunks):
                 if lab[indices[e]] != a:
                     c += 1
         count[t + 1] = c
+    return count
+
+
+@njit(cache=True, parallel=True)
+def _list_between(indptr, indices, lab, count):
+    """The edges of the CSR graph whose ends carry different labels, in stored order: (labels ea,
+    eb, edge numbers eid, their number); ``count`` is :func:`_count_between`'s."""
+    n = indptr.shape[0] - 1
+    chunks = count.shape[0] - 1
+    step = (n + chunks - 1) // chunks
     off = np.cumsum(count)
     na = off[chunks]
     ea = np.empty(na, np.int32)
@@ -546,9 +556,11 @@ def kruskal_forest_keys(n, indptr, indices, keys, chunks=1):
     components are relabelled 0..c-1 and the edges between them kept (in their stored order, the
     points' spatial order: cache-friendly, where Kruskal's union-find in weight order jumps across
     the whole cloud) with their ends' labels, so later rounds read labels directly and shrink with
-    the graph.  The first two rounds read the CSR itself.  The scans of the edges run in
+    the graph.  The rounds read the CSR itself (at least two) until at most ``1 / LIST_SHARE``
+    of the edges lie between the components, so the list is never longer than that (12 bytes
+    an edge).  The scans of the edges run in
     ``chunks`` parallel runs (any number gives the same forest; each needs 8 bytes a point).
-    Returns the forest as a symmetric CSR (indptr int64 (n+1,), indices int64), the edges entered
+    Returns the forest as a symmetric CSR (indptr int64 (n+1,), indices int32), the edges entered
     in their stored order (a breadth-first walk gives the same signs in any order of a row).
     ``keys``: :func:`edge_keys` of the weights (the caller can drop the float weights first).
     Edge numbers and labels are held as int32 (n and the number of edges below 2**31, which the
@@ -559,19 +571,37 @@ def kruskal_forest_keys(n, indptr, indices, keys, chunks=1):
     chosen = np.zeros(m, np.bool_)
     lab = np.arange(n, dtype=np.int32)
     c = n
-    for _ in range(2):  # rounds on the CSR itself
-        if c <= 1:
-            break
+    rounds = 0
+    while c > 1:
+        if rounds >= 2:  # the edge list once it is short (12 bytes an edge; 60% of them after two rounds)
+            count = _count_between(indptr, indices, lab, chunks)
+            if int(count.sum()) <= m // LIST_SHARE:
+                _rounds_listed(indptr, indices, keys, lab, c, count, chosen, chunks)
+                break
         best, other = _lightest_in_rows(indptr, indices, keys, lab, c, chunks)
-        new, c = _compact_labels(_join_rowwise(best, other, chosen))
+        new, c_next = _compact_labels(_join_rowwise(best, other, chosen))
+        if c_next == c:  # no edge left between the components
+            break
+        c = c_next
         _relabel(lab, new)
-    if c > 1:
-        ea, eb, eid, na = _list_between(indptr, indices, lab, chunks)
-        while na > 0:
-            best = _lightest_in_list(ea, eb, eid, na, keys, c, chunks)
-            new, c = _compact_labels(_join_listed(best, ea, eb, eid, chosen))
-            na = _relabel_list(ea, eb, eid, na, new, chunks)
+        rounds += 1
+    del lab
     return _forest_csr(n, indptr, indices, chosen)
+
+
+#: the forest's rounds read the CSR until at most 1 / LIST_SHARE of the edges lie between its
+#: components, then go on over a list of those (ends' labels and edge numbers): at 4M points
+#: (36.5M edges) the list after two rounds held 21.7M edges (261 MB), after four 6.6M
+LIST_SHARE = 5
+
+
+def _rounds_listed(indptr, indices, keys, lab, c, count, chosen, chunks):
+    """:func:`kruskal_forest_keys`' rounds over the list of the edges between components (freed on return)."""
+    ea, eb, eid, na = _list_between(indptr, indices, lab, count)
+    while na > 0:
+        best = _lightest_in_list(ea, eb, eid, na, keys, c, chunks)
+        new, c = _compact_labels(_join_listed(best, ea, eb, eid, chosen))
+        na = _relabel_list(ea, eb, eid, na, new, chunks)
 
 
 @njit(cache=True)
@@ -599,7 +629,7 @@ def _join_listed(best, ea, eb, eid, chosen):
 
 @njit(cache=True)
 def _forest_csr(n, indptr, indices, chosen):
-    """The chosen edges as a symmetric CSR (indptr int64 (n+1,), indices int64), entered in their
+    """The chosen edges as a symmetric CSR (indptr int64 (n+1,), indices int32), entered in their
     stored order (spatially coherent: the fill stays in cache, where Kruskal's order jumps)."""
     deg = np.zeros(n + 1, np.int64)
     t = 0
@@ -611,7 +641,7 @@ def _forest_csr(n, indptr, indices, chosen):
                 t += 1
     tree_ptr = np.cumsum(deg)
     fill = tree_ptr[:-1].copy()
-    tree_idx = np.empty(2 * t, np.int64)
+    tree_idx = np.empty(2 * t, np.int32)
     for i in range(n):
         for e in range(indptr[i], indptr[i + 1]):
             if chosen[e]:

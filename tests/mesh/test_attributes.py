@@ -261,3 +261,36 @@ def test_field_weights_take_the_grids_own_widths():
     recomputed = A.field_weights(p, dataclasses.replace(grid, sample_sigma=None))
     np.testing.assert_allclose(kept.sigma, recomputed.sigma, rtol=1e-12)
     np.testing.assert_array_equal(kept.order, recomputed.order)
+
+
+def test_binned_samples_are_a_stable_sort_by_class_and_cell(monkeypatch):
+    """The binned order, cell starts and classes against numpy's own: the classes computed in
+    blocks (small ones here, so several), the starts counted in place of numpy's bincount."""
+    monkeypatch.setattr(A, "_CLASS_BLOCK", 700)
+    rng = np.random.default_rng(11)
+    points = rng.random((5000, 3))
+    sigma = 0.01 * np.exp(rng.random(5000) * 2.5)  # several width classes
+    w = A.sample_weights(points, sigma, band=0.2, rho=0.05)
+    present = np.unique(A.width_classes(sigma, float(sigma.min())))
+    cls = np.searchsorted(present, A.width_classes(sigma, float(sigma.min())))
+    q = np.clip(np.floor((points - w.cls_origin[cls]) / w.cls_cell[cls][:, None]).astype(np.int64), 0,
+                w.cls_dims[cls] - 1)
+    key = w.cls_offset[cls] + (q[:, 0] * w.cls_dims[cls, 1] + q[:, 1]) * w.cls_dims[cls, 2] + q[:, 2]
+    np.testing.assert_array_equal(w.order, np.argsort(key, kind="stable"))
+    want = np.concatenate([[0], np.cumsum(np.bincount(key, minlength=len(w.start) - 1))])
+    np.testing.assert_array_equal(w.start, want)
+    assert w.start.dtype == np.int32 and len(present) >= 3
+    np.testing.assert_array_equal(w.rank[w.order], np.arange(5000))
+
+
+def test_a_frame_missing_a_sample_class_is_refused_in_any_block(monkeypatch):
+    from recon.errors import InvalidInputError
+
+    monkeypatch.setattr(A, "_CLASS_BLOCK", 100)
+    rng = np.random.default_rng(12)
+    points = rng.random((1000, 3))
+    sigma = np.full(1000, 0.01)
+    frame = A.weight_frame(A.class_stats(points, sigma, 0.01), 0.01, 0.2)
+    sigma[950] = 0.05  # a wider class the frame does not hold, in the last block
+    with pytest.raises(InvalidInputError, match="not in the given frame"):
+        A.sample_weights(points, sigma, band=0.2, frame=frame)

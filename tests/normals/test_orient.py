@@ -191,14 +191,18 @@ def _kruskal_reference(n, indptr, indices, weights):
     return ptr, idx
 
 
+@pytest.mark.parametrize("list_share", [1, 5, 10**9])
 @pytest.mark.parametrize("ties", [False, True])
-def test_kruskal_forest_is_kruskals_forest_array_for_array(ties):
+def test_kruskal_forest_is_kruskals_forest_array_for_array(ties, list_share, monkeypatch):
     """The Boruvka rounds give Kruskal's forest itself (the strict order by key, then index, makes
     it unique): the same rows, each with the same entries, ties included, whatever the number
-    of parallel chunks."""
+    of parallel chunks, and whenever the rounds go over to the list of the edges between
+    components (after two rounds; the default; never)."""
     import scipy.sparse as sp
 
     from recon.normals import _kernels
+
+    monkeypatch.setattr(_kernels, "LIST_SHARE", list_share)
 
     rng = np.random.default_rng(5)
     n = 2000
