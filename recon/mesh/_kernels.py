@@ -157,6 +157,26 @@ def _far_end(faces, h):
 
 
 @njit(cache=True)
+def _buckets_by_low_end(faces, n_vertices):
+    """Every halfedge bucketed by its smaller end, in increasing ``h`` within a bucket (a counting
+    sort): ``(start (V + 1,), order (3F,))``, bucket ``v`` being ``order[start[v]:start[v + 1]]``."""
+    n_h = faces.shape[0] * 3
+    start = np.zeros(n_vertices + 1, np.int64)
+    for f in range(faces.shape[0]):
+        for i in range(3):
+            start[min(faces[f, i], faces[f, (i + 1) % 3]) + 1] += 1
+    for v in range(n_vertices):
+        start[v + 1] += start[v]
+    order = np.empty(n_h, np.int64)
+    fill = start[:-1].copy()
+    for h in range(n_h):
+        lo = min(faces[h // 3, h % 3], faces[h // 3, (h % 3 + 1) % 3])
+        order[fill[lo]] = h
+        fill[lo] += 1
+    return start, order
+
+
+@njit(cache=True)
 def interior_pairs(faces, n_vertices):
     """Opposite halfedge pairs ``(h1, h2)`` over the edges used by exactly two faces, consistently.
 
@@ -167,19 +187,7 @@ def interior_pairs(faces, n_vertices):
     read from ``faces`` instead of held: 48 bytes a face (the order, the pairs), not 96.
     """
     n_h = faces.shape[0] * 3
-    start = np.zeros(n_vertices + 1, np.int64)
-    for f in range(faces.shape[0]):
-        for i in range(3):
-            start[min(faces[f, i], faces[f, (i + 1) % 3]) + 1] += 1
-    for v in range(n_vertices):
-        start[v + 1] += start[v]
-    order = np.empty(n_h, np.int64)
-    fill = start[:-1].copy()
-    for h in range(n_h):  # increasing h within each bucket
-        lo = min(faces[h // 3, h % 3], faces[h // 3, (h % 3 + 1) % 3])
-        order[fill[lo]] = h
-        fill[lo] += 1
-    fill = fill[:0]
+    start, order = _buckets_by_low_end(faces, n_vertices)
     h1 = np.empty(n_h // 2, np.int64)
     h2 = np.empty(n_h // 2, np.int64)
     m = 0
