@@ -188,6 +188,22 @@ def unit_rows(a: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 
 
 @njit(cache=True, parallel=True)
+def _fill(a, value):
+    step = 1 << 20
+    for b in prange((a.shape[0] + step - 1) // step):
+        for i in range(b * step, min(a.shape[0], (b + 1) * step)):
+            a[i] = value
+
+
+def nan_filled(shape) -> np.ndarray:
+    """``np.full(shape, np.nan, np.float32)``, written by all threads: a grid's first touch of its
+    pages (0.07-0.7 s at 512^3 from one thread, as the kernel has huge pages to give) is shared."""
+    out = np.empty(shape, dtype=np.float32)
+    _fill(out.reshape(-1), np.float32(np.nan))
+    return out
+
+
+@njit(cache=True, parallel=True)
 def _column_distances(points, nbr, col, out):
     for i in prange(points.shape[0]):
         j = nbr[i, col]

@@ -96,3 +96,30 @@ def test_rows_in_box_is_numpys_all_within():
     want = np.all((p >= lo) & (p <= hi), axis=1)
     assert np.array_equal(rows_in_box(p, lo, hi), want) and want[5] and want.sum() > 1000
     assert rows_in_box(np.zeros((0, 3)), lo, hi).shape == (0,)
+
+
+def test_nan_filled_is_numpys_full():
+    from recon._arrays import nan_filled
+
+    for shape in ((3, 5, 7), (1 << 10, 1 << 11), (0, 4)):
+        a = nan_filled(shape)
+        assert a.shape == shape and a.dtype == np.float32 and a.flags.c_contiguous and np.isnan(a).all()
+
+
+def test_box_distances_are_numpys_norm_bit_for_bit():
+    """The far-outlier distances (untiled and tiled) from the kernel: numpy's norm of the clipped
+    offsets, bit for bit, at every magnitude, overflow to inf included."""
+    from recon.io._clean_kernels import box_distances
+
+    rng = np.random.default_rng(8)
+    for scale in (1e-3, 1.0, 1e6, 1e300):
+        p = rng.standard_normal((30_000, 3)) * scale
+        p[::11] *= 40.0
+        lo, hi = np.quantile(p, 0.02, axis=0), np.quantile(p, 0.98, axis=0)
+        with np.errstate(over="ignore", invalid="ignore"):
+            want = np.linalg.norm(np.maximum(lo - p, 0.0) + np.maximum(p - hi, 0.0), axis=1)
+        got = np.empty(len(p))
+        box_distances(p, lo, hi, got)
+        assert np.array_equal(got.view(np.uint64), want.view(np.uint64))
+        assert (got == 0).sum() > 20_000
+    assert np.isinf(got).any()  # 1e300 * 40 overflows, as numpy's does

@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import numpy as np
-from numba import njit
+from numba import njit, prange
 
 
 @njit(cache=True, inline="always")
@@ -56,3 +56,16 @@ def first_of_equal_points(points) -> np.ndarray:
     equals ``0.0``, as numpy's comparison has it): :func:`first_of_equal_rows` of their bits."""
     bits = np.ascontiguousarray(np.asarray(points, dtype=np.float64) + 0.0).view(np.uint64)  # + 0.0: -0.0 -> 0.0
     return first_of_equal_rows(bits)
+
+
+@njit(cache=True, parallel=True)
+def box_distances(pts, lo, hi, out):
+    """Each point's distance to the box [lo, hi] (0 inside), as ``np.linalg.norm(np.maximum(lo -
+    pts, 0) + np.maximum(pts - hi, 0), axis=1)`` gives it, bit for bit (the squares summed in x, y,
+    z order), without its three (N, 3) temporaries."""
+    for i in prange(pts.shape[0]):
+        acc = 0.0
+        for c in range(3):
+            d = max(lo[c] - pts[i, c], 0.0) + max(pts[i, c] - hi[c], 0.0)
+            acc += d * d
+        out[i] = np.sqrt(acc)

@@ -597,8 +597,11 @@ def far_outliers(points: np.ndarray, factor: float = FAR_OUTLIER_FACTOR) -> tupl
     lo, hi = part[m], part[n - 1 - m]
     diagonal = float(np.linalg.norm(hi - lo))
     info["core_diagonal"] = diagonal
-    with np.errstate(over="ignore", invalid="ignore"):
-        dist = np.linalg.norm(np.maximum(lo - pts, 0.0) + np.maximum(pts - hi, 0.0), axis=1)
+    from recon.io._clean_kernels import box_distances
+
+    dist = np.empty(n)
+    box_distances(np.ascontiguousarray(pts, dtype=np.float64), np.asarray(lo, dtype=np.float64),
+                  np.asarray(hi, dtype=np.float64), dist)
     info["farthest"] = float(dist.max())
     if diagonal == 0.0:  # the core is one point: anything elsewhere is far
         far = dist > 0.0

@@ -522,8 +522,12 @@ def _kept(stage: Stage, t: int, box=None) -> dict:
 
 def _far_distance(pts, lo, hi):
     """Distance to the core box, as :func:`recon.io.points.far_outliers` computes it."""
-    with np.errstate(over="ignore", invalid="ignore"):
-        return np.linalg.norm(np.maximum(lo - pts, 0.0) + np.maximum(pts - hi, 0.0), axis=1)
+    from recon.io._clean_kernels import box_distances
+
+    out = np.empty(len(pts))
+    box_distances(np.ascontiguousarray(pts, dtype=np.float64), np.asarray(lo, dtype=np.float64),
+                  np.asarray(hi, dtype=np.float64), out)
+    return out
 
 
 def task_far(stage: Stage, t: int) -> dict:

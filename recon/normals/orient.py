@@ -23,7 +23,7 @@ from __future__ import annotations
 import numba
 import numpy as np
 
-from recon._arrays import neighbour_distances, put_rows, take_rows
+from recon._arrays import neighbour_distances, put_rows, take_rows, unit_rows
 from recon.errors import InvalidInputError, ResourceLimitError
 from recon.normals import _kernels
 from recon.normals.estimate import _as_points, check_neighbors, knn, spatial_order
@@ -37,17 +37,18 @@ _DIST_WEIGHT = 1e-3  # weight of the (distance / median distance) tie-breaker ag
 
 
 def _unit_normals(normals, n, who):
-    nrm = np.array(normals, dtype=np.float64)
+    """Unit copies of ``normals`` (N, 3), refused when one is zero or not finite."""
+    nrm = np.asarray(normals, dtype=np.float64)
     if nrm.shape != (n, 3):
         raise InvalidInputError(f"{who}: normals must be ({n}, 3) like points, got {nrm.shape}")
-    length = np.linalg.norm(nrm, axis=1)
+    out, length = unit_rows(nrm)  # np.linalg.norm's lengths and the division, bit for bit, in one pass
     bad = ~(np.isfinite(length) & (length > 1e-12))
     if bad.any():
         raise InvalidInputError(
             f"{who}: {int(bad.sum())} normals are zero or non-finite (first: row {int(np.argmax(bad))}); "
             f"fill them with recon.normals.estimate.complete_normals"
         )
-    return np.ascontiguousarray(nrm / length[:, None])
+    return out
 
 
 #: |cos| of the angle between a normal and its view direction below which the viewpoint's sign is not

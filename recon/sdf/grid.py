@@ -50,7 +50,7 @@ import numba
 import numpy as np
 from scipy.spatial import cKDTree
 
-from recon._arrays import argsort_stable, bounds, neighbour_distances, nonfinite_rows, take_rows, unit_rows
+from recon._arrays import argsort_stable, bounds, nan_filled, neighbour_distances, nonfinite_rows, take_rows, unit_rows
 from recon.errors import InvalidInputError, ResourceLimitError
 from recon.sdf import _kernels
 
@@ -651,7 +651,7 @@ def sample_sdf(
         "k": int(k),
         "close_holes": bool(close_holes),
     }
-    values = np.full(shape, np.nan, dtype=np.float32)
+    values = nan_filled(shape)
     n_band = _evaluate(pts, nrm, origin, h, shape, bw, method, widths, values)
     # the field is finite at every band point (the nearest sample's weight is ~1), so the band is where it is
     vflat = values.reshape(-1)
@@ -799,7 +799,7 @@ def evaluate_box(pts, nrm, origin, h, shape, band, method, sigma, lo, hi):
     """
     lo = np.asarray(lo, dtype=np.int64)
     box = tuple(int(b - a) for a, b in zip(lo, hi))
-    values = np.full(box, np.nan, dtype=np.float32)
+    values = nan_filled(box)
     if len(pts) == 0 or min(box) <= 0:
         return values, 0
     _, brick_lo, start, samples, _ = brick_pairs(pts, origin, h, band, _BRICK, shape, closed=False)
