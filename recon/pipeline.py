@@ -121,13 +121,16 @@ def check_outputs_spare_inputs(source, output: str | Path, cfg: PipelineConfig) 
     refuse_overwriting_inputs(output_files(output, cfg), input_files(getattr(source, "source", source)))
 
 
-def prepare_normals(cloud, cfg: PipelineConfig, *, return_neighbors: bool = False, return_morton: bool = False):
+def prepare_normals(cloud, cfg: PipelineConfig, *, return_neighbors: bool = False, return_morton: bool = False,
+                    return_components: bool = False):
     """Estimate (or keep) and orient the normals of a cleaned cloud, per ``cfg.normals``.
 
     Returns ``(normals, info)``, and with ``return_neighbors`` also the kNN of the points
     (``knn(points, normals.k)``) when the estimation computed it, else None; with
     ``return_morton`` also the estimation's ``(order, sorted_neighbors)`` (what
-    :func:`recon.normals.estimate.estimate_normals` gives with ``return_morton``), else None.
+    :func:`recon.normals.estimate.estimate_normals` gives with ``return_morton``), else None;
+    with ``return_components`` also the kNN graph's components in that order when the
+    propagation found them (``orient_normals(return_components=True)``), else None.
     """
     from recon.normals.estimate import complete_normals, estimate_normals, unsorted_neighbors
     from recon.normals.orient import check_outward, orient_normals
@@ -136,7 +139,7 @@ def prepare_normals(cloud, cfg: PipelineConfig, *, return_neighbors: bool = Fals
     points = cloud.points
     info: dict[str, Any] = {"k": ncfg.k}
     given = cloud.normals is not None and not ncfg.reestimate
-    neighbors = morton = None
+    neighbors = morton = components = None
     if given:
         normals, n_fixed, neighbors = complete_normals(points, cloud.normals, k=ncfg.k, return_neighbors=True)
         info.update(source="file", reestimated=int(n_fixed))
@@ -167,7 +170,8 @@ def prepare_normals(cloud, cfg: PipelineConfig, *, return_neighbors: bool = Fals
             info.update(cinfo)
             if cinfo["file_normals_flipped"]:
                 info["flips"] = cinfo["file_normals_flipped_points"]
-        return _normals_result(normals, info, neighbors, morton, return_neighbors, return_morton)
+        return _normals_result(normals, info, neighbors, morton, components, return_neighbors, return_morton,
+                               return_components)
     if mode == "viewpoint":
         if neighbors is None and morton is not None:
             neighbors = unsorted_neighbors(morton)
@@ -176,18 +180,24 @@ def prepare_normals(cloud, cfg: PipelineConfig, *, return_neighbors: bool = Fals
             neighbors=neighbors,
         )
     else:
-        normals, oinfo = orient_normals(points, normals, k=ncfg.k, neighbors=neighbors, morton=morton)
+        normals, oinfo, components = orient_normals(points, normals, k=ncfg.k, neighbors=neighbors, morton=morton,
+                                                    return_components=True)
+        if morton is None:
+            components = None  # in an order of the orientation's own, not one the caller has
     info.update(oinfo)
-    return _normals_result(normals, info, neighbors, morton, return_neighbors, return_morton)
+    return _normals_result(normals, info, neighbors, morton, components, return_neighbors, return_morton,
+                           return_components)
 
 
-def _normals_result(normals, info, neighbors, morton, return_neighbors, return_morton):
+def _normals_result(normals, info, neighbors, morton, components, return_neighbors, return_morton,
+                    return_components):
     """prepare_normals' tuple; the kNN in input order made from the Morton one when asked and not made yet."""
     if return_neighbors and neighbors is None and morton is not None:
         from recon.normals.estimate import unsorted_neighbors
 
         neighbors = unsorted_neighbors(morton)
-    return (normals, info) + ((neighbors,) if return_neighbors else ()) + ((morton,) if return_morton else ())
+    return ((normals, info) + ((neighbors,) if return_neighbors else ()) + ((morton,) if return_morton else ())
+            + ((components,) if return_components else ()))
 
 
 def default_memory_limit() -> float:
@@ -466,8 +476,8 @@ def _reconstruct(source, output, config, keep_grid: bool = True) -> ReconResult:
     check_scale(cloud.points, cloud.source or "points")
 
     with timer.stage("normals"):
-        normals, normals_info, neighbors, morton = prepare_normals(cloud, cfg, return_neighbors=True,
-                                                                   return_morton=True)
+        normals, normals_info, neighbors, morton, components = prepare_normals(
+            cloud, cfg, return_neighbors=True, return_morton=True, return_components=True)
 
     g = cfg.grid
     s = cfg.sdf
@@ -479,8 +489,8 @@ def _reconstruct(source, output, config, keep_grid: bool = True) -> ReconResult:
         raise InvalidInputError("grid.voxel_size cannot be used with grid.kind 'octree'; give grid.depth")
     # before sampling: its memory is then resident, not extra; in Morton order where the
     # estimation sorted the points (the union-find then stays in cache: 4M points 2.9 -> 0.5 s)
-    parts = cloud_parts(cloud.points, neighbors, morton=morton)
-    del morton
+    parts = cloud_parts(cloud.points, neighbors, morton=morton, components=components)
+    del morton, components
     knn = neighbors  # the attributes' Gaussian widths come from it, whatever the sampler takes
     if neighbors is not None and neighbors.shape[1] <= s.k:
         neighbors = None  # normals.k < sdf.k: too few for the spacing, which then searches its own
@@ -784,13 +794,15 @@ def _scale_notes(clean_info: dict[str, Any], cfg: PipelineConfig, points: np.nda
     return notes
 
 
-def cloud_parts(points: np.ndarray, neighbors=None, *, morton=None) -> tuple[np.ndarray, np.ndarray]:
+def cloud_parts(points: np.ndarray, neighbors=None, *, morton=None,
+                components=None) -> tuple[np.ndarray, np.ndarray]:
     """The cloud's separate parts: ``(sizes, spans)`` of the connected components of its kNN graph
     (``neighbors``, e.g. the normals' own; else an 8-NN search) that hold at least 1 % of the
     points and 20, in the order of their first point; spans are their bounding-box diagonals.
     ``morton``: the same graph as ``(order, sorted_neighbors)`` (``estimate_normals(...,
-    return_morton=True)``), walked in that order instead (the same parts, faster).  Fewer than 40
-    points: no parts."""
+    return_morton=True)``), walked in that order instead (the same parts, faster); ``components``,
+    that graph's ``(count, labels)`` in that order as the orientation's propagation found them
+    (``prepare_normals(return_components=True)``), not walked again.  Fewer than 40 points: no parts."""
     n = len(points)
     if n < 40:
         return np.zeros(0, np.int64), np.zeros(0)
@@ -799,7 +811,10 @@ def cloud_parts(points: np.ndarray, neighbors=None, *, morton=None) -> tuple[np.
 
     if morton is not None:
         order, sorted_nb = morton
-        n_parts, sorted_label = label_knn_components(np.ascontiguousarray(sorted_nb))
+        if components is not None:
+            n_parts, sorted_label = components
+        else:
+            n_parts, sorted_label = label_knn_components(np.ascontiguousarray(sorted_nb))
         label = renumber_by_first(sorted_label, np.asarray(order, dtype=np.int64), n_parts)
     else:
         nb = np.asarray(neighbors) if neighbors is not None else knn(points, min(8, n - 1))

@@ -257,6 +257,17 @@ def test_cloud_parts_are_the_weak_components_of_the_knn_graph(seed):
     for a, b in zip(by_input, by_morton):
         np.testing.assert_array_equal(a, b)
     assert len(by_input[0]) >= 2
+    # the propagation's own components (its walk's labels) stand in for the walk: the same labels
+    from recon._unionfind import label_knn_components
+    from recon.normals.orient import orient_normals
+
+    normals = estimate_normals(pts, k=16)
+    _, info, components = orient_normals(pts, normals, k=16, morton=morton, return_components=True)
+    count, label = label_knn_components(np.ascontiguousarray(morton[1]))
+    assert components[0] == count == info["components"] and count >= 2
+    np.testing.assert_array_equal(components[1], label)
+    for a, b in zip(by_input, cloud_parts(pts, None, morton=morton, components=components)):
+        np.testing.assert_array_equal(a, b)
 
 
 def test_vertex_to_mesh_distance_near_first_equals_the_whole_mesh():

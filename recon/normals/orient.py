@@ -63,7 +63,7 @@ def _conflicts(normals, nbr) -> int:
 
 
 def orient_normals(points, normals, *, k: int = 16, viewpoints=None, view_directions=None, neighbors=None,
-                   morton=None):
+                   morton=None, return_components: bool = False):
     """Orient normals consistently.
 
     Parameters
@@ -88,6 +88,12 @@ def orient_normals(points, normals, *, k: int = 16, viewpoints=None, view_direct
         What ``estimate_normals(points, k=k, return_morton=True)`` gives (without a ``frame``): the
         points' Morton order and their kNN in it.  The propagation works in that order; given, it
         is not sorted again (the same result).
+    return_components : bool, default: False
+        Also return the kNN graph's connected components as the propagation found them:
+        ``(count, labels)``, labels in the propagation's Morton order (``morton``'s when given),
+        numbered by each component's first point there (what
+        ``recon._unionfind.label_knn_components`` gives on the sorted kNN); None for the
+        viewpoint methods.
 
     Returns
     -------
@@ -148,7 +154,7 @@ def orient_normals(points, normals, *, k: int = 16, viewpoints=None, view_direct
             pending = pending[~reached]
         info["grazing_resigned"] = int(n_resigned)
         info.update(components=1, flips=int(flip.sum()), conflicting_edges=_conflicts(out, nbr))
-        return out, info
+        return (out, info, None) if return_components else (out, info)
 
     # Hoppe's minimum spanning tree over the kNN graph, worked in Morton order for locality
     if morton is not None:
@@ -166,9 +172,10 @@ def orient_normals(points, normals, *, k: int = 16, viewpoints=None, view_direct
             rank = np.empty(n, dtype=np.int32)
             rank[order] = np.arange(n, dtype=np.int32)
             nbr = rank[neighbors[order]]
-    out, minfo = orient_sorted(pts, nrm, nbr)
+    out, minfo, components = orient_on_graph(pts, nrm, *mst_graph(pts, nrm, nbr), return_components=True)
     info.update(minfo)
-    return put_rows(out, order), info
+    out = put_rows(out, order)
+    return (out, info, components) if return_components else (out, info)
 
 
 def orient_sorted(points, normals, nbr):
@@ -195,10 +202,11 @@ def mst_graph(points, normals, nbr):
     return indptr, indices, keys
 
 
-def orient_on_graph(points, normals, indptr, indices, keys):
+def orient_on_graph(points, normals, indptr, indices, keys, *, return_components: bool = False):
     """:func:`orient_sorted` on the graph :func:`mst_graph` built: the spanning forest, the walk,
     the outward test.  ``normals`` (float64, C order) are oriented in place and returned (no copy:
-    0.1 GiB less at 4M points)."""
+    0.1 GiB less at 4M points); with ``return_components`` also the graph's components, ``(count,
+    labels)`` numbered by first point (the walk's roots)."""
     n = len(points)
     out = normals
     if out.dtype != np.float64 or not out.flags.c_contiguous or not out.flags.writeable:
@@ -216,7 +224,7 @@ def orient_on_graph(points, normals, indptr, indices, keys):
     flips = int(np.count_nonzero(np.signbit(out[:, 0]) != before))
     info = dict(method="mst", components=int(ncomp), component_flips=int(comp_flip.sum()), flips=flips,
                 conflicting_edges=int(_kernels.count_conflicts_csr(out, indptr, indices)))
-    return out, info
+    return (out, info, (int(ncomp), label)) if return_components else (out, info)
 
 
 #: share of the kNN edges whose normals disagree above which given normals count as inconsistent
