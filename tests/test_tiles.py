@@ -345,3 +345,22 @@ def test_cli_batch_tiles_refused_before_work(xyz_torus, tmp_path, capsys, extra,
     err = capsys.readouterr().err.strip()
     assert rc == 3 and "\n" not in err and says in err, err
     assert not (tmp_path / "out").exists() or not any((tmp_path / "out").iterdir())
+
+
+def test_the_client_works_beside_the_tasks_only_with_a_core_to_spare(monkeypatch):
+    """The topology check runs beside the attribute tasks on a cluster, or when a LocalCluster's
+    workers leave this machine a core; else first (beside them it only takes their cores)."""
+    from recon.jobs.tiles import _Runner
+
+    monkeypatch.setattr(os, "cpu_count", lambda: 2)
+    r = _Runner("local", 2, 0, print)
+    assert not r.spare_cores  # in this process: nothing runs beside
+    r.client = object()
+    r.workers, r.threads = 2, 1
+    assert not r.spare_cores
+    r.workers = 1
+    assert r.spare_cores
+    r.threads = 2
+    assert not r.spare_cores
+    r.scheduler = "tcp://head:8786"
+    assert r.spare_cores

@@ -1329,6 +1329,18 @@ class _Runner:
         self.workers = 1
         self.threads = None
 
+    @property
+    def spare_cores(self) -> bool:
+        """Whether the tasks leave this process a core of its own, so that its work beside them
+        does not take theirs: on a cluster (the workers run on their hosts), on a LocalCluster only
+        when its workers' threads are fewer than this machine's cores (2 workers of 1 core on 2
+        cores: none; the topology check of 6.75M faces beside them took 11.2 s, not 6)."""
+        if self.client is None:
+            return False
+        if self.scheduler != "local":
+            return True
+        return self.workers * (self.threads or 1) < (os.cpu_count() or 1)
+
     @contextmanager
     def open(self):
         if self.scheduler is None:
@@ -1726,7 +1738,8 @@ def _run(path, out, cfg, spec, scheduler, jobs, threads, retries, say, root, key
         attributes_info: dict[str, Any] = {"computed": []}
         checked: dict[str, Any] = {}
 
-        def check_topology():  # the mesh's faces, not its attributes: run while the tiles compute those
+        def check_topology():  # the mesh's faces, not its attributes: beside the tiles computing those
+            # when they leave this process a core (runner.spare_cores), else before them
             t = time.perf_counter()
             with timer.stage("validate"):
                 checked["topology"] = None
@@ -1739,9 +1752,12 @@ def _run(path, out, cfg, spec, scheduler, jobs, threads, retries, say, root, key
 
         if (cfg.output.normals or cfg.output.quality or _carries_colors(field_tiles, cfg)) and mesh.n_vertices:
             t_check = []
+            if runner.client is not None and not runner.spare_cores:
+                check_topology()  # first: beside the tasks it would only take their cores
             with timer.stage("attributes"):
+                beside = None if "topology" in checked else (lambda: t_check.append(check_topology()))
                 mesh, attributes_info, peak = _tiled_attributes(runner, field_tiles, mesh, fills, cfg,
-                                                                on_start=lambda: t_check.append(check_topology()))
+                                                                on_start=beside)
                 worker_peak = max(worker_peak, peak)
             timer.timings["attributes"] = round(timer.timings["attributes"] - sum(t_check), 6)  # not twice
     if "topology" not in checked:
