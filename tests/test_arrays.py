@@ -118,8 +118,7 @@ def test_box_distances_are_numpys_norm_bit_for_bit():
         lo, hi = np.quantile(p, 0.02, axis=0), np.quantile(p, 0.98, axis=0)
         with np.errstate(over="ignore", invalid="ignore"):
             want = np.linalg.norm(np.maximum(lo - p, 0.0) + np.maximum(p - hi, 0.0), axis=1)
-        got = np.empty(len(p))
-        box_distances(p, lo, hi, got)
+        got = box_distances(p, lo, hi)
         assert np.array_equal(got.view(np.uint64), want.view(np.uint64))
         assert (got == 0).sum() > 20_000
     assert np.isinf(got).any()  # 1e300 * 40 overflows, as numpy's does

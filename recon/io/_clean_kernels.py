@@ -58,11 +58,18 @@ def first_of_equal_points(points) -> np.ndarray:
     return first_of_equal_rows(bits)
 
 
-@njit(cache=True, parallel=True)
-def box_distances(pts, lo, hi, out):
+def box_distances(points, lo, hi) -> np.ndarray:
     """Each point's distance to the box [lo, hi] (0 inside), as ``np.linalg.norm(np.maximum(lo -
-    pts, 0) + np.maximum(pts - hi, 0), axis=1)`` gives it, bit for bit (the squares summed in x, y,
-    z order), without its three (N, 3) temporaries."""
+    points, 0) + np.maximum(points - hi, 0), axis=1)`` gives it, bit for bit (the squares summed in
+    x, y, z order), without its three (N, 3) temporaries."""
+    pts = np.ascontiguousarray(points, dtype=np.float64)
+    out = np.empty(len(pts))
+    _box_distances(pts, np.asarray(lo, dtype=np.float64), np.asarray(hi, dtype=np.float64), out)
+    return out
+
+
+@njit(cache=True, parallel=True)
+def _box_distances(pts, lo, hi, out):
     for i in prange(pts.shape[0]):
         acc = 0.0
         for c in range(3):

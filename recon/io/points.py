@@ -599,9 +599,7 @@ def far_outliers(points: np.ndarray, factor: float = FAR_OUTLIER_FACTOR) -> tupl
     info["core_diagonal"] = diagonal
     from recon.io._clean_kernels import box_distances
 
-    dist = np.empty(n)
-    box_distances(np.ascontiguousarray(pts, dtype=np.float64), np.asarray(lo, dtype=np.float64),
-                  np.asarray(hi, dtype=np.float64), dist)
+    dist = box_distances(pts, lo, hi)
     info["farthest"] = float(dist.max())
     if diagonal == 0.0:  # the core is one point: anything elsewhere is far
         far = dist > 0.0

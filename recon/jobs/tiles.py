@@ -79,6 +79,7 @@ from recon import __version__
 from recon._arrays import lookup, rows_in_box
 from recon.config import PipelineConfig
 from recon.errors import InvalidInputError, NoSurfaceError, ReconError, ReconIOError
+from recon.io._clean_kernels import box_distances
 
 TILE_POINTS = 1_000_000
 """``tiles="auto"``: at most about this many points per tile (fewer, larger tiles pay the halo and
@@ -508,7 +509,7 @@ def _kept(stage: Stage, t: int, box=None) -> dict:
     for d in stage.iter_cloud(f"clean{t}"):
         keep = np.ones(len(d["idx"]), dtype=bool)
         if far and far["remove"] and len(keep):
-            dist = _far_distance(d["points"], np.asarray(far["lo"]), np.asarray(far["hi"]))
+            dist = box_distances(d["points"], np.asarray(far["lo"]), np.asarray(far["hi"]))
             keep &= ~(dist > far["threshold"]) if far["threshold"] > 0 else ~(dist > 0.0)
         if box is not None:
             keep &= rows_in_box(d["points"], box[0], box[1])
@@ -518,16 +519,6 @@ def _kept(stage: Stage, t: int, box=None) -> dict:
         rgb = {"colors": np.zeros((0, 3))} if stage.meta.get("colors") else {}
         return {"points": np.zeros((0, 3)), "idx": np.zeros(0, np.int64), **view, **rgb}
     return {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
-
-
-def _far_distance(pts, lo, hi):
-    """Distance to the core box, as :func:`recon.io.points.far_outliers` computes it."""
-    from recon.io._clean_kernels import box_distances
-
-    out = np.empty(len(pts))
-    box_distances(np.ascontiguousarray(pts, dtype=np.float64), np.asarray(lo, dtype=np.float64),
-                  np.asarray(hi, dtype=np.float64), out)
-    return out
 
 
 def task_far(stage: Stage, t: int) -> dict:
@@ -542,7 +533,7 @@ def task_far(stage: Stage, t: int) -> dict:
         return out
     out["lo_all"], out["hi_all"] = pts.min(axis=0), pts.max(axis=0)
     if far["check"]:
-        dist = _far_distance(pts, np.asarray(far["lo"]), np.asarray(far["hi"]))
+        dist = box_distances(pts, np.asarray(far["lo"]), np.asarray(far["hi"]))
         out["farthest"] = np.float64(dist.max())
         is_far = dist > far["threshold"] if far["threshold"] > 0 else dist > 0.0
         out["far_idx"] = d["idx"][is_far]

@@ -66,6 +66,59 @@ def face_geometry(v, f, valid, centroid, zero_area):
 _INSERTION_MAX = 32
 
 
+@njit(cache=True, inline="always")
+def _far_end(faces, h):
+    """The larger vertex of halfedge ``h``'s two ends."""
+    return max(faces[h // 3, h % 3], faces[h // 3, (h % 3 + 1) % 3])
+
+
+@njit(cache=True)
+def _buckets_by_low_end(faces, n_vertices, valid):
+    """The halfedges of ``valid`` faces bucketed by their smaller end, in increasing ``h`` within a
+    bucket (a counting sort): ``(start (V + 1,), order (H,))``, bucket ``v`` being
+    ``order[start[v]:start[v + 1]]``."""
+    start = np.zeros(n_vertices + 1, np.int64)
+    for f in range(faces.shape[0]):
+        if valid[f]:
+            for i in range(3):
+                start[min(faces[f, i], faces[f, (i + 1) % 3]) + 1] += 1
+    for v in range(n_vertices):
+        start[v + 1] += start[v]
+    order = np.empty(start[n_vertices], np.int64)
+    fill = start[:-1].copy()
+    for h in range(faces.shape[0] * 3):
+        if valid[h // 3]:
+            lo = min(faces[h // 3, h % 3], faces[h // 3, (h % 3 + 1) % 3])
+            order[fill[lo]] = h
+            fill[lo] += 1
+    return start, order
+
+
+@njit(cache=True)
+def _sort_buckets_by_far_end(faces, start, order):
+    """Each bucket of :func:`_buckets_by_low_end` sorted stably by the halfedges' larger end, in
+    place: by insertion, or merge sort past ``_INSERTION_MAX`` (a fan, or a hostile file)."""
+    for v in range(start.shape[0] - 1):
+        s0, s1 = start[v], start[v + 1]
+        if s1 - s0 > _INSERTION_MAX:
+            bucket = order[s0:s1].copy()
+            keys = np.empty(s1 - s0, np.int64)
+            for t in range(s1 - s0):
+                keys[t] = _far_end(faces, bucket[t])
+            srt = np.argsort(keys, kind="mergesort")  # stable
+            for t in range(s1 - s0):
+                order[s0 + t] = bucket[srt[t]]
+            continue
+        for t in range(s0 + 1, s1):
+            x = order[t]
+            hx = _far_end(faces, x)
+            u = t - 1
+            while u >= s0 and _far_end(faces, order[u]) > hx:
+                order[u + 1] = order[u]
+                u -= 1
+            order[u + 1] = x
+
+
 @njit(cache=True)
 def halfedges_by_edge(faces, n_vertices, valid):
     """The halfedges of ``valid`` faces sorted by undirected edge: ``(order, lo, hi)``.
@@ -79,42 +132,13 @@ def halfedges_by_edge(faces, n_vertices, valid):
     n_h = faces.shape[0] * 3
     lo = np.empty(n_h, np.int64)
     hi = np.empty(n_h, np.int64)
-    start = np.zeros(n_vertices + 1, np.int64)
-    for f in range(faces.shape[0]):
-        for i in range(3):
-            a = faces[f, i]
-            b = faces[f, (i + 1) % 3]
-            h = 3 * f + i
-            lo[h] = min(a, b)
-            hi[h] = max(a, b)
-            if valid[f]:
-                start[lo[h] + 1] += 1
-    for v in range(n_vertices):
-        start[v + 1] += start[v]
-    fill = start[:-1].copy()
-    order = np.empty(start[n_vertices], np.int64)
-    for h in range(n_h):  # increasing h within each bucket
-        if valid[h // 3]:
-            order[fill[lo[h]]] = h
-            fill[lo[h]] += 1
-    for v in range(n_vertices):
-        s0, s1 = start[v], start[v + 1]
-        if s1 - s0 > _INSERTION_MAX:
-            bucket = order[s0:s1].copy()
-            keys = np.empty(s1 - s0, np.int64)
-            for t in range(s1 - s0):
-                keys[t] = hi[bucket[t]]
-            srt = np.argsort(keys, kind="mergesort")  # stable
-            for t in range(s1 - s0):
-                order[s0 + t] = bucket[srt[t]]
-            continue
-        for t in range(s0 + 1, s1):
-            x = order[t]
-            u = t - 1
-            while u >= s0 and hi[order[u]] > hi[x]:
-                order[u + 1] = order[u]
-                u -= 1
-            order[u + 1] = x
+    for h in range(n_h):
+        a = faces[h // 3, h % 3]
+        b = faces[h // 3, (h % 3 + 1) % 3]
+        lo[h] = min(a, b)
+        hi[h] = max(a, b)
+    start, order = _buckets_by_low_end(faces, n_vertices, valid)
+    _sort_buckets_by_far_end(faces, start, order)
     return order, lo, hi
 
 
@@ -150,32 +174,6 @@ def edge_table(faces, n_vertices, valid):
     return edges, count, n_forward, he_edge, order
 
 
-@njit(cache=True, inline="always")
-def _far_end(faces, h):
-    """The larger vertex of halfedge ``h``'s two ends."""
-    return max(faces[h // 3, h % 3], faces[h // 3, (h % 3 + 1) % 3])
-
-
-@njit(cache=True)
-def _buckets_by_low_end(faces, n_vertices):
-    """Every halfedge bucketed by its smaller end, in increasing ``h`` within a bucket (a counting
-    sort): ``(start (V + 1,), order (3F,))``, bucket ``v`` being ``order[start[v]:start[v + 1]]``."""
-    n_h = faces.shape[0] * 3
-    start = np.zeros(n_vertices + 1, np.int64)
-    for f in range(faces.shape[0]):
-        for i in range(3):
-            start[min(faces[f, i], faces[f, (i + 1) % 3]) + 1] += 1
-    for v in range(n_vertices):
-        start[v + 1] += start[v]
-    order = np.empty(n_h, np.int64)
-    fill = start[:-1].copy()
-    for h in range(n_h):
-        lo = min(faces[h // 3, h % 3], faces[h // 3, (h % 3 + 1) % 3])
-        order[fill[lo]] = h
-        fill[lo] += 1
-    return start, order
-
-
 @njit(cache=True)
 def interior_pairs(faces, n_vertices):
     """Opposite halfedge pairs ``(h1, h2)`` over the edges used by exactly two faces, consistently.
@@ -187,29 +185,13 @@ def interior_pairs(faces, n_vertices):
     read from ``faces`` instead of held: 48 bytes a face (the order, the pairs), not 96.
     """
     n_h = faces.shape[0] * 3
-    start, order = _buckets_by_low_end(faces, n_vertices)
+    start, order = _buckets_by_low_end(faces, n_vertices, np.ones(faces.shape[0], np.bool_))
+    _sort_buckets_by_far_end(faces, start, order)
     h1 = np.empty(n_h // 2, np.int64)
     h2 = np.empty(n_h // 2, np.int64)
     m = 0
     for v in range(n_vertices):
         s0, s1 = start[v], start[v + 1]
-        if s1 - s0 > _INSERTION_MAX:  # stable by the far end
-            keys = np.empty(s1 - s0, np.int64)
-            for t in range(s1 - s0):
-                keys[t] = _far_end(faces, order[s0 + t])
-            srt = np.argsort(keys, kind="mergesort")
-            bucket = order[s0:s1].copy()
-            for t in range(s1 - s0):
-                order[s0 + t] = bucket[srt[t]]
-        else:
-            for t in range(s0 + 1, s1):
-                x = order[t]
-                hx = _far_end(faces, x)
-                u = t - 1
-                while u >= s0 and _far_end(faces, order[u]) > hx:
-                    order[u + 1] = order[u]
-                    u -= 1
-                order[u + 1] = x
         t = s0
         while t < s1:
             ht = _far_end(faces, order[t])
