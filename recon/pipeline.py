@@ -241,10 +241,6 @@ def _vertex_to_mesh_max(points: np.ndarray, point_keys: np.ndarray, mesh: Mesh, 
     ``lattice`` ``(origin, h)``, the grid both meshes come from (each triangle inside one of its
     cells), lets those be measured against the triangles near them first.
     """
-    from scipy.spatial import cKDTree
-
-    from recon.mesh.distance import local_distance
-
     points = np.asarray(points, dtype=np.float64)
     if len(points) == 0:
         return 0.0
@@ -263,56 +259,73 @@ def _vertex_to_mesh_max(points: np.ndarray, point_keys: np.ndarray, mesh: Mesh, 
     if not far.any():
         return near_max
     rest = points[far]
-    # First against the triangles in the cells around the points only (a few thousand points
-    # against a mesh of millions of faces): a triangle lies inside one cell, so one that is left
-    # out lies two or more cells away, at least a voxel from the point; a distance found within a
-    # voxel is therefore exact.  The others are measured against the whole mesh.
+    # First against the triangles in the cells around each point (a few hundred points against a
+    # mesh of millions of faces): a triangle lies inside one cell, so one that is left out lies two
+    # or more cells away, at least a voxel from the point; a distance found within a voxel is
+    # therefore exact.  The others (a real disagreement, not a clean run's) are measured against the
+    # whole mesh.
     d = np.full(len(rest), np.inf)
     guard = -1.0
     if lattice is not None:
         origin, h = lattice
         guard = h * (1 - 1e-3)  # a voxel, less what float32 positions may stray from their cell
-        sub = _faces_near(rest, mesh, origin, h)
-        if sub.n_faces:
-            sub_tree = cKDTree(sub.vertices)
-            d = local_distance(rest, sub, sub_tree.query(rest)[0], tree=sub_tree, longest_edge=longest_edge)
+        d = _distance_to_faces_near(rest, mesh, origin, h)
     again = ~(d <= guard)
     if again.any():
+        from scipy.spatial import cKDTree  # here only: a clean run never needs it (~0.4 s to import)
+
+        from recon.mesh.distance import local_distance
+
         tree = cKDTree(mv)
         d_vertex = tree.query(rest[again], workers=-1)[0]
         d[again] = local_distance(rest[again], mesh, d_vertex, tree=tree, longest_edge=longest_edge)
     return max(near_max, float(d.max()))
 
 
-def _faces_near(points: np.ndarray, mesh: Mesh, origin, h: float) -> Mesh:
-    """The faces of ``mesh`` whose first corner lies in a cell of the lattice (``origin``, ``h``)
-    within two cells (per axis) of a cell holding one of ``points``, with only the vertices they
-    use.  (A corner on a cell's face or edge is counted in the cell above: within one cell of the
-    face's own.)"""
+_NEAR_CHUNK = 4096  # points per round of _distance_to_faces_near: 512k keys
+
+
+def _distance_to_faces_near(points: np.ndarray, mesh: Mesh, origin, h: float) -> np.ndarray:
+    """Per point, the exact distance to the faces of ``mesh`` whose first corner lies in a cell of
+    the lattice (``origin``, ``h``) within two cells (per axis) of the point's own cell; inf where
+    there is none.  (A corner on a cell's face or edge is counted in the cell above: within one cell
+    of the face's own.)  Every such (point, face) pair is measured once, in numpy."""
     from recon.extract._check_kernels import first_corner_cells
+    from recon.mesh.distance import _point_triangle_distance
 
     o = np.asarray(origin, dtype=np.float64)
-    pc = np.floor((np.asarray(points, dtype=np.float64) - o) / h).astype(np.int64)
+    p = np.asarray(points, dtype=np.float64)
+    out = np.full(len(p), np.inf)
     v = np.ascontiguousarray(mesh.vertices, dtype=np.float64)
     f = np.ascontiguousarray(mesh.faces, dtype=np.int64)
+    if len(p) == 0 or len(f) == 0:
+        return out
+    pc = np.floor((p - o) / h).astype(np.int64)
     # the vertices' cells' bounds from their coordinates' (floor is monotonic): no per-vertex array
-    v_lo, v_hi = bounds(v) if len(v) else (np.zeros(3), np.zeros(3))
+    v_lo, v_hi = bounds(v)
     lo = np.minimum(pc.min(axis=0), np.floor((v_lo - o) / h).astype(np.int64)) - 3
     dims = np.maximum(pc.max(axis=0), np.floor((v_hi - o) / h).astype(np.int64)) - lo + 4
-
-    def key(c):
-        c = c - lo
-        return (c[:, 0] * dims[1] + c[:, 1]) * dims[2] + c[:, 2]
-
-    steps = np.arange(-2, 3)
-    offsets = np.stack(np.meshgrid(steps, steps, steps, indexing="ij"), axis=-1).reshape(-1, 3)
-    near = np.unique(np.concatenate([key(pc + d) for d in offsets]))
     first = np.empty(len(f), np.int64)
     first_corner_cells(v, f, o, float(h), lo, int(dims[1]), int(dims[2]), first)
-    pos = np.minimum(np.searchsorted(near, first), len(near) - 1)
-    kept = f[near[pos] == first]
-    used, inverse = np.unique(kept.reshape(-1), return_inverse=True)
-    return Mesh(v[used], inverse.reshape(-1, 3))
+    order = argsort_stable(first)
+    cells = first[order]
+    steps = np.arange(-2, 3)
+    offsets = np.stack(np.meshgrid(steps, steps, steps, indexing="ij"), axis=-1).reshape(-1, 3)
+    for s in range(0, len(p), _NEAR_CHUNK):  # (chunk, 125) keys and their pairs at a time
+        q = np.arange(s, min(s + _NEAR_CHUNK, len(p)), dtype=np.int64)
+        c = pc[q, None, :] + offsets[None, :, :] - lo  # inside the padded box
+        keys = ((c[..., 0] * dims[1] + c[..., 1]) * dims[2] + c[..., 2]).ravel()
+        start = np.searchsorted(cells, keys, side="left")
+        n_each = np.searchsorted(cells, keys, side="right") - start
+        total = int(n_each.sum())
+        if total == 0:
+            continue
+        pair_point = np.repeat(np.repeat(q, len(offsets)), n_each)
+        skip = np.repeat(start - (np.cumsum(n_each) - n_each), n_each)  # a run's first, less its offset
+        fp = f[order[np.arange(total, dtype=np.int64) + skip]]
+        dist = _point_triangle_distance(p[pair_point], v[fp[:, 0]], v[fp[:, 1]], v[fp[:, 2]])
+        np.minimum.at(out, pair_point, dist)
+    return out
 
 
 def compare_with_skimage(grid, mesh: Mesh) -> dict[str, Any]:

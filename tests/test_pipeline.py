@@ -299,6 +299,32 @@ def test_vertex_to_mesh_distance_near_first_equals_the_whole_mesh():
     assert whole > h  # the shifted case went through the fallback
 
 
+@pytest.mark.parametrize("chunk", [3, 4096])
+def test_distance_to_faces_near_is_exact_within_a_voxel(monkeypatch, chunk):
+    # the faces in the 5x5x5 cells around a point hold its nearest triangle when that lies within a
+    # voxel: there the distance is the exact one (brute force over every face); beyond, never less
+    from recon import marching_cubes, pipeline
+    from recon.mesh.distance import _point_triangle_distance
+
+    monkeypatch.setattr(pipeline, "_NEAR_CHUNK", chunk)
+    x = np.linspace(-1.2, 1.2, 25)
+    X, Y, Z = np.meshgrid(x, x, x, indexing="ij")
+    h, origin = float(x[1] - x[0]), np.array([-1.2, -1.2, -1.2])
+    mesh = marching_cubes((np.sqrt(X**2 + Y**2 + Z**2) - 0.8).astype(np.float32), 0.0, spacing=(h, h, h),
+                          origin=origin)
+    rng = np.random.default_rng(5)
+    d = rng.normal(size=(300, 3))
+    pts = 0.8 * d / np.linalg.norm(d, axis=1, keepdims=True) * rng.uniform(0.4, 1.6, (300, 1))
+    got = pipeline._distance_to_faces_near(pts, mesh, origin, h)
+    v, f = np.asarray(mesh.vertices), np.asarray(mesh.faces)
+    exact = np.array([_point_triangle_distance(np.broadcast_to(p, (len(f), 3)), v[f[:, 0]], v[f[:, 1]],
+                                               v[f[:, 2]]).min() for p in pts])
+    within = got <= h * (1 - 1e-3)
+    assert 50 < within.sum() < len(pts)  # both kinds of point
+    np.testing.assert_array_equal(got[within], exact[within])
+    assert np.all(got[~within] >= exact[~within])
+
+
 def test_an_array_as_source_is_refused_by_name():
     """A bare array is neither a file nor a cloud: one clear error, not a search for a file named by its repr."""
     from recon.errors import InvalidInputError

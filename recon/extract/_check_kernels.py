@@ -80,7 +80,7 @@ def _lattice_index(d, h, a, n_on, axis):
 
 @njit(cache=True, parallel=True)
 def first_corner_cells(v, f, origin, h, lo, d1, d2, out):
-    """``recon.pipeline._faces_near``'s key of the cell holding each face's first corner:
+    """``recon.pipeline._distance_to_faces_near``'s key of the cell holding each face's first corner:
     ``c = floor((v[f[:, 0]] - origin) / h) - lo``, ``(c0 * d1 + c1) * d2 + c2``."""
     for t in prange(f.shape[0]):
         p = f[t, 0]

@@ -291,14 +291,14 @@ def nearest_samples(vertices, weights: SampleWeights, *, count: bool = True
     """``(index, distance, count)``: each vertex's nearest sample, the distance to it, and (with
     ``count``) the samples within ``weights.rho`` of it.  Searched in the weights' cells (a vertex
     farther than the band from every sample: in a tree of the samples)."""
-    from scipy.spatial import cKDTree
-
     v = np.ascontiguousarray(vertices, dtype=np.float64)
     near, d2, n_near = _search_cells(v, weights, weights.rho if count else 0.0)
     far = near < 0
     index = weights.order[np.maximum(near, 0)]
     dist = np.sqrt(d2)
     if far.any():
+        from scipy.spatial import cKDTree  # here only: the trimmed mesh has no such vertex
+
         tree = weights.tree if weights.tree is not None else cKDTree(weights.points)
         dist[far], index[far] = tree.query(v[far], workers=-1)
     return index, dist, (n_near if count else None)
@@ -438,8 +438,6 @@ def support_distances(vertices, weights: SampleWeights, reach: float) -> np.ndar
     the band, else its exact distance from a tree of the samples.  The distances are those
     scipy's cKDTree gives, bit for bit (the same sum of squares, then the square root).
     """
-    from scipy.spatial import cKDTree
-
     v = np.ascontiguousarray(vertices, dtype=np.float64)
     near, d2, _ = _search_cells(v, weights, 0.0)
     dist = np.sqrt(d2)
@@ -448,6 +446,8 @@ def support_distances(vertices, weights: SampleWeights, reach: float) -> np.ndar
         if reach <= weights.band:
             dist[far] = np.inf
         else:
+            from scipy.spatial import cKDTree  # here only: ~0.4 s to import, and rarely needed
+
             tree = weights.tree if weights.tree is not None else cKDTree(weights.points)
             dist[far] = tree.query(v[far], workers=-1)[0]
     return dist

@@ -28,8 +28,6 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.sparse import coo_matrix
-from scipy.sparse.csgraph import connected_components
 
 from recon.errors import InvalidInputError
 from recon.mesh.mesh import Mesh
@@ -217,6 +215,9 @@ class HalfedgeMesh:
         n = self.n_halfedges
         if n == 0:
             return np.zeros(self.n_vertices, dtype=np.int64)
+        from scipy.sparse import coo_matrix  # lazily: scipy.sparse is ~0.3 s of a command's start
+        from scipy.sparse.csgraph import connected_components
+
         rot = self.he_prev ^ 1
         g = coo_matrix((np.ones(n, np.int8), (np.arange(n), rot)), shape=(n, n)).tocsr()
         k, lab = connected_components(g, directed=False)

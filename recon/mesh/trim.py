@@ -187,8 +187,6 @@ def trim_unsupported(mesh: Mesh, points: np.ndarray, radius: float, *,
         ``faces_removed`` (faces of the input removed or clipped), ``faces_clipped``,
         ``vertices_split``, ``radius``, ``fragments_removed``, ``fragment_faces_removed``.
     """
-    from scipy.spatial import cKDTree
-
     faces = np.asarray(mesh.faces, dtype=np.int64)
     info = {"faces_removed": 0, "faces_clipped": 0, "vertices_split": 0, "radius": float(radius),
             "fragments_removed": 0, "fragment_faces_removed": 0}
@@ -197,7 +195,11 @@ def trim_unsupported(mesh: Mesh, points: np.ndarray, radius: float, *,
     vertices = np.asarray(mesh.vertices, dtype=np.float64)
     n_v = len(vertices)
     if distances is None:
-        distances = (tree if tree is not None else cKDTree(points)).query(vertices, workers=-1)[0]
+        if tree is None:
+            from scipy.spatial import cKDTree  # here only: the pipeline passes the distances
+
+            tree = cKDTree(points)
+        distances = tree.query(vertices, workers=-1)[0]
     excess = np.asarray(distances, dtype=np.float64) - float(radius)  # > 0: unsupported
     out = excess > 0
     # Every decision of the cut is made on the faces with an unsupported corner (the candidates):

@@ -910,3 +910,39 @@ def grid_knn(points, keys, starts, slot_key, slot_val, level, lo, cell_size, mar
                         nbr[i, t] = bi[t]
                 if not pending:
                     break
+
+
+@njit(cache=True, parallel=True)
+def brute_knn_rows(points, rows, kk, nbr):
+    """For each point ``rows[r]``, its kk nearest points by a scan of all of them, written to
+    ``nbr[rows[r]]``: itself first, then nearest first, ties at equal distance to the lower index
+    (:func:`grid_knn`'s order).  For the few rows `grid_knn` leaves unsettled (isolated points):
+    ``len(rows) * N`` distances, so the caller keeps that product small."""
+    n = points.shape[0]
+    for r in prange(rows.shape[0]):
+        i = rows[r]
+        px = points[i, 0]
+        py = points[i, 1]
+        pz = points[i, 2]
+        bd = np.full(kk, np.inf)
+        bi = np.full(kk, -1, np.int64)
+        bd[0] = -1.0
+        bi[0] = i
+        worst = np.inf
+        for j in range(n):
+            dx = points[j, 0] - px
+            dy = points[j, 1] - py
+            dz = points[j, 2] - pz
+            d2 = dx * dx + dy * dy + dz * dz
+            if d2 >= worst or j == i:  # equal to the worst: a higher index, so it loses the tie
+                continue
+            t = kk - 1
+            while t > 1 and bd[t - 1] > d2:
+                bd[t] = bd[t - 1]
+                bi[t] = bi[t - 1]
+                t -= 1
+            bd[t] = d2
+            bi[t] = j
+            worst = bd[kk - 1]
+        for t in range(kk):
+            nbr[i, t] = bi[t]

@@ -14,7 +14,6 @@ from __future__ import annotations
 
 import numba
 import numpy as np
-from scipy.spatial import cKDTree
 
 from recon._arrays import argsort_stable, bounds, nonfinite_rows, put_rows, take_rows
 from recon.errors import InvalidInputError
@@ -23,6 +22,7 @@ from recon.normals import _kernels
 CHUNK = 1 << 20  # points per cKDTree query or remap: bounds the (chunk, k+1) int64/float64 scratch
 CELL_POINTS = 12.0  # aimed-at points per occupied cell of the kNN grid (measured best between 7 and 27)
 MAX_RING = 2  # the kNN grid searches at most the 5x5x5 cells around a point's cell before cKDTree
+BRUTE_PAIRS = 1 << 26  # the unsettled rows times the points below which they are scanned, not treed
 MAX_CELL_POINTS = 4096  # more points in one cell (coincident piles): cKDTree instead of the grid
 
 
@@ -93,7 +93,13 @@ def _knn_sorted(points: np.ndarray, codes: np.ndarray, scale: float, lo: np.ndar
             _kernels.grid_knn(points, keys, starts, slot_key, slot_val, level, lo, cell_size, 1e-9 * extent, kk,
                               MAX_RING, nbr, unsettled)
     rows = np.flatnonzero(unsettled)
-    if len(rows):
+    if len(rows) and len(rows) * n <= BRUTE_PAIRS:
+        # a few isolated points (88 of the bunny scans' 110k): a scan of all the points is faster
+        # than a tree, and a command need not import scipy.spatial (~0.3 s) for it
+        _kernels.brute_knn_rows(points, rows.astype(np.int64), kk, nbr)
+    elif len(rows):
+        from scipy.spatial import cKDTree  # lazily: its import is ~0.3 s of a command's start
+
         tree = cKDTree(points, balanced_tree=False)
         for s in range(0, len(rows), CHUNK):
             r = rows[s:s + CHUNK]
@@ -144,7 +150,8 @@ def knn(points: np.ndarray, k: int) -> np.ndarray:
     of the sorted points; each point's neighbours are searched in the 3x3x3 cells around its own
     (5x5x5 where its k-th distance reaches past the 3x3x3 block), nearest cells first, cells farther
     than the k-th found skipped.  The few points that even the larger block cannot settle (isolated
-    ones) are queried in scipy's cKDTree.  Ties go to the lower index in Morton order, so the result
+    ones) are found by a scan of all the points (or, when they are many, queried in scipy's
+    cKDTree).  Ties go to the lower index in Morton order, so the result
     does not depend on the number of threads.
     """
     pts = np.ascontiguousarray(points, dtype=np.float64)
@@ -266,6 +273,8 @@ def complete_normals(points, normals, *, k: int = 16, reestimate: bool = False, 
     nrm[good] /= length[good, None]
     if nbad:
         _check_not_degenerate(pts, "complete_normals")
+        from scipy.spatial import cKDTree
+
         tree = cKDTree(pts)
         where = np.flatnonzero(bad)
         _, idx = tree.query(pts[where], k=k + 1, workers=-1)

@@ -48,7 +48,6 @@ from dataclasses import dataclass, field
 
 import numba
 import numpy as np
-from scipy.spatial import cKDTree
 
 from recon._arrays import argsort_stable, bounds, nan_filled, neighbour_distances, nonfinite_rows, take_rows, unit_rows
 from recon.errors import InvalidInputError, ResourceLimitError
@@ -362,9 +361,13 @@ def estimate_spacing(points, k: int = 8, *, local: bool = False, neighbors=None)
         idx = check_neighbors(neighbors, len(pts), k + 1, at_least=True)
         kth = neighbour_distances(pts, idx, k)
     elif local:
+        from scipy.spatial import cKDTree  # lazily: the default path never builds a tree
+
         dist, idx = cKDTree(pts).query(pts, k=k + 1, workers=-1)
         kth = dist[:, k]
     else:  # the subset only
+        from scipy.spatial import cKDTree
+
         kth = cKDTree(pts).query(pts[pick] if pick is not None else pts, k=k + 1)[0][:, k]
         pick = None
     rk = float(np.median(kth[pick] if pick is not None else kth))

@@ -165,6 +165,42 @@ def test_knn_exact_against_ckdtree(make):
         _assert_exact_knn(p, knn(p, k), k)
 
 
+@pytest.mark.parametrize("pairs", [0, None], ids=["tree", "scan"])
+def test_knn_isolated_points_by_tree_or_scan(monkeypatch, pairs):
+    # the rows the 5x5x5 block cannot settle go to cKDTree (many) or to a scan of all the points
+    # (few): both exact; the scan's ties go to the lower index, as the grid's do
+    from recon.normals import _kernels, estimate
+
+    if pairs is not None:
+        monkeypatch.setattr(estimate, "BRUTE_PAIRS", pairs)
+    called, scan = [], _kernels.brute_knn_rows
+    monkeypatch.setattr(_kernels, "brute_knn_rows", lambda *a: called.append(1) or scan(*a))
+    rng = np.random.default_rng(24)
+    p = _clusters_and_outliers(rng)
+    p = np.concatenate([p, p[-50:]])  # isolated duplicates: ties
+    for k in (4, 16):
+        _assert_exact_knn(p, estimate.knn(p, k), k)
+    assert bool(called) == (pairs is None)
+
+
+def test_brute_knn_rows_orders_ties_by_index():
+    from recon.normals._kernels import brute_knn_rows
+
+    rng = np.random.default_rng(25)
+    p = np.round(rng.uniform(0, 6, (3000, 3)))  # an integer lattice: many equal distances
+    rows = rng.choice(len(p), 200, replace=False).astype(np.int64)
+    kk = 9
+    nbr = np.full((len(p), kk), -7, np.int32)
+    brute_knn_rows(p, rows, kk, nbr)
+    untouched = np.setdiff1d(np.arange(len(p)), rows)
+    assert np.all(nbr[untouched] == -7)
+    for i in rows:
+        d2 = ((p - p[i]) ** 2).sum(axis=1)
+        d2[i] = -1.0  # itself first
+        want = np.lexsort((np.arange(len(p)), d2))[:kk]  # by distance, then by index
+        np.testing.assert_array_equal(nbr[i], want)
+
+
 def test_knn_exact_on_real_bunny_scans(data_file):
     from recon.io.points import read_points
     from recon.normals.estimate import knn
