@@ -212,6 +212,10 @@ def compile_kernels(*, verbose: bool = False) -> float:
 
         cloud_parts(np.concatenate([points, points + 10.0]))  # two separate parts: their boxes
         say("cloud parts")
+        from recon.normals.estimate import knn
+
+        knn(np.concatenate([points, [[50.0, 50.0, 50.0]]]), 16)  # an isolated point: the scan for it
+        say("isolated points")
         viewed = PointCloud(points=points, normals=None, source="warmup",
                             viewpoints=np.tile([0.0, 0.0, 5.0], (len(points), 1)))
         reconstruct(viewed, None, config=base)

@@ -49,6 +49,10 @@ if ! .venv/bin/python -c "import recon, open3d, numba, skimage, pyvista, hypothe
 fi
 
 export PYVISTA_OFF_SCREEN=true
+# Byte-compile recon's own sources (the editable install leaves that to the first import, which
+# skips writing it where PYTHONDONTWRITEBYTECODE is set, as in many containers: ~0.15 s of every
+# command then goes to compiling ~50 modules again).
+.venv/bin/python -m compileall -q -j 0 recon cli >/dev/null
 # Compile numba's kernels once now (about 4 minutes on a 2-core machine, longer when it is busy) so that no run, test or batch worker waits for it;
 # a no-op when the cache already holds them for these sources.
 .venv/bin/python -c "import sys, recon.warmup as w; sys.exit(0 if w.is_warm() else 1)" \
