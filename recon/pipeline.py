@@ -305,16 +305,24 @@ def _distance_to_faces_near(points: np.ndarray, mesh: Mesh, origin, h: float) ->
     v_lo, v_hi = bounds(v)
     lo = np.minimum(pc.min(axis=0), np.floor((v_lo - o) / h).astype(np.int64)) - 3
     dims = np.maximum(pc.max(axis=0), np.floor((v_hi - o) / h).astype(np.int64)) - lo + 4
-    first = np.empty(len(f), np.int64)
-    first_corner_cells(v, f, o, float(h), lo, int(dims[1]), int(dims[2]), first)
-    order = argsort_stable(first)
-    cells = first[order]
     steps = np.arange(-2, 3)
     offsets = np.stack(np.meshgrid(steps, steps, steps, indexing="ij"), axis=-1).reshape(-1, 3)
+
+    def cell_keys(q):  # (len(q) * 125,) keys of the cells around points q, inside the padded box
+        c = pc[q, None, :] + offsets[None, :, :] - lo
+        return ((c[..., 0] * dims[1] + c[..., 1]) * dims[2] + c[..., 2]).ravel()
+
+    first = np.empty(len(f), np.int64)
+    first_corner_cells(v, f, o, float(h), lo, int(dims[1]), int(dims[2]), first)
+    # only the faces in some point's cells are sorted (a few thousand of millions)
+    near = np.unique(np.concatenate([cell_keys(np.arange(s, min(s + _NEAR_CHUNK, len(p))))
+                                     for s in range(0, len(p), _NEAR_CHUNK)]))
+    sel = np.flatnonzero(near[np.minimum(np.searchsorted(near, first), len(near) - 1)] == first)
+    order = sel[argsort_stable(first[sel])]
+    cells = first[order]
     for s in range(0, len(p), _NEAR_CHUNK):  # (chunk, 125) keys and their pairs at a time
         q = np.arange(s, min(s + _NEAR_CHUNK, len(p)), dtype=np.int64)
-        c = pc[q, None, :] + offsets[None, :, :] - lo  # inside the padded box
-        keys = ((c[..., 0] * dims[1] + c[..., 1]) * dims[2] + c[..., 2]).ravel()
+        keys = cell_keys(q)
         start = np.searchsorted(cells, keys, side="left")
         n_each = np.searchsorted(cells, keys, side="right") - start
         total = int(n_each.sum())
