@@ -220,6 +220,8 @@ def compile_kernels(*, verbose: bool = False) -> float:
                             viewpoints=np.tile([0.0, 0.0, 5.0], (len(points), 1)))
         reconstruct(viewed, None, config=base)
         say("viewpoint orientation")
+        reconstruct(viewed, None, config=base.replace(sdf={"close_holes": True}, source="warmup"))
+        say("hole closing along the lines of sight")
         given = PointCloud(points=points, normals=normals, source="warmup")
         reconstruct(given, None, config=base.replace(sdf={"close_holes": True}, source="warmup"))
         say("hole closing")

@@ -407,10 +407,18 @@ def _read_npy_stream(fh, path: str, where: str, available: int, limit: int, widt
             f"{header_len}-byte header, {available - header_len} there"
         )
     check_memory(path, 2 * nbytes + shape[0] * CLOUD_BYTES_PER_POINT, limit, f"{where}: a {shape} array")
-    data = fh.read(nbytes)
-    if len(data) != nbytes:
-        raise ReconIOError(f"{path}: {where}: truncated NPY: {nbytes} bytes declared, {len(data)} read")
-    arr = np.frombuffer(data, dtype)
+    # read into a writable array of our own (as every other reader gives): the kernels then run
+    # in the variants the warm-up compiled, not read-only ones compiled on a first .npy run
+    arr = np.empty(int(shape[0]) * int(shape[1]), dtype)
+    got = 0
+    view = memoryview(arr.view(np.uint8))
+    while got < nbytes:
+        n = fh.readinto(view[got:])
+        if not n:
+            break
+        got += n
+    if got != nbytes:
+        raise ReconIOError(f"{path}: {where}: truncated NPY: {nbytes} bytes declared, {got} read")
     return arr.reshape(shape[::-1]).T if fortran else arr.reshape(shape)
 
 
