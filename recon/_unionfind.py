@@ -33,16 +33,20 @@ def _numbered(parent, keep):
     """``(count, labels)`` of the forest ``parent``: kept nodes numbered by their tree, in order of
     each tree's first kept node; the others -1."""
     n = parent.shape[0]
-    rank = np.full(n, -1, np.int64)
+    # a tree's number is kept at its root's place in ``labels`` (no third array of n): a kept root
+    # gets its own tree's number there anyway; an unkept root's place is set back to -1 at the end
     labels = np.full(n, -1, np.int64)
     count = 0
     for x in range(n):
         if keep[x]:
             r = find_root(parent, x)
-            if rank[r] < 0:
-                rank[r] = count
+            if labels[r] < 0:
+                labels[r] = count
                 count += 1
-            labels[x] = rank[r]
+            labels[x] = labels[r]
+    for x in range(n):
+        if not keep[x]:
+            labels[x] = -1
     return count, labels
 
 

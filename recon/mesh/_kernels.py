@@ -119,27 +119,25 @@ def _sort_buckets_by_far_end(faces, start, order):
             order[u + 1] = x
 
 
+@njit(cache=True, inline="always")
+def _near_end(faces, h):
+    """The smaller vertex of halfedge ``h``'s two ends."""
+    return min(faces[h // 3, h % 3], faces[h // 3, (h % 3 + 1) % 3])
+
+
 @njit(cache=True)
 def halfedges_by_edge(faces, n_vertices, valid):
-    """The halfedges of ``valid`` faces sorted by undirected edge: ``(order, lo, hi)``.
+    """The halfedges of ``valid`` faces sorted by undirected edge: ``order`` (H,).
 
     Halfedge ``h = 3 f + i`` runs ``faces[f, i] -> faces[f, (i + 1) % 3]``; its edge is
-    ``(lo, hi) = (min, max)`` of its ends.  ``order`` (H,) lists the halfedges of valid faces in
-    increasing ``(lo, hi, h)``, the same as a stable sort by ``lo * n_vertices + hi``; ``lo`` and
-    ``hi`` (3F,) are every halfedge's ends.  Linear time: a counting sort by ``lo``, then each
-    vertex's bucket sorted stably by ``hi``.
+    ``(lo, hi) = (min, max)`` of its ends (:func:`_near_end`, :func:`_far_end`).  ``order`` lists
+    the halfedges of valid faces in increasing ``(lo, hi, h)``, the same as a stable sort by
+    ``lo * n_vertices + hi``.  Linear time: a counting sort by ``lo``, then each vertex's bucket
+    sorted stably by ``hi``.
     """
-    n_h = faces.shape[0] * 3
-    lo = np.empty(n_h, np.int64)
-    hi = np.empty(n_h, np.int64)
-    for h in range(n_h):
-        a = faces[h // 3, h % 3]
-        b = faces[h // 3, (h % 3 + 1) % 3]
-        lo[h] = min(a, b)
-        hi[h] = max(a, b)
     start, order = _buckets_by_low_end(faces, n_vertices, valid)
     _sort_buckets_by_far_end(faces, start, order)
-    return order, lo, hi
+    return order
 
 
 @njit(cache=True)
@@ -148,13 +146,14 @@ def edge_table(faces, n_vertices, valid):
 
     Returns ``(edges (E, 2), count (E,), n_forward (E,), he_edge (3F,), order (H,))`` as
     :class:`recon.mesh.topology.EdgeTable` describes them; ``he_edge`` is -1 on halfedges of faces
-    that are not valid.
+    that are not valid.  Each halfedge's ends are read from ``faces`` (no (3F,) arrays of them).
     """
-    order, lo, hi = halfedges_by_edge(faces, n_vertices, valid)
+    order = halfedges_by_edge(faces, n_vertices, valid)
     n = order.shape[0]
     n_edges = 0
     for t in range(n):
-        if t == 0 or lo[order[t]] != lo[order[t - 1]] or hi[order[t]] != hi[order[t - 1]]:
+        if t == 0 or _near_end(faces, order[t]) != _near_end(faces, order[t - 1]) \
+                or _far_end(faces, order[t]) != _far_end(faces, order[t - 1]):
             n_edges += 1
     edges = np.empty((n_edges, 2), np.int64)
     count = np.zeros(n_edges, np.int64)
@@ -163,10 +162,12 @@ def edge_table(faces, n_vertices, valid):
     g = -1
     for t in range(n):
         h = order[t]
-        if t == 0 or lo[h] != lo[order[t - 1]] or hi[h] != hi[order[t - 1]]:
+        lo = _near_end(faces, h)
+        hi = _far_end(faces, h)
+        if t == 0 or lo != edges[g, 0] or hi != edges[g, 1]:
             g += 1
-            edges[g, 0] = lo[h]
-            edges[g, 1] = hi[h]
+            edges[g, 0] = lo
+            edges[g, 1] = hi
         count[g] += 1
         if faces[h // 3, h % 3] < faces[h // 3, (h % 3 + 1) % 3]:
             n_forward[g] += 1
@@ -258,7 +259,7 @@ def faces_touching(faces, mark):
 
 
 @njit(cache=True)
-def adjacency_labels(faces, valid, order, he_edge, count, edges, flips):
+def adjacency_labels(faces, valid, order, he_edge, count, flips):
     """The three partitions :func:`recon.mesh.topology.check_mesh` reads off the sorted halfedges,
     from one walk over the pairs of consecutive halfedges of one edge (their faces are adjacent):
 
@@ -298,7 +299,7 @@ def adjacency_labels(faces, valid, order, he_edge, count, edges, flips):
                 _union(po, f1 + nf, f2 + nf)
         n1 = h1 - h1 % 3 + (h1 % 3 + 1) % 3
         n2 = h2 - h2 % 3 + (h2 % 3 + 1) % 3
-        lo = edges[e, 0]
+        lo = _near_end(faces, h1)
         a1 = h1 if s1 == lo else n1
         b1 = n1 if s1 == lo else h1
         a2 = h2 if s2 == lo else n2
@@ -350,3 +351,26 @@ def compact_faces(faces, n_vertices):
         for i in range(3):
             out[t, i] = remap[faces[t, i]]
     return used, out
+
+
+@njit(cache=True)
+def fan_vertices_and_components(faces, valid, corner_fan, face_comp, fan_vertex, fan_comp):
+    """Each fan's vertex and component from its corners (valid faces' only):
+    ``fan_vertex[corner_fan[c]] = faces.flat[c]``, ``fan_comp[corner_fan[c]] = face_comp[c // 3]``
+    (every corner of a fan has the same vertex and component, so the order of the writes does not
+    matter), without numpy's (3F,) index arrays."""
+    for f in range(faces.shape[0]):
+        if valid[f]:
+            for i in range(3):
+                fan = corner_fan[3 * f + i]
+                fan_vertex[fan] = faces[f, i]
+                fan_comp[fan] = face_comp[f]
+
+
+@njit(cache=True)
+def any_face_of_edges(order, he_edge, edge_face):
+    """``edge_face[he_edge[order]] = order // 3`` as numpy assigns it (in order: the last of each
+    edge's halfedges in ``order`` wins), without its two (3F,) temporaries."""
+    for t in range(order.shape[0]):
+        h = order[t]
+        edge_face[he_edge[h]] = h // 3

@@ -51,7 +51,8 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from recon._unionfind import label_components
-from recon.mesh._kernels import adjacency_labels, edge_table, face_geometry
+from recon.mesh._kernels import (adjacency_labels, any_face_of_edges, edge_table, face_geometry,
+                                 fan_vertices_and_components)
 from recon.errors import InvalidInputError
 from recon.mesh.mesh import Mesh
 
@@ -321,21 +322,24 @@ def check_mesh(mesh: Mesh, *, self_intersections: bool = False) -> TopologyRepor
     degenerate = np.flatnonzero(collapsed | zero_area)
 
     et = build_edge_table(faces, nv, valid)
-    count, nfwd = et.count, et.n_forward
+    edges, count, he_edge, o = et.edges, et.count, et.he_edge, et.order
     boundary = count == 1
     nonmanifold = count > 2
-    inconsistent = (nfwd > 1) | (count - nfwd > 1)
+    inconsistent = (et.n_forward > 1) | (count - et.n_forward > 1)
+    del et  # each array goes when done with: the walk below is the peak (~120 bytes a face)
+    # what the report keeps of the edges, so that they go before the walk
+    n_edges = int(edges.shape[0])
+    bedges = edges[boundary]
+    nonmanifold_edges, nonmanifold_counts = edges[nonmanifold], count[nonmanifold]
+    inconsistent_edges = edges[inconsistent]
+    del edges
 
     # consecutive halfedges of one edge in sorted order: their faces are adjacent.  One walk over
     # them labels the components (faces through shared edges), the orientability (a face and its
     # flipped copy as two nodes: orientable iff no face ends up with its own flip) and the fans
     # (corners linked across each shared edge, on both of its endpoints)
-    o = et.order
-    src, _dst = halfedge_endpoints(faces)
-    del _dst
     flips = bool(inconsistent[count == 2].any())  # else each component is oriented as it stands
-    n_comp, face_comp, olab, n_fans, fan_of_corner = adjacency_labels(faces, valid, o, et.he_edge, count, et.edges,
-                                                                       flips)
+    n_comp, face_comp, olab, n_fans, fan_of_corner = adjacency_labels(faces, valid, o, he_edge, count, flips)
     n_comp, n_fans = int(n_comp), int(n_fans)
     comp_orientable = np.ones(n_comp, dtype=bool)
     if nf and flips:
@@ -343,21 +347,16 @@ def check_mesh(mesh: Mesh, *, self_intersections: bool = False) -> TopologyRepor
         comp_orientable[face_comp[bad_face]] = False
     del olab
     orientable = None if nonmanifold.any() else bool(comp_orientable.all())
-    valid_corner = np.repeat(valid, 3)
     fan_vertex = np.zeros(n_fans, dtype=np.int64)
     fan_comp = np.zeros(n_fans, dtype=np.int64)
-    vc = np.flatnonzero(valid_corner)
-    del valid_corner
-    fan_vertex[fan_of_corner[vc]] = src[vc]
-    fan_comp[fan_of_corner[vc]] = face_comp[vc // 3]
-    del vc, fan_of_corner
+    fan_vertices_and_components(faces, valid, fan_of_corner, face_comp, fan_vertex, fan_comp)
+    del fan_of_corner
     fans_per_vertex = np.bincount(fan_vertex, minlength=nv)
     on_nm_edge = np.zeros(nv, dtype=bool)
-    on_nm_edge[et.edges[nonmanifold].ravel()] = True
+    on_nm_edge[nonmanifold_edges.ravel()] = True
     nm_vertices = np.flatnonzero((fans_per_vertex > 1) & ~on_nm_edge)
 
     # boundary loops: connected sets of boundary edges
-    bedges = et.edges[boundary]
     _, vlab = _components(nv, bedges[:, 0], bedges[:, 1])
     if bedges.shape[0]:
         loop_of_edge = vlab[bedges[:, 0]]
@@ -368,11 +367,9 @@ def check_mesh(mesh: Mesh, *, self_intersections: bool = False) -> TopologyRepor
     del vlab
 
     # per component: V (fans), E, F, closedness
-    edge_face = np.zeros(et.edges.shape[0], dtype=np.int64)
-    edge_face[et.he_edge[o]] = o // 3  # any face of each edge
-    del o, src
-    edges = et.edges
-    del et  # the halfedge arrays (~50 bytes a face)
+    edge_face = np.zeros(n_edges, dtype=np.int64)
+    any_face_of_edges(o, he_edge, edge_face)
+    del o, he_edge
     edge_comp = face_comp[edge_face] if nf else np.zeros(0, np.int64)
     del edge_face
     comp_f = np.bincount(face_comp[valid], minlength=n_comp)
@@ -391,21 +388,33 @@ def check_mesh(mesh: Mesh, *, self_intersections: bool = False) -> TopologyRepor
 
     referenced = np.zeros(nv, dtype=bool)
     referenced[faces.ravel()] = True
-    euler = int(ref_valid.sum()) - int(edges.shape[0]) + int(valid.sum())
+    euler = int(ref_valid.sum()) - n_edges + int(valid.sum())
+    del count, edge_comp, boundary, nonmanifold, inconsistent, fan_vertex, fan_comp, nm_vmask  # before the
+    # duplicate search's own arrays
 
     # duplicated faces: same vertex set as an earlier face
     vf = np.flatnonzero(valid)
     sf = np.sort(faces[vf], axis=1)
-    if nv < 2**21:  # one 63-bit key per face: one argsort instead of a three-key lexsort
-        ordf = np.argsort((sf[:, 0] << 42) | (sf[:, 1] << 21) | sf[:, 2], kind="stable")
+    if nv < 2**21:  # one 63-bit key per face (the sorted triple's, one to one): one argsort, no lexsort
+        key = (sf[:, 0] << 42) | (sf[:, 1] << 21) | sf[:, 2]
+        del sf
+        ordf = np.argsort(key, kind="stable")
+        ks = key[ordf]
+        del key
+        dup_sorted = np.zeros(len(ks), dtype=bool)
+        dup_sorted[1:] = ks[1:] == ks[:-1]
+        del ks
     else:
         ordf = np.lexsort((sf[:, 2], sf[:, 1], sf[:, 0]))
-    ss = sf[ordf]
-    dup_sorted = np.zeros(ss.shape[0], dtype=bool)
-    if ss.shape[0] > 1:
-        dup_sorted[1:] = (ss[1:] == ss[:-1]).all(axis=1)
-    # within each group of equal faces keep the smallest index as the original (lexsort is stable)
+        ss = sf[ordf]
+        del sf
+        dup_sorted = np.zeros(ss.shape[0], dtype=bool)
+        if ss.shape[0] > 1:
+            dup_sorted[1:] = (ss[1:] == ss[:-1]).all(axis=1)
+        del ss
+    # within each group of equal faces keep the smallest index as the original (the sort is stable)
     duplicated = np.sort(vf[ordf[dup_sorted]])
+    del vf, ordf, dup_sorted
 
     if nf and valid.any():
         ext = float(np.ptp(verts[ref_valid], axis=0).max())
@@ -416,13 +425,13 @@ def check_mesh(mesh: Mesh, *, self_intersections: bool = False) -> TopologyRepor
     report = TopologyReport(
         n_vertices=nv,
         n_faces=nf,
-        n_edges=int(edges.shape[0]),
+        n_edges=n_edges,
         boundary_edges=bedges,
         boundary_loop_lengths=loop_lengths,
-        nonmanifold_edges=edges[nonmanifold],
-        nonmanifold_edge_face_counts=count[nonmanifold],
+        nonmanifold_edges=nonmanifold_edges,
+        nonmanifold_edge_face_counts=nonmanifold_counts,
         nonmanifold_vertices=nm_vertices,
-        inconsistent_edges=edges[inconsistent],
+        inconsistent_edges=inconsistent_edges,
         degenerate_faces=degenerate,
         collapsed_faces=np.flatnonzero(collapsed),
         duplicated_faces=duplicated,
