@@ -51,6 +51,27 @@ def _numbered(parent, keep):
 
 
 @njit(cache=True)
+def numbered_in_place(parent):
+    """``(count, labels)`` of :func:`_numbered` with every node kept, the labels written over
+    ``parent`` itself (no second array of n).  Valid for forests built by :func:`_union`, whose
+    roots are the smallest node of their tree: after every node points straight at its root, a
+    walk in node order meets each root before the rest of its tree, numbers it in its own place,
+    and gives each later node the number found at its root's place."""
+    n = parent.shape[0]
+    for x in range(n):
+        parent[x] = find_root(parent, x)
+    count = 0
+    for x in range(n):
+        r = parent[x]
+        if r == x:  # a root (the first node of its tree): its number goes in its own place
+            parent[x] = count
+            count += 1
+        else:  # r < x has been numbered already
+            parent[x] = parent[r]
+    return count, parent
+
+
+@njit(cache=True)
 def label_components(n, i, j, keep):
     """Connected components of the graph on ``n`` nodes with edges ``(i[e], j[e])``.
 

@@ -7,7 +7,7 @@ import math
 import numpy as np
 from numba import njit
 
-from recon._unionfind import _numbered, _union
+from recon._unionfind import _numbered, _union, numbered_in_place
 
 
 @njit(cache=True, inline="always")
@@ -229,7 +229,7 @@ def label_face_pieces(faces, n_vertices):
     for t in range(faces.shape[0]):
         _union(parent, faces[t, 0], faces[t, 1])
         _union(parent, faces[t, 1], faces[t, 2])
-    return _numbered(parent, np.ones(n_vertices, np.bool_))
+    return numbered_in_place(parent)
 
 
 @njit(cache=True)
@@ -246,7 +246,7 @@ def label_corner_fans(h1, h2, n_faces):
         ny = y - y % 3 + (y % 3 + 1) % 3
         _union(parent, x, ny)
         _union(parent, nx, y)
-    return _numbered(parent, np.ones(n_c, np.bool_))
+    return numbered_in_place(parent)
 
 
 @njit(cache=True)
@@ -307,7 +307,7 @@ def adjacency_labels(faces, valid, order, he_edge, count, flips):
         _union(pc, a1, a2)
         _union(pc, b1, b2)
     n_comp, face_comp = _numbered(pf, valid)
-    _, flip_labels = _numbered(po, np.ones(po.shape[0], np.bool_))
+    _, flip_labels = numbered_in_place(po)
     keep_c = np.empty(3 * nf, np.bool_)
     for c in range(3 * nf):
         keep_c[c] = valid[c // 3]

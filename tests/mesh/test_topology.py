@@ -306,3 +306,24 @@ def test_components_numbered_by_first_kept_node_when_the_root_is_not_kept():
     count, labels = label_components(8, i, j, keep)
     assert count == 4
     np.testing.assert_array_equal(labels, [-1, 0, 0, 1, -1, -1, 2, 3])
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_numbering_in_place_equals_the_numbering_with_every_node_kept(seed):
+    from numba import njit
+
+    from recon._unionfind import _numbered, _union, numbered_in_place
+
+    @njit
+    def unions(parent, pairs):
+        for e in range(pairs.shape[0]):
+            _union(parent, pairs[e, 0], pairs[e, 1])
+
+    rng = np.random.default_rng(seed)
+    n = 3000
+    parent = np.arange(n)
+    unions(parent, rng.integers(0, n, (1000 * (seed + 1), 2)))  # few to many trees
+    want = _numbered(parent.copy(), np.ones(n, np.bool_))
+    got = numbered_in_place(parent)
+    assert got[0] == want[0] > 1
+    np.testing.assert_array_equal(got[1], want[1])
