@@ -15,6 +15,7 @@ from __future__ import annotations
 import math
 import os
 import resource
+import sys
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -55,6 +56,7 @@ class _Timer:
                 self_inner.t = time.perf_counter()
 
             def __exit__(self_inner, *exc):
+                release_free_memory()  # what the stage freed, back to the system before the next one
                 timer.timings[name] = round(timer.timings.get(name, 0.0) + time.perf_counter() - self_inner.t, 6)
                 return False
 
@@ -62,6 +64,32 @@ class _Timer:
 
     def total(self) -> float:
         return round(time.perf_counter() - self._t0, 6)
+
+
+_LIBC = None
+
+
+def release_free_memory() -> None:
+    """Hand the heap's free pages back to the system (glibc's ``malloc_trim``; elsewhere nothing).
+
+    glibc keeps what a stage frees in its arenas, so the next stage's resident memory starts from
+    the last one's peak; trimmed between stages, a 2M-point tiled run's client peaked 90 MB lower
+    in its trim and 110 MB lower in its write (``benchmarks/README.md``).  The arrays are the same.
+    """
+    global _LIBC
+    if _LIBC is None:
+        _LIBC = False
+        if sys.platform.startswith("linux"):
+            try:
+                import ctypes
+
+                libc = ctypes.CDLL("libc.so.6")
+                libc.malloc_trim.argtypes = [ctypes.c_size_t]
+                _LIBC = libc
+            except (OSError, AttributeError):
+                pass
+    if _LIBC:
+        _LIBC.malloc_trim(0)
 
 
 def peak_memory_mb() -> float:

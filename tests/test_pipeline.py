@@ -93,6 +93,10 @@ def test_without_the_grid_the_same_mesh_and_report():
     for name, values in kept.mesh.vertex_attributes.items():
         np.testing.assert_array_equal(values, dropped.mesh.vertex_attributes[name])
     strip = ("timings", "peak_memory_mb")
+    # the predicted memory starts from the process's resident size when the grid is made: the
+    # process's history, not the run's (README: resident size plus the model), like its peak
+    for r in (kept, dropped):
+        r.report["grid"].pop("predicted_memory_mb")
     assert ({k: v for k, v in kept.report.items() if k not in strip}
             == {k: v for k, v in dropped.report.items() if k not in strip})
     assert dropped.report["grid"]["shape"] == list(kept.grid.values.shape)
