@@ -1544,7 +1544,8 @@ def reconstruct_tiled(source, output, *, config: PipelineConfig | None = None, t
 
 def _run(path, out, cfg, spec, scheduler, jobs, threads, retries, say, root, key, t0):
     from recon.io.points import FAR_OUTLIER_TRIM, _FAR_OUTLIER_MIN_POINTS
-    from recon.pipeline import ReconResult, _Timer, _write_outputs, _written_precision, peak_memory_mb
+    from recon.pipeline import (ReconResult, _Timer, _write_outputs, _written_precision, peak_memory_mb,
+                                 release_free_memory)
     from recon.sdf.grid import check_scale, fit_band, _SPACING_SUBSET
 
     timer = _Timer()
@@ -1709,6 +1710,7 @@ def _run(path, out, cfg, spec, scheduler, jobs, threads, retries, say, root, key
         worker_peak = max([worker_peak] + [float(e.get("peak_mb", 0.0)) for e in ex])
         validation = _tiled_validation(ex, mesh, float(h), cfg)
         del ex  # the pieces are in the stitched mesh now
+        release_free_memory()  # theirs, before the trim's
         sign["sign_resolved"] -= sign["fill_dropped"]
         if mesh.n_faces == 0:
             raise NoSurfaceError("no surface was extracted: the signed distance never crosses zero")
