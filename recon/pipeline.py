@@ -343,13 +343,13 @@ def _distance_to_faces_near(points: np.ndarray, mesh: Mesh, origin, h: float) ->
     first = np.empty(len(f), np.int64)
     first_corner_cells(v, f, o, float(h), lo, int(dims[1]), int(dims[2]), first)
     # only the faces in some point's cells are sorted (a few thousand of millions)
-    near = np.unique(np.concatenate([cell_keys(np.arange(s, min(s + _NEAR_CHUNK, len(p))))
-                                     for s in range(0, len(p), _NEAR_CHUNK)]))
+    chunks = [np.arange(s, min(s + _NEAR_CHUNK, len(p)), dtype=np.int64)
+              for s in range(0, len(p), _NEAR_CHUNK)]
+    near = np.unique(np.concatenate([cell_keys(q) for q in chunks]))
     sel = np.flatnonzero(near[np.minimum(np.searchsorted(near, first), len(near) - 1)] == first)
     order = sel[argsort_stable(first[sel])]
     cells = first[order]
-    for s in range(0, len(p), _NEAR_CHUNK):  # (chunk, 125) keys and their pairs at a time
-        q = np.arange(s, min(s + _NEAR_CHUNK, len(p)), dtype=np.int64)
+    for q in chunks:  # (chunk, 125) keys and their pairs at a time
         keys = cell_keys(q)
         start = np.searchsorted(cells, keys, side="left")
         n_each = np.searchsorted(cells, keys, side="right") - start

@@ -67,6 +67,12 @@ _INSERTION_MAX = 32
 
 
 @njit(cache=True, inline="always")
+def _near_end(faces, h):
+    """The smaller vertex of halfedge ``h``'s two ends."""
+    return min(faces[h // 3, h % 3], faces[h // 3, (h % 3 + 1) % 3])
+
+
+@njit(cache=True, inline="always")
 def _far_end(faces, h):
     """The larger vertex of halfedge ``h``'s two ends."""
     return max(faces[h // 3, h % 3], faces[h // 3, (h % 3 + 1) % 3])
@@ -81,14 +87,14 @@ def _buckets_by_low_end(faces, n_vertices, valid):
     for f in range(faces.shape[0]):
         if valid[f]:
             for i in range(3):
-                start[min(faces[f, i], faces[f, (i + 1) % 3]) + 1] += 1
+                start[_near_end(faces, 3 * f + i) + 1] += 1
     for v in range(n_vertices):
         start[v + 1] += start[v]
     order = np.empty(start[n_vertices], np.int64)
     fill = start[:-1].copy()
     for h in range(faces.shape[0] * 3):
         if valid[h // 3]:
-            lo = min(faces[h // 3, h % 3], faces[h // 3, (h % 3 + 1) % 3])
+            lo = _near_end(faces, h)
             order[fill[lo]] = h
             fill[lo] += 1
     return start, order
@@ -117,12 +123,6 @@ def _sort_buckets_by_far_end(faces, start, order):
                 order[u + 1] = order[u]
                 u -= 1
             order[u + 1] = x
-
-
-@njit(cache=True, inline="always")
-def _near_end(faces, h):
-    """The smaller vertex of halfedge ``h``'s two ends."""
-    return min(faces[h // 3, h % 3], faces[h // 3, (h % 3 + 1) % 3])
 
 
 @njit(cache=True)
