@@ -147,3 +147,46 @@ def component_boxes(points, labels, slot, n_slots):
             if v > hi[s, d]:
                 hi[s, d] = v
     return lo, hi
+
+
+@njit(cache=True)
+def _root_parity(parent, parity, x):
+    """Root of ``x`` in a union-find with parities (``parity[v]``: v's parity relative to
+    ``parent[v]``) and x's parity relative to that root; the path is pointed at the root."""
+    r = x
+    p = np.int8(0)
+    while parent[r] != r:
+        p ^= parity[r]
+        r = parent[r]
+    acc = p
+    u = x
+    while u != r:
+        nxt = parent[u]
+        pu = parity[u]
+        parent[u] = r
+        parity[u] = acc
+        acc ^= pu
+        u = nxt
+    return r, p
+
+
+@njit(cache=True)
+def kruskal_parities(order, a, b, rel, parent, parity):
+    """Kruskal's forest over the edges ``a[e] - b[e]`` taken in ``order`` (the strict order of the
+    forest), keeping each node's parity relative to its tree's root, where an edge in the forest
+    says ``parity(b) = parity(a) ^ rel[e]``.  ``parent`` (every node its own root) and ``parity``
+    (zeros) are updated in place; then every node points straight at its root (``parent``) with its
+    parity relative to it (``parity``).  The parities are those of any walk of the forest from the
+    roots, flipped per tree when the walk starts from another node.  Returns the forest's edges."""
+    joined = 0
+    for q in range(order.shape[0]):
+        e = order[q]
+        ra, pa = _root_parity(parent, parity, a[e])
+        rb, pb = _root_parity(parent, parity, b[e])
+        if ra != rb:
+            parent[rb] = ra
+            parity[rb] = pa ^ pb ^ rel[e]
+            joined += 1
+    for v in range(parent.shape[0]):
+        _root_parity(parent, parity, v)
+    return joined

@@ -70,6 +70,32 @@ def test_tiled_equals_untiled_without_viewpoints(xyz_torus, untiled, tiles):
         assert res.report["grid"][key] == untiled["mst"].report["grid"][key], key
     assert res.report["topology"] == untiled["mst"].report["topology"]
     assert res.report["mesh"]["attributes"] == untiled["mst"].report["mesh"]["attributes"]
+    assert res.report["normals"] == untiled["mst"].report["normals"]
+
+
+def test_tiled_propagation_over_parts_and_flips_equals_untiled(tmp_path):
+    """The propagation's forest found from the tiles' candidates: a cloud of three parts (a torus,
+    a sphere, a blob of 40 points), two of them flipped whole by the outward test, and a plate on
+    a regular lattice (its edges' weights tie): the same signs as the untiled walk, so the same
+    mesh and the same report of the orientation (components, flips, conflicting edges)."""
+    rng = np.random.default_rng(1)
+    torus, _ = sample_surface(Torus(1.0, 0.4), 5000, seed=3)
+    ball, _ = sample_surface(Sphere(0.5), 2000, seed=4)
+    blob = rng.normal(scale=0.05, size=(40, 3)) + [0, 3.2, 0.5]
+    cloud = np.concatenate([torus, ball + [2.6, 0.3, 0.2], blob])
+    cloud = cloud + rng.normal(scale=0.01, size=cloud.shape)
+    g = np.stack(np.meshgrid(np.arange(30) * 0.05, np.arange(30) * 0.05, indexing="ij"), -1).reshape(-1, 2)
+    cloud = np.concatenate([cloud, np.column_stack([g[:, 0] - 1.0, g[:, 1] - 3.0, np.full(len(g), -0.3)])])
+    path = tmp_path / "parts.xyz"
+    np.savetxt(path, cloud, fmt="%.17g")
+    base = reconstruct(path, None, config=CFG)
+    info = base.report["normals"]
+    assert info["method"] == "mst" and info["components"] == 4 and info["component_flips"] >= 2, info
+    assert info["conflicting_edges"] > 0, info
+    for tiles in ("2x2x1", "3x2x2"):
+        res = reconstruct_tiled(path, None, config=CFG, tiles=tiles, scheduler=None)
+        _same_mesh(base.mesh, res.mesh)
+        assert res.report["normals"] == info
 
 
 @pytest.mark.parametrize("tiles", ["2x1x1", "2x2x2"])
@@ -192,7 +218,7 @@ def test_tiled_carries_colours_as_the_untiled_run(tmp_path, fmt):
 @pytest.mark.parametrize("room, says", [(1e5, "propagation"), (None, "stitching the mesh")])
 def test_tiled_client_short_of_memory_refused_with_the_figures(xyz_torus, tmp_path, monkeypatch, room, says):
     """The client's two big steps are refused before they start when the memory they need (the
-    propagation's ~240 B a point, the stitched mesh's ~360 B a face) is not there: one line naming
+    propagation's ~64 B a point, the stitched mesh's ~360 B a face) is not there: one line naming
     the file, nothing written, instead of an out-of-memory kill."""
     from recon.errors import ResourceLimitError
     import recon.jobs.tiles as tiles_mod

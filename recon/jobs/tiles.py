@@ -19,9 +19,12 @@ every tile works on the *global* lattice and every figure a value depends on is 
    cleaned cloud); the median of those is the global spacing, hence the grid (``fit_band`` on the
    global bounds) and the band.  Each tile stores its points' exact rows (unoriented normal, kNN
    by input index), which the field tasks read instead of searching again.  Without viewpoints
-   Hoppe's propagation is a global decision, made on the whole graph in this process
-   (:class:`_Propagation`): it reads each tile's rows from the staging folder as the tile's task
-   returns, straight into the Morton order it works in.
+   Hoppe's propagation is a global decision, made without the whole graph in any one process
+   (:func:`_propagate`): each tile weighs its points' kNN edges and keeps the candidates for the
+   whole graph's spanning forest (its inner edges' forest, and its edges to other tiles); this
+   process joins them by Kruskal's algorithm in the forest's strict order, with each point's sign
+   relative to its tree's root; then each tile reports its trees' first and extreme points, and
+   this process makes each tree's outward test.  The signs are the untiled walk's, bit for bit.
 4. *Field* (a task per tile): the tile owns a half-open range of cells (and of grid points);
    it evaluates the grid points of that range plus a margin of two layers below and three above
    from every sample whose band ball can reach them, with those samples' normals and widths
@@ -45,9 +48,10 @@ the order of its vertices and faces.
 
 Memory: each task holds its tile's points, margin and field (an octree configuration's boxes are
 cut below :data:`OCTREE_BOX_POINTS`): under 1 GiB a worker at ~1M points a tile, whatever the
-input's size.  This process holds, without viewpoints, the propagation's rows and graph (read tile
-by tile straight into Morton order: ~210 B a point at its peak), then the stitched mesh with the
-trim's and the topology's working arrays (~310 B a face at the peak).  Measured on the generated
+input's size.  This process holds, without viewpoints, the propagation's forest candidates and each
+point's tree and sign (~55 B a point at its peak at 10M; the whole graph took ~210 B a point here
+before the tiles found the candidates), then the stitched mesh with the trim's and the topology's
+working arrays (~310 B a face at the peak).  Measured on the generated
 terrain of ``benchmarks/bench_tiles.py --case big`` (voxel 75, 2 workers): 50M points, 33.8M faces
 in 569 s, 890 MiB a worker, 12.5 GiB here; so about 90M points of such a terrain on a 24 GiB
 machine (streaming the mesh out and trimming per tile would lift it).
@@ -82,6 +86,9 @@ from recon.errors import InvalidInputError, NoSurfaceError, ReconError, ReconIOE
 from recon.io._clean_kernels import box_distances
 
 TILE_POINTS = 1_000_000
+#: the staging folder's layout: a folder from another layout is not resumed (2: the propagation's
+#: forests in the tiles, ``signs.npy`` in place of ``oriented.npy``)
+STAGE_FORMAT = 2
 """``tiles="auto"``: at most about this many points per tile (fewer, larger tiles pay the halo and
 the per-task costs less often; a worker's memory follows its tile)."""
 AUTO_MIN_TILE_POINTS = 100_000
@@ -93,11 +100,12 @@ OCTREE_BOX_POINTS = 1 << 25
 margin, evaluated densely) exceeds about this many grid points (128 MiB of float32 values)."""
 _HIST_BINS = 4096
 # What this process adds at its peaks (the rest of the run is in the tasks), measured on the 10M- and
-# 50M-point terrains of bench_tiles.py --case big (VmRSS per step) and rounded up: the propagation's
-# rows, graph and forest (~210 B a point), and the stitched mesh with the trim's and the topology's
-# working arrays (~310 B a face).  A run that would exceed the memory it has is refused before
+# 50M-point terrains of bench_tiles.py --case big (VmHWM per step) and rounded up: the propagation's
+# forest candidates and signs (~40-55 B a point at 10M: the candidates, about one edge a point, at
+# ~40 B each, a parent, a parity and a first-neighbour distance a point), and the stitched mesh
+# with the trim's and the topology's working arrays (~310 B a face).  A run that would exceed the memory it has is refused before
 # that step, with the figures, rather than killed by the kernel.
-CLIENT_BYTES_PER_POINT = 240
+CLIENT_BYTES_PER_POINT = 64
 CLIENT_BYTES_PER_FACE = 360
 TILED_MAX_CELLS = 1 << 16
 """Most cells along the global lattice's longest side of a tiled run (a whole grid in one process
@@ -620,8 +628,13 @@ def task_spacing(stage: Stage, t: int) -> dict:
         g = stage.meta["global"]
         cfg = _config(stage)
         own = _kept(stage, t)
-        out = {"pick_idx": np.zeros(0, np.int64), "pick_kth": np.zeros(0), "r_max": np.float64(0.0)}
-        if len(own["points"]) == 0:
+        out = {"pick_idx": np.zeros(0, np.int64), "pick_kth": np.zeros(0), "r_max": np.float64(0.0),
+               "d1": np.zeros(0)}
+        if len(own["points"]) == 0:  # no rows, but their files: the tasks reading a region find them all
+            ix = np.int32 if int(stage.meta["n"]) < 2**31 else np.int64
+            for name, arr in (("idx", np.zeros(0, np.int64)), ("normals", np.zeros((0, 3))),
+                              ("nbr", np.zeros((0, cfg.normals.k + 1), ix))):
+                stage._write(f"rows{t}.{name}.npy", lambda fh, a=arr: np.save(fh, a))
             return out
         pick = np.asarray(g["pick"], dtype=np.int64) if g["pick"] is not None else None
         mine = np.isin(own["idx"], pick) if pick is not None else np.ones(len(own["idx"]), bool)
@@ -669,6 +682,10 @@ def task_spacing(stage: Stage, t: int) -> dict:
             kth = cKDTree(pts).query(pts, k=sk + 1, workers=-1)[0][:, sk]
         sel = inner & (lookup(own["idx"][mine], reg["idx"]) >= 0)
         out.update(pick_idx=reg["idx"][sel], pick_kth=kth[sel], r_max=np.float64(dk[inner].max()))
+        if stage.meta["orientation"] == "mst":  # the propagation's distance scale is their median
+            from recon._arrays import neighbour_distances
+
+            out["d1"] = neighbour_distances(pts, nbr, 1)[inner]
         # the tile's exact rows (unoriented normals, kNN by input index): the field tasks read them
         # instead of searching and fitting again
         ix = np.int32 if int(stage.meta["n"]) < 2**31 else np.int64
@@ -678,6 +695,128 @@ def task_spacing(stage: Stage, t: int) -> dict:
         return out
 
     return _cached(stage, f"r_spacing{t}", compute)
+
+
+def _rank_sorted(stage: Stage, pts: np.ndarray, idx: np.ndarray):
+    """Morton codes of points in the whole cloud's frame (the propagation's), and the order that sorts
+    them by rank in it: by code, ties by input index (:func:`recon.normals.orient.orient_normals`' order)."""
+    from recon.normals import _kernels as nk
+    from recon.normals.estimate import _morton_frame
+
+    g = stage.meta["global"]
+    lo, scale = _morton_frame(np.array([g["lo"], g["hi"]], dtype=np.float64))
+    codes = nk.morton_codes(np.ascontiguousarray(pts, dtype=np.float64), lo, scale)
+    return codes, np.lexsort((idx, codes))
+
+
+def task_forest(stage: Stage, t: int, dist_scale: float) -> dict:
+    """Tile ``t``'s share of the propagation's spanning forest (no viewpoints; step 3): the kNN graph's
+    edges from the tile's points, weighted as :func:`recon.normals.orient.mst_graph` weights them,
+    and the candidates for the whole cloud's forest among them: the forest of the edges between two
+    of the tile's points (an edge between two of them outside it is the heaviest of a cycle there,
+    so of none of the whole graph's forest either), and every edge to another tile's point.  Saved as
+    ``forest<t>`` with the keys of the forest's strict order (weight key, then the row point's rank
+    in the whole cloud: Morton code and input index, then the edge's place in its row), the input
+    indices of both ends and the sign of their normals' dot."""
+    def compute():
+        from recon.normals import _kernels as nk
+        from recon.normals.orient import _unit_normals, forest_candidates
+
+        own = _kept(stage, t)
+        cols = ("key", "code", "row", "col", "other", "sign")
+        empty = {"key": np.zeros(0, np.uint32), "code": np.zeros(0, np.uint64), "row": np.zeros(0, np.int64),
+                 "col": np.zeros(0, np.uint16), "other": np.zeros(0, np.int64), "sign": np.zeros(0, np.int8)}
+        if len(own["points"]) == 0 or not stage.path(f"rows{t}.idx.npy").exists():
+            stage.save(f"forest{t}", **empty)
+            return {"candidates": np.int64(0), "between": np.int64(0)}
+        w = float(stage.meta["global"]["r_tiles"][t]) * (1 + 1e-6) + 1e-12 * max(
+            1.0, float(np.abs(np.asarray(stage.meta["global"]["hi"])).max()))
+        lo, hi = own["points"].min(axis=0), own["points"].max(axis=0)
+        while True:  # every neighbour of the tile's points (within its largest k-th distance), with its row
+            reg = _region(stage, lo - w, hi + w)
+            rows = _rows(stage, reg["idx"], lo - w, hi + w)
+            if rows is None:  # pragma: no cover - the spacing tasks wrote every tile's rows
+                raise RuntimeError(f"tile {t}: a tile's kNN rows are missing")
+            raw, nbr, found = rows
+            mine = lookup(own["idx"], reg["idx"]) >= 0
+            if found[mine].all():
+                break
+            w *= 2.0  # pragma: no cover - the k-th distance bounds every neighbour's
+        pts = reg["points"]
+        codes, order = _rank_sorted(stage, pts, reg["idx"])
+        where = np.empty(len(order), np.int64)
+        where[order] = np.arange(len(order))
+        pts = np.ascontiguousarray(pts[order])
+        unit = _unit_normals(raw[order], len(order), "orient_normals")
+        nbr = np.ascontiguousarray(where[nbr[order]].astype(np.int32))
+        codes, idx, mine = codes[order], reg["idx"][order], mine[order]
+        indptr, indices, keys = nk.knn_graph_keys(pts, unit, nbr, float(dist_scale))
+        cand = forest_candidates(indptr, indices, keys, mine, min(4, _threads()))
+        between = int(np.count_nonzero(~mine[indices[cand]]))
+        r = np.searchsorted(indptr, cand, side="right") - 1  # each candidate's row
+        o = indices[cand].astype(np.int64)
+        out = {"key": keys[cand], "code": codes[r], "row": idx[r], "col": (cand - indptr[r]).astype(np.uint16),
+               "other": idx[o],
+               "sign": nk.dot_signs(unit, r, o)}
+        stage.save(f"forest{t}", **{c: out[c] for c in cols})
+        return {"candidates": np.int64(len(cand)), "between": np.int64(between)}
+
+    return _cached(stage, f"r_forest{t}", compute)
+
+
+def _threads() -> int:
+    import numba
+
+    return int(numba.get_num_threads())
+
+
+def task_votes(stage: Stage, t: int) -> dict:
+    """Tile ``t``'s part of the propagation's outward test, once the whole cloud's forest is known
+    (``forest_root.npy`` and ``forest_parity.npy``: each point's tree, by its root's input index, and
+    its sign relative to that root): per tree, its first point in the whole cloud's order (Morton
+    code, input index) and, along each of the 26 directions, the first of its points farthest out
+    (:func:`recon.normals._kernels.extreme_votes`' choice) with the dot of its unit normal; and the
+    conflicting kNN edges between two of the tile's points (their signs relative to one root: their
+    final signs differ from them by one flip of the whole tree)."""
+    def compute():
+        from recon.normals import _kernels as nk
+        from recon.normals.orient import _DIRS, _unit_normals
+
+        nd = len(_DIRS)
+        empty = {"root": np.zeros(0, np.int64), "first_code": np.zeros(0, np.uint64),
+                 "first_idx": np.zeros(0, np.int64), "first_parity": np.zeros(0, np.int8),
+                 "h": np.zeros((0, nd)), "arg_code": np.zeros((0, nd), np.uint64),
+                 "arg_idx": np.zeros((0, nd), np.int64), "arg_parity": np.zeros((0, nd), np.int8),
+                 "dot": np.zeros((0, nd)), "conflicts": np.int64(0)}
+        if not stage.path(f"rows{t}.idx.npy").exists():
+            return empty
+        idx = np.load(stage.path(f"rows{t}.idx.npy"))
+        if len(idx) == 0:
+            return empty
+        raw = np.load(stage.path(f"rows{t}.normals.npy"))
+        gnbr = np.load(stage.path(f"rows{t}.nbr.npy"))
+        own = _kept(stage, t)
+        pos = lookup(own["idx"], idx)
+        pts = own["points"][pos]
+        codes, order = _rank_sorted(stage, pts, idx)
+        idx, codes, pts = idx[order], codes[order], np.ascontiguousarray(pts[order])
+        unit = _unit_normals(raw[order], len(idx), "orient_normals")
+        root = np.asarray(np.load(stage.path("forest_root.npy"), mmap_mode="r")[idx], dtype=np.int64)
+        parity = np.asarray(np.load(stage.path("forest_parity.npy"), mmap_mode="r")[idx], dtype=np.int8)
+        # the kNN among the tile's own points (a neighbour elsewhere: the point itself, no edge)
+        local = lookup(idx, gnbr[order])
+        nbr = np.ascontiguousarray(np.where(local >= 0, local, np.arange(len(idx))[:, None]).astype(np.int32))
+        flipped = np.ascontiguousarray(np.where(parity[:, None] == 1, -unit, unit))
+        conflicts = int(nk.count_conflicts(flipped, nbr))
+        roots, first, label = np.unique(root, return_index=True, return_inverse=True)
+        label = label.reshape(-1).astype(np.int64)
+        h, arg = nk.extreme_points(pts, label, len(roots), _DIRS)
+        dot = nk.direction_dots(unit, arg, _DIRS)
+        return {"root": roots.astype(np.int64), "first_code": codes[first], "first_idx": idx[first],
+                "first_parity": parity[first], "h": h, "arg_code": codes[arg], "arg_idx": idx[arg],
+                "arg_parity": parity[arg], "dot": dot, "conflicts": np.int64(conflicts)}
+
+    return _cached(stage, f"r_votes{t}", compute)
 
 
 def _dependencies_exact(nbr: np.ndarray, start: np.ndarray, exact: np.ndarray, grazing, layers: int) -> bool:
@@ -832,9 +971,11 @@ def task_field(stage: Stage, t: int) -> dict:
                 kind = stage.meta["view_kind"]
                 normals, _ = orient_normals(pts, normals, k=cfg.normals.k, neighbors=nbr,
                                             **{kind: reg["view"]})
-            else:  # the global propagation's result, by rank in the cleaned cloud
-                oriented = np.load(stage.path("oriented.npy"), mmap_mode="r")
-                normals = np.asarray(oriented[_ranks(stage, reg["idx"][in_s])])
+            else:  # the global propagation's signs of the unit normals (by input index)
+                raw = normals if rows is not None else _rows(stage, reg["idx"], s_lo - margin, s_hi + margin)[0]
+                negate = np.load(stage.path("signs.npy"), mmap_mode="r")[reg["idx"][in_s]] != 0
+                unit = _unit_normals(raw[in_s], int(in_s.sum()), "orient_normals")
+                normals = np.where(negate[:, None], -unit, unit)
             use_nbr = nbr if nbr.shape[1] > s.k else None
             adaptive = s.adaptive_sigma and s.method != "hoppe"
             local = None
@@ -1298,12 +1439,6 @@ def _global_vertices(vb, b0, p0, c1, shape, origin, h, mesh):
     return keys.astype(np.int64), pos, cells.astype(np.int64)
 
 
-def _ranks(stage: Stage, idx: np.ndarray) -> np.ndarray:
-    """Rank in the cleaned cloud of the points with input indices ``idx``."""
-    removed = np.load(stage.path("removed.npy"), mmap_mode="r")
-    return idx - np.searchsorted(removed, idx)
-
-
 # ----------------------------------------------------------------------------- executors
 
 
@@ -1435,6 +1570,14 @@ def t_spacing(stage, t):
     return _named(task_spacing, stage, t)
 
 
+def t_forest(stage, t, dist_scale):
+    return _named(task_forest, stage, t, dist_scale)
+
+
+def t_votes(stage, t):
+    return _named(task_votes, stage, t)
+
+
 def t_field(stage, t):
     return _named(task_field, stage, t)
 
@@ -1455,7 +1598,8 @@ def run_key(path: str, cfg: PipelineConfig) -> str:
     from recon.jobs.batch import config_sha256, input_sha256
 
     text = json.dumps({"input": input_sha256(path, allow_outside_conf=cfg.input.allow_outside_conf),
-                       "config": config_sha256(cfg), "recon": __version__, "mode": "tiled"}, sort_keys=True)
+                       "config": config_sha256(cfg), "recon": __version__, "mode": "tiled",
+                       "stage": STAGE_FORMAT}, sort_keys=True)
     return hashlib.sha256(text.encode()).hexdigest()
 
 
@@ -1639,17 +1783,15 @@ def _run(path, out, cfg, spec, scheduler, jobs, threads, retries, say, root, key
         stage.meta["global"] = {"lo": glo.tolist(), "hi": ghi.tolist(), "n": int(n),
                                 "pick": None if pick is None else pick.tolist()}
         with timer.stage("normals"):
-            prop = None
-            if mode == "mst":  # its reading overlaps the spacing tasks
+            if mode == "mst":
                 _check_client_memory(path, cfg, "the normals' propagation", CLIENT_BYTES_PER_POINT * n,
                                      f"{n} points without a viewpoint",
                                      "give the scan's viewpoints (the orientation is then local to the tiles), "
                                      "or run on a machine with more memory")
-                prop = _Propagation(stage, n, glo, ghi, cfg)
-            sp = runner.map("spacing", t_spacing, stage, tiles, on_start=prop and prop.start,
-                            on_result=prop and prop.add)
+            sp = runner.map("spacing", t_spacing, stage, tiles)
             kth = np.concatenate([s["pick_kth"] for s in sp])
             r_tiles = [float(s_["r_max"]) for s_ in sp]
+            d1 = np.concatenate([s_["d1"] for s_ in sp]) if mode == "mst" else None
             del sp  # the rows stay in the staging folder
             rk = float(np.median(kth))
             if rk <= 0:
@@ -1658,10 +1800,12 @@ def _run(path, out, cfg, spec, scheduler, jobs, threads, retries, say, root, key
             spacing = rk * math.sqrt(math.pi / cfg.sdf.k)
             normals_info: dict[str, Any] = {"k": cfg.normals.k, "source": "estimated", "reestimated": n,
                                             "method": mode}
-            if prop is not None:
-                say("orient", f"propagating the normals' orientation over {n} points (this process)")
-                prop.finish(normals_info)
-                del prop
+            if mode == "mst":
+                say("orient", f"propagating the normals' orientation over {n} points (the tiles' forests, "
+                              "joined here)")
+                stage.meta["global"]["r_tiles"] = r_tiles
+                _propagate(runner, stage, d1, normals_info)
+                del d1
         g = cfg.grid
         s = cfg.sdf
         octree = g.kind == "octree"
@@ -1836,70 +1980,104 @@ def _check_client_memory(path: str, cfg: PipelineConfig, step: str, need: float,
             f"{max(room, 0.0) / 2**30:.1f} GiB are available to it; {advice}")
 
 
-class _Propagation:
-    """Hoppe's propagation on the whole cloud's graph (a global decision), from the tiles' exact rows.
+def _propagate(runner, stage: Stage, d1: np.ndarray, info: dict) -> None:
+    """Hoppe's propagation without viewpoints, a global decision, made exactly over the tiles
+    (``signs.npy``: which points' unit normals it negates, by input index; the report's figures in
+    ``info``): :func:`recon.normals.orient.orient_on_graph` on the whole cloud's kNN graph, without
+    the graph in one process.
 
-    The rows are put tile by tile straight into the Morton order the propagation works in (the
-    frame of the cleaned cloud's bounds ``glo``, ``ghi``, as :func:`recon.normals.orient.orient_normals`
-    takes it), placed by input index (a removed point sorts last), so this process holds one copy
-    of them and no concatenation: points, unit normals and kNN (int32), about 116 B a point with
-    k = 16; the kNN goes once the graph is built.  The reading overlaps the spacing tasks that
-    make the rows: :meth:`start` (the Morton order, the points) runs while they run, :meth:`add`
-    places a tile's rows when its task returns, :meth:`finish` builds the graph and walks it."""
+    1. The graph's distance scale: the median distance to the first neighbour (``d1``: every
+       point's, from the spacing tasks).
+    2. A task per tile (:func:`task_forest`) weighs its points' edges and keeps the candidates for
+       the whole graph's minimum spanning forest: the forest of its inner edges and every edge to
+       another tile.  The whole graph's forest lies among them, and Kruskal's algorithm in the
+       forest's strict order (:func:`recon.normals._kernels.kruskal_forest_keys`' order: weight key,
+       then edge number, i.e. the row point's rank and the edge's place in its row) finds it here,
+       with each point's sign relative to its tree's root (the walk's: a child is negated when its
+       dot with its parent's oriented normal is negative, so its sign is its parent's times the sign
+       of their unit normals' dot).
+    3. A task per tile (:func:`task_votes`) gives, per tree, its first point in the cloud's order
+       (the walk's root, whose normal it keeps) and its extreme points along the 26 directions; here
+       each tree's vote, summed in the directions' order, decides its flip as the walk's outward test
+       does.
 
-    def __init__(self, stage: Stage, n: int, glo, ghi, cfg: PipelineConfig):
-        from recon.normals.estimate import _morton_frame
+    This process holds ~40 bytes an edge candidate (about one a point, plus the edges between tiles)
+    and 6 a point: not the graph (~210 bytes a point)."""
+    from recon._unionfind import kruskal_parities
+    from recon.normals.orient import _DIST_WEIGHT
 
-        self.stage, self.n, self.cfg = stage, int(n), cfg
-        self.lo, self.scale = _morton_frame(np.array([glo, ghi], dtype=np.float64))  # the whole cloud's frame
-        self.n_in = math.prod(_input_tiling(stage)[0])
+    med = float(np.median(d1, overwrite_input=True)) if len(d1) else 1.0
+    med = med if med > 0 else 1.0
+    tiles = list(range(stage.n_tiles))
+    fr = runner.map("forest", t_forest, stage, tiles, [_DIST_WEIGHT / med] * len(tiles))
+    total = int(sum(int(f["candidates"]) for f in fr))
+    n_input = int(stage.meta["n"])
+    ix = np.int32 if n_input < 2**31 else np.int64
+    key = np.empty(total, np.uint32)
+    code = np.empty(total, np.uint64)
+    place = np.empty(total, np.int64)  # row point's input index, then the edge's place in its row
+    other = np.empty(total, ix)
+    rel = np.empty(total, np.int8)  # the dot's sign: -1, 0, 1
+    between = np.zeros(total, bool)  # an edge to another tile (the tiles count their inner conflicts)
+    at = 0
+    for t in tiles:
+        z = stage.load(f"forest{t}")
+        m = len(z["key"])
+        if m == 0:  # no points, or none with a neighbour
+            continue
+        sl = slice(at, at + m)
+        key[sl], code[sl], other[sl], rel[sl] = z["key"], z["code"], z["other"], z["sign"]
+        place[sl] = (z["row"].astype(np.int64) << 16) | z["col"].astype(np.int64)
+        mine = lookup(np.load(stage.path(f"rows{t}.idx.npy")), z["other"]) >= 0
+        between[sl] = ~mine
+        at += m
+        del z, mine
+    order = np.lexsort((place, code, key))
+    del key, code
+    row = (place >> 16).astype(ix)
+    del place
+    parent = np.arange(n_input, dtype=ix)
+    parity = np.zeros(n_input, np.int8)
+    kruskal_parities(order, row, other, (rel < 0).astype(np.int8), parent, parity)
+    del order
+    same = parity[row[between]] == parity[other[between]]
+    rb = rel[between]
+    conflicts = int(np.count_nonzero(((rb < 0) & same) | ((rb > 0) & ~same)))
+    del row, other, rel, between, same, rb
+    np.save(stage.path("forest_root.npy"), parent)
+    np.save(stage.path("forest_parity.npy"), parity)
+    vr = runner.map("outward test", t_votes, stage, tiles)
+    root = np.concatenate([v["root"] for v in vr])
+    comps, comp = np.unique(root, return_inverse=True)
+    comp = comp.reshape(-1)
+    nc = len(comps)
 
-    def start(self) -> None:
-        from recon._arrays import argsort_stable
-        from recon.normals import _kernels as nk
+    def firsts(*keys):  # per tree, the row that sorts first by keys (most significant last)
+        o = np.lexsort(keys + (comp,))
+        head = np.r_[True, comp[o][1:] != comp[o][:-1]]
+        return o[head]
 
-        stage, n = self.stage, self.n
-        n_input = int(stage.meta["n"])  # every point read, the removed ones included
-        # Morton codes by input index (a removed point sorts last): ties by input index, which is the
-        # cleaned cloud's order, so the first n of the stable order are the cleaned cloud's Morton order
-        codes = np.full(n_input, np.iinfo(np.uint64).max, np.uint64)
-        for t in range(self.n_in):
-            kept = _kept(stage, t)
-            codes[kept["idx"]] = nk.morton_codes(kept["points"], self.lo, self.scale)
-        order = argsort_stable(codes)[:n]
-        del codes
-        self.where = np.full(n_input, -1, np.int32)  # each input point's row in the Morton order (-1: removed)
-        self.where[order] = np.arange(n, dtype=np.int32)
-        del order
-        self.pts = np.empty((n, 3))
-        self.nrm = np.empty((n, 3))
-        self.nbr = np.empty((n, self.cfg.normals.k + 1), np.int32)
-        for t in range(self.n_in):
-            kept = _kept(stage, t)
-            self.pts[self.where[kept["idx"]]] = kept["points"]
+    cat = {k: np.concatenate([v[k] for v in vr]) for k in vr[0] if k not in ("root", "conflicts")}
+    first_parity = cat["first_parity"][firsts(cat["first_idx"], cat["first_code"])]
+    votes = np.zeros(nc)
+    from recon.normals.orient import _DIRS
 
-    def add(self, t: int, result=None) -> None:
-        from recon.normals.orient import _unit_normals
-
-        stage, where = self.stage, self.where
-        if not stage.path(f"rows{t}.idx.npy").exists():
-            return  # an empty tile wrote no rows
-        rows = where[np.load(stage.path(f"rows{t}.idx.npy"))]
-        self.nrm[rows] = _unit_normals(np.load(stage.path(f"rows{t}.normals.npy")), len(rows), "orient_normals")
-        self.nbr[rows] = where[np.load(stage.path(f"rows{t}.nbr.npy"))]
-
-    def finish(self, info: dict) -> None:
-        from recon._arrays import take_rows
-        from recon.normals.orient import mst_graph, orient_on_graph
-
-        graph = mst_graph(self.pts, self.nrm, self.nbr)
-        self.nbr = None  # the graph holds what the forest needs
-        oriented, oinfo = orient_on_graph(self.pts, self.nrm, *graph)
-        self.pts = self.nrm = graph = None
-        info.update(oinfo)
-        where = self.where[self.where >= 0]  # by rank in the cleaned cloud (input order without the removed)
-        self.where = None
-        np.save(self.stage.path("oriented.npy"), take_rows(oriented, where))
+    for d in range(len(_DIRS)):  # each tree's dots summed in the directions' order, as the walk's test
+        pick = firsts(cat["arg_idx"][:, d], cat["arg_code"][:, d], -cat["h"][:, d])
+        s = np.where(cat["arg_parity"][pick, d] != first_parity, -1.0, 1.0)
+        votes += s * cat["dot"][pick, d]
+    flip_tree = votes < 0
+    negate = np.zeros(n_input, np.int8)
+    negate[comps] = first_parity ^ flip_tree.astype(np.int8)
+    negate = parity ^ negate[parent]  # the final sign of each point's unit normal: 1 negates it
+    del parity, parent
+    flips = 0
+    for t in tiles:
+        if stage.path(f"rows{t}.idx.npy").exists():
+            flips += int(np.count_nonzero(negate[np.load(stage.path(f"rows{t}.idx.npy"))]))
+    np.save(stage.path("signs.npy"), negate)
+    info.update(method="mst", components=int(nc), component_flips=int(flip_tree.sum()), flips=flips,
+                conflicting_edges=conflicts + int(sum(int(v["conflicts"]) for v in vr)))
 
 
 def _all_points(stage: Stage) -> np.ndarray:

@@ -202,13 +202,9 @@ def propagate_signs(normals, indptr, indices):
 
 
 @njit(cache=True)
-def extreme_votes(points, normals, label, ncomp, directions):
-    """Per component, sum over directions d of dot(n, d) at the component's extreme point along d.
-
-    For a closed surface the point farthest along d lies on the convex hull, where the outward
-    normal is (close to) d; so a positive total means the component's normals point outward.
-    Returns (ncomp,) float64.
-    """
+def extreme_points(points, label, ncomp, directions):
+    """Per component and direction d, the largest dot(p, d) of its points and the first point (in
+    index order) that reaches it: ``(best, arg)``, each (ncomp, len(directions))."""
     n = points.shape[0]
     nd = directions.shape[0]
     best = np.full((ncomp, nd), -np.inf)
@@ -220,11 +216,35 @@ def extreme_votes(points, normals, label, ncomp, directions):
             if h > best[c, t]:
                 best[c, t] = h
                 arg[c, t] = i
-    votes = np.zeros(ncomp)
-    for c in range(ncomp):
+    return best, arg
+
+
+@njit(cache=True)
+def direction_dots(normals, arg, directions):
+    """dot(normals[arg[c, t]], directions[t]) for every (c, t) of :func:`extreme_points`' ``arg``."""
+    nc, nd = arg.shape
+    out = np.zeros((nc, nd))
+    for c in range(nc):
         for t in range(nd):
             i = arg[c, t]
-            votes[c] += normals[i, 0] * directions[t, 0] + normals[i, 1] * directions[t, 1] + normals[i, 2] * directions[t, 2]
+            out[c, t] = normals[i, 0] * directions[t, 0] + normals[i, 1] * directions[t, 1] + normals[i, 2] * directions[t, 2]
+    return out
+
+
+@njit(cache=True)
+def extreme_votes(points, normals, label, ncomp, directions):
+    """Per component, sum over directions d of dot(n, d) at the component's extreme point along d.
+
+    For a closed surface the point farthest along d lies on the convex hull, where the outward
+    normal is (close to) d; so a positive total means the component's normals point outward.
+    Returns (ncomp,) float64: each component's dots summed in the directions' order.
+    """
+    _, arg = extreme_points(points, label, ncomp, directions)
+    dots = direction_dots(normals, arg, directions)
+    votes = np.zeros(ncomp)
+    for c in range(ncomp):
+        for t in range(directions.shape[0]):
+            votes[c] += dots[c, t]
     return votes
 
 
@@ -300,6 +320,22 @@ def count_conflicts(normals, nbr):
                     c += 1
         total += c
     return total
+
+
+@njit(cache=True, parallel=True)
+def dot_signs(normals, ea, eb):
+    """The sign (-1, 0, 1, int8) of n_a . n_b for every edge ``ea[e] - eb[e]``: the same dot, term
+    for term, as the propagation's walk and the conflict counts."""
+    out = np.zeros(ea.shape[0], np.int8)
+    for e in prange(ea.shape[0]):
+        i = ea[e]
+        j = eb[e]
+        d = normals[i, 0] * normals[j, 0] + normals[i, 1] * normals[j, 1] + normals[i, 2] * normals[j, 2]
+        if d < 0.0:
+            out[e] = -1
+        elif d > 0.0:
+            out[e] = 1
+    return out
 
 
 @njit(cache=True, parallel=True)
@@ -566,6 +602,11 @@ def kruskal_forest_keys(n, indptr, indices, keys, chunks=1):
     Edge numbers and labels are held as int32 (n and the number of edges below 2**31, which the
     caller checks).
     """
+    return _forest_csr(n, indptr, indices, forest_edges(n, indptr, indices, keys, chunks))
+
+
+def forest_edges(n, indptr, indices, keys, chunks=1):
+    """The edges of :func:`kruskal_forest_keys`' forest, as a mask (m,) bool over the CSR's edges."""
     m = indices.shape[0]
     chunks = max(1, int(chunks))
     chosen = np.zeros(m, np.bool_)
@@ -585,8 +626,7 @@ def kruskal_forest_keys(n, indptr, indices, keys, chunks=1):
         c = c_next
         _relabel(lab, new)
         rounds += 1
-    del lab
-    return _forest_csr(n, indptr, indices, chosen)
+    return chosen
 
 
 #: the forest's rounds read the CSR until at most 1 / LIST_SHARE of the edges lie between its

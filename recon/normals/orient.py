@@ -227,6 +227,28 @@ def orient_on_graph(points, normals, indptr, indices, keys, *, return_components
     return (out, info, (int(ncomp), label)) if return_components else (out, info)
 
 
+def forest_candidates(indptr, indices, keys, mine, chunks: int = 1) -> np.ndarray:
+    """The edges of one part of a graph that can be in the whole graph's minimum spanning forest
+    (:func:`recon.normals._kernels.kruskal_forest_keys`' strict order: key, then edge number).
+
+    ``mine`` (n,) bool marks the part's points; only the edges stored in their rows are looked at.
+    An edge between two of them that is not in the forest of such edges is the heaviest of a cycle
+    among them, so of none of the whole graph's forest either; the others are candidates, and so is
+    every edge to a point outside the part.  The whole graph's forest is the forest of every part's
+    candidates, taken in the same order (how the tiled run orients a cloud no process holds whole).
+    Returns the candidates' edge numbers, ascending (int64)."""
+    from recon.normals import _kernels as nk
+
+    n = len(indptr) - 1
+    row = np.repeat(np.arange(n, dtype=np.int64), np.diff(indptr))
+    ours = mine[row]
+    inner = np.flatnonzero(ours & mine[indices])
+    ptr = np.concatenate([[0], np.cumsum(np.bincount(row[inner], minlength=n))]).astype(np.int64)
+    chosen = nk.forest_edges(n, ptr, np.ascontiguousarray(indices[inner]), np.ascontiguousarray(keys[inner]),
+                             chunks)
+    return np.sort(np.concatenate([inner[chosen], np.flatnonzero(ours & ~mine[indices])]))
+
+
 #: share of the kNN edges whose normals disagree above which given normals count as inconsistent
 #: (not oriented at all) and are oriented anew; a clean oriented scan has well under 1%
 INCONSISTENT_SHARE = 0.1

@@ -316,3 +316,52 @@ def test_grazing_normals_take_their_confident_neighbours_sign():
     # and normals seen head-on keep the viewpoint's sign whatever their neighbours say
     confident = np.abs(true[:, 2]) > 2 * GRAZING_COS
     np.testing.assert_array_equal(np.sign(out[confident, 2]), np.sign(true[confident, 2]))
+
+
+@pytest.mark.parametrize("ties", [False, True])
+@pytest.mark.parametrize("parts", [1, 3, 7])
+def test_forest_from_parts_gives_the_walks_signs(ties, parts):
+    """The tiled run's propagation: each part's forest candidates (its inner forest and every edge
+    to another part), joined by Kruskal's algorithm in the forest's strict order with each point's
+    parity relative to its tree's root, give every point the sign the walk over the whole graph's
+    forest gives it (relative to the walk's root, the tree's lowest point), ties of the keys
+    included, for any partition."""
+    import scipy.sparse as sp
+
+    from recon._unionfind import kruskal_parities
+    from recon.normals import _kernels
+    from recon.normals.orient import forest_candidates
+
+    rng = np.random.default_rng(21)
+    n = 2500
+    rows, cols = rng.integers(0, n, 7000), rng.integers(0, n, 7000)
+    keep = rows != cols
+    g = sp.csr_matrix((np.ones(keep.sum()), (rows[keep], cols[keep])), shape=(n, n))
+    g.sum_duplicates()
+    g.sort_indices()
+    indptr, indices = g.indptr.astype(np.int64), g.indices.astype(np.int32)
+    w = rng.choice([0.25, 0.5, 1.0], len(indices)) if ties else rng.uniform(0.01, 1.9, len(indices))
+    keys = _kernels.edge_keys(w)
+    normals = rng.normal(size=(n, 3))
+    walked = normals.copy()
+    tree_ptr, tree_idx = _kernels.kruskal_forest_keys(n, indptr, indices, keys)
+    label, ncomp = _kernels.propagate_signs(walked, tree_ptr, tree_idx)
+    want = np.signbit(walked[:, 0]) != np.signbit(normals[:, 0])
+    assert ncomp > 1 and want.any()
+
+    part = rng.integers(0, parts, n)
+    cand = np.concatenate([forest_candidates(indptr, indices, keys, part == p) for p in range(parts)])
+    assert len(cand) < len(indices) or parts == n
+    row = np.searchsorted(indptr, cand, side="right") - 1
+    order = np.lexsort((cand, keys[cand]))  # the strict order: key, then edge number
+    rel = (_kernels.dot_signs(normals, row, indices[cand].astype(np.int64)) < 0).astype(np.int8)
+    parent, parity = np.arange(n), np.zeros(n, np.int8)
+    joined = kruskal_parities(order, row, indices[cand].astype(np.int64), rel, parent, parity)
+    assert joined == n - ncomp
+    first = np.full(n, n)
+    np.minimum.at(first, parent, np.arange(n))  # each tree's lowest point: the walk's root
+    got = (parity ^ parity[first[parent]]).astype(bool)
+    np.testing.assert_array_equal(got, want)
+    # the trees are the walk's components
+    assert len(np.unique(parent)) == ncomp
+    np.testing.assert_array_equal(np.unique(label[first[parent]] - label), [0])
