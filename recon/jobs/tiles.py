@@ -1290,7 +1290,7 @@ def _tiled_validation(ex: list, mesh, h: float, cfg: PipelineConfig) -> dict:
     here) follow the blocks, which the tiles cut differently from the untiled run."""
     if not cfg.validation.compare_skimage:
         return {}
-    if any("sk_faces" not in e for e in ex if len(e["faces"])):  # pragma: no cover - a stage from before the check
+    if any("sk_faces" not in e for e in ex if e["n_faces"]):  # pragma: no cover - a stage from before the check
         return {"skipped": "a resumed tiled run whose tiles were extracted without the scikit-image check"}
     from recon.mesh.stats import surface_area
 
@@ -2147,19 +2147,35 @@ def _global_sign(fi: list, shape, band: float, tolerance: float):
 
 def _stitch(ex: list):
     """The tiles' pieces as one mesh: vertices by global edge (marching cubes' order), faces by cell;
-    and the vertices' distances to the samples (the first tile's copy: both are the same)."""
+    and the vertices' distances to the samples (the first tile's copy: both are the same).  The
+    pieces' arrays are consumed (each goes once it is used; ``n_faces`` stays in each piece), so the
+    faces are held once, in their final order, beside the pieces not yet placed."""
     from recon.mesh.mesh import Mesh
 
-    keys = np.concatenate([e["keys"] for e in ex])
-    verts = np.concatenate([e["verts"] for e in ex])
-    uk, first, inv = np.unique(keys, return_index=True, return_inverse=True)
-    v = verts[first]
-    if len(keys) and not np.array_equal(verts.view(np.uint64), v[inv].view(np.uint64)):  # pragma: no cover
+    nv = [len(e["keys"]) for e in ex]
+    nf = [len(e["faces"]) for e in ex]
+    keys = np.concatenate([e.pop("keys") for e in ex]) if ex else np.zeros(0, np.int64)
+    _, first, inv = np.unique(keys, return_index=True, return_inverse=True)
+    inv = inv.reshape(-1)
+    del keys
+    verts = np.concatenate([e.pop("verts") for e in ex]) if ex else np.zeros((0, 3))
+    v = np.ascontiguousarray(verts[first])
+    if len(verts) and not np.array_equal(verts.view(np.uint64), v[inv].view(np.uint64)):  # pragma: no cover
         raise RuntimeError("tiles disagree on a shared vertex: the field is not the same on both sides")
-    base = np.concatenate([[0], np.cumsum([len(e["keys"]) for e in ex])])
-    faces = np.concatenate([inv[e["faces"] + base[i]] for i, e in enumerate(ex)]) if ex else np.zeros((0, 3), np.int64)
-    cells = np.concatenate([e["cells"] for e in ex])
-    order = np.argsort(cells, kind="stable")
-    sup = [e.get("support", np.zeros(0)) for e in ex]
-    support = np.concatenate(sup)[first] if len(keys) and sum(map(len, sup)) == len(keys) else None
-    return Mesh(np.ascontiguousarray(v), np.ascontiguousarray(faces[order].astype(np.int64))), support
+    del verts
+    sup = [e.pop("support", np.zeros(0)) for e in ex]
+    support = np.concatenate(sup)[first] if sum(nv) and sum(map(len, sup)) == sum(nv) else None
+    del sup, first
+    cells = np.concatenate([e.pop("cells") for e in ex]) if ex else np.zeros(0, np.int64)
+    order = np.argsort(cells, kind="stable")  # each tile's faces are in cell order: sorted runs
+    del cells
+    dest = np.empty_like(order)
+    dest[order] = np.arange(len(order))
+    del order
+    faces = np.empty((sum(nf), 3), np.int64)
+    at = vb = 0
+    for e, m, k in zip(ex, nf, nv):
+        faces[dest[at:at + m]] = inv[e.pop("faces") + vb]
+        e["n_faces"] = m
+        at, vb = at + m, vb + k
+    return Mesh(v, faces), support

@@ -333,9 +333,9 @@ def longest_edge_squared(v, f):
 
 
 @njit(cache=True)
-def compact_faces(faces, n_vertices):
-    """``(used, faces')``: the vertices ``faces`` (F, 3) use, and the faces renumbered onto them in
-    their order (vertex ``v`` becomes the number of used vertices before it)."""
+def compact_faces_in_place(faces, n_vertices):
+    """The vertices ``faces`` (F, 3) use (``used``, returned), and the faces renumbered onto them in
+    their order, written over ``faces`` (vertex ``v`` becomes the number of used vertices before it)."""
     used = np.zeros(n_vertices, np.bool_)
     for t in range(faces.shape[0]):
         for i in range(3):
@@ -346,11 +346,10 @@ def compact_faces(faces, n_vertices):
         remap[v] = c
         if used[v]:
             c += 1
-    out = np.empty_like(faces)
     for t in range(faces.shape[0]):
         for i in range(3):
-            out[t, i] = remap[faces[t, i]]
-    return used, out
+            faces[t, i] = remap[faces[t, i]]
+    return used
 
 
 @njit(cache=True)

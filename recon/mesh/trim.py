@@ -21,7 +21,7 @@ from __future__ import annotations
 
 import numpy as np
 from recon._unionfind import label_components
-from recon.mesh._kernels import (compact_faces, faces_touching, interior_pairs, label_corner_fans,
+from recon.mesh._kernels import (compact_faces_in_place, faces_touching, interior_pairs, label_corner_fans,
                                  label_face_pieces)
 from recon.mesh.mesh import Mesh
 from recon.mesh.stats import face_areas
@@ -140,7 +140,8 @@ def _face_pieces(faces, n_vertices) -> np.ndarray:
 
 def _without_faces(vertices, faces, drop) -> Mesh:
     """The mesh without the faces ``drop`` (bool) and the vertices only they used."""
-    used, kept = compact_faces(np.ascontiguousarray(faces[~drop], dtype=np.int64), len(vertices))
+    kept = np.ascontiguousarray(faces[~drop], dtype=np.int64)  # a copy of its own: renumbered in place
+    used = compact_faces_in_place(kept, len(vertices))
     return Mesh(np.asarray(vertices)[used], kept)
 
 
@@ -221,14 +222,13 @@ def trim_unsupported(mesh: Mesh, points: np.ndarray, radius: float, *,
     both = out[a] & out[b]
     _, label = label_components(n_v, a[both], b[both], np.ones(n_v, dtype=bool))
     flap = np.isin(label, np.unique(label[seed])) & out
-    n_in_c = flap[cf].sum(axis=1)
-    n_in = np.zeros(len(faces), dtype=n_in_c.dtype)
-    n_in[cand] = n_in_c
-    keep = faces[n_in == 0]
+    n_in = np.zeros(len(faces), dtype=np.int8)  # flap corners of each face (0 to 3)
+    n_in[cand] = flap[cf].sum(axis=1)
+    kept_whole = n_in == 0
     cut = np.flatnonzero((n_in == 1) | (n_in == 2))
     info["faces_removed"] = int((n_in == 3).sum() + len(cut))
     info["faces_clipped"] = int(len(cut))
-    pieces = [keep]
+    pieces = []
     new_vertices = np.empty((0, 3))
     if len(cut):
         cf = faces[cut]
@@ -261,11 +261,18 @@ def trim_unsupported(mesh: Mesh, points: np.ndarray, radius: float, *,
         # one kept corner (f0): keep the triangle f0 x01 x20
         r = ~one_out
         pieces.append(np.column_stack([f[r, 0], x01[r], x20[r]]))
-    kept = np.concatenate(pieces)
+    # the faces kept whole, then the clipped faces' pieces, in one array (no second copy of the faces)
+    n_keep = int(np.count_nonzero(kept_whole))
+    kept = np.empty((n_keep + sum(len(p) for p in pieces), 3), np.int64)
+    np.compress(kept_whole, faces, axis=0, out=kept[:n_keep])
+    at = n_keep
+    for p in pieces:
+        kept[at:at + len(p)] = p
+        at += len(p)
     # what the cut held goes before the trimmed mesh's pairs (at 1.9M faces: ~90 MB)
-    del pieces, keep, n_in, cand, cf, a, b, h1, h2, paired, label, flap
+    del pieces, kept_whole, n_in, cand, cf, a, b, h1, h2, paired, label, flap
     all_vertices = np.concatenate([vertices, new_vertices])
-    used, kept = compact_faces(np.ascontiguousarray(kept, dtype=np.int64), len(all_vertices))
+    used = compact_faces_in_place(kept, len(all_vertices))
     trimmed = Mesh(all_vertices[used], kept)
     del all_vertices, used, kept
     # the trimmed mesh's halfedge pairs serve the split and, when it changes nothing, the fragments
