@@ -264,7 +264,8 @@ def trim_unsupported(mesh: Mesh, points: np.ndarray, radius: float, *,
     # the faces kept whole, then the clipped faces' pieces, in one array (no second copy of the faces)
     n_keep = int(np.count_nonzero(kept_whole))
     kept = np.empty((n_keep + sum(len(p) for p in pieces), 3), np.int64)
-    np.compress(kept_whole, faces, axis=0, out=kept[:n_keep])
+    # (np.compress and np.take in mode 'raise' would buffer ``out``: a second copy of the faces)
+    np.take(faces, np.flatnonzero(kept_whole), axis=0, out=kept[:n_keep], mode="clip")
     at = n_keep
     for p in pieces:
         kept[at:at + len(p)] = p
