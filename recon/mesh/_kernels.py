@@ -79,10 +79,10 @@ def _far_end(faces, h):
 
 
 @njit(cache=True)
-def _buckets_by_low_end(faces, n_vertices, valid):
+def _buckets_by_low_end(faces, n_vertices, valid, order):
     """The halfedges of ``valid`` faces bucketed by their smaller end, in increasing ``h`` within a
-    bucket (a counting sort): ``(start (V + 1,), order (H,))``, bucket ``v`` being
-    ``order[start[v]:start[v + 1]]``."""
+    bucket (a counting sort), written into ``order`` (H,: three a valid face; int32 or int64, as
+    the caller sizes it); returns ``start`` (V + 1,), bucket ``v`` being ``order[start[v]:start[v + 1]]``."""
     start = np.zeros(n_vertices + 1, np.int64)
     for f in range(faces.shape[0]):
         if valid[f]:
@@ -90,14 +90,15 @@ def _buckets_by_low_end(faces, n_vertices, valid):
                 start[_near_end(faces, 3 * f + i) + 1] += 1
     for v in range(n_vertices):
         start[v + 1] += start[v]
-    order = np.empty(start[n_vertices], np.int64)
+    if start[n_vertices] != order.shape[0]:
+        raise ValueError("order must hold three halfedges a valid face")
     fill = start[:-1].copy()
     for h in range(faces.shape[0] * 3):
         if valid[h // 3]:
             lo = _near_end(faces, h)
             order[fill[lo]] = h
             fill[lo] += 1
-    return start, order
+    return start
 
 
 @njit(cache=True)
@@ -135,7 +136,12 @@ def halfedges_by_edge(faces, n_vertices, valid):
     ``lo * n_vertices + hi``.  Linear time: a counting sort by ``lo``, then each vertex's bucket
     sorted stably by ``hi``.
     """
-    start, order = _buckets_by_low_end(faces, n_vertices, valid)
+    n = 0
+    for f in range(faces.shape[0]):
+        if valid[f]:
+            n += 3
+    order = np.empty(n, np.int64)
+    start = _buckets_by_low_end(faces, n_vertices, valid, order)
     _sort_buckets_by_far_end(faces, start, order)
     return order
 
@@ -176,20 +182,19 @@ def edge_table(faces, n_vertices, valid):
 
 
 @njit(cache=True)
-def interior_pairs(faces, n_vertices):
-    """Opposite halfedge pairs ``(h1, h2)`` over the edges used by exactly two faces, consistently.
+def interior_pairs_into(faces, n_vertices, order, h1, h2):
+    """Opposite halfedge pairs ``(h1, h2)`` over the edges used by exactly two faces, consistently;
+    their number ``m`` is returned, the pairs written into ``h1[:m]``, ``h2[:m]``.
 
     Halfedge ``h = 3 f + i`` runs ``faces[f, i] -> faces[f, (i + 1) % 3]``.  An edge counts when
     exactly two halfedges lie on it and they run in opposite directions; ``h1 < h2``, pairs in
     increasing ``(min vertex, max vertex)`` order of their edge.  The halfedges are sorted as
-    :func:`halfedges_by_edge` sorts them (by ``lo``, then ``hi``, then ``h``), but their ends are
-    read from ``faces`` instead of held: 48 bytes a face (the order, the pairs), not 96.
+    :func:`halfedges_by_edge` sorts them (by ``lo``, then ``hi``, then ``h``), into ``order``
+    (3F,), but their ends are read from ``faces`` instead of held.  The caller gives the arrays
+    (``h1`` and ``h2`` of 3F // 2), in int32 where 3F fits it: 24 bytes a face, not 96.
     """
-    n_h = faces.shape[0] * 3
-    start, order = _buckets_by_low_end(faces, n_vertices, np.ones(faces.shape[0], np.bool_))
+    start = _buckets_by_low_end(faces, n_vertices, np.ones(faces.shape[0], np.bool_), order)
     _sort_buckets_by_far_end(faces, start, order)
-    h1 = np.empty(n_h // 2, np.int64)
-    h2 = np.empty(n_h // 2, np.int64)
     m = 0
     for v in range(n_vertices):
         s0, s1 = start[v], start[v + 1]
@@ -207,7 +212,7 @@ def interior_pairs(faces, n_vertices):
                     h2[m] = max(x, y)
                     m += 1
             t = u + 1
-    return h1[:m], h2[:m]
+    return m
 
 
 @njit(cache=True)
@@ -233,12 +238,11 @@ def label_face_pieces(faces, n_vertices):
 
 
 @njit(cache=True)
-def label_corner_fans(h1, h2, n_faces):
+def label_corner_fans(h1, h2, parent):
     """``(count, labels)`` of the fans of face corners: corner ``3 f + i`` (vertex ``faces[f, i]``)
     joined across each interior edge ``h1: a -> b`` / ``h2: b -> a`` to the corner of the same
-    vertex on the other side (a: ``h1`` and ``next(h2)``; b: ``next(h1)`` and ``h2``)."""
-    n_c = 3 * n_faces
-    parent = np.arange(n_c)
+    vertex on the other side (a: ``h1`` and ``next(h2)``; b: ``next(h1)`` and ``h2``).  ``parent``
+    (3F,) starts as ``arange(3F)`` (of the caller's integer type) and is the labels' array."""
     for e in range(h1.shape[0]):
         x = h1[e]
         y = h2[e]

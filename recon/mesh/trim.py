@@ -21,7 +21,7 @@ from __future__ import annotations
 
 import numpy as np
 from recon._unionfind import label_components
-from recon.mesh._kernels import (compact_faces_in_place, faces_touching, interior_pairs, label_corner_fans,
+from recon.mesh._kernels import (compact_faces_in_place, faces_touching, interior_pairs_into, label_corner_fans,
                                  label_face_pieces)
 from recon.mesh.mesh import Mesh
 from recon.mesh.stats import face_areas
@@ -34,9 +34,22 @@ def _halfedges(faces: np.ndarray):
     return a, b
 
 
+def _halfedge_dtype(n_faces: int):
+    """int32 for halfedge (and corner) numbers where 3F fits it, else int64."""
+    return np.int32 if 3 * int(n_faces) < 2**31 else np.int64
+
+
 def _interior_pairs(faces: np.ndarray, n_vertices: int):
-    """Pairs of opposite halfedges (h1: a->b, h2: b->a) over edges used by exactly two faces."""
-    return interior_pairs(np.ascontiguousarray(faces, dtype=np.int64), int(n_vertices))
+    """Pairs of opposite halfedges (h1: a->b, h2: b->a) over edges used by exactly two faces
+    (:func:`recon.mesh._kernels.interior_pairs_into`), as int32 where 3F fits it."""
+    faces = np.ascontiguousarray(faces, dtype=np.int64)
+    n_h = 3 * len(faces)
+    ix = _halfedge_dtype(len(faces))
+    h1, h2 = np.empty(n_h // 2, ix), np.empty(n_h // 2, ix)
+    m = interior_pairs_into(faces, int(n_vertices), np.empty(n_h, ix), h1, h2)  # the order is dropped here
+    if m < len(h1) // 2:  # mostly boundary: not half the buffers held for nothing
+        return h1[:m].copy(), h2[:m].copy()
+    return h1[:m], h2[:m]
 
 
 def split_nonmanifold_vertices(mesh: Mesh) -> tuple[Mesh, int]:
@@ -68,7 +81,7 @@ def _split_fans(mesh: Mesh, pairs) -> tuple[Mesh, int]:
     h1, h2 = pairs
     # corner c = 3 f + i holds vertex faces[f, i]; across an interior edge a->b (h1) / b->a (h2),
     # a's corners are h1 and next(h2), b's corners are next(h1) and h2 (label_corner_fans)
-    _, fan = label_corner_fans(np.ascontiguousarray(h1, dtype=np.int64), np.ascontiguousarray(h2, dtype=np.int64), n_f)
+    _, fan = label_corner_fans(h1, h2, np.arange(3 * n_f, dtype=_halfedge_dtype(n_f)))
     vertex = faces.reshape(-1)
     n_fans = int(fan.max()) + 1
     fan_vertex = np.zeros(n_fans, dtype=np.int64)
@@ -106,27 +119,34 @@ def drop_fragments(mesh: Mesh, min_area: float) -> tuple[Mesh, int, int]:
     """
     if mesh.n_faces == 0 or not min_area > 0:
         return mesh, 0, 0
-    return _drop_open_pieces(mesh, min_area, _interior_pairs(mesh.faces, mesh.n_vertices))
+    return _drop_open_pieces(mesh, min_area, _paired(_interior_pairs(mesh.faces, mesh.n_vertices), mesh.n_faces))
 
 
-def _drop_open_pieces(mesh: Mesh, min_area: float, pairs) -> tuple[Mesh, int, int]:
-    """:func:`drop_fragments` given the mesh's :func:`_interior_pairs`."""
+def _paired(pairs, n_faces: int) -> np.ndarray:
+    """(3F,) bool: the halfedges in ``pairs`` (:func:`_interior_pairs`), i.e. not on a boundary."""
+    h1, h2 = pairs
+    paired = np.zeros(3 * int(n_faces), dtype=bool)
+    paired[h1] = paired[h2] = True
+    return paired
+
+
+def _drop_open_pieces(mesh: Mesh, min_area: float, paired) -> tuple[Mesh, int, int]:
+    """:func:`drop_fragments` given the mesh's paired halfedges (:func:`_paired`)."""
     faces = np.asarray(mesh.faces, dtype=np.int64)
     if len(faces) == 0 or not min_area > 0:
         return mesh, 0, 0
-    h1, h2 = pairs
-    paired = np.zeros(3 * len(faces), dtype=bool)
-    paired[h1] = paired[h2] = True
     if paired.all():
         return mesh, 0, 0  # closed: no open piece
     face_label = _face_pieces(faces, mesh.n_vertices)
     n_labels = int(face_label.max()) + 1
     is_open = np.zeros(n_labels, dtype=bool)
     is_open[face_label[np.flatnonzero(~paired) // 3]] = True
+    del paired
     v = np.asarray(mesh.vertices, dtype=np.float64)
     piece_area = np.bincount(face_label, weights=face_areas(v, faces), minlength=n_labels)
     small = is_open & (piece_area < float(min_area))
     drop = small[face_label]
+    del face_label, piece_area  # before the copy of the faces kept
     if not drop.any():
         return mesh, 0, 0
     return _without_faces(v, faces, drop), int(small.sum()), int(drop.sum())  # (only pieces with faces are open)
@@ -217,7 +237,7 @@ def trim_unsupported(mesh: Mesh, points: np.ndarray, radius: float, *,
     boundary[a[~paired]] = True
     seed = boundary & out
     if not seed.any():  # no flap (a closed mesh among them: its pieces are closed, none is dropped)
-        return _drop_fragments_into(mesh, min_fragment_area, info, _interior_pairs(faces, n_v))
+        return _drop_fragments_into(mesh, min_fragment_area, info, _paired(_interior_pairs(faces, n_v), len(faces)))
     # the flap: components of unsupported vertices (over edges between two of them) with a seed
     both = out[a] & out[b]
     _, label = label_components(n_v, a[both], b[both], np.ones(n_v, dtype=bool))
@@ -282,11 +302,13 @@ def trim_unsupported(mesh: Mesh, points: np.ndarray, radius: float, *,
     info["vertices_split"] = n_split
     if n_split:
         pairs = _interior_pairs(trimmed.faces, trimmed.n_vertices)
-    return _drop_fragments_into(trimmed, min_fragment_area, info, pairs)
+    paired = _paired(pairs, trimmed.n_faces)
+    del pairs  # before the fragments' arrays
+    return _drop_fragments_into(trimmed, min_fragment_area, info, paired)
 
 
-def _drop_fragments_into(mesh: Mesh, min_area: float, info: dict, pairs) -> tuple[Mesh, dict]:
-    mesh, n_pieces, n_faces = _drop_open_pieces(mesh, min_area, pairs)
+def _drop_fragments_into(mesh: Mesh, min_area: float, info: dict, paired) -> tuple[Mesh, dict]:
+    mesh, n_pieces, n_faces = _drop_open_pieces(mesh, min_area, paired)
     info.update(fragments_removed=n_pieces, fragment_faces_removed=n_faces)
     return mesh, info
 

@@ -101,18 +101,26 @@ def _pairs_by_sorting(faces, n_vertices):
 @pytest.mark.parametrize("name", ["tetrahedron", "torus", "open_cone", "bowtie", "three_faces_on_edge",
                                   "flipped_face", "duplicated_face", "mobius", "degenerate_face"])
 def test_interior_pairs_kernel_equals_sorting(name):
-    from recon.mesh._kernels import interior_pairs
+    from recon.mesh._kernels import interior_pairs_into
+    from recon.mesh.trim import _interior_pairs as interior_pairs
 
     m = getattr(mesh_fixtures, name)()
     faces = np.ascontiguousarray(m.faces, dtype=np.int64)
     got = interior_pairs(faces, m.n_vertices)
     want = _pairs_by_sorting(faces, m.n_vertices)
+    assert got[0].dtype == np.int32  # 3F fits int32
     np.testing.assert_array_equal(got[0], want[0])
     np.testing.assert_array_equal(got[1], want[1])
+    # the int64 buffers (3F past int32) give the same pairs
+    n_h = 3 * len(faces)
+    h1, h2 = np.full(n_h // 2, -7, np.int64), np.full(n_h // 2, -7, np.int64)
+    k = interior_pairs_into(faces, m.n_vertices, np.empty(n_h, np.int64), h1, h2)
+    np.testing.assert_array_equal(h1[:k], want[0])
+    np.testing.assert_array_equal(h2[:k], want[1])
 
 
 def test_interior_pairs_kernel_on_a_shuffled_marching_cubes_mesh():
-    from recon.mesh._kernels import interior_pairs
+    from recon.mesh.trim import _interior_pairs as interior_pairs
 
     sheet, _ = _plane_mesh()
     rng = np.random.default_rng(3)
@@ -183,7 +191,7 @@ def _whole_mesh_trim(mesh, distances, radius, min_fragment_area):
     every decision on the whole mesh, numpy's cross and norm for the areas, components from
     explicit edge lists.  The reference :func:`trim_unsupported` must equal bit for bit."""
     from recon._unionfind import label_components
-    from recon.mesh._kernels import interior_pairs
+    from recon.mesh.trim import _interior_pairs as interior_pairs
     from recon.mesh.mesh import Mesh
 
     def pairs_of(f, n):
@@ -298,7 +306,8 @@ def test_trim_equals_the_whole_mesh_algorithm(seed):
 
 def test_mesh_kernels_equal_the_numpy_they_replace():
     from recon._unionfind import label_components
-    from recon.mesh._kernels import face_areas, interior_pairs, label_corner_fans, label_face_pieces
+    from recon.mesh._kernels import face_areas, label_corner_fans, label_face_pieces
+    from recon.mesh.trim import _interior_pairs as interior_pairs
 
     sheet, _ = _plane_mesh()
     rng = np.random.default_rng(5)
@@ -318,6 +327,7 @@ def test_mesh_kernels_equal_the_numpy_they_replace():
     nxt = lambda h: h - h % 3 + (h % 3 + 1) % 3  # noqa: E731
     want = label_components(3 * len(f2), np.concatenate([h1, nxt(h1)]), np.concatenate([nxt(h2), h2]),
                             np.ones(3 * len(f2), dtype=bool))
-    got = label_corner_fans(h1, h2, len(f2))
-    assert got[0] == want[0]
-    np.testing.assert_array_equal(got[1], want[1])
+    for ix in (np.int32, np.int64):  # int32 corners where 3F fits, else int64: the same fans
+        got = label_corner_fans(h1.astype(ix), h2.astype(ix), np.arange(3 * len(f2), dtype=ix))
+        assert got[0] == want[0]
+        np.testing.assert_array_equal(got[1], want[1])
