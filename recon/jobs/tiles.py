@@ -1082,9 +1082,13 @@ def _label_box(values, p0, p1, b0, b1, shape) -> dict:
     border = np.zeros(n_comp + 1, dtype=bool)
     border[np.unique(dense[on_face & own])] = True
     border[0] = False
-    # labels at the points other tiles also hold: the box minus the owned range's inner core
+    # labels at the points other tiles also hold: the box minus its inner core, which lies three
+    # layers inside the owned range's faces towards another tile (that tile's box reaches two below
+    # and three above its own range) and runs to the box's end where the grid ends (nothing beyond:
+    # on a one-tile-thick axis, as a terrain's z, the box's top and bottom are no one else's)
     inner = np.zeros(bx, dtype=bool)
-    sl = tuple(slice(int(p0[a] - b0[a] + 3), int(p1[a] - b0[a] - 3)) for a in range(3))
+    sl = tuple(slice(int(p0[a] - b0[a] + 3) if p0[a] > 0 else 0,
+                     int(p1[a] - b0[a] - 3) if p1[a] < shape[a] else bx[a]) for a in range(3))
     inner[sl] = True
     share = (~inner) & (dense > 0)
     ii, jj, kk = np.nonzero(share)
