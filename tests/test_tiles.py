@@ -218,7 +218,7 @@ def test_tiled_carries_colours_as_the_untiled_run(tmp_path, fmt):
 @pytest.mark.parametrize("room, says", [(1e5, "propagation"), (None, "stitching the mesh")])
 def test_tiled_client_short_of_memory_refused_with_the_figures(xyz_torus, tmp_path, monkeypatch, room, says):
     """The client's two big steps are refused before they start when the memory they need (the
-    propagation's ~64 B a point, the stitched mesh's ~360 B a face) is not there: one line naming
+    propagation's ~64 B a point, the stitched mesh's ~200 B a face) is not there: one line naming
     the file, nothing written, instead of an out-of-memory kill."""
     from recon.errors import ResourceLimitError
     import recon.jobs.tiles as tiles_mod

@@ -103,10 +103,12 @@ _HIST_BINS = 4096
 # 50M-point terrains of bench_tiles.py --case big (VmHWM per step) and rounded up: the propagation's
 # forest candidates and signs (~40-55 B a point at 10M: the candidates, about one edge a point, at
 # ~40 B each, a parent, a parity and a first-neighbour distance a point), and the stitched mesh
-# with the trim's and the topology's working arrays (~310 B a face).  A run that would exceed the memory it has is refused before
-# that step, with the figures, rather than killed by the kernel.
+# with the trim's and the topology's working arrays (the trim's peak over the extract step's, which
+# holds the tiles' pieces: 119-139 B a face of the stitched mesh at 10M and 50M).  A run that would
+# exceed the memory it has is refused before that step, with the figures, rather than killed by
+# the kernel.
 CLIENT_BYTES_PER_POINT = 64
-CLIENT_BYTES_PER_FACE = 360
+CLIENT_BYTES_PER_FACE = 200
 TILED_MAX_CELLS = 1 << 16
 """Most cells along the global lattice's longest side of a tiled run (a whole grid in one process
 allows :data:`recon.sdf.grid.MAX_RESOLUTION`): only the tiles' boxes are ever allocated, and every
@@ -1153,7 +1155,7 @@ def task_extract(stage: Stage, t: int, fill: np.ndarray) -> dict:
         support = _support_distances(stage, verts, h)
         from recon.pipeline import compare_with_skimage, peak_memory_mb
 
-        faces = np.asarray(mesh.faces, dtype=np.int64)
+        faces = np.asarray(mesh.faces, dtype=np.int32)  # the tile's own vertices: half the client's copy
         out = {"keys": keys, "verts": verts, "faces": faces, "cells": cells,
                "support": support, "dropped": np.int64(dropped), "defined": np.int64(defined)}
         if _config(stage).validation.compare_skimage:
@@ -2179,7 +2181,7 @@ def _stitch(ex: list):
     faces = np.empty((sum(nf), 3), np.int64)
     at = vb = 0
     for e, m, k in zip(ex, nf, nv):
-        faces[dest[at:at + m]] = inv[e.pop("faces") + vb]
+        faces[dest[at:at + m]] = inv[vb:vb + k][e.pop("faces")]
         e["n_faces"] = m
         at, vb = at + m, vb + k
     return Mesh(v, faces), support
