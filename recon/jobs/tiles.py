@@ -47,13 +47,13 @@ tiles cut so that no box exceeds :data:`OCTREE_BOX_POINTS`: the untiled octree r
 the order of its vertices and faces.
 
 Memory: each task holds its tile's points, margin and field (an octree configuration's boxes are
-cut below :data:`OCTREE_BOX_POINTS`): under 1 GiB a worker at ~1M points a tile, whatever the
+cut below :data:`OCTREE_BOX_POINTS`): about 1 GiB a worker at ~1M points a tile, whatever the
 input's size.  This process holds, without viewpoints, the propagation's forest candidates and each
-point's tree and sign (~55 B a point at its peak at 10M; the whole graph took ~210 B a point here
-before the tiles found the candidates), then the stitched mesh with the trim's and the topology's
-working arrays (~310 B a face at the peak).  Measured on the generated
+point's tree and sign (~60 B a point at its peak; the whole graph took ~210 B a point here before
+the tiles found the candidates), then the stitched mesh with the trim's and the topology's working
+arrays (~120 B a face above the tiles' pieces at the trim's peak).  Measured on the generated
 terrain of ``benchmarks/bench_tiles.py --case big`` (voxel 75, 2 workers): 50M points, 33.8M faces
-in 569 s, 890 MiB a worker, 12.5 GiB here; so about 90M points of such a terrain on a 24 GiB
+in 482 s, 1.06 GiB a worker, 5.8 GiB here; so about 150M points of such a terrain on a 24 GiB
 machine (streaming the mesh out and trimming per tile would lift it).
 
 Colours (when the input has them and the output asks for them) are staged with the points; each
