@@ -300,3 +300,79 @@ def rows_in_box(points: np.ndarray, lo, hi) -> np.ndarray:
         _in_box(p, np.ascontiguousarray(np.broadcast_to(lo, 3), dtype=np.float64),
                 np.ascontiguousarray(np.broadcast_to(hi, 3), dtype=np.float64), out)
     return out
+
+
+@njit(cache=True, inline="always")
+def _before(key, code, place, i, j):
+    """Whether entry ``i`` sorts before entry ``j`` by ``(key, code, place)``."""
+    if key[i] != key[j]:
+        return key[i] < key[j]
+    if code[i] != code[j]:
+        return code[i] < code[j]
+    return place[i] < place[j]
+
+
+@njit(cache=True)
+def _merge_runs(key, code, place, starts, out):
+    """k-way merge by a binary heap of the runs' heads; returns whether the result is in strictly
+    increasing order (False when a run was not sorted, or two entries are equal)."""
+    k = starts.shape[0] - 1
+    heap = np.empty(k, np.int64)
+    pos = starts[:-1].copy()
+    n = 0
+    for r in range(k):
+        if pos[r] < starts[r + 1]:
+            c = n  # sift up
+            heap[c] = r
+            n += 1
+            while c > 0:
+                p = (c - 1) // 2
+                if _before(key, code, place, pos[heap[c]], pos[heap[p]]):
+                    heap[c], heap[p] = heap[p], heap[c]
+                    c = p
+                else:
+                    break
+    ok = True
+    for t in range(out.shape[0]):
+        r = heap[0]
+        i = pos[r]
+        out[t] = i
+        if t > 0 and not _before(key, code, place, out[t - 1], i):
+            ok = False
+        pos[r] += 1
+        if pos[r] == starts[r + 1]:
+            n -= 1
+            heap[0] = heap[n]
+        c = 0  # sift down
+        while True:
+            a = 2 * c + 1
+            if a >= n:
+                break
+            if a + 1 < n and _before(key, code, place, pos[heap[a + 1]], pos[heap[a]]):
+                a += 1
+            if _before(key, code, place, pos[heap[a]], pos[heap[c]]):
+                heap[c], heap[a] = heap[a], heap[c]
+                c = a
+            else:
+                break
+    return ok
+
+
+def merge_sorted_runs(key: np.ndarray, code: np.ndarray, place: np.ndarray, starts: np.ndarray) -> np.ndarray:
+    """``np.lexsort((place, code, key))`` of entries that come as runs each already in that order
+    (run ``r`` is ``starts[r]:starts[r + 1]``) and are all distinct: their k-way merge, int64,
+    O(n log k) instead of three sorts of the whole (the tiled propagation joins its tiles' sorted
+    forest candidates by it: 55M of them at 50M points).
+
+    Raises ``ValueError`` when a run is out of order or two entries are equal (the merge would not
+    be the lexsort)."""
+    key, code, place = (np.ascontiguousarray(a) for a in (key, code, place))
+    starts = np.ascontiguousarray(starts, dtype=np.int64)
+    n = len(key)
+    if not (len(code) == len(place) == n and len(starts) >= 1 and starts[0] == 0 and starts[-1] == n
+            and np.all(np.diff(starts) >= 0)):
+        raise ValueError(f"merge_sorted_runs: {n} entries, runs {starts[:3].tolist()}..{starts[-1:].tolist()}")
+    out = np.empty(n, np.int64)
+    if not _merge_runs(key, code, place, starts, out):
+        raise ValueError("merge_sorted_runs: a run is not in strictly increasing (key, code, place) order")
+    return out

@@ -122,3 +122,34 @@ def test_box_distances_are_numpys_norm_bit_for_bit():
         assert np.array_equal(got.view(np.uint64), want.view(np.uint64))
         assert (got == 0).sum() > 20_000
     assert np.isinf(got).any()  # 1e300 * 40 overflows, as numpy's does
+
+
+@pytest.mark.parametrize("runs", [1, 2, 7, 50])
+def test_merge_sorted_runs_is_the_lexsort_of_the_whole(runs):
+    """The tiled propagation's join: runs each in (key, code, place) order, with many equal keys and
+    codes (ties broken by the next column), empty runs among them, give the lexsort of the whole."""
+    rng = np.random.default_rng(runs)
+    n = 20_000
+    key = rng.integers(0, 40, n).astype(np.uint32)
+    code = rng.integers(0, 30, n).astype(np.uint64)
+    place = rng.permutation(n).astype(np.int64) << 16
+    cuts = np.sort(rng.integers(0, n + 1, runs - 1))
+    starts = np.r_[0, cuts, n].astype(np.int64)
+    if runs > 2:
+        starts[2] = starts[1]  # an empty run
+    for a, b in zip(starts[:-1], starts[1:]):
+        o = np.lexsort((place[a:b], code[a:b], key[a:b])) + a
+        key[a:b], code[a:b], place[a:b] = key[o], code[o], place[o]
+    got = _arrays.merge_sorted_runs(key, code, place, starts)
+    assert got.dtype == np.int64
+    np.testing.assert_array_equal(got, np.lexsort((place, code, key)))
+
+
+def test_merge_sorted_runs_refuses_a_run_out_of_order():
+    key = np.array([1, 0, 2], np.uint32)  # the first run (0:2) is not sorted
+    code = np.zeros(3, np.uint64)
+    place = np.arange(3, dtype=np.int64)
+    with pytest.raises(ValueError, match="not in strictly increasing"):
+        _arrays.merge_sorted_runs(key, code, place, np.array([0, 2, 3]))
+    with pytest.raises(ValueError, match="runs"):
+        _arrays.merge_sorted_runs(key, code, place, np.array([0, 2]))

@@ -80,15 +80,16 @@ from typing import Any, Callable
 import numpy as np
 
 from recon import __version__
-from recon._arrays import lookup, rows_in_box
+from recon._arrays import argsort_stable, lookup, merge_sorted_runs, rows_in_box
 from recon.config import PipelineConfig
 from recon.errors import InvalidInputError, NoSurfaceError, ReconError, ReconIOError
 from recon.io._clean_kernels import box_distances
 
 TILE_POINTS = 1_000_000
 #: the staging folder's layout: a folder from another layout is not resumed (2: the propagation's
-#: forests in the tiles, ``signs.npy`` in place of ``oriented.npy``)
-STAGE_FORMAT = 2
+#: forests in the tiles, ``signs.npy`` in place of ``oriented.npy``; 3: each tile's forest
+#: candidates saved in the forest's order)
+STAGE_FORMAT = 3
 """``tiles="auto"``: at most about this many points per tile (fewer, larger tiles pay the halo and
 the per-task costs less often; a worker's memory follows its tile)."""
 AUTO_MIN_TILE_POINTS = 100_000
@@ -754,6 +755,9 @@ def task_forest(stage: Stage, t: int, dist_scale: float) -> dict:
         codes, idx, mine = codes[order], reg["idx"][order], mine[order]
         indptr, indices, keys = nk.knn_graph_keys(pts, unit, nbr, float(dist_scale))
         cand = forest_candidates(indptr, indices, keys, mine, min(4, _threads()))
+        # in the forest's strict order (ascending edge numbers are the rows' rank order, then the
+        # places in a row): stably by key, so the client merges the tiles' runs instead of sorting
+        cand = cand[argsort_stable(keys[cand])]
         between = int(np.count_nonzero(~mine[indices[cand]]))
         r = np.searchsorted(indptr, cand, side="right") - 1  # each candidate's row
         o = indices[cand].astype(np.int64)
@@ -2026,9 +2030,11 @@ def _propagate(runner, stage: Stage, d1: np.ndarray, info: dict) -> None:
     rel = np.empty(total, np.int8)  # the dot's sign: -1, 0, 1
     between = np.zeros(total, bool)  # an edge to another tile (the tiles count their inner conflicts)
     at = 0
+    starts = [0]
     for t in tiles:
         z = stage.load(f"forest{t}")
         m = len(z["key"])
+        starts.append(at + m)
         if m == 0:  # no points, or none with a neighbour
             continue
         sl = slice(at, at + m)
@@ -2038,7 +2044,7 @@ def _propagate(runner, stage: Stage, d1: np.ndarray, info: dict) -> None:
         between[sl] = ~mine
         at += m
         del z, mine
-    order = np.lexsort((place, code, key))
+    order = merge_sorted_runs(key, code, place, np.asarray(starts))  # each tile's run is in that order
     del key, code
     row = (place >> 16).astype(ix)
     del place

@@ -328,6 +328,7 @@ def test_forest_from_parts_gives_the_walks_signs(ties, parts):
     included, for any partition."""
     import scipy.sparse as sp
 
+    from recon._arrays import argsort_stable, merge_sorted_runs
     from recon._unionfind import kruskal_parities
     from recon.normals import _kernels
     from recon.normals.orient import forest_candidates
@@ -354,6 +355,13 @@ def test_forest_from_parts_gives_the_walks_signs(ties, parts):
     assert len(cand) < len(indices) or parts == n
     row = np.searchsorted(indptr, cand, side="right") - 1
     order = np.lexsort((cand, keys[cand]))  # the strict order: key, then edge number
+    # as the tiled run joins them: each part's candidates stably by key, the parts' runs merged
+    runs = [c[argsort_stable(keys[c])] for c in
+            (forest_candidates(indptr, indices, keys, part == p) for p in range(parts))]
+    flat = np.concatenate(runs)
+    starts = np.cumsum([0] + [len(r) for r in runs])
+    merged = merge_sorted_runs(keys[flat], np.zeros(len(flat), np.uint64), flat, starts)
+    np.testing.assert_array_equal(flat[merged], cand[order])
     rel = (_kernels.dot_signs(normals, row, indices[cand].astype(np.int64)) < 0).astype(np.int8)
     parent, parity = np.arange(n), np.zeros(n, np.int8)
     joined = kruskal_parities(order, row, indices[cand].astype(np.int64), rel, parent, parity)
