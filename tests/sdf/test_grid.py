@@ -135,11 +135,21 @@ def test_hole_stays_open_and_close_holes_seals_it():
 
 
 def test_deterministic_and_independent_of_input_order(torus_scan):
+    """The same input gives the same field bit for bit; the input in another order gives the same
+    band and the same values up to rounding (each point's sums are taken in the samples' order)."""
     _, p, n = torus_scan
     a = sample_sdf(p, n, resolution=48)
     b = sample_sdf(p, n, resolution=48)
     assert np.array_equal(a.values, b.values, equal_nan=True)
-    assert a.info == b.info
+    # the predicted peak adds what the process holds at the time (resident memory): not the field's
+    ia, ib = dict(a.info), dict(b.info)
+    assert ia.pop("predicted_memory_mb") > 0 and ib.pop("predicted_memory_mb") > 0
+    assert ia == ib
+    perm = np.random.default_rng(0).permutation(len(p))
+    c = sample_sdf(p[perm], n[perm], resolution=48)
+    assert np.array_equal(np.isnan(a.values), np.isnan(c.values))
+    band = np.isfinite(a.values)
+    assert np.abs(a.values[band] - c.values[band]).max() <= 1e-5 * a.info["band"]
 
 
 def test_grid_geometry_padding_and_resolution():
