@@ -261,24 +261,37 @@ def _probe(tkey, tval, bits, queries, out):
         o[i] = r
 
 
+class LookupTable:
+    """The hash table of :func:`lookup`'s ``keys``, built once for several sets of queries:
+    ``LookupTable(keys)(queries)`` is ``lookup(keys, queries)``."""
+
+    def __init__(self, keys: np.ndarray):
+        k = np.ascontiguousarray(keys, dtype=np.int64)
+        self.n_keys = len(k)
+        if self.n_keys and k.min() < 0:
+            raise ValueError("lookup: keys must be non-negative")
+        self.bits = max(4, int(2 * len(k) - 1).bit_length())  # a table at least twice the keys: short probes
+        self.tkey, self.tval = _build_table(k, self.bits) if self.n_keys else (None, None)
+
+    def __call__(self, queries: np.ndarray) -> np.ndarray:
+        q = np.ascontiguousarray(queries, dtype=np.int64)
+        out = np.empty(q.shape, np.int64)
+        if q.size == 0:
+            return out
+        if self.n_keys == 0:
+            out[...] = -1
+            return out
+        _probe(self.tkey, self.tval, self.bits, q, out)
+        return out
+
+
 def lookup(keys: np.ndarray, queries: np.ndarray) -> np.ndarray:
     """Position in ``keys`` (distinct non-negative integers) of each of ``queries`` (any shape), -1
     where absent: ``np.searchsorted`` on sorted keys plus the equality check, or ``np.isin``'s
     positions, by a hash table (one cache miss a query, not a binary search's twenty)."""
-    k = np.ascontiguousarray(keys, dtype=np.int64)
-    q = np.ascontiguousarray(queries, dtype=np.int64)
-    out = np.empty(q.shape, np.int64)
-    if q.size == 0:
-        return out
-    if len(k) == 0:
-        out[...] = -1
-        return out
-    if k.min() < 0:
-        raise ValueError("lookup: keys must be non-negative")
-    bits = max(4, int(2 * len(k) - 1).bit_length())  # a table at least twice the keys: short probes
-    tkey, tval = _build_table(k, bits)
-    _probe(tkey, tval, bits, q, out)
-    return out
+    if np.size(queries) == 0:
+        return np.empty(np.shape(queries), np.int64)
+    return LookupTable(keys)(queries)
 
 
 @njit(cache=True, parallel=True)

@@ -83,6 +83,12 @@ def test_lookup_is_the_position_in_the_keys_or_minus_one():
     assert lookup(np.zeros(0, np.int64), [3, 4]).tolist() == [-1, -1] and lookup(keys, []).shape == (0,)
     with pytest.raises(ValueError):
         lookup([-2, 3], [3])
+    # one table built once answers several sets of queries alike
+    from recon._arrays import LookupTable
+
+    find = LookupTable(keys)
+    assert np.array_equal(find(queries), want) and np.array_equal(find(table), want[:60_000].reshape(-1, 6))
+    assert LookupTable(np.zeros(0, np.int64))([1]).tolist() == [-1]
 
 
 def test_rows_in_box_is_numpys_all_within():

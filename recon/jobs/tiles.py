@@ -80,7 +80,7 @@ from typing import Any, Callable
 import numpy as np
 
 from recon import __version__
-from recon._arrays import argsort_stable, lookup, merge_sorted_runs, rows_in_box
+from recon._arrays import LookupTable, argsort_stable, lookup, merge_sorted_runs, rows_in_box, take_rows
 from recon.config import PipelineConfig
 from recon.errors import InvalidInputError, NoSurfaceError, ReconError, ReconIOError
 from recon.io._clean_kernels import box_distances
@@ -881,6 +881,7 @@ def _rows(stage: Stage, reg_idx: np.ndarray, lo, hi):
     itself), and whether the whole row lies in the region; None where a row file is missing."""
     dims, splits = _input_tiling(stage)
     idx_p, nrm_p, nbr_p = [], [], []
+    find = LookupTable(reg_idx)  # one table for every tile's rows and the neighbours
     for t in range(math.prod(dims)):
         clo, chi = _core_box(t, dims, splits)
         if np.any(chi < lo) or np.any(clo > hi):
@@ -888,18 +889,18 @@ def _rows(stage: Stage, reg_idx: np.ndarray, lo, hi):
         if not stage.path(f"rows{t}.nbr.npy").exists():
             return None
         idx = np.load(stage.path(f"rows{t}.idx.npy"))
-        sel = np.flatnonzero(lookup(reg_idx, idx) >= 0)
+        sel = np.flatnonzero(find(idx) >= 0)
         idx_p.append(idx[sel])
         nrm_p.append(np.load(stage.path(f"rows{t}.normals.npy"), mmap_mode="r")[sel])
         nbr_p.append(np.load(stage.path(f"rows{t}.nbr.npy"), mmap_mode="r")[sel])
     idx = np.concatenate(idx_p)
-    order = np.argsort(idx, kind="stable")
+    order = argsort_stable(idx)
     if not np.array_equal(idx[order], reg_idx):  # pragma: no cover - every kept point has one row
         raise RuntimeError("tile rows do not cover the region's points")
-    normals = np.ascontiguousarray(np.concatenate(nrm_p)[order])
+    normals = take_rows(np.concatenate(nrm_p), order)
     gnbr = np.concatenate(nbr_p)[order]
     n = len(reg_idx)
-    pos = lookup(reg_idx, gnbr)
+    pos = find(gnbr)
     found = pos >= 0
     nbr = np.where(found, pos, np.arange(n)[:, None])
     return normals, np.ascontiguousarray(nbr), found.all(axis=1)
