@@ -53,7 +53,7 @@ point's tree and sign (~60 B a point at its peak; the whole graph took ~210 B a 
 the tiles found the candidates), then the stitched mesh with the trim's and the topology's working
 arrays (~120 B a face above the tiles' pieces at the trim's peak).  Measured on the generated
 terrain of ``benchmarks/bench_tiles.py --case big`` (voxel 75, 2 workers): 50M points, 33.8M faces
-in 482 s, 1.06 GiB a worker, 5.8 GiB here; so about 150M points of such a terrain on a 24 GiB
+in 477 s, 1.06 GiB a worker, 5.8 GiB here; so about 150M points of such a terrain on a 24 GiB
 machine (streaming the mesh out and trimming per tile would lift it).
 
 Colours (when the input has them and the output asks for them) are staged with the points; each
