@@ -171,22 +171,36 @@ def _root_parity(parent, parity, x):
 
 
 @njit(cache=True)
-def kruskal_parities(order, a, b, rel, parent, parity):
-    """Kruskal's forest over the edges ``a[e] - b[e]`` taken in ``order`` (the strict order of the
-    forest), keeping each node's parity relative to its tree's root, where an edge in the forest
-    says ``parity(b) = parity(a) ^ rel[e]``.  ``parent`` (every node its own root) and ``parity``
-    (zeros) are updated in place; then every node points straight at its root (``parent``) with its
-    parity relative to it (``parity``).  The parities are those of any walk of the forest from the
-    roots, flipped per tree when the walk starts from another node.  Returns the forest's edges."""
+def kruskal_parities_in_order(a, b, rel, parent, parity):
+    """Kruskal's forest over the edges ``a[q] - b[q]`` given in the forest's strict order, keeping
+    each node's parity relative to its tree's root, where an edge in the forest says
+    ``parity(b) = parity(a) ^ rel[q]``.  ``parent`` (every node its own root) and ``parity`` (zeros)
+    are updated in place; then every node points straight at its root (``parent``) with its parity
+    relative to it (``parity``).  The forest is the order's; the parities are those of any walk of
+    it from the roots, flipped per tree when the walk starts from another node.  The trees are
+    joined by rank (the root of the lower one goes under the other's), so that the finds stay
+    short; which node ends as a tree's root is the joins' choice, nothing else depends on it.
+    Returns the forest's edges."""
+    rank = np.zeros(parent.shape[0], np.int8)
     joined = 0
-    for q in range(order.shape[0]):
-        e = order[q]
-        ra, pa = _root_parity(parent, parity, a[e])
-        rb, pb = _root_parity(parent, parity, b[e])
+    for q in range(a.shape[0]):
+        ra, pa = _root_parity(parent, parity, a[q])
+        rb, pb = _root_parity(parent, parity, b[q])
         if ra != rb:
+            if rank[ra] < rank[rb]:
+                ra, rb = rb, ra
+            elif rank[ra] == rank[rb]:
+                rank[ra] += 1
             parent[rb] = ra
-            parity[rb] = pa ^ pb ^ rel[e]
+            parity[rb] = pa ^ pb ^ rel[q]
             joined += 1
     for v in range(parent.shape[0]):
         _root_parity(parent, parity, v)
     return joined
+
+
+def kruskal_parities(order, a, b, rel, parent, parity):
+    """:func:`kruskal_parities_in_order` over the edges ``a[e] - b[e]`` taken in ``order``: gathered
+    into that order first, so that the join reads them in sequence (a random gather, then random
+    finds only: ~25% faster on a 10M-node near-forest than reading them through ``order``)."""
+    return kruskal_parities_in_order(a[order], b[order], rel[order], parent, parity)

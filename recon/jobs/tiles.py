@@ -2014,7 +2014,7 @@ def _propagate(runner, stage: Stage, d1: np.ndarray, info: dict) -> None:
 
     This process holds ~40 bytes an edge candidate (about one a point, plus the edges between tiles)
     and 6 a point: not the graph (~210 bytes a point)."""
-    from recon._unionfind import kruskal_parities
+    from recon._unionfind import kruskal_parities_in_order
     from recon.normals.orient import _DIST_WEIGHT
 
     med = float(np.median(d1, overwrite_input=True)) if len(d1) else 1.0
@@ -2047,12 +2047,14 @@ def _propagate(runner, stage: Stage, d1: np.ndarray, info: dict) -> None:
         del z, mine
     order = merge_sorted_runs(key, code, place, np.asarray(starts))  # each tile's run is in that order
     del key, code
-    row = (place >> 16).astype(ix)
+    # the edges gathered into the forest's order, so that the join reads them in sequence
+    row = (place >> 16).astype(ix)[order]
     del place
+    other, rel, between = other[order], rel[order], between[order]
+    del order
     parent = np.arange(n_input, dtype=ix)
     parity = np.zeros(n_input, np.int8)
-    kruskal_parities(order, row, other, (rel < 0).astype(np.int8), parent, parity)
-    del order
+    kruskal_parities_in_order(row, other, (rel < 0).astype(np.int8), parent, parity)
     same = parity[row[between]] == parity[other[between]]
     rb = rel[between]
     conflicts = int(np.count_nonzero(((rb < 0) & same) | ((rb > 0) & ~same)))
