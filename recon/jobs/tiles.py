@@ -755,11 +755,12 @@ def task_forest(stage: Stage, t: int, dist_scale: float) -> dict:
         codes, idx, mine = codes[order], reg["idx"][order], mine[order]
         indptr, indices, keys = nk.knn_graph_keys(pts, unit, nbr, float(dist_scale))
         cand = forest_candidates(indptr, indices, keys, mine, min(4, _threads()))
+        r = nk.rows_of_edges(indptr, cand)  # each candidate's row (the candidates are ascending)
         # in the forest's strict order (ascending edge numbers are the rows' rank order, then the
         # places in a row): stably by key, so the client merges the tiles' runs instead of sorting
-        cand = cand[argsort_stable(keys[cand])]
+        by_key = argsort_stable(keys[cand])
+        cand, r = cand[by_key], r[by_key]
         between = int(np.count_nonzero(~mine[indices[cand]]))
-        r = np.searchsorted(indptr, cand, side="right") - 1  # each candidate's row
         o = indices[cand].astype(np.int64)
         out = {"key": keys[cand], "code": codes[r], "row": idx[r], "col": (cand - indptr[r]).astype(np.uint16),
                "other": idx[o],

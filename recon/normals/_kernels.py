@@ -986,3 +986,56 @@ def brute_knn_rows(points, rows, kk, nbr):
             worst = bd[kk - 1]
         for t in range(kk):
             nbr[i, t] = bi[t]
+
+
+@njit(cache=True)
+def split_part_edges(indptr, indices, keys, mine):
+    """The edges stored in the rows of a part's points (``mine``), split in two: those to another of
+    its points (as a CSR over all the rows: ``(ptr, their indices, their keys, their edge numbers)``)
+    and those to a point outside it (their edge numbers); all ascending.  One pass for
+    :func:`recon.normals.orient.forest_candidates`, without numpy's (m,) row and mask arrays."""
+    n = indptr.shape[0] - 1
+    ptr = np.zeros(n + 1, np.int64)
+    n_out = 0
+    for r in range(n):
+        c = 0
+        if mine[r]:
+            for e in range(indptr[r], indptr[r + 1]):
+                if mine[indices[e]]:
+                    c += 1
+                else:
+                    n_out += 1
+        ptr[r + 1] = ptr[r] + c
+    m_in = ptr[n]
+    in_idx = np.empty(m_in, indices.dtype)
+    in_key = np.empty(m_in, keys.dtype)
+    in_eid = np.empty(m_in, np.int64)
+    out_eid = np.empty(n_out, np.int64)
+    a = 0
+    b = 0
+    for r in range(n):
+        if mine[r]:
+            for e in range(indptr[r], indptr[r + 1]):
+                if mine[indices[e]]:
+                    in_idx[a] = indices[e]
+                    in_key[a] = keys[e]
+                    in_eid[a] = e
+                    a += 1
+                else:
+                    out_eid[b] = e
+                    b += 1
+    return ptr, in_idx, in_key, in_eid, out_eid
+
+
+@njit(cache=True)
+def rows_of_edges(indptr, edges):
+    """The row of each of ``edges`` (ascending edge numbers of the CSR ``indptr``): one walk, for
+    ``np.searchsorted(indptr, edges, side="right") - 1``."""
+    out = np.empty(edges.shape[0], np.int64)
+    r = 0
+    for q in range(edges.shape[0]):
+        e = edges[q]
+        while indptr[r + 1] <= e:
+            r += 1
+        out[q] = r
+    return out

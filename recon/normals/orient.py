@@ -240,13 +240,12 @@ def forest_candidates(indptr, indices, keys, mine, chunks: int = 1) -> np.ndarra
     from recon.normals import _kernels as nk
 
     n = len(indptr) - 1
-    row = np.repeat(np.arange(n, dtype=np.int64), np.diff(indptr))
-    ours = mine[row]
-    inner = np.flatnonzero(ours & mine[indices])
-    ptr = np.concatenate([[0], np.cumsum(np.bincount(row[inner], minlength=n))]).astype(np.int64)
-    chosen = nk.forest_edges(n, ptr, np.ascontiguousarray(indices[inner]), np.ascontiguousarray(keys[inner]),
-                             chunks)
-    return np.sort(np.concatenate([inner[chosen], np.flatnonzero(ours & ~mine[indices])]))
+    ptr, in_idx, in_key, inner, outer = nk.split_part_edges(
+        np.ascontiguousarray(indptr, dtype=np.int64), np.ascontiguousarray(indices), np.ascontiguousarray(keys),
+        np.ascontiguousarray(mine, dtype=np.bool_))
+    chosen = nk.forest_edges(n, ptr, in_idx, in_key, chunks)
+    del in_idx, in_key
+    return np.sort(np.concatenate([inner[chosen], outer]))
 
 
 #: share of the kNN edges whose normals disagree above which given normals count as inconsistent

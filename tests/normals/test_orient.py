@@ -373,3 +373,34 @@ def test_forest_from_parts_gives_the_walks_signs(ties, parts):
     # the trees are the walk's components
     assert len(np.unique(parent)) == ncomp
     np.testing.assert_array_equal(np.unique(label[first[parent]] - label), [0])
+
+
+def test_forest_candidates_are_the_inner_forest_and_the_outer_edges():
+    """The one-pass split (``split_part_edges``) gives the candidates numpy's masks give: the forest
+    of the edges between two of the part's points and every edge from one of them to a point
+    outside, ascending; and ``rows_of_edges`` the rows ``searchsorted`` finds (empty rows included)."""
+    import scipy.sparse as sp
+
+    from recon.normals import _kernels
+    from recon.normals.orient import forest_candidates
+
+    rng = np.random.default_rng(9)
+    n = 4000
+    rows, cols = rng.integers(0, n, 26000), rng.integers(0, n // 2, 26000)  # the upper half: empty rows too
+    keep = rows != cols
+    g = sp.csr_matrix((np.ones(keep.sum()), (rows[keep], cols[keep])), shape=(n, n))
+    g.sum_duplicates()
+    g.sort_indices()
+    indptr, indices = g.indptr.astype(np.int64), g.indices.astype(np.int32)
+    keys = _kernels.edge_keys(rng.choice([0.25, 0.5, 1.0], len(indices)))
+    mine = rng.random(n) < 0.6
+    row = np.repeat(np.arange(n), np.diff(indptr))
+    inner = np.flatnonzero(mine[row] & mine[indices])
+    ptr = np.concatenate([[0], np.cumsum(np.bincount(row[inner], minlength=n))]).astype(np.int64)
+    chosen = _kernels.forest_edges(n, ptr, np.ascontiguousarray(indices[inner]), np.ascontiguousarray(keys[inner]))
+    want = np.sort(np.concatenate([inner[chosen], np.flatnonzero(mine[row] & ~mine[indices])]))
+    got = forest_candidates(indptr, indices, keys, mine, 2)
+    np.testing.assert_array_equal(got, want)
+    assert len(inner[chosen]) and (~mine[indices[got]]).any()
+    np.testing.assert_array_equal(_kernels.rows_of_edges(indptr, got), np.searchsorted(indptr, got, side="right") - 1)
+    assert (np.diff(indptr) == 0).any()
