@@ -8,6 +8,8 @@ give the same arrays, bit for bit.  Every result is independent of the thread co
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 from numba import njit, prange
 
@@ -388,4 +390,105 @@ def merge_sorted_runs(key: np.ndarray, code: np.ndarray, place: np.ndarray, star
     out = np.empty(n, np.int64)
     if not _merge_runs(key, code, place, starts, out):
         raise ValueError("merge_sorted_runs: a run is not in strictly increasing (key, code, place) order")
+    return out
+
+
+@njit(cache=True)
+def _bin_points(points, lo, cell, dims):
+    """Counting sort of the points by their cell of side ``cell`` from ``lo`` (cells ``dims``):
+    ``(starts (nx*ny*nz + 1,), order (N,))``, each cell's points in index order."""
+    n = points.shape[0]
+    nx, ny, nz = dims[0], dims[1], dims[2]
+    cid = np.empty(n, np.int64)
+    counts = np.zeros(nx * ny * nz + 1, np.int64)
+    for i in range(n):
+        cx = min(max(int(math.floor((points[i, 0] - lo[0]) / cell)), 0), nx - 1)
+        cy = min(max(int(math.floor((points[i, 1] - lo[1]) / cell)), 0), ny - 1)
+        cz = min(max(int(math.floor((points[i, 2] - lo[2]) / cell)), 0), nz - 1)
+        c = (cx * ny + cy) * nz + cz
+        cid[i] = c
+        counts[c + 1] += 1
+    for c in range(nx * ny * nz):
+        counts[c + 1] += counts[c]
+    fill = counts[:-1].copy()
+    order = np.empty(n, np.int64)
+    for i in range(n):
+        order[fill[cid[i]]] = i
+        fill[cid[i]] += 1
+    return counts, order
+
+
+@njit(cache=True, parallel=True)
+def _nearest_within(points, order, starts, lo, cell, dims, rings, queries, reach2, out):
+    """Ring by ring around each query's cell: after ring ``r`` every point nearer than ``r * cell``
+    has been seen, so a query stops once its nearest is that near (most have a sample well inside
+    the reach); ``rings`` cells cover the reach (rounding included)."""
+    nx, ny, nz = dims[0], dims[1], dims[2]
+    for q in prange(queries.shape[0]):
+        x = queries[q, 0]
+        y = queries[q, 1]
+        z = queries[q, 2]
+        fx = math.floor((x - lo[0]) / cell)
+        fy = math.floor((y - lo[1]) / cell)
+        fz = math.floor((z - lo[2]) / cell)
+        best = np.inf
+        if fx >= -rings and fx < nx + rings and fy >= -rings and fy < ny + rings and fz >= -rings \
+                and fz < nz + rings:
+            cx, cy, cz = int(fx), int(fy), int(fz)
+            for r in range(rings + 1):
+                for i in range(max(cx - r, 0), min(cx + r, nx - 1) + 1):
+                    edge_i = i == cx - r or i == cx + r
+                    for j in range(max(cy - r, 0), min(cy + r, ny - 1) + 1):
+                        edge_j = edge_i or j == cy - r or j == cy + r
+                        for k in range(max(cz - r, 0), min(cz + r, nz - 1) + 1):
+                            if not (edge_j or k == cz - r or k == cz + r):
+                                continue  # inside the shell: seen in an earlier ring
+                            c = (i * ny + j) * nz + k
+                            for t in range(starts[c], starts[c + 1]):
+                                s = order[t]
+                                dx = x - points[s, 0]
+                                dy = y - points[s, 1]
+                                dz = z - points[s, 2]
+                                d2 = dx * dx + dy * dy + dz * dz  # the sum scipy's cKDTree takes
+                                if d2 < best:
+                                    best = d2
+                proven = (r - 1e-6) * cell  # a hair short of r cells: the cells' rounding
+                if r > 0 and best <= proven * proven:
+                    break
+        out[q] = math.sqrt(best) if best < reach2 else np.inf
+
+
+#: at most this many cells a point (or 2**20 cells) for the binned search; sparser: a tree
+NEAREST_CELLS_PER_POINT = 8
+
+
+def nearest_distances_within(points: np.ndarray, queries: np.ndarray, reach: float) -> np.ndarray:
+    """Each query's distance to its nearest point where one lies nearer than ``reach``, inf
+    elsewhere: ``cKDTree(points).query(queries, distance_upper_bound=reach)[0]`` with the same bits
+    (the same sum of squares, then the square root), from a grid of cells (a quarter of the reach
+    where that grid is dense enough, searched ring by ring around each query) instead of a tree.
+    Falls back to the tree when even cells of the reach's side would be sparse."""
+    p = np.ascontiguousarray(points, dtype=np.float64)
+    qv = np.ascontiguousarray(queries, dtype=np.float64)
+    out = np.full(len(qv), np.inf)
+    if len(p) == 0 or len(qv) == 0:
+        return out
+    reach = float(reach)
+    lo, hi = bounds(p)
+    grid = None
+    if reach > 0 and np.isfinite(reach) and np.all(np.isfinite(lo)) and np.all(np.isfinite(hi)):
+        for per in (4, 2, 1):
+            cell = reach / per
+            d = np.floor((hi - lo) / cell) + 1
+            if float(np.prod(d)) <= max(NEAREST_CELLS_PER_POINT * len(p), 2**20):
+                # a point nearer than the reach lies at most ``per`` cells away (one more: rounding)
+                grid = cell, d.astype(np.int64), per + 1
+                break
+    if grid is None:
+        from scipy.spatial import cKDTree  # here only: a sparse cloud for its reach
+
+        return cKDTree(p).query(qv, distance_upper_bound=reach, workers=-1)[0]
+    cell, dims, rings = grid
+    starts, order = _bin_points(p, lo, cell, dims)
+    _nearest_within(p, order, starts, lo, cell, dims, rings, qv, reach * reach, out)
     return out

@@ -159,3 +159,32 @@ def test_merge_sorted_runs_refuses_a_run_out_of_order():
         _arrays.merge_sorted_runs(key, code, place, np.array([0, 2, 3]))
     with pytest.raises(ValueError, match="runs"):
         _arrays.merge_sorted_runs(key, code, place, np.array([0, 2]))
+
+
+@pytest.mark.parametrize("case", ["terrain", "volume", "sparse", "outside", "tiny"])
+def test_nearest_distances_within_is_the_trees_bounded_query(case):
+    """The binned search gives cKDTree's distances bit for bit where a point lies nearer than the
+    reach, and inf where none does (a point exactly at the reach included, as the tree does), on a
+    flat cloud, a volume, a cloud too sparse for cells (the tree itself), queries around and far
+    outside the points, and a reach below every spacing."""
+    from scipy.spatial import cKDTree
+
+    rng = np.random.default_rng(11)
+    p = rng.random((20_000, 3))
+    q = rng.random((6_000, 3)) * 1.4 - 0.2
+    reach = 0.02
+    if case == "terrain":
+        p[:, 2] *= 0.01
+    elif case == "sparse":
+        p = np.array([[0.0, 0, 0], [1e6, 0, 0], [0, 0, 1e6]])
+        q = np.array([[0.0, 0, 0.5], [1e6, 0.01, 0], [3.0, 3, 3]])
+        reach = 1.0
+    elif case == "outside":
+        q = np.concatenate([q, [[5.0, 5, 5], [-3.0, 0.5, 0.5], [0.5, 0.5, 1.0 + reach]], p[:50] + [reach, 0, 0]])
+    elif case == "tiny":
+        reach = 1e-7
+        q = np.concatenate([q, p[:20], p[20:30] + [1e-8, 0, 0]])
+    want = cKDTree(p).query(q, distance_upper_bound=reach)[0]
+    got = _arrays.nearest_distances_within(p, q, reach)
+    np.testing.assert_array_equal(got, want)
+    assert np.isfinite(want).any() and np.isinf(want).any()

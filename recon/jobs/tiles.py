@@ -1324,13 +1324,11 @@ def _support_distances(stage: Stage, verts: np.ndarray, h: float) -> np.ndarray:
     cfg = _config(stage)
     if not cfg.trim.enabled or len(verts) == 0:
         return np.zeros(len(verts) if cfg.trim.enabled else 0)
-    from scipy.spatial import cKDTree
+    from recon._arrays import nearest_distances_within
 
     reach = cfg.trim.radius * float(stage.meta["global"]["spacing"]) + 2.0 * h
     reg = _region(stage, verts.min(axis=0) - reach - h, verts.max(axis=0) + reach + h)
-    if len(reg["points"]) == 0:
-        return np.full(len(verts), np.inf)
-    return cKDTree(reg["points"]).query(verts, distance_upper_bound=reach, workers=-1)[0]
+    return nearest_distances_within(reg["points"], verts, reach)
 
 
 def _nv(mm, pm, mp, pp):
