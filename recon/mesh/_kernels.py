@@ -377,3 +377,40 @@ def any_face_of_edges(order, he_edge, edge_face):
     for t in range(order.shape[0]):
         h = order[t]
         edge_face[he_edge[h]] = h // 3
+
+
+@njit(cache=True, inline="always")
+def _sorted_triple(faces, f):
+    a, b, c = faces[f, 0], faces[f, 1], faces[f, 2]
+    if a > b:
+        a, b = b, a
+    if b > c:
+        b, c = c, b
+    if a > b:
+        a, b = b, a
+    return a, b, c
+
+
+@njit(cache=True)
+def later_copies(faces, order, he_edge, duplicated):
+    """Mark in ``duplicated`` (F,) bool every face with the vertex set of a face of lower index.
+
+    Two such faces share their three edges, so they meet in each of those edges' runs of the
+    sorted halfedges (``order``, ``he_edge`` of :func:`edge_table`): the faces of every run are
+    compared pairwise (two in a manifold mesh), in place of sorting all the faces' triples."""
+    n = order.shape[0]
+    t = 0
+    while t < n:
+        e = he_edge[order[t]]
+        u = t + 1
+        while u < n and he_edge[order[u]] == e:
+            u += 1
+        for x in range(t, u):
+            f = order[x] // 3
+            fa, fb, fc = _sorted_triple(faces, f)
+            for y in range(x + 1, u):
+                g = order[y] // 3
+                ga, gb, gc = _sorted_triple(faces, g)
+                if fa == ga and fb == gb and fc == gc and f != g:
+                    duplicated[max(f, g)] = True
+        t = u

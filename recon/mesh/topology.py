@@ -51,7 +51,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from recon._unionfind import label_components
-from recon.mesh._kernels import (adjacency_labels, any_face_of_edges, edge_table, face_geometry,
+from recon.mesh._kernels import (adjacency_labels, any_face_of_edges, edge_table, face_geometry, later_copies,
                                  fan_vertices_and_components)
 from recon.errors import InvalidInputError
 from recon.mesh.mesh import Mesh
@@ -369,7 +369,11 @@ def check_mesh(mesh: Mesh, *, self_intersections: bool = False) -> TopologyRepor
     # per component: V (fans), E, F, closedness
     edge_face = np.zeros(n_edges, dtype=np.int64)
     any_face_of_edges(o, he_edge, edge_face)
-    del o, he_edge
+    # duplicated faces: the same vertex set as a face of lower index (they meet in their edges' runs)
+    dup_mask = np.zeros(nf, dtype=bool)
+    later_copies(faces, o, he_edge, dup_mask)
+    duplicated = np.flatnonzero(dup_mask)
+    del o, he_edge, dup_mask
     edge_comp = face_comp[edge_face] if nf else np.zeros(0, np.int64)
     del edge_face
     comp_f = np.bincount(face_comp[valid], minlength=n_comp)
@@ -389,32 +393,7 @@ def check_mesh(mesh: Mesh, *, self_intersections: bool = False) -> TopologyRepor
     referenced = np.zeros(nv, dtype=bool)
     referenced[faces.ravel()] = True
     euler = int(ref_valid.sum()) - n_edges + int(valid.sum())
-    del count, edge_comp, boundary, nonmanifold, inconsistent, fan_vertex, fan_comp, nm_vmask  # before the
-    # duplicate search's own arrays
-
-    # duplicated faces: same vertex set as an earlier face
-    vf = np.flatnonzero(valid)
-    sf = np.sort(faces[vf], axis=1)
-    if nv < 2**21:  # one 63-bit key per face (the sorted triple's, one to one): one argsort, no lexsort
-        key = (sf[:, 0] << 42) | (sf[:, 1] << 21) | sf[:, 2]
-        del sf
-        ordf = np.argsort(key, kind="stable")
-        ks = key[ordf]
-        del key
-        dup_sorted = np.zeros(len(ks), dtype=bool)
-        dup_sorted[1:] = ks[1:] == ks[:-1]
-        del ks
-    else:
-        ordf = np.lexsort((sf[:, 2], sf[:, 1], sf[:, 0]))
-        ss = sf[ordf]
-        del sf
-        dup_sorted = np.zeros(ss.shape[0], dtype=bool)
-        if ss.shape[0] > 1:
-            dup_sorted[1:] = (ss[1:] == ss[:-1]).all(axis=1)
-        del ss
-    # within each group of equal faces keep the smallest index as the original (the sort is stable)
-    duplicated = np.sort(vf[ordf[dup_sorted]])
-    del vf, ordf, dup_sorted
+    del count, edge_comp, boundary, nonmanifold, inconsistent, fan_vertex, fan_comp, nm_vmask
 
     if nf and valid.any():
         ext = float(np.ptp(verts[ref_valid], axis=0).max())

@@ -327,3 +327,37 @@ def test_numbering_in_place_equals_the_numbering_with_every_node_kept(seed):
     got = numbered_in_place(parent)
     assert got[0] == want[0] > 1
     np.testing.assert_array_equal(got[1], want[1])
+
+
+@pytest.mark.parametrize("big_ids", [False, True])
+def test_duplicated_faces_are_the_later_copies_of_each_vertex_set(big_ids):
+    """Duplicates found in the edges' runs of the sorted halfedges are those a sort of every face's
+    vertex set finds: copies in either orientation, triples and more of one face, a copy beside a
+    non-manifold fan, collapsed faces left out (vertex numbers below and above 2**21)."""
+    from recon.mesh.mesh import Mesh
+
+    rng = np.random.default_rng(17)
+    n_v = 3000
+    faces = np.array([rng.choice(n_v, 3, replace=False) for _ in range(4000)])
+    picks = rng.integers(0, len(faces), 300)
+    copies = faces[picks][:, [0, 2, 1]].copy()  # flipped copies
+    copies[::2] = faces[picks[::2]]  # and plain ones
+    fan = np.array([[0, 1, 2], [0, 1, 3], [0, 1, 4], [1, 0, 3]])  # an edge of four faces, one a copy
+    faces = np.concatenate([faces, copies, faces[picks[:40]], fan, [[5, 5, 6], [5, 6, 5]]])
+    faces = faces[rng.permutation(len(faces))]
+    if big_ids:
+        faces = faces + 2**21
+        n_v += 2**21
+    verts = rng.random((n_v, 3))
+    r = check_mesh(Mesh(verts, faces))
+    key = np.sort(faces, axis=1)
+    valid = (key[:, 0] != key[:, 1]) & (key[:, 1] != key[:, 2])
+    seen, want = set(), []
+    for f in range(len(faces)):
+        if valid[f]:
+            k = tuple(key[f])
+            if k in seen:
+                want.append(f)
+            seen.add(k)
+    np.testing.assert_array_equal(r.duplicated_faces, want)
+    assert len(want) >= 300
