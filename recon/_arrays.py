@@ -36,6 +36,18 @@ def _bounds(a):
     return lo, hi
 
 
+@njit(cache=True, inline="always")
+def sort3(a, b, c):
+    """Three values in increasing order (a sorting network of three compare-swaps)."""
+    if a > b:
+        a, b = b, a
+    if b > c:
+        b, c = c, b
+    if a > b:
+        a, b = b, a
+    return a, b, c
+
+
 def bounds(points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """``(points.min(axis=0), points.max(axis=0))`` of an (N, d) float64 array, N >= 1 (NaN in a
     column gives NaN there, as numpy does)."""

@@ -188,3 +188,14 @@ def test_nearest_distances_within_is_the_trees_bounded_query(case):
     got = _arrays.nearest_distances_within(p, q, reach)
     np.testing.assert_array_equal(got, want)
     assert np.isfinite(want).any() and np.isinf(want).any()
+
+
+def test_sort3_orders_every_permutation_with_ties():
+    from itertools import permutations
+
+    from recon._arrays import sort3
+
+    for vals in ([1, 2, 3], [2, 2, 5], [7, 7, 7], [-1.5, 0.0, 2.25], [3.0, -0.0, 0.0]):
+        for p in permutations(vals):
+            got = sort3(*p)
+            assert list(got) == sorted(vals), (p, got)

@@ -7,6 +7,7 @@ import math
 import numpy as np
 from numba import njit
 
+from recon._arrays import sort3
 from recon._unionfind import _numbered, _union, numbered_in_place
 
 
@@ -381,14 +382,7 @@ def any_face_of_edges(order, he_edge, edge_face):
 
 @njit(cache=True, inline="always")
 def _sorted_triple(faces, f):
-    a, b, c = faces[f, 0], faces[f, 1], faces[f, 2]
-    if a > b:
-        a, b = b, a
-    if b > c:
-        b, c = c, b
-    if a > b:
-        a, b = b, a
-    return a, b, c
+    return sort3(faces[f, 0], faces[f, 1], faces[f, 2])
 
 
 @njit(cache=True)

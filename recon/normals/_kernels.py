@@ -8,6 +8,7 @@ from __future__ import annotations
 import numpy as np
 from numba import njit, prange
 
+from recon._arrays import sort3
 from recon._unionfind import find_root
 
 
@@ -17,15 +18,7 @@ def _sym3_eigvals(a00, a01, a02, a11, a12, a22):
     p1 = a01 * a01 + a02 * a02 + a12 * a12
     q = (a00 + a11 + a22) / 3.0
     if p1 <= 1e-300:
-        l0, l1, l2 = a00, a11, a22
-        # sort three values
-        if l0 > l1:
-            l0, l1 = l1, l0
-        if l1 > l2:
-            l1, l2 = l2, l1
-        if l0 > l1:
-            l0, l1 = l1, l0
-        return l0, l1, l2
+        return sort3(a00, a11, a22)
     b00 = a00 - q
     b11 = a11 - q
     b22 = a22 - q
