@@ -111,6 +111,57 @@ def _allow_uncached_kernels() -> None:
 KERNEL_CACHE = _setup_kernel_cache()
 """Where numba caches recon's kernels (see :func:`_setup_kernel_cache`)."""
 
+
+def _preload_cython_blas() -> bool:
+    """Load ``scipy.linalg.cython_blas`` alone, so that numba's BLAS check does not import scipy.linalg.
+
+    When numba sets up its target (at the first kernel a process loads, cached or not),
+    ``numba.np.arraymath`` asks whether BLAS is there by ``import scipy.linalg.cython_blas``;
+    that runs ``scipy/linalg/__init__.py`` first, which imports scipy's array-API layer,
+    ``numpy.f2py`` and ``numpy.testing``: 0.25-0.4 s of every command here, for a module recon's
+    kernels never call (none uses BLAS).  Loading the extension module itself under its own name
+    (its spec, from the file next to that ``__init__``) answers the same import from
+    ``sys.modules`` in ~5 ms, and it is the very module numba would get: a kernel that used BLAS
+    would find its functions there, and numba's LP64/ILP64 check (read from ``scipy.__config__``)
+    still runs.  ``scipy.linalg`` itself is imported as usual by whatever asks for it; the one
+    difference is that its ``cython_blas`` attribute is then unset (``from scipy.linalg import
+    cython_blas`` and ``import scipy.linalg.cython_blas`` still give the module).  Anything
+    unexpected (no scipy, another layout, numba's target already set up) leaves the import to
+    numba as it was.  Returns whether the module was loaded here.
+    """
+    import sys
+
+    name = "scipy.linalg.cython_blas"
+    if name in sys.modules or "scipy.linalg" in sys.modules or "numba.np.arraymath" in sys.modules:
+        return False
+    try:
+        import importlib.machinery
+        import importlib.util
+
+        scipy_spec = importlib.util.find_spec("scipy")
+        if scipy_spec is None or not scipy_spec.origin:
+            return False
+        folder = os.path.join(os.path.dirname(scipy_spec.origin), "linalg")
+        path = next((os.path.join(folder, "cython_blas" + suffix) for suffix in importlib.machinery.EXTENSION_SUFFIXES
+                     if os.path.isfile(os.path.join(folder, "cython_blas" + suffix))), None)
+        if path is None:
+            return False
+        spec = importlib.util.spec_from_file_location(name, path)
+        module = importlib.util.module_from_spec(spec)
+        sys.modules[name] = module
+        try:
+            spec.loader.exec_module(module)
+        except BaseException:
+            sys.modules.pop(name, None)
+            raise
+        return True
+    except Exception:  # leave the import to numba, as it was
+        return False
+
+
+CYTHON_BLAS_PRELOADED = _preload_cython_blas()
+"""Whether :func:`_preload_cython_blas` loaded ``scipy.linalg.cython_blas`` for numba."""
+
 __version__ = "0.1.0"
 
 # public name -> module that defines it

@@ -124,12 +124,14 @@ def test_a_grid_too_big_for_memory_is_refused_before_work(sphere_xyz, tmp_path, 
 def test_a_default_run_does_not_import_scipy_spatial(sphere_xyz, tmp_path):
     # scipy.spatial (and the scipy.sparse, linalg and special it pulls in) costs ~0.3 s of every
     # command's start; the default path has its own kNN, distances and fallbacks for the few
-    # isolated points, and imports it only where a fallback needs a tree
+    # isolated points, and imports it only where a fallback needs a tree; and scipy.linalg, which
+    # numba's BLAS check would import (~0.3 s) but for recon's preload of cython_blas alone
     code = ("import sys, runpy; sys.argv = ['recon', 'reconstruct', sys.argv[1], '-o', sys.argv[2], "
             "'--resolution', '32']\n"
             "try:\n    runpy.run_module('cli.main', run_name='__main__')\nexcept SystemExit as e:\n"
             "    assert not e.code, e.code\n"
-            "print(sorted(m for m in sys.modules if m.startswith(('scipy.spatial', 'scipy.sparse'))))\n")
+            "print(sorted(m for m in sys.modules if m.startswith(('scipy.spatial', 'scipy.sparse', 'scipy.linalg'))\n"
+            "             and m != 'scipy.linalg.cython_blas'))\n")
     r = subprocess.run([sys.executable, "-c", code, str(sphere_xyz), str(tmp_path / "m.ply")], cwd=ROOT,
                        capture_output=True, text=True, timeout=300)
     assert r.returncode == 0, r.stderr
