@@ -504,3 +504,106 @@ def nearest_distances_within(points: np.ndarray, queries: np.ndarray, reach: flo
     starts, order = _bin_points(p, lo, cell, dims)
     _nearest_within(p, order, starts, lo, cell, dims, rings, qv, reach * reach, out)
     return out
+
+
+@njit(cache=True, parallel=True)
+def _kth_within_rings(points, order, starts, lo, cell, dims, queries, k, max_rings, out):
+    """Each query's k-th smallest distance to the points (itself included where it is one), ring by
+    ring around its cell: after ring ``r`` every point nearer than ``r * cell`` has been seen, so a
+    query stops once its k-th is that near; past the grid's last ring every point has been seen.
+    A query not settled within ``max_rings`` rings (an isolated point) gets -1: the caller asks a
+    tree (the rings' cost grows with the fourth power of their number)."""
+    nx, ny, nz = dims[0], dims[1], dims[2]
+    last = max(nx, ny, nz)
+    for q in prange(queries.shape[0]):
+        x = queries[q, 0]
+        y = queries[q, 1]
+        z = queries[q, 2]
+        best = np.full(k, np.inf)  # the k smallest squared distances, increasing
+        found = 0
+        cx = min(max(int(math.floor((x - lo[0]) / cell)), 0), nx - 1)
+        cy = min(max(int(math.floor((y - lo[1]) / cell)), 0), ny - 1)
+        cz = min(max(int(math.floor((z - lo[2]) / cell)), 0), nz - 1)
+        # a query outside the grid: the rings around its clamped cell prove nothing until they pass it
+        ox = max(lo[0] - x, 0.0, x - (lo[0] + nx * cell))
+        oy = max(lo[1] - y, 0.0, y - (lo[1] + ny * cell))
+        oz = max(lo[2] - z, 0.0, z - (lo[2] + nz * cell))
+        outside = math.sqrt(ox * ox + oy * oy + oz * oz)
+        settled = False
+        for r in range(last + 1):
+            if r > max_rings:
+                break
+            for i in range(max(cx - r, 0), min(cx + r, nx - 1) + 1):
+                edge_i = i == cx - r or i == cx + r
+                for j in range(max(cy - r, 0), min(cy + r, ny - 1) + 1):
+                    edge_j = edge_i or j == cy - r or j == cy + r
+                    for kk in range(max(cz - r, 0), min(cz + r, nz - 1) + 1):
+                        if not (edge_j or kk == cz - r or kk == cz + r):
+                            continue  # inside the shell: seen in an earlier ring
+                        c = (i * ny + j) * nz + kk
+                        for t in range(starts[c], starts[c + 1]):
+                            s = order[t]
+                            dx = x - points[s, 0]
+                            dy = y - points[s, 1]
+                            dz = z - points[s, 2]
+                            d2 = dx * dx + dy * dy + dz * dz
+                            if d2 >= best[k - 1]:
+                                continue
+                            u = k - 1
+                            while u > 0 and best[u - 1] > d2:
+                                best[u] = best[u - 1]
+                                u -= 1
+                            best[u] = d2
+                            found += 1
+            proven = (r - 1e-6) * cell - outside  # a hair short of r cells: the cells' rounding
+            if found >= k and proven > 0.0 and best[k - 1] <= proven * proven:
+                settled = True
+                break
+            if r == last:  # every cell seen
+                settled = True
+        out[q] = math.sqrt(best[k - 1]) if settled else -1.0
+
+
+class KthDistances:
+    """``KthDistances(points)(queries, k)``: each query's distance to its k-th nearest point
+    (itself among them where it is one of the points), as ``cKDTree(points).query(queries,
+    k=k)[0][:, -1]`` gives it (the same sum of squares; inf where there are fewer than k points),
+    from the points binned once in cells instead of a tree.  The cells are made smaller until the
+    occupied ones hold a few points each (a surface fills few of its box's cells)."""
+
+    def __init__(self, points: np.ndarray, per_cell: int = 8):
+        self.points = np.ascontiguousarray(points, dtype=np.float64)
+        n = len(self.points)
+        self.lo, hi = bounds(self.points) if n else (np.zeros(3), np.zeros(3))
+        ext = float(np.max(hi - self.lo)) if n else 0.0
+        if n == 0 or not np.isfinite(ext):
+            raise ValueError("KthDistances: no points, or coordinates that are not finite")
+        if ext == 0.0:
+            ext = 1.0
+        cell = ext / max(1.0, round(float(n) ** (1.0 / 3.0)))  # ~one point a cell if they filled the box
+        while True:
+            dims = (np.floor((hi - self.lo) / cell) + 1).astype(np.int64)
+            starts, order = _bin_points(self.points, self.lo, cell, dims)
+            held = n / int(np.count_nonzero(np.diff(starts)))  # points an occupied cell
+            if held <= per_cell or float(np.prod(dims)) * 8 > max(8 * n, 2**20):
+                break
+            # a surface's occupied cells hold points in proportion to the cell's area: jump there
+            cell *= min(0.5, math.sqrt(per_cell / held))
+        self.cell, self.dims, self.starts, self.order = cell, dims, starts, order
+
+    #: rings searched around a query's cell before a tree is asked (isolated points)
+    MAX_RINGS = 6
+
+    def __call__(self, queries: np.ndarray, k: int) -> np.ndarray:
+        qv = np.ascontiguousarray(queries, dtype=np.float64).reshape(-1, 3)
+        out = np.empty(len(qv))
+        if len(qv):
+            _kth_within_rings(self.points, self.order, self.starts, self.lo, self.cell, self.dims, qv,
+                              int(k), self.MAX_RINGS, out)
+            far = np.flatnonzero(out < 0)
+            if len(far):
+                from scipy.spatial import cKDTree  # here only: queries far from the points' cells
+
+                d = cKDTree(self.points).query(qv[far], k=int(k))[0]
+                out[far] = d if d.ndim == 1 else d[:, -1]
+        return out

@@ -199,3 +199,31 @@ def test_sort3_orders_every_permutation_with_ties():
         for p in permutations(vals):
             got = sort3(*p)
             assert list(got) == sorted(vals), (p, got)
+
+
+@pytest.mark.parametrize("case", ["volume", "plane", "fewer_than_k", "duplicates", "isolated", "outside"])
+def test_kth_distances_are_the_trees(case):
+    from scipy.spatial import cKDTree
+
+    rng = np.random.default_rng(11)
+    if case == "volume":
+        pts = rng.random((20000, 3))
+    elif case == "plane":  # a surface: the cells shrink until the occupied ones hold a few points
+        pts = np.c_[rng.random((20000, 2)) * 100, rng.random(20000) * 0.1]
+    elif case == "fewer_than_k":
+        pts = rng.random((5, 3))
+    elif case == "duplicates":
+        pts = np.repeat(rng.random((50, 3)), 4, axis=0)
+    elif case == "isolated":  # points far from every other: more rings than searched, the tree answers
+        pts = np.r_[np.c_[rng.random((20000, 2)), np.zeros(20000)], [[50.0, 50.0, 0.0], [-40.0, 7.0, 3.0]]]
+    else:
+        pts = rng.random((3000, 3))
+    queries = pts[::7] if case != "outside" else rng.random((500, 3)) * 4 - 1.5
+    kd = _arrays.KthDistances(pts)
+    for k in (1, 5, 17):
+        got = kd(queries, k)
+        want = cKDTree(pts).query(queries, k=k)[0]
+        want = want if want.ndim == 1 else want[:, -1]
+        assert np.array_equal(got, want), (case, k)
+    if case == "isolated":
+        assert kd(pts[-2:], 3)[0] > 40  # the isolated points went to the tree and got their distances

@@ -80,7 +80,8 @@ from typing import Any, Callable
 import numpy as np
 
 from recon import __version__
-from recon._arrays import LookupTable, argsort_stable, lookup, merge_sorted_runs, rows_in_box, take_rows
+from recon._arrays import (KthDistances, LookupTable, argsort_stable, lookup, merge_sorted_runs, rows_in_box,
+                           take_rows)
 from recon.config import PipelineConfig
 from recon.errors import InvalidInputError, NoSurfaceError, ReconError, ReconIOError
 from recon.io._clean_kernels import box_distances
@@ -645,22 +646,21 @@ def task_spacing(stage: Stage, t: int) -> dict:
         # the halo to reach (its own k-th distance - its distance to the tile's inner faces); that is
         # searched for a sample and the points near those faces only (the check below makes it exact)
         kk = max(cfg.normals.k, cfg.sdf.k)
-        from scipy.spatial import cKDTree
-
         m = min(kk + 1, len(own["points"]))
         lo, hi = _owned_world(stage, t)
         r_own = 0.0
         if m > 1:
             opts = own["points"]
-            tree = cKDTree(opts)
+            kdist = KthDistances(opts)  # the points binned once (a tree of them cost 0.44 s at 1M)
             sample = opts[np.linspace(0, len(opts) - 1, min(len(opts), 4096)).astype(np.int64)]
-            guess = float(tree.query(sample, k=m)[0][:, -1].max())
+            guess = float(kdist(sample, m).max())
             bd_own = _boundary_distance(opts, lo, hi, g["lo"], g["hi"])
             near = np.flatnonzero(bd_own < 4.0 * guess)
             r_own = guess
             if len(near):
-                r_near = tree.query(opts[near], k=m, workers=-1)[0][:, -1]
+                r_near = kdist(opts[near], m)
                 r_own = max(guess, float((r_near - bd_own[near]).max()))
+            del kdist
         w = r_own * (1 + 1e-6) + 1e-12 * max(1.0, float(np.abs(np.asarray(g["hi"])).max()))
         if m < kk + 1:  # fewer points than neighbours: the halo must find them elsewhere (grown below)
             w = float(np.max(np.asarray(g["hi"]) - np.asarray(g["lo"]))) / 64.0
