@@ -430,46 +430,6 @@ def _bin_points(points, lo, cell, dims):
     return counts, order
 
 
-@njit(cache=True, parallel=True)
-def _nearest_within(points, order, starts, lo, cell, dims, rings, queries, reach2, out):
-    """Ring by ring around each query's cell: after ring ``r`` every point nearer than ``r * cell``
-    has been seen, so a query stops once its nearest is that near (most have a sample well inside
-    the reach); ``rings`` cells cover the reach (rounding included)."""
-    nx, ny, nz = dims[0], dims[1], dims[2]
-    for q in prange(queries.shape[0]):
-        x = queries[q, 0]
-        y = queries[q, 1]
-        z = queries[q, 2]
-        fx = math.floor((x - lo[0]) / cell)
-        fy = math.floor((y - lo[1]) / cell)
-        fz = math.floor((z - lo[2]) / cell)
-        best = np.inf
-        if fx >= -rings and fx < nx + rings and fy >= -rings and fy < ny + rings and fz >= -rings \
-                and fz < nz + rings:
-            cx, cy, cz = int(fx), int(fy), int(fz)
-            for r in range(rings + 1):
-                for i in range(max(cx - r, 0), min(cx + r, nx - 1) + 1):
-                    edge_i = i == cx - r or i == cx + r
-                    for j in range(max(cy - r, 0), min(cy + r, ny - 1) + 1):
-                        edge_j = edge_i or j == cy - r or j == cy + r
-                        for k in range(max(cz - r, 0), min(cz + r, nz - 1) + 1):
-                            if not (edge_j or k == cz - r or k == cz + r):
-                                continue  # inside the shell: seen in an earlier ring
-                            c = (i * ny + j) * nz + k
-                            for t in range(starts[c], starts[c + 1]):
-                                s = order[t]
-                                dx = x - points[s, 0]
-                                dy = y - points[s, 1]
-                                dz = z - points[s, 2]
-                                d2 = dx * dx + dy * dy + dz * dz  # the sum scipy's cKDTree takes
-                                if d2 < best:
-                                    best = d2
-                proven = (r - 1e-6) * cell  # a hair short of r cells: the cells' rounding
-                if r > 0 and best <= proven * proven:
-                    break
-        out[q] = math.sqrt(best) if best < reach2 else np.inf
-
-
 #: at most this many cells a point (or 2**20 cells) for the binned search; sparser: a tree
 NEAREST_CELLS_PER_POINT = 8
 
@@ -493,75 +453,85 @@ def nearest_distances_within(points: np.ndarray, queries: np.ndarray, reach: flo
             cell = reach / per
             d = np.floor((hi - lo) / cell) + 1
             if float(np.prod(d)) <= max(NEAREST_CELLS_PER_POINT * len(p), 2**20):
-                # a point nearer than the reach lies at most ``per`` cells away (one more: rounding)
-                grid = cell, d.astype(np.int64), per + 1
+                grid = cell, d.astype(np.int64)  # the reach: ``per`` cells, ``per + 1`` rings
                 break
     if grid is None:
         from scipy.spatial import cKDTree  # here only: a sparse cloud for its reach
 
         return cKDTree(p).query(qv, distance_upper_bound=reach, workers=-1)[0]
-    cell, dims, rings = grid
+    cell, dims = grid
     starts, order = _bin_points(p, lo, cell, dims)
-    _nearest_within(p, order, starts, lo, cell, dims, rings, qv, reach * reach, out)
+    d2 = np.empty(len(qv))
+    _ring_search(p, order, starts, lo, cell, dims, qv, 1, int(max(dims)), reach, d2)  # settled by the reach
+    near = d2 < reach * reach
+    out[near] = np.sqrt(d2[near])
     return out
 
 
 @njit(cache=True, parallel=True)
-def _kth_within_rings(points, order, starts, lo, cell, dims, queries, k, max_rings, out):
-    """Each query's k-th smallest distance to the points (itself included where it is one), ring by
-    ring around its cell: after ring ``r`` every point nearer than ``r * cell`` has been seen, so a
-    query stops once its k-th is that near; past the grid's last ring every point has been seen.
-    A query not settled within ``max_rings`` rings (an isolated point) gets -1: the caller asks a
-    tree (the rings' cost grows with the fourth power of their number)."""
+def _ring_search(points, order, starts, lo, cell, dims, queries, k, max_rings, reach, out):
+    """Each query's k-th smallest squared distance to the binned points (itself included where it
+    is one), ring by ring around its cell (clamped to the grid): after ring ``r`` every point nearer
+    than ``r * cell`` (less the query's distance outside the grid) has been seen, so a query stops
+    once its k-th is that near, or once the rings cover ``reach`` (nothing nearer is then unseen:
+    inf where fewer than k were found), or past the grid's last ring.  Not settled within
+    ``max_rings`` rings (an isolated point: the rings' cost grows with the fourth power of their
+    number): -1, for the caller to ask a tree."""
     nx, ny, nz = dims[0], dims[1], dims[2]
     last = max(nx, ny, nz)
-    for q in prange(queries.shape[0]):
-        x = queries[q, 0]
-        y = queries[q, 1]
-        z = queries[q, 2]
-        best = np.full(k, np.inf)  # the k smallest squared distances, increasing
-        found = 0
-        cx = min(max(int(math.floor((x - lo[0]) / cell)), 0), nx - 1)
-        cy = min(max(int(math.floor((y - lo[1]) / cell)), 0), ny - 1)
-        cz = min(max(int(math.floor((z - lo[2]) / cell)), 0), nz - 1)
-        # a query outside the grid: the rings around its clamped cell prove nothing until they pass it
-        ox = max(lo[0] - x, 0.0, x - (lo[0] + nx * cell))
-        oy = max(lo[1] - y, 0.0, y - (lo[1] + ny * cell))
-        oz = max(lo[2] - z, 0.0, z - (lo[2] + nz * cell))
-        outside = math.sqrt(ox * ox + oy * oy + oz * oz)
-        settled = False
-        for r in range(last + 1):
-            if r > max_rings:
-                break
-            for i in range(max(cx - r, 0), min(cx + r, nx - 1) + 1):
-                edge_i = i == cx - r or i == cx + r
-                for j in range(max(cy - r, 0), min(cy + r, ny - 1) + 1):
-                    edge_j = edge_i or j == cy - r or j == cy + r
-                    for kk in range(max(cz - r, 0), min(cz + r, nz - 1) + 1):
-                        if not (edge_j or kk == cz - r or kk == cz + r):
-                            continue  # inside the shell: seen in an earlier ring
-                        c = (i * ny + j) * nz + kk
-                        for t in range(starts[c], starts[c + 1]):
-                            s = order[t]
-                            dx = x - points[s, 0]
-                            dy = y - points[s, 1]
-                            dz = z - points[s, 2]
-                            d2 = dx * dx + dy * dy + dz * dz
-                            if d2 >= best[k - 1]:
-                                continue
-                            u = k - 1
-                            while u > 0 and best[u - 1] > d2:
-                                best[u] = best[u - 1]
-                                u -= 1
-                            best[u] = d2
-                            found += 1
-            proven = (r - 1e-6) * cell - outside  # a hair short of r cells: the cells' rounding
-            if found >= k and proven > 0.0 and best[k - 1] <= proven * proven:
-                settled = True
-                break
-            if r == last:  # every cell seen
-                settled = True
-        out[q] = math.sqrt(best[k - 1]) if settled else -1.0
+    n_q = queries.shape[0]
+    for blk in prange((n_q + 1023) // 1024):  # blocks of queries: one scratch array a block
+        best = np.empty(k)  # the k smallest squared distances, increasing
+        for q in range(blk * 1024, min(n_q, blk * 1024 + 1024)):
+            x = queries[q, 0]
+            y = queries[q, 1]
+            z = queries[q, 2]
+            best[:] = np.inf
+            worst = np.inf  # best[k - 1], kept in a register
+            found = 0
+            ox = max(lo[0] - x, 0.0, x - (lo[0] + nx * cell))
+            oy = max(lo[1] - y, 0.0, y - (lo[1] + ny * cell))
+            oz = max(lo[2] - z, 0.0, z - (lo[2] + nz * cell))
+            outside = math.sqrt(ox * ox + oy * oy + oz * oz)
+            if outside >= reach:  # no point within the reach
+                out[q] = np.inf
+                continue
+            cx = min(max(int(math.floor((x - lo[0]) / cell)), 0), nx - 1)
+            cy = min(max(int(math.floor((y - lo[1]) / cell)), 0), ny - 1)
+            cz = min(max(int(math.floor((z - lo[2]) / cell)), 0), nz - 1)
+            settled = False
+            for r in range(min(last, max_rings) + 1):
+                for i in range(max(cx - r, 0), min(cx + r, nx - 1) + 1):
+                    edge_i = i == cx - r or i == cx + r
+                    for j in range(max(cy - r, 0), min(cy + r, ny - 1) + 1):
+                        edge_j = edge_i or j == cy - r or j == cy + r
+                        for kk in range(max(cz - r, 0), min(cz + r, nz - 1) + 1):
+                            if not (edge_j or kk == cz - r or kk == cz + r):
+                                continue  # inside the shell: seen in an earlier ring
+                            c = (i * ny + j) * nz + kk
+                            for t in range(starts[c], starts[c + 1]):
+                                s = order[t]
+                                dx = x - points[s, 0]
+                                dy = y - points[s, 1]
+                                dz = z - points[s, 2]
+                                d2 = dx * dx + dy * dy + dz * dz  # the sum scipy's cKDTree takes
+                                if d2 >= worst:
+                                    continue
+                                u = k - 1
+                                while u > 0 and best[u - 1] > d2:
+                                    best[u] = best[u - 1]
+                                    u -= 1
+                                best[u] = d2
+                                worst = best[k - 1]
+                                found += 1
+                proven = (r - 1e-6) * cell - outside  # a hair short of r cells: the cells' rounding
+                if proven > 0.0 and (proven >= reach or (found >= k and worst <= proven * proven)):
+                    settled = True
+                    break
+                if r == last:  # every cell seen
+                    settled = True
+                    break
+            out[q] = worst if settled else -1.0
 
 
 class KthDistances:
@@ -598,9 +568,10 @@ class KthDistances:
         qv = np.ascontiguousarray(queries, dtype=np.float64).reshape(-1, 3)
         out = np.empty(len(qv))
         if len(qv):
-            _kth_within_rings(self.points, self.order, self.starts, self.lo, self.cell, self.dims, qv,
-                              int(k), self.MAX_RINGS, out)
+            _ring_search(self.points, self.order, self.starts, self.lo, self.cell, self.dims, qv, int(k),
+                         self.MAX_RINGS, np.inf, out)
             far = np.flatnonzero(out < 0)
+            out[out > 0] = np.sqrt(out[out > 0])
             if len(far):
                 from scipy.spatial import cKDTree  # here only: queries far from the points' cells
 
