@@ -571,7 +571,8 @@ class KthDistances:
             _ring_search(self.points, self.order, self.starts, self.lo, self.cell, self.dims, qv, int(k),
                          self.MAX_RINGS, np.inf, out)
             far = np.flatnonzero(out < 0)
-            out[out > 0] = np.sqrt(out[out > 0])
+            found = out > 0  # squared distances (0 stays 0)
+            out[found] = np.sqrt(out[found])
             if len(far):
                 from scipy.spatial import cKDTree  # here only: queries far from the points' cells
 

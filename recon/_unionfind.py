@@ -197,10 +197,3 @@ def kruskal_parities_in_order(a, b, rel, parent, parity):
     for v in range(parent.shape[0]):
         _root_parity(parent, parity, v)
     return joined
-
-
-def kruskal_parities(order, a, b, rel, parent, parity):
-    """:func:`kruskal_parities_in_order` over the edges ``a[e] - b[e]`` taken in ``order``: gathered
-    into that order first, so that the join reads them in sequence (a random gather, then random
-    finds only: ~25% faster on a 10M-node near-forest than reading them through ``order``)."""
-    return kruskal_parities_in_order(a[order], b[order], rel[order], parent, parity)

@@ -80,8 +80,8 @@ from typing import Any, Callable
 import numpy as np
 
 from recon import __version__
-from recon._arrays import (KthDistances, LookupTable, argsort_stable, lookup, merge_sorted_runs, rows_in_box,
-                           take_rows)
+from recon._arrays import (KthDistances, LookupTable, argsort_stable, lookup, merge_sorted_runs,
+                           nearest_distances_within, rows_in_box, take_rows)
 from recon.config import PipelineConfig
 from recon.errors import InvalidInputError, NoSurfaceError, ReconError, ReconIOError
 from recon.io._clean_kernels import box_distances
@@ -1324,8 +1324,6 @@ def _support_distances(stage: Stage, verts: np.ndarray, h: float) -> np.ndarray:
     cfg = _config(stage)
     if not cfg.trim.enabled or len(verts) == 0:
         return np.zeros(len(verts) if cfg.trim.enabled else 0)
-    from recon._arrays import nearest_distances_within
-
     reach = cfg.trim.radius * float(stage.meta["global"]["spacing"]) + 2.0 * h
     reg = _region(stage, verts.min(axis=0) - reach - h, verts.max(axis=0) + reach + h)
     return nearest_distances_within(reg["points"], verts, reach)
@@ -2181,7 +2179,7 @@ def _stitch(ex: list):
     support = np.concatenate(sup)[first] if sum(nv) and sum(map(len, sup)) == sum(nv) else None
     del sup, first
     cells = np.concatenate([e.pop("cells") for e in ex]) if ex else np.zeros(0, np.int64)
-    order = np.argsort(cells, kind="stable")  # each tile's faces are in cell order: sorted runs
+    order = argsort_stable(cells)  # numpy's stable argsort, as the project sorts its integer keys
     del cells
     dest = np.empty_like(order)
     dest[order] = np.arange(len(order))

@@ -329,7 +329,7 @@ def test_forest_from_parts_gives_the_walks_signs(ties, parts):
     import scipy.sparse as sp
 
     from recon._arrays import argsort_stable, merge_sorted_runs
-    from recon._unionfind import kruskal_parities
+    from recon._unionfind import kruskal_parities_in_order
     from recon.normals import _kernels
     from recon.normals.orient import forest_candidates
 
@@ -364,7 +364,9 @@ def test_forest_from_parts_gives_the_walks_signs(ties, parts):
     np.testing.assert_array_equal(flat[merged], cand[order])
     rel = (_kernels.dot_signs(normals, row, indices[cand].astype(np.int64)) < 0).astype(np.int8)
     parent, parity = np.arange(n), np.zeros(n, np.int8)
-    joined = kruskal_parities(order, row, indices[cand].astype(np.int64), rel, parent, parity)
+    other = indices[cand].astype(np.int64)
+    # gathered into the forest's order, as the tiled run's join reads them
+    joined = kruskal_parities_in_order(row[order], other[order], rel[order], parent, parity)
     assert joined == n - ncomp
     first = np.full(n, n)
     np.minimum.at(first, parent, np.arange(n))  # each tree's lowest point: the walk's root
