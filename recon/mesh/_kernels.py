@@ -80,10 +80,11 @@ def _far_end(faces, h):
 
 
 @njit(cache=True)
-def _buckets_by_low_end(faces, n_vertices, valid, order):
+def _buckets_by_low_end(faces, n_vertices, valid, order, far):
     """The halfedges of ``valid`` faces bucketed by their smaller end, in increasing ``h`` within a
     bucket (a counting sort), written into ``order`` (H,: three a valid face; int32 or int64, as
-    the caller sizes it); returns ``start`` (V + 1,), bucket ``v`` being ``order[start[v]:start[v + 1]]``."""
+    the caller sizes it), each one's larger end into ``far`` (H,) beside it; returns ``start``
+    (V + 1,), bucket ``v`` being ``order[start[v]:start[v + 1]]``."""
     start = np.zeros(n_vertices + 1, np.int64)
     for f in range(faces.shape[0]):
         if valid[f]:
@@ -94,37 +95,53 @@ def _buckets_by_low_end(faces, n_vertices, valid, order):
     if start[n_vertices] != order.shape[0]:
         raise ValueError("order must hold three halfedges a valid face")
     fill = start[:-1].copy()
-    for h in range(faces.shape[0] * 3):
-        if valid[h // 3]:
-            lo = _near_end(faces, h)
-            order[fill[lo]] = h
-            fill[lo] += 1
+    for f in range(faces.shape[0]):
+        if valid[f]:
+            for i in range(3):
+                a = faces[f, i]
+                b = faces[f, (i + 1) % 3]
+                lo = min(a, b)
+                order[fill[lo]] = 3 * f + i
+                far[fill[lo]] = max(a, b)
+                fill[lo] += 1
     return start
 
 
 @njit(cache=True)
-def _sort_buckets_by_far_end(faces, start, order):
-    """Each bucket of :func:`_buckets_by_low_end` sorted stably by the halfedges' larger end, in
-    place: by insertion, or merge sort past ``_INSERTION_MAX`` (a fan, or a hostile file)."""
+def _sort_buckets_by_far_end(start, order, far):
+    """Each bucket of :func:`_buckets_by_low_end` sorted stably by the halfedges' larger end
+    (``far``, moved with ``order``), in place: by insertion, or merge sort past ``_INSERTION_MAX``
+    (a fan, or a hostile file).  The keys sit beside the halfedges: no reads of the faces."""
     for v in range(start.shape[0] - 1):
         s0, s1 = start[v], start[v + 1]
         if s1 - s0 > _INSERTION_MAX:
+            srt = np.argsort(far[s0:s1], kind="mergesort")  # stable
             bucket = order[s0:s1].copy()
-            keys = np.empty(s1 - s0, np.int64)
-            for t in range(s1 - s0):
-                keys[t] = _far_end(faces, bucket[t])
-            srt = np.argsort(keys, kind="mergesort")  # stable
+            keys = far[s0:s1].copy()
             for t in range(s1 - s0):
                 order[s0 + t] = bucket[srt[t]]
+                far[s0 + t] = keys[srt[t]]
             continue
         for t in range(s0 + 1, s1):
             x = order[t]
-            hx = _far_end(faces, x)
+            hx = far[t]
             u = t - 1
-            while u >= s0 and _far_end(faces, order[u]) > hx:
+            while u >= s0 and far[u] > hx:
                 order[u + 1] = order[u]
+                far[u + 1] = far[u]
                 u -= 1
             order[u + 1] = x
+            far[u + 1] = hx
+
+
+@njit(cache=True)
+def _sorted_halfedges(faces, n_vertices, valid, order, far):
+    """:func:`halfedges_by_edge` into ``order`` and each sorted halfedge's larger end into ``far``
+    (both (H,), the caller's): returns ``start``, the buckets by smaller end (the edge of ``t`` in
+    bucket ``v`` is ``(v, far[t])``)."""
+    start = _buckets_by_low_end(faces, n_vertices, valid, order, far)
+    _sort_buckets_by_far_end(start, order, far)
+    return start
 
 
 @njit(cache=True)
@@ -142,48 +159,49 @@ def halfedges_by_edge(faces, n_vertices, valid):
         if valid[f]:
             n += 3
     order = np.empty(n, np.int64)
-    start = _buckets_by_low_end(faces, n_vertices, valid, order)
-    _sort_buckets_by_far_end(faces, start, order)
+    _sorted_halfedges(faces, n_vertices, valid, order, np.empty(n, np.int64))
     return order
 
 
 @njit(cache=True)
-def edge_table(faces, n_vertices, valid):
+def edge_table(faces, n_vertices, valid, far):
     """The undirected edges of ``valid`` faces from one sort of their halfedges.
 
     Returns ``(edges (E, 2), count (E,), n_forward (E,), he_edge (3F,), order (H,))`` as
     :class:`recon.mesh.topology.EdgeTable` describes them; ``he_edge`` is -1 on halfedges of faces
-    that are not valid.  Each halfedge's ends are read from ``faces`` (no (3F,) arrays of them).
+    that are not valid.  ``far`` (H,: three a valid face; int32 where the vertex numbers fit it)
+    is scratch: the sorted halfedges' larger ends, which the walks read in sequence (the smaller
+    end is the bucket's), so the faces are read at random only for each halfedge's direction.
     """
-    order = halfedges_by_edge(faces, n_vertices, valid)
-    n = order.shape[0]
+    n = far.shape[0]
+    order = np.empty(n, np.int64)
+    start = _sorted_halfedges(faces, n_vertices, valid, order, far)
     n_edges = 0
-    for t in range(n):
-        if t == 0 or _near_end(faces, order[t]) != _near_end(faces, order[t - 1]) \
-                or _far_end(faces, order[t]) != _far_end(faces, order[t - 1]):
-            n_edges += 1
+    for v in range(n_vertices):
+        for t in range(start[v], start[v + 1]):
+            if t == start[v] or far[t] != far[t - 1]:
+                n_edges += 1
     edges = np.empty((n_edges, 2), np.int64)
     count = np.zeros(n_edges, np.int64)
     n_forward = np.zeros(n_edges, np.int64)
     he_edge = np.full(faces.shape[0] * 3, -1, np.int64)
     g = -1
-    for t in range(n):
-        h = order[t]
-        lo = _near_end(faces, h)
-        hi = _far_end(faces, h)
-        if t == 0 or lo != edges[g, 0] or hi != edges[g, 1]:
-            g += 1
-            edges[g, 0] = lo
-            edges[g, 1] = hi
-        count[g] += 1
-        if faces[h // 3, h % 3] < faces[h // 3, (h % 3 + 1) % 3]:
-            n_forward[g] += 1
-        he_edge[h] = g
+    for v in range(n_vertices):
+        for t in range(start[v], start[v + 1]):
+            if t == start[v] or far[t] != far[t - 1]:
+                g += 1
+                edges[g, 0] = v
+                edges[g, 1] = far[t]
+            h = order[t]
+            count[g] += 1
+            if faces[h // 3, h % 3] == v:  # runs lo -> hi
+                n_forward[g] += 1
+            he_edge[h] = g
     return edges, count, n_forward, he_edge, order
 
 
 @njit(cache=True)
-def interior_pairs_into(faces, n_vertices, order, h1, h2):
+def interior_pairs_into(faces, n_vertices, order, far, h1, h2):
     """Opposite halfedge pairs ``(h1, h2)`` over the edges used by exactly two faces, consistently;
     their number ``m`` is returned, the pairs written into ``h1[:m]``, ``h2[:m]``.
 
@@ -191,19 +209,18 @@ def interior_pairs_into(faces, n_vertices, order, h1, h2):
     exactly two halfedges lie on it and they run in opposite directions; ``h1 < h2``, pairs in
     increasing ``(min vertex, max vertex)`` order of their edge.  The halfedges are sorted as
     :func:`halfedges_by_edge` sorts them (by ``lo``, then ``hi``, then ``h``), into ``order``
-    (3F,), but their ends are read from ``faces`` instead of held.  The caller gives the arrays
-    (``h1`` and ``h2`` of 3F // 2), in int32 where 3F fits it: 24 bytes a face, not 96.
+    (3F,), with each one's larger end in ``far`` (3F,) beside it.  The caller gives the arrays
+    (``h1`` and ``h2`` of 3F // 2), in int32 where 3F (``far``: the vertex numbers) fits it.
     """
-    start = _buckets_by_low_end(faces, n_vertices, np.ones(faces.shape[0], np.bool_), order)
-    _sort_buckets_by_far_end(faces, start, order)
+    start = _sorted_halfedges(faces, n_vertices, np.ones(faces.shape[0], np.bool_), order, far)
     m = 0
     for v in range(n_vertices):
         s0, s1 = start[v], start[v + 1]
         t = s0
         while t < s1:
-            ht = _far_end(faces, order[t])
+            ht = far[t]
             u = t
-            while u + 1 < s1 and _far_end(faces, order[u + 1]) == ht:
+            while u + 1 < s1 and far[u + 1] == ht:
                 u += 1
             if u == t + 1:
                 x = order[t]
@@ -335,6 +352,17 @@ def longest_edge_squared(v, f):
             if d > best:
                 best = d
     return best
+
+
+@njit(cache=True)
+def used_vertices(faces, valid, n_vertices):
+    """(V,) bool: the vertices a ``valid`` face uses."""
+    used = np.zeros(n_vertices, np.bool_)
+    for t in range(faces.shape[0]):
+        if valid[t]:
+            for i in range(3):
+                used[faces[t, i]] = True
+    return used
 
 
 @njit(cache=True)

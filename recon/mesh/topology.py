@@ -50,9 +50,10 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from recon._arrays import bounds
 from recon._unionfind import label_components
 from recon.mesh._kernels import (adjacency_labels, any_face_of_edges, edge_table, face_geometry, later_copies,
-                                 fan_vertices_and_components)
+                                 fan_vertices_and_components, used_vertices)
 from recon.errors import InvalidInputError
 from recon.mesh.mesh import Mesh
 
@@ -74,15 +75,15 @@ def validate_mesh(mesh: Mesh, name: str = "mesh") -> None:
     v = mesh.vertices
     if not np.issubdtype(v.dtype, np.floating) and v.size:
         raise InvalidInputError(f"{name}.vertices must be floating point, got dtype {v.dtype}")
-    finite = np.isfinite(v).all(axis=1)
-    if not finite.all():
+    finite = np.isfinite(v).all(axis=1) if v.size and not np.isfinite(v.min() + v.max()) else None
+    if finite is not None and not finite.all():
         i = int(np.flatnonzero(~finite)[0])
         raise InvalidInputError(
             f"{name}: vertex {i} is not finite ({v[i].tolist()}); "
             f"{int((~finite).sum())} non-finite vertices in all"
         )
     f = mesh.faces
-    if f.size:
+    if f.size and (f.min() < 0 or f.max() >= mesh.n_vertices):
         bad = (f < 0) | (f >= mesh.n_vertices)
         if bad.any():
             fi, k = (int(x) for x in np.argwhere(bad)[0])
@@ -147,7 +148,8 @@ def build_edge_table(faces: np.ndarray, n_vertices: int, valid: np.ndarray | Non
     valid = ~collapsed_faces(faces) if valid is None else np.ascontiguousarray(valid, dtype=bool)
     if valid.shape != (faces.shape[0],):
         raise InvalidInputError(f"valid must be ({faces.shape[0]},) bools, one per face, got {valid.shape}")
-    edges, count, n_forward, he_edge, order = edge_table(faces, int(n_vertices), valid)
+    far = np.empty(3 * int(np.count_nonzero(valid)), np.int32 if n_vertices < 2**31 else np.int64)
+    edges, count, n_forward, he_edge, order = edge_table(faces, int(n_vertices), valid, far)
     return EdgeTable(edges=edges, count=count, n_forward=n_forward, he_edge=he_edge, order=order)
 
 
@@ -312,11 +314,19 @@ def check_mesh(mesh: Mesh, *, self_intersections: bool = False) -> TopologyRepor
 
     collapsed = collapsed_faces(faces)
     valid = ~collapsed
-    ref_valid = np.zeros(nv, dtype=bool)
-    ref_valid[faces[valid].ravel()] = True
+    ref_valid = used_vertices(faces, valid, nv)
+    # every vertex used, as a reconstruction's are: the vertices themselves, not a copy of them
+    # (the same values in the same order: the same centroid and extent, bit for bit)
+    used = verts if ref_valid.all() else verts[ref_valid]
+    if len(used):  # the extent, for the volume's tolerance below (np.ptp's figures, in one pass)
+        lo, hi = bounds(used)
+        ext = float((hi - lo).max())
+    else:
+        ext = 0.0
     # zero area (exact, so that the verdict does not depend on a tolerance) and the signed
     # volume about the centroid of the used vertices (for accuracy), in one pass
-    centroid = verts[ref_valid].mean(axis=0) if ref_valid.any() else np.zeros(3)
+    centroid = used.mean(axis=0) if len(used) else np.zeros(3)
+    del used
     zero_area = np.zeros(nf, dtype=bool)
     vol = float(face_geometry(np.ascontiguousarray(verts), faces, valid, centroid, zero_area)) if nf else 0.0
     degenerate = np.flatnonzero(collapsed | zero_area)
@@ -390,13 +400,11 @@ def check_mesh(mesh: Mesh, *, self_intersections: bool = False) -> TopologyRepor
         for c in range(n_comp)
     ]
 
-    referenced = np.zeros(nv, dtype=bool)
-    referenced[faces.ravel()] = True
+    referenced = ref_valid if valid.all() else used_vertices(faces, np.ones(nf, dtype=bool), nv)
     euler = int(ref_valid.sum()) - n_edges + int(valid.sum())
     del count, edge_comp, boundary, nonmanifold, inconsistent, fan_vertex, fan_comp, nm_vmask
 
     if nf and valid.any():
-        ext = float(np.ptp(verts[ref_valid], axis=0).max())
         vsign = 0 if abs(vol) <= 1e-12 * ext**3 else (1 if vol > 0 else -1)
     else:
         vol, vsign = 0.0, 0

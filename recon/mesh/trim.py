@@ -20,6 +20,7 @@ leave small islands around a few samples where a scan thins out;
 from __future__ import annotations
 
 import numpy as np
+from recon._arrays import take_rows
 from recon._unionfind import label_components
 from recon.mesh._kernels import (compact_faces_in_place, faces_touching, interior_pairs_into, label_corner_fans,
                                  label_face_pieces)
@@ -46,7 +47,9 @@ def _interior_pairs(faces: np.ndarray, n_vertices: int):
     n_h = 3 * len(faces)
     ix = _halfedge_dtype(len(faces))
     h1, h2 = np.empty(n_h // 2, ix), np.empty(n_h // 2, ix)
-    m = interior_pairs_into(faces, int(n_vertices), np.empty(n_h, ix), h1, h2)  # the order is dropped here
+    far = np.empty(n_h, np.int32 if n_vertices < 2**31 else np.int64)  # the halfedges' larger ends
+    m = interior_pairs_into(faces, int(n_vertices), np.empty(n_h, ix), far, h1, h2)  # the sort is dropped here
+    del far
     if m < len(h1) // 2:  # mostly boundary: not half the buffers held for nothing
         return h1[:m].copy(), h2[:m].copy()
     return h1[:m], h2[:m]
@@ -160,9 +163,10 @@ def _face_pieces(faces, n_vertices) -> np.ndarray:
 
 def _without_faces(vertices, faces, drop) -> Mesh:
     """The mesh without the faces ``drop`` (bool) and the vertices only they used."""
-    kept = np.ascontiguousarray(faces[~drop], dtype=np.int64)  # a copy of its own: renumbered in place
+    # a copy of its own, renumbered in place (row gathers: numpy's boolean index is slower)
+    kept = take_rows(np.ascontiguousarray(faces, dtype=np.int64), np.flatnonzero(~drop))
     used = compact_faces_in_place(kept, len(vertices))
-    return Mesh(np.asarray(vertices)[used], kept)
+    return Mesh(take_rows(np.ascontiguousarray(vertices), np.flatnonzero(used)), kept)
 
 
 def trim_unsupported(mesh: Mesh, points: np.ndarray, radius: float, *,
@@ -294,7 +298,7 @@ def trim_unsupported(mesh: Mesh, points: np.ndarray, radius: float, *,
     del pieces, kept_whole, n_in, cand, cf, a, b, h1, h2, paired, label, flap
     all_vertices = np.concatenate([vertices, new_vertices])
     used = compact_faces_in_place(kept, len(all_vertices))
-    trimmed = Mesh(all_vertices[used], kept)
+    trimmed = Mesh(take_rows(all_vertices, np.flatnonzero(used)), kept)
     del all_vertices, used, kept
     # the trimmed mesh's halfedge pairs serve the split and, when it changes nothing, the fragments
     pairs = _interior_pairs(trimmed.faces, trimmed.n_vertices)

@@ -114,7 +114,7 @@ def test_interior_pairs_kernel_equals_sorting(name):
     # the int64 buffers (3F past int32) give the same pairs
     n_h = 3 * len(faces)
     h1, h2 = np.full(n_h // 2, -7, np.int64), np.full(n_h // 2, -7, np.int64)
-    k = interior_pairs_into(faces, m.n_vertices, np.empty(n_h, np.int64), h1, h2)
+    k = interior_pairs_into(faces, m.n_vertices, np.empty(n_h, np.int64), np.empty(n_h, np.int64), h1, h2)
     np.testing.assert_array_equal(h1[:k], want[0])
     np.testing.assert_array_equal(h2[:k], want[1])
 
