@@ -281,9 +281,10 @@ def faces_touching(faces, mark):
 
 
 @njit(cache=True)
-def adjacency_labels(faces, valid, order, he_edge, count, flips):
+def adjacency_labels(faces, valid, order, count, flips):
     """The three partitions :func:`recon.mesh.topology.check_mesh` reads off the sorted halfedges,
-    from one walk over the pairs of consecutive halfedges of one edge (their faces are adjacent):
+    from one walk over the pairs of consecutive halfedges of one edge (their faces are adjacent;
+    edge ``g``'s halfedges are the next ``count[g]`` of ``order``, as :func:`edge_table` gives them):
 
     * faces joined through shared edges (``valid`` faces numbered, the others -1);
     * a face and its flipped copy as nodes ``f`` and ``f + F``: across an edge of exactly two
@@ -301,33 +302,33 @@ def adjacency_labels(faces, valid, order, he_edge, count, flips):
     pf = np.arange(nf)
     po = np.arange(2 * nf if flips else 0)
     pc = np.arange(3 * nf)
-    for t in range(order.shape[0] - 1):
-        h1 = order[t]
-        h2 = order[t + 1]
-        e = he_edge[h1]
-        if he_edge[h2] != e:
-            continue
-        f1 = h1 // 3
-        f2 = h2 // 3
-        _union(pf, f1, f2)
-        s1 = faces[f1, h1 % 3]
-        s2 = faces[f2, h2 % 3]
-        if flips and count[e] == 2:
-            if s1 == s2:
-                _union(po, f1, f2 + nf)
-                _union(po, f1 + nf, f2)
-            else:
-                _union(po, f1, f2)
-                _union(po, f1 + nf, f2 + nf)
-        n1 = h1 - h1 % 3 + (h1 % 3 + 1) % 3
-        n2 = h2 - h2 % 3 + (h2 % 3 + 1) % 3
-        lo = _near_end(faces, h1)
-        a1 = h1 if s1 == lo else n1
-        b1 = n1 if s1 == lo else h1
-        a2 = h2 if s2 == lo else n2
-        b2 = n2 if s2 == lo else h2
-        _union(pc, a1, a2)
-        _union(pc, b1, b2)
+    t0 = 0
+    for e in range(count.shape[0]):
+        for t in range(t0, t0 + count[e] - 1):
+            h1 = order[t]
+            h2 = order[t + 1]
+            f1 = h1 // 3
+            f2 = h2 // 3
+            _union(pf, f1, f2)
+            s1 = faces[f1, h1 % 3]
+            s2 = faces[f2, h2 % 3]
+            if flips and count[e] == 2:
+                if s1 == s2:
+                    _union(po, f1, f2 + nf)
+                    _union(po, f1 + nf, f2)
+                else:
+                    _union(po, f1, f2)
+                    _union(po, f1 + nf, f2 + nf)
+            n1 = h1 - h1 % 3 + (h1 % 3 + 1) % 3
+            n2 = h2 - h2 % 3 + (h2 % 3 + 1) % 3
+            lo = _near_end(faces, h1)
+            a1 = h1 if s1 == lo else n1
+            b1 = n1 if s1 == lo else h1
+            a2 = h2 if s2 == lo else n2
+            b2 = n2 if s2 == lo else h2
+            _union(pc, a1, a2)
+            _union(pc, b1, b2)
+        t0 += count[e]
     n_comp, face_comp = _numbered(pf, valid)
     _, flip_labels = numbered_in_place(po)
     keep_c = np.empty(3 * nf, np.bool_)
@@ -400,12 +401,14 @@ def fan_vertices_and_components(faces, valid, corner_fan, face_comp, fan_vertex,
 
 
 @njit(cache=True)
-def any_face_of_edges(order, he_edge, edge_face):
+def any_face_of_edges(order, count, edge_face):
     """``edge_face[he_edge[order]] = order // 3`` as numpy assigns it (in order: the last of each
-    edge's halfedges in ``order`` wins), without its two (3F,) temporaries."""
-    for t in range(order.shape[0]):
-        h = order[t]
-        edge_face[he_edge[h]] = h // 3
+    edge's halfedges in ``order`` wins): edge ``g``'s halfedges are the next ``count[g]`` of
+    ``order`` (:func:`edge_table`), so the last of them."""
+    t = 0
+    for g in range(count.shape[0]):
+        t += count[g]
+        edge_face[g] = order[t - 1] // 3
 
 
 @njit(cache=True, inline="always")
@@ -414,19 +417,17 @@ def _sorted_triple(faces, f):
 
 
 @njit(cache=True)
-def later_copies(faces, order, he_edge, duplicated):
+def later_copies(faces, order, count, duplicated):
     """Mark in ``duplicated`` (F,) bool every face with the vertex set of a face of lower index.
 
     Two such faces share their three edges, so they meet in each of those edges' runs of the
-    sorted halfedges (``order``, ``he_edge`` of :func:`edge_table`): the faces of every run are
-    compared pairwise (two in a manifold mesh), in place of sorting all the faces' triples."""
-    n = order.shape[0]
-    t = 0
-    while t < n:
-        e = he_edge[order[t]]
-        u = t + 1
-        while u < n and he_edge[order[u]] == e:
-            u += 1
+    sorted halfedges (``order`` and ``count`` of :func:`edge_table`: edge ``g``'s run is the next
+    ``count[g]``): the faces of every run are compared pairwise (two in a manifold mesh), in place
+    of sorting all the faces' triples."""
+    u = 0
+    for e in range(count.shape[0]):
+        t = u
+        u = t + count[e]
         for x in range(t, u):
             f = order[x] // 3
             fa, fb, fc = _sorted_triple(faces, f)
@@ -435,4 +436,3 @@ def later_copies(faces, order, he_edge, duplicated):
                 ga, gb, gc = _sorted_triple(faces, g)
                 if fa == ga and fb == gb and fc == gc and f != g:
                     duplicated[max(f, g)] = True
-        t = u

@@ -332,7 +332,7 @@ def check_mesh(mesh: Mesh, *, self_intersections: bool = False) -> TopologyRepor
     degenerate = np.flatnonzero(collapsed | zero_area)
 
     et = build_edge_table(faces, nv, valid)
-    edges, count, he_edge, o = et.edges, et.count, et.he_edge, et.order
+    edges, count, o = et.edges, et.count, et.order  # the walks go by each edge's run: no he_edge
     boundary = count == 1
     nonmanifold = count > 2
     inconsistent = (et.n_forward > 1) | (count - et.n_forward > 1)
@@ -349,7 +349,7 @@ def check_mesh(mesh: Mesh, *, self_intersections: bool = False) -> TopologyRepor
     # flipped copy as two nodes: orientable iff no face ends up with its own flip) and the fans
     # (corners linked across each shared edge, on both of its endpoints)
     flips = bool(inconsistent[count == 2].any())  # else each component is oriented as it stands
-    n_comp, face_comp, olab, n_fans, fan_of_corner = adjacency_labels(faces, valid, o, he_edge, count, flips)
+    n_comp, face_comp, olab, n_fans, fan_of_corner = adjacency_labels(faces, valid, o, count, flips)
     n_comp, n_fans = int(n_comp), int(n_fans)
     comp_orientable = np.ones(n_comp, dtype=bool)
     if nf and flips:
@@ -378,12 +378,12 @@ def check_mesh(mesh: Mesh, *, self_intersections: bool = False) -> TopologyRepor
 
     # per component: V (fans), E, F, closedness
     edge_face = np.zeros(n_edges, dtype=np.int64)
-    any_face_of_edges(o, he_edge, edge_face)
+    any_face_of_edges(o, count, edge_face)
     # duplicated faces: the same vertex set as a face of lower index (they meet in their edges' runs)
     dup_mask = np.zeros(nf, dtype=bool)
-    later_copies(faces, o, he_edge, dup_mask)
+    later_copies(faces, o, count, dup_mask)
     duplicated = np.flatnonzero(dup_mask)
-    del o, he_edge, dup_mask
+    del o, dup_mask
     edge_comp = face_comp[edge_face] if nf else np.zeros(0, np.int64)
     del edge_face
     comp_f = np.bincount(face_comp[valid], minlength=n_comp)

@@ -257,14 +257,14 @@ def test_adjacency_kernel_equals_unions_over_edge_lists(name):
     n1, n2 = nxt(h1), nxt(h2)
     want_fan = label_components(3 * nf, np.concatenate([np.where(at1, h1, n1), np.where(at1, n1, h1)]),
                                 np.concatenate([np.where(at2, h2, n2), np.where(at2, n2, h2)]), np.repeat(valid, 3))
-    n_comp, comp, flips, n_fans, fans = adjacency_labels(faces, valid, o, et.he_edge, et.count, True)
+    n_comp, comp, flips, n_fans, fans = adjacency_labels(faces, valid, o, et.count, True)
     assert n_comp == want_comp[0] and n_fans == want_fan[0]
     np.testing.assert_array_equal(comp, want_comp[1])
     np.testing.assert_array_equal(flips, want_flip[1])
     np.testing.assert_array_equal(fans, want_fan[1])
     # without the orientation walk (check_mesh skips it when every two-face edge is consistent),
     # the other two partitions are the same
-    again = adjacency_labels(faces, valid, o, et.he_edge, et.count, False)
+    again = adjacency_labels(faces, valid, o, et.count, False)
     assert again[0] == n_comp and again[3] == n_fans and again[2].shape == (0,)
     np.testing.assert_array_equal(again[1], comp)
     np.testing.assert_array_equal(again[4], fans)
@@ -280,7 +280,7 @@ def test_check_mesh_scatter_kernels_equal_numpys_fancy_assignment():
     faces = rng.integers(0, 200, (3000, 3)).astype(np.int64)  # a soup: fans, pinches, collapsed faces
     valid = ~((faces[:, 0] == faces[:, 1]) | (faces[:, 1] == faces[:, 2]) | (faces[:, 2] == faces[:, 0]))
     et = build_edge_table(faces, 200, valid)
-    n_comp, face_comp, _, n_fans, corner_fan = adjacency_labels(faces, valid, et.order, et.he_edge, et.count, True)
+    n_comp, face_comp, _, n_fans, corner_fan = adjacency_labels(faces, valid, et.order, et.count, True)
     fan_vertex, fan_comp = np.zeros(n_fans, np.int64), np.zeros(n_fans, np.int64)
     fan_vertices_and_components(faces, valid, corner_fan, face_comp, fan_vertex, fan_comp)
     vc = np.flatnonzero(np.repeat(valid, 3))
@@ -290,7 +290,7 @@ def test_check_mesh_scatter_kernels_equal_numpys_fancy_assignment():
     np.testing.assert_array_equal(fan_vertex, want_v)
     np.testing.assert_array_equal(fan_comp, want_c)
     edge_face = np.zeros(len(et.edges), np.int64)
-    any_face_of_edges(et.order, et.he_edge, edge_face)
+    any_face_of_edges(et.order, et.count, edge_face)
     want = np.zeros(len(et.edges), np.int64)
     want[et.he_edge[et.order]] = et.order // 3
     np.testing.assert_array_equal(edge_face, want)
