@@ -89,8 +89,8 @@ from recon.io._clean_kernels import box_distances
 TILE_POINTS = 1_000_000
 #: the staging folder's layout: a folder from another layout is not resumed (2: the propagation's
 #: forests in the tiles, ``signs.npy`` in place of ``oriented.npy``; 3: each tile's forest
-#: candidates saved in the forest's order)
-STAGE_FORMAT = 3
+#: candidates saved in the forest's order; 4: and whether each runs to another tile)
+STAGE_FORMAT = 4
 """``tiles="auto"``: at most about this many points per tile (fewer, larger tiles pay the halo and
 the per-task costs less often; a worker's memory follows its tile)."""
 AUTO_MIN_TILE_POINTS = 100_000
@@ -720,15 +720,16 @@ def task_forest(stage: Stage, t: int, dist_scale: float) -> dict:
     so of none of the whole graph's forest either), and every edge to another tile's point.  Saved as
     ``forest<t>`` with the keys of the forest's strict order (weight key, then the row point's rank
     in the whole cloud: Morton code and input index, then the edge's place in its row), the input
-    indices of both ends and the sign of their normals' dot."""
+    indices of both ends, the sign of their normals' dot and whether the edge runs to another tile."""
     def compute():
         from recon.normals import _kernels as nk
         from recon.normals.orient import _unit_normals, forest_candidates
 
         own = _kept(stage, t)
-        cols = ("key", "code", "row", "col", "other", "sign")
+        cols = ("key", "code", "row", "col", "other", "sign", "between")
         empty = {"key": np.zeros(0, np.uint32), "code": np.zeros(0, np.uint64), "row": np.zeros(0, np.int64),
-                 "col": np.zeros(0, np.uint16), "other": np.zeros(0, np.int64), "sign": np.zeros(0, np.int8)}
+                 "col": np.zeros(0, np.uint16), "other": np.zeros(0, np.int64), "sign": np.zeros(0, np.int8),
+                 "between": np.zeros(0, bool)}
         if len(own["points"]) == 0 or not stage.path(f"rows{t}.idx.npy").exists():
             stage.save(f"forest{t}", **empty)
             return {"candidates": np.int64(0), "between": np.int64(0)}
@@ -760,13 +761,11 @@ def task_forest(stage: Stage, t: int, dist_scale: float) -> dict:
         # places in a row): stably by key, so the client merges the tiles' runs instead of sorting
         by_key = argsort_stable(keys[cand])
         cand, r = cand[by_key], r[by_key]
-        between = int(np.count_nonzero(~mine[indices[cand]]))
         o = indices[cand].astype(np.int64)
         out = {"key": keys[cand], "code": codes[r], "row": idx[r], "col": (cand - indptr[r]).astype(np.uint16),
-               "other": idx[o],
-               "sign": nk.dot_signs(unit, r, o)}
+               "other": idx[o], "sign": nk.dot_signs(unit, r, o), "between": ~mine[o]}  # to another tile's point
         stage.save(f"forest{t}", **{c: out[c] for c in cols})
-        return {"candidates": np.int64(len(cand)), "between": np.int64(between)}
+        return {"candidates": np.int64(len(cand)), "between": np.int64(np.count_nonzero(out["between"]))}
 
     return _cached(stage, f"r_forest{t}", compute)
 
@@ -2036,12 +2035,10 @@ def _propagate(runner, stage: Stage, d1: np.ndarray, info: dict) -> None:
         if m == 0:  # no points, or none with a neighbour
             continue
         sl = slice(at, at + m)
-        key[sl], code[sl], other[sl], rel[sl] = z["key"], z["code"], z["other"], z["sign"]
+        key[sl], code[sl], other[sl], rel[sl], between[sl] = z["key"], z["code"], z["other"], z["sign"], z["between"]
         place[sl] = (z["row"].astype(np.int64) << 16) | z["col"].astype(np.int64)
-        mine = lookup(np.load(stage.path(f"rows{t}.idx.npy")), z["other"]) >= 0
-        between[sl] = ~mine
         at += m
-        del z, mine
+        del z
     order = merge_sorted_runs(key, code, place, np.asarray(starts))  # each tile's run is in that order
     del key, code
     # the edges gathered into the forest's order, so that the join reads them in sequence
