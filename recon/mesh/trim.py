@@ -23,7 +23,7 @@ import numpy as np
 from recon._arrays import take_rows
 from recon._unionfind import label_components
 from recon.mesh._kernels import (compact_faces_in_place, faces_touching, interior_pairs_into, label_corner_fans,
-                                 label_face_pieces)
+                                 label_face_pieces, used_vertices)
 from recon.mesh.mesh import Mesh
 from recon.mesh.stats import face_areas
 
@@ -84,13 +84,13 @@ def _split_fans(mesh: Mesh, pairs) -> tuple[Mesh, int]:
     h1, h2 = pairs
     # corner c = 3 f + i holds vertex faces[f, i]; across an interior edge a->b (h1) / b->a (h2),
     # a's corners are h1 and next(h2), b's corners are next(h1) and h2 (label_corner_fans)
-    _, fan = label_corner_fans(h1, h2, np.arange(3 * n_f, dtype=_halfedge_dtype(n_f)))
+    n_fans, fan = label_corner_fans(h1, h2, np.arange(3 * n_f, dtype=_halfedge_dtype(n_f)))
+    n_fans = int(n_fans)
+    # a fan's corners hold one vertex, and every used vertex has a fan: as many fans as used
+    # vertices means one each (the usual case), nothing to split
+    if n_fans == int(np.count_nonzero(used_vertices(faces, np.ones(n_f, dtype=bool), mesh.n_vertices))):
+        return mesh, 0
     vertex = faces.reshape(-1)
-    n_fans = int(fan.max()) + 1
-    fan_vertex = np.zeros(n_fans, dtype=np.int64)
-    fan_vertex[fan] = vertex
-    if np.bincount(fan_vertex, minlength=mesh.n_vertices).max() <= 1:
-        return mesh, 0  # every vertex has one fan (the usual case): nothing to split
     # one output vertex per distinct (vertex, fan), as one int64 key sorted by vertex, then fan;
     # the first fan of each vertex keeps its index
     keys, inverse = np.unique(vertex * n_fans + fan, return_inverse=True)
