@@ -164,7 +164,7 @@ def halfedges_by_edge(faces, n_vertices, valid):
 
 
 @njit(cache=True)
-def edge_table(faces, n_vertices, valid, far):
+def edge_table(faces, n_vertices, valid, far, with_he_edge):
     """The undirected edges of ``valid`` faces from one sort of their halfedges.
 
     Returns ``(edges (E, 2), count (E,), n_forward (E,), he_edge (3F,), order (H,))`` as
@@ -172,6 +172,8 @@ def edge_table(faces, n_vertices, valid, far):
     that are not valid.  ``far`` (H,: three a valid face; int32 where the vertex numbers fit it)
     is scratch: the sorted halfedges' larger ends, which the walks read in sequence (the smaller
     end is the bucket's), so the faces are read at random only for each halfedge's direction.
+    ``with_he_edge=False`` leaves ``he_edge`` empty (0,): the topology check walks each edge's run
+    of ``order`` instead.
     """
     n = far.shape[0]
     order = np.empty(n, np.int64)
@@ -184,7 +186,7 @@ def edge_table(faces, n_vertices, valid, far):
     edges = np.empty((n_edges, 2), np.int64)
     count = np.zeros(n_edges, np.int64)
     n_forward = np.zeros(n_edges, np.int64)
-    he_edge = np.full(faces.shape[0] * 3, -1, np.int64)
+    he_edge = np.full(faces.shape[0] * 3 if with_he_edge else 0, -1, np.int64)
     g = -1
     for v in range(n_vertices):
         for t in range(start[v], start[v + 1]):
@@ -196,7 +198,8 @@ def edge_table(faces, n_vertices, valid, far):
             count[g] += 1
             if faces[h // 3, h % 3] == v:  # runs lo -> hi
                 n_forward[g] += 1
-            he_edge[h] = g
+            if with_he_edge:
+                he_edge[h] = g
     return edges, count, n_forward, he_edge, order
 
 

@@ -109,7 +109,8 @@ class EdgeTable:
     n_forward : (E,) int64
         How many of them go ``lo -> hi``.
     he_edge : (3F,) int64
-        Edge of halfedge ``3 f + k``; -1 for halfedges of collapsed faces.
+        Edge of halfedge ``3 f + k``; -1 for halfedges of collapsed faces (empty where
+        :func:`build_edge_table` was not asked for it).
     order : (H,) int64
         The valid halfedges sorted by edge (stable), ``H = 3 * n_valid_faces``.
     """
@@ -131,7 +132,8 @@ def collapsed_faces(faces: np.ndarray) -> np.ndarray:
     return (faces[:, 0] == faces[:, 1]) | (faces[:, 1] == faces[:, 2]) | (faces[:, 2] == faces[:, 0])
 
 
-def build_edge_table(faces: np.ndarray, n_vertices: int, valid: np.ndarray | None = None) -> EdgeTable:
+def build_edge_table(faces: np.ndarray, n_vertices: int, valid: np.ndarray | None = None, *,
+                     he_edge: bool = True) -> EdgeTable:
     """Sort the halfedges of ``faces`` (those of ``valid`` faces) by undirected edge.
 
     Parameters
@@ -140,6 +142,9 @@ def build_edge_table(faces: np.ndarray, n_vertices: int, valid: np.ndarray | Non
     n_vertices : int
     valid : (F,) bool, optional
         Faces to include; default: those that do not repeat a vertex index.
+    he_edge : bool, default: True
+        Fill ``he_edge``; False leaves it empty (0,), for callers that walk each edge's run of
+        ``order`` (``count[g]`` halfedges each, edge by edge) instead: 24 bytes a face less.
     """
     faces = np.ascontiguousarray(faces, dtype=np.int64).reshape(-1, 3)
     if faces.size and (faces.min() < 0 or faces.max() >= n_vertices):  # the kernel indexes by them unchecked
@@ -149,8 +154,8 @@ def build_edge_table(faces: np.ndarray, n_vertices: int, valid: np.ndarray | Non
     if valid.shape != (faces.shape[0],):
         raise InvalidInputError(f"valid must be ({faces.shape[0]},) bools, one per face, got {valid.shape}")
     far = np.empty(3 * int(np.count_nonzero(valid)), np.int32 if n_vertices < 2**31 else np.int64)
-    edges, count, n_forward, he_edge, order = edge_table(faces, int(n_vertices), valid, far)
-    return EdgeTable(edges=edges, count=count, n_forward=n_forward, he_edge=he_edge, order=order)
+    edges, count, n_forward, he, order = edge_table(faces, int(n_vertices), valid, far, bool(he_edge))
+    return EdgeTable(edges=edges, count=count, n_forward=n_forward, he_edge=he, order=order)
 
 
 def _components(n: int, i: np.ndarray, j: np.ndarray, keep: np.ndarray | None = None) -> tuple[int, np.ndarray]:
@@ -331,8 +336,8 @@ def check_mesh(mesh: Mesh, *, self_intersections: bool = False) -> TopologyRepor
     vol = float(face_geometry(np.ascontiguousarray(verts), faces, valid, centroid, zero_area)) if nf else 0.0
     degenerate = np.flatnonzero(collapsed | zero_area)
 
-    et = build_edge_table(faces, nv, valid)
-    edges, count, o = et.edges, et.count, et.order  # the walks go by each edge's run: no he_edge
+    et = build_edge_table(faces, nv, valid, he_edge=False)  # the walks go by each edge's run
+    edges, count, o = et.edges, et.count, et.order
     boundary = count == 1
     nonmanifold = count > 2
     inconsistent = (et.n_forward > 1) | (count - et.n_forward > 1)
