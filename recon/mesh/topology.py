@@ -321,8 +321,8 @@ def check_mesh(mesh: Mesh, *, self_intersections: bool = False) -> TopologyRepor
     valid = ~collapsed
     ref_valid = used_vertices(faces, valid, nv)
     # every vertex used, as a reconstruction's are: the vertices themselves, not a copy of them
-    # (the same values in the same order: the same centroid and extent, bit for bit)
-    used = verts if ref_valid.all() else verts[ref_valid]
+    # (the same values in the same C order as the copy: the same centroid and extent, bit for bit)
+    used = np.ascontiguousarray(verts) if ref_valid.all() else verts[ref_valid]
     if len(used):  # the extent, for the volume's tolerance below (np.ptp's figures, in one pass)
         lo, hi = bounds(used)
         ext = float((hi - lo).max())

@@ -361,3 +361,16 @@ def test_duplicated_faces_are_the_later_copies_of_each_vertex_set(big_ids):
             seen.add(k)
     np.testing.assert_array_equal(r.duplicated_faces, want)
     assert len(want) >= 300
+
+
+def test_check_mesh_reads_strided_vertices_as_their_contiguous_copy():
+    # the centroid and extent come from the vertices themselves where every one is used: a strided
+    # (Fortran-order) array must give the report of its C-order copy, the signed volume bit for bit
+    from recon.mesh.topology import analyze_mesh
+
+    m = FIXTURES["torus"]()
+    strided = Mesh(np.asfortranarray(m.vertices, dtype=np.float64), m.faces)
+    assert not strided.vertices.flags.c_contiguous
+    a = analyze_mesh(strided)
+    b = analyze_mesh(Mesh(np.ascontiguousarray(m.vertices, dtype=np.float64), m.faces))
+    assert a == b and a["signed_volume"] == b["signed_volume"]
