@@ -133,9 +133,14 @@ def main(argv: list[str] | None = None) -> int:
     # SIGTERM and SIGHUP unwind like Ctrl-C (every temporary file is removed on the way out)
     previous = raise_on_signals((signal.SIGTERM, signal.SIGHUP))
     try:
-        return _run(args)
-    finally:
-        restore_signals(previous)
+        try:
+            return _run(args)
+        finally:
+            restore_signals(previous)
+    except KeyboardInterrupt as exc:
+        # a signal after the command's own handling: between its last output's rename and here (the
+        # outputs are then whole), or while the handlers are put back; one line, not a traceback
+        return _interrupted(exc)
 
 
 def _run(args) -> int:
@@ -156,20 +161,23 @@ def _run(args) -> int:
         os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
         return EXIT_BROKEN_PIPE
     except KeyboardInterrupt as exc:
-        signum = int(getattr(exc, "signum", signal.SIGINT))
-        print(f"recon: interrupted ({signal.Signals(signum).name})", file=sys.stderr)
-        return 128 + signum
+        return _interrupted(exc)
     except (InvalidInputError, ReconIOError, NoSurfaceError, ResourceLimitError, OSError) as exc:
         print(error_line(exc), file=sys.stderr)
         return exit_code_for(exc)
     except Exception as exc:  # a bug: still one line, and a distinct code
         interrupt = _interrupt_in_chain(exc)
         if interrupt is not None:  # a signal's exception surfacing through C code (numba: SystemError)
-            signum = int(getattr(interrupt, "signum", signal.SIGINT))
-            print(f"recon: interrupted ({signal.Signals(signum).name})", file=sys.stderr)
-            return 128 + signum
+            return _interrupted(interrupt)
         print(f"recon: {describe_bug(exc)}", file=sys.stderr)
         return EXIT_INTERNAL
+
+
+def _interrupted(exc: BaseException) -> int:
+    """The one line and the exit code (128 + the signal) of a run stopped by Ctrl-C, SIGTERM or SIGHUP."""
+    signum = int(getattr(exc, "signum", signal.SIGINT))
+    print(f"recon: interrupted ({signal.Signals(signum).name})", file=sys.stderr)
+    return 128 + signum
 
 
 def _interrupt_in_chain(exc: BaseException):

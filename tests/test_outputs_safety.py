@@ -452,3 +452,29 @@ def test_regression_signal_inside_a_kernel_is_an_interruption_not_a_bug(capsys):
     code = _run(types.SimpleNamespace(command="none", run=run))
     assert code == 143
     assert capsys.readouterr().err.strip() == "recon: interrupted (SIGTERM)"
+
+
+def test_regression_sigint_while_the_handlers_are_put_back(tmp_path, monkeypatch, capsys):
+    """SIGINT after the run's last rename, as main puts the signal handlers back (hostile corpus,
+    signal_SIGINT_on_renamed_1: a KeyboardInterrupt traceback out of restore_signals): one line and
+    exit 130, the new mesh and report whole."""
+    import recon.io._atomic as atomic
+
+    src = cloud(tmp_path / "in.xyzn")
+    out = tmp_path / "m.ply"
+    real = atomic.restore_signals
+
+    def restore_then_sigint(previous):
+        real(previous)
+        raise KeyboardInterrupt  # what Python's SIGINT handler raises at that moment
+
+    monkeypatch.setattr(atomic, "restore_signals", restore_then_sigint)
+    try:
+        code = main(["reconstruct", str(src), "-o", str(out), *FAST])
+    except KeyboardInterrupt:  # (not raised through pytest: that would stop the whole session)
+        pytest.fail("a KeyboardInterrupt escaped main: the user sees a traceback")
+    assert code == 130
+    assert capsys.readouterr().err.strip().splitlines()[-1] == "recon: interrupted (SIGINT)"
+    report = json.loads((tmp_path / "m.report.json").read_text())
+    assert report["mesh"]["faces"] == read_mesh(out).n_faces
+    assert temporaries(tmp_path) == []
