@@ -73,12 +73,6 @@ def _near_end(faces, h):
     return min(faces[h // 3, h % 3], faces[h // 3, (h % 3 + 1) % 3])
 
 
-@njit(cache=True, inline="always")
-def _far_end(faces, h):
-    """The larger vertex of halfedge ``h``'s two ends."""
-    return max(faces[h // 3, h % 3], faces[h // 3, (h % 3 + 1) % 3])
-
-
 @njit(cache=True)
 def _buckets_by_low_end(faces, n_vertices, valid, order, far):
     """The halfedges of ``valid`` faces bucketed by their smaller end, in increasing ``h`` within a
@@ -149,7 +143,7 @@ def halfedges_by_edge(faces, n_vertices, valid):
     """The halfedges of ``valid`` faces sorted by undirected edge: ``order`` (H,).
 
     Halfedge ``h = 3 f + i`` runs ``faces[f, i] -> faces[f, (i + 1) % 3]``; its edge is
-    ``(lo, hi) = (min, max)`` of its ends (:func:`_near_end`, :func:`_far_end`).  ``order`` lists
+    ``(lo, hi) = (min, max)`` of its ends (``lo``: :func:`_near_end`).  ``order`` lists
     the halfedges of valid faces in increasing ``(lo, hi, h)``, the same as a stable sort by
     ``lo * n_vertices + hi``.  Linear time: a counting sort by ``lo``, then each vertex's bucket
     sorted stably by ``hi``.
@@ -373,10 +367,7 @@ def used_vertices(faces, valid, n_vertices):
 def compact_faces_in_place(faces, n_vertices):
     """The vertices ``faces`` (F, 3) use (``used``, returned), and the faces renumbered onto them in
     their order, written over ``faces`` (vertex ``v`` becomes the number of used vertices before it)."""
-    used = np.zeros(n_vertices, np.bool_)
-    for t in range(faces.shape[0]):
-        for i in range(3):
-            used[faces[t, i]] = True
+    used = used_vertices(faces, np.ones(faces.shape[0], np.bool_), n_vertices)
     remap = np.empty(n_vertices, np.int64)
     c = 0
     for v in range(n_vertices):
