@@ -86,7 +86,10 @@ def exact_case(args, tmp: Path) -> list[dict]:
             rows.append({"case": name, "points": base.report["input"]["points_used"], "tiles": tiles,
                          "grid": args.grid, "faces": res.mesh.n_faces, "exact": same(base.mesh, res.mesh),
                          "untiled_s": round(t_base, 1), "tiled_s": round(time.perf_counter() - t, 1),
-                         "orientation": res.report["normals"]["method"]})
+                         "orientation": res.report["normals"]["method"], "trim": res.report["tiled"]["trim"],
+                         "same_trim": res.report["mesh"]["trim"] == base.report["mesh"]["trim"],
+                         "clipped": res.report["mesh"]["trim"]["faces_clipped"],
+                         "fragments": res.report["mesh"]["trim"]["fragments_removed"]})
             print(json.dumps(rows[-1]), flush=True)
     return rows
 

@@ -108,6 +108,112 @@ def test_tiled_equals_untiled_with_viewpoints(pcd_scan, untiled, tiles):
     assert res.report["mesh"]["attributes"] == untiled["viewpoint"].report["mesh"]["attributes"]
 
 
+
+@pytest.fixture(scope="module")
+def pcd_scan_with_islands(tmp_path_factory):
+    """The sphere's range scan with three 4x4 patches of samples floating beside it: each leaves an
+    island that the trim cuts free and drops as a fragment."""
+    sensor = np.array([2.5, 1.0, 0.5])
+    pts, _, _ = scan(Sphere(1.0), sensor[None, :], rays=90, noise=0.002, seed=2)
+    g = np.stack(np.meshgrid(np.arange(4) * 0.04, np.arange(4) * 0.04, indexing="ij"), -1).reshape(-1, 2)
+    patches = [np.column_stack([np.full(16, c[0]), c[1] + g[:, 0] - 0.06, c[2] + g[:, 1] - 0.06])
+               for c in ([0.3, -1.4, 0.2], [1.2, 0.9, -0.9], [0.2, 1.3, 1.1])]
+    pts = np.concatenate([pts] + patches)
+    path = tmp_path_factory.mktemp("tiles") / "islands.pcd"
+    head = (f"# .PCD v0.7\nVERSION 0.7\nFIELDS x y z\nSIZE 8 8 8\nTYPE F F F\nCOUNT 1 1 1\nWIDTH {len(pts)}\n"
+            f"HEIGHT 1\nVIEWPOINT {sensor[0]} {sensor[1]} {sensor[2]} 1 0 0 0\nPOINTS {len(pts)}\nDATA ascii\n")
+    path.write_text(head + "\n".join(" ".join(repr(float(x)) for x in p) for p in pts) + "\n")
+    return path
+
+
+@pytest.mark.parametrize("tiles", ["2x1x1", "3x2x2"])
+def test_tiles_trim_their_pieces_as_the_whole_mesh_is_trimmed(pcd_scan_with_islands, monkeypatch, tiles):
+    """The trim made tile by tile (recon.jobs.tile_trim): the flap's components and the fragments
+    united across tile faces, the faces and vertices put in the whole mesh's order; the same mesh
+    bit for bit and the same trim report as the untiled run, which clips faces and drops fragments
+    here; and the tiles' parts do meet across tile faces (else this would test nothing)."""
+    import recon.jobs.tile_trim as tt
+
+    seen = {}
+    flaps, stitch = tt.tile_flaps, tt.stitch_trimmed
+
+    def tile_flaps(preps):
+        seen["preps"] = preps
+        return flaps(preps)
+
+    def stitch_trimmed(parts, min_area):
+        seen["parts"] = parts
+        return stitch(parts, min_area)
+
+    monkeypatch.setattr(tt, "tile_flaps", tile_flaps)
+    monkeypatch.setattr(tt, "stitch_trimmed", stitch_trimmed)
+    base = reconstruct(pcd_scan_with_islands, None, config=CFG)
+    res = reconstruct_tiled(pcd_scan_with_islands, None, config=CFG, tiles=tiles, scheduler=None)
+    trim = base.report["mesh"]["trim"]
+    assert trim["faces_clipped"] > 0 and trim["fragments_removed"] >= 3, trim
+    assert res.report["tiled"]["trim"] == "tile by tile"
+    _same_mesh(base.mesh, res.mesh)
+    assert res.report["mesh"]["trim"] == trim
+    assert res.report["topology"] == base.report["topology"]
+
+    def in_two_tiles(parts, key):  # a name that two tiles hold
+        names = [np.unique(np.asarray(p[key])) for p in parts]
+        return len(np.concatenate(names)) > len(np.unique(np.concatenate(names)))
+
+    assert in_two_tiles(seen["preps"], "so_key"), "no unsupported component runs across a tile face"
+    assert in_two_tiles(seen["parts"], "s1") and sum(len(p["ba1"]) for p in seen["parts"]) > 0
+
+
+@pytest.mark.parametrize("where", ["flaps", "fragments"])
+def test_tiled_trim_falls_back_to_the_whole_mesh(pcd_scan_with_islands, monkeypatch, where):
+    """Where the tiles' parts cannot decide the trim (the stitched mesh not an oriented manifold, a
+    fragment's area within rounding of the limit), the stitched mesh is trimmed whole: the same mesh."""
+    import recon.jobs.tile_trim as tt
+
+    monkeypatch.setattr(tt, "tile_flaps" if where == "flaps" else "stitch_trimmed", lambda *a: None)
+    base = reconstruct(pcd_scan_with_islands, None, config=CFG)
+    res = reconstruct_tiled(pcd_scan_with_islands, None, config=CFG, tiles="2x2x1", scheduler=None)
+    assert res.report["tiled"]["trim"].startswith("the stitched mesh: ")
+    assert ("manifold" in res.report["tiled"]["trim"]) == (where == "flaps")
+    _same_mesh(base.mesh, res.mesh)
+    assert res.report["mesh"]["trim"] == base.report["mesh"]["trim"]
+
+
+def test_shared_vertices_are_those_beside_another_tiles_cells():
+    """A vertex's name gives its grid edge; it is shared when one of the (up to four) cells around that
+    edge lies in the grid but outside the tile's cells: checked against that rule written out cell by
+    cell, on every edge of a small grid and a tile in its middle, at its corner and along its faces."""
+    from recon.jobs.tile_trim import shared_vertices
+
+    shape = (6, 5, 7)
+    nx, ny, nz = shape
+    for p0, c1 in (((2, 1, 2), (4, 3, 5)), ((0, 0, 0), (3, 4, 6)), ((1, 0, 3), (5, 4, 6))):
+        keys, expect = [], []
+        for i in range(nx):
+            for j in range(ny):
+                for k in range(nz):
+                    for axis in range(3):
+                        g = [i, j, k]
+                        if g[axis] >= shape[axis] - 1 or not p0[axis] <= g[axis] < c1[axis]:
+                            continue  # not an edge of one of the tile's cells along this axis
+                        o = [b for b in range(3) if b != axis]
+                        cells = []
+                        for d0 in (-1, 0):
+                            for d1 in (-1, 0):
+                                c = list(g)
+                                c[o[0]] += d0
+                                c[o[1]] += d1
+                                if all(0 <= c[b] <= shape[b] - 2 for b in range(3)):
+                                    cells.append(c)
+                        mine = [all(p0[b] <= c[b] < c1[b] for b in range(3)) for c in cells]
+                        if not any(mine):
+                            continue  # no cell of the tile has this edge: the tile makes no vertex there
+                        for copy in (0, 1):
+                            keys.append((((i * ny + j) * 3 + axis) * nz + k) * 2 + copy)
+                            expect.append(not all(mine))
+        got = shared_vertices(np.array(keys, np.int64), shape, p0, c1)
+        assert got.tolist() == expect and any(expect) and not all(expect)
+
 @pytest.mark.parametrize("source,tiles,box", [("xyz_torus", "2x2x1", None), ("xyz_torus", "1x1x1", 20_000),
                                               ("pcd_scan", "2x1x1", 8_000)])
 def test_tiled_octree_equals_untiled_octree_up_to_order(request, monkeypatch, source, tiles, box):

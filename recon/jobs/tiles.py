@@ -38,8 +38,16 @@ every tile works on the *global* lattice and every figure a value depends on is 
    named by its global grid edge and placed by the global formula; and each vertex's distance to
    the nearest sample, for the trim (exact as far as the trim uses it); and scikit-image's
    extraction of the same cells, for the report's self-check.
-6. *Stitch* (this process): vertices by edge in marching cubes' own order, faces by cell; then
-   trim and the topology report on the stitched mesh, and the mesh and report written as one set.
+6. *Trim* (a task per tile, :mod:`recon.jobs.tile_trim`): each extract task also returns its
+   part of the trim's global decisions (its unsupported components and seeds, and the halfedges a
+   neighbouring tile may share); this process pairs those halfedges across tiles and unites the
+   components, and each tile cuts its piece by the flap found; the pieces' fragments are united
+   across tiles here.  Where the tiles' parts cannot decide it (the stitched mesh not an oriented
+   manifold, a fragment's area within rounding of the limit), the stitched mesh is trimmed whole.
+7. *Stitch* (this process): vertices by name (the old ones by edge, in marching cubes' own order,
+   then the trim's new ones by their edge's two names), faces by cell (kept whole, then the
+   clipped faces' pieces); the topology report on the stitched mesh, and the mesh and report
+   written as one set.
 
 An octree configuration (``grid.kind: octree``) runs the same way on the dense lattice at
 ``2**depth``, whose values the octree holds bit for bit (:mod:`recon.sdf.octree`), with the field
@@ -50,8 +58,9 @@ Memory: each task holds its tile's points, margin and field (an octree configura
 cut below :data:`OCTREE_BOX_POINTS`): about 1 GiB a worker at ~1M points a tile, whatever the
 input's size.  This process holds, without viewpoints, the propagation's forest candidates and each
 point's tree and sign (~60 B a point at its peak; the whole graph took ~210 B a point here before
-the tiles found the candidates), then the stitched mesh with the trim's and the topology's working
-arrays (~120 B a face above the tiles' pieces at the trim's peak).  Measured on the generated
+the tiles found the candidates), then the trimmed tiles' pieces and the stitched mesh with the
+topology's working arrays (the trim's, ~120 B a face above the pieces at its peak, only where the
+stitched mesh is trimmed whole).  Measured on the generated
 terrain of ``benchmarks/bench_tiles.py --case big`` (voxel 75, 2 workers): 50M points, 33.8M faces
 in 477 s, 1.06 GiB a worker, 5.8 GiB here; so about 150M points of such a terrain on a 24 GiB
 machine (streaming the mesh out and trimming per tile would lift it).
@@ -89,8 +98,9 @@ from recon.io._clean_kernels import box_distances
 TILE_POINTS = 1_000_000
 #: the staging folder's layout: a folder from another layout is not resumed (2: the propagation's
 #: forests in the tiles, ``signs.npy`` in place of ``oriented.npy``; 3: each tile's forest
-#: candidates saved in the forest's order; 4: and whether each runs to another tile)
-STAGE_FORMAT = 4
+#: candidates saved in the forest's order; 4: and whether each runs to another tile; 5: each extract
+#: result with its tile's part of the trim, and the trimmed pieces)
+STAGE_FORMAT = 5
 """``tiles="auto"``: at most about this many points per tile (fewer, larger tiles pay the halo and
 the per-task costs less often; a worker's memory follows its tile)."""
 AUTO_MIN_TILE_POINTS = 100_000
@@ -1145,6 +1155,12 @@ def task_extract(stage: Stage, t: int, fill: np.ndarray) -> dict:
         empty = {"keys": np.zeros(0, np.int64), "verts": np.zeros((0, 3)), "faces": np.zeros((0, 3), np.int64),
                  "cells": np.zeros(0, np.int64), "support": np.zeros(0), "dropped": np.int64(dropped),
                  "defined": np.int64(defined)}
+        if _trims_by_tile(stage):
+            from recon.jobs.tile_trim import trim_prep
+
+            empty.update({f"tp_{k}": v for k, v in trim_prep(np.zeros((0, 3), np.int64), np.zeros(0, np.int64),
+                                                               np.zeros(0), np.zeros(0, bool)).items()})
+            empty["areas"] = np.zeros(0)
         if min(sub.shape) < 2:
             return empty
         whole = stage.n_tiles == 1  # the whole grid: the extraction's own placement and order
@@ -1163,6 +1179,14 @@ def task_extract(stage: Stage, t: int, fill: np.ndarray) -> dict:
         faces = np.asarray(mesh.faces, dtype=np.int32)  # the tile's own vertices: half the client's copy
         out = {"keys": keys, "verts": verts, "faces": faces, "cells": cells,
                "support": support, "dropped": np.int64(dropped), "defined": np.int64(defined)}
+        if _trims_by_tile(stage):  # the tile's part of the trim's decisions (recon.jobs.tile_trim)
+            from recon.jobs.tile_trim import shared_vertices, trim_prep
+            from recon.mesh._kernels import face_areas
+
+            shared = shared_vertices(keys, shape, p0, c1)
+            prep = trim_prep(faces, keys, support - _trim_radius(stage), shared)
+            out.update({f"tp_{k}": v for k, v in prep.items()})
+            out["areas"] = face_areas(verts, np.ascontiguousarray(faces, dtype=np.int64))
         if _config(stage).validation.compare_skimage:
             # scikit-image on the very cells this tile extracted (the untiled check, cut by tile)
             from types import SimpleNamespace
@@ -1176,7 +1200,44 @@ def task_extract(stage: Stage, t: int, fill: np.ndarray) -> dict:
         out["peak_mb"] = np.float64(peak_memory_mb())
         return out
 
-    return _cached(stage, f"r_extract{t}", compute)
+    out = _cached(stage, f"r_extract{t}", compute)
+    out["n_faces"] = np.int64(len(out["faces"]))
+    if _trims_by_tile(stage):  # the mesh stays in the staging folder until the tiles have trimmed it
+        for k in ("keys", "verts", "faces", "support"):
+            out.pop(k, None)
+        if not _config(stage).validation.compare_skimage:
+            out.pop("cells", None)
+            out.pop("areas", None)
+    return out
+
+
+def _trims_by_tile(stage: Stage) -> bool:
+    """Whether the tiles trim their own pieces (:mod:`recon.jobs.tile_trim`): with the trim, on
+    more than one tile."""
+    return bool(_config(stage).trim.enabled) and stage.n_tiles > 1
+
+
+def _trim_radius(stage: Stage) -> float:
+    return _config(stage).trim.radius * float(stage.meta["global"]["spacing"])
+
+
+def task_trim(stage: Stage, t: int, flap: np.ndarray) -> dict:
+    """Tile ``t``'s piece cut by its flap labels (:func:`recon.jobs.tile_trim.trim_tile`)."""
+    def compute():
+        from recon.jobs.tile_trim import shared_vertices, trim_tile
+
+        e = stage.load(f"r_extract{t}")
+        g = stage.meta["global"]
+        shape = np.asarray(g["shape"], dtype=np.int64)
+        p0, p1, _, _ = _point_ranges(stage, t)
+        c1 = np.minimum(p1, shape - 1)
+        spacing = float(g["spacing"])
+        min_area = _config(stage).trim.min_fragment_area * spacing**2
+        return trim_tile(e["verts"], e["faces"], e["keys"], e["support"] - _trim_radius(stage),
+                         shared_vertices(e["keys"], shape, p0, c1), e["cells"], flap,
+                         int(np.prod(shape - 1)), min_area)
+
+    return _cached(stage, f"r_trim{t}", compute)
 
 
 def task_attributes(stage: Stage, t: int, fill: np.ndarray) -> dict:
@@ -1292,7 +1353,37 @@ def _tiled_attributes(runner, stage: Stage, mesh, fills: list, cfg: PipelineConf
     return mesh.with_attributes(**attrs), info, max([0.0] + [float(r["peak_mb"]) for r in res])
 
 
-def _tiled_validation(ex: list, mesh, h: float, cfg: PipelineConfig) -> dict:
+def _extract_results(stage: Stage) -> list:
+    """The tiles' extract results as the staging folder holds them (the whole mesh's pieces)."""
+    return [stage.load(f"r_extract{t}") for t in range(stage.n_tiles)]
+
+
+def _trim_whole(mesh, support, stage: Stage, radius: float, min_area: float):
+    """:func:`recon.mesh.trim.trim_unsupported` on the stitched mesh."""
+    from recon.mesh.trim import trim_unsupported
+
+    pts_all = _all_points(stage) if support is None else None  # a stage from before the tiles did it
+    return trim_unsupported(mesh, pts_all, radius, distances=support, min_fragment_area=min_area)
+
+
+def _mesh_area(mesh) -> float:
+    from recon.mesh.stats import surface_area
+
+    return float(surface_area(mesh))
+
+
+def _stitched_area(ex: list) -> float | None:
+    """The stitched mesh's area from the tiles' face areas, summed in its face order (by cell), as
+    :func:`recon.mesh.stats.surface_area` sums it; None without them."""
+    if any("areas" not in e for e in ex):
+        return None
+    areas = np.concatenate([e["areas"] for e in ex])
+    if len(areas) == 0:
+        return 0.0
+    return float(np.add.accumulate(areas[argsort_stable(np.concatenate([e["cells"] for e in ex]))])[-1])
+
+
+def _tiled_validation(ex: list, area, h: float, cfg: PipelineConfig) -> dict:
     """The report's ``validation`` from the tiles' scikit-image checks (the stitched mesh before the
     trim, as the untiled run checks it): scikit-image's faces and areas summed, our area from the
     stitched mesh, the Hausdorff distance the largest of the tiles' (a vertex near a tile's face is
@@ -1303,12 +1394,9 @@ def _tiled_validation(ex: list, mesh, h: float, cfg: PipelineConfig) -> dict:
         return {}
     if any("sk_faces" not in e for e in ex if e["n_faces"]):  # pragma: no cover - a stage from before the check
         return {"skipped": "a resumed tiled run whose tiles were extracted without the scikit-image check"}
-    from recon.mesh.stats import surface_area
-
     faces_sk = int(sum(int(e.get("sk_faces", 0)) for e in ex))
     area_sk = float(sum(float(e.get("sk_area", 0.0)) for e in ex))
     haus = float(max([0.0] + [float(e["sk_hausdorff"]) for e in ex if "sk_hausdorff" in e]))
-    area = float(surface_area(mesh))
     return {"reference": "skimage.measure.marching_cubes(method='lewiner')", "skimage_faces": faces_sk,
             "hausdorff": haus, "hausdorff_voxels": haus / h, "area": area, "area_skimage": area_sk,
             "area_rel_diff": abs(area - area_sk) / area_sk if area_sk > 0 else None,
@@ -1593,6 +1681,10 @@ def t_extract(stage, t, fill):
     return _named(task_extract, stage, t, fill)
 
 
+def t_trim(stage, t, flap):
+    return _named(task_trim, stage, t, flap)
+
+
 def t_attributes(stage, t, fill):
     return _named(task_attributes, stage, t, fill)
 
@@ -1850,34 +1942,66 @@ def _run(path, out, cfg, spec, scheduler, jobs, threads, retries, say, root, key
             del fi
         with timer.stage("extract"):
             ex = runner.map("extract", t_extract, field_tiles, range(field_tiles.n_tiles), fills)
+        by_tile = _trims_by_tile(field_tiles)
         with timer.stage("extract"):
-            n_faces = sum(len(e["faces"]) for e in ex)
+            n_faces = sum(int(e["n_faces"]) for e in ex)
             _check_client_memory(path, cfg, "stitching the mesh", CLIENT_BYTES_PER_FACE * n_faces,
                                  f"{n_faces} faces, with the trim and the topology check",
                                  "give a coarser grid.voxel_size (the faces fall with its square)")
-            say("stitch", f"{n_faces} faces from {len(ex)} tiles")
-            mesh, support = _stitch(ex)
+            if not by_tile:
+                say("stitch", f"{n_faces} faces from {len(ex)} tiles")
+                mesh, support = _stitch(ex)
+        if n_faces == 0:
+            raise NoSurfaceError("no surface was extracted: the signed distance never crosses zero")
         sign["fill_dropped"] = int(sum(int(e["dropped"]) for e in ex))
         worker_peak = max([worker_peak] + [float(e.get("peak_mb", 0.0)) for e in ex])
-        validation = _tiled_validation(ex, mesh, float(h), cfg)
-        del ex  # the pieces are in the stitched mesh now
-        release_free_memory()  # theirs, before the trim's
-        sign["sign_resolved"] -= sign["fill_dropped"]
-        if mesh.n_faces == 0:
-            raise NoSurfaceError("no surface was extracted: the signed distance never crosses zero")
+        area = None  # the stitched mesh's, for the self-check's report
+        if cfg.validation.compare_skimage:
+            area = _stitched_area(ex) if by_tile else _mesh_area(mesh)
+        validation = _tiled_validation(ex, area, float(h), cfg)
         clean_info = {"non_finite": 0, "duplicates": int(len(dups)),
                       "far_outliers": int(far_info["removed"]) if far_info else 0, "voxel_merged": 0, "outliers": 0,
                       "far_outlier_info": far_info, "n_points": int(n)}
         trim_info: dict[str, Any] = {"enabled": cfg.trim.enabled, "faces_removed": 0, "faces_clipped": 0,
                                      "vertices_split": 0, "fragments_removed": 0, "fragment_faces_removed": 0}
-        if cfg.trim.enabled:
-            from recon.mesh.trim import trim_unsupported
+        radius, min_area = cfg.trim.radius * spacing, cfg.trim.min_fragment_area * spacing**2
+        trimmed_how = "the stitched mesh" if cfg.trim.enabled else None
+        if by_tile:
+            from recon.jobs.tile_trim import stitch_trimmed, tile_flaps
+            from recon.mesh.mesh import Mesh
 
+            say("trim", f"{n_faces} faces, tile by tile")
+            with timer.stage("trim"):
+                flaps = tile_flaps([{k[3:]: v for k, v in e.items() if k.startswith("tp_")} for e in ex])
+                del ex
+                stitched = None
+                if flaps is not None:
+                    parts = runner.map("trim", t_trim, field_tiles, range(field_tiles.n_tiles), flaps)
+                    stitched = stitch_trimmed(parts, min_area)
+                if stitched is None:  # not a manifold, or a fragment's area too near the limit: the whole mesh's trim
+                    trimmed_how = ("the stitched mesh: " + ("it is not an oriented manifold" if flaps is None else
+                                   "a fragment's area is too near the limit to decide from the tiles' sums"))
+                    say("trim", trimmed_how)
+                    mesh, support = _stitch(_extract_results(field_tiles))
+                    mesh, info = _trim_whole(mesh, support, stage, radius, min_area)
+                    trim_info.update(info)
+                else:
+                    trimmed_how = "tile by tile"
+                    v, f, n_frag, n_frag_faces = stitched
+                    mesh = Mesh(v, f)
+                    trim_info.update(faces_removed=int(sum(int(p["removed"]) for p in parts)),
+                                     faces_clipped=int(sum(int(p["clipped"]) for p in parts)), vertices_split=0,
+                                     radius=float(radius), fragments_removed=n_frag,
+                                     fragment_faces_removed=n_frag_faces)
+                parts = stitched = None
+        else:
+            del ex  # the pieces are in the stitched mesh now
+        release_free_memory()  # theirs, before the trim's
+        sign["sign_resolved"] -= sign["fill_dropped"]
+        if cfg.trim.enabled and not by_tile:
             say("trim", f"{mesh.n_faces} faces")
             with timer.stage("trim"):  # the vertices' distances to the samples came from the tiles
-                pts_all = _all_points(stage) if support is None else None  # a stage from before the tiles did it
-                mesh, info = trim_unsupported(mesh, pts_all, cfg.trim.radius * spacing, distances=support,
-                                              min_fragment_area=cfg.trim.min_fragment_area * spacing**2)
+                mesh, info = _trim_whole(mesh, support, stage, radius, min_area)
                 trim_info.update(info)
         attributes_info: dict[str, Any] = {"computed": []}
         checked: dict[str, Any] = {}
@@ -1936,7 +2060,7 @@ def _run(path, out, cfg, spec, scheduler, jobs, threads, retries, say, root, key
         "tiled": {"key": key, "tiles": list(field_tiles.dims), "input_tiles": list(stage.dims),
                   "scheduler": scheduler or "in-process", "workers": runner.workers,
                   "threads_per_worker": runner.threads,
-                  "samples_per_tile_max": samples_max, "worker_peak_mb": float(worker_peak),
+                  "samples_per_tile_max": samples_max, "worker_peak_mb": float(worker_peak), "trim": trimmed_how,
                   "client_peak_mb": peak_memory_mb(), "unchanged": False},
     }
     if out is None:

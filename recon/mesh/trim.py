@@ -246,56 +246,10 @@ def trim_unsupported(mesh: Mesh, points: np.ndarray, radius: float, *,
     both = out[a] & out[b]
     _, label = label_components(n_v, a[both], b[both], np.ones(n_v, dtype=bool))
     flap = np.isin(label, np.unique(label[seed])) & out
-    n_in = np.zeros(len(faces), dtype=np.int8)  # flap corners of each face (0 to 3)
-    n_in[cand] = flap[cf].sum(axis=1)
-    kept_whole = n_in == 0
-    cut = np.flatnonzero((n_in == 1) | (n_in == 2))
-    info["faces_removed"] = int((n_in == 3).sum() + len(cut))
-    info["faces_clipped"] = int(len(cut))
-    pieces = []
-    new_vertices = np.empty((0, 3))
-    if len(cut):
-        cf = faces[cut]
-        cin = flap[cf]
-        # roll each clipped face so that corner 0 is the odd one out: the only flap corner
-        # (one in the flap) or the only kept corner (two in the flap); orientation is kept
-        odd = np.where(cin.sum(axis=1) == 1, np.argmax(cin, axis=1), np.argmin(cin, axis=1))
-        roll = (odd[:, None] + np.arange(3)[None, :]) % 3
-        f = np.take_along_axis(cf, roll, axis=1)
-        one_out = cin.sum(axis=1) == 1
-        # the cut edges are (f0, f1) and (f2, f0); one new vertex per distinct edge
-        e01 = np.sort(f[:, [0, 1]], axis=1)
-        e20 = np.sort(f[:, [2, 0]], axis=1)
-        # one int64 key per edge (lo * V + hi, V < 2**31): the order of the (lo, hi) pairs
-        pair = np.concatenate([e01, e20])
-        keys, inv = np.unique(pair[:, 0] * np.int64(n_v) + pair[:, 1], return_inverse=True)
-        inv = inv.reshape(-1)
-        lo, hi = keys // n_v, keys % n_v
-        p_out = np.where(flap[lo], lo, hi)
-        p_in = np.where(flap[lo], hi, lo)
-        t = excess[p_out] / (excess[p_out] - excess[p_in])  # excess[p_in] <= 0 < excess[p_out]
-        t = np.clip(t, 0.0, 0.99)[:, None]  # never on the kept corner: no zero-length edge
-        new_vertices = vertices[p_out] + t * (vertices[p_in] - vertices[p_out])
-        x01 = n_v + inv[: len(f)]
-        x20 = n_v + inv[len(f):]
-        # one flap corner (f0): keep the quad f1 f2 x20 x01 as two triangles
-        q = one_out
-        pieces.append(np.column_stack([x01[q], f[q, 1], f[q, 2]]))
-        pieces.append(np.column_stack([x01[q], f[q, 2], x20[q]]))
-        # one kept corner (f0): keep the triangle f0 x01 x20
-        r = ~one_out
-        pieces.append(np.column_stack([f[r, 0], x01[r], x20[r]]))
-    # the faces kept whole, then the clipped faces' pieces, in one array (no second copy of the faces)
-    n_keep = int(np.count_nonzero(kept_whole))
-    kept = np.empty((n_keep + sum(len(p) for p in pieces), 3), np.int64)
-    # (np.compress and np.take in mode 'raise' would buffer ``out``: a second copy of the faces)
-    np.take(faces, np.flatnonzero(kept_whole), axis=0, out=kept[:n_keep], mode="clip")
-    at = n_keep
-    for p in pieces:
-        kept[at:at + len(p)] = p
-        at += len(p)
+    kept, new_vertices, _, _, counts = clip_flap(faces, vertices, excess, flap, cand=cand, flap_cand=flap[cf])
+    info["faces_removed"], info["faces_clipped"] = counts
     # what the cut held goes before the trimmed mesh's pairs (at 1.9M faces: ~90 MB)
-    del pieces, kept_whole, n_in, cand, cf, a, b, h1, h2, paired, label, flap
+    del cand, cf, a, b, h1, h2, paired, label, flap
     all_vertices = np.concatenate([vertices, new_vertices])
     used = compact_faces_in_place(kept, len(all_vertices))
     trimmed = Mesh(take_rows(all_vertices, np.flatnonzero(used)), kept)
@@ -309,6 +263,121 @@ def trim_unsupported(mesh: Mesh, points: np.ndarray, radius: float, *,
     paired = _paired(pairs, trimmed.n_faces)
     del pairs  # before the fragments' arrays
     return _drop_fragments_into(trimmed, min_fragment_area, info, paired)
+
+
+def clip_flap(faces: np.ndarray, vertices: np.ndarray, excess: np.ndarray, flap: np.ndarray, *, rank=None,
+              cand=None, flap_cand=None, with_source: bool = False):
+    """The cut of :func:`trim_unsupported` once its flap is known: the faces kept and the new vertices.
+
+    Faces with three flap corners go; a face with one or two is clipped along the line where
+    ``excess`` (distance to the data minus the radius), interpolated along its edges, is zero: one
+    new vertex per cut edge, shared by the faces on both sides.
+
+    Parameters
+    ----------
+    faces : (F, 3) int64
+    vertices : (V, 3) float64
+    excess : (V,) float64
+        ``> 0`` where unsupported; exact on the cut edges' ends.
+    flap : (V,) bool
+        The vertices to cut away (unsupported, every one).
+    rank : (V,) int64, optional
+        The order the new vertices follow (by their edge's two ends, lower rank first, as ``(rank,
+        rank)`` pairs): by default the vertex numbers; a tile of ``recon.jobs.tiles`` gives its
+        vertices' global names, so that its new vertices sort as the whole mesh's do.
+    cand, flap_cand : optional
+        The faces with an unsupported corner and their corners' ``flap`` (what the caller has).
+    with_source : bool, default: False
+        Also return, per kept face, its source face and its group (0 kept whole, 1 and 2 the two
+        triangles of a face with one flap corner, 3 the triangle of a face with two).
+
+    Returns
+    -------
+    kept : (K, 3) int64
+        The faces kept whole, in order, then the clipped faces' pieces (group by group, each in
+        face order); new vertex ``i`` is ``V + i``.
+    new_vertices : (M, 3) float64
+    cut_ends : (M, 2) int64
+        Each new vertex's edge, by its two ends, lower rank first.
+    source : (K,) int64 and group : (K,) int8, or None (without ``with_source``)
+    counts : (faces removed or clipped, faces clipped)
+    """
+    n_v = len(vertices)
+    if cand is None:
+        cand = np.flatnonzero(faces_touching(faces, flap)) if flap.any() else np.zeros(0, np.int64)
+        flap_cand = flap[faces[cand]]
+    n_in = np.zeros(len(faces), dtype=np.int8)  # flap corners of each face (0 to 3)
+    n_in[cand] = flap_cand.sum(axis=1)
+    kept_whole = n_in == 0
+    cut = np.flatnonzero((n_in == 1) | (n_in == 2))
+    counts = (int((n_in == 3).sum() + len(cut)), int(len(cut)))
+    pieces = []
+    new_vertices = np.empty((0, 3))
+    cut_ends = np.zeros((0, 2), np.int64)
+    groups = []
+    if len(cut):
+        cf = faces[cut]
+        cin = flap[cf]
+        # roll each clipped face so that corner 0 is the odd one out: the only flap corner
+        # (one in the flap) or the only kept corner (two in the flap); orientation is kept
+        odd = np.where(cin.sum(axis=1) == 1, np.argmax(cin, axis=1), np.argmin(cin, axis=1))
+        roll = (odd[:, None] + np.arange(3)[None, :]) % 3
+        f = np.take_along_axis(cf, roll, axis=1)
+        one_out = cin.sum(axis=1) == 1
+        # the cut edges are (f0, f1) and (f2, f0); one new vertex per distinct edge
+        if rank is None:
+            e01 = np.sort(f[:, [0, 1]], axis=1)
+            e20 = np.sort(f[:, [2, 0]], axis=1)
+            # one int64 key per edge (lo * V + hi, V < 2**31): the order of the (lo, hi) pairs
+            pair = np.concatenate([e01, e20])
+            keys, inv = np.unique(pair[:, 0] * np.int64(n_v) + pair[:, 1], return_inverse=True)
+            inv = inv.reshape(-1)
+            lo, hi = keys // n_v, keys % n_v
+        else:
+            pair = np.concatenate([f[:, [0, 1]], f[:, [2, 0]]])
+            r = rank[pair]
+            swap = r[:, 0] > r[:, 1]
+            pair[swap] = pair[swap][:, ::-1]
+            r[swap] = r[swap][:, ::-1]
+            o = np.lexsort((r[:, 1], r[:, 0]))
+            rs = r[o]
+            first = np.r_[True, (rs[1:] != rs[:-1]).any(axis=1)] if len(rs) else np.zeros(0, bool)
+            inv = np.empty(len(pair), np.int64)
+            inv[o] = np.cumsum(first) - 1
+            lo, hi = pair[o[first], 0], pair[o[first], 1]
+        cut_ends = np.column_stack([lo, hi])
+        p_out = np.where(flap[lo], lo, hi)
+        p_in = np.where(flap[lo], hi, lo)
+        t = excess[p_out] / (excess[p_out] - excess[p_in])  # excess[p_in] <= 0 < excess[p_out]
+        t = np.clip(t, 0.0, 0.99)[:, None]  # never on the kept corner: no zero-length edge
+        new_vertices = vertices[p_out] + t * (vertices[p_in] - vertices[p_out])
+        x01 = n_v + inv[: len(f)]
+        x20 = n_v + inv[len(f):]
+        # one flap corner (f0): keep the quad f1 f2 x20 x01 as two triangles
+        q = one_out
+        pieces.append(np.column_stack([x01[q], f[q, 1], f[q, 2]]))
+        pieces.append(np.column_stack([x01[q], f[q, 2], x20[q]]))
+        # one kept corner (f0): keep the triangle f0 x01 x20
+        r_ = ~one_out
+        pieces.append(np.column_stack([f[r_, 0], x01[r_], x20[r_]]))
+        if with_source:
+            groups = [cut[q], cut[q], cut[r_]]
+    # the faces kept whole, then the clipped faces' pieces, in one array (no second copy of the faces)
+    whole = np.flatnonzero(kept_whole)
+    n_keep = len(whole)
+    kept = np.empty((n_keep + sum(len(p) for p in pieces), 3), np.int64)
+    # (np.compress and np.take in mode 'raise' would buffer ``out``: a second copy of the faces)
+    np.take(faces, whole, axis=0, out=kept[:n_keep], mode="clip")
+    at = n_keep
+    for p in pieces:
+        kept[at:at + len(p)] = p
+        at += len(p)
+    source = group = None
+    if with_source:
+        source = np.concatenate([whole] + groups) if groups else whole
+        group = np.concatenate([np.zeros(n_keep, np.int8)]
+                               + [np.full(len(g), i + 1, np.int8) for i, g in enumerate(groups)])
+    return kept, new_vertices, cut_ends, (source, group), counts
 
 
 def _drop_fragments_into(mesh: Mesh, min_area: float, info: dict, paired) -> tuple[Mesh, dict]:
