@@ -39,6 +39,11 @@ from recon.mesh._kernels import compact_faces_in_place, face_areas, label_corner
 from recon.mesh.trim import _halfedge_dtype, _interior_pairs, clip_flap
 
 
+BIG_MARGIN = 1e-6
+"""A tile's piece with an area past ``min_area * (1 + BIG_MARGIN)`` is too big to be a fragment,
+whatever it joins and whatever order its area is summed in (the rounding is ~F * 1e-16 of it)."""
+
+
 def shared_vertices(keys: np.ndarray, shape, p0, c1) -> np.ndarray:
     """(V,) bool: the tile's vertices another tile may hold too, from their global names.
 
@@ -61,20 +66,22 @@ def shared_vertices(keys: np.ndarray, shape, p0, c1) -> np.ndarray:
     return out
 
 
-def _halfedge_ends(faces):
-    return faces.reshape(-1), faces[:, [1, 2, 0]].reshape(-1)
-
-
 def _next(h):
     return h - h % 3 + (h % 3 + 1) % 3
+
+
+def _pairs_of(mask_of_corners):
+    """The halfedges ``3 f + i`` (corner i -> i + 1 of face f) whose two corners are both marked, from a
+    (F, 3) bool array of the corners."""
+    return np.flatnonzero((mask_of_corners & np.roll(mask_of_corners, -1, axis=1)).reshape(-1))
 
 
 def _out_labels(faces, n_v, out):
     """The unsupported vertices' components over edges between two of them (-1 elsewhere), as
     :func:`recon.mesh.trim.trim_unsupported` joins them."""
-    a, b = _halfedge_ends(faces)
-    both = out[a] & out[b]
-    return label_components(n_v, a[both], b[both], out)
+    both = _pairs_of(out[faces])
+    flat = faces.reshape(-1)
+    return label_components(n_v, flat[both], flat[_next(both)], out)
 
 
 def trim_prep(faces: np.ndarray, keys: np.ndarray, excess: np.ndarray, shared: np.ndarray) -> dict:
@@ -91,8 +98,9 @@ def trim_prep(faces: np.ndarray, keys: np.ndarray, excess: np.ndarray, shared: n
     faces = np.ascontiguousarray(faces, dtype=np.int64)
     n_v = len(keys)
     out = np.asarray(excess) > 0
-    a, b = _halfedge_ends(faces)
-    border = shared[a] & shared[b]
+    a = faces.reshape(-1)
+    border = np.zeros(3 * len(faces), dtype=bool)
+    border[_pairs_of(shared[faces])] = True
     h1, h2 = _interior_pairs(faces, n_v)
     paired = np.zeros(3 * len(faces), dtype=bool)
     paired[h1] = paired[h2] = True
@@ -101,7 +109,7 @@ def trim_prep(faces: np.ndarray, keys: np.ndarray, excess: np.ndarray, shared: n
     seeded = np.unique(label[a[loose & out[a]]])
     # an edge of this tile alone used once or twice oppositely: the loose halfedges on one edge
     lh = np.flatnonzero(loose)
-    lo, hi = np.minimum(a[lh], b[lh]), np.maximum(a[lh], b[lh])
+    lo, hi = np.minimum(a[lh], a[_next(lh)]), np.maximum(a[lh], a[_next(lh)])
     ek = np.sort(lo * np.int64(n_v) + hi)
     ok = not bool(np.any(ek[1:] == ek[:-1]))
     n_fans, fan = label_corner_fans(h1, h2, np.arange(3 * len(faces), dtype=_halfedge_dtype(len(faces))))
@@ -120,7 +128,7 @@ def trim_prep(faces: np.ndarray, keys: np.ndarray, excess: np.ndarray, shared: n
     bh = np.flatnonzero(border)
     so = np.flatnonzero(shared & out & (label >= 0))
     return {"n_labels": np.int64(n_labels), "seeded": seeded.astype(np.int64),
-            "bh_a": keys[a[bh]], "bh_b": keys[b[bh]], "bh_fa": fan[bh], "bh_fb": fan[_next(bh)],
+            "bh_a": keys[a[bh]], "bh_b": keys[a[_next(bh)]], "bh_fa": fan[bh], "bh_fb": fan[_next(bh)],
             "bh_label": label[a[bh]].astype(np.int64), "sv_key": sk, "sv_fan": sf,
             "so_key": keys[so], "so_label": label[so].astype(np.int64), "ok": np.bool_(ok)}
 
@@ -247,15 +255,21 @@ def trim_tile(verts, faces, keys, excess, shared, cells, flap_labels, n_cells: i
     n_p, vlab = label_face_pieces(kept, len(rows))
     piece = vlab[kept[:, 0]] if len(kept) else np.zeros(0, np.int64)
     area = np.bincount(piece, weights=face_areas(pos, kept), minlength=n_p)
-    s = sh[kept]
-    border = (s & np.roll(s, -1, axis=1)).reshape(-1)  # halfedge 3 f + i runs corner i -> i + 1
-    del s
-    h1, h2 = _interior_pairs(kept, len(rows))
-    loose = ~border
-    loose[h1] = loose[h2] = False
+    border = np.zeros(3 * len(kept), dtype=bool)
+    border[_pairs_of(sh[kept])] = True
+    # whether a piece has a boundary here matters only where its whole (with the other tiles'
+    # pieces it joins) can be small: not for a piece already past the limit here, whose faces
+    # (the main surface's) need no pairing; an edge's faces are all in one piece
+    small = area < min_area * (1.0 + BIG_MARGIN)
+    fs = np.flatnonzero(small[piece])
     is_open = np.zeros(n_p, dtype=bool)
-    is_open[piece[np.flatnonzero(loose) // 3]] = True
-    del loose, h1, h2
+    if len(fs):
+        sub = take_rows(kept, fs)
+        h1, h2 = _interior_pairs(sub, len(rows))
+        loose = ~border.reshape(-1, 3)[fs].reshape(-1)
+        loose[h1] = loose[h2] = False
+        is_open[piece[fs[np.flatnonzero(loose) // 3]]] = True
+        del sub, loose, h1, h2
     bh = np.flatnonzero(border)
     a, b = kept.reshape(-1)[bh], kept.reshape(-1)[_next(bh)]
     sv = np.flatnonzero(sh)
