@@ -496,3 +496,15 @@ def test_the_client_works_beside_the_tasks_only_with_a_core_to_spare(monkeypatch
     assert not r.spare_cores
     r.scheduler = "tcp://head:8786"
     assert r.spare_cores
+
+
+def test_a_tile_without_faces_has_the_empty_trim_part():
+    """The extract task of a tile with no crossing hands over ``no_prep()``: what ``trim_prep`` gives for
+    no faces, key for key and dtype for dtype (the client concatenates them with the others')."""
+    from recon.jobs.tile_trim import no_prep, trim_prep
+
+    want = trim_prep(np.zeros((0, 3), np.int64), np.zeros(0, np.int64), np.zeros(0), np.zeros(0, bool))
+    got = no_prep()
+    assert sorted(got) == sorted(want)
+    for k in want:
+        assert np.asarray(got[k]).dtype == np.asarray(want[k]).dtype and np.array_equal(got[k], want[k]), k

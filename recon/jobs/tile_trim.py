@@ -133,6 +133,13 @@ def trim_prep(faces: np.ndarray, keys: np.ndarray, excess: np.ndarray, shared: n
             "so_key": keys[so], "so_label": label[so].astype(np.int64), "ok": np.bool_(ok)}
 
 
+def no_prep() -> dict:
+    """The :func:`trim_prep` of a tile without faces."""
+    e = np.zeros(0, np.int64)
+    return {"n_labels": np.int64(0), "seeded": e, "bh_a": e, "bh_b": e, "bh_fa": e, "bh_fb": e, "bh_label": e,
+            "sv_key": e, "sv_fan": e, "so_key": e, "so_label": e, "ok": np.bool_(True)}
+
+
 def _components(n: int, i: np.ndarray, j: np.ndarray) -> np.ndarray:
     """Labels of the graph on ``n`` nodes with edges ``(i, j)``."""
     return label_components(int(n), np.asarray(i, np.int64), np.asarray(j, np.int64), np.ones(int(n), bool))[1]

@@ -62,8 +62,9 @@ the tiles found the candidates), then the trimmed tiles' pieces and the stitched
 topology's working arrays (the trim's, ~120 B a face above the pieces at its peak, only where the
 stitched mesh is trimmed whole).  Measured on the generated
 terrain of ``benchmarks/bench_tiles.py --case big`` (voxel 75, 2 workers): 50M points, 33.8M faces
-in 477 s, 1.06 GiB a worker, 5.8 GiB here; so about 150M points of such a terrain on a 24 GiB
-machine (streaming the mesh out and trimming per tile would lift it).
+in 477 s, 1.06 GiB a worker, 5.8 GiB here (before the trim was made tile by tile); so about 150M
+points of such a terrain on a 24 GiB machine (streaming the mesh out, with the topology report
+merged from the tiles, would lift it).
 
 Colours (when the input has them and the output asks for them) are staged with the points; each
 field task keeps the Gaussian widths of the samples it read, this process gathers the whole cloud's
@@ -1155,12 +1156,10 @@ def task_extract(stage: Stage, t: int, fill: np.ndarray) -> dict:
         empty = {"keys": np.zeros(0, np.int64), "verts": np.zeros((0, 3)), "faces": np.zeros((0, 3), np.int64),
                  "cells": np.zeros(0, np.int64), "support": np.zeros(0), "dropped": np.int64(dropped),
                  "defined": np.int64(defined)}
-        if _trims_by_tile(stage):
-            from recon.jobs.tile_trim import trim_prep
+        if _trims_by_tile(stage):  # no faces: no part in the trim's decisions
+            from recon.jobs.tile_trim import no_prep
 
-            empty.update({f"tp_{k}": v for k, v in trim_prep(np.zeros((0, 3), np.int64), np.zeros(0, np.int64),
-                                                               np.zeros(0), np.zeros(0, bool)).items()})
-            empty["areas"] = np.zeros(0)
+            empty.update({f"tp_{k}": v for k, v in no_prep().items()}, areas=np.zeros(0))
         if min(sub.shape) < 2:
             return empty
         whole = stage.n_tiles == 1  # the whole grid: the extraction's own placement and order
