@@ -126,8 +126,14 @@ def pcd_scan_with_islands(tmp_path_factory):
     return path
 
 
+@pytest.fixture(scope="module")
+def untiled_islands(pcd_scan_with_islands):
+    return reconstruct(pcd_scan_with_islands, None, config=CFG)
+
+
 @pytest.mark.parametrize("tiles", ["2x1x1", "3x2x2"])
-def test_tiles_trim_their_pieces_as_the_whole_mesh_is_trimmed(pcd_scan_with_islands, monkeypatch, tiles):
+def test_tiles_trim_their_pieces_as_the_whole_mesh_is_trimmed(pcd_scan_with_islands, untiled_islands, monkeypatch,
+                                                              tiles):
     """The trim made tile by tile (recon.jobs.tile_trim): the flap's components and the fragments
     united across tile faces, the faces and vertices put in the whole mesh's order; the same mesh
     bit for bit and the same trim report as the untiled run, which clips faces and drops fragments
@@ -147,7 +153,7 @@ def test_tiles_trim_their_pieces_as_the_whole_mesh_is_trimmed(pcd_scan_with_isla
 
     monkeypatch.setattr(tt, "tile_flaps", tile_flaps)
     monkeypatch.setattr(tt, "stitch_trimmed", stitch_trimmed)
-    base = reconstruct(pcd_scan_with_islands, None, config=CFG)
+    base = untiled_islands
     res = reconstruct_tiled(pcd_scan_with_islands, None, config=CFG, tiles=tiles, scheduler=None)
     trim = base.report["mesh"]["trim"]
     assert trim["faces_clipped"] > 0 and trim["fragments_removed"] >= 3, trim
@@ -165,13 +171,13 @@ def test_tiles_trim_their_pieces_as_the_whole_mesh_is_trimmed(pcd_scan_with_isla
 
 
 @pytest.mark.parametrize("where", ["flaps", "fragments"])
-def test_tiled_trim_falls_back_to_the_whole_mesh(pcd_scan_with_islands, monkeypatch, where):
+def test_tiled_trim_falls_back_to_the_whole_mesh(pcd_scan_with_islands, untiled_islands, monkeypatch, where):
     """Where the tiles' parts cannot decide the trim (the stitched mesh not an oriented manifold, a
     fragment's area within rounding of the limit), the stitched mesh is trimmed whole: the same mesh."""
     import recon.jobs.tile_trim as tt
 
     monkeypatch.setattr(tt, "tile_flaps" if where == "flaps" else "stitch_trimmed", lambda *a: None)
-    base = reconstruct(pcd_scan_with_islands, None, config=CFG)
+    base = untiled_islands
     res = reconstruct_tiled(pcd_scan_with_islands, None, config=CFG, tiles="2x2x1", scheduler=None)
     assert res.report["tiled"]["trim"].startswith("the stitched mesh: ")
     assert ("manifold" in res.report["tiled"]["trim"]) == (where == "flaps")

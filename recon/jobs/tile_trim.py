@@ -156,6 +156,18 @@ def _runs(*cols):
     return order, np.flatnonzero(new)
 
 
+def _joined(tiles: list):
+    """``(cat, tile_of)``: ``cat(k)`` the tiles' arrays ``k`` end to end, ``tile_of(k)`` the tile of
+    each of their rows."""
+    def cat(k):
+        return np.concatenate([np.asarray(p[k]) for p in tiles]) if tiles else np.zeros(0, np.int64)
+
+    def tile_of(k):
+        return np.repeat(np.arange(len(tiles)), [len(p[k]) for p in tiles])
+
+    return cat, tile_of
+
+
 def _pair_border(a1, a2, b1, b2):
     """Pair the border halfedges of all tiles by their ends' names ``(a1, a2) -> (b1, b2)``:
     ``(x, y, unpaired, bad)``: the pairs (indices), the halfedges on no pair, and whether an edge
@@ -178,8 +190,7 @@ def tile_flaps(preps: list) -> list | None:
     """Each tile's flap labels from the tiles' :func:`trim_prep` (step 2), or None where the stitched
     mesh is not an oriented manifold (then the whole mesh's trim decides, splitting fans)."""
     n_t = len(preps)
-    cat = lambda k: np.concatenate([np.asarray(p[k]) for p in preps]) if n_t else np.zeros(0, np.int64)  # noqa: E731
-    tile_of = lambda k: np.repeat(np.arange(n_t), [len(p[k]) for p in preps])  # noqa: E731
+    cat, tile_of = _joined(preps)
     bt = tile_of("bh_a")
     bh_a, bh_b, bh_label = cat("bh_a"), cat("bh_b"), cat("bh_label")
     z = np.full(len(bh_a), -1, np.int64)
@@ -296,8 +307,7 @@ def stitch_trimmed(parts: list, min_area: float):
     if min_area > 0:
         n_p = np.array([len(p["area"]) for p in parts], np.int64)
         off = np.r_[0, np.cumsum(n_p)]
-        cat = lambda k: np.concatenate([np.asarray(p[k]) for p in parts])  # noqa: E731
-        tile_of = lambda k: np.repeat(np.arange(n_t), [len(p[k]) for p in parts])  # noqa: E731
+        cat, tile_of = _joined(parts)
         s_node = off[tile_of("s1")] + cat("spiece")
         s1, s2 = cat("s1"), cat("s2")
         order, starts = _runs(s1, s2)
