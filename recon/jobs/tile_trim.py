@@ -1,5 +1,6 @@
 """The trim of a tiled run, tile by tile: :func:`recon.mesh.trim.trim_unsupported` on the stitched
-mesh, bit for bit, without the stitched mesh in one process.
+mesh, bit for bit, without the untrimmed mesh stitched anywhere (this process unites the tiles'
+parts and stitches the trimmed pieces; the tiles cut them).
 
 The trim's decisions are global: the flap is the components of unsupported vertices (joined by
 edges between two of them) that hold a *seed*, an unsupported vertex starting a boundary
