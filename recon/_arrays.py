@@ -308,6 +308,28 @@ def lookup(keys: np.ndarray, queries: np.ndarray) -> np.ndarray:
     return LookupTable(keys)(queries)
 
 
+
+def unique_pairs(a: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The distinct rows ``(a, b)`` of two integer arrays, in increasing ``(a, b)`` order: ``(first,
+    inverse)``, the row where each first occurs and each row's number among them.  One int64 key a
+    row (``a * M + b``, ``M`` past ``b``'s largest) where it fits, else a lexsort of the two."""
+    a = np.asarray(a, dtype=np.int64)
+    b = np.asarray(b, dtype=np.int64)
+    if len(a) == 0:
+        return np.zeros(0, np.int64), np.zeros(0, np.int64)
+    lo_b = int(b.min())
+    m = int(b.max()) - lo_b + 1
+    lo_a = int(a.min())
+    if int(a.max()) - lo_a < (2**62) // m:
+        _, first, inv = np.unique((a - lo_a) * np.int64(m) + (b - lo_b), return_index=True, return_inverse=True)
+        return first.astype(np.int64), inv.reshape(-1).astype(np.int64)
+    order = np.lexsort((b, a))  # pragma: no cover - keys past 2**62
+    sa, sb = a[order], b[order]
+    new = np.r_[True, (sa[1:] != sa[:-1]) | (sb[1:] != sb[:-1])]
+    inv = np.empty(len(a), np.int64)
+    inv[order] = np.cumsum(new) - 1
+    return order[new], inv
+
 @njit(cache=True, parallel=True)
 def _in_box(points, lo, hi, out):
     for i in prange(points.shape[0]):

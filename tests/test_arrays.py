@@ -227,3 +227,18 @@ def test_kth_distances_are_the_trees(case):
         assert np.array_equal(got, want), (case, k)
     if case == "isolated":
         assert kd(pts[-2:], 3)[0] > 40  # the isolated points went to the tree and got their distances
+
+
+def test_unique_pairs_orders_the_distinct_rows():
+    """``unique_pairs``: the distinct (a, b) rows in increasing (a, b) order, the first row of each and
+    every row's number, as numpy's unique over the rows gives them (negative values too)."""
+    from recon._arrays import unique_pairs
+
+    rng = np.random.default_rng(5)
+    a = rng.integers(-3, 40, 500)
+    b = rng.integers(-1, 7, 500)
+    first, inv = unique_pairs(a, b)
+    rows, want_first, want_inv = np.unique(np.column_stack([a, b]), axis=0, return_index=True, return_inverse=True)
+    assert np.array_equal(first, want_first) and np.array_equal(inv, want_inv.reshape(-1))
+    assert np.array_equal(np.column_stack([a, b])[first], rows)
+    assert [len(x) for x in unique_pairs(np.zeros(0, np.int64), np.zeros(0, np.int64))] == [0, 0]

@@ -48,7 +48,11 @@ def pcd_scan(tmp_path_factory):
     """A range scan of a sphere from one sensor, as PCD with its VIEWPOINT (viewpoint orientation)."""
     sensor = np.array([2.5, 1.0, 0.5])
     pts, _, _ = scan(Sphere(1.0), sensor[None, :], rays=90, noise=0.002, seed=2)
-    path = tmp_path_factory.mktemp("tiles") / "sphere.pcd"
+    return _write_pcd(tmp_path_factory.mktemp("tiles") / "sphere.pcd", pts, sensor)
+
+
+def _write_pcd(path, pts, sensor):
+    """``pts`` as an ASCII PCD with its sensor as the VIEWPOINT."""
     head = (f"# .PCD v0.7\nVERSION 0.7\nFIELDS x y z\nSIZE 8 8 8\nTYPE F F F\nCOUNT 1 1 1\nWIDTH {len(pts)}\n"
             f"HEIGHT 1\nVIEWPOINT {sensor[0]} {sensor[1]} {sensor[2]} 1 0 0 0\nPOINTS {len(pts)}\nDATA ascii\n")
     path.write_text(head + "\n".join(" ".join(repr(float(x)) for x in p) for p in pts) + "\n")
@@ -119,11 +123,7 @@ def pcd_scan_with_islands(tmp_path_factory):
     patches = [np.column_stack([np.full(16, c[0]), c[1] + g[:, 0] - 0.06, c[2] + g[:, 1] - 0.06])
                for c in ([0.3, -1.4, 0.2], [1.2, 0.9, -0.9], [0.2, 1.3, 1.1])]
     pts = np.concatenate([pts] + patches)
-    path = tmp_path_factory.mktemp("tiles") / "islands.pcd"
-    head = (f"# .PCD v0.7\nVERSION 0.7\nFIELDS x y z\nSIZE 8 8 8\nTYPE F F F\nCOUNT 1 1 1\nWIDTH {len(pts)}\n"
-            f"HEIGHT 1\nVIEWPOINT {sensor[0]} {sensor[1]} {sensor[2]} 1 0 0 0\nPOINTS {len(pts)}\nDATA ascii\n")
-    path.write_text(head + "\n".join(" ".join(repr(float(x)) for x in p) for p in pts) + "\n")
-    return path
+    return _write_pcd(tmp_path_factory.mktemp("tiles") / "islands.pcd", pts, sensor)
 
 
 @pytest.fixture(scope="module")

@@ -34,7 +34,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from recon._arrays import argsort_stable, take_rows
+from recon._arrays import argsort_stable, take_rows, unique_pairs
 from recon._unionfind import label_components
 from recon.mesh._kernels import compact_faces_in_place, face_areas, label_corner_fans, label_face_pieces
 from recon.mesh.trim import _halfedge_dtype, _interior_pairs, clip_flap
@@ -169,6 +169,15 @@ def _joined(tiles: list):
     return cat, tile_of
 
 
+def _same_run_links(order, starts):
+    """The rows to join so that each run of equal rows (:func:`_runs`) is one component: every row of a
+    run after its first, with the row before it, as ``(i, j)``."""
+    same = np.ones(len(order), dtype=bool)
+    same[starts] = False
+    nxt = np.flatnonzero(same)
+    return order[nxt - 1], order[nxt]
+
+
 def _pair_border(a1, a2, b1, b2):
     """Pair the border halfedges of all tiles by their ends' names ``(a1, a2) -> (b1, b2)``:
     ``(x, y, unpaired, bad)``: the pairs (indices), the halfedges on no pair, and whether an edge
@@ -201,11 +210,8 @@ def tile_flaps(preps: list) -> list | None:
     off = np.r_[0, np.cumsum(n_lab)]
     so_t = tile_of("so_key")
     so_key, so_node = cat("so_key"), off[so_t] + cat("so_label")
-    order, starts = _runs(so_key)
-    same = np.ones(len(order), dtype=bool)
-    same[starts] = False  # each row after the first of its key joins the row before it
-    nxt = np.flatnonzero(same)
-    label = _components(int(off[-1]), so_node[order[nxt - 1]], so_node[order[nxt]])
+    i, j = _same_run_links(*_runs(so_key))
+    label = _components(int(off[-1]), so_node[i], so_node[j])
     seeds = np.concatenate([off[t] + np.asarray(p["seeded"], np.int64) for t, p in enumerate(preps)]
                            + [off[bt[single]][bh_label[single] >= 0] + bh_label[single][bh_label[single] >= 0]])
     if len(seeds) == 0:
@@ -310,14 +316,10 @@ def stitch_trimmed(parts: list, min_area: float):
         off = np.r_[0, np.cumsum(n_p)]
         cat, tile_of = _joined(parts)
         s_node = off[tile_of("s1")] + cat("spiece")
-        s1, s2 = cat("s1"), cat("s2")
-        order, starts = _runs(s1, s2)
-        same = np.ones(len(order), dtype=bool)
-        same[starts] = False
-        nxt = np.flatnonzero(same)
+        i, j = _same_run_links(*_runs(cat("s1"), cat("s2")))
         b_node = off[tile_of("ba1")] + cat("bpiece")
         x, y, single, _ = _pair_border(cat("ba1"), cat("ba2"), cat("bb1"), cat("bb2"))
-        label = _components(int(off[-1]), s_node[order[nxt - 1]], s_node[order[nxt]])
+        label = _components(int(off[-1]), s_node[i], s_node[j])
         n_lab = int(label.max()) + 1 if len(label) else 0
         is_open = np.zeros(n_lab, dtype=bool)
         is_open[label[np.flatnonzero(cat("open"))]] = True
@@ -337,18 +339,7 @@ def stitch_trimmed(parts: list, min_area: float):
     firsts = []
     at = 0
     for rows in (np.flatnonzero(k2 < 0), np.flatnonzero(k2 >= 0)):  # the old vertices by name, then the new
-        a, b = k1[rows], k2[rows]
-        m = int(b.max(initial=0)) + 1
-        if int(a.max(initial=0)) < (2**62) // m:  # one int64 key a pair, in the pairs' order
-            _, first, inv = np.unique(a * np.int64(m) + b, return_index=True, return_inverse=True)
-            inv = inv.reshape(-1)
-        else:  # pragma: no cover - names past 2**62 / m
-            order, starts = _runs(a, b)
-            new = np.zeros(len(order), dtype=bool)
-            new[starts] = True
-            inv = np.empty(len(order), np.int64)
-            inv[order] = np.cumsum(new) - 1
-            first = order[starts]
+        first, inv = unique_pairs(k1[rows], k2[rows])
         gid[rows] = at + inv
         firsts.append(rows[first])
         at += len(first)

@@ -20,7 +20,7 @@ leave small islands around a few samples where a scan thins out;
 from __future__ import annotations
 
 import numpy as np
-from recon._arrays import take_rows
+from recon._arrays import take_rows, unique_pairs
 from recon._unionfind import label_components
 from recon.mesh._kernels import (compact_faces_in_place, faces_touching, interior_pairs_into, label_corner_fans,
                                  label_face_pieces, used_vertices)
@@ -324,27 +324,15 @@ def clip_flap(faces: np.ndarray, vertices: np.ndarray, excess: np.ndarray, flap:
         roll = (odd[:, None] + np.arange(3)[None, :]) % 3
         f = np.take_along_axis(cf, roll, axis=1)
         one_out = cin.sum(axis=1) == 1
-        # the cut edges are (f0, f1) and (f2, f0); one new vertex per distinct edge
-        if rank is None:
-            e01 = np.sort(f[:, [0, 1]], axis=1)
-            e20 = np.sort(f[:, [2, 0]], axis=1)
-            # one int64 key per edge (lo * V + hi, V < 2**31): the order of the (lo, hi) pairs
-            pair = np.concatenate([e01, e20])
-            keys, inv = np.unique(pair[:, 0] * np.int64(n_v) + pair[:, 1], return_inverse=True)
-            inv = inv.reshape(-1)
-            lo, hi = keys // n_v, keys % n_v
-        else:
-            pair = np.concatenate([f[:, [0, 1]], f[:, [2, 0]]])
-            r = rank[pair]
-            swap = r[:, 0] > r[:, 1]
-            pair[swap] = pair[swap][:, ::-1]
-            r[swap] = r[swap][:, ::-1]
-            o = np.lexsort((r[:, 1], r[:, 0]))
-            rs = r[o]
-            first = np.r_[True, (rs[1:] != rs[:-1]).any(axis=1)] if len(rs) else np.zeros(0, bool)
-            inv = np.empty(len(pair), np.int64)
-            inv[o] = np.cumsum(first) - 1
-            lo, hi = pair[o[first], 0], pair[o[first], 1]
+        # the cut edges are (f0, f1) and (f2, f0), each with its lower-ranked end first; one new
+        # vertex per distinct edge, in the order of the (rank, rank) pairs
+        pair = np.concatenate([f[:, [0, 1]], f[:, [2, 0]]])
+        r = pair.copy() if rank is None else rank[pair]
+        swap = r[:, 0] > r[:, 1]
+        pair[swap] = pair[swap][:, ::-1]
+        r[swap] = r[swap][:, ::-1]
+        first, inv = unique_pairs(r[:, 0], r[:, 1])
+        lo, hi = pair[first, 0], pair[first, 1]
         cut_ends = np.column_stack([lo, hi])
         p_out = np.where(flap[lo], lo, hi)
         p_in = np.where(flap[lo], hi, lo)
